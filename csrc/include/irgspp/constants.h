@@ -1,0 +1,26 @@
+// Mirror of irgspp/constants.py (the reasons are written there, once).
+// tests/test_constants.py parses this file and checks every value against the Python module.
+#pragma once
+
+namespace irgspp {
+
+constexpr float PI = 3.14159265358979323846f;
+constexpr float INV_PI = 0.31830988618379067154f;
+constexpr float TWO_PI = 6.28318530717958647692f;
+constexpr float INV_TWO_PI = 0.15915494309189533577f;
+constexpr float INV_FOUR_PI = 0.07957747154594766788f;
+
+constexpr float NORMALIZE_EPS2 = 1e-20f;
+constexpr float MIN_GGX_ALPHA = 1e-4f;
+constexpr float MIRROR_GGX_ALPHA = 1e-3f;
+constexpr float MIN_COS = 1e-7f;
+constexpr float DIELECTRIC_F0 = 0.04f;
+
+constexpr float SPLAT_MIN_ALPHA = 1.0f / 255.0f;
+constexpr float SPLAT_MAX_ALPHA = 0.99f;
+constexpr float SPLAT_T_MIN = 1e-4f;
+constexpr float SPLAT_LOWPASS_INV_SQ = 2.0f;
+
+constexpr float MIN_PDF = 1e-12f;
+
+}  // namespace irgspp

@@ -1,0 +1,47 @@
+"""Numerical constants shared by the torch, C++ and CUDA paths.
+
+Each constant is defined here once, with its reason, and mirrored in
+``csrc/include/irgspp/constants.h``; ``tests/test_constants.py`` checks that the two agree
+(and, when the extension is built, that the compiled values agree too).
+"""
+
+from __future__ import annotations
+
+import math
+
+PI = math.pi
+INV_PI = 1.0 / math.pi
+TWO_PI = 2.0 * math.pi
+INV_TWO_PI = 1.0 / (2.0 * math.pi)
+INV_FOUR_PI = 1.0 / (4.0 * math.pi)
+
+# Below this squared length a vector has no reliable direction in float32 (its components are
+# ~1e-10 relative), so normalisation returns a fallback instead of dividing by ~0.
+NORMALIZE_EPS2 = 1e-20
+
+# GGX alpha = roughness^2. Below 1e-4 the NDF peak D ~ 1/(pi alpha^2) exceeds 3e7 and float32
+# products of D with G and F lose all precision; the evaluation clamps alpha here.
+MIN_GGX_ALPHA = 1e-4
+# Below this alpha a lobe is treated as a mirror where a delta path is needed.
+MIRROR_GGX_ALPHA = 1e-3
+
+# Cosines smaller than this are treated as grazing: below it 1/cos factors (pdf conversions,
+# Smith lambda) blow up past 1e7, and a sample there carries no energy that float32 can resolve.
+MIN_COS = 1e-7
+
+# Fresnel reflectance at normal incidence for dielectrics (index ~1.5), metallic workflow.
+DIELECTRIC_F0 = 0.04
+
+# 2D Gaussian splatting thresholds (3DGS/2DGS convention): contributions below 1/255 are
+# invisible in an 8-bit image and skipped; alpha is capped at 0.99 so transmittance never hits
+# exactly 0 (the backward pass divides by 1 - alpha); blending stops once T < 1e-4.
+SPLAT_MIN_ALPHA = 1.0 / 255.0
+SPLAT_MAX_ALPHA = 0.99
+SPLAT_T_MIN = 1e-4
+# 2DGS low-pass filter: screen-space Gaussian of this variance (pixels^2, as sigma^2 = 1/2 in
+# 2DGS's "FilterInvSquare" = 2) guarantees every splat covers at least about one pixel when it
+# is seen edge-on.
+SPLAT_LOWPASS_INV_SQ = 2.0
+
+# Probability densities below this are treated as zero (invalid sample): weight and pdf are 0.
+MIN_PDF = 1e-12
