@@ -34,6 +34,7 @@ py::dict build_info() {
   c["SPLAT_T_MIN"] = irgspp::SPLAT_T_MIN;
   c["SPLAT_LOWPASS_INV_SQ"] = irgspp::SPLAT_LOWPASS_INV_SQ;
   c["MIN_PDF"] = irgspp::MIN_PDF;
+  c["ENV_MIN_SIN_THETA"] = irgspp::ENV_MIN_SIN_THETA;
   d["constants"] = c;
   return d;
 }

@@ -45,3 +45,8 @@ SPLAT_LOWPASS_INV_SQ = 2.0
 
 # Probability densities below this are treated as zero (invalid sample): weight and pdf are 0.
 MIN_PDF = 1e-12
+
+# Environment-map sampling: pdf per solid angle = pdf_uv / (2π² sin θ). Below this sin θ (within
+# ~1e-7 rad of a pole) the ratio exceeds ~1e6·pdf_uv and float32 products with it lose meaning;
+# such directions carry a vanishing share of the sphere, so their pdf is 0 (an invalid sample).
+ENV_MIN_SIN_THETA = 1e-7

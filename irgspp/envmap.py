@@ -23,16 +23,12 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-from .constants import INV_FOUR_PI, MIN_PDF, PI, TWO_PI
+from .constants import ENV_MIN_SIN_THETA, INV_FOUR_PI, MIN_PDF, PI, TWO_PI
 from .hdrio import read_hdr_image, write_hdr_image
 from .numerics import luminance, safe_sqrt
 
 __all__ = ["EnvMap", "EnvSampler", "dir_to_uv", "uv_to_dir", "ENV_MIN_SIN_THETA"]
 
-# pdf per solid angle = pdf_uv / (2π² sin θ). Below this sin θ (within ~1e-7 rad of a pole) the
-# ratio exceeds ~1e6·pdf_uv and float32 products with it lose meaning; such directions carry a
-# vanishing share of the sphere, so their pdf is reported as 0 (an invalid sample) rather than Inf.
-ENV_MIN_SIN_THETA = 1e-7
 # Largest float32 below 1: uniform numbers are clamped here so that an input of exactly 1.0 (or a
 # continuous offset that rounds up to 1) never selects the texel past the end of a table.
 _ONE_MINUS_EPS = 1.0 - 2.0**-24

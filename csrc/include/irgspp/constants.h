@@ -23,4 +23,6 @@ constexpr float SPLAT_LOWPASS_INV_SQ = 2.0f;
 
 constexpr float MIN_PDF = 1e-12f;
 
+constexpr float ENV_MIN_SIN_THETA = 1e-7f;
+
 }  // namespace irgspp
