@@ -33,7 +33,11 @@ def native_info() -> dict:
     ``error`` (why the extension could not be loaded, or None), ``constants`` (compiled values).
     """
     mod = _load()
-    info: dict = {"built": mod is not None, "error": _IMPORT_ERROR, "cuda_available": torch.cuda.is_available()}
+    info: dict = {
+        "built": mod is not None,
+        "error": _IMPORT_ERROR,
+        "cuda_available": torch.cuda.is_available(),
+    }
     if mod is None:
         info.update(cuda=False, cuda_archs="", ops=[], constants={})
         return info

@@ -28,7 +28,9 @@ from irgspp.numerics import linear_to_srgb  # noqa: E402
 
 def render_balls(env: EnvMap, sampler: EnvSampler, size: int, spp: int, seed: int) -> torch.Tensor:
     """[size, 2*size, 3] linear: chrome ball | white Lambertian ball, unit sphere at the origin."""
-    cam = Camera.look_at(eye=(3.0, 0.0, 0.0), target=(0.0, 0.0, 0.0), up=(0, 0, 1), fov_x=0.75, width=size, height=size)
+    cam = Camera.look_at(
+        eye=(3.0, 0.0, 0.0), target=(0.0, 0.0, 0.0), up=(0, 0, 1), fov_x=0.75, width=size, height=size
+    )
     o, d = cam.generate_rays()
     o, d = o.reshape(-1, 3), d.reshape(-1, 3)
     b = (o * d).sum(-1)
