@@ -43,7 +43,8 @@ def test_import_without_extension_does_not_fail(tmp_path):
         "import sys; sys.meta_path = [f for f in sys.meta_path if 'editable' not in repr(f).lower()];"
         "import irgspp, torch; i = irgspp.native_info(); assert not i['built'] and i['error'];"
         "from irgspp._native import smoke_normalize\n"
-        "try:\n smoke_normalize(torch.zeros(2,3))\nexcept RuntimeError as e:\n assert 'build' in str(e); print('ok')"
+        "try:\n smoke_normalize(torch.zeros(2,3))\n"
+        "except RuntimeError as e:\n assert 'build' in str(e); print('ok')"
     )
     out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
