@@ -64,7 +64,7 @@ def _extension():
     cpp, cu = _sources()
     with_cuda = _want_cuda()
     include = [os.path.join(CSRC, "include")]
-    cxx = ["-O3", "-std=c++17", "-fopenmp"]
+    cxx = ["-O3", "-std=c++20", "-fopenmp"]
     link = ["-fopenmp"]
     if with_cuda:
         archs = os.environ.setdefault("TORCH_CUDA_ARCH_LIST", "9.0")
