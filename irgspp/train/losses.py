@@ -1,0 +1,128 @@
+"""Losses of paper Eq. 8 and the 2DGS/Ref-Gaussian regularisers.
+
+All images are [H, W, C] float (or [B, H, W, C]); masks are [H, W] bool/float. Every loss is a
+scalar tensor, finite for finite input (including empty masks, which give 0).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+# 3DGS reconstruction loss: (1 - λ) L1 + λ (1 - SSIM) with λ = 0.2.
+DSSIM_WEIGHT = 0.2
+# SSIM constants for images in [0, 1] (Wang et al. 2004: K1 = 0.01, K2 = 0.03, L = 1).
+SSIM_C1 = 0.01**2
+SSIM_C2 = 0.03**2
+
+
+def _bhwc(x: Tensor, name: str) -> Tensor:
+    if x.dim() == 3:
+        x = x.unsqueeze(0)
+    if x.dim() != 4:
+        raise ValueError(f"{name}: expected [H,W,C] or [B,H,W,C], got {tuple(x.shape)}")
+    return x
+
+
+def _gaussian_window(size: int, sigma: float, dtype, device) -> Tensor:
+    ax = torch.arange(size, dtype=dtype, device=device) - (size - 1) / 2
+    g = torch.exp(-(ax**2) / (2 * sigma**2))
+    return g / g.sum()
+
+
+def ssim(x: Tensor, y: Tensor, window: int = 11, sigma: float = 1.5) -> Tensor:
+    """Mean SSIM of x, y [(B,) H, W, C] (Gaussian window, 'valid'-free: zero-padded like 3DGS)."""
+    x, y = _bhwc(x, "x"), _bhwc(y, "y")
+    if x.shape != y.shape:
+        raise ValueError(f"x and y must have the same shape, got {tuple(x.shape)} and {tuple(y.shape)}")
+    c = x.shape[-1]
+    g = _gaussian_window(window, sigma, x.dtype, x.device)
+    w = (g[:, None] * g[None, :]).expand(c, 1, window, window).contiguous()
+    xc, yc = x.permute(0, 3, 1, 2), y.permute(0, 3, 1, 2)
+
+    def filt(t):
+        return F.conv2d(t, w, padding=window // 2, groups=c)
+
+    mx, my = filt(xc), filt(yc)
+    sxx = filt(xc * xc) - mx * mx
+    syy = filt(yc * yc) - my * my
+    sxy = filt(xc * yc) - mx * my
+    num = (2 * mx * my + SSIM_C1) * (2 * sxy + SSIM_C2)
+    den = (mx * mx + my * my + SSIM_C1) * (sxx + syy + SSIM_C2)
+    return (num / den).mean()
+
+
+def reconstruction_loss(pred: Tensor, gt: Tensor, dssim_weight: float = DSSIM_WEIGHT) -> Tensor:
+    """L_c: (1 - λ)·L1 + λ·(1 - SSIM) between rendered radiance and the photo."""
+    l1 = (pred - gt).abs().mean()
+    if dssim_weight == 0:
+        return l1
+    return (1 - dssim_weight) * l1 + dssim_weight * (1 - ssim(pred, gt))
+
+
+def masked_l1(pred: Tensor, gt: Tensor, mask: Tensor | None = None) -> Tensor:
+    """Mean |pred - gt| over masked elements; pred, gt [..., C], mask [...] (0 if empty)."""
+    if pred.shape != gt.shape:
+        raise ValueError(f"pred and gt must match, got {tuple(pred.shape)} and {tuple(gt.shape)}")
+    err = (pred - gt).abs()
+    if mask is None:
+        return err.mean()
+    m = mask.to(err.dtype).unsqueeze(-1).expand_as(err)
+    return (err * m).sum() / m.sum().clamp(min=1.0)
+
+
+def white_balance_light_loss(env_data: Tensor) -> Tensor:
+    """L_light: pulls the environment light toward neutral white balance.
+
+    env_data [H, W, 3] linear radiance. Penalises each texel's deviation of its channels from their
+    mean (IRGS's prior), so colour casts are explained by albedo, not by a tinted light.
+    """
+    if env_data.shape[-1] != 3:
+        raise ValueError(f"env_data: expected [..., 3], got {tuple(env_data.shape)}")
+    return (env_data - env_data.mean(-1, keepdim=True)).abs().mean()
+
+
+def edge_aware_smoothness(
+    value: Tensor, image: Tensor, mask: Tensor | None = None, gamma: float = 1.0
+) -> Tensor:
+    """L_s: mean |∇value| · exp(-γ |∇image|) over pixel pairs inside the mask (IRGS).
+
+    value [H, W, C] material map (albedo, roughness, metallic), image [H, W, 3] the photo (guides
+    where edges are allowed), mask [H, W] foreground. Forward differences in x and y.
+    """
+    if value.dim() != 3 or image.dim() != 3 or value.shape[:2] != image.shape[:2]:
+        raise ValueError(
+            f"value [H,W,C] and image [H,W,3] must share H,W: {tuple(value.shape)}, {tuple(image.shape)}"
+        )
+    total = value.new_zeros(())
+    count = value.new_zeros(())
+    for dim in (0, 1):
+        dv = torch.diff(value, dim=dim).abs().mean(-1)
+        di = torch.diff(image, dim=dim).abs().mean(-1)
+        w = torch.exp(-gamma * di)
+        if mask is not None:
+            m = mask.to(value.dtype)
+            pair = m.narrow(dim, 0, m.shape[dim] - 1) * m.narrow(dim, 1, m.shape[dim] - 1)
+        else:
+            pair = torch.ones_like(dv)
+        total = total + (dv * w * pair).sum()
+        count = count + pair.sum()
+    return total / count.clamp(min=1.0)
+
+
+def depth_normal_consistency(normal: Tensor, depth_normal: Tensor, alpha: Tensor | None = None) -> Tensor:
+    """2DGS normal consistency: mean (1 - n·n_d) weighted by alpha; normals [H, W, 3]."""
+    cos = (normal * depth_normal).sum(-1)
+    err = 1.0 - cos
+    if alpha is None:
+        return err.mean()
+    a = alpha.reshape(err.shape)
+    return (err * a).sum() / a.sum().clamp(min=1e-6)
+
+
+def mask_loss(alpha: Tensor, mask: Tensor) -> Tensor:
+    """Binary cross-entropy between rendered alpha [H, W] and the object mask [H, W] (clamped)."""
+    a = alpha.clamp(1e-6, 1 - 1e-6)
+    m = mask.to(a.dtype)
+    return F.binary_cross_entropy(a, m)
