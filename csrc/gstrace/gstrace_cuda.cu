@@ -1,0 +1,131 @@
+// CUDA 2DGRT: LBVH build (per-item header functions in parallel; the sort happens in the glue via
+// torch) and one thread per ray for the forward and backward passes of gstrace_ray.h.
+#include <cuda_runtime.h>
+
+#include "gstrace.h"
+#include "gstrace_ray.h"
+
+namespace irgspp {
+
+namespace {
+
+constexpr int kBuildBlock = 256;
+// Tracing threads hold a k-buffer in local memory; 128 threads per block keeps occupancy up.
+constexpr int kTraceBlock = 128;
+
+unsigned grid_for(int64_t n, int block) { return static_cast<unsigned>((n + block - 1) / block); }
+
+__global__ void prepare_kernel(const float* __restrict__ means, const float* __restrict__ quats,
+                               const float* __restrict__ scales, const float* __restrict__ opacity, int64_t n,
+                               float* __restrict__ splats, float* __restrict__ boxes) {
+  const int64_t i = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;
+  if (i >= n) return;
+  raysplat_prepare(means + 3 * i, quats + 4 * i, scales + 2 * i, opacity[i], splats + RAYSPLAT_STRIDE * i,
+                   boxes + 6 * i);
+}
+
+__global__ void keys_kernel(const float* __restrict__ boxes, int64_t n, const float* __restrict__ scene,
+                            int64_t* __restrict__ keys) {
+  const int64_t i = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;
+  if (i >= n) return;
+  keys[i] = static_cast<int64_t>(gsbvh_key(boxes + 6 * i, scene, scene + 3, static_cast<int32_t>(i)));
+}
+
+__global__ void karras_kernel(const uint64_t* __restrict__ keys, int64_t n, float* __restrict__ nodes,
+                              int32_t* __restrict__ parents) {
+  const int64_t i = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;
+  if (n == 1) {
+    if (i == 0) gsbvh_single_node(keys, nodes, parents);
+    return;
+  }
+  if (i >= n - 1) return;
+  if (i == 0) parents[0] = -1;
+  int32_t l, r;
+  gsbvh_karras_node(keys, n, i, &l, &r, parents);
+  nodes[GSBVH_NODE_STRIDE * i + 12] = gsbvh_i2f(l);
+  nodes[GSBVH_NODE_STRIDE * i + 13] = gsbvh_i2f(r);
+}
+
+__global__ void refit_kernel(float* nodes, const int32_t* __restrict__ parents, const int32_t* __restrict__ leaf_prim,
+                             const float* __restrict__ boxes, int32_t* counters, int64_t n) {
+  const int64_t j = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;
+  if (j >= n) return;
+  if (n == 1) {
+    gsbvh_write_child_box(nodes, 0, ~leaf_prim[0], boxes + 6 * static_cast<int64_t>(leaf_prim[0]));
+    return;
+  }
+  gsbvh_refit_leaf(nodes, parents, leaf_prim, boxes, counters, n, j);
+}
+
+template <int KCAP>
+__global__ void __launch_bounds__(kTraceBlock) forward_kernel(const GsTraceFwdArgs a) {
+  const int64_t i = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;
+  if (i >= a.r) return;
+  gstrace_forward_ray<KCAP>(a.scene, a, i);
+}
+
+template <int KCAP>
+__global__ void __launch_bounds__(kTraceBlock) backward_kernel(const GsTraceBwdArgs a) {
+  const int64_t i = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;
+  if (i >= a.r) return;
+  gstrace_backward_ray<KCAP>(a.scene, a, i);
+}
+
+}  // namespace
+
+void gstrace_prepare_cuda(const float* means, const float* quats, const float* scales, const float* opacity,
+                          int64_t n, float* splats, float* boxes, void* stream) {
+  if (n == 0) return;
+  prepare_kernel<<<grid_for(n, kBuildBlock), kBuildBlock, 0, static_cast<cudaStream_t>(stream)>>>(
+      means, quats, scales, opacity, n, splats, boxes);
+}
+
+void gstrace_keys_cuda(const float* boxes, int64_t n, const float* scene, int64_t* keys, void* stream) {
+  if (n == 0) return;
+  keys_kernel<<<grid_for(n, kBuildBlock), kBuildBlock, 0, static_cast<cudaStream_t>(stream)>>>(boxes, n, scene,
+                                                                                                keys);
+}
+
+void gstrace_karras_cuda(const int64_t* keys, int64_t n, float* nodes, int32_t* parents, void* stream) {
+  if (n == 0) return;
+  const int64_t items = n > 1 ? n - 1 : 1;
+  karras_kernel<<<grid_for(items, kBuildBlock), kBuildBlock, 0, static_cast<cudaStream_t>(stream)>>>(
+      reinterpret_cast<const uint64_t*>(keys), n, nodes, parents);
+}
+
+void gstrace_refit_cuda(float* nodes, const int32_t* parents, const int32_t* leaf_prim, const float* boxes,
+                        int32_t* counters, int64_t n, void* stream) {
+  if (n == 0) return;
+  refit_kernel<<<grid_for(n, kBuildBlock), kBuildBlock, 0, static_cast<cudaStream_t>(stream)>>>(
+      nodes, parents, leaf_prim, boxes, counters, n);
+}
+
+void gstrace_forward_cuda(const GsTraceFwdArgs& a, void* stream) {
+  if (a.r == 0) return;
+  const unsigned g = grid_for(a.r, kTraceBlock);
+  cudaStream_t s = static_cast<cudaStream_t>(stream);
+  if (a.k <= 8)
+    forward_kernel<8><<<g, kTraceBlock, 0, s>>>(a);
+  else if (a.k <= 16)
+    forward_kernel<16><<<g, kTraceBlock, 0, s>>>(a);
+  else if (a.k <= 32)
+    forward_kernel<32><<<g, kTraceBlock, 0, s>>>(a);
+  else
+    forward_kernel<GSTRACE_MAX_K><<<g, kTraceBlock, 0, s>>>(a);
+}
+
+void gstrace_backward_cuda(const GsTraceBwdArgs& a, void* stream) {
+  if (a.r == 0) return;
+  const unsigned g = grid_for(a.r, kTraceBlock);
+  cudaStream_t s = static_cast<cudaStream_t>(stream);
+  if (a.k <= 8)
+    backward_kernel<8><<<g, kTraceBlock, 0, s>>>(a);
+  else if (a.k <= 16)
+    backward_kernel<16><<<g, kTraceBlock, 0, s>>>(a);
+  else if (a.k <= 32)
+    backward_kernel<32><<<g, kTraceBlock, 0, s>>>(a);
+  else
+    backward_kernel<GSTRACE_MAX_K><<<g, kTraceBlock, 0, s>>>(a);
+}
+
+}  // namespace irgspp

@@ -1,0 +1,342 @@
+// Torch glue of the 2D Gaussian ray tracer: build / refit the LBVH, forward and backward trace.
+// One implementation per op serves CPU and CUDA; `on_cuda` picks the launcher.
+#include <torch/library.h>
+#include <ATen/ATen.h>
+#ifdef IRGSPP_WITH_CUDA
+#include <c10/cuda/CUDAGuard.h>
+#include <c10/cuda/CUDAStream.h>
+#endif
+
+#include <optional>
+#include <tuple>
+#include <vector>
+
+#include "gstrace.h"
+
+namespace irgspp {
+namespace {
+
+using at::Tensor;
+
+void check_f32(const Tensor& t, const char* name, std::vector<int64_t> shape, const Tensor& like) {
+  TORCH_CHECK(t.scalar_type() == at::kFloat, "gstrace: ", name, " must be float32, got ", t.scalar_type());
+  TORCH_CHECK(t.device() == like.device(), "gstrace: ", name, " is on ", t.device(), ", expected ", like.device());
+  TORCH_CHECK(t.dim() == static_cast<int64_t>(shape.size()), "gstrace: ", name, " must have ", shape.size(),
+              " dims, got ", t.sizes());
+  for (size_t i = 0; i < shape.size(); ++i)
+    TORCH_CHECK(shape[i] < 0 || t.size(i) == shape[i], "gstrace: ", name, " has shape ", t.sizes(),
+                ", expected dim ", i, " = ", shape[i]);
+}
+
+bool on_cuda(const Tensor& t) { return t.device().is_cuda(); }
+
+#ifdef IRGSPP_WITH_CUDA
+void* stream_of(const Tensor& t) { return c10::cuda::getCurrentCUDAStream(t.device().index()).stream(); }
+#define GS_GUARD(t) const c10::cuda::OptionalCUDAGuard guard_(on_cuda(t) ? std::optional<c10::Device>((t).device()) : std::nullopt)
+#else
+#define GS_GUARD(t) (void)0
+#endif
+
+std::tuple<Tensor, Tensor> prepare(const Tensor& means, const Tensor& quats, const Tensor& scales,
+                                   const Tensor& opacity) {
+  const int64_t n = means.size(0);
+  check_f32(means, "means", {n, 3}, means);
+  check_f32(quats, "quats", {n, 4}, means);
+  check_f32(scales, "scales", {n, 2}, means);
+  check_f32(opacity, "opacity", {n}, means);
+  Tensor m = means.contiguous(), q = quats.contiguous(), s = scales.contiguous(), o = opacity.contiguous();
+  Tensor splats = at::empty({n, 16}, means.options());
+  Tensor boxes = at::empty({n, 6}, means.options());
+  if (n == 0) return {splats, boxes};
+  if (on_cuda(means)) {
+#ifdef IRGSPP_WITH_CUDA
+    gstrace_prepare_cuda(m.data_ptr<float>(), q.data_ptr<float>(), s.data_ptr<float>(), o.data_ptr<float>(), n,
+                         splats.data_ptr<float>(), boxes.data_ptr<float>(), stream_of(means));
+#else
+    TORCH_CHECK(false, "gstrace: built without CUDA");
+#endif
+  } else {
+    gstrace_prepare_cpu(m.data_ptr<float>(), q.data_ptr<float>(), s.data_ptr<float>(), o.data_ptr<float>(), n,
+                        splats.data_ptr<float>(), boxes.data_ptr<float>());
+  }
+  return {splats, boxes};
+}
+
+void refit_into(Tensor& nodes, const Tensor& parents, const Tensor& leaf_prim, const Tensor& boxes, int64_t n) {
+  if (n == 0) return;
+  Tensor counters = at::zeros({std::max<int64_t>(n - 1, 1)}, parents.options());
+  if (on_cuda(nodes)) {
+#ifdef IRGSPP_WITH_CUDA
+    gstrace_refit_cuda(nodes.data_ptr<float>(), parents.data_ptr<int32_t>(), leaf_prim.data_ptr<int32_t>(),
+                       boxes.data_ptr<float>(), counters.data_ptr<int32_t>(), n, stream_of(nodes));
+#endif
+  } else {
+    gstrace_refit_cpu(nodes.data_ptr<float>(), parents.data_ptr<int32_t>(), leaf_prim.data_ptr<int32_t>(),
+                      boxes.data_ptr<float>(), counters.data_ptr<int32_t>(), n);
+  }
+}
+
+// -> (nodes [M,16], parents [2N-1] int32, leaf_prim [N] int32, splats [N,16])
+std::tuple<Tensor, Tensor, Tensor, Tensor> gstrace_build(const Tensor& means, const Tensor& quats,
+                                                         const Tensor& scales, const Tensor& opacity) {
+  GS_GUARD(means);
+  TORCH_CHECK(means.dim() == 2, "gstrace_build: means must be [N,3], got ", means.sizes());
+  const int64_t n = means.size(0);
+  TORCH_CHECK(n < (int64_t(1) << 31) - 1, "gstrace_build: too many splats (", n, ")");
+  auto [splats, boxes] = prepare(means, quats, scales, opacity);
+  const auto iopt = means.options().dtype(at::kInt);
+  if (n == 0)
+    return {at::zeros({0, 16}, means.options()), at::zeros({0}, iopt), at::zeros({0}, iopt), splats};
+  const int64_t m = std::max<int64_t>(n - 1, 1);
+  Tensor nodes = at::zeros({m, 16}, means.options());
+  Tensor parents = at::empty({2 * n - 1}, iopt);
+  // Scene box of the box centres: Morton codes quantise centres inside it.
+  Tensor centres = (boxes.narrow(1, 0, 3) + boxes.narrow(1, 3, 3)) * 0.5;
+  Tensor lo = std::get<0>(centres.min(0)), hi = std::get<0>(centres.max(0));
+  Tensor inv_ext = 1.0 / at::clamp_min(hi - lo, 1e-20);
+  Tensor scene = at::cat({lo, inv_ext}).contiguous();
+  Tensor keys = at::empty({n}, means.options().dtype(at::kLong));
+  if (on_cuda(means)) {
+#ifdef IRGSPP_WITH_CUDA
+    gstrace_keys_cuda(boxes.data_ptr<float>(), n, scene.data_ptr<float>(), keys.data_ptr<int64_t>(),
+                      stream_of(means));
+#endif
+  } else {
+    gstrace_keys_cpu(boxes.data_ptr<float>(), n, scene.data_ptr<float>(), keys.data_ptr<int64_t>());
+  }
+  // Keys are < 2^62, so a signed sort orders them as unsigned.
+  Tensor sorted = std::get<0>(keys.sort()).contiguous();
+  Tensor leaf_prim = at::bitwise_and(sorted, 0xffffffffLL).to(at::kInt).contiguous();
+  if (on_cuda(means)) {
+#ifdef IRGSPP_WITH_CUDA
+    gstrace_karras_cuda(sorted.data_ptr<int64_t>(), n, nodes.data_ptr<float>(), parents.data_ptr<int32_t>(),
+                        stream_of(means));
+#endif
+  } else {
+    gstrace_karras_cpu(sorted.data_ptr<int64_t>(), n, nodes.data_ptr<float>(), parents.data_ptr<int32_t>());
+  }
+  refit_into(nodes, parents, leaf_prim, boxes, n);
+  return {nodes, parents, leaf_prim, splats};
+}
+
+// -> (nodes [M,16] refitted copy, splats [N,16]) for moved splats of an unchanged count.
+std::tuple<Tensor, Tensor> gstrace_refit(const Tensor& nodes_in, const Tensor& parents, const Tensor& leaf_prim,
+                                         const Tensor& means, const Tensor& quats, const Tensor& scales,
+                                         const Tensor& opacity) {
+  GS_GUARD(means);
+  const int64_t n = means.size(0);
+  TORCH_CHECK(leaf_prim.size(0) == n, "gstrace_refit: the tree has ", leaf_prim.size(0), " leaves but ", n,
+              " splats were given; rebuild when the number of splats changes");
+  TORCH_CHECK(nodes_in.device() == means.device(), "gstrace_refit: tree and splats on different devices");
+  auto [splats, boxes] = prepare(means, quats, scales, opacity);
+  Tensor nodes = nodes_in.clone();
+  refit_into(nodes, parents, leaf_prim, boxes, n);
+  return {nodes, splats};
+}
+
+GsScene make_scene(const Tensor& nodes, const Tensor& splats, const std::optional<Tensor>& sh,
+                   const std::optional<Tensor>& features, int64_t sh_degree) {
+  GsScene sc;
+  const int64_t n = splats.size(0);
+  check_f32(splats, "splats", {n, 16}, splats);
+  check_f32(nodes, "nodes", {-1, 16}, splats);
+  TORCH_CHECK(nodes.is_contiguous() && splats.is_contiguous(), "gstrace: tree tensors must be contiguous");
+  sc.nodes = nodes.data_ptr<float>();
+  sc.num_nodes = n == 0 ? 0 : nodes.size(0);
+  sc.splats = splats.data_ptr<float>();
+  sc.sh = nullptr;
+  sc.sh_k = 0;
+  sc.sh_degree = 0;
+  if (sh.has_value()) {
+    check_f32(*sh, "sh", {n, -1, 3}, splats);
+    TORCH_CHECK(sh->is_contiguous(), "gstrace: sh must be contiguous");
+    TORCH_CHECK(sh_degree >= 0 && sh_degree <= 3 && sh->size(1) >= (sh_degree + 1) * (sh_degree + 1),
+                "gstrace: sh_degree ", sh_degree, " needs ", (sh_degree + 1) * (sh_degree + 1),
+                " coefficients, sh has ", sh->size(1));
+    sc.sh = sh->data_ptr<float>();
+    sc.sh_k = static_cast<int>(sh->size(1));
+    sc.sh_degree = static_cast<int>(sh_degree);
+  }
+  sc.feat = nullptr;
+  sc.nfeat = 0;
+  if (features.has_value()) {
+    check_f32(*features, "features", {n, -1}, splats);
+    TORCH_CHECK(features->is_contiguous(), "gstrace: features must be contiguous");
+    TORCH_CHECK(features->size(1) <= GSTRACE_MAX_FEATURES, "gstrace: at most ", GSTRACE_MAX_FEATURES,
+                " feature channels, got ", features->size(1));
+    sc.feat = features->data_ptr<float>();
+    sc.nfeat = static_cast<int>(features->size(1));
+  }
+  return sc;
+}
+
+void check_rays(const Tensor& origins, const Tensor& dirs, const Tensor& tmin, const Tensor& tmax,
+                const Tensor& like, int64_t k) {
+  const int64_t r = origins.size(0);
+  check_f32(origins, "origins", {r, 3}, like);
+  check_f32(dirs, "dirs", {r, 3}, like);
+  check_f32(tmin, "t_min", {r}, like);
+  check_f32(tmax, "t_max", {r}, like);
+  TORCH_CHECK(origins.is_contiguous() && dirs.is_contiguous() && tmin.is_contiguous() && tmax.is_contiguous(),
+              "gstrace: ray tensors must be contiguous");
+  TORCH_CHECK(k >= 1 && k <= GSTRACE_MAX_K, "gstrace: k must be in [1, ", GSTRACE_MAX_K, "], got ", k);
+}
+
+// -> (rgb [R,3] (zeros [R,0] without SH), features [R,F], normal [R,3], depth [R], alpha [R],
+//     transmittance T_final [R], num_hits [R] int32)
+std::vector<Tensor> gstrace_forward(const Tensor& nodes, const Tensor& splats, const std::optional<Tensor>& sh,
+                                    const std::optional<Tensor>& features, const Tensor& origins,
+                                    const Tensor& dirs, const Tensor& tmin, const Tensor& tmax, int64_t k,
+                                    double t_trans, int64_t sh_degree) {
+  GS_GUARD(splats);
+  GsTraceFwdArgs a;
+  a.scene = make_scene(nodes, splats, sh, features, sh_degree);
+  check_rays(origins, dirs, tmin, tmax, splats, k);
+  const int64_t r = origins.size(0);
+  const auto fo = splats.options();
+  Tensor rgb = at::zeros({r, sh.has_value() ? 3 : 0}, fo), feat = at::zeros({r, a.scene.nfeat}, fo);
+  Tensor normal = at::zeros({r, 3}, fo), depth = at::zeros({r}, fo), alpha = at::zeros({r}, fo);
+  Tensor trans = at::ones({r}, fo), nhits = at::zeros({r}, fo.dtype(at::kInt));
+  if (r == 0) return {rgb, feat, normal, depth, alpha, trans, nhits};
+  a.origins = origins.data_ptr<float>();
+  a.dirs = dirs.data_ptr<float>();
+  a.tmin = tmin.data_ptr<float>();
+  a.tmax = tmax.data_ptr<float>();
+  a.r = r;
+  a.k = static_cast<int>(k);
+  a.t_trans = static_cast<float>(t_trans);
+  a.rgb = sh.has_value() ? rgb.data_ptr<float>() : nullptr;
+  a.feat_out = feat.data_ptr<float>();
+  a.normal = normal.data_ptr<float>();
+  a.depth = depth.data_ptr<float>();
+  a.alpha = alpha.data_ptr<float>();
+  a.trans = trans.data_ptr<float>();
+  a.nhits = nhits.data_ptr<int32_t>();
+  if (on_cuda(splats)) {
+#ifdef IRGSPP_WITH_CUDA
+    gstrace_forward_cuda(a, stream_of(splats));
+#endif
+  } else {
+    gstrace_forward_cpu(a);
+  }
+  return {rgb, feat, normal, depth, alpha, trans, nhits};
+}
+
+// -> [g_means, g_quats, g_scales, g_opacity, g_sh, g_features, g_origins, g_dirs]; a gradient
+//    that was not asked for is an empty tensor.
+std::vector<Tensor> gstrace_backward(const Tensor& nodes, const Tensor& splats, const Tensor& means,
+                                     const Tensor& quats, const Tensor& scales, const Tensor& opacity,
+                                     const std::optional<Tensor>& sh, const std::optional<Tensor>& features,
+                                     const Tensor& origins, const Tensor& dirs, const Tensor& tmin,
+                                     const Tensor& tmax, const Tensor& out_rgb, const Tensor& out_feat,
+                                     const Tensor& out_normal, const Tensor& out_depth, const Tensor& out_trans,
+                                     const Tensor& g_rgb, const Tensor& g_feat, const Tensor& g_normal,
+                                     const Tensor& g_depth, const Tensor& g_alpha, int64_t k, double t_trans,
+                                     int64_t sh_degree, bool need_geom, bool need_sh, bool need_feat,
+                                     bool need_rays) {
+  GS_GUARD(splats);
+  GsTraceBwdArgs a;
+  a.scene = make_scene(nodes, splats, sh, features, sh_degree);
+  check_rays(origins, dirs, tmin, tmax, splats, k);
+  const int64_t n = splats.size(0), r = origins.size(0);
+  const int F = a.scene.nfeat;
+  check_f32(means, "means", {n, 3}, splats);
+  check_f32(quats, "quats", {n, 4}, splats);
+  check_f32(scales, "scales", {n, 2}, splats);
+  check_f32(opacity, "opacity", {n}, splats);
+  const int64_t c3 = sh.has_value() ? 3 : 0;
+  check_f32(out_rgb, "out_rgb", {r, c3}, splats);
+  check_f32(g_rgb, "g_rgb", {r, c3}, splats);
+  check_f32(out_feat, "out_feat", {r, F}, splats);
+  check_f32(g_feat, "g_feat", {r, F}, splats);
+  check_f32(out_normal, "out_normal", {r, 3}, splats);
+  check_f32(g_normal, "g_normal", {r, 3}, splats);
+  check_f32(out_depth, "out_depth", {r}, splats);
+  check_f32(g_depth, "g_depth", {r}, splats);
+  check_f32(out_trans, "out_trans", {r}, splats);
+  check_f32(g_alpha, "g_alpha", {r}, splats);
+  Tensor m = means.contiguous(), q = quats.contiguous(), s = scales.contiguous(), o = opacity.contiguous();
+  Tensor orgb = out_rgb.contiguous(), ofeat = out_feat.contiguous(), onrm = out_normal.contiguous(),
+         odep = out_depth.contiguous(), otr = out_trans.contiguous();
+  Tensor grgb = g_rgb.contiguous(), gfeat = g_feat.contiguous(), gnrm = g_normal.contiguous(),
+         gdep = g_depth.contiguous(), galp = g_alpha.contiguous();
+  const auto fo = splats.options();
+  Tensor empty = at::empty({0}, fo);
+  Tensor gm = need_geom ? at::zeros({n, 3}, fo) : empty, gq = need_geom ? at::zeros({n, 4}, fo) : empty;
+  Tensor gs = need_geom ? at::zeros({n, 2}, fo) : empty, go = need_geom ? at::zeros({n}, fo) : empty;
+  const bool want_sh = need_sh && sh.has_value(), want_feat = need_feat && F > 0;
+  Tensor gsh = want_sh ? at::zeros_like(*sh) : empty, gf = want_feat ? at::zeros({n, F}, fo) : empty;
+  Tensor gor = need_rays ? at::zeros({r, 3}, fo) : empty, gdir = need_rays ? at::zeros({r, 3}, fo) : empty;
+  if (r == 0 || n == 0) return {gm, gq, gs, go, gsh, gf, gor, gdir};
+  a.origins = origins.data_ptr<float>();
+  a.dirs = dirs.data_ptr<float>();
+  a.tmin = tmin.data_ptr<float>();
+  a.tmax = tmax.data_ptr<float>();
+  a.r = r;
+  a.k = static_cast<int>(k);
+  a.t_trans = static_cast<float>(t_trans);
+  a.means = m.data_ptr<float>();
+  a.quats = q.data_ptr<float>();
+  a.scales = s.data_ptr<float>();
+  a.opacity = o.data_ptr<float>();
+  a.rgb = c3 ? orgb.data_ptr<float>() : nullptr;
+  a.feat_out = ofeat.data_ptr<float>();
+  a.normal = onrm.data_ptr<float>();
+  a.depth = odep.data_ptr<float>();
+  a.trans = otr.data_ptr<float>();
+  a.g_rgb = c3 ? grgb.data_ptr<float>() : nullptr;
+  a.g_feat = gfeat.data_ptr<float>();
+  a.g_normal = gnrm.data_ptr<float>();
+  a.g_depth = gdep.data_ptr<float>();
+  a.g_alpha = galp.data_ptr<float>();
+  a.g_means = need_geom ? gm.data_ptr<float>() : nullptr;
+  a.g_quats = need_geom ? gq.data_ptr<float>() : nullptr;
+  a.g_scales = need_geom ? gs.data_ptr<float>() : nullptr;
+  a.g_opacity = need_geom ? go.data_ptr<float>() : nullptr;
+  a.g_sh = want_sh ? gsh.data_ptr<float>() : nullptr;
+  a.g_feat_in = want_feat ? gf.data_ptr<float>() : nullptr;
+  a.g_origins = need_rays ? gor.data_ptr<float>() : nullptr;
+  a.g_dirs = need_rays ? gdir.data_ptr<float>() : nullptr;
+  if (on_cuda(splats)) {
+#ifdef IRGSPP_WITH_CUDA
+    gstrace_backward_cuda(a, stream_of(splats));
+#endif
+  } else {
+    gstrace_backward_cpu(a);
+  }
+  return {gm, gq, gs, go, gsh, gf, gor, gdir};
+}
+
+}  // namespace
+
+TORCH_LIBRARY_FRAGMENT(irgspp, m) {
+  m.def("gstrace_build(Tensor means, Tensor quats, Tensor scales, Tensor opacity) -> (Tensor, Tensor, Tensor, Tensor)");
+  m.def(
+      "gstrace_refit(Tensor nodes, Tensor parents, Tensor leaf_prim, Tensor means, Tensor quats, Tensor scales, "
+      "Tensor opacity) -> (Tensor, Tensor)");
+  m.def(
+      "gstrace_forward(Tensor nodes, Tensor splats, Tensor? sh, Tensor? features, Tensor origins, Tensor dirs, "
+      "Tensor t_min, Tensor t_max, int k, float t_trans, int sh_degree) -> Tensor[]");
+  m.def(
+      "gstrace_backward(Tensor nodes, Tensor splats, Tensor means, Tensor quats, Tensor scales, Tensor opacity, "
+      "Tensor? sh, Tensor? features, Tensor origins, Tensor dirs, Tensor t_min, Tensor t_max, Tensor out_rgb, "
+      "Tensor out_feat, Tensor out_normal, Tensor out_depth, Tensor out_trans, Tensor g_rgb, Tensor g_feat, "
+      "Tensor g_normal, Tensor g_depth, Tensor g_alpha, int k, float t_trans, int sh_degree, bool need_geom, "
+      "bool need_sh, bool need_feat, bool need_rays) -> Tensor[]");
+}
+TORCH_LIBRARY_IMPL(irgspp, CPU, m) {
+  m.impl("gstrace_build", &gstrace_build);
+  m.impl("gstrace_refit", &gstrace_refit);
+  m.impl("gstrace_forward", &gstrace_forward);
+  m.impl("gstrace_backward", &gstrace_backward);
+}
+#ifdef IRGSPP_WITH_CUDA
+TORCH_LIBRARY_IMPL(irgspp, CUDA, m) {
+  m.impl("gstrace_build", &gstrace_build);
+  m.impl("gstrace_refit", &gstrace_refit);
+  m.impl("gstrace_forward", &gstrace_forward);
+  m.impl("gstrace_backward", &gstrace_backward);
+}
+#endif
+
+}  // namespace irgspp

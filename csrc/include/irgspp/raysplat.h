@@ -1,0 +1,103 @@
+// Ray / 2D-Gaussian-splat hit math shared by the CPU and CUDA tracers (twin of
+// irgspp/tracing/gaussian_reference.py). A splat is stored for traversal as 16 floats
+// ("prepared splat"):
+//   [0..2] mean, [3] opacity (0 when a scale is <= 0: such a splat is never hit),
+//   [4..6] R[:,0]/s0, [8..10] R[:,1]/s1, [12..14] n = R[:,2]; [7], [11], [15] unused.
+// Its bound is the disc of radius cutoff·s (cutoff = sqrt(2 ln(o/α_min))) in its plane, as an AABB.
+#pragma once
+
+#include <cmath>
+
+#include "irgspp/common.h"
+#include "irgspp/constants.h"
+#include "irgspp/splat.h"
+#include "irgspp/vec.h"
+
+namespace irgspp {
+
+constexpr int RAYSPLAT_STRIDE = 16;
+// AABB padding: a fraction of the disc radius plus a fraction of the coordinates' magnitude, so
+// the BVH slab test (rounded differently from the exact hit) never rejects a hit the hit test
+// accepts: a hit point then lies >= pad inside its box, i.e. >= pad/|d| along the ray.
+constexpr float RAYSPLAT_BOX_PAD_REL = 1e-2f;
+constexpr float RAYSPLAT_BOX_PAD_ABS = 1e-6f;
+
+struct SplatHit {
+  float t, alpha;
+};
+
+// Fill the prepared splat `out` (16 floats) and its bound `box` (lo.xyz, hi.xyz).
+IRGS_HD void raysplat_prepare(const float* mean, const float* quat, const float* scale, float opacity, float* out,
+                              float* box) {
+  const Mat3 r = quat_to_rotmat(quat[0], quat[1], quat[2], quat[3]);
+  const float s0 = scale[0], s1 = scale[1];
+  const bool good = s0 > 0.0f && s1 > 0.0f && opacity > 0.0f;
+  const float is0 = good ? 1.0f / s0 : 0.0f, is1 = good ? 1.0f / s1 : 0.0f;
+  out[0] = mean[0], out[1] = mean[1], out[2] = mean[2], out[3] = good ? opacity : 0.0f;
+  for (int a = 0; a < 3; ++a) {
+    out[4 + a] = r.m[a][0] * is0;
+    out[8 + a] = r.m[a][1] * is1;
+    out[12 + a] = r.m[a][2];
+  }
+  out[7] = out[11] = out[15] = 0.0f;
+  const float cut = good ? splat_cutoff_radius(opacity) : 0.0f;
+  const float ss0 = good ? s0 : 0.0f, ss1 = good ? s1 : 0.0f;
+  const float pad_r = RAYSPLAT_BOX_PAD_REL * cut * fmaxf(ss0, ss1);
+  const float mag = fmaxf(fabsf(mean[0]), fmaxf(fabsf(mean[1]), fabsf(mean[2])));
+  for (int a = 0; a < 3; ++a) {
+    const float e0 = r.m[a][0] * ss0, e1 = r.m[a][1] * ss1;
+    const float ext = cut * sqrtf(e0 * e0 + e1 * e1) + pad_r + RAYSPLAT_BOX_PAD_ABS * mag;
+    box[a] = mean[a] - ext;
+    box[3 + a] = mean[a] + ext;
+  }
+}
+
+// Exact ray-plane hit of prepared splat `sp` for ray o + t d (|d| = dlen): returns false when
+// the ray is parallel to the plane (|d·n| < MIN_COS |d|), t is outside (t_min, t_max) or the
+// alpha is below SPLAT_MIN_ALPHA (NaN rejects too).
+IRGS_HD bool raysplat_hit(const float* sp, Vec3 o, Vec3 d, float dlen, float t_min, float t_max, SplatHit* hit) {
+  const float op = sp[3];
+  if (!(op > 0.0f)) return false;
+  const Vec3 mu = make_vec3(sp[0], sp[1], sp[2]);
+  const Vec3 n = make_vec3(sp[12], sp[13], sp[14]);
+  const float dn = dot(d, n);
+  if (!(fabsf(dn) >= MIN_COS * dlen)) return false;
+  const float t = dot(mu - o, n) / dn;
+  if (!(t > t_min && t < t_max)) return false;
+  const Vec3 diff = o + d * t - mu;
+  const float u = dot(diff, make_vec3(sp[4], sp[5], sp[6]));
+  const float v = dot(diff, make_vec3(sp[8], sp[9], sp[10]));
+  const float alpha = fminf(SPLAT_MAX_ALPHA, op * expf(-0.5f * (u * u + v * v)));
+  if (!(alpha >= SPLAT_MIN_ALPHA)) return false;
+  hit->t = t;
+  hit->alpha = alpha;
+  return true;
+}
+
+// Vector-Jacobian product of quat_to_rotmat (including the normalisation): dR[a][c] = dL/dR_ac
+// -> dL/dq (w, x, y, z). Zero for a degenerate quaternion (the identity fallback is constant).
+IRGS_HD void quat_to_rotmat_vjp(const float* q, const float dR[3][3], float* dq) {
+  float w = q[0], x = q[1], y = q[2], z = q[3];
+  const float n2 = w * w + x * x + y * y + z * z;
+  if (!(n2 > NORMALIZE_EPS2)) {
+    dq[0] = dq[1] = dq[2] = dq[3] = 0.0f;
+    return;
+  }
+  const float inv = 1.0f / sqrtf(n2);
+  w *= inv, x *= inv, y *= inv, z *= inv;
+  const float(*G)[3] = dR;
+  const float gw = 2.f * (-z * G[0][1] + y * G[0][2] + z * G[1][0] - x * G[1][2] - y * G[2][0] + x * G[2][1]);
+  const float gx = 2.f * (y * G[0][1] + z * G[0][2] + y * G[1][0] - 2.f * x * G[1][1] - w * G[1][2] + z * G[2][0] +
+                          w * G[2][1] - 2.f * x * G[2][2]);
+  const float gy = 2.f * (-2.f * y * G[0][0] + x * G[0][1] + w * G[0][2] + x * G[1][0] + z * G[1][2] - w * G[2][0] +
+                          z * G[2][1] - 2.f * y * G[2][2]);
+  const float gz = 2.f * (-2.f * z * G[0][0] - w * G[0][1] + x * G[0][2] + w * G[1][0] - 2.f * z * G[1][1] +
+                          y * G[1][2] + x * G[2][0] + y * G[2][1]);
+  const float proj = w * gw + x * gx + y * gy + z * gz;
+  dq[0] = (gw - w * proj) * inv;
+  dq[1] = (gx - x * proj) * inv;
+  dq[2] = (gy - y * proj) * inv;
+  dq[3] = (gz - z * proj) * inv;
+}
+
+}  // namespace irgspp

@@ -1,0 +1,315 @@
+"""2D Gaussian ray tracing (2DGRT): an LBVH over splat discs, k-buffer marching, autograd.
+
+``GaussianTracer`` builds a BVH over per-splat bounds (the disc where α >= SPLAT_MIN_ALPHA, radius
+sqrt(2 ln(o/α_min)) in splat units, as an AABB) with the native op (Morton-code LBVH, Karras 2012
+radix tree, bottom-up refit; CPU and CUDA run the same header code, csrc/include/irgspp/gsbvh.h
+and raysplat.h). ``trace`` returns per-ray front-to-back blended channels; gradients flow to the
+splat parameters (and ray origins/directions) through re-traversal in the backward pass.
+
+Hit rules (identical in ``gaussian_reference.trace_gaussians_reference``, the test oracle):
+exact ray-plane intersection, α = min(SPLAT_MAX_ALPHA, o·exp(−(u²+v²)/2)), hits with
+α < SPLAT_MIN_ALPHA skipped, hits ordered by (t, splat index), blending stops right after the hit
+that takes T below ``t_transmittance``; such a ray reports alpha 1 and channels divided by Σw.
+
+Backward: re-traversal (not stored hit lists). The backward pass repeats the forward k-buffer
+march, so it needs no per-hit memory (a stored list costs R × hits × 8 bytes and a capacity
+guess) and costs about one more forward traversal; see benchmarks/bench_gstrace.py for the
+measured forward / backward split.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from .._native import native_op
+from ..constants import SPLAT_T_MIN
+
+__all__ = ["GaussianTracer", "GSTRACE_MAX_K", "GSTRACE_MAX_FEATURES"]
+
+# Mirrors of csrc/gstrace/gstrace.h: the k-buffer lives in registers/local memory (k <= 64) and
+# so do the per-ray feature accumulators (F <= 16; IRGS++ uses 5: albedo, roughness, metallic).
+GSTRACE_MAX_K = 64
+GSTRACE_MAX_FEATURES = 16
+
+
+@dataclass
+class _Tree:
+    nodes: Tensor  # [max(N-1,1),16] float32
+    parents: Tensor  # [2N-1] int32
+    leaf_prim: Tensor  # [N] int32
+    splats: Tensor  # [N,16] float32 prepared splats
+
+
+def _check(t, name: str, shape: tuple, device=None) -> Tensor:
+    if not isinstance(t, Tensor):
+        raise TypeError(f"{name}: expected a tensor of shape {shape}, got {type(t).__name__}")
+    if not t.is_floating_point():
+        raise TypeError(f"{name}: expected a floating-point tensor, got {t.dtype}")
+    if t.dim() != len(shape) or any(s is not None and t.shape[i] != s for i, s in enumerate(shape)):
+        want = "[" + ",".join("*" if s is None else str(s) for s in shape) + "]"
+        raise ValueError(f"{name}: expected shape {want}, got {list(t.shape)}")
+    if device is not None and t.device != device:
+        raise ValueError(f"{name}: expected a tensor on {device}, got {t.device}")
+    return t
+
+
+class GaussianTracer:
+    """Ray tracer over N 2D Gaussian splats.
+
+    means [N,3], quats [N,4] (w,x,y,z; normalised internally), scales [N,2] (> 0; a splat with a
+    scale <= 0 is never hit), opacity [N] (activated, in [0,1]), sh [N,K,3] optional (K >=
+    (sh_degree+1)², degree inferred from K when None), features [N,F] optional (F <= 16: albedo,
+    roughness, metallic, ...). All float32 on one device (CPU or CUDA); tensors may require grad.
+
+    The tracer keeps references to the parameter tensors. After they change (optimizer step,
+    in place or not), call ``refit()`` (same N) or ``rebuild()`` (any N); ``trace`` raises when an
+    in-place change was not followed by one of them.
+    """
+
+    def __init__(
+        self,
+        means: Tensor,
+        quats: Tensor,
+        scales: Tensor,
+        opacity: Tensor,
+        sh: Tensor | None = None,
+        features: Tensor | None = None,
+        sh_degree: int | None = None,
+    ) -> None:
+        self._set(means, quats, scales, opacity, sh, features, sh_degree)
+        self.rebuild()
+
+    @classmethod
+    def from_gaussians(
+        cls, g, features: Tensor | None = None, sh_degree: int | None = None
+    ) -> GaussianTracer:
+        """From a container with attributes means, quats, scales, opacity and optionally sh."""
+        return cls(g.means, g.quats, g.scales, g.opacity, getattr(g, "sh", None), features, sh_degree)
+
+    # ---- parameters and tree ----------------------------------------------------------------
+
+    def _set(self, means, quats, scales, opacity, sh, features, sh_degree) -> None:
+        _check(means, "means", (None, 3))
+        n, dev = means.shape[0], means.device
+        _check(quats, "quats", (n, 4), dev)
+        _check(scales, "scales", (n, 2), dev)
+        _check(opacity, "opacity", (n,), dev)
+        for name, t in (("means", means), ("quats", quats), ("scales", scales), ("opacity", opacity)):
+            if t.dtype != torch.float32:
+                raise TypeError(f"{name}: expected float32, got {t.dtype}")
+        if sh is not None:
+            _check(sh, "sh", (n, None, 3), dev)
+            k = sh.shape[1]
+            if sh_degree is None:
+                sh_degree = round(math.sqrt(k)) - 1
+                if (sh_degree + 1) ** 2 != k:
+                    raise ValueError(f"sh: K={k} is not a square number; pass sh_degree")
+            if sh_degree not in (0, 1, 2, 3) or k < (sh_degree + 1) ** 2:
+                raise ValueError(
+                    f"sh_degree: expected 0..3 with K >= (degree+1)^2, got {sh_degree} with K={k}"
+                )
+            if sh.dtype != torch.float32:
+                raise TypeError(f"sh: expected float32, got {sh.dtype}")
+        if features is not None:
+            _check(features, "features", (n, None), dev)
+            if features.shape[1] > GSTRACE_MAX_FEATURES:
+                raise ValueError(
+                    f"features: at most {GSTRACE_MAX_FEATURES} channels, got {features.shape[1]}"
+                )
+            if features.dtype != torch.float32:
+                raise TypeError(f"features: expected float32, got {features.dtype}")
+        self.means, self.quats, self.scales, self.opacity = means, quats, scales, opacity
+        self.sh, self.features = sh, features
+        self.sh_degree = sh_degree if sh is not None else 0
+
+    def _geom(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        return tuple(t.detach().contiguous() for t in (self.means, self.quats, self.scales, self.opacity))
+
+    def _stamp(self) -> tuple:
+        return tuple(t._version for t in (self.means, self.quats, self.scales, self.opacity))
+
+    @property
+    def num_splats(self) -> int:
+        return self.means.shape[0]
+
+    @property
+    def device(self) -> torch.device:
+        return self.means.device
+
+    def rebuild(self) -> None:
+        """Build the LBVH from scratch (use after the number of splats changed)."""
+        op = native_op("gstrace_build", self.device)
+        self._tree = _Tree(*op(*self._geom()))
+        self._version = self._stamp()
+
+    def refit(self) -> None:
+        """Recompute the bounds of an unchanged topology after splats moved (same N)."""
+        if self.means.shape[0] != self._tree.leaf_prim.shape[0]:
+            raise ValueError(
+                f"refit: the tree has {self._tree.leaf_prim.shape[0]} splats but there are "
+                f"{self.means.shape[0]} now; call update(...) / rebuild() instead"
+            )
+        if self.num_splats == 0:
+            self._version = self._stamp()
+            return
+        op = native_op("gstrace_refit", self.device)
+        nodes, splats = op(self._tree.nodes, self._tree.parents, self._tree.leaf_prim, *self._geom())
+        self._tree = _Tree(nodes, self._tree.parents, self._tree.leaf_prim, splats)
+        self._version = self._stamp()
+
+    def update(self, means, quats, scales, opacity, sh=None, features=None, sh_degree=None) -> None:
+        """Replace the parameter tensors: refit when N is unchanged, rebuild otherwise."""
+        same_n = means.shape[0] == self.num_splats
+        self._set(means, quats, scales, opacity, sh, features, sh_degree)
+        self.refit() if same_n else self.rebuild()
+
+    # ---- tracing ----------------------------------------------------------------------------
+
+    def trace(
+        self,
+        origins: Tensor,
+        dirs: Tensor,
+        t_min: float | Tensor = 0.0,
+        t_max: float | Tensor = float("inf"),
+        k: int = 16,
+        t_transmittance: float = SPLAT_T_MIN,
+    ) -> dict[str, Tensor]:
+        """Trace R rays o + t·d, t in (t_min, t_max), through the splats.
+
+        origins [R,3], dirs [R,3] float32 on the tracer's device (dirs non-zero, need not be unit:
+        t and depth are in units of |dirs|; SH is evaluated at dirs/|dirs|); t_min, t_max floats
+        or [R] tensors; k the k-buffer size (1..64); t_transmittance the stopping threshold.
+        Returns a dict (float32): ``rgb`` [R,3] (SH radiance max(SH(d)+0.5, 0) blended; only with
+        sh), ``features`` [R,F] (only with features), ``normal`` [R,3] (splat normals turned to
+        face the ray origin, blended, not renormalised), ``depth`` [R] (blended t), ``alpha`` [R]
+        (1 for early-terminated rays), ``transmittance`` [R] (1 − alpha), ``num_hits`` [R] int32
+        (hits blended; not differentiable). Differentiable w.r.t. the splat parameters, sh,
+        features, origins and dirs.
+        """
+        if self._stamp() != self._version:
+            raise RuntimeError(
+                "GaussianTracer: splat parameters were modified in place since the BVH was built; "
+                "call refit() (same number of splats) or rebuild() first"
+            )
+        dev = self.device
+        _check(origins, "origins", (None, 3), dev)
+        r = origins.shape[0]
+        _check(dirs, "dirs", (r, 3), dev)
+        for name, t in (("origins", origins), ("dirs", dirs)):
+            if t.dtype != torch.float32:
+                raise TypeError(f"{name}: expected float32, got {t.dtype}")
+        if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= GSTRACE_MAX_K:
+            raise ValueError(f"k: expected an int in [1, {GSTRACE_MAX_K}], got {k!r}")
+        if not (0.0 <= float(t_transmittance) < 1.0):
+            raise ValueError(f"t_transmittance: expected a float in [0, 1), got {t_transmittance}")
+        tmin = _per_ray(t_min, r, dev, "t_min")
+        tmax = _per_ray(t_max, r, dev, "t_max")
+        sh = self.sh.contiguous() if self.sh is not None else None
+        feats = self.features.contiguous() if self.features is not None else None
+        outs = _TraceFn.apply(
+            self._tree,
+            int(k),
+            float(t_transmittance),
+            self.sh_degree,
+            sh is not None,
+            feats is not None,
+            self.means,
+            self.quats,
+            self.scales,
+            self.opacity,
+            sh,
+            feats,
+            origins.contiguous(),
+            dirs.contiguous(),
+            tmin,
+            tmax,
+        )
+        rgb, feat, normal, depth, alpha, _trans, nhits = outs
+        out: dict[str, Tensor] = {}
+        if sh is not None:
+            out["rgb"] = rgb
+        if feats is not None:
+            out["features"] = feat
+        out.update(normal=normal, depth=depth, alpha=alpha, transmittance=1.0 - alpha, num_hits=nhits)
+        return out
+
+
+def _per_ray(x, r: int, device, name: str) -> Tensor:
+    if isinstance(x, Tensor):
+        if x.dim() == 0:
+            return x.detach().to(device=device, dtype=torch.float32).expand(r).contiguous()
+        if tuple(x.shape) != (r,):
+            raise ValueError(f"{name}: expected a float or a [R] tensor with R={r}, got {list(x.shape)}")
+        if x.device != device:
+            raise ValueError(f"{name}: expected a tensor on {device}, got {x.device}")
+        return x.detach().to(torch.float32).contiguous()
+    return torch.full((r,), float(x), dtype=torch.float32, device=device)
+
+
+class _TraceFn(torch.autograd.Function):
+    @staticmethod
+    def forward(
+        ctx,
+        tree,
+        k,
+        t_trans,
+        sh_degree,
+        has_sh,
+        has_feat,
+        means,
+        quats,
+        scales,
+        opacity,
+        sh,
+        feats,
+        o,
+        d,
+        tmin,
+        tmax,
+    ):
+        op = native_op("gstrace_forward", o.device)
+        outs = op(tree.nodes, tree.splats, sh, feats, o, d, tmin, tmax, k, t_trans, sh_degree)
+        rgb, feat, normal, depth, alpha, trans, nhits = outs
+        ctx.tree, ctx.k, ctx.t_trans, ctx.sh_degree = tree, k, t_trans, sh_degree
+        ctx.has_sh, ctx.has_feat = has_sh, has_feat
+        ctx.save_for_backward(
+            means, quats, scales, opacity, sh, feats, o, d, tmin, tmax, rgb, feat, normal, depth, trans
+        )
+        ctx.mark_non_differentiable(trans, nhits)
+        return rgb, feat, normal, depth, alpha, trans, nhits
+
+    @staticmethod
+    def backward(ctx, g_rgb, g_feat, g_normal, g_depth, g_alpha, _g_trans, _g_nhits):
+        means, quats, scales, opacity, sh, feats, o, d, tmin, tmax, rgb, feat, normal, depth, trans = (
+            ctx.saved_tensors
+        )
+        nig = ctx.needs_input_grad
+        need_geom = any(nig[6:10])
+        need_sh = ctx.has_sh and nig[10]
+        need_feat = ctx.has_feat and nig[11]
+        need_rays = nig[12] or nig[13]
+
+        def z(g, like):
+            return torch.zeros_like(like) if g is None else g.contiguous()
+
+        op = native_op("gstrace_backward", o.device)
+        gm, gq, gs, go, gsh, gf, gor, gdir = op(
+            ctx.tree.nodes, ctx.tree.splats,
+            *(t.detach().contiguous() for t in (means, quats, scales, opacity)),
+            sh.detach() if sh is not None else None, feats.detach() if feats is not None else None,
+            o, d, tmin, tmax, rgb, feat, normal, depth, trans,
+            z(g_rgb, rgb), z(g_feat, feat), z(g_normal, normal), z(g_depth, depth), z(g_alpha, depth),
+            ctx.k, ctx.t_trans, ctx.sh_degree, need_geom, need_sh, need_feat, need_rays,
+        )  # fmt: skip
+        # tree, k, t_trans, sh_degree, has_sh, has_feat and t_min/t_max get no gradient.
+        return (
+            None, None, None, None, None, None,
+            gm if nig[6] else None, gq if nig[7] else None, gs if nig[8] else None, go if nig[9] else None,
+            gsh if need_sh else None, gf if need_feat else None,
+            gor if nig[12] else None, gdir if nig[13] else None,
+            None, None,
+        )  # fmt: skip

@@ -1,0 +1,258 @@
+"""2D Gaussian ray tracer: native (CPU here, CUDA on the device) vs the brute-force reference.
+
+Tolerances: the native tracer runs in float32 and the reference in float64. Forward channels are
+sums of <= a few dozen products of O(1) values, so float32 rounding gives ~1e-6 absolute;
+we allow atol 2e-5. Gradients: the backward pass forms the tail sums Σ_{j>i} w_j c_j as C − C_upto
+(cancellation ~1e-7·|C|) and accumulates per-splat sums over many rays; we compare each gradient
+tensor with rtol 1e-4 and atol 1e-4 · max|reference| (relative to the gradient's scale).
+A hit whose alpha sits within float32 rounding of 1/255 (or a ray whose T lands on T_min) could
+flip between float32 and float64; the scenes are random but seeded, and the few rays where the
+blended hit counts differ are reported (and excluded) rather than failing the comparison.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from gstrace_scenes import Scene, random_rays, random_scene, stacked_scene, surface_rays
+
+from irgspp import has_native
+from irgspp.tracing.gaussian import GaussianTracer
+from irgspp.tracing.gaussian_reference import trace_gaussians_reference
+
+pytestmark = pytest.mark.skipif(not has_native("gstrace_forward"), reason="native extension not built")
+
+KEYS = ("rgb", "features", "normal", "depth", "alpha")
+
+
+def _trace_native(scene: Scene, o, d, device, t_min=0.0, t_max=1e10, k=16, grad=False, **kw):
+    sc = scene.to(device)
+    params = [t if t is None else t.clone().requires_grad_(grad) for t in sc.tensors()]
+    o, d = o.to(device).clone().requires_grad_(grad), d.to(device).clone().requires_grad_(grad)
+    tr = GaussianTracer(*params)
+    out = tr.trace(o, d, t_min=t_min, t_max=t_max, k=k, **kw)
+    return out, params + [o, d]
+
+
+def _trace_ref(scene: Scene, o, d, t_min=0.0, t_max=1e10, grad=False, **kw):
+    sc = scene.to("cpu", torch.float64)
+    params = [t if t is None else t.clone().requires_grad_(grad) for t in sc.tensors()]
+    o, d = o.double().clone().requires_grad_(grad), d.double().clone().requires_grad_(grad)
+    m, q, s, op, sh, f = params
+    out = trace_gaussians_reference(m, q, s, op, o, d, t_min, t_max, sh=sh, features=f, **kw)
+    return out, params + [o, d]
+
+
+def _loss(out: dict, seed: int) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    total = 0.0
+    for key in KEYS:
+        if key in out:
+            w = torch.randn(out[key].shape, generator=g, dtype=torch.float64).to(out[key])
+            total = total + (w * out[key]).sum()
+    return total
+
+
+def compare(scene: Scene, o, d, device="cpu", seed=0, grads=True, max_flips=0.01, atol=2e-5, **kw):
+    """Forward (and backward) native vs reference; returns the native output."""
+    nat, p_nat = _trace_native(scene, o, d, device, grad=grads, **kw)
+    kw.pop("k", None)
+    ref, p_ref = _trace_ref(scene, o, d, grad=grads, **kw)
+    same = nat["num_hits"].cpu().long() == ref["num_hits"]
+    flips = int((~same).sum())
+    assert flips <= max_flips * max(1, o.shape[0]), (
+        f"{flips} of {o.shape[0]} rays blend a different number of hits"
+    )
+    for key in KEYS:
+        assert (key in nat) == (key in ref), key
+        if key not in nat:
+            continue
+        a, b = nat[key].detach().cpu().double()[same], ref[key].detach()[same]
+        err = (a - b).abs().max().item() if a.numel() else 0.0
+        assert err <= atol + 1e-5 * b.abs().max().item() if b.numel() else True, (
+            f"{key}: max abs err {err:.3g}"
+        )
+    if not grads or flips:
+        return nat
+    _loss(nat, seed).backward()
+    _loss(ref, seed).backward()
+    names = ["means", "quats", "scales", "opacity", "sh", "features", "origins", "dirs"]
+    for name, a, b in zip(names, p_nat, p_ref, strict=True):
+        if a is None:
+            continue
+        ga = a.grad.cpu().double() if a.grad is not None else torch.zeros_like(b)
+        gb = b.grad if b.grad is not None else torch.zeros_like(b)
+        scale = gb.abs().max().item()
+        err = (ga - gb).abs()
+        bad = err > 1e-4 * gb.abs() + 1e-4 * scale + 1e-9
+        assert not bad.any(), (
+            f"grad {name}: {int(bad.sum())} of {bad.numel()} entries off, max abs err {err.max().item():.3g} "
+            f"(scale {scale:.3g})"
+        )
+    return nat
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_random_scene_cpu(seed):
+    scene = random_scene(200, seed)
+    o, d = random_rays(400, seed + 100)
+    out = compare(scene, o, d, seed=seed)
+    assert out["num_hits"].float().mean() > 2  # the scene is actually hit
+
+
+def test_surface_rays_with_offset_cpu():
+    scene = random_scene(200, 3)
+    o, d = surface_rays(scene, 400, 4)
+    compare(scene, o, d, t_min=1e-3)
+
+
+def _grazing_rays(scene: Scene, r: int, seed: int, lo: float, hi: float):
+    """Rays through splat centres at |cos| = |d·n| log-uniform in [10^-hi, 10^-lo]."""
+    from irgspp.splat import quat_to_rotmat
+
+    g = torch.Generator().manual_seed(seed)
+    idx = torch.randint(0, scene.means.shape[0], (r,), generator=g)
+    n = quat_to_rotmat(scene.quats[idx])[:, :, 2]
+    tang = torch.nn.functional.normalize(torch.cross(n, torch.randn(r, 3, generator=g), dim=-1), dim=-1)
+    eps = 10 ** -(lo + torch.rand(r, 1, generator=g) * (hi - lo))
+    d = torch.nn.functional.normalize(tang + eps * n, dim=-1)
+    return scene.means[idx] - 0.3 * d, d
+
+
+def test_grazing_rays_cpu():
+    # The plane hit is ill-conditioned at grazing incidence: t = ((μ−o)·n)/(d·n) has a relative
+    # float32 error ~1e-7/|cos|, so at |cos| >= 1e-2 the channels agree to ~1e-4 (atol 1e-3; no
+    # gradient comparison, whose conditioning is worse still) ...
+    scene = random_scene(100, 5)
+    o, d = _grazing_rays(scene, 300, 6, 1.0, 2.0)
+    compare(scene, o, d, grads=False, max_flips=0.05, atol=1e-3)
+    # ... and down to |cos| = 1e-7 (MIN_COS) everything stays finite, alpha in [0, 1].
+    o, d = _grazing_rays(scene, 300, 7, 2.0, 7.0)
+    out, params = _trace_native(scene, o, d, "cpu", grad=True)
+    for key in KEYS:
+        assert torch.isfinite(out[key]).all(), key
+    assert ((out["alpha"] >= 0) & (out["alpha"] <= 1)).all()
+    (out["rgb"].sum() + out["depth"].sum()).backward()
+    assert all(torch.isfinite(p.grad).all() for p in params if p is not None and p.grad is not None)
+
+
+@pytest.mark.parametrize("k", [1, 4, 16])
+def test_more_hits_than_k_with_ties_cpu(k):
+    scene = stacked_scene(64)
+    g = torch.Generator().manual_seed(8)
+    o = torch.cat([torch.rand(50, 2, generator=g) * 0.4 - 0.2, torch.full((50, 1), -1.0)], -1)
+    d = torch.nn.functional.normalize(
+        torch.cat([torch.randn(50, 2, generator=g) * 0.05, torch.ones(50, 1)], -1), dim=-1
+    )
+    out = compare(scene, o, d, k=k)
+    assert out["num_hits"].min() >= 60  # every ray crosses (nearly) all 64 splats, 32 pairs tied
+
+
+def test_opacity_near_one_terminates_cpu():
+    scene = random_scene(200, 9)
+    scene.opacity = torch.full_like(scene.opacity, 0.999)  # alpha clamps at 0.99
+    o, d = random_rays(400, 10, spread=0.3)
+    out = compare(scene, o, d)
+    term = out["alpha"] == 1.0
+    assert term.any()
+    torch.testing.assert_close(out["transmittance"][term], torch.zeros(int(term.sum())))
+
+
+def test_degenerate_scales_cpu():
+    scene = random_scene(150, 11)
+    scene.scales[:30, 0] = 0.0
+    scene.scales[30:60, 1] = 1e-8
+    scene.scales[60:70] = -0.1
+    o, d = random_rays(300, 12)
+    out = compare(scene, o, d)
+    assert torch.isfinite(out["depth"]).all()
+
+
+def test_empty_scene_cpu():
+    scene = random_scene(0, 13)
+    o, d = random_rays(10, 14)
+    out, params = _trace_native(scene, o, d, "cpu", grad=True)
+    assert (out["alpha"] == 0).all() and (out["num_hits"] == 0).all()
+    (out["depth"].sum() + out["rgb"].sum()).backward()
+    assert params[-1].grad is not None and (params[-1].grad == 0).all()
+
+
+def test_single_splat_and_t_range_cpu():
+    scene = random_scene(1, 15)
+    scene.means[:] = 0.0
+    scene.scales[:] = 1.0
+    o, d = random_rays(50, 16, spread=0.1)
+    out = compare(scene, o, d)
+    assert (out["num_hits"] <= 1).all() and out["num_hits"].sum() > 20
+    out = compare(scene, o, d, t_max=1.0)  # the splat is ~3 away: nothing in range
+    assert (out["num_hits"] == 0).all()
+
+
+def test_refit_matches_rebuild_and_version_guard_cpu():
+    scene = random_scene(300, 17)
+    o, d = random_rays(300, 18)
+    tr = GaussianTracer(*scene.tensors())
+    with torch.no_grad():
+        scene.means.add_(0.05 * torch.randn_like(scene.means))
+    with pytest.raises(RuntimeError, match="refit"):
+        tr.trace(o, d)
+    tr.refit()
+    a = tr.trace(o, d)
+    b = GaussianTracer(*scene.tensors()).trace(o, d)
+    for key in KEYS:
+        torch.testing.assert_close(a[key], b[key], rtol=0, atol=0)
+    # a different number of splats: update() rebuilds
+    sub = [t[:120].clone() for t in (scene.means, scene.quats, scene.scales, scene.opacity)]
+    tr.update(*sub)
+    a, b = tr.trace(o, d), GaussianTracer(*sub).trace(o, d)
+    torch.testing.assert_close(a["depth"], b["depth"], rtol=0, atol=0)
+
+
+def test_validation():
+    scene = random_scene(10, 19)
+    with pytest.raises(ValueError, match="quats"):
+        GaussianTracer(scene.means, scene.quats[:5], scene.scales, scene.opacity)
+    tr = GaussianTracer(*scene.tensors())
+    o, d = random_rays(4, 20)
+    with pytest.raises(ValueError, match="dirs"):
+        tr.trace(o, d[:2])
+    with pytest.raises(ValueError, match="k"):
+        tr.trace(o, d, k=0)
+    with pytest.raises(TypeError, match="origins"):
+        tr.trace(o.double(), d)
+
+
+# ---- CUDA (run on the device) ----------------------------------------------------------------
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("seed", [0, 1])
+def test_random_scene_cuda(seed):
+    scene = random_scene(2000, seed)
+    o, d = random_rays(2000, seed + 100)
+    nat_cuda = compare(scene, o, d, device="cuda", seed=seed)
+    nat_cpu, _ = _trace_native(scene, o, d, "cpu")
+    for key in KEYS:
+        torch.testing.assert_close(nat_cuda[key].detach().cpu(), nat_cpu[key].detach(), rtol=1e-5, atol=2e-6)
+    assert torch.equal(nat_cuda["num_hits"].cpu(), nat_cpu["num_hits"])
+
+
+@pytest.mark.cuda
+def test_stiff_cases_cuda():
+    scene = random_scene(500, 21)
+    o, d = surface_rays(scene, 1000, 22)
+    compare(scene, o, d, device="cuda", t_min=1e-3)
+    st = stacked_scene(64)
+    g = torch.Generator().manual_seed(8)
+    o = torch.cat([torch.rand(200, 2, generator=g) * 0.4 - 0.2, torch.full((200, 1), -1.0)], -1)
+    d = torch.nn.functional.normalize(
+        torch.cat([torch.randn(200, 2, generator=g) * 0.05, torch.ones(200, 1)], -1), dim=-1
+    )
+    for k in (1, 8, 16, 32, 64):
+        compare(st, o, d, device="cuda", k=k)
+    scene.opacity = torch.full_like(scene.opacity, 0.999)
+    scene.scales[:50, 0] = 0.0
+    o, d = random_rays(1000, 23)
+    compare(scene, o, d, device="cuda")
+    out, _ = _trace_native(random_scene(0, 1), o, d, "cuda")
+    assert (out["alpha"] == 0).all()
