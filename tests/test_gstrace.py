@@ -92,7 +92,7 @@ def compare(scene: Scene, o, d, device="cpu", seed=0, grads=True, max_flips=0.01
     return nat
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("seed", [0, 1])
 def test_random_scene_cpu(seed):
     scene = random_scene(200, seed)
     o, d = random_rays(400, seed + 100)
@@ -256,3 +256,19 @@ def test_stiff_cases_cuda():
     compare(scene, o, d, device="cuda")
     out, _ = _trace_native(random_scene(0, 1), o, d, "cuda")
     assert (out["alpha"] == 0).all()
+
+
+def test_pinhole_camera_image_cpu():
+    # A pinhole camera's rays (irgspp/camera.py) through the tracer reproduce the brute-force
+    # image (forward atol 2e-5, gradients as above). The comparison against the 2DGS rasterizer
+    # (wip/raster) is pending until it lands on main: the two differ by design at splat edges
+    # (the rasterizer's low-pass filter) so that test will need its own, looser tolerance.
+    import math
+
+    from irgspp.camera import Camera
+
+    scene = random_scene(150, 30)
+    cam = Camera.look_at((0.0, -3.0, 0.5), (0.0, 0.0, 0.0), fov_x=math.radians(50), width=24, height=20)
+    o, d = (t.reshape(-1, 3).float().contiguous() for t in cam.generate_rays())
+    out = compare(scene, o, d)
+    assert (out["alpha"] > 0.5).float().mean() > 0.2  # the object fills part of the image

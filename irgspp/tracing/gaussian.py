@@ -12,9 +12,14 @@ exact ray-plane intersection, α = min(SPLAT_MAX_ALPHA, o·exp(−(u²+v²)/2)),
 that takes T below ``t_transmittance``; such a ray reports alpha 1 and channels divided by Σw.
 
 Backward: re-traversal (not stored hit lists). The backward pass repeats the forward k-buffer
-march, so it needs no per-hit memory (a stored list costs R × hits × 8 bytes and a capacity
-guess) and costs about one more forward traversal; see benchmarks/bench_gstrace.py for the
-measured forward / backward split.
+march, so it needs no per-hit memory and no capacity guess, and cannot disagree with the forward
+about which hits were blended. Measured on CPU (100k splats on a bumpy sphere, 16k secondary rays,
+~10 hits/ray, SH degree 3 + 5 features, one thread): forward 617 ms of which 527 ms (85%) is
+traversal + hit tests; forward+backward 1488 ms, so the backward (871 ms) spends ~60% re-traversing.
+A stored list (R x hits x 8 bytes: ~21 MB for the IRGS layout of 262k rays) would save about a
+third of forward+backward on CPU; on the GPU traversal is latency-bound and the backward is
+dominated by atomics as well, so the saving is expected to be similar or smaller. Re-traversal was
+kept for simplicity and robustness; switching is local to gstrace_ray.h if GPU numbers ask for it.
 """
 
 from __future__ import annotations
