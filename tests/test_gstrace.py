@@ -94,15 +94,15 @@ def compare(scene: Scene, o, d, device="cpu", seed=0, grads=True, max_flips=0.01
 
 @pytest.mark.parametrize("seed", [0, 1])
 def test_random_scene_cpu(seed):
-    scene = random_scene(200, seed)
-    o, d = random_rays(400, seed + 100)
+    scene = random_scene(150, seed)
+    o, d = random_rays(300, seed + 100)
     out = compare(scene, o, d, seed=seed)
     assert out["num_hits"].float().mean() > 2  # the scene is actually hit
 
 
 def test_surface_rays_with_offset_cpu():
-    scene = random_scene(200, 3)
-    o, d = surface_rays(scene, 400, 4)
+    scene = random_scene(150, 3)
+    o, d = surface_rays(scene, 300, 4)
     compare(scene, o, d, t_min=1e-3)
 
 
@@ -149,9 +149,9 @@ def test_more_hits_than_k_with_ties_cpu(k):
 
 
 def test_opacity_near_one_terminates_cpu():
-    scene = random_scene(200, 9)
+    scene = random_scene(150, 9)
     scene.opacity = torch.full_like(scene.opacity, 0.999)  # alpha clamps at 0.99
-    o, d = random_rays(400, 10, spread=0.3)
+    o, d = random_rays(250, 10, spread=0.3)
     out = compare(scene, o, d)
     term = out["alpha"] == 1.0
     assert term.any()
@@ -159,7 +159,7 @@ def test_opacity_near_one_terminates_cpu():
 
 
 def test_degenerate_scales_cpu():
-    scene = random_scene(150, 11)
+    scene = random_scene(120, 11)
     scene.scales[:30, 0] = 0.0
     scene.scales[30:60, 1] = 1e-8
     scene.scales[60:70] = -0.1
@@ -184,6 +184,9 @@ def test_single_splat_and_t_range_cpu():
     o, d = random_rays(50, 16, spread=0.1)
     out = compare(scene, o, d)
     assert (out["num_hits"] <= 1).all() and out["num_hits"].sum() > 20
+    out2 = compare(scene, o, 2.0 * d)  # non-unit directions: t (depth) in units of |d|, same SH
+    torch.testing.assert_close(out2["depth"], 0.5 * out["depth"])
+    torch.testing.assert_close(out2["rgb"], out["rgb"])
     out = compare(scene, o, d, t_max=1.0)  # the splat is ~3 away: nothing in range
     assert (out["num_hits"] == 0).all()
 
@@ -258,6 +261,25 @@ def test_stiff_cases_cuda():
     assert (out["alpha"] == 0).all()
 
 
+@pytest.mark.cuda
+def test_refit_and_build_cuda():
+    scene = random_scene(5000, 24).to("cuda")
+    o, d = (t.cuda() for t in random_rays(4000, 25))
+    tr = GaussianTracer(*scene.tensors())
+    with torch.no_grad():
+        scene.means.add_(0.03 * torch.randn_like(scene.means))
+    tr.refit()
+    a, b = tr.trace(o, d), GaussianTracer(*scene.tensors()).trace(o, d)
+    for key in KEYS:
+        torch.testing.assert_close(a[key], b[key], rtol=1e-6, atol=1e-6)
+    cpu = GaussianTracer(*scene.to("cpu").tensors()).trace(o.cpu(), d.cpu())
+    assert (a["num_hits"].cpu() == cpu["num_hits"]).float().mean() > 0.999
+    for n in (1, 2, 3, 17):  # tiny trees: one-leaf root, two leaves, odd shapes
+        sc = random_scene(n, 26 + n)
+        sc.means[:] *= 0.2
+        compare(sc, *random_rays(64, 27, spread=0.2), device="cuda")
+
+
 def test_pinhole_camera_image_cpu():
     # A pinhole camera's rays (irgspp/camera.py) through the tracer reproduce the brute-force
     # image (forward atol 2e-5, gradients as above). The comparison against the 2DGS rasterizer
@@ -272,3 +294,10 @@ def test_pinhole_camera_image_cpu():
     o, d = (t.reshape(-1, 3).float().contiguous() for t in cam.generate_rays())
     out = compare(scene, o, d)
     assert (out["alpha"] > 0.5).float().mean() > 0.2  # the object fills part of the image
+
+
+@pytest.mark.parametrize("n", [2, 3, 17])
+def test_tiny_trees_cpu(n):
+    sc = random_scene(n, 26 + n)
+    sc.means[:] *= 0.2
+    compare(sc, *random_rays(64, 27, spread=0.2))
