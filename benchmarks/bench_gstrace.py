@@ -19,9 +19,9 @@ import torch
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
 
+from common import parser, peak_memory_mb, time_fn, write_results  # noqa: E402
 from gstrace_scenes import bumpy_sphere_scene  # noqa: E402
 
-from benchmarks.common import parser, peak_memory_mb, time_fn, write_results  # noqa: E402
 from irgspp.camera import Camera  # noqa: E402
 from irgspp.splat import quat_to_rotmat  # noqa: E402
 from irgspp.tracing.gaussian import GaussianTracer  # noqa: E402
