@@ -34,6 +34,9 @@ py::dict build_info() {
   c["SPLAT_T_MIN"] = irgspp::SPLAT_T_MIN;
   c["SPLAT_LOWPASS_INV_SQ"] = irgspp::SPLAT_LOWPASS_INV_SQ;
   c["MIN_PDF"] = irgspp::MIN_PDF;
+  c["SPLAT_NEAR_PLANE"] = irgspp::SPLAT_NEAR_PLANE;
+  c["SPLAT_FAR_PLANE"] = irgspp::SPLAT_FAR_PLANE;
+  c["SPLAT_MEDIAN_T"] = irgspp::SPLAT_MEDIAN_T;
   d["constants"] = c;
   return d;
 }

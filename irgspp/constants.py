@@ -43,5 +43,14 @@ SPLAT_T_MIN = 1e-4
 # is seen edge-on.
 SPLAT_LOWPASS_INV_SQ = 2.0
 
+# --- raster (irgspp/raster) ---
+# Splats whose centre depth is outside (near, far) are culled (2DGS: z <= 0.2 is culled). The
+# same two planes map depth to m = far/(far-near)·(1 - near/z) in [0, 1) for the 2DGS
+# depth-distortion term, so the term is scale-aware like 2DGS's (which uses near 0.2, far 100).
+SPLAT_NEAR_PLANE = 0.2
+SPLAT_FAR_PLANE = 100.0
+# Median depth is the depth of the splat at which transmittance falls through this (2DGS).
+SPLAT_MEDIAN_T = 0.5
+
 # Probability densities below this are treated as zero (invalid sample): weight and pdf are 0.
 MIN_PDF = 1e-12

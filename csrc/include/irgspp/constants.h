@@ -21,6 +21,11 @@ constexpr float SPLAT_MAX_ALPHA = 0.99f;
 constexpr float SPLAT_T_MIN = 1e-4f;
 constexpr float SPLAT_LOWPASS_INV_SQ = 2.0f;
 
+// raster
+constexpr float SPLAT_NEAR_PLANE = 0.2f;
+constexpr float SPLAT_FAR_PLANE = 100.0f;
+constexpr float SPLAT_MEDIAN_T = 0.5f;
+
 constexpr float MIN_PDF = 1e-12f;
 
 }  // namespace irgspp

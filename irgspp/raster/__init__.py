@@ -1,0 +1,285 @@
+"""2D Gaussian splatting rasterizer (2DGS, Huang et al. 2024): G-buffers for training and relighting.
+
+``rasterize`` renders 2D Gaussian surfels seen by one or more cameras into image-space maps. The
+native path (CPU C++ or CUDA, following the inputs' device) is tile based: per (camera, splat) a
+preprocess computes the 2DGS homogeneous transform H, splats are binned into 16x16 tiles and
+depth-sorted per tile (torch sort of (tile, depth) keys), and each pixel blends its tile's list
+front to back; the backward pass walks the lists back to front from the stored final
+transmittance and last-contributor position. ``irgspp.raster.reference`` is the dense pure-torch
+oracle (float64 capable) computing the same function.
+
+Definitions (per pixel p; splats ordered by centre depth; T_i = Π_{j<i} (1 - α_i)):
+
+- Splat i has centre μ, tangents t_u = s_u R[:,0], t_v = s_v R[:,1], normal R[:,2]. H = [K R_c t_u |
+  K R_c t_v | K (R_c μ + t_c)] maps splat coordinates (u, v, 1) to homogeneous pixels. The hit
+  (u, v) at pixel centre p = (x, y) intersects the planes x·h_z = h_x and y·h_z = h_y (2DGS).
+- G = max(exp(-(u²+v²)/2), exp(-SPLAT_LOWPASS_INV_SQ·|p - c|²/2)) with c the centre of the image of
+  the splat's 1-sigma circle (2DGS/gsplat: the exponent is min(ρ_3d, ρ_2d)). The hit depth z is the
+  camera z of the hit, or the centre depth where the low-pass term wins (as 2DGS).
+- α_i = min(SPLAT_MAX_ALPHA, o_i·G); hits with α < SPLAT_MIN_ALPHA are skipped; blending stops at
+  the first splat that would bring T below SPLAT_T_MIN (that splat does not contribute, as
+  3DGS/2DGS/gsplat). Weights w_i = T_i α_i.
+- Culling: a splat is dropped for a camera unless o > SPLAT_MIN_ALPHA, near < centre depth < far,
+  and its disc of radius max(r, 1) (r the opacity cutoff radius) lies entirely in front of the
+  camera (so its image is a bounded ellipse). Splats crossing the camera plane are dropped.
+- Only pixels inside the exact bounding box of the cutoff ellipse (u²+v² ≤ r²) united with the
+  low-pass disc are evaluated (the same rectangle in every backend).
+
+Outputs (``RasterOutput``; C cameras, H×W images, channels last):
+
+- ``rgb`` [C,H,W,3]: Σ w_i c_i, premultiplied SH radiance (c_i = max(SH(d_i) + 0.5, 0), d_i the unit
+  direction camera centre -> μ_i, 3DGS). Composite over a background b as rgb + (1 - alpha)·b;
+  Eq. 3's normalised colour is rgb / alpha.
+- ``alpha`` [C,H,W,1]: 1 - T_final = Σ w_i.
+- ``depth`` [C,H,W,1]: expected depth Σ w_i z_i / alpha (normalised, Eq. 3; 0 where alpha = 0).
+- ``median_depth`` [C,H,W,1]: z of the last contributing splat with T_i > SPLAT_MEDIAN_T, i.e. where
+  transmittance falls through 0.5 (or the last contributor if it never does); 0 if none (2DGS).
+- ``normal`` [C,H,W,3]: world-space Σ w_i n_i / alpha (Eq. 3), n_i the splat normal flipped to face
+  the camera; its length is ≤ 1: normalise (numerics.safe_normalize) for shading.
+- ``features`` [C,H,W,F] or None: Σ w_i f_i / alpha for the extra per-splat channels (Eq. 3).
+- ``distortion`` [C,H,W,1]: 2DGS depth distortion Σ_i Σ_{j<i} w_i w_j (m_i - m_j)² with
+  m = far/(far-near)·(1 - near/z) (2DGS's implementation, squared differences), computed exactly
+  as alpha·Σw m² - (Σ w m)².
+- ``means2d`` [C,N,2]: projected centres (pixels). When gradients are on it is a leaf whose
+  ``.grad`` after backward is dL/dδ for a screen-space translation δ of each splat's footprint (its
+  H and low-pass centre), in loss per pixel: accumulate its norm over views for densification.
+  (3DGS thresholds are in NDC units: |dL/dδ_ndc| = |dL/dδ_pix|·W/2.)
+- ``visible`` [C,N] bool: the splat survived culling and touches the image.
+- ``depth_sum`` [C,H,W,1]: Σ w_i z_i (2DGS's unnormalised depth), for users who want it.
+
+Gradients flow to means, quats, scales, opacities, sh_coeffs and features (not to cameras).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from ..camera import Camera, stack_cameras
+from ..constants import SPLAT_FAR_PLANE, SPLAT_NEAR_PLANE
+from ..numerics import safe_normalize
+from . import reference
+from ._op import TILE_SIZE, native_raster
+
+__all__ = ["RasterOutput", "rasterize", "depth_to_normal", "normal_consistency", "TILE_SIZE"]
+
+
+@dataclass
+class RasterOutput:
+    """Maps from ``rasterize`` (see the module docstring for exact definitions)."""
+
+    rgb: Tensor
+    alpha: Tensor
+    depth: Tensor
+    median_depth: Tensor
+    normal: Tensor
+    features: Tensor | None
+    distortion: Tensor
+    depth_sum: Tensor
+    means2d: Tensor
+    visible: Tensor
+
+
+def _check(t, name: str, shape: tuple, n: int | None, dtypes) -> Tensor:
+    if not isinstance(t, Tensor):
+        raise TypeError(f"{name}: expected a tensor {list(shape)}, got {type(t).__name__}")
+    if t.dtype not in dtypes:
+        raise TypeError(f"{name}: expected dtype in {[str(d) for d in dtypes]}, got {t.dtype}")
+    ok = t.dim() == len(shape) and all(s is None or t.shape[i] == s for i, s in enumerate(shape))
+    if not ok or (n is not None and t.shape[0] != n):
+        want = (
+            "["
+            + ",".join("N" if i == 0 else ("*" if s is None else str(s)) for i, s in enumerate(shape))
+            + "]"
+        )
+        raise ValueError(f"{name}: expected shape {want} with N = {n}, got {list(t.shape)}")
+    return t
+
+
+def rasterize(
+    means: Tensor,
+    quats: Tensor,
+    scales: Tensor,
+    opacities: Tensor,
+    sh_coeffs: Tensor,
+    cameras: Camera | Sequence[Camera],
+    *,
+    features: Tensor | None = None,
+    sh_degree: int | None = None,
+    near_plane: float = SPLAT_NEAR_PLANE,
+    far_plane: float = SPLAT_FAR_PLANE,
+    backend: str = "native",
+) -> RasterOutput:
+    """Rasterize 2D Gaussian splats into image-space maps for each camera.
+
+    means [N,3] world centres; quats [N,4] rotations (w, x, y, z; normalised inside); scales [N,2]
+    activated tangent scales (world units); opacities [N] in [0, 1]; sh_coeffs [N,K,3] SH
+    coefficients (3DGS basis, K = (degree+1)² or more); cameras: one Camera or a sequence of
+    Cameras of one size W×H on the device of the splats. features [N,F] optional extra channels
+    (albedo, roughness, metallic, ...), F ≤ 58. sh_degree: active degree (default: from K).
+    near_plane / far_plane: culling planes (centre depth) and the depth-distortion mapping.
+    backend: "native" (C++/CUDA op for the inputs' device; raises if not built) or "reference"
+    (dense pure torch, small scenes only, float64 capable). Tensors must be float32 for "native"
+    (float32 or float64 for "reference") and on one device.
+    Returns a RasterOutput (every map [C,H,W,·] float; see the module docstring).
+    """
+    if backend not in ("native", "reference"):
+        raise ValueError(f"backend: expected 'native' or 'reference', got {backend!r}")
+    dts = (torch.float32,) if backend == "native" else (torch.float32, torch.float64)
+    _check(means, "means", (None, 3), None, dts)
+    n = means.shape[0]
+    _check(quats, "quats", (None, 4), n, dts)
+    _check(scales, "scales", (None, 2), n, dts)
+    _check(opacities, "opacities", (None,), n, dts)
+    _check(sh_coeffs, "sh_coeffs", (None, None, 3), n, dts)
+    if features is not None:
+        _check(features, "features", (None, None), n, dts)
+        if features.shape[1] > 58:
+            raise ValueError(f"features: at most 58 channels, got {features.shape[1]}")
+    k = sh_coeffs.shape[1]
+    if sh_degree is None:
+        sh_degree = {1: 0, 4: 1, 9: 2, 16: 3}.get(k, min(3, int(k**0.5) - 1))
+    if not (isinstance(sh_degree, int) and 0 <= sh_degree <= 3 and k >= (sh_degree + 1) ** 2):
+        raise ValueError(f"sh_degree: expected 0..3 with (degree+1)^2 <= K = {k}, got {sh_degree}")
+    tensors = [means, quats, scales, opacities, sh_coeffs] + ([features] if features is not None else [])
+    if len({t.dtype for t in tensors}) != 1 or len({t.device for t in tensors}) != 1:
+        raise TypeError(
+            "means, quats, scales, opacities, sh_coeffs, features must share dtype and device, got "
+            f"{[(str(t.dtype), str(t.device)) for t in tensors]}"
+        )
+    if not (0.0 < near_plane < far_plane):
+        raise ValueError(f"near_plane, far_plane: expected 0 < near < far, got {near_plane}, {far_plane}")
+    cams = [cameras] if isinstance(cameras, Camera) else list(cameras)
+    cam = stack_cameras(cams)
+    width, height = cams[0].width, cams[0].height
+    if any(c.width != width or c.height != height for c in cams):
+        raise ValueError(f"cameras: all must have one size, got {[(c.width, c.height) for c in cams]}")
+    if cam["K"].device != means.device:
+        raise ValueError(f"cameras are on {cam['K'].device}, splats on {means.device}")
+    dt = means.dtype
+    viewmats = cam["world_to_cam"].to(dt).contiguous()
+    Ks = cam["K"].to(dt).contiguous()
+    campos = cam["cam_to_world"][:, :3, 3].to(dt).contiguous()
+
+    if backend == "native":
+        acc, aux, meta = native_raster(
+            means,
+            quats,
+            scales,
+            opacities,
+            sh_coeffs,
+            sh_degree,
+            viewmats,
+            Ks,
+            campos,
+            features,
+            width,
+            height,
+            float(near_plane),
+            float(far_plane),
+        )
+    else:
+        pre = reference.preprocess(
+            means,
+            quats,
+            scales,
+            opacities,
+            sh_coeffs,
+            sh_degree,
+            viewmats,
+            Ks,
+            width,
+            height,
+            float(near_plane),
+            float(far_plane),
+        )
+        Hm = pre["H"].detach()
+        means2d = torch.stack([Hm[..., 2] / Hm[..., 8], Hm[..., 5] / Hm[..., 8]], dim=-1)
+        means2d = torch.nan_to_num(means2d, nan=0.0, posinf=0.0, neginf=0.0)
+        if torch.is_grad_enabled() and pre["H"].requires_grad:
+            means2d.requires_grad_(True)
+            pre = dict(pre)
+            z = torch.zeros_like(means2d)
+            shift = means2d - means2d.detach() + z  # zero-valued, carries d/dδ to the leaf
+            Hm3 = pre["H"].reshape(*Hm.shape[:2], 3, 3)
+            Hm3 = torch.cat(
+                [Hm3[..., :2, :] + shift[..., :, None] * Hm3[..., 2:3, :], Hm3[..., 2:3, :]], dim=-2
+            )
+            pre["H"] = Hm3.reshape(*Hm.shape[:2], 9)
+            pre["c2"] = pre["c2"] + shift
+        parts = [pre["rgb"], pre["normal"]]
+        if features is not None:
+            parts.append(features.unsqueeze(0).expand(len(cams), -1, -1))
+        acc, aux = reference.composite(
+            pre, opacities, torch.cat(parts, -1), width, height, float(near_plane), float(far_plane)
+        )
+        meta = {"means2d": means2d, "visible": pre["visible"]}
+    return _finish(acc, aux, meta, features is not None)
+
+
+def _finish(acc: Tensor, aux: Tensor, meta: dict, has_features: bool) -> RasterOutput:
+    alpha = aux[..., 0:1]
+    # alpha is 0 or >= SPLAT_MIN_ALPHA (a contributing splat has alpha >= 1/255), so the division
+    # is well conditioned wherever it is taken.
+    inv = 1.0 / torch.where(alpha > 0, alpha, torch.ones_like(alpha))
+    m1, m2 = aux[..., 2:3], aux[..., 3:4]
+    return RasterOutput(
+        rgb=acc[..., 0:3],
+        alpha=alpha,
+        depth=aux[..., 1:2] * inv,
+        median_depth=aux[..., 4:5],
+        normal=acc[..., 3:6] * inv,
+        features=acc[..., 6:] * inv if has_features else None,
+        distortion=alpha * m2 - m1 * m1,
+        depth_sum=aux[..., 1:2],
+        means2d=meta["means2d"],
+        visible=meta["visible"],
+    )
+
+
+def depth_to_normal(depth: Tensor, cameras: Camera | Sequence[Camera]) -> Tensor:
+    """World normals from a depth map by central differences of back-projected points (2DGS).
+
+    depth [C,H,W,1] camera z per pixel (e.g. ``out.depth`` or 2DGS's blend of expected and median
+    depth). Returns [C,H,W,3] unit normals facing the camera; the one-pixel border is 0.
+    Differentiable w.r.t. depth.
+    """
+    cams = [cameras] if isinstance(cameras, Camera) else list(cameras)
+    if (
+        not isinstance(depth, Tensor)
+        or depth.dim() != 4
+        or depth.shape[-1] != 1
+        or depth.shape[0] != len(cams)
+    ):
+        raise ValueError(
+            f"depth: expected [C,H,W,1] with C = {len(cams)}, got {getattr(depth, 'shape', None)}"
+        )
+    out = torch.zeros(*depth.shape[:3], 3, dtype=depth.dtype, device=depth.device)
+    for c, cam in enumerate(cams):
+        if (cam.height, cam.width) != tuple(depth.shape[1:3]):
+            raise ValueError(f"depth: camera {c} is {cam.width}x{cam.height}, depth is {list(depth.shape)}")
+        pix = cam.pixel_centers().to(depth)
+        pts = cam.unproject(pix, depth[c, ..., 0])  # [H,W,3] world
+        dy = pts[2:, 1:-1] - pts[:-2, 1:-1]
+        dx = pts[1:-1, 2:] - pts[1:-1, :-2]
+        n = safe_normalize(torch.linalg.cross(dy, dx, dim=-1))
+        out[c, 1:-1, 1:-1] = n
+    return out
+
+
+def normal_consistency(normal: Tensor, depth_normal: Tensor, alpha: Tensor) -> Tensor:
+    """2DGS normal-consistency map 1 - alpha·(n · n_d) per pixel, [C,H,W,1].
+
+    normal [C,H,W,3] rendered normal (``out.normal``, Eq. 3 blend), depth_normal [C,H,W,3] from
+    ``depth_to_normal`` (2DGS detaches it from nothing: both sides get gradients), alpha
+    [C,H,W,1] (used detached, as 2DGS weights its depth normal by the detached alpha; with
+    2DGS's unnormalised rendered normal Σ w n = alpha·normal the product is alpha²·(n·n_d)
+    in 2DGS vs alpha·(n·n_d) here). Average it over pixels for the loss.
+    """
+    for name, t, d in (("normal", normal, 3), ("depth_normal", depth_normal, 3), ("alpha", alpha, 1)):
+        if not isinstance(t, Tensor) or t.dim() != 4 or t.shape[-1] != d:
+            raise ValueError(f"{name}: expected [C,H,W,{d}], got {getattr(t, 'shape', None)}")
+    return 1.0 - alpha.detach() * (normal * depth_normal).sum(-1, keepdim=True)

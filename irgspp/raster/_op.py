@@ -1,0 +1,216 @@
+"""Autograd wrappers of the native rasterizer ops and the tile binning (torch, any device)."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from .._native import native_op
+
+TILE_SIZE = 16  # must equal RASTER_TILE in csrc/include/irgspp/raster_math.h (the op checks sizes)
+
+
+def bin_tiles(rect: Tensor, depth: Tensor, width: int, height: int) -> tuple[Tensor, Tensor]:
+    """Per-tile depth-sorted splat lists.
+
+    rect [C,N,4] int32 pixel rectangles (x0, y0, x1, y1; empty for culled splats), depth [C,N].
+    Returns tile_start [C·TY·TX + 1] int32 (list of tile t is ids[tile_start[t]:tile_start[t+1]])
+    and ids [M] int32 flat splat indices c·N + i, sorted by (camera, tile, depth).
+    """
+    C, N = depth.shape
+    dev = depth.device
+    tx_n = (width + TILE_SIZE - 1) // TILE_SIZE
+    ty_n = (height + TILE_SIZE - 1) // TILE_SIZE
+    n_tiles = C * tx_n * ty_n
+    r = rect.reshape(-1, 4).to(torch.int64)
+    tx0 = r[:, 0] // TILE_SIZE
+    ty0 = r[:, 1] // TILE_SIZE
+    tw = torch.where(r[:, 2] > r[:, 0], (r[:, 2] + TILE_SIZE - 1) // TILE_SIZE - tx0, 0)
+    th = torch.where(r[:, 3] > r[:, 1], (r[:, 3] + TILE_SIZE - 1) // TILE_SIZE - ty0, 0)
+    counts = tw * th
+    total = int(counts.sum())  # one host sync (the list length), as every tile rasterizer needs
+    if total == 0:
+        return torch.zeros(n_tiles + 1, dtype=torch.int32, device=dev), torch.zeros(
+            0, dtype=torch.int32, device=dev
+        )
+    flat = torch.repeat_interleave(torch.arange(C * N, device=dev), counts, output_size=total)
+    local = torch.arange(total, device=dev) - (torch.cumsum(counts, 0) - counts)[flat]
+    w = tw[flat]
+    tile = (flat // N) * (tx_n * ty_n) + (ty0[flat] + local // w) * tx_n + (tx0[flat] + local % w)
+    del local, w
+    # Depths of visible splats are > near > 0, so their float32 bit patterns sort like the values.
+    dbits = depth.reshape(-1).to(torch.float32).view(torch.int32).to(torch.int64)[flat]
+    keys, order = torch.sort((tile << 32) | dbits)
+    del dbits
+    ids = flat[order].to(torch.int32)
+    tile_start = torch.searchsorted(keys >> 32, torch.arange(n_tiles + 1, device=dev)).to(torch.int32)
+    return tile_start, ids
+
+
+class _Preprocess(torch.autograd.Function):
+    @staticmethod
+    def forward(
+        ctx, means, quats, scales, opacities, sh, viewmats, Ks, campos, degree, width, height, near, far
+    ):
+        op = native_op("raster_preprocess", means.device)
+        H, c2, depth, rect, rgb, normal = op(
+            means, quats, scales, opacities, sh, degree, viewmats, Ks, campos, width, height, near, far
+        )
+        ctx.save_for_backward(means, quats, scales, opacities, sh, viewmats, Ks, campos, rect)
+        ctx.args = (degree, width, height, near, far)
+        ctx.mark_non_differentiable(depth, rect)
+        return H, c2, depth, rect, rgb, normal
+
+    @staticmethod
+    def backward(ctx, gH, gc2, _gdepth, _grect, grgb, gnormal):
+        means, quats, scales, opacities, sh, viewmats, Ks, campos, rect = ctx.saved_tensors
+        degree, width, height, near, far = ctx.args
+        need = ctx.needs_input_grad
+        if not any(need[:5]):
+            return (None,) * 13
+        op = native_op("raster_preprocess_bwd", means.device)
+        gm, gq, gs, gsh = op(
+            means,
+            quats,
+            scales,
+            opacities,
+            sh,
+            degree,
+            viewmats,
+            Ks,
+            campos,
+            width,
+            height,
+            near,
+            far,
+            rect,
+            gH,
+            gc2,
+            grgb if need[4] or need[0] else None,
+            gnormal,
+        )
+        # opacities: only the (non-differentiable) cutoff rectangle depends on them here, their
+        # gradient comes from the render op. viewmats, Ks, campos: camera gradients are not
+        # computed (poses are fixed inputs). degree..far: not tensors.
+        return (
+            gm if need[0] else None,
+            gq if need[1] else None,
+            gs if need[2] else None,
+            None,
+            gsh if need[4] else None,
+        ) + (None,) * 8
+
+
+class _Render(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, H, c2, opacities, channels, rect, tile_start, ids, width, height, near, far):
+        op = native_op("raster_render", H.device)
+        acc, aux, t_final, last, median = op(
+            tile_start, ids, H, c2, opacities, rect, channels, width, height, near, far
+        )
+        ctx.save_for_backward(H, c2, opacities, channels, rect, tile_start, ids, t_final, last, median)
+        ctx.args = (width, height, near, far)
+        return acc, aux
+
+    @staticmethod
+    def backward(ctx, g_acc, g_aux):
+        H, c2, opacities, channels, rect, tile_start, ids, t_final, last, median = ctx.saved_tensors
+        width, height, near, far = ctx.args
+        need = ctx.needs_input_grad
+        need_geom, need_opac, need_ch = need[0] or need[1], need[2], need[3]
+        if not (need_geom or need_opac or need_ch):
+            return (None,) * 11
+        if g_acc is None:
+            g_acc = torch.zeros(*t_final.shape, channels.shape[-1], dtype=H.dtype, device=H.device)
+        if g_aux is None:
+            g_aux = torch.zeros(*t_final.shape, 5, dtype=H.dtype, device=H.device)
+        op = native_op("raster_render_bwd", H.device)
+        gH, gc2, gop, gch = op(
+            tile_start,
+            ids,
+            H,
+            c2,
+            opacities,
+            rect,
+            channels,
+            width,
+            height,
+            near,
+            far,
+            t_final,
+            last,
+            median,
+            g_acc,
+            g_aux,
+            need_geom,
+            need_opac,
+            need_ch,
+        )
+        # rect, tile_start, ids: integer bookkeeping; width..far: not tensors.
+        return (
+            gH if need[0] else None,
+            gc2 if need[1] else None,
+            gop if need_opac else None,
+            gch if need_ch else None,
+        ) + (None,) * 7
+
+
+class _ScreenShift(torch.autograd.Function):
+    """Identity on (H, c2) whose backward also gives dL/dδ for a screen-space translation δ
+    [C,N,2] (pixels) of every splat's footprint: H -> S(δ) H with S = [[1,0,δx],[0,1,δy],[0,0,1]]
+    and c2 -> c2 + δ. The gradient lands on the ``means2d`` leaf."""
+
+    @staticmethod
+    def forward(ctx, H, c2, means2d):
+        ctx.save_for_backward(H)
+        return H.view_as(H), c2.view_as(c2)
+
+    @staticmethod
+    def backward(ctx, gH, gc2):
+        (H,) = ctx.saved_tensors
+        g_shift = None
+        if ctx.needs_input_grad[2]:
+            Hm = H.reshape(*H.shape[:2], 3, 3)
+            g = gH.reshape(*H.shape[:2], 3, 3) if gH is not None else torch.zeros_like(Hm)
+            gx = (g[..., 0, :] * Hm[..., 2, :]).sum(-1)
+            gy = (g[..., 1, :] * Hm[..., 2, :]).sum(-1)
+            g_shift = torch.stack([gx, gy], dim=-1)
+            if gc2 is not None:
+                g_shift = g_shift + gc2
+        return gH, gc2, g_shift
+
+
+def native_raster(
+    means,
+    quats,
+    scales,
+    opacities,
+    sh,
+    degree,
+    viewmats,
+    Ks,
+    campos,
+    channels_extra,
+    width,
+    height,
+    near,
+    far,
+):
+    """Native pipeline: preprocess -> bin -> render. Returns (acc [C,H,W,D], aux [C,H,W,5], pre dict)."""
+    H, c2, depth, rect, rgb, normal = _Preprocess.apply(
+        means, quats, scales, opacities, sh, viewmats, Ks, campos, degree, width, height, near, far
+    )
+    with torch.no_grad():
+        means2d = torch.stack([H[..., 2] / H[..., 8], H[..., 5] / H[..., 8]], dim=-1)
+        means2d = torch.nan_to_num(means2d, nan=0.0, posinf=0.0, neginf=0.0)
+    if torch.is_grad_enabled() and (H.requires_grad or c2.requires_grad):
+        means2d.requires_grad_(True)
+        H, c2 = _ScreenShift.apply(H, c2, means2d)
+    parts = [rgb, normal]
+    if channels_extra is not None:
+        parts.append(channels_extra.unsqueeze(0).expand(H.shape[0], -1, -1))
+    channels = torch.cat(parts, dim=-1)
+    tile_start, ids = bin_tiles(rect, depth, width, height)
+    acc, aux = _Render.apply(H, c2, opacities, channels, rect, tile_start, ids, width, height, near, far)
+    visible = (rect[..., 0] < rect[..., 2]) & (rect[..., 1] < rect[..., 3])
+    return acc, aux, {"means2d": means2d, "visible": visible, "depth": depth}
