@@ -1,0 +1,205 @@
+"""2DGS rasterizer benchmark: irgspp.rasterize vs gsplat 1.5.3 ``rasterization_2dgs`` (when importable).
+
+Same Gaussians (surfels on a bumpy sphere, tangent to it, facing outward, SH degree 3), one
+800x800 camera, N = 100k / 300k / 1M. Both render RGB, alpha, expected depth, normals, depth
+distortion and median depth (gsplat render_mode="RGB+ED", distloss=True, which also computes its
+normal-from-depth; we add our depth_to_normal to match). Reports forward and forward+backward
+milliseconds and peak CUDA memory, and compares outputs where both define them the same way (RGB,
+alpha: identical definitions; depth and normal are reported for information: gsplat's expected
+depth uses each splat's centre depth, ours the per-pixel hit depth as 2DGS; normals compared as
+alpha·normal against gsplat's unnormalised world normals).
+
+    python benchmarks/bench_raster.py --out benchmarks/results/bench_raster.json
+    python benchmarks/bench_raster.py --quick --device cpu
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+from common import parser, peak_memory_mb, time_fn, write_results  # noqa: E402
+
+from irgspp.camera import stack_cameras  # noqa: E402
+from irgspp.raster import depth_to_normal, rasterize  # noqa: E402
+from irgspp.raster.scenes import orbit_cameras, sphere_scene  # noqa: E402
+
+NEAR, FAR = 0.2, 100.0
+
+
+def _loss_weights(shape_hw, device, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    h, w = shape_hw
+    return {
+        k: torch.randn(1, h, w, c, generator=g).to(device)
+        for k, c in (("rgb", 3), ("a", 1), ("d", 1), ("n", 3))
+    }
+
+
+def ours_fn(scene, cams, weights, backward: bool):
+    def run():
+        s = scene
+        if backward:
+            s = {k: v.detach().requires_grad_(True) for k, v in scene.items()}
+        out = rasterize(**s, cameras=cams, near_plane=NEAR, far_plane=FAR)
+        dn = depth_to_normal(out.depth, cams)
+        if backward:
+            loss = (
+                (weights["rgb"] * out.rgb).sum()
+                + (weights["a"] * out.alpha).sum()
+                + (weights["d"] * out.depth).sum()
+                + (weights["n"] * out.normal).sum()
+                + out.distortion.sum()
+                + (weights["d"] * out.median_depth).sum()
+                + (weights["n"] * dn).sum()
+            )
+            loss.backward()
+        return out
+
+    return run
+
+
+def gsplat_fn(gs_raster, scene, cams, weights, backward: bool):
+    cam = stack_cameras(cams)
+    viewmats, Ks = cam["world_to_cam"], cam["K"]
+    w, h = cams[0].width, cams[0].height
+
+    def run():
+        s = scene
+        if backward:
+            s = {k: v.detach().requires_grad_(True) for k, v in scene.items()}
+        scales3 = torch.cat([s["scales"], torch.ones_like(s["scales"][:, :1])], dim=-1)
+        colors, alphas, normals, surf_normals, distort, median, _ = gs_raster(
+            s["means"],
+            s["quats"],
+            scales3,
+            s["opacities"],
+            s["sh_coeffs"],
+            viewmats,
+            Ks,
+            w,
+            h,
+            near_plane=NEAR,
+            far_plane=FAR,
+            sh_degree=3,
+            render_mode="RGB+ED",
+            distloss=True,
+        )
+        if backward:
+            loss = (
+                (weights["rgb"] * colors[..., :3]).sum()
+                + (weights["a"] * alphas).sum()
+                + (weights["d"] * colors[..., 3:4]).sum()
+                + (weights["n"] * normals).sum()
+                + distort.sum()
+                + (weights["d"] * median).sum()
+                + (weights["n"] * surf_normals).sum()
+            )
+            loss.backward()
+        return colors, alphas, normals
+
+    return run
+
+
+def _diff(a, b):
+    d = (a - b).abs()
+    return {"max": float(d.max()), "mean": float(d.mean())}
+
+
+def main() -> None:
+    args = parser(__doc__.splitlines()[0]).parse_args()
+    dev = torch.device(args.device)
+    sizes = [2_000, 5_000] if args.quick else [100_000, 300_000, 1_000_000]
+    res = (96, 80) if args.quick else (800, 800)
+    repeat = 3 if args.quick else 10
+    gs_raster, gs_note = None, "skipped: --quick or not on CUDA"
+    if dev.type == "cuda" and not args.quick:
+        try:
+            from gsplat import rasterization_2dgs as gs_raster  # noqa: N813
+
+            gs_note = "gsplat " + __import__("gsplat").__version__
+        except Exception as e:  # pragma: no cover - depends on the device machine
+            gs_raster, gs_note = None, f"gsplat not importable: {type(e).__name__}: {e}"
+    print(f"[bench_raster] device {dev}, sizes {sizes}, image {res}, {gs_note}", flush=True)
+
+    cams = orbit_cameras(1, res[0], res[1], radius=3.0, fov_x=0.8, device=dev, seed=0)
+    weights = _loss_weights((res[1], res[0]), dev)
+    rows, comparisons = [], []
+    gs_built = False
+    for n in sizes:
+        scene = sphere_scene(n, seed=0, device=dev)
+        with torch.no_grad():
+            out = ours_fn(scene, cams, weights, False)()
+        row = {"impl": "irgspp", "N": n}
+        row["fwd_ms"] = time_fn(ours_fn(scene, cams, weights, False), dev, warmup=2, repeat=repeat)[
+            "median_ms"
+        ]
+        row["fwdbwd_ms"] = time_fn(ours_fn(scene, cams, weights, True), dev, warmup=2, repeat=repeat)[
+            "median_ms"
+        ]
+        row["peak_fwd_mb"] = peak_memory_mb(ours_fn(scene, cams, weights, False), dev)
+        row["peak_fwdbwd_mb"] = peak_memory_mb(ours_fn(scene, cams, weights, True), dev)
+        rows.append(row)
+        print(f"[bench_raster] irgspp N={n}: {row}", flush=True)
+        if gs_raster is None:
+            continue
+        try:
+            if not gs_built:
+                print("[bench_raster] gsplat JIT build starts (about 70 s on an H100) ...", flush=True)
+                t0 = time.time()
+                with torch.no_grad():
+                    gsplat_fn(gs_raster, scene, cams, weights, False)()
+                torch.cuda.synchronize()
+                print(f"[bench_raster] gsplat ready after {time.time() - t0:.1f} s", flush=True)
+                gs_built = True
+            grow = {"impl": "gsplat", "N": n}
+            grow["fwd_ms"] = time_fn(gsplat_fn(gs_raster, scene, cams, weights, False), dev, 2, repeat)[
+                "median_ms"
+            ]
+            grow["fwdbwd_ms"] = time_fn(gsplat_fn(gs_raster, scene, cams, weights, True), dev, 2, repeat)[
+                "median_ms"
+            ]
+            grow["peak_fwd_mb"] = peak_memory_mb(gsplat_fn(gs_raster, scene, cams, weights, False), dev)
+            grow["peak_fwdbwd_mb"] = peak_memory_mb(gsplat_fn(gs_raster, scene, cams, weights, True), dev)
+            rows.append(grow)
+            with torch.no_grad():
+                colors, alphas, normals = gsplat_fn(gs_raster, scene, cams, weights, False)()
+            comparisons.append(
+                {
+                    "N": n,
+                    "fwdbwd_ratio_ours_over_gsplat": row["fwdbwd_ms"] / grow["fwdbwd_ms"],
+                    "fwd_ratio_ours_over_gsplat": row["fwd_ms"] / grow["fwd_ms"],
+                    "rgb_absdiff": _diff(out.rgb, colors[..., :3]),
+                    "alpha_absdiff": _diff(out.alpha, alphas),
+                    "depth_absdiff_info": _diff(out.depth, colors[..., 3:4]),
+                    "normal_absdiff_info": _diff(out.normal * out.alpha, normals),
+                }
+            )
+            print(f"[bench_raster] gsplat N={n}: {grow}\n  compare {comparisons[-1]}", flush=True)
+        except Exception as e:  # pragma: no cover - keep our numbers if gsplat breaks
+            gs_note += f"; gsplat failed at N={n}: {type(e).__name__}: {e}"
+            print(f"[bench_raster] {gs_note}", flush=True)
+            gs_raster = None
+        del scene
+        if dev.type == "cuda":
+            torch.cuda.empty_cache()
+    write_results(
+        args.out,
+        "bench_raster",
+        dev,
+        rows,
+        image=list(res),
+        gsplat=gs_note,
+        comparisons=comparisons,
+        scene="sphere_scene (bumpy sphere, surfels tangent, SH degree 3), camera at radius 3, fov_x 0.8",
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,113 @@
+"""2DGS rasterizer on CUDA: CUDA vs CPU (same fp32 math, different summation order / FMA) and CUDA
+vs the float64 reference, forward and every gradient, on random scenes with N >= 1000, several
+cameras and non-square images whose sizes are not multiples of the 16-pixel tile; stiff cases."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from test_raster import MAPS, _run, _stiff_scene, assert_mostly_close
+
+from irgspp.raster import rasterize
+from irgspp.raster.scenes import orbit_cameras, random_scene, sphere_scene
+
+pytestmark = pytest.mark.cuda
+DEV = "cuda"
+
+
+def _to(scene, device):
+    return {k: (v.to(device) if v is not None else None) for k, v in scene.items()}
+
+
+def _compare(a_out, a_g, b_out, b_g, label, atol_map, grad_tol, bad_frac):
+    for name in MAPS:
+        a, b = getattr(a_out, name), getattr(b_out, name)
+        if a is None:
+            assert b is None
+            continue
+        assert_mostly_close(a, b, f"{label} {name}", atol=atol_map, max_bad_frac=bad_frac, max_abs=5e-2)
+    assert torch.equal(a_out.visible.cpu(), b_out.visible.cpu()), f"{label}: visibility differs"
+    for name, gb in b_g.items():
+        ga = a_g[name]
+        scale = gb.abs().max().item()
+        err = (ga.double().cpu() - gb.double().cpu()).abs().max()
+        print(f"{label} grad {name}: max|ref| {scale:.3e} max err {err:.3e}")
+        assert scale > 0, f"{label}: reference gradient of {name} is zero"
+        assert_mostly_close(
+            ga, gb, f"{label} grad {name}", atol=grad_tol * scale, rtol=2e-3, max_bad_frac=1e-2
+        )
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_cuda_matches_cpu(seed):
+    scene = random_scene(3000, seed=seed, sh_degree=3, num_features=5)
+    cams = orbit_cameras(3, 150, 101, seed=seed)
+    out_c, g_c = _run(scene, cams, "native", torch.float32, seed=seed)
+    out_g, g_g = _run(_to(scene, DEV), [c.to(DEV) for c in cams], "native", torch.float32, seed=seed)
+    assert out_g.rgb.is_cuda and out_g.means2d.grad.is_cuda
+    # Same float32 code; differences come from FMA contraction and atomic summation order, and
+    # rarely flip a threshold decision (handled by the small outlier fraction).
+    _compare(out_g, g_g, out_c, g_c, "cuda-vs-cpu", atol_map=1e-5, grad_tol=1e-4, bad_frac=1e-3)
+
+
+def test_cuda_matches_reference_fp64():
+    scene = random_scene(1000, seed=7, sh_degree=3, num_features=4)
+    cams = [c.to(DEV) for c in orbit_cameras(3, 61, 45, seed=3)]
+    out_g, g_g = _run(_to(scene, DEV), cams, "native", torch.float32, seed=3)
+    out_r, g_r = _run(_to(scene, DEV), cams, "reference", torch.float64, seed=3)
+    _compare(out_g, g_g, out_r, g_r, "cuda-vs-ref", atol_map=3e-5, grad_tol=3e-4, bad_frac=3e-3)
+
+
+@pytest.mark.parametrize("num_features", [0, 9, 20, 58])
+def test_cuda_channel_counts(num_features):
+    # 6 + F blended channels exercise every kernel instantiation (<= 8, 16, 32, 64).
+    scene = random_scene(1200, seed=num_features, sh_degree=1, num_features=num_features)
+    cams = orbit_cameras(2, 70, 33, seed=5)
+    out_c, g_c = _run(scene, cams, "native", torch.float32, seed=1)
+    out_g, g_g = _run(_to(scene, DEV), [c.to(DEV) for c in cams], "native", torch.float32, seed=1)
+    _compare(out_g, g_g, out_c, g_c, f"F={num_features}", atol_map=1e-5, grad_tol=1e-4, bad_frac=1e-3)
+
+
+def test_cuda_stiff_cases():
+    scene, cams = _stiff_scene()
+    out_c, g_c = _run(scene, cams, "native", torch.float32, seed=2)
+    out_g, g_g = _run(_to(scene, DEV), [c.to(DEV) for c in cams], "native", torch.float32, seed=2)
+    for name in MAPS:
+        assert torch.isfinite(getattr(out_g, name)).all(), name
+    for name, t in g_g.items():
+        assert torch.isfinite(t).all(), f"grad {name}"
+    _compare(out_g, g_g, out_c, g_c, "stiff", atol_map=1e-5, grad_tol=1e-3, bad_frac=5e-3)
+
+
+def test_cuda_empty_and_culled():
+    cams = [c.to(DEV) for c in orbit_cameras(2, 33, 17)]
+    for n in (0, 4):
+        scene = _to(random_scene(n, seed=1, num_features=2), DEV)
+        if n:
+            scene["means"] = scene["means"] + 1000.0
+        out, g = _run(scene, cams, "native", torch.float32)
+        assert float(out.alpha.detach().abs().sum()) == 0.0
+        for t in g.values():
+            assert t is None or (torch.isfinite(t).all() and float(t.abs().sum()) == 0.0)
+
+
+def test_cuda_needs_input_grad():
+    scene = _to(random_scene(1000, seed=2, num_features=3), DEV)
+    cams = [c.to(DEV) for c in orbit_cameras(2, 64, 48)]
+    scene["features"].requires_grad_(True)
+    out = rasterize(**scene, cameras=cams)
+    out.features.sum().backward()
+    assert scene["features"].grad.abs().sum() > 0
+    assert scene["means"].grad is None and scene["sh_coeffs"].grad is None
+
+
+@pytest.mark.slow
+def test_cuda_sphere_800_matches_cpu_crop():
+    # The benchmark's scene at full size: CUDA vs CPU forward on a 100k-splat sphere.
+    scene = sphere_scene(100_000, seed=0)
+    cams = orbit_cameras(1, 800, 800, radius=3.0, fov_x=0.8)
+    with torch.no_grad():
+        out_c = rasterize(**scene, cameras=cams)
+        out_g = rasterize(**_to(scene, DEV), cameras=[c.to(DEV) for c in cams])
+    for name in ("rgb", "alpha", "depth", "normal"):
+        assert_mostly_close(getattr(out_g, name), getattr(out_c, name), name, atol=1e-5, max_bad_frac=1e-3)
