@@ -168,7 +168,7 @@ __global__ void __launch_bounds__(kBlock)
       float lgH[RASTER_H] = {0.f, 0.f, 0.f, 0.f, 0.f, 0.f, 0.f, 0.f, 0.f}, lgc2[2] = {0.f, 0.f}, lgo = 0.f;
       float w = 0.0f;
       const float* v = ch + static_cast<int64_t>(sp.id) * d.D;
-      if (pos < my_last) {
+      if (pos < my_last && rect_contains(sp.rect, x, y)) {
         float gdot = 0.0f;
 #pragma unroll
         for (int k = 0; k < CMAX; ++k)
