@@ -35,6 +35,9 @@ py::dict build_info() {
   c["SPLAT_LOWPASS_INV_SQ"] = irgspp::SPLAT_LOWPASS_INV_SQ;
   c["MIN_PDF"] = irgspp::MIN_PDF;
   c["ENV_MIN_SIN_THETA"] = irgspp::ENV_MIN_SIN_THETA;
+  c["SPLAT_NEAR_PLANE"] = irgspp::SPLAT_NEAR_PLANE;
+  c["SPLAT_FAR_PLANE"] = irgspp::SPLAT_FAR_PLANE;
+  c["SPLAT_MEDIAN_T"] = irgspp::SPLAT_MEDIAN_T;
   d["constants"] = c;
   return d;
 }
