@@ -34,6 +34,12 @@ py::dict build_info() {
   c["SPLAT_T_MIN"] = irgspp::SPLAT_T_MIN;
   c["SPLAT_LOWPASS_INV_SQ"] = irgspp::SPLAT_LOWPASS_INV_SQ;
   c["MIN_PDF"] = irgspp::MIN_PDF;
+  // denoise
+  c["DENOISE_B3_CENTER"] = irgspp::DENOISE_B3_CENTER;
+  c["DENOISE_B3_NEAR"] = irgspp::DENOISE_B3_NEAR;
+  c["DENOISE_B3_FAR"] = irgspp::DENOISE_B3_FAR;
+  c["DENOISE_DEPTH_EPS_REL"] = irgspp::DENOISE_DEPTH_EPS_REL;
+  c["DENOISE_ALBEDO_EPS"] = irgspp::DENOISE_ALBEDO_EPS;
   d["constants"] = c;
   return d;
 }

@@ -45,3 +45,19 @@ SPLAT_LOWPASS_INV_SQ = 2.0
 
 # Probability densities below this are treated as zero (invalid sample): weight and pdf are 0.
 MIN_PDF = 1e-12
+
+# --- denoise (cross-bilateral filter, paper Eq. 7) ---
+# B3-spline a-trous taps h = [1/16, 1/4, 3/8, 1/4, 1/16] (SVGF): centre, first and second neighbour.
+DENOISE_B3_CENTER = 3.0 / 8.0
+DENOISE_B3_NEAR = 1.0 / 4.0
+DENOISE_B3_FAR = 1.0 / 16.0
+# The depth term's epsilon, relative to the centre depth: exp(-|z(p)-z(q)| / (sigma_z |grad z(p).(p-q)|
+# + eps z(p))). Relative so the term stays scale-invariant (scene units do not matter). 1e-3 z is about
+# one pixel footprint for a ~60 degree, 800 px camera: a fronto-parallel plane (grad z = 0) still
+# accepts the sub-footprint second-order depth changes of a gently curved surface, and float32 depth
+# rounding (~1e-7 z) is far below it.
+DENOISE_DEPTH_EPS_REL = 1e-3
+# Demodulation divides radiance by max(albedo, eps): below 1% reflectance the parts of the radiance
+# that are not proportional to albedo (specular, noise) would be amplified by more than 100x and
+# spread into the neighbours. Re-modulation multiplies by the same max(albedo, eps): exact round trip.
+DENOISE_ALBEDO_EPS = 1e-2

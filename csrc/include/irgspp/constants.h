@@ -23,4 +23,11 @@ constexpr float SPLAT_LOWPASS_INV_SQ = 2.0f;
 
 constexpr float MIN_PDF = 1e-12f;
 
+// denoise (cross-bilateral filter, paper Eq. 7)
+constexpr float DENOISE_B3_CENTER = 3.0f / 8.0f;
+constexpr float DENOISE_B3_NEAR = 1.0f / 4.0f;
+constexpr float DENOISE_B3_FAR = 1.0f / 16.0f;
+constexpr float DENOISE_DEPTH_EPS_REL = 1e-3f;
+constexpr float DENOISE_ALBEDO_EPS = 1e-2f;
+
 }  // namespace irgspp

@@ -1,0 +1,80 @@
+#include <cuda_runtime.h>
+
+#include "denoise.h"
+
+namespace irgspp {
+
+namespace {
+
+constexpr int kBlockX = 32;
+constexpr int kBlockY = 8;
+
+__global__ void denoise_guide_kernel(const float* __restrict__ depth, const float* __restrict__ normal,
+                                     const uint8_t* __restrict__ mask, float* __restrict__ guide, int64_t n) {
+  const int64_t i = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;
+  if (i >= n) return;
+  denoise_guide_pixel(depth, normal, mask, i, guide);
+}
+
+__global__ void denoise_slope_kernel(const float* __restrict__ guide, float* __restrict__ slope, int H, int W) {
+  const int x = blockIdx.x * blockDim.x + threadIdx.x;
+  const int y = blockIdx.y * blockDim.y + threadIdx.y;
+  if (x >= W || y >= H) return;
+  const int64_t off = static_cast<int64_t>(blockIdx.z) * H * W;
+  denoise_slope_pixel(guide + 4 * off, H, W, y, x, slope + 2 * off);
+}
+
+// One thread per pixel; taps are read through L1/L2 (the guide buffer of an 800 x 800 frame is
+// ~10 MB and stays resident in L2 across the passes of a cascade).
+template <int kKind>
+__global__ void denoise_pass_kernel(const BilateralPass P, const float* __restrict__ guide,
+                                    const float* __restrict__ slope, const float* __restrict__ in,
+                                    float* __restrict__ out, int H, int W) {
+  const int x = blockIdx.x * blockDim.x + threadIdx.x;
+  const int y = blockIdx.y * blockDim.y + threadIdx.y;
+  if (x >= W || y >= H) return;
+  const int64_t off = static_cast<int64_t>(blockIdx.z) * H * W;
+  const float* g = guide + 4 * off;
+  const float* s = slope + 2 * off;
+  const float* src = in + 3 * off;
+  float* dst = out + 3 * off;
+  if (kKind == DENOISE_PASS_FORWARD)
+    bilateral_gather_pixel<false>(P, g, s, src, dst, H, W, y, x);
+  else if (kKind == DENOISE_PASS_NORMALIZE)
+    bilateral_gather_pixel<true>(P, g, s, src, dst, H, W, y, x);
+  else
+    bilateral_scatter_pixel(P, g, s, src, dst, H, W, y, x);
+}
+
+dim3 image_grid(int64_t B, int H, int W) {
+  return dim3(static_cast<unsigned>((W + kBlockX - 1) / kBlockX), static_cast<unsigned>((H + kBlockY - 1) / kBlockY),
+              static_cast<unsigned>(B));
+}
+
+}  // namespace
+
+void denoise_guides_cuda(const float* depth, const float* normal, const uint8_t* mask, float* guide, float* slope,
+                         int64_t B, int H, int W, void* stream) {
+  const int64_t n = B * H * W;
+  if (n == 0) return;
+  cudaStream_t st = static_cast<cudaStream_t>(stream);
+  constexpr int kBlock = 256;
+  denoise_guide_kernel<<<static_cast<unsigned>((n + kBlock - 1) / kBlock), kBlock, 0, st>>>(depth, normal, mask,
+                                                                                          guide, n);
+  denoise_slope_kernel<<<image_grid(B, H, W), dim3(kBlockX, kBlockY), 0, st>>>(guide, slope, H, W);
+}
+
+void denoise_pass_cuda(const BilateralPass& P, int kind, const float* guide, const float* slope, const float* in,
+                       float* out, int64_t B, int H, int W, void* stream) {
+  if (B * H * W == 0) return;
+  cudaStream_t st = static_cast<cudaStream_t>(stream);
+  const dim3 grid = image_grid(B, H, W), block(kBlockX, kBlockY);
+  if (kind == DENOISE_PASS_FORWARD)
+    denoise_pass_kernel<DENOISE_PASS_FORWARD><<<grid, block, 0, st>>>(P, guide, slope, in, out, H, W);
+  else if (kind == DENOISE_PASS_NORMALIZE)
+    denoise_pass_kernel<DENOISE_PASS_NORMALIZE><<<grid, block, 0, st>>>(P, guide, slope, in, out, H, W);
+  else
+    denoise_pass_kernel<DENOISE_PASS_SCATTER><<<grid, block, 0, st>>>(P, guide, slope, in, out, H, W);
+}
+
+}  // namespace irgspp
