@@ -23,6 +23,8 @@ constexpr float SPLAT_LOWPASS_INV_SQ = 2.0f;
 
 constexpr float MIN_PDF = 1e-12f;
 
+constexpr float ENV_MIN_SIN_THETA = 1e-7f;
+
 // denoise (cross-bilateral filter, paper Eq. 7)
 constexpr float DENOISE_B3_CENTER = 3.0f / 8.0f;
 constexpr float DENOISE_B3_NEAR = 1.0f / 4.0f;
