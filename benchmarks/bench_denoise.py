@@ -1,8 +1,8 @@
 """Cross-bilateral denoiser: ms per frame for each variant (default 800x800 on CUDA).
 
-Variants: guides only; a-trous (5 iterations) incl. guides; a-trous with demodulation and a
-specular input; wide window (sigma 2, 13x13 taps); a-trous forward + backward (transposed filter).
-The input frame is the tests' G-buffer factory (curved depth, steps, background hole).
+Variants: guides only; the bare a-trous op on precomputed guides; a-trous (5 iterations) incl.
+guides; a-trous with demodulation and a specular input; wide window (sigma 2, 13x13 taps); a-trous
+forward + backward (transposed filter). The input frame is the tests' G-buffer factory.
   python benchmarks/bench_denoise.py --out benchmarks/results/bench_denoise.json
   python benchmarks/bench_denoise.py --quick --device cpu
 """
@@ -20,8 +20,9 @@ sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
 sys.path.insert(0, os.path.join(ROOT, "tests"))
 
 from common import parser, peak_memory_mb, time_fn, write_results  # noqa: E402
-from irgspp.denoise import denoise, denoise_guides  # noqa: E402
 from test_denoise import make_frame  # noqa: E402
+
+from irgspp.denoise import denoise, denoise_guides  # noqa: E402
 
 
 def main() -> None:
@@ -38,8 +39,13 @@ def main() -> None:
         out = denoise(c_req, depth, normal, iterations=5)
         out.backward(grad)
 
+    guide, slope = denoise_guides(depth[None], normal[None])
+    op = torch.ops.irgspp.denoise_filter
+    c4 = color[None].contiguous()
     variants = {
         "guides": lambda: denoise_guides(depth[None], normal[None]),
+        # The bare op (5 kernels, guides precomputed): GPU time without Python-side overhead.
+        "atrous5_op_only": lambda: op(c4, guide, slope, 0, 5, 0, 1.0, 1.0, 128.0, False),
         "atrous5": lambda: denoise(color, depth, normal, iterations=5),
         "atrous5_demod_spec": lambda: denoise(color, depth, normal, albedo, specular=spec, iterations=5),
         "wide_s2_r6": lambda: denoise(color, depth, normal, mode="wide", sigma_spatial=2.0),
@@ -59,7 +65,9 @@ def main() -> None:
                 "peak_mb": peak_memory_mb(fn, dev),
             }
         )
-    write_results(args.out, "bench_denoise", dev, rows, goal="atrous5 <= 0.5 ms per 800x800 frame on one H100")
+    write_results(
+        args.out, "bench_denoise", dev, rows, goal="atrous5 <= 0.5 ms per 800x800 frame on one H100"
+    )
 
 
 if __name__ == "__main__":

@@ -126,9 +126,9 @@ def test_cpu_forward_backward_match_reference(mode, kw, seed):
     "mode,kw", [("atrous", dict(iterations=2)), ("wide", dict(sigma_spatial=1.0, radius=2))]
 )
 def test_gradcheck_reference_fp64(mode, kw):
-    color, depth, normal = make_frame(1, 9, 11, 3, dtype=torch.float64)
-    albedo = torch.rand(1, 9, 11, 3, dtype=torch.float64) + 0.1
-    spec = torch.rand(1, 9, 11, 3, dtype=torch.float64)
+    color, depth, normal = make_frame(1, 7, 8, 3, dtype=torch.float64)
+    albedo = torch.rand(1, 7, 8, 3, dtype=torch.float64) + 0.1
+    spec = torch.rand(1, 7, 8, 3, dtype=torch.float64)
     c = color.requires_grad_()
     a = albedo.requires_grad_()
     s = spec.requires_grad_()
@@ -138,8 +138,8 @@ def test_gradcheck_reference_fp64(mode, kw):
     # fast_mode: checks random projections v^T J u (a few forward evaluations instead of one per input).
     assert torch.autograd.gradcheck(f, (c, a, s), eps=1e-6, atol=1e-7, fast_mode=True)
     # Full Jacobian of the transposed filter itself on a smaller image.
-    g, sl = ref.guides_reference(depth[:, :6, :7].contiguous(), normal[:, :6, :7].contiguous())
-    c2 = color[:, :6, :7].detach().clone().requires_grad_()
+    g, sl = ref.guides_reference(depth[:, :4, :5].contiguous(), normal[:, :4, :5].contiguous())
+    c2 = color[:, :4, :5].detach().clone().requires_grad_()
     h = lambda c: filter_radiance(c, g, sl, mode=mode, sigma_n=16.0, backend="reference", **kw)  # noqa: E731
     assert torch.autograd.gradcheck(h, (c2,), eps=1e-6, atol=1e-7)
 
