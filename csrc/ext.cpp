@@ -38,6 +38,12 @@ py::dict build_info() {
   c["SPLAT_NEAR_PLANE"] = irgspp::SPLAT_NEAR_PLANE;
   c["SPLAT_FAR_PLANE"] = irgspp::SPLAT_FAR_PLANE;
   c["SPLAT_MEDIAN_T"] = irgspp::SPLAT_MEDIAN_T;
+  // denoise
+  c["DENOISE_B3_CENTER"] = irgspp::DENOISE_B3_CENTER;
+  c["DENOISE_B3_NEAR"] = irgspp::DENOISE_B3_NEAR;
+  c["DENOISE_B3_FAR"] = irgspp::DENOISE_B3_FAR;
+  c["DENOISE_DEPTH_EPS_REL"] = irgspp::DENOISE_DEPTH_EPS_REL;
+  c["DENOISE_ALBEDO_EPS"] = irgspp::DENOISE_ALBEDO_EPS;
   d["constants"] = c;
   return d;
 }
