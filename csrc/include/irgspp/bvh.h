@@ -1,0 +1,359 @@
+// Triangle-mesh BVH: node layout, LBVH build steps and traversal, written once for host and device.
+//
+// The C++ CPU path (csrc/meshbvh/meshbvh_cpu.cpp) and the CUDA path (meshbvh_cuda.cu) call the
+// same functions below, so the CPU tests validate the CUDA logic; only the loops around them
+// (OpenMP vs one thread per element, sequential vs atomic bottom-up pass) differ.
+//
+// Build (Karras, "Maximizing Parallelism in the Construction of BVHs, Octrees, and k-d Trees",
+// HPG 2012): triangles are sorted by the 64-bit key (30-bit Morton code of the centroid << 32 |
+// triangle index); internal node i of the binary radix tree over the sorted keys is found
+// independently of the others (karras_internal_node); boxes are filled bottom-up, a node being
+// written by whichever child arrives second (meshbvh_emit_node). Subtrees covering at most
+// `max_leaf` triangles become leaves (their triangles are contiguous in sorted order).
+//
+// Layout (Aila & Laine 2009 style, one 64-byte node holding both children's boxes):
+//   node i = 4 x float4
+//     n0 = (L.lo.x, L.hi.x, L.lo.y, L.hi.y)
+//     n1 = (R.lo.x, R.hi.x, R.lo.y, R.hi.y)
+//     n2 = (L.lo.z, L.hi.z, R.lo.z, R.hi.z)
+//     n3 = int bits (refL, refR, countL, countR)
+//   count == 0: ref is an internal node index; count >= 1: a leaf of triangles [ref, ref+count).
+//   The root is node 0.
+//   triangle k (sorted order) = 3 x float4: (p0.xyz, face id as int bits), (p1.xyz, 0), (p2.xyz, 0)
+// so a leaf is tested with contiguous loads.
+//
+// Stack depth: every level of the radix tree splits on one more key bit. Keys have at most
+// 30 + 32 = 62 bits that vary, so no path is longer than 62 and MESHBVH_STACK_SIZE = 64 always
+// suffices (the guard in the traversal can never fire).
+#pragma once
+
+#include <cstdint>
+#include <cstring>
+
+#include "irgspp/common.h"
+#include "irgspp/raytri.h"
+#include "irgspp/vec.h"
+
+namespace irgspp {
+
+// Traversal stack entries per ray (see the depth argument above).
+constexpr int MESHBVH_STACK_SIZE = 64;
+// Upper bound of the leaf-size parameter: larger leaves cost more triangle tests than they save.
+constexpr int MESHBVH_MAX_LEAF_LIMIT = 8;
+// Slab distances (lo - o) * (1/d) carry a relative error of at most 3 float32 roundings
+// (gamma_3 = 3u / (1 - 3u), u = 2^-24); widening each box interval by 2 gamma_3 keeps the box test
+// conservative (pbrt-v3 section 3.9.2), which watertightness needs for boxes of zero thickness.
+constexpr float MESHBVH_BOX_PAD = 2.0f * (3.0f * 5.9604645e-8f) / (1.0f - 3.0f * 5.9604645e-8f);
+// |d| components below this are replaced by +-this before 1/d, so 0 * (1/d) is never NaN.
+constexpr float MESHBVH_MIN_DIR = 1e-30f;
+
+struct alignas(16) BvhF4 {
+  float x, y, z, w;
+};
+
+struct BvhBox {
+  Vec3 lo, hi;
+};
+
+// What a fused kernel needs to trace: the two arrays of a built BVH (raw device or host pointers).
+struct MeshBvhView {
+  const BvhF4* nodes;  // [num_nodes * 4]
+  const BvhF4* tris;   // [num_prims * 3]
+  int32_t num_nodes;
+  int32_t num_prims;
+};
+
+struct MeshHit {
+  float t;       // ray parameter of the hit (origin + t * dir), +inf on a miss
+  int32_t face;  // index into the original faces array, -1 on a miss
+  float b1, b2;  // barycentric weights of the face's 2nd and 3rd vertex (Embree's u, v)
+};
+
+IRGS_HD int32_t bvh_f2i(float f) {
+#if defined(__CUDA_ARCH__)
+  return __float_as_int(f);
+#else
+  int32_t i;
+  std::memcpy(&i, &f, sizeof(i));
+  return i;
+#endif
+}
+IRGS_HD float bvh_i2f(int32_t i) {
+#if defined(__CUDA_ARCH__)
+  return __int_as_float(i);
+#else
+  float f;
+  std::memcpy(&f, &i, sizeof(f));
+  return f;
+#endif
+}
+
+// Read-only load (texture path on the device) of a node / triangle float4.
+IRGS_HD BvhF4 bvh_ldg(const BvhF4* p) {
+#if defined(__CUDA_ARCH__)
+  const float4 v = __ldg(reinterpret_cast<const float4*>(p));
+  return BvhF4{v.x, v.y, v.z, v.w};
+#else
+  return *p;
+#endif
+}
+
+// Load of a value another thread of the same kernel may have written (bypasses the non-coherent
+// L1 on the device); used by the bottom-up pass.
+IRGS_HD float bvh_ld_coherent(const float* p) {
+#if defined(__CUDA_ARCH__)
+  return __ldcg(p);
+#else
+  return *p;
+#endif
+}
+
+// ---------------------------------------------------------------------------------------------
+// build steps
+
+// 10-bit integer -> its bits spread to every third position.
+IRGS_HD uint32_t morton_expand_bits10(uint32_t v) {
+  v &= 0x3FFu;
+  v = (v | (v << 16)) & 0x030000FFu;
+  v = (v | (v << 8)) & 0x0300F00Fu;
+  v = (v | (v << 4)) & 0x030C30C3u;
+  v = (v | (v << 2)) & 0x09249249u;
+  return v;
+}
+
+IRGS_HD uint32_t morton_quantize10(float x) {
+  const float s = x * 1024.0f;
+  // NaN and negatives -> 0, >= 1 -> 1023.
+  if (!(s > 0.0f)) return 0u;
+  if (s >= 1023.0f) return 1023u;
+  return static_cast<uint32_t>(s);
+}
+
+// Sort key of triangle `index` with centroid c inside the centroid box [lo, lo + 1/inv_extent].
+// Unique per triangle (the index fills the low 32 bits); non-negative as an int64.
+IRGS_HD int64_t meshbvh_morton_key(Vec3 c, Vec3 lo, Vec3 inv_extent, uint32_t index) {
+  const uint32_t x = morton_quantize10((c.x - lo.x) * inv_extent.x);
+  const uint32_t y = morton_quantize10((c.y - lo.y) * inv_extent.y);
+  const uint32_t z = morton_quantize10((c.z - lo.z) * inv_extent.z);
+  const uint32_t m = (morton_expand_bits10(x) << 2) | (morton_expand_bits10(y) << 1) | morton_expand_bits10(z);
+  return static_cast<int64_t>((static_cast<uint64_t>(m) << 32) | index);
+}
+
+IRGS_HD int bvh_clz64(uint64_t x) {
+#if defined(__CUDA_ARCH__)
+  return __clzll(static_cast<long long>(x));
+#else
+  return x == 0 ? 64 : __builtin_clzll(x);
+#endif
+}
+
+// Length of the common prefix of sorted keys i and j; -1 outside [0, n).
+IRGS_HD int karras_delta(const int64_t* keys, int64_t n, int64_t i, int64_t j) {
+  if (j < 0 || j >= n) return -1;
+  return bvh_clz64(static_cast<uint64_t>(keys[i]) ^ static_cast<uint64_t>(keys[j]));
+}
+
+// Topology of internal node i (0 <= i < n-1): child references (>= 0 internal node, < 0 leaf
+// ~k) and the range [first, last] of sorted triangles below it.
+struct KarrasNode {
+  int32_t left, right, first, last;
+};
+
+IRGS_HD KarrasNode karras_internal_node(const int64_t* keys, int64_t n, int64_t i) {
+  const int d = karras_delta(keys, n, i, i + 1) > karras_delta(keys, n, i, i - 1) ? 1 : -1;
+  const int dmin = karras_delta(keys, n, i, i - d);
+  int64_t lmax = 2;
+  while (karras_delta(keys, n, i, i + lmax * d) > dmin) lmax *= 2;
+  int64_t l = 0;
+  for (int64_t t = lmax / 2; t >= 1; t /= 2) {
+    if (karras_delta(keys, n, i, i + (l + t) * d) > dmin) l += t;
+  }
+  const int64_t j = i + l * d;
+  const int dnode = karras_delta(keys, n, i, j);
+  int64_t s = 0;
+  int64_t t = l;
+  do {
+    t = (t + 1) >> 1;
+    if (karras_delta(keys, n, i, i + (s + t) * d) > dnode) s += t;
+  } while (t > 1);
+  const int64_t gamma = i + s * d + (d < 0 ? -1 : 0);
+  const int64_t first = i < j ? i : j;
+  const int64_t last = i < j ? j : i;
+  KarrasNode k;
+  k.left = first == gamma ? ~static_cast<int32_t>(gamma) : static_cast<int32_t>(gamma);
+  k.right = last == gamma + 1 ? ~static_cast<int32_t>(gamma + 1) : static_cast<int32_t>(gamma + 1);
+  k.first = static_cast<int32_t>(first);
+  k.last = static_cast<int32_t>(last);
+  return k;
+}
+
+// Triangle k of the sorted order, copied from the mesh (face = order[k]).
+IRGS_HD void meshbvh_write_triangle(const float* verts, const int32_t* faces, int32_t face, BvhF4* tri3) {
+  for (int c = 0; c < 3; ++c) {
+    const int64_t v = faces[3 * static_cast<int64_t>(face) + c];
+    tri3[c] = BvhF4{verts[3 * v], verts[3 * v + 1], verts[3 * v + 2], c == 0 ? bvh_i2f(face) : 0.0f};
+  }
+}
+
+IRGS_HD BvhBox bvh_tri_box(const BvhF4* tris, int64_t k) {
+  const BvhF4 a = tris[3 * k], b = tris[3 * k + 1], c = tris[3 * k + 2];
+  BvhBox box;
+  box.lo = make_vec3(fminf(a.x, fminf(b.x, c.x)), fminf(a.y, fminf(b.y, c.y)), fminf(a.z, fminf(b.z, c.z)));
+  box.hi = make_vec3(fmaxf(a.x, fmaxf(b.x, c.x)), fmaxf(a.y, fmaxf(b.y, c.y)), fmaxf(a.z, fmaxf(b.z, c.z)));
+  return box;
+}
+
+IRGS_HD BvhBox bvh_load_box(const float* boxes, int64_t i) {
+  const float* p = boxes + 6 * i;
+  BvhBox b;
+  b.lo = make_vec3(bvh_ld_coherent(p), bvh_ld_coherent(p + 1), bvh_ld_coherent(p + 2));
+  b.hi = make_vec3(bvh_ld_coherent(p + 3), bvh_ld_coherent(p + 4), bvh_ld_coherent(p + 5));
+  return b;
+}
+
+// Box of a child reference and its node-layout (ref, count), collapsing small subtrees to leaves.
+IRGS_HD BvhBox meshbvh_child(const int32_t* children, const BvhF4* tris, const float* boxes, int32_t ref,
+                             int32_t max_leaf, int32_t* ref_out, int32_t* count_out) {
+  if (ref < 0) {
+    *ref_out = ~ref;
+    *count_out = 1;
+    return bvh_tri_box(tris, ~ref);
+  }
+  const int32_t first = children[4 * static_cast<int64_t>(ref) + 2];
+  const int32_t last = children[4 * static_cast<int64_t>(ref) + 3];
+  if (last - first + 1 <= max_leaf) {
+    *ref_out = first;
+    *count_out = last - first + 1;
+  } else {
+    *ref_out = ref;
+    *count_out = 0;
+  }
+  return bvh_load_box(boxes, ref);
+}
+
+// Writes node p (both children done) and its own box boxes[p].
+IRGS_HD void meshbvh_emit_node(const int32_t* children, const BvhF4* tris, float* boxes, int64_t p,
+                               int32_t max_leaf, BvhF4* nodes) {
+  int32_t rl, rr, cl, cr;
+  const BvhBox L = meshbvh_child(children, tris, boxes, children[4 * p], max_leaf, &rl, &cl);
+  const BvhBox R = meshbvh_child(children, tris, boxes, children[4 * p + 1], max_leaf, &rr, &cr);
+  BvhF4* n = nodes + 4 * p;
+  n[0] = BvhF4{L.lo.x, L.hi.x, L.lo.y, L.hi.y};
+  n[1] = BvhF4{R.lo.x, R.hi.x, R.lo.y, R.hi.y};
+  n[2] = BvhF4{L.lo.z, L.hi.z, R.lo.z, R.hi.z};
+  n[3] = BvhF4{bvh_i2f(rl), bvh_i2f(rr), bvh_i2f(cl), bvh_i2f(cr)};
+  float* b = boxes + 6 * p;
+  b[0] = fminf(L.lo.x, R.lo.x);
+  b[1] = fminf(L.lo.y, R.lo.y);
+  b[2] = fminf(L.lo.z, R.lo.z);
+  b[3] = fmaxf(L.hi.x, R.hi.x);
+  b[4] = fmaxf(L.hi.y, R.hi.y);
+  b[5] = fmaxf(L.hi.z, R.hi.z);
+}
+
+// ---------------------------------------------------------------------------------------------
+// traversal
+
+IRGS_HD float bvh_safe_inv(float d) {
+  const float a = fabsf(d) < MESHBVH_MIN_DIR ? (d < 0.0f ? -MESHBVH_MIN_DIR : MESHBVH_MIN_DIR) : d;
+  return 1.0f / a;
+}
+
+// Slab test of one box against [tmin, tmax]: *hit says whether the padded interval overlaps it;
+// returns the entry distance (used to order children).
+IRGS_HD float bvh_slab(float lox, float hix, float loy, float hiy, float loz, float hiz, Vec3 o, Vec3 inv,
+                       float tmin, float tmax, bool* hit) {
+  const float x0 = (lox - o.x) * inv.x, x1 = (hix - o.x) * inv.x;
+  const float y0 = (loy - o.y) * inv.y, y1 = (hiy - o.y) * inv.y;
+  const float z0 = (loz - o.z) * inv.z, z1 = (hiz - o.z) * inv.z;
+  float tn = fmaxf(fmaxf(fminf(x0, x1), fminf(y0, y1)), fminf(z0, z1));
+  float tf = fminf(fminf(fmaxf(x0, x1), fmaxf(y0, y1)), fmaxf(z0, z1));
+  tn -= fabsf(tn) * MESHBVH_BOX_PAD;
+  tf += fabsf(tf) * MESHBVH_BOX_PAD;
+  tn = fmaxf(tn, tmin);
+  tf = fminf(tf, tmax);
+  *hit = tn <= tf;
+  return tn;
+}
+
+// Closest hit (kAnyHit = false) or any hit (true) with t in [tmin, tmax]. Returns whether a hit
+// was found; fills *hit (closest: the nearest one; any-hit: the first one found).
+template <bool kAnyHit>
+IRGS_HD bool meshbvh_traverse(const MeshBvhView& bvh, Vec3 o, Vec3 d, float tmin, float tmax, MeshHit* hit) {
+  hit->t = INFINITY;
+  hit->face = -1;
+  hit->b1 = 0.0f;
+  hit->b2 = 0.0f;
+  if (bvh.num_prims <= 0 || !(tmin <= tmax)) return false;
+  const WatertightRay wr = make_watertight_ray(o, d);
+  if (!wr.valid) return false;
+  const Vec3 inv = make_vec3(bvh_safe_inv(d.x), bvh_safe_inv(d.y), bvh_safe_inv(d.z));
+  int32_t stack[MESHBVH_STACK_SIZE];
+  int sp = 0;
+  int32_t node = 0;
+  float tbest = tmax;
+  bool found = false;
+  while (true) {
+    const BvhF4* np = bvh.nodes + 4 * static_cast<int64_t>(node);
+    const BvhF4 n0 = bvh_ldg(np), n1 = bvh_ldg(np + 1), n2 = bvh_ldg(np + 2), n3 = bvh_ldg(np + 3);
+    bool hitL, hitR;
+    const float nearL = bvh_slab(n0.x, n0.y, n0.z, n0.w, n2.x, n2.y, o, inv, tmin, tbest, &hitL);
+    const float nearR = bvh_slab(n1.x, n1.y, n1.z, n1.w, n2.z, n2.w, o, inv, tmin, tbest, &hitR);
+    const int32_t refs[2] = {bvh_f2i(n3.x), bvh_f2i(n3.y)};
+    const int32_t counts[2] = {bvh_f2i(n3.z), bvh_f2i(n3.w)};
+    bool trav[2] = {false, false};
+    const bool hits[2] = {hitL, hitR};
+#if defined(__CUDA_ARCH__)
+#pragma unroll
+#endif
+    for (int c = 0; c < 2; ++c) {
+      if (!hits[c]) continue;
+      if (counts[c] == 0) {
+        trav[c] = true;
+        continue;
+      }
+      for (int32_t k = refs[c]; k < refs[c] + counts[c]; ++k) {
+        const BvhF4* tp = bvh.tris + 3 * static_cast<int64_t>(k);
+        const BvhF4 a = bvh_ldg(tp), b = bvh_ldg(tp + 1), e = bvh_ldg(tp + 2);
+        float t, b1, b2;
+        if (intersect_triangle_watertight(wr, make_vec3(a.x, a.y, a.z), make_vec3(b.x, b.y, b.z),
+                                          make_vec3(e.x, e.y, e.z), tmin, tbest, &t, &b1, &b2)) {
+          found = true;
+          tbest = t;
+          hit->t = t;
+          hit->face = bvh_f2i(a.w);
+          hit->b1 = b1;
+          hit->b2 = b2;
+          if (kAnyHit) return true;
+        }
+      }
+    }
+    // A leaf hit may have moved tbest closer than an internal child's box.
+    const bool goL = trav[0] && nearL <= tbest;
+    const bool goR = trav[1] && nearR <= tbest;
+    if (goL && goR) {
+      const bool left_first = nearL <= nearR;
+      if (sp < MESHBVH_STACK_SIZE) stack[sp++] = left_first ? refs[1] : refs[0];
+      node = left_first ? refs[0] : refs[1];
+    } else if (goL) {
+      node = refs[0];
+    } else if (goR) {
+      node = refs[1];
+    } else {
+      if (sp == 0) break;
+      node = stack[--sp];
+    }
+  }
+  return found;
+}
+
+IRGS_HD bool closest_hit(const MeshBvhView& bvh, Vec3 o, Vec3 d, float tmin, float tmax, MeshHit* hit) {
+  return meshbvh_traverse<false>(bvh, o, d, tmin, tmax, hit);
+}
+
+IRGS_HD bool any_hit(const MeshBvhView& bvh, Vec3 o, Vec3 d, float tmin, float tmax) {
+  MeshHit h;
+  return meshbvh_traverse<true>(bvh, o, d, tmin, tmax, &h);
+}
+
+}  // namespace irgspp

@@ -1,0 +1,91 @@
+// CPU kernels of the mesh BVH: the same per-element functions as the CUDA path (irgspp/bvh.h),
+// looped with OpenMP; the bottom-up pass runs sequentially (same arrival rule, no atomics).
+#include "irgspp/bvh.h"
+#include "meshbvh.h"
+
+namespace irgspp {
+
+namespace {
+Vec3 load3(const float* p) { return make_vec3(p[0], p[1], p[2]); }
+float inv_extent(float lo, float hi) { return hi > lo ? 1.0f / (hi - lo) : 0.0f; }
+}  // namespace
+
+void meshbvh_morton_cpu(const float* centroids, const float* bounds, int64_t n, int64_t* keys) {
+  const Vec3 lo = load3(bounds);
+  const Vec3 inv =
+      make_vec3(inv_extent(bounds[0], bounds[3]), inv_extent(bounds[1], bounds[4]), inv_extent(bounds[2], bounds[5]));
+#pragma omp parallel for schedule(static)
+  for (int64_t i = 0; i < n; ++i) {
+    keys[i] = meshbvh_morton_key(load3(centroids + 3 * i), lo, inv, static_cast<uint32_t>(i));
+  }
+}
+
+void meshbvh_topology_cpu(const int64_t* sorted_keys, int64_t n, int32_t* children, int32_t* parents) {
+#pragma omp parallel for schedule(static)
+  for (int64_t i = 0; i < n - 1; ++i) {
+    const KarrasNode k = karras_internal_node(sorted_keys, n, i);
+    children[4 * i] = k.left;
+    children[4 * i + 1] = k.right;
+    children[4 * i + 2] = k.first;
+    children[4 * i + 3] = k.last;
+    parents[k.left < 0 ? ~k.left : n + k.left] = static_cast<int32_t>(i);
+    parents[k.right < 0 ? ~k.right : n + k.right] = static_cast<int32_t>(i);
+  }
+}
+
+void meshbvh_refit_cpu(const float* verts, const int32_t* faces, const int32_t* order, const int32_t* children,
+                       const int32_t* parents, int64_t n, int32_t max_leaf, float* nodes, float* tris, float* boxes,
+                       int32_t* flags) {
+  BvhF4* tris4 = reinterpret_cast<BvhF4*>(tris);
+#pragma omp parallel for schedule(static)
+  for (int64_t k = 0; k < n; ++k) meshbvh_write_triangle(verts, faces, order[k], tris4 + 3 * k);
+  BvhF4* nodes4 = reinterpret_cast<BvhF4*>(nodes);
+  for (int64_t k = 0; k < n; ++k) {
+    int64_t p = parents[k];
+    while (p >= 0) {
+      if (flags[p]++ == 0) break;  // the first child to arrive stops; the second writes p
+      meshbvh_emit_node(children, tris4, boxes, p, max_leaf, nodes4);
+      p = parents[n + p];
+    }
+  }
+}
+
+namespace {
+template <typename Fn>
+void for_each_ray(const float* nodes, const float* tris, int32_t num_nodes, int32_t num_prims, const float* origins,
+                  const float* dirs, const float* tmin, int64_t tmin_stride, const float* tmax, int64_t tmax_stride,
+                  int64_t R, Fn fn) {
+  const MeshBvhView bvh{reinterpret_cast<const BvhF4*>(nodes), reinterpret_cast<const BvhF4*>(tris), num_nodes,
+                        num_prims};
+#pragma omp parallel for schedule(dynamic, 256)
+  for (int64_t r = 0; r < R; ++r) {
+    fn(bvh, r, load3(origins + 3 * r), load3(dirs + 3 * r), tmin[r * tmin_stride], tmax[r * tmax_stride]);
+  }
+}
+}  // namespace
+
+void meshbvh_intersect_cpu(const float* nodes, const float* tris, int32_t num_nodes, int32_t num_prims,
+                           const float* origins, const float* dirs, const float* tmin, int64_t tmin_stride,
+                           const float* tmax, int64_t tmax_stride, int64_t R, float* t_out, int64_t* face_out,
+                           float* bary_out) {
+  for_each_ray(nodes, tris, num_nodes, num_prims, origins, dirs, tmin, tmin_stride, tmax, tmax_stride, R,
+               [&](const MeshBvhView& bvh, int64_t r, Vec3 o, Vec3 d, float t0, float t1) {
+                 MeshHit h;
+                 closest_hit(bvh, o, d, t0, t1, &h);
+                 t_out[r] = h.t;
+                 face_out[r] = h.face;
+                 bary_out[2 * r] = h.b1;
+                 bary_out[2 * r + 1] = h.b2;
+               });
+}
+
+void meshbvh_occluded_cpu(const float* nodes, const float* tris, int32_t num_nodes, int32_t num_prims,
+                          const float* origins, const float* dirs, const float* tmin, int64_t tmin_stride,
+                          const float* tmax, int64_t tmax_stride, int64_t R, bool* out) {
+  for_each_ray(nodes, tris, num_nodes, num_prims, origins, dirs, tmin, tmin_stride, tmax, tmax_stride, R,
+               [&](const MeshBvhView& bvh, int64_t r, Vec3 o, Vec3 d, float t0, float t1) {
+                 out[r] = any_hit(bvh, o, d, t0, t1);
+               });
+}
+
+}  // namespace irgspp

@@ -1,0 +1,140 @@
+// CUDA kernels of the mesh BVH: one thread per triangle / internal node / ray around the shared
+// functions of irgspp/bvh.h. The sort between the Morton and topology steps is done by the glue.
+#include <cuda_runtime.h>
+
+#include "irgspp/bvh.h"
+#include "meshbvh.h"
+
+namespace irgspp {
+
+namespace {
+
+constexpr int kBuildBlock = 256;
+// Traversal keeps a 64-entry stack in local memory; 128 threads per block keeps occupancy high
+// without spilling the live registers of the loop.
+constexpr int kTraceBlock = 128;
+
+unsigned grid_for(int64_t n, int block) { return static_cast<unsigned>((n + block - 1) / block); }
+
+__device__ __forceinline__ Vec3 load3(const float* p) { return make_vec3(p[0], p[1], p[2]); }
+__device__ __forceinline__ float inv_extent(float lo, float hi) { return hi > lo ? 1.0f / (hi - lo) : 0.0f; }
+
+__global__ void morton_kernel(const float* __restrict__ centroids, const float* __restrict__ bounds, int64_t n,
+                              int64_t* __restrict__ keys) {
+  const int64_t i = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;
+  if (i >= n) return;
+  const Vec3 lo = load3(bounds);
+  const Vec3 inv =
+      make_vec3(inv_extent(bounds[0], bounds[3]), inv_extent(bounds[1], bounds[4]), inv_extent(bounds[2], bounds[5]));
+  keys[i] = meshbvh_morton_key(load3(centroids + 3 * i), lo, inv, static_cast<uint32_t>(i));
+}
+
+__global__ void topology_kernel(const int64_t* __restrict__ keys, int64_t n, int32_t* __restrict__ children,
+                                int32_t* __restrict__ parents) {
+  const int64_t i = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;
+  if (i >= n - 1) return;
+  const KarrasNode k = karras_internal_node(keys, n, i);
+  children[4 * i] = k.left;
+  children[4 * i + 1] = k.right;
+  children[4 * i + 2] = k.first;
+  children[4 * i + 3] = k.last;
+  parents[k.left < 0 ? ~k.left : n + k.left] = static_cast<int32_t>(i);
+  parents[k.right < 0 ? ~k.right : n + k.right] = static_cast<int32_t>(i);
+}
+
+__global__ void triangles_kernel(const float* __restrict__ verts, const int32_t* __restrict__ faces,
+                                 const int32_t* __restrict__ order, int64_t n, BvhF4* __restrict__ tris) {
+  const int64_t k = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;
+  if (k >= n) return;
+  meshbvh_write_triangle(verts, faces, order[k], tris + 3 * k);
+}
+
+// Bottom-up boxes: each leaf walks towards the root; at every node the first child to arrive
+// stops (atomic counter), the second sees both children finished and writes the node.
+__global__ void bottom_up_kernel(const int32_t* __restrict__ children, const int32_t* __restrict__ parents,
+                                 int64_t n, int32_t max_leaf, const BvhF4* tris, float* boxes, int32_t* flags,
+                                 BvhF4* nodes) {
+  const int64_t k = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;
+  if (k >= n) return;
+  int64_t p = parents[k];
+  while (p >= 0) {
+    __threadfence();  // publish this child's box before announcing arrival
+    if (atomicAdd(flags + p, 1) == 0) return;
+    __threadfence();  // the sibling's box (read with __ldcg) is visible after its arrival
+    meshbvh_emit_node(children, tris, boxes, p, max_leaf, nodes);
+    p = parents[n + p];
+  }
+}
+
+template <bool kAnyHit>
+__global__ void __launch_bounds__(kTraceBlock)
+    trace_kernel(MeshBvhView bvh, const float* __restrict__ origins, const float* __restrict__ dirs,
+                 const float* __restrict__ tmin, int64_t tmin_stride, const float* __restrict__ tmax,
+                 int64_t tmax_stride, int64_t R, float* __restrict__ t_out, int64_t* __restrict__ face_out,
+                 float* __restrict__ bary_out, bool* __restrict__ occluded_out) {
+  const int64_t r = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;
+  if (r >= R) return;
+  const Vec3 o = make_vec3(__ldg(origins + 3 * r), __ldg(origins + 3 * r + 1), __ldg(origins + 3 * r + 2));
+  const Vec3 d = make_vec3(__ldg(dirs + 3 * r), __ldg(dirs + 3 * r + 1), __ldg(dirs + 3 * r + 2));
+  const float t0 = __ldg(tmin + r * tmin_stride);
+  const float t1 = __ldg(tmax + r * tmax_stride);
+  MeshHit h;
+  const bool found = meshbvh_traverse<kAnyHit>(bvh, o, d, t0, t1, &h);
+  if (kAnyHit) {
+    occluded_out[r] = found;
+  } else {
+    t_out[r] = h.t;
+    face_out[r] = h.face;
+    bary_out[2 * r] = h.b1;
+    bary_out[2 * r + 1] = h.b2;
+  }
+}
+
+}  // namespace
+
+void meshbvh_morton_cuda(const float* centroids, const float* bounds, int64_t n, int64_t* keys, void* stream) {
+  if (n <= 0) return;
+  morton_kernel<<<grid_for(n, kBuildBlock), kBuildBlock, 0, static_cast<cudaStream_t>(stream)>>>(centroids, bounds,
+                                                                                                   n, keys);
+}
+
+void meshbvh_topology_cuda(const int64_t* sorted_keys, int64_t n, int32_t* children, int32_t* parents,
+                           void* stream) {
+  if (n <= 1) return;
+  topology_kernel<<<grid_for(n - 1, kBuildBlock), kBuildBlock, 0, static_cast<cudaStream_t>(stream)>>>(
+      sorted_keys, n, children, parents);
+}
+
+void meshbvh_refit_cuda(const float* verts, const int32_t* faces, const int32_t* order, const int32_t* children,
+                        const int32_t* parents, int64_t n, int32_t max_leaf, float* nodes, float* tris,
+                        float* boxes, int32_t* flags, void* stream) {
+  if (n <= 0) return;
+  const cudaStream_t s = static_cast<cudaStream_t>(stream);
+  BvhF4* tris4 = reinterpret_cast<BvhF4*>(tris);
+  triangles_kernel<<<grid_for(n, kBuildBlock), kBuildBlock, 0, s>>>(verts, faces, order, n, tris4);
+  bottom_up_kernel<<<grid_for(n, kBuildBlock), kBuildBlock, 0, s>>>(children, parents, n, max_leaf, tris4, boxes,
+                                                                     flags, reinterpret_cast<BvhF4*>(nodes));
+}
+
+void meshbvh_intersect_cuda(const float* nodes, const float* tris, int32_t num_nodes, int32_t num_prims,
+                            const float* origins, const float* dirs, const float* tmin, int64_t tmin_stride,
+                            const float* tmax, int64_t tmax_stride, int64_t R, float* t_out, int64_t* face_out,
+                            float* bary_out, void* stream) {
+  if (R <= 0) return;
+  const MeshBvhView bvh{reinterpret_cast<const BvhF4*>(nodes), reinterpret_cast<const BvhF4*>(tris), num_nodes,
+                        num_prims};
+  trace_kernel<false><<<grid_for(R, kTraceBlock), kTraceBlock, 0, static_cast<cudaStream_t>(stream)>>>(
+      bvh, origins, dirs, tmin, tmin_stride, tmax, tmax_stride, R, t_out, face_out, bary_out, nullptr);
+}
+
+void meshbvh_occluded_cuda(const float* nodes, const float* tris, int32_t num_nodes, int32_t num_prims,
+                           const float* origins, const float* dirs, const float* tmin, int64_t tmin_stride,
+                           const float* tmax, int64_t tmax_stride, int64_t R, bool* out, void* stream) {
+  if (R <= 0) return;
+  const MeshBvhView bvh{reinterpret_cast<const BvhF4*>(nodes), reinterpret_cast<const BvhF4*>(tris), num_nodes,
+                        num_prims};
+  trace_kernel<true><<<grid_for(R, kTraceBlock), kTraceBlock, 0, static_cast<cudaStream_t>(stream)>>>(
+      bvh, origins, dirs, tmin, tmin_stride, tmax, tmax_stride, R, nullptr, nullptr, nullptr, out);
+}
+
+}  // namespace irgspp

@@ -1,0 +1,271 @@
+// Torch glue for the mesh BVH op: schemas, CPU and CUDA registrations.
+//
+// meshbvh_build(vertices [V,3] f32, faces [F,3] i32, max_leaf) ->
+//     (nodes [m,16] i32, tris [F,12] i32, order [F] i32, parents [F+m] i32, children [m,4] i32)
+// meshbvh_refit(vertices, faces, order, parents, children, max_leaf) -> (nodes, tris)
+// meshbvh_intersect(nodes, tris, origins [R,3], dirs [R,3], tmin [R]|[1], tmax [R]|[1])
+//     -> (t [R] f32, face [R] i64, bary [R,2] f32)
+// meshbvh_occluded(nodes, tris, origins, dirs, tmin, tmax) -> bool [R]
+// nodes / tris hold float and int fields bit-cast in int32 tensors (layout in irgspp/bvh.h), so no
+// float operation can touch the int fields. The sort between Morton codes and topology is at::sort
+// (a radix sort on CUDA); everything else is a kernel of meshbvh_{cpu,cuda}.
+#include <torch/library.h>
+#include <ATen/ATen.h>
+#ifdef IRGSPP_WITH_CUDA
+#include <c10/cuda/CUDAGuard.h>
+#include <c10/cuda/CUDAStream.h>
+#endif
+
+#include <tuple>
+
+#include "irgspp/bvh.h"
+#include "meshbvh.h"
+
+namespace irgspp {
+namespace {
+
+using at::Tensor;
+
+void check_mesh(const Tensor& verts, const Tensor& faces, int64_t max_leaf, const char* fn) {
+  TORCH_CHECK(verts.dim() == 2 && verts.size(1) == 3, fn, ": vertices must be [V,3], got ", verts.sizes());
+  TORCH_CHECK(verts.scalar_type() == at::kFloat, fn, ": vertices must be float32, got ", verts.scalar_type());
+  TORCH_CHECK(faces.dim() == 2 && faces.size(1) == 3, fn, ": faces must be [F,3], got ", faces.sizes());
+  TORCH_CHECK(faces.scalar_type() == at::kInt, fn, ": faces must be int32, got ", faces.scalar_type());
+  TORCH_CHECK(faces.size(0) >= 1, fn, ": faces must not be empty");
+  TORCH_CHECK(faces.size(0) < (int64_t{1} << 31) - 1, fn, ": at most 2^31-2 faces, got ", faces.size(0));
+  TORCH_CHECK(verts.device() == faces.device(), fn, ": vertices and faces must be on one device");
+  TORCH_CHECK(max_leaf >= 1 && max_leaf <= MESHBVH_MAX_LEAF_LIMIT, fn, ": max_leaf must be in [1, ",
+              MESHBVH_MAX_LEAF_LIMIT, "], got ", max_leaf);
+}
+
+void check_rays(const Tensor& nodes, const Tensor& tris, const Tensor& o, const Tensor& d, const Tensor& tmin,
+                const Tensor& tmax, const char* fn) {
+  TORCH_CHECK(nodes.dim() == 2 && nodes.size(1) == 16 && nodes.scalar_type() == at::kInt, fn,
+              ": nodes must be int32 [M,16], got ", nodes.sizes(), " ", nodes.scalar_type());
+  TORCH_CHECK(tris.dim() == 2 && tris.size(1) == 12 && tris.scalar_type() == at::kInt, fn,
+              ": tris must be int32 [F,12], got ", tris.sizes(), " ", tris.scalar_type());
+  TORCH_CHECK(nodes.is_contiguous() && tris.is_contiguous(), fn, ": nodes and tris must be contiguous");
+  TORCH_CHECK(o.dim() == 2 && o.size(1) == 3 && o.scalar_type() == at::kFloat, fn,
+              ": origins must be float32 [R,3], got ", o.sizes(), " ", o.scalar_type());
+  TORCH_CHECK(d.sizes() == o.sizes() && d.scalar_type() == at::kFloat, fn, ": dirs must be float32 ", o.sizes(),
+              ", got ", d.sizes(), " ", d.scalar_type());
+  for (const Tensor* t : {&tmin, &tmax}) {
+    TORCH_CHECK(t->dim() == 1 && (t->size(0) == o.size(0) || t->size(0) == 1) && t->scalar_type() == at::kFloat,
+                fn, ": tmin / tmax must be float32 [R] or [1], got ", t->sizes(), " ", t->scalar_type());
+  }
+  for (const Tensor* t : {&tris, &o, &d, &tmin, &tmax}) {
+    TORCH_CHECK(t->device() == nodes.device(), fn, ": all tensors must be on one device");
+  }
+}
+
+struct Scratch {
+  Tensor nodes, tris, boxes, flags;
+};
+
+Scratch make_scratch(int64_t n, const at::TensorOptions& opt) {
+  const int64_t m = std::max<int64_t>(n - 1, 1);
+  Scratch s;
+  s.nodes = at::empty({m, 16}, opt.dtype(at::kInt));
+  s.tris = at::empty({n, 12}, opt.dtype(at::kInt));
+  s.boxes = at::empty({m, 6}, opt.dtype(at::kFloat));
+  s.flags = at::zeros({m}, opt.dtype(at::kInt));
+  // With one triangle the root's two children are both that triangle; the single arrival must
+  // be the "second" one so the root gets written.
+  if (n == 1) s.flags.fill_(1);
+  return s;
+}
+
+template <bool kCuda>
+std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor> build_impl(const Tensor& verts_in, const Tensor& faces_in,
+                                                              int64_t max_leaf) {
+  check_mesh(verts_in, faces_in, max_leaf, "meshbvh_build");
+  const Tensor verts = verts_in.contiguous();
+  const Tensor faces = faces_in.contiguous();
+  const int64_t n = faces.size(0);
+  const int64_t m = std::max<int64_t>(n - 1, 1);
+  const auto opt = verts.options();
+#ifdef IRGSPP_WITH_CUDA
+  void* stream = kCuda ? c10::cuda::getCurrentCUDAStream().stream() : nullptr;
+#endif
+  const Tensor centroids = verts.index_select(0, faces.reshape({-1})).view({n, 3, 3}).mean(1);
+  const Tensor bounds = at::cat({std::get<0>(centroids.min(0)), std::get<0>(centroids.max(0))}).contiguous();
+  Tensor keys = at::empty({n}, opt.dtype(at::kLong));
+  if (kCuda) {
+#ifdef IRGSPP_WITH_CUDA
+    meshbvh_morton_cuda(centroids.data_ptr<float>(), bounds.data_ptr<float>(), n, keys.data_ptr<int64_t>(), stream);
+#endif
+  } else {
+    meshbvh_morton_cpu(centroids.data_ptr<float>(), bounds.data_ptr<float>(), n, keys.data_ptr<int64_t>());
+  }
+  const Tensor sorted = std::get<0>(at::sort(keys));
+  const Tensor order = sorted.bitwise_and(int64_t{0xFFFFFFFF}).to(at::kInt).contiguous();
+  Tensor children = at::empty({m, 4}, opt.dtype(at::kInt));
+  Tensor parents = at::full({n + m}, -1, opt.dtype(at::kInt));
+  if (n == 1) {
+    children.copy_(at::tensor({~0, ~0, 0, 0}, at::kInt).view({1, 4}));
+    parents.narrow(0, 0, 1).fill_(0);
+  } else if (kCuda) {
+#ifdef IRGSPP_WITH_CUDA
+    meshbvh_topology_cuda(sorted.data_ptr<int64_t>(), n, children.data_ptr<int32_t>(), parents.data_ptr<int32_t>(),
+                          stream);
+#endif
+  } else {
+    meshbvh_topology_cpu(sorted.data_ptr<int64_t>(), n, children.data_ptr<int32_t>(), parents.data_ptr<int32_t>());
+  }
+  Scratch s = make_scratch(n, opt);
+  if (kCuda) {
+#ifdef IRGSPP_WITH_CUDA
+    meshbvh_refit_cuda(verts.data_ptr<float>(), faces.data_ptr<int32_t>(), order.data_ptr<int32_t>(),
+                       children.data_ptr<int32_t>(), parents.data_ptr<int32_t>(), n, static_cast<int32_t>(max_leaf),
+                       reinterpret_cast<float*>(s.nodes.data_ptr<int32_t>()),
+                       reinterpret_cast<float*>(s.tris.data_ptr<int32_t>()), s.boxes.data_ptr<float>(),
+                       s.flags.data_ptr<int32_t>(), stream);
+#endif
+  } else {
+    meshbvh_refit_cpu(verts.data_ptr<float>(), faces.data_ptr<int32_t>(), order.data_ptr<int32_t>(),
+                      children.data_ptr<int32_t>(), parents.data_ptr<int32_t>(), n, static_cast<int32_t>(max_leaf),
+                      reinterpret_cast<float*>(s.nodes.data_ptr<int32_t>()),
+                      reinterpret_cast<float*>(s.tris.data_ptr<int32_t>()), s.boxes.data_ptr<float>(),
+                      s.flags.data_ptr<int32_t>());
+  }
+  return {s.nodes, s.tris, order, parents, children};
+}
+
+template <bool kCuda>
+std::tuple<Tensor, Tensor> refit_impl(const Tensor& verts_in, const Tensor& faces_in, const Tensor& order_in,
+                                      const Tensor& parents_in, const Tensor& children_in, int64_t max_leaf) {
+  check_mesh(verts_in, faces_in, max_leaf, "meshbvh_refit");
+  const int64_t n = faces_in.size(0);
+  const int64_t m = std::max<int64_t>(n - 1, 1);
+  TORCH_CHECK(order_in.dim() == 1 && order_in.size(0) == n && order_in.scalar_type() == at::kInt,
+              "meshbvh_refit: order must be int32 [F] from meshbvh_build, got ", order_in.sizes());
+  TORCH_CHECK(parents_in.dim() == 1 && parents_in.size(0) == n + m && parents_in.scalar_type() == at::kInt,
+              "meshbvh_refit: parents must be int32 [F+max(F-1,1)] from meshbvh_build, got ", parents_in.sizes());
+  TORCH_CHECK(children_in.dim() == 2 && children_in.size(0) == m && children_in.size(1) == 4 &&
+                  children_in.scalar_type() == at::kInt,
+              "meshbvh_refit: children must be int32 [max(F-1,1),4] from meshbvh_build, got ", children_in.sizes());
+  for (const Tensor* t : {&faces_in, &order_in, &parents_in, &children_in}) {
+    TORCH_CHECK(t->device() == verts_in.device(), "meshbvh_refit: all tensors must be on one device");
+  }
+  const Tensor verts = verts_in.contiguous(), faces = faces_in.contiguous(), order = order_in.contiguous();
+  const Tensor parents = parents_in.contiguous(), children = children_in.contiguous();
+  Scratch s = make_scratch(n, verts.options());
+  if (kCuda) {
+#ifdef IRGSPP_WITH_CUDA
+    meshbvh_refit_cuda(verts.data_ptr<float>(), faces.data_ptr<int32_t>(), order.data_ptr<int32_t>(),
+                       children.data_ptr<int32_t>(), parents.data_ptr<int32_t>(), n, static_cast<int32_t>(max_leaf),
+                       reinterpret_cast<float*>(s.nodes.data_ptr<int32_t>()),
+                       reinterpret_cast<float*>(s.tris.data_ptr<int32_t>()), s.boxes.data_ptr<float>(),
+                       s.flags.data_ptr<int32_t>(), c10::cuda::getCurrentCUDAStream().stream());
+#endif
+  } else {
+    meshbvh_refit_cpu(verts.data_ptr<float>(), faces.data_ptr<int32_t>(), order.data_ptr<int32_t>(),
+                      children.data_ptr<int32_t>(), parents.data_ptr<int32_t>(), n, static_cast<int32_t>(max_leaf),
+                      reinterpret_cast<float*>(s.nodes.data_ptr<int32_t>()),
+                      reinterpret_cast<float*>(s.tris.data_ptr<int32_t>()), s.boxes.data_ptr<float>(),
+                      s.flags.data_ptr<int32_t>());
+  }
+  return {s.nodes, s.tris};
+}
+
+template <bool kCuda>
+std::tuple<Tensor, Tensor, Tensor> intersect_impl(const Tensor& nodes, const Tensor& tris, const Tensor& o_in,
+                                                  const Tensor& d_in, const Tensor& tmin_in, const Tensor& tmax_in) {
+  check_rays(nodes, tris, o_in, d_in, tmin_in, tmax_in, "meshbvh_intersect");
+  const Tensor o = o_in.contiguous(), d = d_in.contiguous(), tmin = tmin_in.contiguous(), tmax = tmax_in.contiguous();
+  const int64_t R = o.size(0);
+  Tensor t = at::empty({R}, o.options());
+  Tensor face = at::empty({R}, o.options().dtype(at::kLong));
+  Tensor bary = at::empty({R, 2}, o.options());
+  const int64_t s0 = tmin.size(0) == 1 ? 0 : 1, s1 = tmax.size(0) == 1 ? 0 : 1;
+  const auto* np = reinterpret_cast<const float*>(nodes.data_ptr<int32_t>());
+  const auto* tp = reinterpret_cast<const float*>(tris.data_ptr<int32_t>());
+  const auto nn = static_cast<int32_t>(nodes.size(0)), nt = static_cast<int32_t>(tris.size(0));
+  if (kCuda) {
+#ifdef IRGSPP_WITH_CUDA
+    meshbvh_intersect_cuda(np, tp, nn, nt, o.data_ptr<float>(), d.data_ptr<float>(), tmin.data_ptr<float>(), s0,
+                           tmax.data_ptr<float>(), s1, R, t.data_ptr<float>(), face.data_ptr<int64_t>(),
+                           bary.data_ptr<float>(), c10::cuda::getCurrentCUDAStream().stream());
+#endif
+  } else {
+    meshbvh_intersect_cpu(np, tp, nn, nt, o.data_ptr<float>(), d.data_ptr<float>(), tmin.data_ptr<float>(), s0,
+                          tmax.data_ptr<float>(), s1, R, t.data_ptr<float>(), face.data_ptr<int64_t>(),
+                          bary.data_ptr<float>());
+  }
+  return {t, face, bary};
+}
+
+template <bool kCuda>
+Tensor occluded_impl(const Tensor& nodes, const Tensor& tris, const Tensor& o_in, const Tensor& d_in,
+                     const Tensor& tmin_in, const Tensor& tmax_in) {
+  check_rays(nodes, tris, o_in, d_in, tmin_in, tmax_in, "meshbvh_occluded");
+  const Tensor o = o_in.contiguous(), d = d_in.contiguous(), tmin = tmin_in.contiguous(), tmax = tmax_in.contiguous();
+  const int64_t R = o.size(0);
+  Tensor out = at::empty({R}, o.options().dtype(at::kBool));
+  const int64_t s0 = tmin.size(0) == 1 ? 0 : 1, s1 = tmax.size(0) == 1 ? 0 : 1;
+  const auto* np = reinterpret_cast<const float*>(nodes.data_ptr<int32_t>());
+  const auto* tp = reinterpret_cast<const float*>(tris.data_ptr<int32_t>());
+  const auto nn = static_cast<int32_t>(nodes.size(0)), nt = static_cast<int32_t>(tris.size(0));
+  if (kCuda) {
+#ifdef IRGSPP_WITH_CUDA
+    meshbvh_occluded_cuda(np, tp, nn, nt, o.data_ptr<float>(), d.data_ptr<float>(), tmin.data_ptr<float>(), s0,
+                          tmax.data_ptr<float>(), s1, R, out.data_ptr<bool>(),
+                          c10::cuda::getCurrentCUDAStream().stream());
+#endif
+  } else {
+    meshbvh_occluded_cpu(np, tp, nn, nt, o.data_ptr<float>(), d.data_ptr<float>(), tmin.data_ptr<float>(), s0,
+                         tmax.data_ptr<float>(), s1, R, out.data_ptr<bool>());
+  }
+  return out;
+}
+
+#ifdef IRGSPP_WITH_CUDA
+std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor> build_cuda(const Tensor& v, const Tensor& f, int64_t leaf) {
+  const c10::cuda::CUDAGuard guard(v.device());
+  return build_impl<true>(v, f, leaf);
+}
+std::tuple<Tensor, Tensor> refit_cuda(const Tensor& v, const Tensor& f, const Tensor& o, const Tensor& p,
+                                      const Tensor& c, int64_t leaf) {
+  const c10::cuda::CUDAGuard guard(v.device());
+  return refit_impl<true>(v, f, o, p, c, leaf);
+}
+std::tuple<Tensor, Tensor, Tensor> intersect_cuda(const Tensor& n, const Tensor& t, const Tensor& o, const Tensor& d,
+                                                  const Tensor& t0, const Tensor& t1) {
+  const c10::cuda::CUDAGuard guard(n.device());
+  return intersect_impl<true>(n, t, o, d, t0, t1);
+}
+Tensor occluded_cuda(const Tensor& n, const Tensor& t, const Tensor& o, const Tensor& d, const Tensor& t0,
+                     const Tensor& t1) {
+  const c10::cuda::CUDAGuard guard(n.device());
+  return occluded_impl<true>(n, t, o, d, t0, t1);
+}
+#endif
+
+}  // namespace
+
+TORCH_LIBRARY_FRAGMENT(irgspp, m) {
+  m.def("meshbvh_build(Tensor vertices, Tensor faces, int max_leaf) -> (Tensor, Tensor, Tensor, Tensor, Tensor)");
+  m.def(
+      "meshbvh_refit(Tensor vertices, Tensor faces, Tensor order, Tensor parents, Tensor children, int max_leaf) -> "
+      "(Tensor, Tensor)");
+  m.def(
+      "meshbvh_intersect(Tensor nodes, Tensor tris, Tensor origins, Tensor dirs, Tensor tmin, Tensor tmax) -> "
+      "(Tensor, Tensor, Tensor)");
+  m.def("meshbvh_occluded(Tensor nodes, Tensor tris, Tensor origins, Tensor dirs, Tensor tmin, Tensor tmax) -> Tensor");
+}
+TORCH_LIBRARY_IMPL(irgspp, CPU, m) {
+  m.impl("meshbvh_build", &build_impl<false>);
+  m.impl("meshbvh_refit", &refit_impl<false>);
+  m.impl("meshbvh_intersect", &intersect_impl<false>);
+  m.impl("meshbvh_occluded", &occluded_impl<false>);
+}
+#ifdef IRGSPP_WITH_CUDA
+TORCH_LIBRARY_IMPL(irgspp, CUDA, m) {
+  m.impl("meshbvh_build", &build_cuda);
+  m.impl("meshbvh_refit", &refit_cuda);
+  m.impl("meshbvh_intersect", &intersect_cuda);
+  m.impl("meshbvh_occluded", &occluded_cuda);
+}
+#endif
+
+}  // namespace irgspp
