@@ -3,7 +3,8 @@
 // void* so this header needs no CUDA include.
 //
 // Sizes: n triangles, m = max(n - 1, 1) internal nodes, R rays.
-//   centroids [n,3] f32, bounds [6] f32 (centroid box lo.xyz, hi.xyz), keys [n] i64
+//   verts [V,3] f32, faces [n,3] i32, bounds [6] f32 (box of the used vertices: lo.xyz, hi.xyz),
+//   keys [n] i64
 //   children [m,4] i32 (left ref, right ref, first, last), parents [n + m] i32 (leaf k at k,
 //   internal i at n + i, root -1), order [n] i32 (sorted position -> face)
 //   nodes [m,16] (4 float4 each), tris [n,12] (3 float4 each), boxes scratch [m,6] f32,
@@ -15,7 +16,7 @@
 
 namespace irgspp {
 
-void meshbvh_morton_cpu(const float* centroids, const float* bounds, int64_t n, int64_t* keys);
+void meshbvh_morton_cpu(const float* verts, const int32_t* faces, const float* bounds, int64_t n, int64_t* keys);
 void meshbvh_topology_cpu(const int64_t* sorted_keys, int64_t n, int32_t* children, int32_t* parents);
 void meshbvh_refit_cpu(const float* verts, const int32_t* faces, const int32_t* order, const int32_t* children,
                        const int32_t* parents, int64_t n, int32_t max_leaf, float* nodes, float* tris, float* boxes,
@@ -29,7 +30,8 @@ void meshbvh_occluded_cpu(const float* nodes, const float* tris, int32_t num_nod
                           const float* tmax, int64_t tmax_stride, int64_t R, bool* out);
 
 #ifdef IRGSPP_WITH_CUDA
-void meshbvh_morton_cuda(const float* centroids, const float* bounds, int64_t n, int64_t* keys, void* stream);
+void meshbvh_morton_cuda(const float* verts, const int32_t* faces, const float* bounds, int64_t n, int64_t* keys,
+                         void* stream);
 void meshbvh_topology_cuda(const int64_t* sorted_keys, int64_t n, int32_t* children, int32_t* parents,
                            void* stream);
 void meshbvh_refit_cuda(const float* verts, const int32_t* faces, const int32_t* order, const int32_t* children,

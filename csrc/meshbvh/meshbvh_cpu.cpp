@@ -10,13 +10,13 @@ Vec3 load3(const float* p) { return make_vec3(p[0], p[1], p[2]); }
 float inv_extent(float lo, float hi) { return hi > lo ? 1.0f / (hi - lo) : 0.0f; }
 }  // namespace
 
-void meshbvh_morton_cpu(const float* centroids, const float* bounds, int64_t n, int64_t* keys) {
+void meshbvh_morton_cpu(const float* verts, const int32_t* faces, const float* bounds, int64_t n, int64_t* keys) {
   const Vec3 lo = load3(bounds);
   const Vec3 inv =
       make_vec3(inv_extent(bounds[0], bounds[3]), inv_extent(bounds[1], bounds[4]), inv_extent(bounds[2], bounds[5]));
 #pragma omp parallel for schedule(static)
   for (int64_t i = 0; i < n; ++i) {
-    keys[i] = meshbvh_morton_key(load3(centroids + 3 * i), lo, inv, static_cast<uint32_t>(i));
+    keys[i] = meshbvh_morton_key(meshbvh_centroid(verts, faces, i), lo, inv, static_cast<uint32_t>(i));
   }
 }
 

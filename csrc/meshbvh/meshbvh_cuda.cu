@@ -19,14 +19,14 @@ unsigned grid_for(int64_t n, int block) { return static_cast<unsigned>((n + bloc
 __device__ __forceinline__ Vec3 load3(const float* p) { return make_vec3(p[0], p[1], p[2]); }
 __device__ __forceinline__ float inv_extent(float lo, float hi) { return hi > lo ? 1.0f / (hi - lo) : 0.0f; }
 
-__global__ void morton_kernel(const float* __restrict__ centroids, const float* __restrict__ bounds, int64_t n,
-                              int64_t* __restrict__ keys) {
+__global__ void morton_kernel(const float* __restrict__ verts, const int32_t* __restrict__ faces,
+                              const float* __restrict__ bounds, int64_t n, int64_t* __restrict__ keys) {
   const int64_t i = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;
   if (i >= n) return;
   const Vec3 lo = load3(bounds);
   const Vec3 inv =
       make_vec3(inv_extent(bounds[0], bounds[3]), inv_extent(bounds[1], bounds[4]), inv_extent(bounds[2], bounds[5]));
-  keys[i] = meshbvh_morton_key(load3(centroids + 3 * i), lo, inv, static_cast<uint32_t>(i));
+  keys[i] = meshbvh_morton_key(meshbvh_centroid(verts, faces, i), lo, inv, static_cast<uint32_t>(i));
 }
 
 __global__ void topology_kernel(const int64_t* __restrict__ keys, int64_t n, int32_t* __restrict__ children,
@@ -92,10 +92,11 @@ __global__ void __launch_bounds__(kTraceBlock)
 
 }  // namespace
 
-void meshbvh_morton_cuda(const float* centroids, const float* bounds, int64_t n, int64_t* keys, void* stream) {
+void meshbvh_morton_cuda(const float* verts, const int32_t* faces, const float* bounds, int64_t n, int64_t* keys,
+                         void* stream) {
   if (n <= 0) return;
-  morton_kernel<<<grid_for(n, kBuildBlock), kBuildBlock, 0, static_cast<cudaStream_t>(stream)>>>(centroids, bounds,
-                                                                                                   n, keys);
+  morton_kernel<<<grid_for(n, kBuildBlock), kBuildBlock, 0, static_cast<cudaStream_t>(stream)>>>(verts, faces,
+                                                                                                   bounds, n, keys);
 }
 
 void meshbvh_topology_cuda(const int64_t* sorted_keys, int64_t n, int32_t* children, int32_t* parents,

@@ -87,15 +87,18 @@ std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor> build_impl(const Tensor& vert
 #ifdef IRGSPP_WITH_CUDA
   void* stream = kCuda ? c10::cuda::getCurrentCUDAStream().stream() : nullptr;
 #endif
-  const Tensor centroids = verts.index_select(0, faces.reshape({-1})).view({n, 3, 3}).mean(1);
-  const Tensor bounds = at::cat({std::get<0>(centroids.min(0)), std::get<0>(centroids.max(0))}).contiguous();
+  // Box of the vertices the faces use (min / max are exact, so CPU and CUDA get the same box).
+  const Tensor used = verts.index_select(0, faces.reshape({-1}).to(at::kLong));
+  const Tensor bounds = at::cat({std::get<0>(used.min(0)), std::get<0>(used.max(0))}).contiguous();
   Tensor keys = at::empty({n}, opt.dtype(at::kLong));
   if (kCuda) {
 #ifdef IRGSPP_WITH_CUDA
-    meshbvh_morton_cuda(centroids.data_ptr<float>(), bounds.data_ptr<float>(), n, keys.data_ptr<int64_t>(), stream);
+    meshbvh_morton_cuda(verts.data_ptr<float>(), faces.data_ptr<int32_t>(), bounds.data_ptr<float>(), n,
+                        keys.data_ptr<int64_t>(), stream);
 #endif
   } else {
-    meshbvh_morton_cpu(centroids.data_ptr<float>(), bounds.data_ptr<float>(), n, keys.data_ptr<int64_t>());
+    meshbvh_morton_cpu(verts.data_ptr<float>(), faces.data_ptr<int32_t>(), bounds.data_ptr<float>(), n,
+                       keys.data_ptr<int64_t>());
   }
   const Tensor sorted = std::get<0>(at::sort(keys));
   const Tensor order = sorted.bitwise_and(int64_t{0xFFFFFFFF}).to(at::kInt).contiguous();

@@ -122,19 +122,28 @@ IRGS_HD uint32_t morton_expand_bits10(uint32_t v) {
 }
 
 IRGS_HD uint32_t morton_quantize10(float x) {
-  const float s = x * 1024.0f;
+  const float s = rt_mul(x, 1024.0f);
   // NaN and negatives -> 0, >= 1 -> 1023.
   if (!(s > 0.0f)) return 0u;
   if (s >= 1023.0f) return 1023u;
   return static_cast<uint32_t>(s);
 }
 
-// Sort key of triangle `index` with centroid c inside the centroid box [lo, lo + 1/inv_extent].
+// Centroid of face i, in rounding-exact operations so CPU and CUDA builds get the same keys.
+IRGS_HD Vec3 meshbvh_centroid(const float* verts, const int32_t* faces, int64_t i) {
+  const int64_t a = faces[3 * i], b = faces[3 * i + 1], c = faces[3 * i + 2];
+  constexpr float kThird = 1.0f / 3.0f;
+  return make_vec3(rt_mul(rt_add(rt_add(verts[3 * a], verts[3 * b]), verts[3 * c]), kThird),
+                   rt_mul(rt_add(rt_add(verts[3 * a + 1], verts[3 * b + 1]), verts[3 * c + 1]), kThird),
+                   rt_mul(rt_add(rt_add(verts[3 * a + 2], verts[3 * b + 2]), verts[3 * c + 2]), kThird));
+}
+
+// Sort key of triangle `index` with centroid c inside the box [lo, lo + 1/inv_extent].
 // Unique per triangle (the index fills the low 32 bits); non-negative as an int64.
 IRGS_HD int64_t meshbvh_morton_key(Vec3 c, Vec3 lo, Vec3 inv_extent, uint32_t index) {
-  const uint32_t x = morton_quantize10((c.x - lo.x) * inv_extent.x);
-  const uint32_t y = morton_quantize10((c.y - lo.y) * inv_extent.y);
-  const uint32_t z = morton_quantize10((c.z - lo.z) * inv_extent.z);
+  const uint32_t x = morton_quantize10(rt_mul(rt_sub(c.x, lo.x), inv_extent.x));
+  const uint32_t y = morton_quantize10(rt_mul(rt_sub(c.y, lo.y), inv_extent.y));
+  const uint32_t z = morton_quantize10(rt_mul(rt_sub(c.z, lo.z), inv_extent.z));
   const uint32_t m = (morton_expand_bits10(x) << 2) | (morton_expand_bits10(y) << 1) | morton_expand_bits10(z);
   return static_cast<int64_t>((static_cast<uint64_t>(m) << 32) | index);
 }
@@ -263,13 +272,14 @@ IRGS_HD float bvh_safe_inv(float d) {
 // returns the entry distance (used to order children).
 IRGS_HD float bvh_slab(float lox, float hix, float loy, float hiy, float loz, float hiz, Vec3 o, Vec3 inv,
                        float tmin, float tmax, bool* hit) {
-  const float x0 = (lox - o.x) * inv.x, x1 = (hix - o.x) * inv.x;
-  const float y0 = (loy - o.y) * inv.y, y1 = (hiy - o.y) * inv.y;
-  const float z0 = (loz - o.z) * inv.z, z1 = (hiz - o.z) * inv.z;
+  const float x0 = rt_mul(rt_sub(lox, o.x), inv.x), x1 = rt_mul(rt_sub(hix, o.x), inv.x);
+  const float y0 = rt_mul(rt_sub(loy, o.y), inv.y), y1 = rt_mul(rt_sub(hiy, o.y), inv.y);
+  const float z0 = rt_mul(rt_sub(loz, o.z), inv.z), z1 = rt_mul(rt_sub(hiz, o.z), inv.z);
   float tn = fmaxf(fmaxf(fminf(x0, x1), fminf(y0, y1)), fminf(z0, z1));
   float tf = fminf(fminf(fmaxf(x0, x1), fmaxf(y0, y1)), fmaxf(z0, z1));
-  tn -= fabsf(tn) * MESHBVH_BOX_PAD;
-  tf += fabsf(tf) * MESHBVH_BOX_PAD;
+  // rt_* so the device never contracts these into FMAs: CPU and CUDA visit the same boxes.
+  tn = rt_sub(tn, rt_mul(fabsf(tn), MESHBVH_BOX_PAD));
+  tf = rt_add(tf, rt_mul(fabsf(tf), MESHBVH_BOX_PAD));
   tn = fmaxf(tn, tmin);
   tf = fminf(tf, tmax);
   *hit = tn <= tf;

@@ -1,0 +1,304 @@
+"""Mesh ray tracing: native BVH (CPU, CUDA) vs Embree vs the brute-force fp64 reference.
+
+The CPU BVH runs the same header code (irgspp/bvh.h, raytri.h) as the CUDA kernels, so the CPU
+tests here cover the build, the traversal and the watertight test; the @cuda tests add the GPU
+build (atomic bottom-up pass) and check CUDA == CPU bit for bit.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from _mesh_factories import random_rays, random_soup, torus_grid
+
+from irgspp import has_native
+from irgspp.tracing import MeshTracer, intersect_reference, occluded_reference
+
+trimesh = pytest.importorskip("trimesh")
+
+needs_native = pytest.mark.skipif(not has_native("meshbvh_build"), reason="irgspp._C not built")
+BACKENDS = [pytest.param("cpu", marks=needs_native), "embree", "torch"]
+
+# Identical face ids on >= 99.99 % of rays (issue 7): float32 watertight vs fp64 Möller–Trumbore
+# can only disagree on rays within ~1e-7 of an edge or at (near) equal t.
+MIN_FACE_AGREEMENT = 0.9999
+# t agrees to 1e-5 relative: float32 arithmetic on coordinates of size ~1 (a few ulps) in the
+# watertight test, plus Embree's t_min shift.
+T_RTOL = 1e-5
+# Barycentrics come out of float32 edge functions divided by their sum: ~1e-4 absolute for small
+# triangles (they are ratios of products of sheared coordinates).
+BARY_ATOL = 5e-4
+
+
+def _compare(out_t, out_f, ref_t, ref_f, label: str):
+    agree = (out_f == ref_f).double().mean().item()
+    both = (out_f == ref_f) & (ref_f >= 0)
+    rel = ((out_t[both].double() - ref_t[both]).abs() / ref_t[both].abs().clamp_min(1e-6)).max().item()
+    assert agree >= MIN_FACE_AGREEMENT, f"{label}: face ids agree on {agree:.6f} of rays"
+    assert rel <= T_RTOL, f"{label}: max relative t error {rel:.3g}"
+    assert bool(torch.isinf(out_t[out_f < 0]).all()), f"{label}: misses must have t = inf"
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("seed", [0, 1])
+def test_random_soup_matches_reference(backend, seed):
+    v, f = random_soup(3000, seed)
+    o, d = random_rays(5000, seed + 10)
+    ref_t, ref_f, ref_b = intersect_reference(v.double(), f, o.double(), d.double())
+    tr = MeshTracer(v, f, backend=backend)
+    h = tr.intersect(o, d)
+    _compare(h.t, h.face, ref_t, ref_f, backend)
+    same = (h.face == ref_f) & (ref_f >= 0)
+    assert (h.bary[same].double() - ref_b[same]).abs().max().item() < BARY_ATOL
+    occ = tr.occluded(o, d)
+    assert (occ == (ref_f >= 0)).double().mean().item() >= MIN_FACE_AGREEMENT
+    assert 0.2 < (ref_f >= 0).double().mean().item() < 0.99  # the test has both hits and misses
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_t_range_and_attributes(backend):
+    v, f = torus_grid(40, 24)
+    o, d = random_rays(3000, 3)
+    o = o * 1.2 - 0.1
+    g = torch.Generator().manual_seed(5)
+    t_min = torch.rand(3000, generator=g) * 1.5
+    t_max = t_min + torch.rand(3000, generator=g) * 2.0
+    ref_t, ref_f, _ = intersect_reference(v.double(), f, o.double(), d.double(), t_min.double(), t_max.double())
+    tr = MeshTracer(v, f, backend=backend, vertex_attrs=v)  # position as an attribute
+    h = tr.intersect(o, d, t_min, t_max)
+    _compare(h.t, h.face, ref_t, ref_f, backend)
+    hit = h.face >= 0
+    assert bool((h.t[hit] >= t_min[hit]).all() and (h.t[hit] <= t_max[hit]).all())
+    # Interpolated position == the hit point.
+    p = o + h.t[:, None] * d
+    assert (h.attrs[hit] - p[hit]).abs().max().item() < 1e-4
+    assert (h.normal[hit].norm(dim=-1) - 1).abs().max().item() < 1e-5
+    assert bool((h.attrs[~hit] == 0).all() and (h.normal[~hit] == 0).all())
+    occ = tr.occluded(o, d, t_min, t_max)
+    ref_occ = occluded_reference(v.double(), f, o.double(), d.double(), t_min.double(), t_max.double())
+    assert (occ == ref_occ).double().mean().item() >= MIN_FACE_AGREEMENT
+
+
+def _icosphere(subdiv=3):
+    m = trimesh.creation.icosphere(subdivisions=subdiv)
+    return torch.tensor(m.vertices, dtype=torch.float32), torch.tensor(m.faces, dtype=torch.int64)
+
+
+@pytest.mark.parametrize("backend", [pytest.param("cpu", marks=needs_native), "embree"])
+def test_watertight_edges_and_vertices(backend):
+    """Rays aimed exactly at vertices and shared edges of a closed mesh never leak."""
+    v, f = _icosphere(3)
+    edges = torch.cat([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    targets = torch.cat([v, 0.5 * (v[edges[:, 0]] + v[edges[:, 1]]), (v[edges[:, 0]] + 2 * v[edges[:, 1]]) / 3])
+    tr = MeshTracer(v, f, backend=backend)
+    leaks = []
+    # From the centre (inside: every ray must hit) and from random outside points.
+    g = torch.Generator().manual_seed(0)
+    for origin in [torch.zeros(3), torch.tensor([0.1, -0.05, 0.02])]:
+        o = origin.expand_as(targets).contiguous()
+        d = targets - o
+        hit = tr.intersect(o, d).face >= 0
+        leaks.append(int((~hit).sum()))
+        assert bool(tr.occluded(o, d).all())
+    o = targets + 2.0 * torch.nn.functional.normalize(torch.randn(targets.shape, generator=g), dim=-1)
+    o = torch.where(((o * targets).sum(-1, keepdim=True) > 0), o, 2 * targets - o)  # the visible side
+    d = targets - o
+    leaks.append(int((tr.intersect(o, d).face < 0).sum()))
+    assert leaks == [0, 0, 0], f"rays through edges / vertices leaked: {leaks} of {targets.shape[0]}"
+
+
+@needs_native
+def test_axis_aligned_and_degenerate_rays():
+    """Axis-parallel rays (zero direction components), flat boxes, NaN and zero directions."""
+    box = trimesh.creation.box(extents=(1, 1, 1))
+    v, f = torch.tensor(box.vertices, dtype=torch.float32), torch.tensor(box.faces)
+    tr = MeshTracer(v, f, backend="cpu")
+    g = torch.Generator().manual_seed(1)
+    xy = torch.rand(500, 2, generator=g) - 0.5
+    o = torch.cat([xy, torch.full((500, 1), 3.0)], -1)
+    d = torch.tensor([[0.0, 0.0, -1.0]]).expand(500, 3).contiguous()
+    h = tr.intersect(o, d)
+    assert bool((h.face >= 0).all()) and torch.allclose(h.t, torch.full((500,), 2.5))
+    # Grid of rays exactly through the box's edges and corners (x, y in {-0.5, 0, 0.5}).
+    grid = torch.tensor([[x, y] for x in (-0.5, 0.0, 0.5) for y in (-0.5, 0.0, 0.5)])
+    og = torch.cat([grid, torch.full((9, 1), 3.0)], -1)
+    assert bool((tr.intersect(og, d[:9]).face >= 0).all())
+    bad_o = torch.tensor([[math.nan, 0, 3.0], [0, 0, 3.0], [0, 0, 3.0]])
+    bad_d = torch.tensor([[0, 0, -1.0], [0, 0, 0.0], [math.inf, 0, -1.0]])
+    hb = tr.intersect(bad_o, bad_d)
+    assert bool((hb.face == -1).all() and torch.isinf(hb.t).all())
+    assert not bool(tr.occluded(bad_o, bad_d).any())
+    # Empty t interval.
+    assert int(tr.intersect(o[:5], d[:5], 3.0, 1.0).face.max()) == -1
+
+
+@needs_native
+@pytest.mark.parametrize("max_leaf", [1, 2, 4, 8])
+def test_leaf_sizes_and_single_triangle(max_leaf):
+    v, f = random_soup(777, 7)
+    o, d = random_rays(2000, 8)
+    ref_t, ref_f, _ = intersect_reference(v.double(), f, o.double(), d.double())
+    h = MeshTracer(v, f, backend="cpu", max_leaf=max_leaf).intersect(o, d)
+    _compare(h.t, h.face, ref_t, ref_f, f"cpu leaf {max_leaf}")
+    # One triangle (the root's two children are the same leaf) and two triangles.
+    for nf in (1, 2):
+        ref1 = intersect_reference(v[: 3 * nf].double(), f[:nf], o.double(), d.double())
+        h1 = MeshTracer(v[: 3 * nf], f[:nf], backend="cpu", max_leaf=max_leaf).intersect(o, d)
+        assert torch.equal(h1.face, ref1[1])
+
+
+@needs_native
+def test_bvh_structure_invariants():
+    """Every triangle is in exactly one leaf; each child box contains its subtree's triangles."""
+    v, f = random_soup(500, 3)
+    tr = MeshTracer(v, f, backend="cpu", max_leaf=3)
+    nodes, tris = tr.bvh_arrays()
+    fl = nodes.view(torch.float32)
+    seen = torch.zeros(tris.shape[0], dtype=torch.int64)
+    tv = tris.view(torch.float32).view(-1, 3, 4)[..., :3]
+
+    def visit(i, depth):
+        assert depth < 64
+        n = nodes[i]
+        for c, (box_lo, box_hi) in enumerate(
+            [((0, 2, 8), (1, 3, 9)), ((4, 6, 10), (5, 7, 11))]
+        ):
+            lo = fl[i, list(box_lo)]
+            hi = fl[i, list(box_hi)]
+            ref, cnt = int(n[12 + c]), int(n[14 + c])
+            if cnt > 0:
+                assert cnt <= 3
+                seen[ref : ref + cnt] += 1
+                pts = tv[ref : ref + cnt].reshape(-1, 3)
+            else:
+                pts = visit(ref, depth + 1)
+            assert bool((pts >= lo).all() and (pts <= hi).all())
+        return tv[leaf_range(i)].reshape(-1, 3)
+
+    def leaf_range(i):
+        out = []
+        for c in range(2):
+            ref, cnt = int(nodes[i, 12 + c]), int(nodes[i, 14 + c])
+            out += list(range(ref, ref + cnt)) if cnt > 0 else leaf_range(ref)
+        return out
+
+    visit(0, 0)
+    assert bool((seen == 1).all())
+    face_ids = tris[:, 3]
+    assert torch.equal(face_ids.sort().values, torch.arange(500, dtype=torch.int32))
+
+
+@needs_native
+def test_refit_after_moving_vertices():
+    v, f = torus_grid(30, 20)
+    o, d = random_rays(2000, 4)
+    o = o * 1.2 - 0.1
+    tr = MeshTracer(v, f, backend="cpu")
+    moved = v * torch.tensor([1.3, 0.8, 1.1]) + torch.tensor([0.05, -0.02, 0.1])
+    tr.refit(moved)
+    h = tr.intersect(o, d)
+    ref_t, ref_f, _ = intersect_reference(moved.double(), f, o.double(), d.double())
+    _compare(h.t, h.face, ref_t, ref_f, "refit")
+    fresh = MeshTracer(moved, f, backend="cpu").intersect(o, d)
+    assert torch.equal(fresh.face, h.face)
+
+
+def test_bad_meshes_raise():
+    v, f = random_soup(10, 0)
+    with pytest.raises(ValueError, match="empty mesh"):
+        MeshTracer(v, f[:0], backend="torch")
+    bad = v.clone()
+    bad[4, 1] = math.nan
+    with pytest.raises(ValueError, match="finite"):
+        MeshTracer(bad, f, backend="torch")
+    with pytest.raises(ValueError, match="out of range"):
+        MeshTracer(v, f + 1, backend="torch")
+    with pytest.raises(ValueError, match="out of range"):
+        MeshTracer(v, f - 1, backend="torch")
+    with pytest.raises(TypeError, match="faces"):
+        MeshTracer(v, f.float(), backend="torch")
+    with pytest.raises(ValueError, match=r"\[V,3\]"):
+        MeshTracer(v[:, :2], f, backend="torch")
+    with pytest.raises(ValueError, match="backend"):
+        MeshTracer(v, f, backend="optix")
+    with pytest.raises(ValueError, match="GPU"):
+        MeshTracer(v, f, backend="cuda")
+    tr = MeshTracer(v, f, backend="torch")
+    with pytest.raises(ValueError, match=r"\[R,3\]"):
+        tr.intersect(torch.zeros(4, 2), torch.zeros(4, 2))
+    with pytest.raises(ValueError, match="t_min"):
+        tr.intersect(torch.zeros(4, 3), torch.ones(4, 3), t_min=torch.zeros(3))
+    assert tr.intersect(torch.zeros(0, 3), torch.zeros(0, 3)).face.shape == (0,)
+
+
+def test_embree_uses_threads_and_matches_single_thread():
+    v, f = torus_grid(60, 40)
+    o, d = random_rays(70_000, 9)  # > 2 chunks of the pool
+    h1 = MeshTracer(v, f, backend="embree", num_threads=1).intersect(o, d)
+    h4 = MeshTracer(v, f, backend="embree", num_threads=4).intersect(o, d)
+    assert torch.equal(h1.face, h4.face) and torch.equal(h1.t, h4.t)
+
+
+# ----------------------------------------------------------------------------------------------
+# CUDA (run on the GPU machine: pytest -m cuda tests/test_mesh_tracer.py)
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("max_leaf", [1, 4])
+def test_cuda_matches_cpu_embree_reference(seed, max_leaf):
+    v, f = random_soup(20_000, seed)
+    o, d = random_rays(50_000, seed + 100)
+    cpu = MeshTracer(v, f, backend="cpu", max_leaf=max_leaf)
+    gpu = MeshTracer(v.cuda(), f.cuda(), backend="cuda", max_leaf=max_leaf)
+    # Same BVH: the GPU build (parallel radix tree, atomic bottom-up) == the sequential CPU build.
+    for a, b, name in zip(cpu.bvh_arrays(), gpu.bvh_arrays(), ("nodes", "tris"), strict=True):
+        assert torch.equal(a, b.cpu()), f"{name} differ between CPU and CUDA builds"
+    hc = cpu.intersect(o, d)
+    hg = gpu.intersect(o.cuda(), d.cuda())
+    # Same code, no FMA contraction in the hit math: bit-identical results.
+    mism = (hc.face != hg.face.cpu()).nonzero().flatten()[:5].tolist()
+    assert torch.equal(hc.face, hg.face.cpu()), f"CUDA vs CPU face ids differ at rays {mism}"
+    assert torch.equal(hc.t, hg.t.cpu()) and torch.equal(hc.bary, hg.bary.cpu())
+    assert torch.equal(cpu.occluded(o, d), gpu.occluded(o.cuda(), d.cuda()).cpu())
+    he = MeshTracer(v, f, backend="embree").intersect(o, d)
+    _compare(hg.t.cpu(), hg.face.cpu(), he.t.double(), he.face, "cuda vs embree")
+    ref_t, ref_f, _ = intersect_reference(v.cuda().double(), f.cuda(), o.cuda().double(), d.cuda().double())
+    _compare(hg.t.cpu(), hg.face.cpu(), ref_t.cpu(), ref_f.cpu(), "cuda vs reference")
+
+
+@pytest.mark.cuda
+def test_cuda_watertight_refit_and_ranges():
+    v, f = _icosphere(4)
+    edges = torch.cat([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    targets = torch.cat([v, 0.5 * (v[edges[:, 0]] + v[edges[:, 1]])]).cuda()
+    tr = MeshTracer(v.cuda(), f.cuda(), backend="cuda")
+    o = torch.zeros_like(targets)
+    assert int((tr.intersect(o, targets).face < 0).sum()) == 0, "leak through an edge / vertex on CUDA"
+    assert bool(tr.occluded(o, targets).all())
+    moved = (v * 1.5).cuda()
+    tr.refit(moved)
+    h = tr.intersect(o, targets)
+    assert torch.allclose(h.t, torch.full_like(h.t, 1.5), rtol=0.02)  # the icosphere now has radius 1.5
+    cpu = MeshTracer(v * 1.5, f, backend="cpu")
+    assert torch.equal(cpu.bvh_arrays()[0], tr.bvh_arrays()[0].cpu()), "CUDA refit != CPU build"
+    t_min = torch.full((targets.shape[0],), 1.6, device="cuda")
+    assert int(tr.intersect(o, targets, t_min=t_min).face.max()) == -1
+
+
+@pytest.mark.cuda
+def test_cuda_large_mesh_build_and_degenerate():
+    v, f = torus_grid(700, 400)  # 560k triangles, many equal Morton codes at 10 bits per axis
+    o, d = random_rays(200_000, 1)
+    o = o * 1.2 - 0.1
+    cpu = MeshTracer(v, f, backend="cpu")
+    gpu = MeshTracer(v.cuda(), f.cuda(), backend="cuda")
+    assert torch.equal(cpu.bvh_arrays()[0], gpu.bvh_arrays()[0].cpu())
+    hc, hg = cpu.intersect(o, d), gpu.intersect(o.cuda(), d.cuda())
+    assert torch.equal(hc.face, hg.face.cpu()) and torch.equal(hc.t, hg.t.cpu())
+    # Single triangle and NaN rays on the device.
+    one = MeshTracer(v[:3].cuda().contiguous(), torch.tensor([[0, 1, 2]], device="cuda"), backend="cuda")
+    bad = torch.full((4, 3), math.nan, device="cuda")
+    assert int(one.intersect(bad, bad).face.max()) == -1
