@@ -50,10 +50,18 @@ def secondary_rays(o, d, hits, n: int, seed: int):
     u1 = torch.rand(n, generator=g, device=o.device)
     u2 = torch.rand(n, generator=g, device=o.device)
     r, phi = torch.sqrt(u1), 2 * math.pi * u2
-    a = torch.where(nrm[:, :1].abs() < 0.9, torch.tensor([1.0, 0, 0], device=o.device), torch.tensor([0, 1.0, 0], device=o.device))
+    a = torch.where(
+        nrm[:, :1].abs() < 0.9,
+        torch.tensor([1.0, 0, 0], device=o.device),
+        torch.tensor([0, 1.0, 0], device=o.device),
+    )
     t1 = torch.nn.functional.normalize(torch.linalg.cross(nrm, a), dim=-1)
     t2 = torch.linalg.cross(nrm, t1)
-    dirs = (r * torch.cos(phi))[:, None] * t1 + (r * torch.sin(phi))[:, None] * t2 + torch.sqrt(1 - u1)[:, None] * nrm
+    dirs = (
+        (r * torch.cos(phi))[:, None] * t1
+        + (r * torch.sin(phi))[:, None] * t2
+        + torch.sqrt(1 - u1)[:, None] * nrm
+    )
     return (p + 1e-4 * nrm).contiguous(), torch.nn.functional.normalize(dirs, dim=-1).contiguous()
 
 
@@ -69,13 +77,23 @@ def trace_rows(label, tracer, o, d, dev, native: bool, repeat: int):
             "any": lambda: occl(nodes, tris, o, d, zero, inf),
         }
     else:
-        fns = {"closest": lambda: tracer.intersect(o, d), "any": lambda: tracer.occluded(o, d)}
+        # The raw Embree queries (no MeshHits post-processing), like the raw native ops above.
+        fns = {
+            "closest": lambda: tracer._embree_run(o, d, zero, inf, occluded=False),
+            "any": lambda: tracer._embree_run(o, d, zero, inf, occluded=True),
+        }
     hit_frac = float((tracer.intersect(o, d).face >= 0).float().mean())
     for q, fn in fns.items():
         tm = time_fn(fn, dev, warmup=1 if not native else 3, repeat=repeat)
         rows.append(
-            dict(label, query=q, rays_n=o.shape[0], ms=tm["median_ms"], Mrays_s=o.shape[0] / tm["median_ms"] / 1e3,
-                 hit_frac=hit_frac)
+            dict(
+                label,
+                query=q,
+                rays_n=o.shape[0],
+                ms=tm["median_ms"],
+                Mrays_s=o.shape[0] / tm["median_ms"] / 1e3,
+                hit_frac=hit_frac,
+            )
         )
     return rows
 
@@ -87,7 +105,11 @@ def main() -> None:
     dev = torch.device(args.device)
     native = "cpu" if dev.type == "cpu" else "cuda"
     quick = args.quick
-    sizes = [int(s) for s in args.sizes.split(",")] if args.sizes else ([20_000] if quick else [100_000, 1_000_000, 5_000_000])
+    sizes = (
+        [int(s) for s in args.sizes.split(",")]
+        if args.sizes
+        else ([20_000] if quick else [100_000, 1_000_000, 5_000_000])
+    )
     res = 128 if quick else 1024
     n_sec = 50_000 if quick else 4_000_000
     emb_res = 96 if quick else 512
@@ -104,9 +126,19 @@ def main() -> None:
         vd, fd = v.to(dev), f.to(dev)
         build_op = native_op("meshbvh_build", dev)
         v32, f32 = vd.float().contiguous(), fd.int().contiguous()
-        bt = time_fn(lambda: build_op(v32, f32, DEFAULT_MAX_LEAF), dev, warmup=2, repeat=repeat)
-        rows.append(dict(tris=F, backend=native, rays="-", query="build", rays_n=0, ms=bt["median_ms"], Mrays_s=0.0,
-                         hit_frac=0.0))
+        bt = time_fn(lambda b=build_op, a=v32, c=f32: b(a, c, DEFAULT_MAX_LEAF), dev, warmup=2, repeat=repeat)
+        rows.append(
+            dict(
+                tris=F,
+                backend=native,
+                rays="-",
+                query="build",
+                rays_n=0,
+                ms=bt["median_ms"],
+                Mrays_s=0.0,
+                hit_frac=0.0,
+            )
+        )
         tr = MeshTracer(vd, fd, backend=native)
         o, d = (x.reshape(-1, 3).to(dev).contiguous() for x in cam.generate_rays())
         so, sd = secondary_rays(o, d, tr.intersect(o, d), n_sec, seed=F)
@@ -122,12 +154,24 @@ def main() -> None:
         t0 = time.perf_counter()
         te = MeshTracer(v, f, backend="embree", num_threads=emb_threads)
         eb_ms = (time.perf_counter() - t0) * 1e3
-        rows.append(dict(tris=F, backend=f"embree{emb_threads}", rays="-", query="build", rays_n=0, ms=eb_ms,
-                         Mrays_s=0.0, hit_frac=0.0))
+        rows.append(
+            dict(
+                tris=F,
+                backend=f"embree{emb_threads}",
+                rays="-",
+                query="build",
+                rays_n=0,
+                ms=eb_ms,
+                Mrays_s=0.0,
+                hit_frac=0.0,
+            )
+        )
         eo, ed = (x.reshape(-1, 3).contiguous() for x in cam_e.generate_rays())
         eb = dict(tris=F, backend=f"embree{emb_threads}")
         rows += trace_rows(dict(eb, rays="primary"), te, eo, ed, "cpu", False, 3)
-        rows += trace_rows(dict(eb, rays="secondary"), te, so[:n_emb].cpu(), sd[:n_emb].cpu(), "cpu", False, 3)
+        rows += trace_rows(
+            dict(eb, rays="secondary"), te, so[:n_emb].cpu(), sd[:n_emb].cpu(), "cpu", False, 3
+        )
         del tr, te
     # TSDF: 100 views at 800² (quick: 8 at 128²), 2DGS recipe (voxel = depth_trunc / 512).
     n_views, size = (8, 128) if quick else (100, 800)
@@ -136,12 +180,19 @@ def main() -> None:
     mesh_holder = {}
 
     def fuse():
-        mesh_holder["m"] = fuse_depth_maps(depths, cams, depth_trunc=3.0)
+        mesh_holder["m"] = fuse_depth_maps(depths, cams, depth_trunc=3.0, voxel_size=0.02 if quick else None)
 
     tt = time_fn(fuse, dev, warmup=1, repeat=1 if not quick else 1)
     m = mesh_holder["m"]
-    tsdf = dict(views=n_views, size=size, depth_trunc=3.0, voxel=3.0 / 512, ms=tt["median_ms"],
-                vertices=int(m.vertices.shape[0]), faces=int(m.faces.shape[0]))
+    tsdf = dict(
+        views=n_views,
+        size=size,
+        depth_trunc=3.0,
+        voxel=0.02 if quick else 3.0 / 512,
+        ms=tt["median_ms"],
+        vertices=int(m.vertices.shape[0]),
+        faces=int(m.faces.shape[0]),
+    )
     print(f"TSDF {n_views} views at {size}²: {tt['median_ms'] / 1e3:.2f} s, {tsdf['faces']} faces")
     write_results(args.out, "mesh", dev, rows, tsdf=tsdf, embree_threads=emb_threads)
 

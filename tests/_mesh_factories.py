@@ -22,7 +22,7 @@ def random_rays(r: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
     g = torch.Generator().manual_seed(seed)
     o = torch.randn(r, 3, generator=g)
     o = 0.5 + 1.5 * o / o.norm(dim=-1, keepdim=True)
-    tgt = torch.rand(r, 3, generator=g)
+    tgt = torch.rand(r, 3, generator=g) * 1.6 - 0.3  # some rays pass beside the cube
     d = tgt - o
     return o.float(), (d / d.norm(dim=-1, keepdim=True)).float()
 

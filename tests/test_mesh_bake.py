@@ -19,7 +19,13 @@ def _sphere(subdiv=3, r=0.5):
 def _material(p: torch.Tensor) -> torch.Tensor:
     """A smooth analytic material field [.., 5]: albedo(3), roughness, metallic."""
     return torch.stack(
-        [0.5 + 0.4 * p[..., 0], 0.5 + 0.4 * p[..., 1], 0.5 + 0.4 * p[..., 2], 0.3 + 0.2 * p[..., 2], (p[..., 0] > 0).float()],
+        [
+            0.5 + 0.4 * p[..., 0],
+            0.5 + 0.4 * p[..., 1],
+            0.5 + 0.4 * p[..., 2],
+            0.3 + 0.2 * p[..., 2],
+            (p[..., 0] > 0).float(),
+        ],
         -1,
     )
 

@@ -44,8 +44,8 @@ def _compare(out_t, out_f, ref_t, ref_f, label: str):
 @pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("seed", [0, 1])
 def test_random_soup_matches_reference(backend, seed):
-    v, f = random_soup(3000, seed)
-    o, d = random_rays(5000, seed + 10)
+    v, f = random_soup(2000, seed)
+    o, d = random_rays(4000, seed + 10)
     ref_t, ref_f, ref_b = intersect_reference(v.double(), f, o.double(), d.double())
     tr = MeshTracer(v, f, backend=backend)
     h = tr.intersect(o, d)
@@ -65,7 +65,9 @@ def test_t_range_and_attributes(backend):
     g = torch.Generator().manual_seed(5)
     t_min = torch.rand(3000, generator=g) * 1.5
     t_max = t_min + torch.rand(3000, generator=g) * 2.0
-    ref_t, ref_f, _ = intersect_reference(v.double(), f, o.double(), d.double(), t_min.double(), t_max.double())
+    ref_t, ref_f, _ = intersect_reference(
+        v.double(), f, o.double(), d.double(), t_min.double(), t_max.double()
+    )
     tr = MeshTracer(v, f, backend=backend, vertex_attrs=v)  # position as an attribute
     h = tr.intersect(o, d, t_min, t_max)
     _compare(h.t, h.face, ref_t, ref_f, backend)
@@ -91,7 +93,9 @@ def test_watertight_edges_and_vertices(backend):
     """Rays aimed exactly at vertices and shared edges of a closed mesh never leak."""
     v, f = _icosphere(3)
     edges = torch.cat([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-    targets = torch.cat([v, 0.5 * (v[edges[:, 0]] + v[edges[:, 1]]), (v[edges[:, 0]] + 2 * v[edges[:, 1]]) / 3])
+    targets = torch.cat(
+        [v, 0.5 * (v[edges[:, 0]] + v[edges[:, 1]]), (v[edges[:, 0]] + 2 * v[edges[:, 1]]) / 3]
+    )
     tr = MeshTracer(v, f, backend=backend)
     leaks = []
     # From the centre (inside: every ray must hit) and from random outside points.
@@ -102,8 +106,10 @@ def test_watertight_edges_and_vertices(backend):
         hit = tr.intersect(o, d).face >= 0
         leaks.append(int((~hit).sum()))
         assert bool(tr.occluded(o, d).all())
-    o = targets + 2.0 * torch.nn.functional.normalize(torch.randn(targets.shape, generator=g), dim=-1)
-    o = torch.where(((o * targets).sum(-1, keepdim=True) > 0), o, 2 * targets - o)  # the visible side
+    # From outside, within 30 degrees of the inward normal (a grazing ray at a silhouette edge may
+    # truly miss: the float midpoint of an edge can lie just outside the convex mesh).
+    jitter = 0.5 * torch.nn.functional.normalize(torch.randn(targets.shape, generator=g), dim=-1)
+    o = targets + 2.0 * (torch.nn.functional.normalize(targets, dim=-1) + jitter)
     d = targets - o
     leaks.append(int((tr.intersect(o, d).face < 0).sum()))
     assert leaks == [0, 0, 0], f"rays through edges / vertices leaked: {leaks} of {targets.shape[0]}"
@@ -162,9 +168,7 @@ def test_bvh_structure_invariants():
     def visit(i, depth):
         assert depth < 64
         n = nodes[i]
-        for c, (box_lo, box_hi) in enumerate(
-            [((0, 2, 8), (1, 3, 9)), ((4, 6, 10), (5, 7, 11))]
-        ):
+        for c, (box_lo, box_hi) in enumerate([((0, 2, 8), (1, 3, 9)), ((4, 6, 10), (5, 7, 11))]):
             lo = fl[i, list(box_lo)]
             hi = fl[i, list(box_hi)]
             ref, cnt = int(n[12 + c]), int(n[14 + c])

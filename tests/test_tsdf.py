@@ -67,7 +67,9 @@ def test_torus_with_masks_and_colour():
     mesh = fuse_depth_maps(noisy, cams, masks=masks, colors=colors, depth_trunc=4.0, voxel_size=VOXEL)
     u = torch.rand(6000, generator=torch.Generator().manual_seed(1), dtype=torch.float64) * 2 * math.pi
     w = torch.rand(6000, generator=torch.Generator().manual_seed(2), dtype=torch.float64) * 2 * math.pi
-    pts = torch.stack([(R + r * torch.cos(w)) * torch.cos(u), (R + r * torch.cos(w)) * torch.sin(u), r * torch.sin(w)], -1)
+    pts = torch.stack(
+        [(R + r * torch.cos(w)) * torch.cos(u), (R + r * torch.cos(w)) * torch.sin(u), r * torch.sin(w)], -1
+    )
     acc, comp = _chamfer(mesh, lambda p: torus_sdf(p, R, r), pts)
     print(f"torus: accuracy {acc:.4g}, completeness {comp:.4g}, voxel {VOXEL}")
     assert acc + comp < VOXEL

@@ -5,7 +5,6 @@ Open3D). ``bake``: per-vertex albedo / roughness / metallic / normal from raster
 or from the Gaussians, and PLY I/O with those vertex attributes.
 """
 
-
 from .bake import bake_from_points, bake_from_views, load_mesh_ply, save_mesh_ply, vertex_normals
 from .tsdf import (
     SDF_TRUNC_VOXELS,

@@ -36,12 +36,21 @@ MIN_VIEW_COS = 0.05
 
 def _check_vf(vertices, faces=None):
     if not isinstance(vertices, Tensor) or not vertices.is_floating_point() or vertices.dim() != 2:
-        raise TypeError(f"vertices must be a float tensor [V,3], got {getattr(vertices, 'shape', type(vertices))}")
+        raise TypeError(
+            f"vertices must be a float tensor [V,3], got {getattr(vertices, 'shape', type(vertices))}"
+        )
     if vertices.shape[1] != 3 or vertices.shape[0] == 0:
         raise ValueError(f"vertices must have shape [V,3] with V >= 1, got {list(vertices.shape)}")
     if faces is not None:
-        if not isinstance(faces, Tensor) or faces.is_floating_point() or faces.dim() != 2 or faces.shape[1] != 3:
-            raise ValueError(f"faces must be an integer tensor [F,3], got {getattr(faces, 'shape', type(faces))}")
+        if (
+            not isinstance(faces, Tensor)
+            or faces.is_floating_point()
+            or faces.dim() != 2
+            or faces.shape[1] != 3
+        ):
+            raise ValueError(
+                f"faces must be an integer tensor [F,3], got {getattr(faces, 'shape', type(faces))}"
+            )
         if faces.numel() and (int(faces.min()) < 0 or int(faces.max()) >= vertices.shape[0]):
             raise ValueError(f"faces index out of range [0, {vertices.shape[0] - 1}]")
 
@@ -80,7 +89,9 @@ def bake_from_views(
     """
     _check_vf(vertices)
     if not (len(cameras) == len(maps) == len(depths)) or len(cameras) == 0:
-        raise ValueError(f"need C >= 1 cameras, maps and depths, got {len(cameras)}, {len(maps)}, {len(depths)}")
+        raise ValueError(
+            f"need C >= 1 cameras, maps and depths, got {len(cameras)}, {len(maps)}, {len(depths)}"
+        )
     dev = vertices.device
     A = maps[0].shape[-1]
     acc = torch.zeros(vertices.shape[0], A, dtype=torch.float32, device=dev)
@@ -143,9 +154,13 @@ def bake_from_points(
 
     _check_vf(vertices)
     if not isinstance(points, Tensor) or points.dim() != 2 or points.shape[1] != 3 or points.shape[0] == 0:
-        raise ValueError(f"points must be a non-empty [N,3] tensor, got {getattr(points, 'shape', type(points))}")
+        raise ValueError(
+            f"points must be a non-empty [N,3] tensor, got {getattr(points, 'shape', type(points))}"
+        )
     if not isinstance(attrs, Tensor) or attrs.dim() != 2 or attrs.shape[0] != points.shape[0]:
-        raise ValueError(f"attrs must be [N,A] with N = {points.shape[0]}, got {getattr(attrs, 'shape', type(attrs))}")
+        raise ValueError(
+            f"attrs must be [N,A] with N = {points.shape[0]}, got {getattr(attrs, 'shape', type(attrs))}"
+        )
     if isinstance(k, bool) or not isinstance(k, int) or k < 1:
         raise ValueError(f"k must be an int >= 1, got {k!r}")
     k = min(k, points.shape[0])
@@ -218,7 +233,14 @@ def save_mesh_ply(
         rgb = _srgb8(a)
         fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
         fields += [("albedo_r", "f4"), ("albedo_g", "f4"), ("albedo_b", "f4")]
-        cols.update(red=rgb[:, 0], green=rgb[:, 1], blue=rgb[:, 2], albedo_r=a[:, 0], albedo_g=a[:, 1], albedo_b=a[:, 2])
+        cols.update(
+            red=rgb[:, 0],
+            green=rgb[:, 1],
+            blue=rgb[:, 2],
+            albedo_r=a[:, 0],
+            albedo_g=a[:, 1],
+            albedo_b=a[:, 2],
+        )
     if r is not None:
         fields.append(("roughness", "f4"))
         cols["roughness"] = r[:, 0]
@@ -262,7 +284,9 @@ def load_mesh_ply(path: str) -> dict[str, Tensor]:
     if {"nx", "ny", "nz"} <= names:
         out["normals"] = torch.from_numpy(np.stack([v["nx"], v["ny"], v["nz"]], -1).astype(np.float32))
     if {"albedo_r", "albedo_g", "albedo_b"} <= names:
-        out["albedo"] = torch.from_numpy(np.stack([v["albedo_r"], v["albedo_g"], v["albedo_b"]], -1).astype(np.float32))
+        out["albedo"] = torch.from_numpy(
+            np.stack([v["albedo_r"], v["albedo_g"], v["albedo_b"]], -1).astype(np.float32)
+        )
     for k in ("roughness", "metallic"):
         if k in names:
             out[k] = torch.from_numpy(np.ascontiguousarray(v[k], dtype=np.float32))

@@ -77,7 +77,9 @@ def _check_view(depth, camera, mask, color) -> tuple[Tensor, Tensor | None, Tens
     if depth.dim() == 3 and depth.shape[-1] == 1:
         depth = depth[..., 0]
     if tuple(depth.shape) != (H, W):
-        raise ValueError(f"depth must have shape [H,W] = [{H},{W}] (the camera's size), got {list(depth.shape)}")
+        raise ValueError(
+            f"depth must have shape [H,W] = [{H},{W}] (the camera's size), got {list(depth.shape)}"
+        )
     if mask is not None:
         if not isinstance(mask, Tensor) or tuple(mask.shape[:2]) != (H, W) or mask.dim() not in (2, 3):
             raise ValueError(f"mask must be a [H,W] = [{H},{W}] tensor, got {getattr(mask, 'shape', mask)}")
@@ -85,7 +87,9 @@ def _check_view(depth, camera, mask, color) -> tuple[Tensor, Tensor | None, Tens
         mask = mask if mask.dtype == torch.bool else mask > 0.5
     if color is not None:
         if not isinstance(color, Tensor) or tuple(color.shape) != (H, W, 3):
-            raise ValueError(f"color must be a [H,W,3] = [{H},{W},3] tensor, got {getattr(color, 'shape', color)}")
+            raise ValueError(
+                f"color must be a [H,W,3] = [{H},{W},3] tensor, got {getattr(color, 'shape', color)}"
+            )
         color = color.to(depth.device, torch.float32)
     return depth, mask, color
 
@@ -112,10 +116,16 @@ class TSDFVolume:
     ) -> None:
         lo = torch.as_tensor(bounds_min, dtype=torch.float64).flatten().cpu()
         hi = torch.as_tensor(bounds_max, dtype=torch.float64).flatten().cpu()
-        if lo.shape != (3,) or hi.shape != (3,) or not bool(torch.isfinite(lo).all() & torch.isfinite(hi).all()):
+        if (
+            lo.shape != (3,)
+            or hi.shape != (3,)
+            or not bool(torch.isfinite(lo).all() & torch.isfinite(hi).all())
+        ):
             raise ValueError(f"bounds_min / bounds_max must be finite [3], got {lo.tolist()} / {hi.tolist()}")
         if not bool((hi > lo).all()):
-            raise ValueError(f"bounds_max must exceed bounds_min on every axis, got {lo.tolist()} / {hi.tolist()}")
+            raise ValueError(
+                f"bounds_max must exceed bounds_min on every axis, got {lo.tolist()} / {hi.tolist()}"
+            )
         if not (isinstance(voxel_size, (int, float)) and math.isfinite(voxel_size) and voxel_size > 0):
             raise ValueError(f"voxel_size must be a finite number > 0, got {voxel_size!r}")
         sdf_trunc = SDF_TRUNC_VOXELS * voxel_size if sdf_trunc is None else sdf_trunc
@@ -125,7 +135,8 @@ class TSDFVolume:
         n = int(dims.prod())
         if n > 2**31:
             raise ValueError(
-                f"TSDF grid {dims.tolist()} has {n} voxels (> 2^31); use a larger voxel_size or tighter bounds"
+                f"TSDF grid {dims.tolist()} has {n} voxels (> 2^31); "
+                "use a larger voxel_size or tighter bounds"
             )
         self.origin = lo.to(torch.float32)
         self.voxel_size = float(voxel_size)
@@ -135,11 +146,17 @@ class TSDFVolume:
         self.device = torch.device(device)
         self.tsdf = torch.ones(self.dims, dtype=torch.float32, device=self.device)
         self.weight = torch.zeros(self.dims, dtype=torch.float32, device=self.device)
-        self.color = torch.zeros((*self.dims, 3), dtype=torch.float32, device=self.device) if with_color else None
+        self.color = (
+            torch.zeros((*self.dims, 3), dtype=torch.float32, device=self.device) if with_color else None
+        )
 
     def _centres(self, start: int, stop: int) -> Tensor:
         """World centres [n,3] of flat voxel indices [start, stop) (cached for one-chunk grids)."""
-        if start == 0 and getattr(self, "_centre_cache", None) is not None and self._centre_cache.shape[0] == stop:
+        if (
+            start == 0
+            and getattr(self, "_centre_cache", None) is not None
+            and self._centre_cache.shape[0] == stop
+        ):
             return self._centre_cache
         X, Y, Z = self.dims
         idx = torch.arange(start, stop, device=self.device)
@@ -153,7 +170,9 @@ class TSDFVolume:
         return out
 
     @torch.no_grad()
-    def integrate(self, depth: Tensor, camera: Camera, mask: Tensor | None = None, color: Tensor | None = None):
+    def integrate(
+        self, depth: Tensor, camera: Camera, mask: Tensor | None = None, color: Tensor | None = None
+    ):
         """Fuse one view. depth: [H,W] float camera-space z (<= 0 or non-finite = no surface);
         mask: optional [H,W] bool (False = background, ignored); color: optional [H,W,3] in [0,1]
         (needs with_color=True)."""
@@ -194,7 +213,9 @@ class TSDFVolume:
             tsdf[s:e] = torch.where(upd, (tsdf[s:e] * w_old + val) / w_div, tsdf[s:e])
             if col is not None and cflat is not None:
                 c = cflat[pix]
-                col[s:e] = torch.where(upd[:, None], (col[s:e] * w_old[:, None] + c) / w_div[:, None], col[s:e])
+                col[s:e] = torch.where(
+                    upd[:, None], (col[s:e] * w_old[:, None] + c) / w_div[:, None], col[s:e]
+                )
             weight[s:e] = w_new
 
     @torch.no_grad()
@@ -320,7 +341,9 @@ def fuse_depth_maps(
         raise ValueError(f"backend must be 'torch' or 'open3d', got {backend!r}")
     depths, cameras = list(depths), list(cameras)
     if len(depths) == 0 or len(depths) != len(cameras):
-        raise ValueError(f"need one camera per depth map and >= 1 view, got {len(depths)} depths, {len(cameras)} cameras")
+        raise ValueError(
+            f"need one camera per depth map and >= 1 view, got {len(depths)} depths, {len(cameras)} cameras"
+        )
     for name, seq in (("masks", masks), ("colors", colors)):
         if seq is not None and len(seq) != len(depths):
             raise ValueError(f"{name}: expected {len(depths)} entries (one per view), got {len(seq)}")
@@ -349,7 +372,12 @@ def fuse_depth_maps(
             depths, cameras, masks, colors, depth_trunc, voxel_size, sdf_trunc, bounds, keep_largest
         )
     vol = TSDFVolume(
-        bounds[0], bounds[1], voxel_size, sdf_trunc, depth_trunc, with_color=colors is not None,
+        bounds[0],
+        bounds[1],
+        voxel_size,
+        sdf_trunc,
+        depth_trunc,
+        with_color=colors is not None,
         device=depths[0].device,
     )
     views = range(len(depths))

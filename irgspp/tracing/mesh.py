@@ -77,7 +77,8 @@ def _check_mesh(vertices, faces) -> tuple[Tensor, Tensor]:
         raise ValueError(f"faces must have shape [F,3], got {list(faces.shape)}")
     if faces.shape[0] == 0 or vertices.shape[0] == 0:
         raise ValueError(
-            f"empty mesh: got {vertices.shape[0]} vertices and {faces.shape[0]} faces; a tracer needs >= 1 face"
+            f"empty mesh: got {vertices.shape[0]} vertices and {faces.shape[0]} faces; "
+            "a tracer needs >= 1 face"
         )
     if faces.shape[0] >= 2**31 - 1:
         raise ValueError(f"faces: at most 2^31 - 2 faces are supported, got {faces.shape[0]}")
@@ -92,7 +93,8 @@ def _check_mesh(vertices, faces) -> tuple[Tensor, Tensor]:
     lo, hi = int(faces.min()), int(faces.max())
     if lo < 0 or hi >= vertices.shape[0]:
         raise ValueError(
-            f"faces index vertices out of range: indices span [{lo}, {hi}], valid is [0, {vertices.shape[0] - 1}]"
+            f"faces index vertices out of range: indices span [{lo}, {hi}], "
+            f"valid is [0, {vertices.shape[0] - 1}]"
         )
     return vertices, faces
 

@@ -240,6 +240,22 @@ IRGS_HD BvhBox meshbvh_child(const int32_t* children, const BvhF4* tris, const f
   return bvh_load_box(boxes, ref);
 }
 
+// The neighbouring float below / above x (x finite). Child boxes are stored widened by one ulp:
+// a ray parallel to a box face (d = 0 on that axis, 1/d clamped to 1e30) whose origin lies
+// exactly on the face would otherwise get a slab interval [-1e30, 0] and skip geometry on the
+// face; with the widened box (hi' - o) > 0 and the interval is (-1e30, +1e30 * ulp), while a
+// ray exactly on a widened face cannot hit anything inside.
+IRGS_HD float bvh_next_down(float x) {
+  if (x == 0.0f) return -bvh_i2f(1);  // smallest denormal
+  const int32_t i = bvh_f2i(x);
+  return bvh_i2f(x > 0.0f ? i - 1 : i + 1);
+}
+IRGS_HD float bvh_next_up(float x) {
+  if (x == 0.0f) return bvh_i2f(1);
+  const int32_t i = bvh_f2i(x);
+  return bvh_i2f(x > 0.0f ? i + 1 : i - 1);
+}
+
 // Writes node p (both children done) and its own box boxes[p].
 IRGS_HD void meshbvh_emit_node(const int32_t* children, const BvhF4* tris, float* boxes, int64_t p,
                                int32_t max_leaf, BvhF4* nodes) {
@@ -247,9 +263,9 @@ IRGS_HD void meshbvh_emit_node(const int32_t* children, const BvhF4* tris, float
   const BvhBox L = meshbvh_child(children, tris, boxes, children[4 * p], max_leaf, &rl, &cl);
   const BvhBox R = meshbvh_child(children, tris, boxes, children[4 * p + 1], max_leaf, &rr, &cr);
   BvhF4* n = nodes + 4 * p;
-  n[0] = BvhF4{L.lo.x, L.hi.x, L.lo.y, L.hi.y};
-  n[1] = BvhF4{R.lo.x, R.hi.x, R.lo.y, R.hi.y};
-  n[2] = BvhF4{L.lo.z, L.hi.z, R.lo.z, R.hi.z};
+  n[0] = BvhF4{bvh_next_down(L.lo.x), bvh_next_up(L.hi.x), bvh_next_down(L.lo.y), bvh_next_up(L.hi.y)};
+  n[1] = BvhF4{bvh_next_down(R.lo.x), bvh_next_up(R.hi.x), bvh_next_down(R.lo.y), bvh_next_up(R.hi.y)};
+  n[2] = BvhF4{bvh_next_down(L.lo.z), bvh_next_up(L.hi.z), bvh_next_down(R.lo.z), bvh_next_up(R.hi.z)};
   n[3] = BvhF4{bvh_i2f(rl), bvh_i2f(rr), bvh_i2f(cl), bvh_i2f(cr)};
   float* b = boxes + 6 * p;
   b[0] = fminf(L.lo.x, R.lo.x);
