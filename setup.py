@@ -64,7 +64,9 @@ def _extension():
     cpp, cu = _sources()
     with_cuda = _want_cuda()
     include = [os.path.join(CSRC, "include")]
-    cxx = ["-O3", "-std=c++20", "-fopenmp"]
+    # No FMA contraction on the host: the CPU paths are compared bit for bit with CUDA kernels that
+    # use explicitly rounded operations.
+    cxx = ["-O3", "-std=c++20", "-fopenmp", "-ffp-contract=off"]
     link = ["-fopenmp"]
     if with_cuda:
         archs = os.environ.setdefault("TORCH_CUDA_ARCH_LIST", "9.0")
