@@ -6,6 +6,7 @@
 #   bash scripts/gpu_check.sh                 build + pytest -m cuda + every benchmarks/bench_*.py
 #   bash scripts/gpu_check.sh tests           build + tests only
 #   BENCH="bench_raster bench_denoise" bash scripts/gpu_check.sh    selected benchmarks
+#   TESTS="test_raster_cuda test_denoise" bash scripts/gpu_check.sh tests   selected test files
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUTDIR=${OUT:-$PWD/out}
@@ -28,8 +29,18 @@ echo "build: exit $rc in $(( $(date +%s) - t0 )) s" | tee -a "$OUTDIR/build.log"
 [ "$rc" = 0 ] || { tail -n 60 "$OUTDIR/build.log"; exit "$rc"; }
 $PY -c "import irgspp, json; print(json.dumps(irgspp.native_info()))" | tee -a "$OUTDIR/info.txt"
 
-$PY -m pytest -q -rs -m "cuda" ${PYTEST_EXTRA:-} 2>&1 | tee "$OUTDIR/pytest_cuda.log"
-trc=${PIPESTATUS[0]}
+# One pytest process per test file: a kernel fault poisons its CUDA context, and separate
+# processes keep one broken kernel from failing every other file's tests.
+trc=0
+: >"$OUTDIR/pytest_cuda.log"
+for f in $(grep -l "pytest.mark.cuda" tests/test_*.py | sort); do
+  [ -n "${TESTS:-}" ] && ! echo " $TESTS " | grep -q " $(basename "$f" .py) " && continue
+  echo "== $f" | tee -a "$OUTDIR/pytest_cuda.log"
+  $PY -m pytest -q -rs -m "cuda" ${PYTEST_EXTRA:-} "$f" >>"$OUTDIR/pytest_cuda.log" 2>&1
+  rc=$?
+  tail -n 1 "$OUTDIR/pytest_cuda.log"
+  [ "$rc" = 0 ] || [ "$rc" = 5 ] || trc=$rc
+done
 [ "${1:-}" = tests ] && exit "$trc"
 
 mkdir -p benchmarks/results
