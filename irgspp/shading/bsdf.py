@@ -1,0 +1,158 @@
+"""Lambert + GGX microfacet BRDF, metallic workflow, in a local frame z = normal.
+
+Conventions (DESIGN.md): roughness r in [0, 1], α = max(r², MIN_GGX_ALPHA);
+F0 = 0.04(1 - m) + albedo·m; diffuse = (1 - m)·albedo/π; specular = D F G2 / (4 cos θo cos θi)
+with height-correlated Smith G2 and Schlick Fresnel F = F0 + (1 - F0)(1 - ωi·h)^5. ``eval``
+returns f·|cos θi| (zero when either direction is below MIN_COS); pdfs are per unit solid angle.
+
+The height-correlated G2/(4 cos θo cos θi) is evaluated as the "visibility"
+0.5 / (cos θi Λ'(ωo) + cos θo Λ'(ωi)), Λ'(ω) = sqrt(cos²θ + α² sin²θ), which is finite at
+grazing angles. Twin: ``csrc/include/irgspp/bsdf.h``.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from ..constants import DIELECTRIC_F0, INV_PI, MIN_COS, MIN_GGX_ALPHA, MIN_PDF
+from ..numerics import luminance
+from .sampling import dot3, ggx_d, pdf_cosine, pdf_ggx_vndf, sample_cosine, sample_ggx_vndf, smith_lambda_term
+
+__all__ = [
+    "ggx_alpha",
+    "base_reflectance",
+    "fresnel_schlick",
+    "schlick_weight",
+    "smith_g1",
+    "smith_g2",
+    "eval_diffuse",
+    "eval_specular",
+    "eval_bsdf",
+    "spec_probability",
+    "pdf_bsdf",
+    "sample_bsdf",
+]
+
+
+def ggx_alpha(roughness: Tensor) -> Tensor:
+    """GGX α = roughness², clamped >= MIN_GGX_ALPHA; [...] -> [...]."""
+    return torch.clamp(roughness * roughness, min=MIN_GGX_ALPHA)
+
+
+def base_reflectance(albedo: Tensor, metallic: Tensor) -> Tensor:
+    """F0 = 0.04(1 - m) + albedo·m; albedo [..., 3], metallic [...] -> [..., 3]."""
+    m = metallic.unsqueeze(-1)
+    return DIELECTRIC_F0 * (1.0 - m) + albedo * m
+
+
+def schlick_weight(cos: Tensor) -> Tensor:
+    """(1 - cos)^5 for cos clamped to [0, 1]; [...]."""
+    c = 1.0 - torch.clamp(cos, 0.0, 1.0)
+    c2 = c * c
+    return c2 * c2 * c
+
+
+def fresnel_schlick(f0: Tensor, cos: Tensor) -> Tensor:
+    """Schlick's Fresnel F0 + (1 - F0)(1 - cos)^5; f0 [..., 3], cos [...] -> [..., 3]."""
+    w = schlick_weight(cos).unsqueeze(-1)
+    return f0 + (1.0 - f0) * w
+
+
+def smith_g1(w: Tensor, alpha: Tensor) -> Tensor:
+    """Smith masking G1(w) = 2 cos θ / (cos θ + Λ'(w)) for local w [..., 3]; 0 below the horizon."""
+    z = w[..., 2]
+    lam = smith_lambda_term(w, alpha)
+    ok = z > 0
+    return torch.where(ok, 2.0 * z / torch.where(ok, z + lam, torch.ones_like(z)), torch.zeros_like(z))
+
+
+def smith_g2(wo: Tensor, wi: Tensor, alpha: Tensor) -> Tensor:
+    """Height-correlated Smith G2 = 1 / (1 + Λ(wo) + Λ(wi)); 0 if either is below the horizon."""
+    zo, zi = wo[..., 2], wi[..., 2]
+    den = zi * smith_lambda_term(wo, alpha) + zo * smith_lambda_term(wi, alpha)
+    ok = (zo > 0) & (zi > 0) & (den > 0)
+    return torch.where(ok, 2.0 * zo * zi / torch.where(ok, den, torch.ones_like(den)), torch.zeros_like(den))
+
+
+def _valid(wo: Tensor, wi: Tensor) -> Tensor:
+    return (wo[..., 2] >= MIN_COS) & (wi[..., 2] >= MIN_COS)
+
+
+def eval_diffuse(wo: Tensor, wi: Tensor, albedo: Tensor, metallic: Tensor) -> Tensor:
+    """(1 - m)·albedo/π · cos θi; [..., 3]; 0 unless both cosines >= MIN_COS."""
+    ok = _valid(wo, wi)
+    kd = (1.0 - metallic).unsqueeze(-1) * albedo * INV_PI
+    return torch.where(ok.unsqueeze(-1), kd * wi[..., 2:3], torch.zeros_like(kd * wi[..., 2:3]))
+
+
+def eval_specular(wo: Tensor, wi: Tensor, f0: Tensor, alpha: Tensor) -> Tensor:
+    """GGX specular D F G2 / (4 cos θo) (= f_spec · cos θi); f0 [..., 3], alpha [...] -> [..., 3].
+
+    Uses h = normalize(wo + wi) and F = Schlick(F0, wi·h). Finite for α >= MIN_GGX_ALPHA.
+    """
+    hx = wo[..., 0] + wi[..., 0]
+    hy = wo[..., 1] + wi[..., 1]
+    hz = wo[..., 2] + wi[..., 2]
+    hn2 = hx * hx + hy * hy + hz * hz
+    ok = _valid(wo, wi) & (hn2 > 0)
+    hinv = torch.rsqrt(torch.where(ok, hn2, torch.ones_like(hn2)))
+    h = torch.stack((hx * hinv, hy * hinv, hz * hinv), dim=-1)
+    d = ggx_d(h, alpha)
+    zo, zi = wo[..., 2], wi[..., 2]
+    den = zi * smith_lambda_term(wo, alpha) + zo * smith_lambda_term(wi, alpha)
+    ok = ok & (den > 0)
+    vis = 0.5 / torch.where(ok, den, torch.ones_like(den))
+    f = fresnel_schlick(f0, dot3(wi, h))
+    scal = torch.where(ok, d * vis * zi, torch.zeros_like(d))
+    return f * scal.unsqueeze(-1)
+
+
+def eval_bsdf(wo: Tensor, wi: Tensor, albedo: Tensor, roughness: Tensor, metallic: Tensor) -> Tensor:
+    """f(wo, wi)·|cos θi| for unit local directions (z = normal); diffuse + specular.
+
+    wo, wi: [..., 3]; albedo [..., 3]; roughness, metallic [...] (all broadcast together).
+    Returns [..., 3] in the inputs' dtype; zero when wo.z or wi.z < MIN_COS. Differentiable
+    w.r.t. the materials (and directions), with finite gradients at every clamp.
+    """
+    alpha = ggx_alpha(roughness)
+    f0 = base_reflectance(albedo, metallic)
+    return eval_diffuse(wo, wi, albedo, metallic) + eval_specular(wo, wi, f0, alpha)
+
+
+def spec_probability(wo: Tensor, albedo: Tensor, metallic: Tensor) -> Tensor:
+    """Probability of choosing the GGX lobe in ``sample_bsdf``: lum(F(cos θo)) / (lum(F) + lum(kd)),
+    kd = (1 - m)·albedo; 0.5 when both are 0. [...]."""
+    f = fresnel_schlick(base_reflectance(albedo, metallic), wo[..., 2])
+    ls = luminance(f)
+    ld = luminance((1.0 - metallic).unsqueeze(-1) * albedo)
+    tot = ls + ld
+    return torch.where(tot > 0, ls / torch.where(tot > 0, tot, torch.ones_like(tot)), torch.full_like(tot, 0.5))
+
+
+def pdf_bsdf(wo: Tensor, wi: Tensor, albedo: Tensor, roughness: Tensor, metallic: Tensor) -> Tensor:
+    """pdf of sample_bsdf: p_s·pdf_ggx_vndf + (1 - p_s)·pdf_cosine; [...]."""
+    ps = spec_probability(wo, albedo, metallic)
+    alpha = ggx_alpha(roughness)
+    p = ps * pdf_ggx_vndf(wo, wi, alpha) + (1.0 - ps) * pdf_cosine(wi)
+    return torch.where(_valid(wo, wi) & (p >= MIN_PDF), p, torch.zeros_like(p))
+
+
+def sample_bsdf(
+    wo: Tensor, albedo: Tensor, roughness: Tensor, metallic: Tensor, u: Tensor
+) -> tuple[Tensor, Tensor, Tensor]:
+    """One-sample BSDF sampling (lobe chosen with spec_probability, then cosine or GGX VNDF).
+
+    wo: [..., 3] local; u: [..., 3] uniforms (u[..., 0] picks the lobe, u[..., 1:] the direction).
+    Returns (wi [..., 3], pdf [...] = pdf_bsdf(wo, wi), weight [..., 3] = eval/pdf, 0 if invalid).
+    """
+    alpha = ggx_alpha(roughness)
+    ps = spec_probability(wo, albedo, metallic)
+    wc, _ = sample_cosine(u[..., 1:])
+    wg, _ = sample_ggx_vndf(wo, alpha, u[..., 1:])
+    wi = torch.where((u[..., 0] < ps).unsqueeze(-1), wg, wc)
+    pdf = pdf_bsdf(wo, wi, albedo, roughness, metallic)
+    val = eval_bsdf(wo, wi, albedo, roughness, metallic)
+    ok = (pdf > 0).unsqueeze(-1)
+    weight = torch.where(ok, val / torch.where(ok, pdf.unsqueeze(-1), torch.ones_like(val)), torch.zeros_like(val))
+    return wi, pdf, weight

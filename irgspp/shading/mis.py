@@ -1,0 +1,271 @@
+"""Monte Carlo estimators of the rendering equation at G-buffer points (paper Eq. 5-6).
+
+``mis_estimate`` is the balance-heuristic MIS estimator of Eq. 6 over three strategies with
+per-pixel counts (n_cos, n_ggx, n_light): cosine-weighted hemisphere, GGX visible normals
+(Heitz 2018) and light (environment-map) sampling. With the balance heuristic each sample x,
+whichever strategy drew it, contributes
+
+    f(ωo, x) |cos θx| · L(x) V(x) / Σ_k n_k p_k(x),
+
+so the estimate is the plain sum over the S = n_cos + n_ggx + n_light samples. The weight
+1/Σ_k n_k p_k is detached from autograd (DESIGN.md), and so are the sampled directions and pdfs:
+gradients flow to the materials through f·cos and to the light through the callback, which is
+the unbiased gradient of the integral for fixed samples. An invalid sample (its own pdf 0, or
+Σ n_k p_k < MIN_PDF) contributes exactly 0 with weight 0.
+
+Incident light is a callback ``light(dirs) -> (radiance, visibility)``: dirs [..., S, 3] world
+unit directions; radiance [..., S, 3]; visibility [..., S] in [0, 1]. Env-only shading uses
+``env_light(envmap)``; 2D Gaussian ray tracing and mesh tracing plug in the same way.
+
+Random numbers: sample s of pixel p uses ``rng.uniform(seed, p, s, 0|1)``; samples
+0..n_cos-1 are cosine, then GGX, then light. The native op ``shade_env_mis`` (csrc/shading)
+draws the identical stream, so the two agree per sample.
+
+``stratified_estimate`` is the IRGS-style baseline: stratified uniform hemisphere samples.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import torch
+from torch import Tensor
+
+from ..constants import MIN_PDF, TWO_PI
+from ..numerics import safe_normalize
+from .bsdf import base_reflectance, eval_diffuse, eval_specular, ggx_alpha
+from .rng import sample_key, uniform_from_key
+from .sampling import (
+    frame_from_normal,
+    pdf_cosine,
+    pdf_ggx_vndf,
+    sample_cosine,
+    sample_ggx_vndf,
+    stratified_uniform_hemisphere,
+    to_local,
+    to_world,
+)
+
+__all__ = ["LightFn", "env_light", "mis_samples", "mis_estimate", "stratified_estimate", "check_counts"]
+
+LightFn = Callable[[Tensor], tuple[Tensor, Tensor]]
+
+
+def env_light(envmap) -> LightFn:
+    """Callback for an unoccluded environment map: dirs [..., S, 3] -> (envmap.lookup(dirs), ones)."""
+
+    def light(dirs: Tensor) -> tuple[Tensor, Tensor]:
+        return envmap.lookup(dirs), torch.ones(dirs.shape[:-1], dtype=dirs.dtype, device=dirs.device)
+
+    return light
+
+
+def check_counts(counts: Sequence[int]) -> tuple[int, int, int]:
+    """Validate (n_cos, n_ggx, n_light): three ints >= 0 with a positive sum."""
+    if not isinstance(counts, (tuple, list)) or len(counts) != 3:
+        raise ValueError(f"counts must be (n_cos, n_ggx, n_light), got {counts!r}")
+    if not all(isinstance(c, int) and not isinstance(c, bool) and c >= 0 for c in counts):
+        raise ValueError(f"counts must be integers >= 0, got {counts!r}")
+    if sum(counts) == 0:
+        raise ValueError("counts must have a positive sum")
+    return int(counts[0]), int(counts[1]), int(counts[2])
+
+
+def _check_gbuffer(normal, wo, albedo, roughness, metallic) -> tuple[int, ...]:
+    for name, x in (("normal", normal), ("wo", wo), ("albedo", albedo), ("roughness", roughness), ("metallic", metallic)):
+        if not isinstance(x, Tensor):
+            raise TypeError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
+        if not x.is_floating_point():
+            raise TypeError(f"{name} must be floating point, got {x.dtype}")
+    batch = tuple(normal.shape[:-1])
+    for name, x in (("normal", normal), ("wo", wo), ("albedo", albedo)):
+        if x.dim() < 1 or x.shape[-1] != 3 or tuple(x.shape[:-1]) != batch:
+            raise ValueError(f"{name} must have shape [..., 3] = {list(batch) + [3]}, got {list(x.shape)}")
+    for name, x in (("roughness", roughness), ("metallic", metallic)):
+        if tuple(x.shape) != batch:
+            raise ValueError(f"{name} must have shape [...] = {list(batch)}, got {list(x.shape)}")
+    dev = normal.device
+    for name, x in (("wo", wo), ("albedo", albedo), ("roughness", roughness), ("metallic", metallic)):
+        if x.device != dev:
+            raise ValueError(f"{name} is on {x.device} but normal is on {dev}")
+    return batch
+
+
+def _pixel_ids(pixel: Tensor | None, batch: tuple[int, ...], device) -> Tensor:
+    if pixel is None:
+        n = 1
+        for b in batch:
+            n *= b
+        return torch.arange(n, device=device, dtype=torch.int64).reshape(batch)
+    if not isinstance(pixel, Tensor) or pixel.is_floating_point() or tuple(pixel.shape) != batch:
+        raise ValueError(f"pixel must be an integer tensor of shape {list(batch)}, got {getattr(pixel, 'shape', pixel)}")
+    return pixel.to(device=device, dtype=torch.int64)
+
+
+def _uniforms(seed: int, pixel: Tensor, s0: int, s1: int) -> Tensor:
+    """u [..., s1 - s0, 2] for samples s0..s1-1 of each pixel."""
+    s = torch.arange(s0, s1, device=pixel.device, dtype=torch.int64)
+    key = sample_key(seed, pixel.unsqueeze(-1), s)
+    return torch.stack((uniform_from_key(key, 0), uniform_from_key(key, 1)), dim=-1)
+
+
+def _shading_frame(normal: Tensor, wo: Tensor):
+    n = safe_normalize(normal.detach().float())
+    v = safe_normalize(wo.detach().float())
+    t, b = frame_from_normal(n)
+    wo_l = to_local(v, t, b, n)
+    return n, t, b, wo_l
+
+
+def mis_samples(
+    normal: Tensor,
+    wo: Tensor,
+    albedo: Tensor,
+    roughness: Tensor,
+    metallic: Tensor,
+    light: LightFn,
+    counts: Sequence[int],
+    seed: int,
+    light_sampler=None,
+    pixel: Tensor | None = None,
+    lobes: str = "all",
+) -> dict[str, Tensor]:
+    """Every sample of the MIS estimator, for tests and diagnostics (``mis_estimate`` sums them).
+
+    normal, wo: [..., 3] world unit normal and direction toward the viewer (re-normalised,
+    detached); albedo [..., 3]; roughness, metallic [...]; light: see the module docstring;
+    counts: (n_cos, n_ggx, n_light); seed: int in [0, 2^32); light_sampler: an object with
+    ``sample(u [..., 2]) -> (dirs, pdf, ...)`` and ``pdf(dirs) -> [...]`` (an EnvSampler),
+    required when n_light > 0; pixel: int64 [...] RNG pixel ids (default: flat index);
+    lobes: "all", "diffuse" or "specular" (which part of f·cos is integrated; sampling unchanged).
+
+    Returns a dict of [..., S, ·] tensors (S = sum(counts)): ``dir`` world directions [..., S, 3],
+    ``local`` the same in the (t, b, n) frame, ``pdf`` [..., S, 3] (cosine, GGX, light pdfs at
+    the sample), ``fcos`` [..., S, 3] f·cos θi, ``radiance`` [..., S, 3], ``visibility`` [..., S],
+    ``weight`` [..., S] = 1/Σ n_k p_k (detached, 0 if invalid), ``contrib`` [..., S, 3].
+    """
+    batch = _check_gbuffer(normal, wo, albedo, roughness, metallic)
+    nc, ng, nl = check_counts(counts)
+    if lobes not in ("all", "diffuse", "specular"):
+        raise ValueError(f"lobes must be 'all', 'diffuse' or 'specular', got {lobes!r}")
+    if nl > 0 and light_sampler is None:
+        raise ValueError("counts has n_light > 0 but no light_sampler was given")
+    dev = normal.device
+    pix = _pixel_ids(pixel, batch, dev)
+    n, t, b, wo_l = _shading_frame(normal, wo)
+    alpha_d = ggx_alpha(roughness.detach().float())
+    nE, tE, bE, woE = n.unsqueeze(-2), t.unsqueeze(-2), b.unsqueeze(-2), wo_l.unsqueeze(-2)
+    loc, world = [], []
+    if nc:
+        wl, _ = sample_cosine(_uniforms(seed, pix, 0, nc))
+        loc.append(wl)
+        world.append(to_world(wl, tE, bE, nE))
+    if ng:
+        wl, _ = sample_ggx_vndf(woE, alpha_d.unsqueeze(-1), _uniforms(seed, pix, nc, nc + ng))
+        loc.append(wl)
+        world.append(to_world(wl, tE, bE, nE))
+    if nl:
+        dl = light_sampler.sample(_uniforms(seed, pix, nc + ng, nc + ng + nl))[0].to(torch.float32)
+        world.append(dl)
+        loc.append(to_local(dl, tE, bE, nE))
+    wi_l = torch.cat(loc, dim=-2)
+    wi_w = torch.cat(world, dim=-2)
+    p_cos = pdf_cosine(wi_l)
+    p_ggx = pdf_ggx_vndf(woE, wi_l, alpha_d.unsqueeze(-1))
+    p_light = light_sampler.pdf(wi_w).to(torch.float32) if nl else torch.zeros_like(p_cos)
+    pdfs = torch.stack((p_cos, p_ggx, p_light), dim=-1)
+    own = torch.cat(
+        (p_cos[..., :nc], p_ggx[..., nc : nc + ng], p_light[..., nc + ng :]),
+        dim=-1,
+    )
+    denom = (float(nc) * p_cos + float(ng) * p_ggx) + float(nl) * p_light
+    ok = (own > 0) & (denom >= MIN_PDF)
+    weight = torch.where(ok, 1.0 / torch.where(ok, denom, torch.ones_like(denom)), torch.zeros_like(denom))
+
+    a = albedo.unsqueeze(-2)
+    m = metallic.unsqueeze(-1)
+    alpha = ggx_alpha(roughness).unsqueeze(-1)
+    f0 = base_reflectance(a, m)
+    if lobes == "diffuse":
+        fcos = eval_diffuse(woE, wi_l, a, m)
+    elif lobes == "specular":
+        fcos = eval_specular(woE, wi_l, f0, alpha)
+    else:
+        fcos = eval_diffuse(woE, wi_l, a, m) + eval_specular(woE, wi_l, f0, alpha)
+    radiance, vis = light(wi_w)
+    if tuple(radiance.shape) != tuple(wi_w.shape) or tuple(vis.shape) != tuple(wi_w.shape[:-1]):
+        raise ValueError(
+            f"light(dirs [{list(wi_w.shape)}]) must return radiance {list(wi_w.shape)} and visibility "
+            f"{list(wi_w.shape[:-1])}, got {list(radiance.shape)} and {list(vis.shape)}"
+        )
+    contrib = fcos * (radiance * (vis * weight).unsqueeze(-1))
+    # A zero weight must give exactly 0 even if the callback returned Inf for that direction.
+    contrib = torch.where((weight > 0).unsqueeze(-1), contrib, torch.zeros_like(contrib))
+    return {
+        "dir": wi_w,
+        "local": wi_l,
+        "pdf": pdfs,
+        "fcos": fcos,
+        "radiance": radiance,
+        "visibility": vis,
+        "weight": weight,
+        "contrib": contrib,
+    }
+
+
+def mis_estimate(
+    normal: Tensor,
+    wo: Tensor,
+    albedo: Tensor,
+    roughness: Tensor,
+    metallic: Tensor,
+    light: LightFn,
+    counts: Sequence[int],
+    seed: int,
+    light_sampler=None,
+    pixel: Tensor | None = None,
+    lobes: str = "all",
+) -> Tensor:
+    """Balance-heuristic MIS estimate of outgoing radiance, [..., 3] (arguments: mis_samples).
+
+    Differentiable w.r.t. albedo, roughness, metallic (through f·cos) and whatever the light
+    callback's radiance depends on (e.g. an env map being learned); normal and wo are constants.
+    """
+    out = mis_samples(normal, wo, albedo, roughness, metallic, light, counts, seed, light_sampler, pixel, lobes)
+    return out["contrib"].sum(dim=-2)
+
+
+def stratified_estimate(
+    normal: Tensor,
+    wo: Tensor,
+    albedo: Tensor,
+    roughness: Tensor,
+    metallic: Tensor,
+    light: LightFn,
+    n_samples: int,
+    seed: int,
+    pixel: Tensor | None = None,
+) -> Tensor:
+    """Baseline: stratified uniform-hemisphere estimate (1/n) Σ f·cos·L·V / (1/2π), [..., 3].
+
+    Strata: ``sampling.strata_grid(n_samples)`` over (cos θ, φ), one jittered sample each.
+    """
+    batch = _check_gbuffer(normal, wo, albedo, roughness, metallic)
+    if not isinstance(n_samples, int) or n_samples < 1:
+        raise ValueError(f"n_samples must be an integer >= 1, got {n_samples!r}")
+    pix = _pixel_ids(pixel, batch, normal.device)
+    n, t, b, wo_l = _shading_frame(normal, wo)
+    u = _uniforms(seed, pix, 0, n_samples)
+    s = torch.arange(n_samples, device=normal.device)
+    wi_l, pdf = stratified_uniform_hemisphere(s, n_samples, u)
+    wi_w = to_world(wi_l, t.unsqueeze(-2), b.unsqueeze(-2), n.unsqueeze(-2))
+    woE = wo_l.unsqueeze(-2)
+    a = albedo.unsqueeze(-2)
+    m = metallic.unsqueeze(-1)
+    alpha = ggx_alpha(roughness).unsqueeze(-1)
+    fcos = eval_diffuse(woE, wi_l, a, m) + eval_specular(woE, wi_l, base_reflectance(a, m), alpha)
+    radiance, vis = light(wi_w)
+    w = torch.where(pdf > 0, torch.full_like(pdf, TWO_PI / n_samples), torch.zeros_like(pdf))
+    contrib = fcos * (radiance * (vis * w).unsqueeze(-1))
+    contrib = torch.where((w > 0).unsqueeze(-1), contrib, torch.zeros_like(contrib))
+    return contrib.sum(dim=-2)
