@@ -200,6 +200,11 @@ def sample_ggx_vndf(wo: Tensor, alpha: Tensor, u: Tensor) -> tuple[Tensor, Tenso
     Samples below the horizon (or wo.z < MIN_COS) get pdf 0.
     """
     m = sample_ggx_vndf_normal(wo, alpha, u)
+    # Below the horizon the visible-normal construction is ill-conditioned (and every sample is
+    # invalid anyway): mirror about +z instead, a direction below the horizon with pdf 0, so the
+    # torch and native paths agree exactly.
+    up = wo[..., 2:3] >= MIN_COS
+    m = torch.where(up, m, torch.zeros_like(m) + torch.tensor([0.0, 0.0, 1.0], dtype=m.dtype, device=m.device))
     wi = reflect(wo, m)
     return wi, pdf_ggx_vndf(wo, wi, alpha)
 

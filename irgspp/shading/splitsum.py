@@ -1,0 +1,207 @@
+"""Split-sum shading (Karis 2013): FG table, GGX-prefiltered environment chain, irradiance.
+
+- ``fg_table``: (scale A, bias B) with ∫ f_spec cos dωi = F0·A + B for our GGX BRDF (Schlick
+  Fresnel, height-correlated Smith), computed here by our own integration: VNDF importance
+  sampling of ``bsdf.eval_specular`` / ``sampling.pdf_ggx_vndf`` in float64 over a deterministic
+  Fibonacci lattice (no downloaded LUT). Grid: μ = cos θo at cell centres (i + 0.5)/N,
+  roughness at nodes j/(N - 1); ``fg_lookup`` interpolates bilinearly (clamped).
+- ``PrefilteredEnv``: level k holds L filtered by the GGX lobe of roughness r_k = k/(L - 1)
+  under the split-sum assumption n = v = R: weight D(h)·max(0, R·l) dω_l, h = normalize(R + l),
+  normalised per output texel. Level 0 is the map itself (mirror). Level k's lat-long resolution
+  is chosen from the lobe width (≈ π / (2α_k) rows, clamped to [min_height, max_height]) so the
+  dense weight matrices stay small. Everything is a differentiable function of ``envmap.data``
+  (weights are constants, cached per resolution), so stage 1 can learn the map through it.
+- Diffuse irradiance map E(n) = (1/π) ∫ L(l) max(0, n·l) dω_l (a Lambertian albedo-1 surface).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import torch
+from torch import Tensor
+
+from ..constants import MIN_GGX_ALPHA
+from .bsdf import eval_specular
+from .sampling import ggx_d, pdf_ggx_vndf, sample_ggx_vndf
+
+__all__ = ["fg_table", "fg_lookup", "PrefilteredEnv", "shade_splitsum", "FG_TABLE_SIZE", "FG_TABLE_SAMPLES"]
+
+# 32x32 cells: A and B vary smoothly (bilinear error < 1e-3 away from μ -> 0); 4096
+# low-discrepancy samples per cell give an integration error ~1e-4 (the VNDF weight F G2/G1 <= 1).
+FG_TABLE_SIZE = 32
+FG_TABLE_SAMPLES = 4096
+_GOLDEN_FRAC = (math.sqrt(5.0) - 1.0) / 2.0
+
+
+def _fibonacci_lattice(n: int, dtype, device) -> Tensor:
+    i = torch.arange(n, dtype=dtype, device=device)
+    return torch.stack(((i + 0.5) / n, torch.frac(i * _GOLDEN_FRAC)), dim=-1)
+
+
+@functools.lru_cache(maxsize=4)
+def _fg_table_cpu(size: int, samples: int) -> Tensor:
+    f64 = torch.float64
+    mu = (torch.arange(size, dtype=f64) + 0.5) / size
+    r = torch.arange(size, dtype=f64) / (size - 1)
+    alpha = torch.clamp(r * r, min=MIN_GGX_ALPHA)
+    wo = torch.stack((torch.sqrt(1.0 - mu * mu), torch.zeros_like(mu), mu), dim=-1)  # [M,3]
+    u = _fibonacci_lattice(samples, f64, "cpu")  # [S,2]
+    # f0 = 0 gives the bias integrand, f0 = 1 gives A + B.
+    f0 = torch.tensor([0.0, 1.0], dtype=f64)
+    aE = alpha[:, None]  # [R,1]
+    rows = []
+    for k in range(size):  # one μ at a time keeps the working set ~ size·samples
+        woE = wo[k].expand(size, samples, 3)
+        wi, pdf = sample_ggx_vndf(woE, aE.expand(size, samples), u)
+        val = eval_specular(woE, wi, f0, aE)  # [R,S,2]
+        ok = (pdf > 0).unsqueeze(-1)
+        w = torch.where(ok, val / torch.where(ok, pdf.unsqueeze(-1), torch.ones_like(val)), torch.zeros_like(val))
+        rows.append(w.mean(dim=1))
+    est = torch.stack(rows)  # [M,R,2]
+    bias = est[..., 0]
+    scale = est[..., 1] - bias
+    return torch.stack((scale, bias), dim=-1).contiguous()
+
+
+def fg_table(size: int = FG_TABLE_SIZE, samples: int = FG_TABLE_SAMPLES, device=None, dtype=torch.float32) -> Tensor:
+    """The split-sum table [size(μ), size(r), 2] (scale A, bias B), cached (float64 build).
+
+    Entry [i, j] is at μ = (i + 0.5)/size, roughness j/(size - 1).
+    """
+    if not (isinstance(size, int) and size >= 2 and isinstance(samples, int) and samples >= 1):
+        raise ValueError(f"size must be an int >= 2 and samples an int >= 1, got {size!r}, {samples!r}")
+    return _fg_table_cpu(size, samples).to(device=device, dtype=dtype)
+
+
+def fg_lookup(mu: Tensor, roughness: Tensor, table: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    """Bilinear (A, B) at cos θo = mu [...] and roughness [...] (clamped to the table).
+
+    Differentiable w.r.t. mu and roughness. Returns two [...] tensors in mu's dtype.
+    """
+    if table is None:
+        table = fg_table(device=mu.device, dtype=mu.dtype)
+    n_mu, n_r = table.shape[0], table.shape[1]
+    mu, roughness = torch.broadcast_tensors(mu, roughness)
+    x = (mu * n_mu - 0.5).clamp(0.0, n_mu - 1.0)
+    y = (roughness * (n_r - 1)).clamp(0.0, n_r - 1.0)
+    x0 = torch.floor(x).clamp(max=n_mu - 2)
+    y0 = torch.floor(y).clamp(max=n_r - 2)
+    fx = (x - x0).unsqueeze(-1)
+    fy = (y - y0).unsqueeze(-1)
+    i0, j0 = x0.long(), y0.long()
+    t = table.to(mu.dtype)
+    v = (t[i0, j0] * (1 - fx) + t[i0 + 1, j0] * fx) * (1 - fy) + (t[i0, j0 + 1] * (1 - fx) + t[i0 + 1, j0 + 1] * fx) * fy
+    return v[..., 0], v[..., 1]
+
+
+def _texel_dirs_and_omega(h: int, w: int, dtype, device) -> tuple[Tensor, Tensor]:
+    from ..envmap import EnvMap
+
+    e = EnvMap(torch.zeros(h, w, 3, dtype=dtype, device=device))
+    d = e.texel_directions().reshape(-1, 3)
+    om = e.texel_solid_angle()[:, None].expand(h, w).reshape(-1)
+    return d, om
+
+
+@functools.lru_cache(maxsize=16)
+def _ggx_filter_weights(h: int, alpha: float, device_str: str) -> Tensor:
+    """[h*2h, h*2h] float32 row-stochastic weights of the GGX lobe (n = v = R) at this resolution."""
+    f64 = torch.float64
+    d, om = _texel_dirs_and_omega(h, 2 * h, f64, device_str)
+    out = []
+    a = torch.tensor(alpha, dtype=f64)
+    for chunk in d.split(1024):
+        cos_rl = chunk @ d.T  # [c, n]
+        hv = chunk[:, None, :] + d[None, :, :]
+        hn = hv / hv.norm(dim=-1, keepdim=True).clamp_min(1e-30)
+        ch = (hn * chunk[:, None, :]).sum(-1).clamp(-1.0, 1.0)
+        s2 = torch.linalg.cross(hn, chunk[:, None, :].expand_as(hn)).pow(2).sum(-1)
+        m = torch.stack((torch.sqrt(s2), torch.zeros_like(s2), ch), dim=-1)
+        wgt = ggx_d(m, a) * cos_rl.clamp_min(0.0) * om[None, :]
+        # The own texel always counts, so a lobe narrower than a texel degrades to the identity.
+        wgt = wgt + (cos_rl >= cos_rl.max(dim=1, keepdim=True).values) * 1e-30
+        out.append(wgt / wgt.sum(dim=1, keepdim=True))
+    return torch.cat(out).to(torch.float32)
+
+
+@functools.lru_cache(maxsize=8)
+def _irradiance_weights(h: int, h_src: int, device_str: str) -> Tensor:
+    f64 = torch.float64
+    d_out, _ = _texel_dirs_and_omega(h, 2 * h, f64, device_str)
+    d_src, om = _texel_dirs_and_omega(h_src, 2 * h_src, f64, device_str)
+    wgt = (d_out @ d_src.T).clamp_min(0.0) * om[None, :]
+    # Normalised by the quadrature's own ∫ cos dω (π up to O(h²)) so a constant map is exact.
+    return (wgt / wgt.sum(dim=1, keepdim=True)).to(torch.float32)
+
+
+class PrefilteredEnv:
+    """GGX-prefiltered mip chain + diffuse irradiance of an EnvMap (differentiable in its data).
+
+    envmap: EnvMap [H, W, 3] (W = 2H expected for the filtered levels; level 0 is used as is).
+    levels: number of roughness levels L >= 2 (r_k = k/(L - 1)); min_height / max_height bound
+    the filtered levels' rows; irradiance_height: rows of the irradiance map (source 2× that).
+    Rebuild after the map changes (cheap: a few small matmuls; weights are cached).
+    """
+
+    def __init__(self, envmap, levels: int = 6, min_height: int = 8, max_height: int = 32, irradiance_height: int = 16):
+        from ..envmap import EnvMap
+
+        if not isinstance(envmap, EnvMap):
+            raise TypeError(f"envmap must be an EnvMap, got {type(envmap).__name__}")
+        if not (isinstance(levels, int) and levels >= 2):
+            raise ValueError(f"levels must be an int >= 2, got {levels!r}")
+        if not (isinstance(min_height, int) and isinstance(max_height, int) and 2 <= min_height <= max_height):
+            raise ValueError(f"need 2 <= min_height <= max_height, got {min_height!r}, {max_height!r}")
+        self.roughness_levels = [k / (levels - 1) for k in range(levels)]
+        dev = str(envmap.device)
+        self.levels = [envmap]
+        for r in self.roughness_levels[1:]:
+            alpha = max(r * r, MIN_GGX_ALPHA)
+            h = 2 ** round(math.log2(max(math.pi / (2.0 * alpha), 1.0)))
+            h = int(min(max(h, min_height), max_height))
+            src = envmap.resampled(h, 2 * h)
+            wgt = _ggx_filter_weights(h, float(alpha), dev).to(envmap.dtype)
+            self.levels.append(EnvMap((wgt @ src.data.reshape(-1, 3)).reshape(h, 2 * h, 3)))
+        hs = 2 * irradiance_height
+        src = envmap.resampled(hs, 2 * hs)
+        wgt = _irradiance_weights(irradiance_height, hs, dev).to(envmap.dtype)
+        self.irradiance = EnvMap((wgt @ src.data.reshape(-1, 3)).reshape(irradiance_height, 2 * irradiance_height, 3))
+
+    def lookup_specular(self, dirs: Tensor, roughness: Tensor) -> Tensor:
+        """Prefiltered radiance in reflection directions dirs [..., 3] at roughness [...] -> [..., 3]
+        (bilinear within a level, linear between the two nearest levels)."""
+        n = len(self.levels)
+        t = (roughness.clamp(0.0, 1.0) * (n - 1)).unsqueeze(-1)
+        vals = torch.stack([lv.lookup(dirs) for lv in self.levels], dim=0)  # [L, ..., 3]
+        k0 = torch.floor(t).clamp(max=n - 2)
+        f = t - k0
+        k0 = k0.long()
+        a = torch.gather(vals, 0, k0.unsqueeze(0).expand(1, *vals.shape[1:]))[0]
+        b = torch.gather(vals, 0, (k0 + 1).unsqueeze(0).expand(1, *vals.shape[1:]))[0]
+        return a * (1 - f) + b * f
+
+    def lookup_diffuse(self, normal: Tensor) -> Tensor:
+        """Irradiance / π at unit normals [..., 3] -> [..., 3] (radiance of an albedo-1 Lambertian)."""
+        return self.irradiance.lookup(normal)
+
+
+def shade_splitsum(
+    normal: Tensor, wo: Tensor, albedo: Tensor, roughness: Tensor, metallic: Tensor, pre: PrefilteredEnv
+) -> Tensor:
+    """Split-sum outgoing radiance [..., 3]: (1 - m)·albedo·E(n) + Lpref(R, r)·(F0·A + B).
+
+    normal, wo: [..., 3] unit world vectors (wo toward the viewer); albedo [..., 3]; roughness,
+    metallic [...]. Differentiable w.r.t. materials and the env map behind ``pre``.
+    """
+    from .bsdf import base_reflectance
+
+    mu = (normal * wo).sum(-1)
+    refl = 2.0 * mu.unsqueeze(-1) * normal - wo
+    a, b = fg_lookup(mu.clamp(0.0, 1.0), roughness)
+    f0 = base_reflectance(albedo, metallic)
+    spec = pre.lookup_specular(refl, roughness) * (f0 * a.unsqueeze(-1) + b.unsqueeze(-1))
+    diff = (1.0 - metallic).unsqueeze(-1) * albedo * pre.lookup_diffuse(normal)
+    out = diff + spec
+    return torch.where((mu > 0).unsqueeze(-1), out, torch.zeros_like(out))
