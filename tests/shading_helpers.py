@@ -11,7 +11,9 @@ from scipy import stats
 from irgspp.shading.sampling import frame_from_normal
 
 
-def random_gbuffer(p: int, seed: int, rough=(0.0, 1.0), metal=(0.0, 1.0), backfacing: float = 0.0, dtype=torch.float32):
+def random_gbuffer(
+    p: int, seed: int, rough=(0.0, 1.0), metal=(0.0, 1.0), backfacing: float = 0.0, dtype=torch.float32
+):
     """Random shading points: dict of normal, wo [p,3] (unit), albedo [p,3], roughness, metallic [p].
 
     backfacing: fraction of points whose view direction is below the surface."""
@@ -25,11 +27,24 @@ def random_gbuffer(p: int, seed: int, rough=(0.0, 1.0), metal=(0.0, 1.0), backfa
     r = rough[0] + (rough[1] - rough[0]) * torch.rand(p, generator=g, dtype=torch.float64)
     m = metal[0] + (metal[1] - metal[0]) * torch.rand(p, generator=g, dtype=torch.float64)
     a = torch.rand(p, 3, generator=g, dtype=torch.float64)
-    return {"normal": n.to(dtype), "wo": v.to(dtype), "albedo": a.to(dtype), "roughness": r.to(dtype), "metallic": m.to(dtype)}
+    return {
+        "normal": n.to(dtype),
+        "wo": v.to(dtype),
+        "albedo": a.to(dtype),
+        "roughness": r.to(dtype),
+        "metallic": m.to(dtype),
+    }
 
 
 def cone_chi2(
-    dirs: torch.Tensor, pdf_fn, axis, theta_max: float, n_s: int = 12, n_phi: int = 16, sub: int = 32, valid=None
+    dirs: torch.Tensor,
+    pdf_fn,
+    axis,
+    theta_max: float,
+    n_s: int = 12,
+    n_phi: int = 16,
+    sub: int = 32,
+    valid=None,
 ):
     """χ² p-value of sample directions [N,3] against density pdf_fn(dirs [...,3] float64) -> [...]
     over bins around ``axis`` within angle γ <= theta_max, plus one bin for the rest (directions
@@ -57,7 +72,11 @@ def cone_chi2(
     S, PH = torch.meshgrid(ss, pp, indexing="ij")
     G = theta_max * S * S
     sg = torch.sin(G)
-    w = (sg * torch.cos(PH))[..., None] * t + (sg * torch.sin(PH))[..., None] * b + torch.cos(G)[..., None] * axis
+    w = (
+        (sg * torch.cos(PH))[..., None] * t
+        + (sg * torch.sin(PH))[..., None] * b
+        + torch.cos(G)[..., None] * axis
+    )
     dens = pdf_fn(w).double() * sg * (2 * theta_max * S) * (1.0 / k_s) * (2 * math.pi / k_p)
     exp_in = dens.reshape(n_s, sub, n_phi, sub).sum(dim=(1, 3)).reshape(-1).numpy()
     mass = float(exp_in.sum())

@@ -32,8 +32,15 @@ def _py_hash(seed, pixel, sample, dim):
 
 def test_matches_python_reference():
     g = np.random.default_rng(0)
-    keys = [(int(g.integers(0, 2**32)), int(g.integers(0, 2**40)), int(g.integers(0, 2**32)), int(g.integers(0, 8)))
-            for _ in range(200)]
+    keys = [
+        (
+            int(g.integers(0, 2**32)),
+            int(g.integers(0, 2**40)),
+            int(g.integers(0, 2**32)),
+            int(g.integers(0, 8)),
+        )
+        for _ in range(200)
+    ]
     keys += [(0, 0, 0, 0), (M, 2**63 - 1, M, M), (1, 2**32, 0, 1)]
     for s, p, k, d in keys:
         assert int(rng.hash_u32(s, torch.tensor(p), k, d)) == _py_hash(s, p, k, d)

@@ -98,6 +98,13 @@ def eval_specular(wo: Tensor, wi: Tensor, f0: Tensor, alpha: Tensor) -> Tensor:
     ok = _valid(wo, wi) & (hn2 > 0)
     hinv = torch.rsqrt(torch.where(ok, hn2, torch.ones_like(hn2)))
     h = torch.stack((hx * hinv, hy * hinv, hz * hinv), dim=-1)
+    # Invalid pairs get a harmless h = +z: an unnormalised tiny h would make D's denominator
+    # underflow and turn the masked-out branch's gradient into NaN.
+    h = torch.where(
+        ok.unsqueeze(-1),
+        h,
+        torch.zeros_like(h) + torch.tensor([0.0, 0.0, 1.0], dtype=h.dtype, device=h.device),
+    )
     d = ggx_d(h, alpha)
     zo, zi = wo[..., 2], wi[..., 2]
     den = zi * smith_lambda_term(wo, alpha) + zo * smith_lambda_term(wi, alpha)
@@ -127,7 +134,9 @@ def spec_probability(wo: Tensor, albedo: Tensor, metallic: Tensor) -> Tensor:
     ls = luminance(f)
     ld = luminance((1.0 - metallic).unsqueeze(-1) * albedo)
     tot = ls + ld
-    return torch.where(tot > 0, ls / torch.where(tot > 0, tot, torch.ones_like(tot)), torch.full_like(tot, 0.5))
+    return torch.where(
+        tot > 0, ls / torch.where(tot > 0, tot, torch.ones_like(tot)), torch.full_like(tot, 0.5)
+    )
 
 
 def pdf_bsdf(wo: Tensor, wi: Tensor, albedo: Tensor, roughness: Tensor, metallic: Tensor) -> Tensor:
@@ -154,5 +163,7 @@ def sample_bsdf(
     pdf = pdf_bsdf(wo, wi, albedo, roughness, metallic)
     val = eval_bsdf(wo, wi, albedo, roughness, metallic)
     ok = (pdf > 0).unsqueeze(-1)
-    weight = torch.where(ok, val / torch.where(ok, pdf.unsqueeze(-1), torch.ones_like(val)), torch.zeros_like(val))
+    weight = torch.where(
+        ok, val / torch.where(ok, pdf.unsqueeze(-1), torch.ones_like(val)), torch.zeros_like(val)
+    )
     return wi, pdf, weight

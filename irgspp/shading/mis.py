@@ -72,7 +72,13 @@ def check_counts(counts: Sequence[int]) -> tuple[int, int, int]:
 
 
 def _check_gbuffer(normal, wo, albedo, roughness, metallic) -> tuple[int, ...]:
-    for name, x in (("normal", normal), ("wo", wo), ("albedo", albedo), ("roughness", roughness), ("metallic", metallic)):
+    for name, x in (
+        ("normal", normal),
+        ("wo", wo),
+        ("albedo", albedo),
+        ("roughness", roughness),
+        ("metallic", metallic),
+    ):
         if not isinstance(x, Tensor):
             raise TypeError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
         if not x.is_floating_point():
@@ -98,7 +104,9 @@ def _pixel_ids(pixel: Tensor | None, batch: tuple[int, ...], device) -> Tensor:
             n *= b
         return torch.arange(n, device=device, dtype=torch.int64).reshape(batch)
     if not isinstance(pixel, Tensor) or pixel.is_floating_point() or tuple(pixel.shape) != batch:
-        raise ValueError(f"pixel must be an integer tensor of shape {list(batch)}, got {getattr(pixel, 'shape', pixel)}")
+        raise ValueError(
+            f"pixel must be an integer tensor of shape {list(batch)}, got {getattr(pixel, 'shape', pixel)}"
+        )
     return pixel.to(device=device, dtype=torch.int64)
 
 
@@ -231,7 +239,9 @@ def mis_estimate(
     Differentiable w.r.t. albedo, roughness, metallic (through f·cos) and whatever the light
     callback's radiance depends on (e.g. an env map being learned); normal and wo are constants.
     """
-    out = mis_samples(normal, wo, albedo, roughness, metallic, light, counts, seed, light_sampler, pixel, lobes)
+    out = mis_samples(
+        normal, wo, albedo, roughness, metallic, light, counts, seed, light_sampler, pixel, lobes
+    )
     return out["contrib"].sum(dim=-2)
 
 

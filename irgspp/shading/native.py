@@ -22,7 +22,13 @@ __all__ = ["shade_env_mis", "shade_env_stratified", "mis_sample_debug"]
 def _check(normal, wo, albedo, roughness, metallic, envmap, seed, pixel_offset) -> None:
     from ..envmap import EnvMap
 
-    for name, x in (("normal", normal), ("wo", wo), ("albedo", albedo), ("roughness", roughness), ("metallic", metallic)):
+    for name, x in (
+        ("normal", normal),
+        ("wo", wo),
+        ("albedo", albedo),
+        ("roughness", roughness),
+        ("metallic", metallic),
+    ):
         if not isinstance(x, Tensor):
             raise TypeError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
         if x.dtype != torch.float32:

@@ -68,7 +68,9 @@ def hash_u32(seed, pixel, sample, dim) -> Tensor:
     seed: int or integer tensor in [0, 2^32). pixel: int or int64 tensor >= 0 (< 2^63).
     sample, dim: int or integer tensor in [0, 2^32).
     """
-    return _step(_step(sample_key(seed, pixel), _as_key(sample, "sample") & MASK32), _as_key(dim, "dim") & MASK32)
+    return _step(
+        _step(sample_key(seed, pixel), _as_key(sample, "sample") & MASK32), _as_key(dim, "dim") & MASK32
+    )
 
 
 def pixel_key(seed, pixel) -> Tensor:

@@ -186,6 +186,11 @@ def pdf_ggx_vndf(wo: Tensor, wi: Tensor, alpha: Tensor) -> Tensor:
     okh = hn2 > 0
     hinv = torch.rsqrt(torch.where(okh, hn2, torch.ones_like(hn2)))
     h = _stack(hx * hinv, hy * hinv, hz * hinv)
+    h = torch.where(
+        okh.unsqueeze(-1),
+        h,
+        torch.zeros_like(h) + torch.tensor([0.0, 0.0, 1.0], dtype=h.dtype, device=h.device),
+    )
     d = ggx_d(h, alpha)
     lam = smith_lambda_term(wo, alpha)
     ok = okh & (wo[..., 2] >= MIN_COS) & (wi[..., 2] >= MIN_COS) & (dot3(wo, h) > 0)
@@ -204,7 +209,9 @@ def sample_ggx_vndf(wo: Tensor, alpha: Tensor, u: Tensor) -> tuple[Tensor, Tenso
     # invalid anyway): mirror about +z instead, a direction below the horizon with pdf 0, so the
     # torch and native paths agree exactly.
     up = wo[..., 2:3] >= MIN_COS
-    m = torch.where(up, m, torch.zeros_like(m) + torch.tensor([0.0, 0.0, 1.0], dtype=m.dtype, device=m.device))
+    m = torch.where(
+        up, m, torch.zeros_like(m) + torch.tensor([0.0, 0.0, 1.0], dtype=m.dtype, device=m.device)
+    )
     wi = reflect(wo, m)
     return wi, pdf_ggx_vndf(wo, wi, alpha)
 

@@ -24,14 +24,15 @@ from torch import Tensor
 
 from ..constants import MIN_GGX_ALPHA
 from .bsdf import eval_specular
-from .sampling import ggx_d, pdf_ggx_vndf, sample_ggx_vndf
+from .sampling import ggx_d, sample_ggx_vndf
 
 __all__ = ["fg_table", "fg_lookup", "PrefilteredEnv", "shade_splitsum", "FG_TABLE_SIZE", "FG_TABLE_SAMPLES"]
 
-# 32x32 cells: A and B vary smoothly (bilinear error < 1e-3 away from μ -> 0); 4096
-# low-discrepancy samples per cell give an integration error ~1e-4 (the VNDF weight F G2/G1 <= 1).
+# 32x32 cells: A and B vary smoothly (bilinear error < 1e-3 away from μ -> 0); 1024
+# low-discrepancy samples per cell give an integration error ~1e-3 (the VNDF weight F G2/G1 <= 1;
+# tests/test_bsdf.py compares A + B with brute-force quadrature to 4e-3).
 FG_TABLE_SIZE = 32
-FG_TABLE_SAMPLES = 4096
+FG_TABLE_SAMPLES = 1024
 _GOLDEN_FRAC = (math.sqrt(5.0) - 1.0) / 2.0
 
 
@@ -57,7 +58,9 @@ def _fg_table_cpu(size: int, samples: int) -> Tensor:
         wi, pdf = sample_ggx_vndf(woE, aE.expand(size, samples), u)
         val = eval_specular(woE, wi, f0, aE)  # [R,S,2]
         ok = (pdf > 0).unsqueeze(-1)
-        w = torch.where(ok, val / torch.where(ok, pdf.unsqueeze(-1), torch.ones_like(val)), torch.zeros_like(val))
+        w = torch.where(
+            ok, val / torch.where(ok, pdf.unsqueeze(-1), torch.ones_like(val)), torch.zeros_like(val)
+        )
         rows.append(w.mean(dim=1))
     est = torch.stack(rows)  # [M,R,2]
     bias = est[..., 0]
@@ -65,7 +68,9 @@ def _fg_table_cpu(size: int, samples: int) -> Tensor:
     return torch.stack((scale, bias), dim=-1).contiguous()
 
 
-def fg_table(size: int = FG_TABLE_SIZE, samples: int = FG_TABLE_SAMPLES, device=None, dtype=torch.float32) -> Tensor:
+def fg_table(
+    size: int = FG_TABLE_SIZE, samples: int = FG_TABLE_SAMPLES, device=None, dtype=torch.float32
+) -> Tensor:
     """The split-sum table [size(μ), size(r), 2] (scale A, bias B), cached (float64 build).
 
     Entry [i, j] is at μ = (i + 0.5)/size, roughness j/(size - 1).
@@ -92,7 +97,9 @@ def fg_lookup(mu: Tensor, roughness: Tensor, table: Tensor | None = None) -> tup
     fy = (y - y0).unsqueeze(-1)
     i0, j0 = x0.long(), y0.long()
     t = table.to(mu.dtype)
-    v = (t[i0, j0] * (1 - fx) + t[i0 + 1, j0] * fx) * (1 - fy) + (t[i0, j0 + 1] * (1 - fx) + t[i0 + 1, j0 + 1] * fx) * fy
+    v = (t[i0, j0] * (1 - fx) + t[i0 + 1, j0] * fx) * (1 - fy) + (
+        t[i0, j0 + 1] * (1 - fx) + t[i0 + 1, j0 + 1] * fx
+    ) * fy
     return v[..., 0], v[..., 1]
 
 
@@ -145,14 +152,18 @@ class PrefilteredEnv:
     Rebuild after the map changes (cheap: a few small matmuls; weights are cached).
     """
 
-    def __init__(self, envmap, levels: int = 6, min_height: int = 8, max_height: int = 32, irradiance_height: int = 16):
+    def __init__(
+        self, envmap, levels: int = 6, min_height: int = 8, max_height: int = 32, irradiance_height: int = 16
+    ):
         from ..envmap import EnvMap
 
         if not isinstance(envmap, EnvMap):
             raise TypeError(f"envmap must be an EnvMap, got {type(envmap).__name__}")
         if not (isinstance(levels, int) and levels >= 2):
             raise ValueError(f"levels must be an int >= 2, got {levels!r}")
-        if not (isinstance(min_height, int) and isinstance(max_height, int) and 2 <= min_height <= max_height):
+        if not (
+            isinstance(min_height, int) and isinstance(max_height, int) and 2 <= min_height <= max_height
+        ):
             raise ValueError(f"need 2 <= min_height <= max_height, got {min_height!r}, {max_height!r}")
         self.roughness_levels = [k / (levels - 1) for k in range(levels)]
         dev = str(envmap.device)
@@ -167,7 +178,9 @@ class PrefilteredEnv:
         hs = 2 * irradiance_height
         src = envmap.resampled(hs, 2 * hs)
         wgt = _irradiance_weights(irradiance_height, hs, dev).to(envmap.dtype)
-        self.irradiance = EnvMap((wgt @ src.data.reshape(-1, 3)).reshape(irradiance_height, 2 * irradiance_height, 3))
+        self.irradiance = EnvMap(
+            (wgt @ src.data.reshape(-1, 3)).reshape(irradiance_height, 2 * irradiance_height, 3)
+        )
 
     def lookup_specular(self, dirs: Tensor, roughness: Tensor) -> Tensor:
         """Prefiltered radiance in reflection directions dirs [..., 3] at roughness [...] -> [..., 3]

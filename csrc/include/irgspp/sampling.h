@@ -112,7 +112,8 @@ IRGS_HD float pdf_ggx_vndf(Vec3 wo, Vec3 wi, float alpha) {
 }
 
 IRGS_HD Vec3 sample_ggx_vndf(Vec3 wo, float alpha, float u0, float u1, float* pdf) {
-  const Vec3 m = sample_ggx_vndf_normal(wo, alpha, u0, u1);
+  // Below the horizon: mirror about +z (invalid, pdf 0), as in torch.
+  const Vec3 m = wo.z >= MIN_COS ? sample_ggx_vndf_normal(wo, alpha, u0, u1) : make_vec3(0.0f, 0.0f, 1.0f);
   const Vec3 wi = reflect(wo, m);
   if (pdf) *pdf = pdf_ggx_vndf(wo, wi, alpha);
   return wi;
