@@ -43,5 +43,35 @@ SPLAT_T_MIN = 1e-4
 # is seen edge-on.
 SPLAT_LOWPASS_INV_SQ = 2.0
 
+# --- raster (irgspp/raster) ---
+# Splats whose centre depth is outside (near, far) are culled (2DGS: z <= 0.2 is culled). The
+# same two planes map depth to m = far/(far-near)·(1 - near/z) in [0, 1) for the 2DGS
+# depth-distortion term, so the term is scale-aware like 2DGS's (which uses near 0.2, far 100).
+SPLAT_NEAR_PLANE = 0.2
+SPLAT_FAR_PLANE = 100.0
+# Median depth is the depth of the splat at which transmittance falls through this (2DGS).
+SPLAT_MEDIAN_T = 0.5
+
 # Probability densities below this are treated as zero (invalid sample): weight and pdf are 0.
 MIN_PDF = 1e-12
+
+# Environment-map sampling: pdf per solid angle = pdf_uv / (2π² sin θ). Below this sin θ (within
+# ~1e-7 rad of a pole) the ratio exceeds ~1e6·pdf_uv and float32 products with it lose meaning;
+# such directions carry a vanishing share of the sphere, so their pdf is 0 (an invalid sample).
+ENV_MIN_SIN_THETA = 1e-7
+
+# --- denoise (cross-bilateral filter, paper Eq. 7) ---
+# B3-spline a-trous taps h = [1/16, 1/4, 3/8, 1/4, 1/16] (SVGF): centre, first and second neighbour.
+DENOISE_B3_CENTER = 3.0 / 8.0
+DENOISE_B3_NEAR = 1.0 / 4.0
+DENOISE_B3_FAR = 1.0 / 16.0
+# The depth term's epsilon, relative to the centre depth: exp(-|z(p)-z(q)| / (sigma_z |grad z(p).(p-q)|
+# + eps z(p))). Relative so the term stays scale-invariant (scene units do not matter). 1e-3 z is about
+# one pixel footprint for a ~60 degree, 800 px camera: a fronto-parallel plane (grad z = 0) still
+# accepts the sub-footprint second-order depth changes of a gently curved surface, and float32 depth
+# rounding (~1e-7 z) is far below it.
+DENOISE_DEPTH_EPS_REL = 1e-3
+# Demodulation divides radiance by max(albedo, eps): below 1% reflectance the parts of the radiance
+# that are not proportional to albedo (specular, noise) would be amplified by more than 100x and
+# spread into the neighbours. Re-modulation multiplies by the same max(albedo, eps): exact round trip.
+DENOISE_ALBEDO_EPS = 1e-2

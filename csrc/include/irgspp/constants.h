@@ -21,6 +21,20 @@ constexpr float SPLAT_MAX_ALPHA = 0.99f;
 constexpr float SPLAT_T_MIN = 1e-4f;
 constexpr float SPLAT_LOWPASS_INV_SQ = 2.0f;
 
+// raster
+constexpr float SPLAT_NEAR_PLANE = 0.2f;
+constexpr float SPLAT_FAR_PLANE = 100.0f;
+constexpr float SPLAT_MEDIAN_T = 0.5f;
+
 constexpr float MIN_PDF = 1e-12f;
+
+constexpr float ENV_MIN_SIN_THETA = 1e-7f;
+
+// denoise (cross-bilateral filter, paper Eq. 7)
+constexpr float DENOISE_B3_CENTER = 3.0f / 8.0f;
+constexpr float DENOISE_B3_NEAR = 1.0f / 4.0f;
+constexpr float DENOISE_B3_FAR = 1.0f / 16.0f;
+constexpr float DENOISE_DEPTH_EPS_REL = 1e-3f;
+constexpr float DENOISE_ALBEDO_EPS = 1e-2f;
 
 }  // namespace irgspp
