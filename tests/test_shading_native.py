@@ -1,5 +1,6 @@
 """Native shading ops vs the torch estimator, per sample and per pixel, with the same RNG stream."""
 
+import math
 import os
 import re
 
@@ -77,9 +78,12 @@ def test_uniform_and_black_env():
 
 
 def test_env_constants_mirror_python():
+    # Constants of env_sampling.h that mirror private values of irgspp/envmap.py.
     text = open(os.path.join(ROOT, "csrc", "include", "irgspp", "env_sampling.h")).read()
-    val = float(re.search(r"ENV_MIN_SIN_THETA = ([0-9.e+-]+)f;", text).group(1))
-    assert val == envmod.ENV_MIN_SIN_THETA
+    one = float(re.search(r"ENV_ONE_MINUS_EPS = ([0-9.e+-]+)f;", text).group(1))
+    assert torch.tensor(one, dtype=torch.float32).item() == envmod._ONE_MINUS_EPS
+    two_pi_sq = float(re.search(r"ENV_TWO_PI_SQ = ([0-9.e+-]+)f;", text).group(1))
+    assert torch.tensor(two_pi_sq, dtype=torch.float32).item() == torch.tensor(2.0 * math.pi**2).item()
 
 
 def test_native_env_samples_chi2(sun_env):
