@@ -93,8 +93,9 @@ def test_converges_to_brute_force_reference_1e6(env_name):
 
 @pytest.mark.xfail(
     strict=False,
-    reason="measured ratio ~0.6 at 16 spp with random normals/views (reference = 4x512-sample MIS, itself "
-    "noisy for glossy lobes reflecting the sun); the issue's Goal is not established yet",
+    reason="here (256 px, 64x128 map, reference 4x512-spp MIS) the ratio measures ~0.6, while "
+    "benchmarks/error_vs_time.py (1024 px, 128x256 map, 8192-spp reference) measures 0.076 at Nr=16; "
+    "heavy-tailed stratified errors make a small test unstable - open",
 )
 def test_goal_mis_quarter_of_stratified_rmse_glossy_sun():
     env = _env("sunrise", 64)
