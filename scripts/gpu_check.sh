@@ -46,7 +46,7 @@ done
 mkdir -p benchmarks/results
 for b in ${BENCH:-$(ls benchmarks/bench_*.py 2>/dev/null | xargs -n1 basename | sed 's/\.py$//')}; do
   echo "== $b ($(date -u +%FT%TZ))"
-  $PY "benchmarks/$b.py" --out "benchmarks/results/$b.json" 2>&1
+  timeout "${BENCH_TIMEOUT:-600}" $PY "benchmarks/$b.py" --out "benchmarks/results/$b.json" 2>&1 || echo "$b: exit $?"
 done | tee "$OUTDIR/bench.log"
 tar cf "$OUTDIR/results.tar" benchmarks/results
 exit "$trc"
