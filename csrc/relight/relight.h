@@ -1,0 +1,157 @@
+// Fused relighting kernel: per pixel, MIS (or stratified) samples at the G-buffer point, ONE
+// closest-hit query against the mesh BVH per sample, split-sum shading of the hit (no recursion),
+// direct and indirect accumulated separately. Launchers take raw pointers (no torch); the CPU
+// (OpenMP) and CUDA (one thread per pixel) loops call the same relight_pixel below.
+//
+// Per sample s (recipe of irgspp/mis.h): smp = mis_draw(sp, counts, env sampler, s); a ray from
+// x + ray_offset * n along smp.dir (n the normalised G-buffer normal); a miss sees the env map
+// (visibility 1) -> direct; a hit interpolates the vertex attributes [albedo(3), roughness,
+// metallic, normal(3)] with the barycentrics, orients the normal toward the ray's origin and
+// shades with splitsum_shade under the same map -> indirect. Contributions come from
+// mis_contribution_from; the diffuse-lobe part (eval_diffuse) is accumulated too, for the denoiser.
+#pragma once
+
+#include <cstdint>
+
+#include "irgspp/bsdf.h"
+#include "irgspp/bvh.h"
+#include "irgspp/env_sampling.h"
+#include "irgspp/mis.h"
+#include "irgspp/splitsum.h"
+
+namespace irgspp {
+
+// Vertex attribute layout of the mesh: albedo rgb, roughness, metallic, normal xyz.
+constexpr int RELIGHT_VERTEX_ATTRS = 8;
+
+struct RelightArgs {
+  // G-buffer, P = H * W pixels, row-major.
+  const float* position;   // [P,3] world
+  const float* normal;     // [P,3] world (normalised inside)
+  const float* wo;         // [P,3] world, toward the viewer
+  const float* albedo;     // [P,3]
+  const float* roughness;  // [P]
+  const float* metallic;   // [P]
+  const uint8_t* mask;     // [P] 1 = shade, 0 = skip (outputs 0)
+  int64_t H, W;
+  // Mesh: BVH + faces [F,3] int32 + vertex attributes [V,8]; bvh.num_prims = 0 means no mesh.
+  MeshBvhView bvh;
+  const int32_t* faces;
+  const float* vattr;
+  // Light.
+  EnvMapView env;
+  EnvSamplerView sampler;  // read only when counts.n_light > 0
+  SplitSumView splitsum;
+  MisCounts counts;
+  int stratified_n;  // > 0: stratified uniform-hemisphere baseline with this many samples
+  int strat_theta, strat_phi;
+  float strat_w;
+  uint32_t seed;
+  int64_t pixel_offset;  // RNG pixel id of pixel p is pixel_offset + p
+  float ray_offset;      // world units along n
+};
+
+struct RelightOut {
+  float* direct;    // [P,3]
+  float* indirect;  // [P,3]
+  float* diffuse;   // [P,3] diffuse-lobe part of direct + indirect
+};
+
+void relight_cpu(const RelightArgs& a, const RelightOut& o);
+#ifdef IRGSPP_WITH_CUDA
+void relight_cuda(const RelightArgs& a, const RelightOut& o, void* stream);
+#endif
+
+IRGS_HD Vec3 relight_load3(const float* p, int64_t i) { return make_vec3(p[3 * i], p[3 * i + 1], p[3 * i + 2]); }
+
+// Incident radiance along (o, d): env on a miss, split-sum of the hit otherwise; *hit_out tells which.
+IRGS_HD Vec3 relight_incident(const RelightArgs& a, Vec3 o, Vec3 d, bool* hit_out) {
+  MeshHit h;
+  if (a.bvh.num_prims <= 0 || !closest_hit(a.bvh, o, d, 0.0f, INFINITY, &h)) {
+    *hit_out = false;
+    return env_lookup(a.env, d);
+  }
+  *hit_out = true;
+  const int64_t f = h.face;
+  const int64_t i0 = a.faces[3 * f], i1 = a.faces[3 * f + 1], i2 = a.faces[3 * f + 2];
+  const float w0 = 1.0f - h.b1 - h.b2;
+  float v[RELIGHT_VERTEX_ATTRS];
+  const float* p0 = a.vattr + RELIGHT_VERTEX_ATTRS * i0;
+  const float* p1 = a.vattr + RELIGHT_VERTEX_ATTRS * i1;
+  const float* p2 = a.vattr + RELIGHT_VERTEX_ATTRS * i2;
+  for (int k = 0; k < RELIGHT_VERTEX_ATTRS; ++k) v[k] = (w0 * p0[k] + h.b1 * p1[k]) + h.b2 * p2[k];
+  const Vec3 wo_h = make_vec3(-d.x, -d.y, -d.z);
+  Vec3 n = safe_normalize(make_vec3(v[5], v[6], v[7]));
+  if (dot(n, wo_h) < 0.0f) n = -n;  // two-sided: baked normals of open / TSDF meshes may face away
+  return splitsum_shade(a.splitsum, n, wo_h, make_vec3(v[0], v[1], v[2]), v[3], v[4]);
+}
+
+struct RelightAcc {
+  Vec3 direct, indirect, diffuse;
+};
+
+template <class LightSampler>
+IRGS_HD RelightAcc relight_mis(const RelightArgs& a, const ShadingPoint& sp, Vec3 origin, const LightSampler& ls) {
+  RelightAcc acc{make_vec3(0.0f, 0.0f, 0.0f), make_vec3(0.0f, 0.0f, 0.0f), make_vec3(0.0f, 0.0f, 0.0f)};
+  const int n = a.counts.total();
+  for (int s = 0; s < n; ++s) {
+    const MisSample smp = mis_draw(sp, a.counts, ls, s);
+    if (!(smp.weight > 0.0f)) continue;
+    bool hit;
+    const Vec3 L = relight_incident(a, origin, smp.dir, &hit);
+    const Vec3 c = mis_contribution_from(sp, smp, L, 1.0f);
+    if (hit) acc.indirect += c;
+    else acc.direct += c;
+    acc.diffuse += eval_diffuse(sp.mat, sp.wo, smp.local) * (L * smp.weight);
+  }
+  return acc;
+}
+
+struct RelightTracedRadiance {
+  const RelightArgs* a;
+  Vec3 origin;
+  bool* hit;
+  IRGS_HD Vec3 operator()(Vec3 d, float* visibility) const {
+    *visibility = 1.0f;
+    return relight_incident(*a, origin, d, hit);
+  }
+};
+
+IRGS_HD void relight_pixel(const RelightArgs& a, const RelightOut& o, int64_t p) {
+  RelightAcc acc{make_vec3(0.0f, 0.0f, 0.0f), make_vec3(0.0f, 0.0f, 0.0f), make_vec3(0.0f, 0.0f, 0.0f)};
+  if (a.mask[p]) {
+    const ShadingPoint sp =
+        make_shading_point(relight_load3(a.normal, p), relight_load3(a.wo, p), relight_load3(a.albedo, p),
+                           a.roughness[p], a.metallic[p], a.seed, static_cast<uint64_t>(a.pixel_offset + p));
+    // Every f cos is 0 below this (mis_estimate_pixel skips the same pixels).
+    if (sp.wo.z >= MIN_COS) {
+      const Vec3 origin = relight_load3(a.position, p) + sp.frame.n * a.ray_offset;
+      if (a.stratified_n > 0) {
+        bool hit = false;
+        const RelightTracedRadiance rad{&a, origin, &hit};
+        for (int s = 0; s < a.stratified_n; ++s) {
+          const Vec3 c = stratified_contribution(sp, s, a.strat_theta, a.strat_phi, a.strat_w, rad);
+          if (hit) acc.indirect += c;
+          else acc.direct += c;
+          hit = false;
+        }
+        // The stratified baseline is only used for error-vs-time curves: no diffuse split.
+      } else if (a.counts.n_light > 0) {
+        acc = relight_mis(a, sp, origin, EnvLightSampler{a.sampler});
+      } else {
+        acc = relight_mis(a, sp, origin, NoLightSampler{});
+      }
+    }
+  }
+  o.direct[3 * p] = acc.direct.x;
+  o.direct[3 * p + 1] = acc.direct.y;
+  o.direct[3 * p + 2] = acc.direct.z;
+  o.indirect[3 * p] = acc.indirect.x;
+  o.indirect[3 * p + 1] = acc.indirect.y;
+  o.indirect[3 * p + 2] = acc.indirect.z;
+  o.diffuse[3 * p] = acc.diffuse.x;
+  o.diffuse[3 * p + 1] = acc.diffuse.y;
+  o.diffuse[3 * p + 2] = acc.diffuse.z;
+}
+
+}  // namespace irgspp

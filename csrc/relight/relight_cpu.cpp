@@ -1,0 +1,12 @@
+#include "relight.h"
+
+namespace irgspp {
+
+void relight_cpu(const RelightArgs& a, const RelightOut& o) {
+  const int64_t P = a.H * a.W;
+  // Dynamic chunks: background rows cost nothing, object rows cost S ray queries per pixel.
+#pragma omp parallel for schedule(dynamic, 64)
+  for (int64_t p = 0; p < P; ++p) relight_pixel(a, o, p);
+}
+
+}  // namespace irgspp
