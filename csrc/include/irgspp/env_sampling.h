@@ -14,8 +14,6 @@
 
 namespace irgspp {
 
-// Mirrors irgspp.envmap.ENV_MIN_SIN_THETA (reason there; tests/test_shading_native.py checks it).
-constexpr float ENV_MIN_SIN_THETA = 1e-7f;
 // Largest float32 below 1 (envmap._ONE_MINUS_EPS).
 constexpr float ENV_ONE_MINUS_EPS = 0.99999994039535522461f;
 // 2 pi^2 rounded to float32, as torch multiplies the Python double constant into float32.
