@@ -8,7 +8,8 @@
 // (visibility 1) -> direct; a hit interpolates the vertex attributes [albedo(3), roughness,
 // metallic, normal(3)] with the barycentrics, orients the normal toward the ray's origin and
 // shades with splitsum_shade under the same map -> indirect. Contributions come from
-// mis_contribution_from; the diffuse-lobe part (eval_diffuse) is accumulated too, for the denoiser.
+// mis_contribution_from; the diffuse-lobe part (eval_diffuse) is accumulated too (all samples, and
+// misses only), for the denoiser and for comparisons with a Lambertian reference renderer.
 #pragma once
 
 #include <cstdint>
@@ -55,6 +56,7 @@ struct RelightOut {
   float* direct;    // [P,3]
   float* indirect;  // [P,3]
   float* diffuse;   // [P,3] diffuse-lobe part of direct + indirect
+  float* direct_diffuse;  // [P,3] diffuse-lobe part of direct (what Mitsuba's `diffuse` + `direct` renders)
 };
 
 void relight_cpu(const RelightArgs& a, const RelightOut& o);
@@ -87,12 +89,23 @@ IRGS_HD Vec3 relight_incident(const RelightArgs& a, Vec3 o, Vec3 d, bool* hit_ou
 }
 
 struct RelightAcc {
-  Vec3 direct, indirect, diffuse;
+  Vec3 direct, indirect, diffuse, direct_diffuse;
 };
+
+IRGS_HD RelightAcc relight_zero() {
+  const Vec3 z = make_vec3(0.0f, 0.0f, 0.0f);
+  return RelightAcc{z, z, z, z};
+}
+
+IRGS_HD void relight_store(float* out, int64_t p, Vec3 v) {
+  out[3 * p] = v.x;
+  out[3 * p + 1] = v.y;
+  out[3 * p + 2] = v.z;
+}
 
 template <class LightSampler>
 IRGS_HD RelightAcc relight_mis(const RelightArgs& a, const ShadingPoint& sp, Vec3 origin, const LightSampler& ls) {
-  RelightAcc acc{make_vec3(0.0f, 0.0f, 0.0f), make_vec3(0.0f, 0.0f, 0.0f), make_vec3(0.0f, 0.0f, 0.0f)};
+  RelightAcc acc = relight_zero();
   const int n = a.counts.total();
   for (int s = 0; s < n; ++s) {
     const MisSample smp = mis_draw(sp, a.counts, ls, s);
@@ -100,9 +113,14 @@ IRGS_HD RelightAcc relight_mis(const RelightArgs& a, const ShadingPoint& sp, Vec
     bool hit;
     const Vec3 L = relight_incident(a, origin, smp.dir, &hit);
     const Vec3 c = mis_contribution_from(sp, smp, L, 1.0f);
-    if (hit) acc.indirect += c;
-    else acc.direct += c;
-    acc.diffuse += eval_diffuse(sp.mat, sp.wo, smp.local) * (L * smp.weight);
+    const Vec3 cd = eval_diffuse(sp.mat, sp.wo, smp.local) * (L * smp.weight);
+    if (hit) {
+      acc.indirect += c;
+    } else {
+      acc.direct += c;
+      acc.direct_diffuse += cd;
+    }
+    acc.diffuse += cd;
   }
   return acc;
 }
@@ -118,7 +136,7 @@ struct RelightTracedRadiance {
 };
 
 IRGS_HD void relight_pixel(const RelightArgs& a, const RelightOut& o, int64_t p) {
-  RelightAcc acc{make_vec3(0.0f, 0.0f, 0.0f), make_vec3(0.0f, 0.0f, 0.0f), make_vec3(0.0f, 0.0f, 0.0f)};
+  RelightAcc acc = relight_zero();
   if (a.mask[p]) {
     const ShadingPoint sp =
         make_shading_point(relight_load3(a.normal, p), relight_load3(a.wo, p), relight_load3(a.albedo, p),
@@ -143,15 +161,10 @@ IRGS_HD void relight_pixel(const RelightArgs& a, const RelightOut& o, int64_t p)
       }
     }
   }
-  o.direct[3 * p] = acc.direct.x;
-  o.direct[3 * p + 1] = acc.direct.y;
-  o.direct[3 * p + 2] = acc.direct.z;
-  o.indirect[3 * p] = acc.indirect.x;
-  o.indirect[3 * p + 1] = acc.indirect.y;
-  o.indirect[3 * p + 2] = acc.indirect.z;
-  o.diffuse[3 * p] = acc.diffuse.x;
-  o.diffuse[3 * p + 1] = acc.diffuse.y;
-  o.diffuse[3 * p + 2] = acc.diffuse.z;
+  relight_store(o.direct, p, acc.direct);
+  relight_store(o.indirect, p, acc.indirect);
+  relight_store(o.diffuse, p, acc.diffuse);
+  relight_store(o.direct_diffuse, p, acc.direct_diffuse);
 }
 
 }  // namespace irgspp
