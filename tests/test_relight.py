@@ -58,10 +58,10 @@ def test_native_matches_torch_per_pixel():
         d = (a[k] - b[k]).abs()
         scale = b[k].abs().max()
         # Same samples and hits; float32 rounding of directions, pdfs and the split-sum lookups
-        # (different operation grouping in torch) differ by a few ulps relative to the values.
-        # A sample whose direction lands on a BVH box/triangle edge could flip hit/miss, so we
-        # bound the per-pixel error for 99.5% of pixels and the mean difference tightly.
-        tol = 1e-4 * scale + 1e-6
+        # (different operation grouping in torch) differ by a few ulps (measured: max 3.5e-6 of
+        # the image maximum). A sample whose direction lands on a BVH box/triangle edge could flip
+        # hit/miss, so we bound the per-pixel error for 99.5% of pixels and the mean tightly.
+        tol = 2e-5 * scale + 1e-7
         frac = (d.amax(-1) <= tol).float().mean()
         assert frac >= 0.995, (
             f"{k}: only {float(frac):.4f} of pixels within {float(tol):.2e}, max {float(d.max())}"
