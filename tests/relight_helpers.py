@@ -71,7 +71,9 @@ def sphere_on_plane(subdiv: int = 3, plane_cells: int = 4, bumps: float = 0.0):
     vp, fp = ground_quad(4.0, -1.0 - (bumps if bumps > 0 else 0.0), plane_cells)
     v = torch.cat([vs, vp]).float()
     f = torch.cat([fs, fp + vs.shape[0]])
-    is_sphere = torch.cat([torch.ones(vs.shape[0], dtype=torch.bool), torch.zeros(vp.shape[0], dtype=torch.bool)])
+    is_sphere = torch.cat(
+        [torch.ones(vs.shape[0], dtype=torch.bool), torch.zeros(vp.shape[0], dtype=torch.bool)]
+    )
     return v, f, is_sphere
 
 
@@ -97,7 +99,9 @@ def sky_sun_env(h: int = 32, sun: float = 0.0, sun_dir=(0.5, 0.3, 0.8)) -> EnvMa
     return EnvMap(sky.float().contiguous())
 
 
-def look_camera(width: int, height: int, eye=(3.2, -3.6, 2.0), target=(0.0, 0.0, -0.3), fov_deg: float = 40.0):
+def look_camera(
+    width: int, height: int, eye=(3.2, -3.6, 2.0), target=(0.0, 0.0, -0.3), fov_deg: float = 40.0
+):
     return Camera.look_at(eye=eye, target=target, up=(0.0, 0.0, 1.0), fov_x=math.radians(fov_deg),
                           width=width, height=height)  # fmt: skip
 
@@ -108,6 +112,8 @@ def vertex_materials(v: torch.Tensor, is_sphere: torch.Tensor, seed: int = 0):
     ph = torch.rand(3, 3, generator=g) * 6.0
     vv = v.double()
     albedo = 0.35 + 0.3 * torch.sin(vv @ ph.double()).float()
-    rough = torch.where(is_sphere, 0.25 + 0.2 * torch.sin(2.0 * vv[:, 0]).float(), torch.full((v.shape[0],), 0.7))
+    rough = torch.where(
+        is_sphere, 0.25 + 0.2 * torch.sin(2.0 * vv[:, 0]).float(), torch.full((v.shape[0],), 0.7)
+    )
     metal = torch.where(is_sphere, (0.5 + 0.5 * torch.sin(3.0 * vv[:, 2]).float()), torch.zeros(v.shape[0]))
     return albedo.clamp(0.02, 0.98), rough.clamp(0.02, 1.0), metal.clamp(0.0, 1.0)
