@@ -242,10 +242,15 @@ def main() -> None:
                "foreground_pixels": fg, "bvh_build_ms": t_bvh * 1e3, "env_prep_ms": t_env * 1e3},
         error_vs_time=curves, goals=goals,
     )  # fmt: skip
-    _plot(curves, out_path or os.path.join("benchmarks", "results", "relight.json"), doc["device"])
+    _plot(
+        curves,
+        out_path or os.path.join("benchmarks", "results", "relight.json"),
+        doc["device"],
+        goals["reference"],
+    )
 
 
-def _plot(curves, json_path: str, device: str) -> None:
+def _plot(curves, json_path: str, device: str, reference: str) -> None:
     try:
         import matplotlib
 
@@ -264,7 +269,7 @@ def _plot(curves, json_path: str, device: str) -> None:
                 ax.annotate(str(x["spp"]), (x["ms"], x["psnr"]), fontsize=6)
     ax.set_xscale("log")
     ax.set_xlabel("shade + denoise time per frame (ms)")
-    ax.set_ylabel("PSNR vs 4096-spp reference (dB)")
+    ax.set_ylabel(f"PSNR (dB) vs reference ({reference})", fontsize=8)
     ax.set_title(f"relighting error vs time ({device})", fontsize=8)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=7)

@@ -258,7 +258,11 @@ class RelightMesh:
         return self.vertices.device
 
     def diagonal(self) -> float:
-        return float((self.vertices.max(0).values - self.vertices.min(0).values).norm())
+        """Bounding-box diagonal (cached: it sets the default ray offset, and a device sync per
+        frame would cost more than the reduction)."""
+        if "_diag" not in self.__dict__:
+            self._diag = float((self.vertices.max(0).values - self.vertices.min(0).values).norm())
+        return self._diag
 
     def tracer(self, kind: str):
         from ..tracing import MeshTracer
@@ -523,9 +527,7 @@ def _const_light(values: tuple[Tensor, Tensor]):
 def _shade_torch(gb, mesh, env, counts, n_strat, seed, off, pixel_offset):
     h, w = gb.shape
     dev = gb.device
-    out = {
-        k: torch.zeros(h * w, 3, dtype=torch.float32, device=dev) for k in _SHADED
-    }
+    out = {k: torch.zeros(h * w, 3, dtype=torch.float32, device=dev) for k in _SHADED}
     idx = gb.mask.reshape(-1).nonzero().squeeze(-1)
     s = n_strat or sum(counts)
     chunk = max(1, _TORCH_RAYS_PER_CHUNK // s)
