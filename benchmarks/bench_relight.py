@@ -178,6 +178,17 @@ def main() -> None:
             })  # fmt: skip
             print(rows[-1], flush=True)
 
+    if device.type == "cpu":
+        # The torch estimator path (previews; traces with the mesh's query tracer), same G-buffer, 16 spp.
+        t_torch = time_fn(
+            lambda: shade_gbuffer(gb, mesh, env, (8, 4, 4), seed=0, backend="torch"), device, 0, 1
+        )
+        ms = t_torch["median_ms"]
+        rows.append({"spp": 16, "counts": "8/4/4 torch", "denoise": False, "res": res, "raster_ms": t_raster,
+                     "shade_ms": ms, "denoise_ms": 0.0, "finish_ms": 0.0, "total_ms": t_raster + ms,
+                     "fps": 1e3 / (t_raster + ms), "Mrays_per_s": fg * 16 / (ms * 1e3)})  # fmt: skip
+        print(rows[-1], flush=True)
+
     # ---- error vs time (shading + denoise on a fixed G-buffer) ----
     eres = 64 if quick else res
     ecam = look_camera(eres, eres, eye=(2.6, -2.9, 1.5), target=(0.0, 0.0, -0.2), fov_deg=45.0).to(device)

@@ -70,8 +70,9 @@ RAY_OFFSET_REL = 2e-3
 MIN_ALPHA = 1e-3
 # Vertex attribute layout of the mesh (RELIGHT_VERTEX_ATTRS in csrc/relight/relight.h).
 VERTEX_ATTRS = 8
-# Torch path: rays traced per chunk (pixels per chunk = this / S), bounding memory to ~100 MB.
-_TORCH_RAYS_PER_CHUNK = 1 << 17
+# Torch path: rays per chunk (pixels per chunk = this / S): ~15 MB of temporaries, which stay in
+# cache; 8x larger chunks ran 6x slower on CPU (measured at 128², 16 spp).
+_TORCH_RAYS_PER_CHUNK = 1 << 14
 _BACKENDS = ("auto", "native", "torch")
 # Outputs of shade_gbuffer.
 _SHADED = ("direct", "indirect", "diffuse", "direct_diffuse")
