@@ -181,9 +181,8 @@ class RelightMesh:
     """The mesh seen by secondary rays, with per-vertex materials.
 
     vertices [V,3] float, faces [F,3] int (F ≥ 1); albedo [V,3], roughness [V], metallic [V];
-    normals [V,3] (default: area-weighted vertex normals). ``tracer(kind)`` builds (and caches) a
-    MeshTracer with vertex_attrs [V,8] = albedo, roughness, metallic, normal: kind "native" ("cuda"
-    / "cpu" BVH, whose arrays the fused kernel reads) or "query" ("auto": Embree on CPU).
+    normals [V,3] (default: area-weighted vertex normals). ``tracer(kind)`` builds (and caches)
+    MeshTracers with vertex_attrs [V,8] = albedo, roughness, metallic, normal.
     """
 
     def __init__(
@@ -266,22 +265,31 @@ class RelightMesh:
         return self._diag
 
     def tracer(self, kind: str):
+        """The MeshTracer for ``kind``: "native" (the "cuda" / "cpu" BVH the fused kernel reads) or
+        "query" (MeshTracer's "auto": the CUDA BVH on a GPU, Embree on CPU when installed), built
+        once per backend. Setting ``_tracers["query"]`` overrides the query tracer."""
         from ..tracing import MeshTracer
 
-        if kind not in self._tracers:
-            if kind == "native":
-                backend = "cpu" if self.device.type == "cpu" else "cuda"
-                q = self._tracers.get("query")
-                if q is not None and q.backend == backend:
-                    self._tracers[kind] = q
-                else:
-                    self._tracers[kind] = MeshTracer(
-                        self.vertices, self.faces, backend=backend, vertex_attrs=self.attrs
-                    )
-            else:
-                self._tracers[kind] = self._tracers.get("native") or MeshTracer(
-                    self.vertices, self.faces, backend="auto", vertex_attrs=self.attrs
-                )
+        if kind not in ("native", "query"):
+            raise ValueError(f"kind must be 'native' or 'query', got {kind!r}")
+        if kind in self._tracers:
+            return self._tracers[kind]
+        gpu = self.device.type != "cpu"
+        backend = ("cuda" if gpu else "cpu") if kind == "native" else ("cuda" if gpu else None)
+        if backend is None:
+            try:
+                import embreex.rtcore_scene  # noqa: F401
+
+                backend = "embree"
+            except ImportError:
+                backend = "cpu"
+        other = self._tracers.get("query" if kind == "native" else "native")
+        if other is not None and other.backend == backend:
+            self._tracers[kind] = other
+        else:
+            self._tracers[kind] = MeshTracer(
+                self.vertices, self.faces, backend=backend, vertex_attrs=self.attrs
+            )
         return self._tracers[kind]
 
     def native_arrays(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
