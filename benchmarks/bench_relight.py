@@ -34,6 +34,7 @@ from irgspp.gaussians import Gaussians2D  # noqa: E402
 from irgspp.render.relight import (  # noqa: E402
     RelightEnv,
     RelightMesh,
+    default_denoise_iterations,
     finish,
     gbuffer_from_gaussians,
     shade_gbuffer,
@@ -229,6 +230,13 @@ def main() -> None:
         mode: psnr(finish(egb, o16, True, mode, expo).radiance, ref_img, m)
         for mode in ("demodulate", "plain")
     }
+    # À-trous depth sweep (the default follows default_denoise_iterations(H, W)).
+    sweep = {}
+    for spp_s, counts_s in ((16, (8, 4, 4)), (32, (16, 8, 8))):
+        o_s = shade_gbuffer(egb, mesh, env, counts_s, seed=1)
+        for it in (2, 3, 4, 5, 6):
+            r_s = finish(egb, o_s, True, "demodulate", expo, denoise_options={"iterations": it})
+            sweep[f"{spp_s}spp_iter{it}"] = psnr(r_s.radiance, ref_img, m)
 
     def get(method, spp, dn):
         return next(
@@ -243,6 +251,8 @@ def main() -> None:
         f"psnr_{top}spp": get("mis", top, False),
         f"psnr_{top}spp_denoised": get("mis", top, True),
         "psnr_16spp_denoise_demodulate_vs_plain": demod,
+        "denoise_iterations_default": default_denoise_iterations(eres, eres),
+        "psnr_denoise_iteration_sweep": sweep,
         "reference": f"{ref_passes} x {ref_spp} spp at {eres}x{eres}",
     }
     print(goals, flush=True)

@@ -232,6 +232,8 @@ def test_validation_errors():
         RelightMesh(
             torch.zeros(3, 3), torch.tensor([[0, 1, 3]]), torch.ones(3, 3), torch.ones(3), torch.zeros(3)
         )
+    with pytest.raises(ValueError, match="denoise_options"):
+        finish(gb, shade_gbuffer(gb, mesh, env, 4, backend="torch"), denoise_options={"sigma": 1.0})
     with pytest.raises(ValueError, match="exposure"):
         finish(gb, shade_gbuffer(gb, mesh, env, 4, backend="torch"), denoise=False, exposure=float("nan"))
 

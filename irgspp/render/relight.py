@@ -58,6 +58,8 @@ __all__ = [
     "RAY_OFFSET_REL",
     "MIN_ALPHA",
     "VERTEX_ATTRS",
+    "DENOISE_FOOTPRINT_FRAC",
+    "default_denoise_iterations",
 ]
 
 # Secondary rays start at x + offset·n with offset = RAY_OFFSET_REL × the mesh's bounding-box
@@ -609,6 +611,20 @@ class RelightResult:
 
 
 _DENOISE_MODES = ("demodulate", "plain")
+_DENOISE_KEYS = frozenset(("mode", "iterations", "radius", "sigma_spatial", "sigma_z", "sigma_n"))
+# Default à-trous depth: the cascade's half-width 2·(2^n - 1) px is matched to this fraction of the
+# image's shorter side, so the filter covers the same part of the scene at every resolution (n = 5,
+# SVGF's default, at 800 px). Measured on the benchmark scene at 160² against 1024 spp: 3 passes
+# (this rule) gave 32.0 dB at 16 spp and 33.0 dB at 32 spp, 5 passes 28.6 / 30.4 dB (over-blur).
+DENOISE_FOOTPRINT_FRAC = 0.09
+# Other filter settings: irgspp.denoise's defaults (σ_z = 1, σ_n = 128; σ_z = 0.5 was within 0.1 dB).
+DENOISE_OPTIONS: dict = {}
+
+
+def default_denoise_iterations(height: int, width: int) -> int:
+    """À-trous passes n with 2·(2^n - 1) ≈ DENOISE_FOOTPRINT_FRAC·min(H, W), clamped to [1, 5]."""
+    n = round(math.log2(0.5 * DENOISE_FOOTPRINT_FRAC * min(height, width) + 1.0))
+    return int(min(max(n, 1), 5))
 
 
 @torch.no_grad()
@@ -619,20 +635,34 @@ def finish(
     denoise_mode: str = "demodulate",
     exposure: float = 1.0,
     background: float | Sequence[float] | Tensor = 0.0,
+    denoise_options: dict | None = None,
 ) -> RelightResult:
     """Exposure, denoising and compositing of ``shade_gbuffer``'s output.
 
     denoise_mode: "demodulate" (diffuse lobe / albedo and specular filtered separately,
     ``irgspp.denoise.denoise(diffuse, ..., albedo, specular=...)``) or "plain" (the sum filtered
     as one). background: scalar, [3] or [H,W,3] radiance behind the object (left untouched).
+    denoise_options: keyword arguments for ``irgspp.denoise.denoise`` (mode, iterations, radius,
+    sigma_spatial, sigma_z, sigma_n); default DENOISE_OPTIONS, with ``iterations`` from
+    ``default_denoise_iterations`` (resolution-scaled) unless given.
     """
     from ..denoise import denoise as _denoise
+
+    opts = dict(DENOISE_OPTIONS)
+    if denoise_options is not None:
+        if not isinstance(denoise_options, dict) or not set(denoise_options) <= _DENOISE_KEYS:
+            raise ValueError(
+                f"denoise_options must be a dict with keys in {sorted(_DENOISE_KEYS)}, "
+                f"got {denoise_options!r}"
+            )
+        opts.update(denoise_options)
+    h, w = gbuffer.shape
+    opts.setdefault("iterations", default_denoise_iterations(h, w))
 
     if denoise_mode not in _DENOISE_MODES:
         raise ValueError(f"denoise_mode must be one of {_DENOISE_MODES}, got {denoise_mode!r}")
     if not (isinstance(exposure, (int, float)) and math.isfinite(exposure) and exposure >= 0):
         raise ValueError(f"exposure must be a finite number >= 0, got {exposure!r}")
-    h, w = gbuffer.shape
     dev = gbuffer.device
     e = float(exposure)
     direct = shaded["direct"] * e
@@ -650,9 +680,10 @@ def finish(
                 gbuffer.albedo.float().contiguous(),
                 gbuffer.mask,
                 specular=(total - diff).contiguous(),
+                **opts,
             )
         else:
-            radiance = _denoise(total, depth, normal, mask=gbuffer.mask)
+            radiance = _denoise(total, depth, normal, mask=gbuffer.mask, **opts)
         radiance = torch.where(gbuffer.mask[..., None], radiance, torch.zeros_like(radiance))
     else:
         radiance = total
@@ -694,13 +725,14 @@ def relight_gbuffer(
     ray_offset: float | None = None,
     denoise_mode: str = "demodulate",
     stratified: int | None = None,
+    denoise_options: dict | None = None,
 ) -> RelightResult:
     """Relight a given G-buffer (e.g. ``gbuffer_from_mesh`` for GT geometry): shade_gbuffer +
     finish. mesh: RelightMesh | MeshTracer ([V,8] vertex_attrs) | load_mesh_ply dict | None (no
     occluders: env-only MIS). Other arguments: ``relight``."""
     env = _as_env(env, rotation)
     shaded = shade_gbuffer(gbuffer, mesh, env, spp, seed, ray_offset, stratified, backend)
-    return finish(gbuffer, shaded, denoise, denoise_mode, exposure, background)
+    return finish(gbuffer, shaded, denoise, denoise_mode, exposure, background, denoise_options)
 
 
 @torch.no_grad()
@@ -718,6 +750,7 @@ def relight(
     backend: str = "auto",
     ray_offset: float | None = None,
     denoise_mode: str = "demodulate",
+    denoise_options: dict | None = None,
 ) -> RelightResult:
     """Relight reconstructed Gaussians under a new environment map.
 
@@ -727,8 +760,9 @@ def relight(
     n_light) MIS counts or one integer; denoise: cross-bilateral filter of the shaded radiance
     (background untouched); rotation: radians about +Z; exposure: linear scale of the radiance;
     seed: RNG seed in [0, 2^32); background: radiance behind the object; backend: "auto" |
-    "native" | "torch"; ray_offset: world units (default RAY_OFFSET_REL × mesh diagonal).
-    Returns a RelightResult (image, radiance, direct, indirect and the material maps).
+    "native" | "torch"; ray_offset: world units (default RAY_OFFSET_REL × mesh diagonal);
+    denoise_mode, denoise_options: see ``finish``. Returns a RelightResult (image, radiance,
+    direct, indirect and the material maps).
     """
     gb = gbuffer_from_gaussians(gaussians, camera)
     return relight_gbuffer(
@@ -744,4 +778,6 @@ def relight(
         backend,
         ray_offset,
         denoise_mode,
+        None,
+        denoise_options,
     )
