@@ -27,7 +27,6 @@ using Out4 = std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor>;
 
 struct Prepared {
   RelightArgs args;
-  at::Tensor mask_u8;
 };
 
 #define RELIGHT_ARGS                                                                                           \
@@ -96,7 +95,6 @@ Prepared prepare(RELIGHT_ARGS) {
   TORCH_CHECK(std::isfinite(ray_offset) && ray_offset >= 0.0, "relight: ray_offset must be finite and >= 0");
 
   Prepared r;
-  r.mask_u8 = mask;  // bool is one byte, 0 or 1
   RelightArgs& a = r.args;
   a.position = position.data_ptr<float>();
   a.normal = normal.data_ptr<float>();
@@ -104,7 +102,7 @@ Prepared prepare(RELIGHT_ARGS) {
   a.albedo = albedo.data_ptr<float>();
   a.roughness = roughness.data_ptr<float>();
   a.metallic = metallic.data_ptr<float>();
-  a.mask = reinterpret_cast<const uint8_t*>(mask.data_ptr<bool>());
+  a.mask = reinterpret_cast<const uint8_t*>(mask.data_ptr<bool>());  // bool is one byte, 0 or 1
   a.H = H;
   a.W = W;
   a.bvh = MeshBvhView{reinterpret_cast<const BvhF4*>(nodes.data_ptr<int32_t>()),
