@@ -182,7 +182,7 @@ def main() -> None:
     if device.type == "cpu":
         # The torch estimator path (previews; traces with the mesh's query tracer), same G-buffer, 16 spp.
         t_torch = time_fn(
-            lambda: shade_gbuffer(gb, mesh, env, (8, 4, 4), seed=0, backend="torch"), device, 0, 1
+            lambda: shade_gbuffer(gb, mesh, env, (8, 4, 4), seed=0, backend="torch"), device, 1, 1
         )
         ms = t_torch["median_ms"]
         rows.append({"spp": 16, "counts": "8/4/4 torch", "denoise": False, "res": res, "raster_ms": t_raster,
