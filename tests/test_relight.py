@@ -27,7 +27,7 @@ from irgspp.shading.mis import mis_estimate
 native = pytest.mark.skipif(not has_native("relight"), reason="native extension not built")
 
 
-def _scene(w=40, h=30, subdiv=2, cells=2, sun=0.0, env_h=16, metallic=None, roughness=None):
+def _scene(w=32, h=24, subdiv=2, cells=2, sun=0.0, env_h=16, metallic=None, roughness=None):
     v, f, s = sphere_on_plane(subdiv, cells)
     alb, r, m = vertex_materials(v, s)
     if metallic is not None:
