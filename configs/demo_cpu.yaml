@@ -1,0 +1,36 @@
+# Short schedule, low resolution: the whole chain on 2 CPU cores within minutes (scripts/demo.py).
+base: lowgloss.yaml
+data:
+  resolution: 2
+stage1:
+  iterations: 500
+  init_points: 6000
+  sh_degree: 1
+  sh_increase_every: 250
+  pbr_from: 100
+  normal_from: 200
+  densify_from: 100
+  densify_until: 400
+  densify_every: 50
+  opacity_reset_every: 0
+  max_splats: 12000
+  env_height: 16
+  env_width: 32
+stage2:
+  iterations: 100
+  num_pixels: 512
+  counts: [4, 2, 2]
+  env_height: 32
+  env_width: 64
+  # A short stage 2 needs larger steps to move the stage-1 materials and light at all.
+  lr_albedo: 0.02
+  lr_roughness: 0.02
+  lr_metallic: 0.02
+  lr_env: 0.05
+relight:
+  counts: [8, 4, 4]
+  mesh_voxels: 128
+eval_every: 200
+eval_views: 2
+checkpoint_every: 200
+log_every: 10

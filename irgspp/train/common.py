@@ -1,0 +1,238 @@
+"""Helpers shared by the two training stages, relighting and evaluation.
+
+- ``TrainData``: the training / test views of a Scene as tensors on one device (photos composited
+  on the config's background, masks), loaded once.
+- ``visual_hull_points``: initial splat centres inside the visual hull of the training masks.
+- ``LearnedEnv``: a lat-long environment map stored as log-radiance (positive by construction).
+- ``render_gbuffer``: one rasterization pass returning the maps every stage uses.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from ..camera import Camera
+from ..envmap import EnvMap
+from ..gaussians import Gaussians2D
+from ..numerics import safe_normalize
+from ..raster import RasterOutput, rasterize
+
+__all__ = [
+    "TrainData",
+    "load_train_data",
+    "visual_hull_points",
+    "LearnedEnv",
+    "GBuffer",
+    "render_gbuffer",
+    "scene_extent",
+    "METALLIC_OFF_LOGIT",
+]
+
+# Metallic logit used when a config switches metallic off: sigmoid(-20) ~ 2e-9, i.e. dielectric.
+METALLIC_OFF_LOGIT = -20.0
+# Visual-hull sampling: candidate batches drawn before giving up on reaching init_points.
+_HULL_MAX_ROUNDS = 50
+_HULL_BATCH = 50_000
+
+
+@dataclass
+class TrainData:
+    """Views of one scene on ``device``: cameras, photos on the background, masks.
+
+    train_rgb / test_rgb: lists of [H,W,3] float32 linear, composited on ``background``;
+    train_mask / test_mask: lists of [H,W] bool (alpha > 0.5); train_alpha: [H,W] float coverage.
+    """
+
+    scene: object
+    background: float
+    train_cams: list[Camera]
+    train_rgb: list[Tensor]
+    train_mask: list[Tensor]
+    train_alpha: list[Tensor]
+    test_cams: list[Camera]
+    test_rgb: list[Tensor]
+    test_mask: list[Tensor]
+
+    @property
+    def device(self) -> torch.device:
+        return self.train_rgb[0].device
+
+
+def load_train_data(data_cfg, device: torch.device) -> TrainData:
+    """Load the scene of ``data_cfg`` (a DataConfig) onto ``device``; clear error when it is missing."""
+    import os
+
+    from ..data import load_scene
+
+    if not os.path.isdir(data_cfg.path):
+        raise FileNotFoundError(
+            f"data.path: scene folder {data_cfg.path!r} does not exist; point data.path=... at a "
+            "TensoIR / Blender / NeRO / COLMAP scene (the built-in ones are under assets/scenes/)"
+        )
+    kw = {"envmap_dir": data_cfg.envmap_dir} if data_cfg.envmap_dir else {}
+    scene = load_scene(
+        data_cfg.path, format=data_cfg.format, resolution=data_cfg.resolution, device=device, **kw
+    )
+    if not scene.frames.get("train"):
+        raise ValueError(f"{data_cfg.path}: the scene has no training views")
+    bg = float(data_cfg.background)
+
+    def split(name):
+        cams = list(scene.cameras.get(name, []))
+        rgb = [scene.rgb_on(name, i, bg) for i in range(len(cams))]
+        mask = [scene.mask(name, i) for i in range(len(cams))]
+        return cams, rgb, mask
+
+    tc, tr, tm = split("train")
+    ta = [scene.alpha("train", i) for i in range(len(tc))]
+    ec, er, em = split("test")
+    return TrainData(scene, bg, tc, tr, tm, ta, ec, er, em)
+
+
+def visual_hull_points(
+    cameras: list[Camera],
+    masks: list[Tensor],
+    n: int,
+    generator: torch.Generator,
+    images: list[Tensor] | None = None,
+) -> tuple[Tensor, Tensor]:
+    """n points inside the visual hull of the masks (inside the mask of every view that sees them).
+
+    cameras: C Cameras; masks: C [H,W] bool; images: optional C [H,W,3] for initial colours.
+    The search box is centred on the point closest to all optical axes, half size the smallest
+    camera distance to it times tan(fov_x / 2); a point must fall inside at least half the images.
+    Returns (points [n,3], colours [n,3]) on the masks' device.
+    Raises ValueError when the masks admit no point (empty or inconsistent masks).
+    """
+    dev = masks[0].device
+    c = torch.stack([cam.center.to(dev, torch.float32) for cam in cameras])
+    f = torch.stack([cam.forward.to(dev, torch.float32) for cam in cameras])
+    # Least-squares point nearest to all optical axes: sum (I - f f^T) p = sum (I - f f^T) c.
+    eye = torch.eye(3, device=dev)
+    proj = eye[None] - f[:, :, None] * f[:, None, :]
+    centre = torch.linalg.lstsq(proj.sum(0), (proj @ c[:, :, None]).sum(0)).solution[:, 0]
+    # Anything every view sees whole lies within distance·tan(fov/2) of the centre.
+    dist = (c - centre).norm(dim=-1)
+    half = min(float(d) * math.tan(0.5 * cam.fov_x) for d, cam in zip(dist, cameras, strict=True))
+    pts, cols = [], []
+    have = 0
+    # Objects fill a few percent of the box: ~30 candidates per wanted point.
+    batch = int(min(max(30 * n, 4096), _HULL_BATCH))
+    for _ in range(_HULL_MAX_ROUNDS):
+        cand = centre + (torch.rand(batch, 3, generator=generator, device="cpu").to(dev) * 2 - 1) * half
+        keep = torch.ones(cand.shape[0], dtype=torch.bool, device=dev)
+        n_in = torch.zeros(cand.shape[0], device=dev)
+        col = torch.zeros(cand.shape[0], 3, device=dev)
+        seen = torch.zeros(cand.shape[0], device=dev)
+        for i, (cam, m) in enumerate(zip(cameras, masks, strict=True)):
+            pix, z = cam.project(cand)
+            iu, iv = torch.floor(pix[:, 0]).long(), torch.floor(pix[:, 1]).long()
+            inside = (z > 0) & (iu >= 0) & (iu < cam.width) & (iv >= 0) & (iv < cam.height)
+            flat = torch.where(inside, iv * cam.width + iu, torch.zeros_like(iu))
+            in_mask = m.reshape(-1)[flat]
+            keep &= ~inside | in_mask
+            n_in += inside.float()
+            if images is not None:
+                v = (inside & in_mask).float()
+                col += v[:, None] * images[i].reshape(-1, 3)[flat]
+                seen += v
+        # A point must be inside the image of at least half the views (else it is unconstrained).
+        keep &= n_in >= 0.5 * len(cameras)
+        if images is not None:
+            col = col / seen.clamp(min=1)[:, None]
+        pts.append(cand[keep])
+        cols.append(col[keep])
+        have += int(keep.sum())
+        if have >= n:
+            break
+    if have == 0:
+        raise ValueError(
+            "visual hull is empty: no point projects inside the mask of every training view "
+            "(check the masks / alpha channel and the camera convention of the dataset)"
+        )
+    p = torch.cat(pts)[:n]
+    q = torch.cat(cols)[:n].clamp(0, 1)
+    return p, q
+
+
+def scene_extent(points: Tensor) -> float:
+    """Radius of the point cloud around its mean (3DGS's 'cameras_extent' role for objects)."""
+    return float((points - points.mean(0)).norm(dim=-1).max()) * 1.1
+
+
+class LearnedEnv:
+    """A learnable lat-long environment: ``raw`` [H,W,3] log-radiance, radiance = exp(raw)."""
+
+    def __init__(self, raw: Tensor):
+        if raw.dim() != 3 or raw.shape[2] != 3 or raw.shape[1] != 2 * raw.shape[0]:
+            raise ValueError(f"raw: expected [H,2H,3], got {list(raw.shape)}")
+        self.raw = raw
+
+    @classmethod
+    def constant(cls, value: float, H: int, W: int, device) -> LearnedEnv:
+        return cls(torch.full((H, W, 3), math.log(value), device=device, dtype=torch.float32))
+
+    @classmethod
+    def from_envmap(cls, env: EnvMap, H: int, W: int) -> LearnedEnv:
+        d = env.resampled(H, W).data if (env.H, env.W) != (H, W) else env.data
+        return cls(torch.log(d.detach().clamp(min=1e-6)).float().contiguous())
+
+    def envmap(self) -> EnvMap:
+        """The radiance map (differentiable in ``raw``)."""
+        return EnvMap(torch.exp(self.raw))
+
+
+@dataclass
+class GBuffer:
+    """Per-pixel maps of one camera (H×W): see ``render_gbuffer``."""
+
+    out: RasterOutput
+    rgb: Tensor  # [H,W,3] SH radiance composited on the background
+    alpha: Tensor  # [H,W]
+    normal: Tensor  # [H,W,3] unit world normal (facing the camera)
+    depth: Tensor  # [H,W] expected camera z
+    albedo: Tensor  # [H,W,3]
+    roughness: Tensor  # [H,W]
+    metallic: Tensor  # [H,W]
+    wo: Tensor  # [H,W,3] unit direction toward the camera
+
+
+def render_gbuffer(
+    g: Gaussians2D,
+    cam: Camera,
+    background: float,
+    sh_degree: int | None = None,
+    detach_geometry: bool = False,
+    albedo_scale: Tensor | None = None,
+) -> GBuffer:
+    """Rasterize splats ``g`` for one camera with the materials as features.
+
+    detach_geometry: stop gradients into means/quats/scales/opacities (stage 2). albedo_scale [3]
+    optional multiplier (evaluation's scale alignment). Maps are normalised by alpha (Eq. 3).
+    """
+    args = g.raster_args()
+    if detach_geometry:
+        args = {k: (v if k == "sh_coeffs" else v.detach()) for k, v in args.items()}
+    out = rasterize(**args, cameras=cam, features=g.materials(), sh_degree=sh_degree)
+    alpha = out.alpha[0, ..., 0]
+    rgb = out.rgb[0] + (1.0 - out.alpha[0]) * background
+    feat = out.features[0]
+    albedo = feat[..., :3]
+    if albedo_scale is not None:
+        albedo = (albedo * albedo_scale).clamp(0, 1)
+    _, dirs = cam.generate_rays()
+    return GBuffer(
+        out=out,
+        rgb=rgb,
+        alpha=alpha,
+        normal=safe_normalize(out.normal[0]),
+        depth=out.depth[0, ..., 0],
+        albedo=albedo,
+        roughness=feat[..., 3],
+        metallic=feat[..., 4],
+        wo=-dirs.to(alpha.device),
+    )

@@ -1,0 +1,185 @@
+"""Training / relighting / evaluation configuration (frozen dataclasses, loaded by irgspp.config).
+
+``TrainConfig`` is what ``train.py`` reads: ``load_config(TrainConfig, "configs/lowgloss.yaml",
+["stage2.iterations=2000"])``. Every field has a default so a YAML file only lists what it changes
+(``base: default.yaml`` chains files). The resolved config is written next to the outputs and into
+every checkpoint.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+__all__ = ["DataConfig", "Stage1Config", "Stage2Config", "RelightConfig", "TrainConfig"]
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """Scene folder and how to read it (see irgspp.data.load_scene)."""
+
+    path: str = "assets/scenes/tiny"
+    format: str = "auto"
+    resolution: int = 1
+    # Background the photos are composited on for the losses: 1 = white (TensoIR / IRGS), 0 = black.
+    background: float = 1.0
+    # Optional folder of <light>.exr/.hdr relighting maps (TensoIR / NeRO layouts).
+    envmap_dir: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.resolution < 1:
+            raise ValueError(f"data.resolution must be >= 1, got {self.resolution}")
+        if not 0.0 <= self.background <= 1.0:
+            raise ValueError(f"data.background must be in [0, 1], got {self.background}")
+
+
+@dataclass(frozen=True)
+class Stage1Config:
+    """Stage 1 (geometry): 2DGS + per-splat materials + deferred split-sum under a learned env."""
+
+    iterations: int = 30000
+    # Initialisation: points sampled in the visual hull of the training masks.
+    init_points: int = 100000
+    init_opacity: float = 0.1
+    sh_degree: int = 3
+    # One more SH degree every this many iterations (3DGS schedule), up to sh_degree.
+    sh_increase_every: int = 1000
+    # Deferred PBR (split-sum) loss starts here; before, only the SH radiance is fitted.
+    pbr_from: int = 3000
+    lambda_pbr: float = 1.0
+    lambda_rgb: float = 1.0
+    dssim: float = 0.2
+    lambda_normal: float = 0.05
+    normal_from: int = 7000
+    lambda_dist: float = 0.0
+    dist_from: int = 3000
+    lambda_mask: float = 0.1
+    # Learned environment (mip-mapped split-sum chain built from it each iteration).
+    env_height: int = 32
+    env_width: int = 64
+    env_init: float = 0.5
+    env_levels: int = 6
+    # Adam learning rates (3DGS / Ref-Gaussian values; means scaled by the scene extent).
+    lr_means: float = 1.6e-4
+    lr_means_final: float = 1.6e-6
+    lr_quats: float = 1e-3
+    lr_scales: float = 5e-3
+    lr_opacity: float = 5e-2
+    lr_sh: float = 2.5e-3
+    lr_materials: float = 5e-3
+    lr_env: float = 1e-2
+    # Densification (3DGS/2DGS): clone small / split large splats whose mean screen-space
+    # gradient exceeds densify_grad (NDC units), prune transparent ones.
+    densify_from: int = 500
+    densify_until: int = 15000
+    densify_every: int = 100
+    densify_grad: float = 2e-4
+    # A splat larger than this fraction of the scene extent is split rather than cloned.
+    percent_dense: float = 0.01
+    prune_opacity: float = 0.005
+    opacity_reset_every: int = 3000
+    max_splats: int = 1000000
+    use_metallic: bool = True
+
+    def __post_init__(self) -> None:
+        if self.iterations < 0:
+            raise ValueError(f"stage1.iterations must be >= 0, got {self.iterations}")
+        if not 0 <= self.sh_degree <= 3:
+            raise ValueError(f"stage1.sh_degree must be 0..3, got {self.sh_degree}")
+        if self.init_points < 1:
+            raise ValueError(f"stage1.init_points must be >= 1, got {self.init_points}")
+        if self.env_width != 2 * self.env_height:
+            raise ValueError(
+                f"stage1.env_width must be 2 * env_height, got {self.env_height}x{self.env_width}"
+            )
+        if self.densify_every < 1 or self.sh_increase_every < 1:
+            raise ValueError("stage1.densify_every and stage1.sh_increase_every must be >= 1")
+
+
+@dataclass(frozen=True)
+class Stage2Config:
+    """Stage 2 (materials + light, geometry frozen): MIS on a pixel subset, 2DGRT incident light."""
+
+    iterations: int = 10000
+    # Foreground pixels per iteration where the rendering equation is evaluated.
+    num_pixels: int = 8192
+    # MIS sample counts (n_cosine, n_ggx, n_light) per pixel (paper: 16/8/8 low-gloss).
+    counts: tuple[int, int, int] = (16, 8, 8)
+    # Light (env-map) sampling; off for scenes whose light is near constant.
+    light_sampling: bool = True
+    use_metallic: bool = True
+    # Indirect term from traced SH radiance (2DGRT); off: visibility only.
+    indirect: bool = True
+    trace_k: int = 16
+    # Secondary rays start this far along the normal (scene units x extent) to avoid self hits.
+    ray_offset: float = 0.01
+    env_height: int = 64
+    env_width: int = 128
+    # Losses (Eq. 8; IRGS weights).
+    lambda_pbr: float = 1.0
+    lambda_rgb: float = 1.0
+    lambda_light: float = 0.01
+    lambda_smooth_albedo: float = 0.002
+    lambda_smooth_roughness: float = 0.002
+    lambda_smooth_metallic: float = 0.002
+    # The PBR L1 is taken on sRGB-encoded values (IRGS), else on linear radiance.
+    pbr_loss_srgb: bool = True
+    train_sh: bool = True
+    lr_albedo: float = 5e-3
+    lr_roughness: float = 5e-3
+    lr_metallic: float = 5e-3
+    lr_sh: float = 1e-3
+    lr_env: float = 1e-2
+
+    def __post_init__(self) -> None:
+        if self.iterations < 0:
+            raise ValueError(f"stage2.iterations must be >= 0, got {self.iterations}")
+        if self.num_pixels < 1:
+            raise ValueError(f"stage2.num_pixels must be >= 1, got {self.num_pixels}")
+        if any(c < 0 for c in self.counts) or sum(self.counts) == 0:
+            raise ValueError(f"stage2.counts must be >= 0 with a positive sum, got {self.counts}")
+        if self.env_width != 2 * self.env_height:
+            raise ValueError(
+                f"stage2.env_width must be 2 * env_height, got {self.env_height}x{self.env_width}"
+            )
+        if not 1 <= self.trace_k <= 64:
+            raise ValueError(f"stage2.trace_k must be in [1, 64], got {self.trace_k}")
+
+
+@dataclass(frozen=True)
+class RelightConfig:
+    """Relighting renderer settings used by relight.py / evaluate.py."""
+
+    counts: tuple[int, int, int] = (16, 8, 8)
+    denoise: bool = True
+    # Where secondary rays are traced: a TSDF mesh (paper) or the Gaussians themselves (2DGRT).
+    visibility: Literal["mesh", "gaussians", "none"] = "mesh"
+    # Secondary-ray offset in units of the scene extent; None: the renderer's default
+    # (irgspp.render.RAY_OFFSET_REL x mesh diagonal).
+    ray_offset: float | None = None
+    # TSDF voxels across the object's diameter (2 x extent); 2DGS's recipe is ~512 over the depth range.
+    mesh_voxels: int = 256
+    # Pixels shaded per batch (bounds memory).
+    chunk: int = 16384
+
+    def __post_init__(self) -> None:
+        if any(c < 0 for c in self.counts) or sum(self.counts) == 0:
+            raise ValueError(f"relight.counts must be >= 0 with a positive sum, got {self.counts}")
+        if self.mesh_voxels < 8:
+            raise ValueError(f"relight.mesh_voxels must be >= 8, got {self.mesh_voxels}")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Top-level config: data, both stages, relighting, logging."""
+
+    data: DataConfig = field(default_factory=DataConfig)
+    stage1: Stage1Config = field(default_factory=Stage1Config)
+    stage2: Stage2Config = field(default_factory=Stage2Config)
+    relight: RelightConfig = field(default_factory=RelightConfig)
+    seed: int = 0
+    # Held-out PSNR every eval_every iterations on at most eval_views test views (0: never).
+    eval_every: int = 1000
+    eval_views: int = 4
+    checkpoint_every: int = 2000
+    log_every: int = 10

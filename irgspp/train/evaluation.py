@@ -1,0 +1,175 @@
+"""Evaluation of a trained model against a scene's ground truth (paper Tables 1-3 style).
+
+``evaluate_model`` computes, on the test split (images compared in sRGB on the config's
+background, TensoIR / IRGS practice):
+
+- NVS: PSNR / SSIM of the rasterized SH radiance ("nvs") and, when relighting is on, of the PBR
+  render under the learned light ("nvs_pbr", MIS + mesh, same renderer as relighting);
+- albedo: PSNR / SSIM after per-channel median scale alignment over all test views jointly
+  (``metrics.align_albedo``), PSNR over the foreground;
+- normal: mean angular error in degrees over the GT foreground;
+- roughness: MSE over the foreground (when GT exists);
+- relighting: PSNR / SSIM per light with relit GT, with the aligned albedo (TensoIR / IRGS);
+- env: PSNR / SSIM of the learned map against the training light after a per-channel scale
+  alignment (ratio of means: light and albedo share a scale ambiguity), sRGB tonemapped.
+
+Every metric a scene cannot support (no GT albedo, no relit images, unknown training light) is
+left out and listed under ``skipped`` with the reason.
+"""
+
+from __future__ import annotations
+
+import time
+
+import torch
+
+from .. import metrics as M
+from ..numerics import linear_to_srgb
+from .common import render_gbuffer
+from .relighting import Relighter, renderer_name
+
+__all__ = ["evaluate_model", "markdown_table"]
+
+
+def _srgb(x):
+    return linear_to_srgb(x)
+
+
+@torch.no_grad()
+def evaluate_model(
+    model, data, relight_cfg, views: int | None = None, relight: bool = True, seed: int = 0
+) -> dict:
+    """Metrics dict for TrainedModel ``model`` on TrainData ``data`` (see module docstring)."""
+    scene = data.scene
+    bg = data.background
+    n = len(data.test_cams) if views is None else min(views, len(data.test_cams))
+    res: dict = {"checkpoint": model.path, "stage": model.stage, "views": n, "skipped": {}, "timing_s": {}}
+    if n == 0:
+        res["skipped"]["all"] = "the scene has no test views"
+        return res
+    cams = data.test_cams[:n]
+    gbs = [render_gbuffer(model.g, c, bg) for c in cams]
+    gts = data.test_rgb[:n]
+    res["nvs"] = {
+        "psnr": _mean([M.psnr(_srgb(gb.rgb), _srgb(gt)) for gb, gt in zip(gbs, gts, strict=True)]),
+        "ssim": _mean([M.ssim(_srgb(gb.rgb), _srgb(gt)) for gb, gt in zip(gbs, gts, strict=True)]),
+    }
+    scale = None
+    if scene.has("albedo"):
+        pred = torch.stack([gb.albedo for gb in gbs])
+        gt = torch.stack([scene.albedo("test", i) for i in range(n)])
+        mask = torch.stack([scene.mask("test", i) for i in range(n)])
+        aligned, scale = M.align_albedo(pred, gt, mask)
+        m3 = mask[..., None]
+        a_img = torch.where(m3, aligned, torch.full_like(aligned, bg))
+        g_img = torch.where(m3, gt, torch.full_like(gt, bg))
+        res["albedo"] = {
+            "psnr": float(M.psnr(_srgb(aligned), _srgb(gt), mask)),
+            "ssim": _mean([M.ssim(_srgb(a_img[i]), _srgb(g_img[i])) for i in range(n)]),
+            "scale": [float(s) for s in scale],
+        }
+    else:
+        res["skipped"]["albedo"] = "no GT albedo in the test split"
+    if scene.has("normal"):
+        errs = [
+            M.normal_angular_error(gb.normal, scene.normal("test", i), scene.mask("test", i) & (gb.alpha > 0))
+            for i, gb in enumerate(gbs)
+        ]
+        res["normal"] = {"mae_deg": _mean(errs)}
+    else:
+        res["skipped"]["normal"] = "no GT normals"
+    if scene.has("roughness"):
+        res["roughness"] = {
+            "mse": _mean(
+                [
+                    M.mse(
+                        gb.roughness[..., None], scene.roughness("test", i)[..., None], scene.mask("test", i)
+                    )
+                    for i, gb in enumerate(gbs)
+                ]
+            )
+        }
+    # Environment map.
+    tl = scene.train_light
+    if tl and tl in scene.lights and scene.lights[tl].path is not None:
+        gt_env = scene.lights[tl].load(model.env.device)
+        pe = model.env
+        ge = gt_env.resampled(pe.H, pe.W)
+        s = ge.data.reshape(-1, 3).mean(0) / pe.data.reshape(-1, 3).mean(0).clamp(min=1e-8)
+        from ..envmap import EnvMap
+
+        pa = EnvMap(pe.data * s)
+        res["env"] = {
+            "psnr": float(M.envmap_psnr(pa, ge)),
+            "ssim": float(M.envmap_ssim(pa, ge)),
+            "scale": [float(v) for v in s],
+        }
+    else:
+        res["skipped"]["env"] = "training light unknown or its map is missing"
+    if not relight:
+        res["skipped"]["relight"] = "relighting switched off (--no-relight)"
+        return res
+    t0 = time.time()
+    rel = Relighter(model.g, relight_cfg, model.extent, mesh_cameras=data.train_cams)
+    res["timing_s"]["mesh"] = time.time() - t0
+    res["renderer"] = renderer_name(relight_cfg.visibility)
+    t0 = time.time()
+    outs = [rel.render(c, model.env, bg, seed=seed) for c in cams]
+    res["nvs_pbr"] = {
+        "psnr": _mean([M.psnr(_srgb(o["rgb"]), _srgb(gt)) for o, gt in zip(outs, gts, strict=True)]),
+        "ssim": _mean([M.ssim(_srgb(o["rgb"]), _srgb(gt)) for o, gt in zip(outs, gts, strict=True)]),
+    }
+    res["timing_s"]["nvs_pbr"] = time.time() - t0
+    names = [nm for nm in scene.relight_names if nm in scene.lights and scene.lights[nm].path is not None]
+    if not names:
+        res["skipped"]["relight"] = "no relit GT with an available env map"
+        return res
+    res["relight"] = {}
+    for nm in names:
+        env = scene.lights[nm].load(model.env.device)
+        t0 = time.time()
+        ps, ss = [], []
+        for i, c in enumerate(cams):
+            o = rel.render(c, env, bg, albedo_scale=scale, seed=seed)
+            rgb, a = scene.relit("test", i, nm)
+            gt = rgb * a[..., None] + (1 - a[..., None]) * bg
+            ps.append(M.psnr(_srgb(o["rgb"]), _srgb(gt)))
+            ss.append(M.ssim(_srgb(o["rgb"]), _srgb(gt)))
+        res["relight"][nm] = {"psnr": _mean(ps), "ssim": _mean(ss)}
+        res["timing_s"][f"relight_{nm}"] = time.time() - t0
+    vals = list(res["relight"].values())
+    res["relight_mean"] = {"psnr": _mean([v["psnr"] for v in vals]), "ssim": _mean([v["ssim"] for v in vals])}
+    return res
+
+
+def _mean(xs) -> float:
+    xs = [float(x) for x in xs]
+    return sum(xs) / max(len(xs), 1)
+
+
+def markdown_table(res: dict) -> str:
+    """Markdown tables like the paper's Tables 1-3 (NVS / albedo / normal / relighting / env)."""
+    cols, vals = [], []
+
+    def add(name, sec, key, fmt):
+        if sec in res and key in res[sec]:
+            cols.append(name)
+            vals.append(fmt.format(res[sec][key]))
+
+    add("NVS PSNR", "nvs", "psnr", "{:.2f}")
+    add("NVS SSIM", "nvs", "ssim", "{:.3f}")
+    add("PBR NVS PSNR", "nvs_pbr", "psnr", "{:.2f}")
+    add("Albedo PSNR", "albedo", "psnr", "{:.2f}")
+    add("Albedo SSIM", "albedo", "ssim", "{:.3f}")
+    add("Normal MAE°", "normal", "mae_deg", "{:.2f}")
+    add("Relight PSNR", "relight_mean", "psnr", "{:.2f}")
+    add("Relight SSIM", "relight_mean", "ssim", "{:.3f}")
+    add("Env PSNR", "env", "psnr", "{:.2f}")
+    add("Env SSIM", "env", "ssim", "{:.3f}")
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols), "| " + " | ".join(vals) + " |"]
+    if "relight" in res:
+        lines += ["", "| Light | PSNR | SSIM |", "|---|---|---|"]
+        lines += [f"| {k} | {v['psnr']:.2f} | {v['ssim']:.3f} |" for k, v in res["relight"].items()]
+    if res.get("skipped"):
+        lines += ["", "Skipped: " + "; ".join(f"{k}: {v}" for k, v in res["skipped"].items())]
+    return "\n".join(lines)

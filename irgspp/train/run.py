@@ -1,0 +1,280 @@
+"""Training driver behind train.py: both stages (or one), checkpoints, resume, JSONL log.
+
+Outputs in ``out``:
+- ``config.yaml``: the resolved TrainConfig of the run;
+- ``log.jsonl``: one JSON object per logged iteration (stage, iteration, loss terms, splats,
+  elapsed seconds) and per evaluation (``psnr_test`` on held-out views, sRGB, on the background);
+- ``stage1_XXXXXX.pt`` / ``stage2_XXXXXX.pt``: checkpoints every ``checkpoint_every`` iterations
+  and at the end of each stage (atomic writes: an interrupted run loses at most one interval);
+- ``point_cloud.ply``: the splats after stage 1 (2DGS viewer layout + material fields) and
+  ``point_cloud_stage2.ply`` after stage 2; ``envmap_stage{1,2}.exr``: the learned light.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+
+import torch
+
+from ..config import to_dict
+from ..gaussians import Gaussians2D
+from ..metrics import psnr
+from ..numerics import linear_to_srgb
+from .checkpoint import CheckpointError, checkpoint_path, latest_checkpoint, load_checkpoint, save_checkpoint
+from .common import LearnedEnv, TrainData, load_train_data
+from .config import TrainConfig
+from .stage1 import Stage1Trainer
+from .stage2 import Stage2Trainer
+
+__all__ = ["train", "load_trained", "TrainedModel", "COMPAT_KEYS"]
+
+# Config fields a resumed stage must share with its checkpoint (they fix tensor shapes).
+COMPAT_KEYS = {
+    "stage1": ("sh_degree", "env_height", "env_width", "use_metallic"),
+    "stage2": ("env_height", "env_width", "use_metallic"),
+}
+
+
+class _Log:
+    def __init__(self, path: str):
+        self.path = path
+        self.t0 = time.time()
+
+    def write(self, rec: dict) -> None:
+        rec = {**rec, "time": round(time.time() - self.t0, 3)}
+        with open(self.path, "a") as f:
+            f.write(json.dumps(rec) + "\n")
+
+
+def _peak_mb(device: torch.device, reset: bool = False) -> float | None:
+    """Peak accelerator memory (MiB) since the last reset; None on CPU or when unsupported."""
+    if device.type == "cpu":
+        return None
+    try:
+        if reset:
+            torch.accelerator.reset_peak_memory_stats(device)
+            return None
+        return torch.accelerator.max_memory_allocated(device) / 2**20
+    except (AttributeError, RuntimeError):
+        return None
+
+
+def _check_compat(ckpt: dict, cfg: TrainConfig, stage: str, path: str) -> None:
+    old = (ckpt.get("config") or {}).get(stage, {})
+    new = to_dict(cfg)[stage]
+    bad = [(k, old.get(k), new[k]) for k in COMPAT_KEYS[stage] if k in old and old[k] != new[k]]
+    if bad:
+        desc = ", ".join(f"{stage}.{k}: checkpoint {a!r} vs config {b!r}" for k, a, b in bad)
+        raise CheckpointError(
+            f"{path}: incompatible with this config ({desc}); use the run's own config.yaml or start a "
+            "fresh output folder"
+        )
+
+
+@torch.no_grad()
+def held_out_psnr(render, data: TrainData, n: int) -> float | None:
+    """Mean sRGB PSNR of ``render(cam) -> [H,W,3]`` on the first n test views (None if no test)."""
+    if not data.test_cams or n <= 0:
+        return None
+    vals = []
+    for cam, gt in list(zip(data.test_cams, data.test_rgb, strict=True))[:n]:
+        vals.append(float(psnr(linear_to_srgb(render(cam)), linear_to_srgb(gt))))
+    return sum(vals) / len(vals)
+
+
+def _progress(total: int, start: int, desc: str, quiet: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=start, desc=desc, disable=quiet, dynamic_ncols=True)
+
+
+def train(
+    cfg: TrainConfig,
+    out: str,
+    device: torch.device,
+    stages: str = "all",
+    resume: bool = False,
+    quiet: bool = False,
+) -> dict:
+    """Run the stages of ``cfg`` writing into folder ``out``. stages: "all", "1" or "2".
+
+    resume: continue from the latest checkpoint of each stage in ``out`` (a finished stage is
+    skipped). Without resume an existing checkpoint of a stage to run is an error (no silent
+    overwrite). Returns {"stage1_s": seconds, "stage2_s": seconds, "checkpoint": last path}.
+    """
+    from ..config import save_config
+
+    if stages not in ("all", "1", "2"):
+        raise ValueError(f"stages must be 'all', '1' or '2', got {stages!r}")
+    os.makedirs(out, exist_ok=True)
+    torch.manual_seed(cfg.seed)
+    save_config(cfg, os.path.join(out, "config.yaml"))
+    log = _Log(os.path.join(out, "log.jsonl"))
+    data = load_train_data(cfg.data, device)
+    result: dict = {}
+    cfgd = to_dict(cfg)
+
+    if stages in ("all", "1"):
+        c1 = cfg.stage1
+        prev = latest_checkpoint(out, "stage1")
+        if prev and not resume:
+            raise FileExistsError(
+                f"{out} already holds {os.path.basename(prev)}; pass --resume or use a new --out"
+            )
+        ck = None
+        if prev:
+            ck = load_checkpoint(prev, stage="stage1")
+            _check_compat(ck, cfg, "stage1", prev)
+        tr = Stage1Trainer(c1, data, seed=cfg.seed, checkpoint=ck)
+        _peak_mb(device, reset=True)
+        t0 = time.time()
+        bar = _progress(c1.iterations, tr.iteration, "stage 1", quiet)
+        while tr.iteration < c1.iterations:
+            rec = tr.step()
+            it = tr.iteration
+            bar.update(1)
+            if it % cfg.log_every == 0 or it == c1.iterations:
+                bar.set_postfix(loss=f"{rec['loss']:.4f}", n=rec["splats"])
+                log.write({"stage": 1, "iteration": it, **rec})
+            if cfg.eval_every and (it % cfg.eval_every == 0 or it == c1.iterations):
+                p = held_out_psnr(lambda c: tr.render(c, pbr=False)["rgb"], data, cfg.eval_views)
+                q = held_out_psnr(lambda c: tr.render(c)["pbr"], data, cfg.eval_views)
+                log.write({"stage": 1, "iteration": it, "psnr_test_rgb": p, "psnr_test_pbr": q})
+            if it % cfg.checkpoint_every == 0 or it == c1.iterations:
+                result["checkpoint"] = save_checkpoint(
+                    checkpoint_path(out, "stage1", it),
+                    stage="stage1",
+                    iteration=it,
+                    config=cfgd,
+                    **tr.state_dict(),
+                )
+        bar.close()
+        if c1.iterations == 0 or not os.path.exists(checkpoint_path(out, "stage1", c1.iterations)):
+            result["checkpoint"] = save_checkpoint(
+                checkpoint_path(out, "stage1", tr.iteration),
+                stage="stage1",
+                iteration=tr.iteration,
+                config=cfgd,
+                **tr.state_dict(),
+            )
+        tr.g.save_ply(os.path.join(out, "point_cloud.ply"))
+        tr.env.envmap().save(os.path.join(out, "envmap_stage1.exr"))
+        result["stage1_s"] = time.time() - t0
+        result["stage1_peak_mb"] = _peak_mb(device)
+        log.write(
+            {
+                "stage": 1,
+                "done": True,
+                "seconds": result["stage1_s"],
+                "splats": tr.g.num,
+                "peak_mb": result["stage1_peak_mb"],
+            }
+        )
+
+    if stages in ("all", "2"):
+        c2 = cfg.stage2
+        s1 = latest_checkpoint(out, "stage1")
+        if s1 is None:
+            raise FileNotFoundError(
+                f"stage 2 needs a stage-1 checkpoint in {out} (stage1_*.pt); run stage 1 first"
+            )
+        ck1 = load_checkpoint(s1, stage="stage1")
+        g = Gaussians2D(**{k[2:]: v.to(device) for k, v in ck1["state"].items() if k.startswith("g.")})
+        env1 = LearnedEnv(ck1["state"]["env.raw"].to(device))
+        prev = latest_checkpoint(out, "stage2")
+        if prev and not resume:
+            raise FileExistsError(
+                f"{out} already holds {os.path.basename(prev)}; pass --resume or use a new --out"
+            )
+        ck = None
+        if prev:
+            ck = load_checkpoint(prev, stage="stage2")
+            _check_compat(ck, cfg, "stage2", prev)
+        tr2 = Stage2Trainer(c2, data, g, env1, ck1["extent"], seed=cfg.seed)
+        if ck is not None:
+            tr2.load_state_dict(ck)
+        _peak_mb(device, reset=True)
+        t0 = time.time()
+        bar = _progress(c2.iterations, tr2.iteration, "stage 2", quiet)
+        from .common import render_gbuffer
+
+        while tr2.iteration < c2.iterations:
+            rec = tr2.step()
+            it = tr2.iteration
+            bar.update(1)
+            if it % cfg.log_every == 0 or it == c2.iterations:
+                bar.set_postfix(loss=f"{rec['loss']:.4f}")
+                log.write({"stage": 2, "iteration": it, **rec})
+            if cfg.eval_every and (it % cfg.eval_every == 0 or it == c2.iterations):
+                p = held_out_psnr(
+                    lambda c: render_gbuffer(tr2.g, c, data.background).rgb, data, cfg.eval_views
+                )
+                log.write({"stage": 2, "iteration": it, "psnr_test_rgb": p})
+            if it % cfg.checkpoint_every == 0 or it == c2.iterations:
+                result["checkpoint"] = save_checkpoint(
+                    checkpoint_path(out, "stage2", it),
+                    stage="stage2",
+                    iteration=it,
+                    config=cfgd,
+                    **tr2.state_dict(),
+                )
+        bar.close()
+        if not os.path.exists(checkpoint_path(out, "stage2", tr2.iteration)):
+            result["checkpoint"] = save_checkpoint(
+                checkpoint_path(out, "stage2", tr2.iteration),
+                stage="stage2",
+                iteration=tr2.iteration,
+                config=cfgd,
+                **tr2.state_dict(),
+            )
+        result.setdefault("checkpoint", checkpoint_path(out, "stage2", tr2.iteration))
+        tr2.g.save_ply(os.path.join(out, "point_cloud_stage2.ply"))
+        tr2.env.envmap().save(os.path.join(out, "envmap_stage2.exr"))
+        result["stage2_s"] = time.time() - t0
+        result["stage2_peak_mb"] = _peak_mb(device)
+        log.write(
+            {"stage": 2, "done": True, "seconds": result["stage2_s"], "peak_mb": result["stage2_peak_mb"]}
+        )
+    return result
+
+
+class TrainedModel:
+    """A trained checkpoint: splats ``g``, learned env ``env`` (EnvMap), ``extent``, ``stage``,
+    ``config`` (TrainConfig of the run)."""
+
+    def __init__(self, g, env, extent, stage, config, path):
+        self.g, self.env, self.extent, self.stage, self.config, self.path = (
+            g,
+            env,
+            extent,
+            stage,
+            config,
+            path,
+        )
+
+
+def load_trained(path: str, device: torch.device) -> TrainedModel:
+    """Load a run folder (its latest stage-2, else stage-1 checkpoint) or a checkpoint file."""
+    from ..config import from_dict
+
+    if os.path.isdir(path):
+        p = latest_checkpoint(path, "stage2") or latest_checkpoint(path, "stage1")
+        if p is None:
+            raise FileNotFoundError(f"{path}: no stage1_*.pt / stage2_*.pt checkpoint in this folder")
+        path = p
+    ck = load_checkpoint(path)
+    if ck.get("stage") not in ("stage1", "stage2"):
+        raise CheckpointError(f"{path}: unknown stage {ck.get('stage')!r}")
+    st = ck.get("state", {})
+    need = [f"g.{k}" for k in ("means", "quats", "log_scales", "opacity_logits", "sh")] + ["env.raw"]
+    miss = [k for k in need if k not in st]
+    if miss or "extent" not in ck:
+        raise CheckpointError(
+            f"{path}: checkpoint lacks {miss or ['extent']}; it was not written by train.py"
+        )
+    g = Gaussians2D(**{k[2:]: v.to(device) for k, v in st.items() if k.startswith("g.")})
+    env = LearnedEnv(st["env.raw"].to(device)).envmap()
+    cfg = from_dict(TrainConfig, ck["config"])
+    return TrainedModel(g, env, float(ck["extent"]), ck["stage"], cfg, path)

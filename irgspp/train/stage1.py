@@ -1,0 +1,313 @@
+"""Stage 1 (geometry), Ref-Gaussian style.
+
+2D Gaussian surfels carry SH radiance and PBR materials (albedo, roughness, metallic). Each
+iteration renders one training view; the rasterized G-buffer is shaded deferred with the
+split-sum approximation under a learnable environment map (GGX-prefiltered mip chain rebuilt from
+it every iteration, so the map gets gradients). Losses:
+
+    L = λ_rgb·L_c(SH radiance) + λ_pbr·L_c(split-sum PBR)     (L_c = (1-λ)L1 + λ(1-SSIM), sRGB)
+        + λ_normal·(1 - n·n_depth) + λ_dist·distortion + λ_mask·BCE(alpha, mask)
+
+The PBR term starts at ``pbr_from`` (before, the SH radiance warms the geometry up). The SH radiance
+is kept because stage 2 traces it as the indirect light. Densification follows 3DGS/2DGS: the
+norm of each splat's screen-space gradient (``RasterOutput.means2d.grad``, in NDC units) is
+averaged over the views that saw it; above ``densify_grad`` small splats are cloned and large ones
+split in two; transparent ones are pruned; opacities are reset periodically.
+
+Simplifications (honest list): one view per iteration; no screen-size pruning (no max-radius
+output from the rasterizer); Ref-Gaussian's extra "reflection-direction" material tricks and
+its initial-stage normal propagation are not implemented.
+
+``Stage1Trainer`` owns the optimizer (the model does not); ``state_dict`` / ``load_state_dict``
+carry everything needed to resume bit-for-bit apart from RNG streams of torch ops.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from ..gaussians import Gaussians2D
+from ..numerics import linear_to_srgb
+from ..raster import depth_to_normal, normal_consistency
+from ..shading.splitsum import PrefilteredEnv, shade_splitsum
+from .common import (
+    METALLIC_OFF_LOGIT,
+    LearnedEnv,
+    TrainData,
+    render_gbuffer,
+    scene_extent,
+    visual_hull_points,
+)
+from .config import Stage1Config
+from .losses import mask_loss, reconstruction_loss
+
+__all__ = ["Stage1Trainer"]
+
+GEOMETRY = ("means", "quats", "log_scales", "opacity_logits")
+# Opacity after a reset (3DGS: min(o, 0.01)).
+OPACITY_RESET = 0.01
+# Initial splat size: this fraction of the mean nearest-neighbour-like spacing (extent / N^(1/3)).
+INIT_SCALE_FACTOR = 0.5
+
+
+def _param_lrs(cfg: Stage1Config, extent: float) -> dict[str, float]:
+    return {
+        "means": cfg.lr_means * extent,
+        "quats": cfg.lr_quats,
+        "log_scales": cfg.lr_scales,
+        "opacity_logits": cfg.lr_opacity,
+        "sh": cfg.lr_sh,
+        "albedo_logits": cfg.lr_materials,
+        "roughness_logits": cfg.lr_materials,
+        "metallic_logits": cfg.lr_materials if cfg.use_metallic else 0.0,
+        "env": cfg.lr_env,
+    }
+
+
+class Stage1Trainer:
+    """Stage-1 optimisation state: splats, learned env, Adam, densification statistics."""
+
+    def __init__(self, cfg: Stage1Config, data: TrainData, seed: int = 0, checkpoint: dict | None = None):
+        """Fresh splats from the visual hull, or (checkpoint given) the state of a saved run."""
+        self.cfg = cfg
+        self.data = data
+        self.dev = data.device
+        self.iteration = 0
+        gen = torch.Generator().manual_seed(seed)
+        self.gen = gen
+        if checkpoint is not None:
+            self.load_state_dict(checkpoint)
+            return
+        pts, cols = visual_hull_points(data.train_cams, data.train_mask, cfg.init_points, gen, data.train_rgb)
+        self.extent = scene_extent(pts)
+        scale = INIT_SCALE_FACTOR * self.extent / max(pts.shape[0], 1) ** (1.0 / 3.0)
+        g = Gaussians2D.from_points(
+            pts, colors=cols, scale=scale, opacity=cfg.init_opacity, sh_degree=cfg.sh_degree
+        )
+        g.quats = torch.randn(g.num, 4, generator=gen).to(self.dev)
+        g.albedo_logits = torch.logit(cols.clamp(0.05, 0.95))
+        if not cfg.use_metallic:
+            g.metallic_logits = torch.full_like(g.metallic_logits, METALLIC_OFF_LOGIT)
+        self.g = g
+        self.env = LearnedEnv.constant(cfg.env_init, cfg.env_height, cfg.env_width, self.dev)
+        self._make_optimizer()
+        self._reset_stats()
+
+    # ---- optimizer ---------------------------------------------------------------------------
+
+    def _params(self) -> dict[str, Tensor]:
+        p = self.g.parameters()
+        p["env"] = self.env.raw
+        return p
+
+    def _make_optimizer(self) -> None:
+        lrs = _param_lrs(self.cfg, self.extent)
+        groups = []
+        for name, t in self._params().items():
+            t.requires_grad_(lrs[name] > 0)
+            if lrs[name] > 0:
+                groups.append({"params": [t], "lr": lrs[name], "name": name})
+        self.opt = torch.optim.Adam(groups, eps=1e-15)
+
+    def _set_param(self, name: str, t: Tensor) -> None:
+        if name == "env":
+            self.env.raw = t
+        else:
+            setattr(self.g, name, t)
+
+    def _replace(self, keep: Tensor | None, extra: dict[str, Tensor] | None) -> None:
+        """Prune splats to ``keep`` [N] bool and append ``extra`` splats, carrying Adam moments."""
+        for group in self.opt.param_groups:
+            name = group["name"]
+            if name == "env":
+                continue
+            old = group["params"][0]
+            st = self.opt.state.pop(old, None)
+            new = old.detach()
+            if keep is not None:
+                new = new[keep]
+            if extra is not None:
+                new = torch.cat([new, extra[name].detach()])
+            new = new.contiguous().requires_grad_(True)
+            if st:
+                for k in ("exp_avg", "exp_avg_sq"):
+                    v = st[k][keep] if keep is not None else st[k]
+                    if extra is not None:
+                        v = torch.cat([v, torch.zeros_like(extra[name])])
+                    st[k] = v.contiguous()
+                self.opt.state[new] = st
+            group["params"][0] = new
+            self._set_param(name, new)
+        # Parameters without an optimizer group (metallic switched off) follow along.
+        grouped = {g["name"] for g in self.opt.param_groups}
+        for name, t in self.g.parameters().items():
+            if name not in grouped:
+                new = t.detach()
+                if keep is not None:
+                    new = new[keep]
+                if extra is not None:
+                    new = torch.cat([new, extra[name].detach()])
+                self._set_param(name, new.contiguous())
+
+    def _reset_stats(self) -> None:
+        n = self.g.num
+        self.grad_accum = torch.zeros(n, device=self.dev)
+        self.grad_count = torch.zeros(n, device=self.dev)
+
+    # ---- one iteration -----------------------------------------------------------------------
+
+    def active_sh_degree(self, it: int | None = None) -> int:
+        it = self.iteration if it is None else it
+        return min(self.cfg.sh_degree, it // self.cfg.sh_increase_every)
+
+    def render(self, cam, sh_degree: int | None = None, pbr: bool = True) -> dict[str, Tensor]:
+        """SH radiance and split-sum PBR images ([H,W,3] linear, on the background) of one view."""
+        gb = render_gbuffer(self.g, cam, self.data.background, sh_degree=sh_degree)
+        res = {"gb": gb, "rgb": gb.rgb}
+        if pbr:
+            pre = PrefilteredEnv(self.env.envmap(), levels=self.cfg.env_levels)
+            # Shade covered pixels only (the env lookups dominate the cost of this pass).
+            fg = (gb.alpha.reshape(-1) > 0).nonzero()[:, 0]
+            sub = [
+                t.reshape(-1, *t.shape[2:])[fg]
+                for t in (gb.normal, gb.wo, gb.albedo, gb.roughness, gb.metallic)
+            ]
+            rad = torch.zeros(gb.alpha.numel(), 3, device=self.dev, dtype=gb.albedo.dtype)
+            rad = rad.index_put((fg,), shade_splitsum(*sub, pre)).reshape(*gb.alpha.shape, 3)
+            res["pbr"] = rad * gb.alpha[..., None] + (1.0 - gb.alpha[..., None]) * self.data.background
+        return res
+
+    def step(self) -> dict[str, float]:
+        cfg, it = self.cfg, self.iteration
+        i = int(torch.randint(len(self.data.train_cams), (1,), generator=self.gen))
+        cam = self.data.train_cams[i]
+        gt = self.data.train_rgb[i]
+        mask = self.data.train_mask[i]
+        use_pbr = it >= cfg.pbr_from
+        r = self.render(cam, self.active_sh_degree(), pbr=use_pbr)
+        gb = r["gb"]
+        gt_s = linear_to_srgb(gt)
+        terms: dict[str, Tensor] = {}
+        terms["rgb"] = cfg.lambda_rgb * reconstruction_loss(linear_to_srgb(r["rgb"]), gt_s, cfg.dssim)
+        if use_pbr:
+            terms["pbr"] = cfg.lambda_pbr * reconstruction_loss(linear_to_srgb(r["pbr"]), gt_s, cfg.dssim)
+        if cfg.lambda_mask > 0:
+            terms["mask"] = cfg.lambda_mask * mask_loss(gb.alpha, self.data.train_alpha[i].clamp(0, 1))
+        if cfg.lambda_normal > 0 and it >= cfg.normal_from:
+            dn = depth_to_normal(gb.out.depth, cam)
+            nc = normal_consistency(gb.out.normal, dn, gb.out.alpha)[0, ..., 0]
+            terms["normal"] = cfg.lambda_normal * nc[mask].mean() if bool(mask.any()) else nc.sum() * 0
+        if cfg.lambda_dist > 0 and it >= cfg.dist_from:
+            terms["dist"] = cfg.lambda_dist * gb.out.distortion.mean()
+        loss = sum(terms.values())
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self._accumulate(gb.out, cam.width)
+        self._update_lr()
+        self.opt.step()
+        self.iteration += 1
+        self._densify()
+        out = {k: float(v.detach()) for k, v in terms.items()}
+        out["loss"] = float(loss.detach())
+        out["splats"] = self.g.num
+        return out
+
+    def _accumulate(self, out, width: int) -> None:
+        if out.means2d.grad is None:
+            return
+        vis = out.visible[0]
+        gnorm = out.means2d.grad[0].norm(dim=-1) * (width / 2.0)  # pixel -> NDC units (3DGS)
+        self.grad_accum[vis] += gnorm[vis]
+        self.grad_count[vis] += 1
+
+    def _update_lr(self) -> None:
+        cfg = self.cfg
+        t = min(self.iteration / max(cfg.iterations, 1), 1.0)
+        lr = math.exp((1 - t) * math.log(cfg.lr_means) + t * math.log(cfg.lr_means_final)) * self.extent
+        for group in self.opt.param_groups:
+            if group["name"] == "means":
+                group["lr"] = lr
+
+    @torch.no_grad()
+    def _densify(self) -> None:
+        cfg, it = self.cfg, self.iteration
+        if cfg.densify_from <= it <= cfg.densify_until and it % cfg.densify_every == 0:
+            grads = self.grad_accum / self.grad_count.clamp(min=1)
+            big = grads >= cfg.densify_grad
+            smax = self.g.scales.max(dim=-1).values
+            small = smax <= cfg.percent_dense * self.extent
+            # Clone and split both add one splat net (a split parent becomes two children); under
+            # the max_splats budget only the largest gradients are densified.
+            room = max(cfg.max_splats - self.g.num, 0)
+            if int(big.sum()) > room:
+                order = torch.argsort(torch.where(big, grads, torch.full_like(grads, -1.0)), descending=True)
+                big = torch.zeros_like(big)
+                big[order[:room]] = True
+            clone = big & small
+            split = big & ~small
+            extra = self._clone_split(clone, split)
+            # Split parents are replaced by their two children; prune transparent splats too.
+            keep = ~split & (self.g.opacities > cfg.prune_opacity)
+            self._replace(keep, extra)
+            self._reset_stats()
+        if cfg.opacity_reset_every > 0 and it % cfg.opacity_reset_every == 0 and it < cfg.densify_until:
+            lo = math.log(OPACITY_RESET / (1 - OPACITY_RESET))
+            self.g.opacity_logits.data.clamp_(max=lo)
+            for group in self.opt.param_groups:
+                if group["name"] == "opacity_logits":
+                    st = self.opt.state.get(group["params"][0])
+                    if st:
+                        st["exp_avg"].zero_()
+                        st["exp_avg_sq"].zero_()
+
+    def _clone_split(self, clone: Tensor, split: Tensor) -> dict[str, Tensor] | None:
+        if not bool(clone.any()) and not bool(split.any()):
+            return None
+        p = {k: v.detach() for k, v in self.g.parameters().items()}
+        parts = []
+        if bool(clone.any()):
+            parts.append({k: v[clone] for k, v in p.items()})
+        if bool(split.any()):
+            idx = split.nonzero()[:, 0].repeat(2)
+            sp = {k: v[idx] for k, v in p.items()}
+            # Two children drawn from the parent's tangent-plane Gaussian, 1/1.6 the size (3DGS).
+            q = torch.nn.functional.normalize(sp["quats"], dim=-1)
+            w, x, y, z = q.unbind(-1)
+            tu = torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y)], -1)
+            tv = torch.stack([2 * (x * y - w * z), 1 - 2 * (x * x + z * z), 2 * (y * z + w * x)], -1)
+            s = torch.exp(sp["log_scales"])
+            r = torch.randn(idx.shape[0], 2, generator=self.gen).to(self.dev)
+            sp["means"] = sp["means"] + (r[:, :1] * s[:, :1]) * tu + (r[:, 1:] * s[:, 1:]) * tv
+            sp["log_scales"] = sp["log_scales"] - math.log(1.6)
+            parts.append(sp)
+        return {k: torch.cat([pp[k] for pp in parts]) for k in p}
+
+    # ---- state -------------------------------------------------------------------------------
+
+    def state_dict(self) -> dict:
+        state = {f"g.{k}": v.detach() for k, v in self.g.parameters().items()}
+        state["env.raw"] = self.env.raw.detach()
+        state["grad_accum"] = self.grad_accum
+        state["grad_count"] = self.grad_count
+        return {
+            "state": state,
+            "optimizer": self.opt.state_dict(),
+            "extent": self.extent,
+            "rng": self.gen.get_state(),
+        }
+
+    def load_state_dict(self, ckpt: dict) -> None:
+        st = ckpt["state"]
+        self.g = Gaussians2D(**{k[2:]: v.to(self.dev) for k, v in st.items() if k.startswith("g.")})
+        self.env = LearnedEnv(st["env.raw"].to(self.dev))
+        self.extent = float(ckpt["extent"])
+        self._make_optimizer()
+        self.opt.load_state_dict(ckpt["optimizer"])
+        self.grad_accum = st["grad_accum"].to(self.dev)
+        self.grad_count = st["grad_count"].to(self.dev)
+        if "rng" in ckpt:
+            self.gen.set_state(ckpt["rng"])
+        self.iteration = int(ckpt["iteration"])

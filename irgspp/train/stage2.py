@@ -1,0 +1,210 @@
+"""Stage 2 (materials + light), geometry frozen (paper Sec. 3.2, 3.5).
+
+Each iteration renders one training view's G-buffer by rasterization (albedo, roughness, metallic,
+normal, depth, SH radiance), picks ``num_pixels`` random foreground pixels and evaluates the
+rendering equation there with balance-heuristic MIS (``irgspp.shading.mis_estimate``; counts
+(n_cos, n_ggx, n_light) from the config). Incident light along each sample direction comes from
+2D Gaussian ray tracing of the frozen splats: a secondary ray from the surface point, offset by
+``ray_offset``·extent along the normal, returns the blended opacity α and SH radiance c, and
+
+    L_i(ω) = (1 - α)·L_env(ω) + c           (visibility times env, plus traced indirect light)
+
+The traced SH radiance is detached (it is the stage-1 radiance field, refined only through L_c on
+the primary rasterization), so the light gradient reaches the env map through (1 - α)·L_env and
+the material gradient through f·cos. Loss (Eq. 8):
+
+    L = λ_rgb·L_c(SH raster) + λ_pbr·L1(PBR, GT)[sampled pixels] + λ_light·L_light(env)
+        + λ_s,a·L_s(albedo) + λ_s,r·L_s(roughness) + λ_s,m·L_s(metallic)
+
+Switches: ``use_metallic`` false freezes metallic at 0; ``light_sampling`` false drops the light
+strategy (n_light -> 0); ``indirect`` false uses visibility only.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from ..envmap import EnvMap
+from ..gaussians import Gaussians2D
+from ..numerics import linear_to_srgb
+from ..shading.mis import mis_estimate
+from ..tracing.gaussian import GaussianTracer
+from .common import METALLIC_OFF_LOGIT, LearnedEnv, TrainData, render_gbuffer
+from .config import Stage2Config
+from .losses import edge_aware_smoothness, masked_l1, reconstruction_loss, white_balance_light_loss
+
+__all__ = ["Stage2Trainer", "gaussian_light"]
+
+# RNG seeds of successive iterations are spaced so their (seed, pixel, sample) streams differ.
+_SEED_STRIDE = 7919
+
+
+def gaussian_light(
+    tracer: GaussianTracer, env: EnvMap, points: Tensor, normal: Tensor, offset: float, k: int, indirect: bool
+):
+    """LightFn for mis_estimate: incident radiance from env + 2DGRT at surface points.
+
+    points, normal: [P,3] (normal unit, world). Returns a callback dirs [P,S,3] ->
+    (radiance [P,S,3] = (1 - α)·env(dirs) + traced SH radiance (detached), visibility ones [P,S]).
+    """
+
+    def light(dirs: Tensor) -> tuple[Tensor, Tensor]:
+        p, s = dirs.shape[0], dirs.shape[1]
+        o = (points + offset * normal).unsqueeze(1).expand(p, s, 3).reshape(-1, 3).contiguous()
+        d = dirs.reshape(-1, 3).contiguous()
+        with torch.no_grad():
+            tr = tracer.trace(o, d.detach(), k=k)
+        vis = (1.0 - tr["alpha"]).reshape(p, s, 1)
+        rad = vis * env.lookup(dirs)
+        if indirect and "rgb" in tr:
+            rad = rad + tr["rgb"].reshape(p, s, 3)
+        return rad, torch.ones(p, s, dtype=dirs.dtype, device=dirs.device)
+
+    return light
+
+
+class Stage2Trainer:
+    """Stage-2 optimisation state: frozen splat geometry, materials, SH, learned env, Adam."""
+
+    def __init__(
+        self,
+        cfg: Stage2Config,
+        data: TrainData,
+        g: Gaussians2D,
+        env: LearnedEnv,
+        extent: float,
+        seed: int = 0,
+    ):
+        self.cfg, self.data, self.dev = cfg, data, data.device
+        self.iteration = 0
+        self.seed = seed
+        self.gen = torch.Generator().manual_seed(seed + 1)
+        self.extent = float(extent)
+        self.g = g.to(self.dev)
+        if not cfg.use_metallic:
+            self.g.metallic_logits = torch.full_like(self.g.metallic_logits, METALLIC_OFF_LOGIT)
+        env_map = env.envmap()
+        self.env = LearnedEnv.from_envmap(EnvMap(env_map.data.detach()), cfg.env_height, cfg.env_width)
+        self._make_optimizer()
+        self._make_tracer()
+
+    def _make_tracer(self) -> None:
+        g = self.g
+        self.tracer = GaussianTracer(
+            g.means.detach(), g.quats.detach(), g.scales.detach(), g.opacities.detach(), sh=g.sh.detach()
+        )
+
+    def _make_optimizer(self) -> None:
+        cfg = self.cfg
+        groups = [
+            ("albedo_logits", cfg.lr_albedo),
+            ("roughness_logits", cfg.lr_roughness),
+            ("metallic_logits", cfg.lr_metallic if cfg.use_metallic else 0.0),
+            ("sh", cfg.lr_sh if cfg.train_sh else 0.0),
+        ]
+        params = []
+        for t in self.g.parameters().values():
+            t.requires_grad_(False)
+        for name, lr in groups:
+            t = getattr(self.g, name)
+            if lr > 0:
+                t.requires_grad_(True)
+                params.append({"params": [t], "lr": lr, "name": name})
+        self.env.raw.requires_grad_(True)
+        params.append({"params": [self.env.raw], "lr": cfg.lr_env, "name": "env"})
+        self.opt = torch.optim.Adam(params, eps=1e-15)
+
+    @property
+    def counts(self) -> tuple[int, int, int]:
+        c = self.cfg.counts
+        return (c[0], c[1], c[2] if self.cfg.light_sampling else 0)
+
+    def step(self) -> dict[str, float]:
+        cfg = self.cfg
+        i = int(torch.randint(len(self.data.train_cams), (1,), generator=self.gen))
+        cam = self.data.train_cams[i]
+        gt = self.data.train_rgb[i]
+        mask = self.data.train_mask[i]
+        gb = render_gbuffer(self.g, cam, self.data.background, detach_geometry=True)
+        fg = (mask & (gb.alpha > 0.5)).reshape(-1).nonzero()[:, 0]
+        terms: dict[str, Tensor] = {}
+        env = self.env.envmap()
+        if fg.numel() > 0:
+            sel = torch.randperm(fg.numel(), generator=self.gen)[: cfg.num_pixels].to(self.dev)
+            pix = fg[sel]
+            pbr = self.render_pixels(gb, cam, pix, env, seed=self.seed + _SEED_STRIDE * self.iteration)
+            a = gb.alpha.reshape(-1)[pix, None]
+            pbr = pbr * a + (1 - a) * self.data.background
+            target = gt.reshape(-1, 3)[pix]
+            if cfg.pbr_loss_srgb:
+                pbr, target = linear_to_srgb(pbr), linear_to_srgb(target)
+            terms["pbr"] = cfg.lambda_pbr * masked_l1(pbr, target)
+        if cfg.train_sh and cfg.lambda_rgb > 0:
+            terms["rgb"] = cfg.lambda_rgb * reconstruction_loss(linear_to_srgb(gb.rgb), linear_to_srgb(gt))
+        if cfg.lambda_light > 0:
+            terms["light"] = cfg.lambda_light * white_balance_light_loss(env.data)
+        guide = linear_to_srgb(gt)
+        for name, val, lam in (
+            ("s_albedo", gb.albedo, cfg.lambda_smooth_albedo),
+            ("s_roughness", gb.roughness[..., None], cfg.lambda_smooth_roughness),
+            ("s_metallic", gb.metallic[..., None], cfg.lambda_smooth_metallic if cfg.use_metallic else 0.0),
+        ):
+            if lam > 0:
+                terms[name] = lam * edge_aware_smoothness(val, guide, mask)
+        loss = sum(terms.values())
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.opt.step()
+        self.iteration += 1
+        out = {k: float(v.detach()) for k, v in terms.items()}
+        out["loss"] = float(loss.detach())
+        return out
+
+    def render_pixels(self, gb, cam, pix: Tensor, env: EnvMap, seed: int) -> Tensor:
+        """Outgoing radiance [P,3] (linear, not composited) at flat pixel indices pix [P]."""
+        cfg = self.cfg
+        n = gb.normal.reshape(-1, 3)[pix]
+        wo = gb.wo.reshape(-1, 3)[pix]
+        xy = torch.stack([pix % cam.width, pix // cam.width], -1).to(torch.float32) + 0.5
+        pts = cam.unproject(xy, gb.depth.reshape(-1)[pix].detach())
+        sampler = EnvMap(env.data.detach()).sampler() if self.counts[2] > 0 else None
+        light = gaussian_light(
+            self.tracer, env, pts, n, cfg.ray_offset * self.extent, cfg.trace_k, cfg.indirect
+        )
+        return mis_estimate(
+            n.detach(),
+            wo.detach(),
+            gb.albedo.reshape(-1, 3)[pix],
+            gb.roughness.reshape(-1)[pix],
+            gb.metallic.reshape(-1)[pix],
+            light,
+            self.counts,
+            seed % (2**32),
+            light_sampler=sampler,
+            pixel=pix,
+        )
+
+    # ---- state -------------------------------------------------------------------------------
+
+    def state_dict(self) -> dict:
+        state = {f"g.{k}": v.detach() for k, v in self.g.parameters().items()}
+        state["env.raw"] = self.env.raw.detach()
+        return {
+            "state": state,
+            "optimizer": self.opt.state_dict(),
+            "extent": self.extent,
+            "rng": self.gen.get_state(),
+        }
+
+    def load_state_dict(self, ckpt: dict) -> None:
+        st = ckpt["state"]
+        self.g = Gaussians2D(**{k[2:]: v.to(self.dev) for k, v in st.items() if k.startswith("g.")})
+        self.env = LearnedEnv(st["env.raw"].to(self.dev))
+        self.extent = float(ckpt["extent"])
+        self._make_optimizer()
+        self.opt.load_state_dict(ckpt["optimizer"])
+        if "rng" in ckpt:
+            self.gen.set_state(ckpt["rng"])
+        self.iteration = int(ckpt["iteration"])
+        self._make_tracer()

@@ -1,0 +1,173 @@
+"""End-to-end pipeline on the tiny scene: train -> checkpoint -> resume -> relight -> evaluate,
+plus the clear errors for bad configs, missing data and incompatible / corrupt checkpoints.
+
+Everything runs a handful of iterations at half resolution with a few hundred splats: these tests
+check wiring, shapes, files and error paths, not quality (that is scripts/demo.py's job).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+
+import pytest
+import torch
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+import evaluate as evaluate_script  # noqa: E402
+import relight as relight_script  # noqa: E402
+import train as train_script  # noqa: E402
+from irgspp import native_info  # noqa: E402
+from irgspp.config import ConfigError, load_config  # noqa: E402
+from irgspp.train.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint  # noqa: E402
+from irgspp.train.config import TrainConfig  # noqa: E402
+
+TINY = os.path.join(ROOT, "assets", "scenes", "tiny")
+CFG = os.path.join(ROOT, "configs", "demo_cpu.yaml")
+# A few iterations of each stage, tiny images, a few hundred splats, few MIS samples.
+FAST = [
+    f"data.path={TINY}",
+    "data.resolution=4",
+    "stage1.iterations=4",
+    "stage1.init_points=300",
+    "stage1.pbr_from=2",
+    "stage1.normal_from=2",
+    "stage1.densify_from=2",
+    "stage1.densify_every=2",
+    "stage1.densify_until=4",
+    "stage2.iterations=2",
+    "stage2.num_pixels=64",
+    "stage2.counts=[2,1,1]",
+    "relight.counts=[2,1,1]",
+    "eval_every=4",
+    "eval_views=1",
+    "checkpoint_every=2",
+]
+
+needs_native = pytest.mark.skipif(not native_info()["built"], reason="irgspp._C not built")
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("run"))
+    assert train_script.main(["--config", CFG, "--out", out, "--quiet", *FAST]) == 0
+    return out
+
+
+@needs_native
+def test_train_writes_outputs(run_dir):
+    for f in ("config.yaml", "log.jsonl", "point_cloud.ply", "point_cloud_stage2.ply", "envmap_stage2.exr"):
+        assert os.path.isfile(os.path.join(run_dir, f)), f
+    ck = load_checkpoint(latest_checkpoint(run_dir, "stage2"), stage="stage2")
+    assert ck["iteration"] == 2 and ck["config"]["stage1"]["iterations"] == 4
+    recs = [json.loads(line) for line in open(os.path.join(run_dir, "log.jsonl"))]
+    assert any("psnr_test_rgb" in r and r["psnr_test_rgb"] is not None for r in recs)
+    assert all(torch.isfinite(torch.tensor(r["loss"])) for r in recs if "loss" in r)
+    # The resolved config round-trips through the loader.
+    cfg = load_config(TrainConfig, os.path.join(run_dir, "config.yaml"))
+    assert cfg.stage2.counts == (2, 1, 1)
+
+
+@needs_native
+def test_resume_continues(run_dir, tmp_path):
+    import shutil
+
+    out = str(tmp_path / "r")
+    shutil.copytree(run_dir, out)
+    more = [*FAST, "stage1.iterations=6", "stage2.iterations=3"]
+    assert train_script.main(["--config", CFG, "--out", out, "--quiet", "--resume", *more]) == 0
+    assert load_checkpoint(latest_checkpoint(out, "stage1"))["iteration"] == 6
+    assert load_checkpoint(latest_checkpoint(out, "stage2"))["iteration"] == 3
+    # Without --resume an existing run is not overwritten.
+    assert train_script.main(["--config", CFG, "--out", out, "--quiet", *more]) == 2
+
+
+@needs_native
+def test_evaluate_and_relight(run_dir, tmp_path):
+    mj = str(tmp_path / "m.json")
+    assert evaluate_script.main(["--run", run_dir, "--views", "1", "--out", mj, "relight.denoise=false"]) == 0
+    res = json.load(open(mj))
+    for k in ("nvs", "albedo", "normal", "env", "nvs_pbr", "relight"):
+        assert k in res, (k, res.get("skipped"))
+    assert set(res["relight"]) == {"city", "forest"}
+    assert os.path.isfile(str(tmp_path / "m.md"))
+    env = os.path.join(ROOT, "assets", "envmaps", "city.exr")
+    out = str(tmp_path / "rel")
+    assert (
+        relight_script.main(["--run", run_dir, "--env", env, "--views", "1", "--materials", "--out", out])
+        == 0
+    )
+    for f in ("test_000.exr", "test_000.png", "test_000_albedo.png", "test_000_normal.png"):
+        assert os.path.isfile(os.path.join(out, "city", f)), f
+    assert (
+        relight_script.main(
+            ["--run", run_dir, "--env", env, "--orbit", "1", "--out", out, "relight.visibility=gaussians"]
+        )
+        == 0
+    )
+
+
+def test_bad_config_errors(tmp_path):
+    with pytest.raises(ConfigError, match="unknown config key"):
+        load_config(TrainConfig, CFG, ["stage1.iterationz=3"])
+    with pytest.raises(ConfigError, match="expected an integer"):
+        load_config(TrainConfig, CFG, ["stage2.num_pixels=lots"])
+    with pytest.raises(ConfigError, match="env_width"):
+        load_config(TrainConfig, CFG, ["stage2.env_width=100"])
+    with pytest.raises(FileNotFoundError):
+        load_config(TrainConfig, str(tmp_path / "nope.yaml"))
+    assert train_script.main(["--config", CFG, "--out", str(tmp_path / "o"), "stage1.lr_sh=abc"]) == 2
+
+
+def test_missing_data_errors(tmp_path, capsys):
+    rc = train_script.main(
+        ["--config", CFG, "--out", str(tmp_path / "o"), f"data.path={tmp_path / 'missing'}"]
+    )
+    assert rc == 2
+    assert "data.path" in capsys.readouterr().err
+    assert evaluate_script.main(["--run", str(tmp_path)]) == 2  # no checkpoint there
+
+
+@needs_native
+def test_incompatible_and_corrupt_checkpoint(run_dir, tmp_path, capsys):
+    import shutil
+
+    out = str(tmp_path / "r")
+    shutil.copytree(run_dir, out)
+    rc = train_script.main(
+        ["--config", CFG, "--out", out, "--quiet", "--resume", *FAST, "stage1.sh_degree=0"]
+    )
+    assert rc == 2 and "incompatible" in capsys.readouterr().err
+    p = latest_checkpoint(out, "stage2")
+    with open(p, "wb") as f:
+        f.write(b"garbage")
+    with pytest.raises(CheckpointError, match="not a readable checkpoint"):
+        load_checkpoint(p)
+    assert evaluate_script.main(["--run", out, "--no-relight"]) == 2
+
+
+@pytest.mark.cuda
+def test_end_to_end_on_gpu(tmp_path):
+    """The same chain with --device cuda (tiny scene, a few iterations): checkpoints, finite metrics
+    for every section, relit EXR. Wiring only: quality is the demo's and the full runs' job."""
+    out = str(tmp_path / "gpu")
+    assert train_script.main(["--config", CFG, "--out", out, "--quiet", "--device", "cuda", *FAST]) == 0
+    ck = load_checkpoint(latest_checkpoint(out, "stage2"), stage="stage2")
+    assert ck["iteration"] == 2
+    mj = str(tmp_path / "m.json")
+    assert evaluate_script.main(["--run", out, "--views", "2", "--out", mj, "--device", "cuda"]) == 0
+    res = json.load(open(mj))
+    print(json.dumps(res, indent=1))
+    for k in ("nvs", "albedo", "normal", "env", "nvs_pbr", "relight"):
+        assert k in res, (k, res.get("skipped"))
+    assert all(torch.isfinite(torch.tensor(v["psnr"])) for v in res["relight"].values())
+    env = os.path.join(ROOT, "assets", "envmaps", "city.exr")
+    rel = str(tmp_path / "rel")
+    assert (
+        relight_script.main(["--run", out, "--env", env, "--views", "1", "--out", rel, "--device", "cuda"])
+        == 0
+    )
+    assert os.path.isfile(os.path.join(rel, "city", "test_000.exr"))

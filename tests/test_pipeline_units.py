@@ -1,0 +1,133 @@
+"""Unit checks of the training stages on the tiny scene (quarter resolution, a few hundred splats):
+densification keeps the optimizer consistent, stage-2 gradients reach materials and light, the
+2DGRT light callback shadows, switches do what the config says."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+
+import pytest
+import torch
+
+from irgspp import native_info
+from irgspp.envmap import EnvMap
+from irgspp.train.common import load_train_data
+from irgspp.train.config import DataConfig, Stage1Config, Stage2Config
+
+pytestmark = pytest.mark.skipif(not native_info()["built"], reason="irgspp._C not built")
+
+
+TINY = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "assets", "scenes", "tiny")
+
+
+@pytest.fixture(scope="module")
+def data():
+    return load_train_data(DataConfig(path=TINY, resolution=4), torch.device("cpu"))
+
+
+def _s1(**kw):
+    base = dict(
+        iterations=10, init_points=200, sh_degree=1, pbr_from=0, normal_from=0, env_height=8, env_width=16
+    )
+    base.update(kw)
+    return Stage1Config(**base)
+
+
+def test_densify_carries_adam_state(data):
+    from irgspp.train.stage1 import Stage1Trainer
+
+    # Threshold 0: every seen splat is cloned or split at iteration 2.
+    tr = Stage1Trainer(_s1(densify_from=2, densify_every=2, densify_until=2, densify_grad=0.0), data, seed=0)
+    n0 = tr.g.num
+    tr.step()
+    tr.step()
+    assert tr.g.num > n0
+    for group in tr.opt.param_groups:
+        p = group["params"][0]
+        assert p is tr._params()[group["name"]]
+        st = tr.opt.state.get(p)
+        if st:
+            assert st["exp_avg"].shape == p.shape, group["name"]
+    rec = tr.step()  # keeps training after the surgery
+    assert torch.isfinite(torch.tensor(rec["loss"]))
+    assert tr.grad_accum.shape == (tr.g.num,)
+
+
+def test_stage1_metallic_switch(data):
+    from irgspp.train.stage1 import Stage1Trainer
+
+    tr = Stage1Trainer(_s1(use_metallic=False), data)
+    tr.step()
+    assert float(tr.g.metallic.max()) < 1e-6
+    assert "metallic_logits" not in {g["name"] for g in tr.opt.param_groups}
+
+
+def test_stage2_gradients_and_switches(data):
+    from irgspp.train.common import LearnedEnv
+    from irgspp.train.stage1 import Stage1Trainer
+    from irgspp.train.stage2 import Stage2Trainer
+
+    s1 = Stage1Trainer(_s1(), data)
+    s1.step()
+    cfg = Stage2Config(num_pixels=32, counts=(2, 1, 1), env_height=8, env_width=16)
+    tr = Stage2Trainer(cfg, data, s1.g, s1.env, s1.extent)
+    means0 = tr.g.means.clone()
+    tr.step()
+    assert tr.env.raw.grad is not None and float(tr.env.raw.grad.abs().sum()) > 0
+    assert tr.g.albedo_logits.grad is not None and float(tr.g.albedo_logits.grad.abs().sum()) > 0
+    assert torch.equal(tr.g.means, means0)  # geometry frozen
+    off = Stage2Trainer(
+        dataclasses.replace(cfg, light_sampling=False, use_metallic=False),
+        data,
+        s1.g,
+        LearnedEnv(s1.env.raw),
+        1.0,
+    )
+    assert off.counts == (2, 1, 0)
+    off.step()
+    assert float(off.g.metallic.max()) < 1e-6
+
+
+def test_gaussian_light_shadows():
+    from irgspp.tracing.gaussian import GaussianTracer
+    from irgspp.train.stage2 import gaussian_light
+
+    # One large opaque splat in the plane z = 1 (normal +z) above the origin.
+    tracer = GaussianTracer(
+        torch.tensor([[0.0, 0.0, 1.0]]),
+        torch.tensor([[1.0, 0.0, 0.0, 0.0]]),
+        torch.tensor([[5.0, 5.0]]),
+        torch.tensor([0.99]),
+        sh=torch.zeros(1, 1, 3),
+    )
+    env = EnvMap.constant(2.0, 8, 16)
+    pts = torch.zeros(1, 3)
+    nrm = torch.tensor([[0.0, 0.0, 1.0]])
+    light = gaussian_light(tracer, env, pts, nrm, offset=1e-3, k=4, indirect=True)
+    dirs = torch.tensor([[[0.0, 0.0, 1.0], [0.0, 0.0, -1.0]]])
+    rad, vis = light(dirs)
+    assert rad.shape == (1, 2, 3) and vis.shape == (1, 2)
+    # Up: blocked (1 - 0.99 of the env) plus the splat's SH radiance max(0 + 0.5, 0) * 0.99.
+    torch.testing.assert_close(rad[0, 0], torch.full((3,), 0.01 * 2.0 + 0.99 * 0.5), atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(rad[0, 1], torch.full((3,), 2.0))
+
+
+def test_densify_respects_budget_without_holes(data):
+    from irgspp.train.stage1 import Stage1Trainer
+
+    # Budget of 10 extra splats: exactly 10 are added net, and no split parent vanishes unreplaced.
+    tr = Stage1Trainer(
+        _s1(
+            densify_from=1,
+            densify_every=1,
+            densify_until=1,
+            densify_grad=0.0,
+            max_splats=210,
+            prune_opacity=0.0,
+        ),
+        data,
+    )
+    assert tr.g.num == 200
+    tr.step()
+    assert tr.g.num == 210
