@@ -80,7 +80,9 @@ def _extension():
             extra_compile_args={"cxx": cxx, "nvcc": nvcc},
             extra_link_args=link,
         )
-    return CppExtension("irgspp._C", cpp, include_dirs=include, extra_compile_args={"cxx": cxx}, extra_link_args=link)
+    return CppExtension(
+        "irgspp._C", cpp, include_dirs=include, extra_compile_args={"cxx": cxx}, extra_link_args=link
+    )
 
 
 setup(
