@@ -301,3 +301,25 @@ def test_tiny_trees_cpu(n):
     sc = random_scene(n, 26 + n)
     sc.means[:] *= 0.2
     compare(sc, *random_rays(64, 27, spread=0.2))
+
+
+def test_from_gaussians2d_matches_constructor():
+    from irgspp.gaussians import Gaussians2D
+
+    g = torch.Generator().manual_seed(7)
+    n = 64
+    gs = Gaussians2D(
+        means=torch.randn(n, 3, generator=g),
+        quats=torch.randn(n, 4, generator=g),
+        log_scales=torch.full((n, 2), -2.0),
+        opacity_logits=torch.randn(n, generator=g),
+        sh=torch.randn(n, 4, 3, generator=g) * 0.1,
+        albedo_logits=torch.zeros(n, 3),
+        roughness_logits=torch.zeros(n),
+        metallic_logits=torch.zeros(n),
+    )
+    o = torch.randn(32, 3, generator=g) * 3
+    d = torch.nn.functional.normalize(-o + 0.3 * torch.randn(32, 3, generator=g), dim=-1)
+    a = GaussianTracer.from_gaussians(gs).trace(o, d)
+    b = GaussianTracer(gs.means, gs.quats, gs.scales, gs.opacities, gs.sh).trace(o, d)
+    assert torch.equal(a["rgb"], b["rgb"]) and torch.equal(a["alpha"], b["alpha"])

@@ -92,8 +92,12 @@ class GaussianTracer:
     def from_gaussians(
         cls, g, features: Tensor | None = None, sh_degree: int | None = None
     ) -> GaussianTracer:
-        """From a container with attributes means, quats, scales, opacity and optionally sh."""
-        return cls(g.means, g.quats, g.scales, g.opacity, getattr(g, "sh", None), features, sh_degree)
+        """From a container with means, quats, scales, opacities (or opacity) and optionally sh.
+
+        ``irgspp.gaussians.Gaussians2D`` works directly (its activated ``scales`` / ``opacities``).
+        """
+        opacity = g.opacities if hasattr(g, "opacities") else g.opacity
+        return cls(g.means, g.quats, g.scales, opacity, getattr(g, "sh", None), features, sh_degree)
 
     # ---- parameters and tree ----------------------------------------------------------------
 
