@@ -13,7 +13,7 @@ import torch
 from torch import Tensor
 
 from .._native import native_op
-from .mis import check_counts
+from .mis import _check_gbuffer, check_counts
 from .sampling import strata_grid
 
 __all__ = ["shade_env_mis", "shade_env_stratified", "mis_sample_debug"]
@@ -22,6 +22,9 @@ __all__ = ["shade_env_mis", "shade_env_stratified", "mis_sample_debug"]
 def _check(normal, wo, albedo, roughness, metallic, envmap, seed, pixel_offset) -> None:
     from ..envmap import EnvMap
 
+    batch = _check_gbuffer(normal, wo, albedo, roughness, metallic)  # types, shapes, devices
+    if len(batch) != 1:
+        raise ValueError(f"normal must have shape [P, 3], got {list(normal.shape)}")
     for name, x in (
         ("normal", normal),
         ("wo", wo),
@@ -29,23 +32,8 @@ def _check(normal, wo, albedo, roughness, metallic, envmap, seed, pixel_offset) 
         ("roughness", roughness),
         ("metallic", metallic),
     ):
-        if not isinstance(x, Tensor):
-            raise TypeError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
         if x.dtype != torch.float32:
             raise TypeError(f"{name} must be float32, got {x.dtype}")
-    if normal.dim() != 2 or normal.shape[1] != 3:
-        raise ValueError(f"normal must have shape [P, 3], got {list(normal.shape)}")
-    p = normal.shape[0]
-    for name, x, shape in (
-        ("wo", wo, [p, 3]),
-        ("albedo", albedo, [p, 3]),
-        ("roughness", roughness, [p]),
-        ("metallic", metallic, [p]),
-    ):
-        if list(x.shape) != shape:
-            raise ValueError(f"{name} must have shape {shape}, got {list(x.shape)}")
-        if x.device != normal.device:
-            raise ValueError(f"{name} is on {x.device} but normal is on {normal.device}")
     if not isinstance(envmap, EnvMap):
         raise TypeError(f"envmap must be an EnvMap, got {type(envmap).__name__}")
     if envmap.device != normal.device:
