@@ -5,6 +5,7 @@
 # installed first. Each benchmark takes `--out FILE.json`.
 #   bash scripts/gpu_check.sh                 build + pytest -m cuda + every benchmarks/bench_*.py
 #   bash scripts/gpu_check.sh tests           build + tests only
+#   bash scripts/gpu_check.sh bench           build + benchmarks only
 #   BENCH="bench_raster bench_denoise" bash scripts/gpu_check.sh    selected benchmarks
 #   TESTS="test_raster_cuda test_denoise" bash scripts/gpu_check.sh tests   selected test files
 set -uo pipefail
@@ -34,6 +35,7 @@ $PY -c "import irgspp, json; print(json.dumps(irgspp.native_info()))" | tee -a "
 trc=0
 : >"$OUTDIR/pytest_cuda.log"
 for f in $(grep -l "pytest.mark.cuda" tests/test_*.py | sort); do
+  [ "${1:-}" = bench ] && break
   [ -n "${TESTS:-}" ] && ! echo " $TESTS " | grep -q " $(basename "$f" .py) " && continue
   echo "== $f" | tee -a "$OUTDIR/pytest_cuda.log"
   $PY -m pytest -q -rs -m "cuda" ${PYTEST_EXTRA:-} "$f" >>"$OUTDIR/pytest_cuda.log" 2>&1

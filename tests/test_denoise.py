@@ -368,7 +368,8 @@ def test_cuda_matches_cpu_and_reference(mode, kw, seed):
     print(f"{mode} {kw}: max |CUDA - CPU| forward {err_f:.3g}, backward {err_b:.3g}")
     # expf/logf of CUDA vs glibc differ by ~1-2 ulp; FMA contraction: float32 tolerance.
     torch.testing.assert_close(out_gpu.detach().cpu(), out_cpu.detach(), rtol=1e-5, atol=1e-5, msg="forward")
-    torch.testing.assert_close(c_gpu.grad.cpu(), c_cpu.grad, rtol=1e-5, atol=1e-5, msg="backward")
+    # The transposed filter accumulates ~2x the forward's rounding (H100: max 1.5e-5 on O(1) grads).
+    torch.testing.assert_close(c_gpu.grad.cpu(), c_cpu.grad, rtol=1e-4, atol=4e-5, msg=lambda m: "backward\n" + m)
     if mode == "wide" and kw.get("radius", 99) > 4:
         return  # the reference over 13x13 taps is slow; CPU == reference is covered by the CPU test
     out_ref = filter_radiance(color.double(), g.double(), s.double(), mode=mode, backend="reference", **kw)
@@ -388,7 +389,11 @@ def test_cuda_matches_cpu_and_reference(mode, kw, seed):
         mode=mode,
         **kw,
     )
-    torch.testing.assert_close(b.cpu(), a, rtol=1e-5, atol=1e-5, msg="denoise() CUDA vs CPU")
+    err_api = (b.cpu() - a).abs().max().item()
+    print(f"denoise() demodulated + specular: max |CUDA - CPU| {err_api:.3g}, max |out| {a.abs().max().item():.3g}")
+    # Demodulation divides by albedo (down to the albedo epsilon) and re-multiplies: rounding of the
+    # filtered ratio scales with |radiance / albedo|, so the bound is relative.
+    torch.testing.assert_close(b.cpu(), a, rtol=1e-4, atol=4e-5, msg=lambda m: "denoise() CUDA vs CPU\n" + m)
 
 
 @pytest.mark.cuda

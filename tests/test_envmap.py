@@ -395,7 +395,9 @@ def test_cuda_matches_cpu(city):
     # identical tables and bisection; only transcendental ulps differ between devices
     torch.testing.assert_close(dg.cpu(), dc, atol=1e-5, rtol=0)
     torch.testing.assert_close(pg.cpu(), pc, rtol=1e-4, atol=0)
-    torch.testing.assert_close(rg.cpu(), rc, rtol=1e-4, atol=1e-5)
+    # radiance is a bilinear lookup at the sampled direction: a 1e-5 direction difference moves the
+    # texel weights, so values near a bright texel edge differ by ~1e-4 relative (H100: max 3.4e-4)
+    torch.testing.assert_close(rg.cpu(), rc, rtol=1e-3, atol=1e-5)
     torch.testing.assert_close(
         gpu.lookup(random_dirs(1000, 18).cuda()).cpu(), city.lookup(random_dirs(1000, 18))
     )

@@ -236,7 +236,9 @@ def test_random_scene_cuda(seed):
     nat_cuda = compare(scene, o, d, device="cuda", seed=seed)
     nat_cpu, _ = _trace_native(scene, o, d, "cpu")
     for key in KEYS:
-        torch.testing.assert_close(nat_cuda[key].detach().cpu(), nat_cpu[key].detach(), rtol=1e-5, atol=2e-6)
+        # Same header code on both; CUDA expf/FMA contraction vs glibc: a few ulps per hit, summed over
+        # up to k·refills hits (seen on an H100: 3 of 6000 values off by up to 8e-6 abs / 3e-5 rel).
+        torch.testing.assert_close(nat_cuda[key].detach().cpu(), nat_cpu[key].detach(), rtol=1e-4, atol=2e-5)
     assert torch.equal(nat_cuda["num_hits"].cpu(), nat_cpu["num_hits"])
 
 

@@ -40,7 +40,9 @@ def bin_tiles(rect: Tensor, depth: Tensor, width: int, height: int) -> tuple[Ten
     del local, w
     # Depths of visible splats are > near > 0, so their float32 bit patterns sort like the values.
     dbits = depth.reshape(-1).to(torch.float32).view(torch.int32).to(torch.int64)[flat]
-    keys, order = torch.sort((tile << 32) | dbits)
+    # Stable: splats at exactly equal depth keep index order on every device (torch's CUDA sort of
+    # short arrays is a bitonic sort that would otherwise reorder ties, unlike the CPU path).
+    keys, order = torch.sort((tile << 32) | dbits, stable=True)
     del dbits
     ids = flat[order].to(torch.int32)
     tile_start = torch.searchsorted(keys >> 32, torch.arange(n_tiles + 1, device=dev)).to(torch.int32)
