@@ -282,9 +282,9 @@ def test_refit_and_build_cuda():
 
 def test_pinhole_camera_image_cpu():
     # A pinhole camera's rays (irgspp/camera.py) through the tracer reproduce the brute-force
-    # image (forward atol 2e-5, gradients as above). The comparison against the 2DGS rasterizer
-    # (wip/raster) is pending until it lands on main: the two differ by design at splat edges
-    # (the rasterizer's low-pass filter) so that test will need its own, looser tolerance.
+    # image (forward atol 2e-5, gradients as above). Against the 2DGS rasterizer's image, with
+    # its design differences (order, low-pass filter, early stop, SH direction) and tolerances:
+    # tests/test_gstrace_raster.py.
     import math
 
     from irgspp.camera import Camera

@@ -10,6 +10,9 @@ Hit rules (identical in ``gaussian_reference.trace_gaussians_reference``, the te
 exact ray-plane intersection, α = min(SPLAT_MAX_ALPHA, o·exp(−(u²+v²)/2)), hits with
 α < SPLAT_MIN_ALPHA skipped, hits ordered by (t, splat index), blending stops right after the hit
 that takes T below ``t_transmittance``; such a ray reports alpha 1 and channels divided by Σw.
+Pixel-centre rays of a camera reproduce ``irgspp.raster.rasterize`` up to its design differences
+(blending order, 2DGS low-pass filter, early-stop rule, SH view direction): measured agreement in
+docs/pipeline.md, tests in tests/test_gstrace_raster.py.
 
 Backward: re-traversal (not stored hit lists). The backward pass repeats the forward k-buffer
 march, so it needs no per-hit memory and no capacity guess, and cannot disagree with the forward
