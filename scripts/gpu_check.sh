@@ -6,7 +6,7 @@
 #   bash scripts/gpu_check.sh                 build + pytest -m cuda + every benchmarks/bench_*.py
 #   bash scripts/gpu_check.sh tests           build + tests only
 #   bash scripts/gpu_check.sh bench           build + benchmarks only
-#   BENCH="bench_raster bench_denoise" bash scripts/gpu_check.sh    selected benchmarks
+#   BENCH="bench_raster:120 bench_denoise" bash scripts/gpu_check.sh    selected benchmarks (:limit in s)
 #   TESTS="test_raster_cuda test_denoise" bash scripts/gpu_check.sh tests   selected test files
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -46,9 +46,11 @@ done
 [ "${1:-}" = tests ] && exit "$trc"
 
 mkdir -p benchmarks/results
-for b in ${BENCH:-$(ls benchmarks/bench_*.py 2>/dev/null | xargs -n1 basename | sed 's/\.py$//')}; do
-  echo "== $b ($(date -u +%FT%TZ))"
-  timeout "${BENCH_TIMEOUT:-600}" $PY "benchmarks/$b.py" --out "benchmarks/results/$b.json" 2>&1 || echo "$b: exit $?"
+# BENCH entries are NAME or NAME:SECONDS (a per-benchmark limit overriding BENCH_TIMEOUT).
+for entry in ${BENCH:-$(ls benchmarks/bench_*.py 2>/dev/null | xargs -n1 basename | sed 's/\.py$//')}; do
+  b=${entry%%:*}; lim=${BENCH_TIMEOUT:-600}; [ "$b" != "$entry" ] && lim=${entry#*:}
+  echo "== $b (limit ${lim} s, $(date -u +%FT%TZ))"
+  timeout "$lim" $PY "benchmarks/$b.py" --out "benchmarks/results/$b.json" 2>&1 || echo "$b: exit $?"
 done | tee "$OUTDIR/bench.log"
 tar cf "$OUTDIR/results.tar" benchmarks/results
 exit "$trc"
