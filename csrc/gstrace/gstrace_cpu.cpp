@@ -26,12 +26,7 @@ void gstrace_karras_cpu(const int64_t* keys, int64_t n, float* nodes, int32_t* p
   }
   parents[0] = -1;
 #pragma omp parallel for schedule(static)
-  for (int64_t i = 0; i < n - 1; ++i) {
-    int32_t l, r;
-    gsbvh_karras_node(k, n, i, &l, &r, parents);
-    nodes[GSBVH_NODE_STRIDE * i + 12] = gsbvh_i2f(l);
-    nodes[GSBVH_NODE_STRIDE * i + 13] = gsbvh_i2f(r);
-  }
+  for (int64_t i = 0; i < n - 1; ++i) gsbvh_karras_node(k, n, i, nodes, parents);
 }
 
 void gstrace_refit_cpu(float* nodes, const int32_t* parents, const int32_t* leaf_prim, const float* boxes,

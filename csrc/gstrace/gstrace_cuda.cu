@@ -40,10 +40,7 @@ __global__ void karras_kernel(const uint64_t* __restrict__ keys, int64_t n, floa
   }
   if (i >= n - 1) return;
   if (i == 0) parents[0] = -1;
-  int32_t l, r;
-  gsbvh_karras_node(keys, n, i, &l, &r, parents);
-  nodes[GSBVH_NODE_STRIDE * i + 12] = gsbvh_i2f(l);
-  nodes[GSBVH_NODE_STRIDE * i + 13] = gsbvh_i2f(r);
+  gsbvh_karras_node(keys, n, i, nodes, parents);
 }
 
 __global__ void refit_kernel(float* nodes, const int32_t* __restrict__ parents, const int32_t* __restrict__ leaf_prim,

@@ -1,5 +1,5 @@
 // CPU kernels of the mesh BVH: the same per-element functions as the CUDA path (irgspp/bvh.h),
-// looped with OpenMP; the bottom-up pass runs sequentially (same arrival rule, no atomics).
+// looped with OpenMP; the bottom-up pass runs its leaves sequentially (same arrival rule).
 #include "irgspp/bvh.h"
 #include "meshbvh.h"
 
@@ -22,15 +22,7 @@ void meshbvh_morton_cpu(const float* verts, const int32_t* faces, const float* b
 
 void meshbvh_topology_cpu(const int64_t* sorted_keys, int64_t n, int32_t* children, int32_t* parents) {
 #pragma omp parallel for schedule(static)
-  for (int64_t i = 0; i < n - 1; ++i) {
-    const KarrasNode k = karras_internal_node(sorted_keys, n, i);
-    children[4 * i] = k.left;
-    children[4 * i + 1] = k.right;
-    children[4 * i + 2] = k.first;
-    children[4 * i + 3] = k.last;
-    parents[k.left < 0 ? ~k.left : n + k.left] = static_cast<int32_t>(i);
-    parents[k.right < 0 ? ~k.right : n + k.right] = static_cast<int32_t>(i);
-  }
+  for (int64_t i = 0; i < n - 1; ++i) meshbvh_topology_node(sorted_keys, n, i, children, parents);
 }
 
 void meshbvh_refit_cpu(const float* verts, const int32_t* faces, const int32_t* order, const int32_t* children,
@@ -40,14 +32,7 @@ void meshbvh_refit_cpu(const float* verts, const int32_t* faces, const int32_t* 
 #pragma omp parallel for schedule(static)
   for (int64_t k = 0; k < n; ++k) meshbvh_write_triangle(verts, faces, order[k], tris4 + 3 * k);
   BvhF4* nodes4 = reinterpret_cast<BvhF4*>(nodes);
-  for (int64_t k = 0; k < n; ++k) {
-    int64_t p = parents[k];
-    while (p >= 0) {
-      if (flags[p]++ == 0) break;  // the first child to arrive stops; the second writes p
-      meshbvh_emit_node(children, tris4, boxes, p, max_leaf, nodes4);
-      p = parents[n + p];
-    }
-  }
+  for (int64_t k = 0; k < n; ++k) meshbvh_bottom_up(children, parents, n, max_leaf, tris4, boxes, flags, nodes4, k);
 }
 
 namespace {

@@ -33,13 +33,7 @@ __global__ void topology_kernel(const int64_t* __restrict__ keys, int64_t n, int
                                 int32_t* __restrict__ parents) {
   const int64_t i = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;
   if (i >= n - 1) return;
-  const KarrasNode k = karras_internal_node(keys, n, i);
-  children[4 * i] = k.left;
-  children[4 * i + 1] = k.right;
-  children[4 * i + 2] = k.first;
-  children[4 * i + 3] = k.last;
-  parents[k.left < 0 ? ~k.left : n + k.left] = static_cast<int32_t>(i);
-  parents[k.right < 0 ? ~k.right : n + k.right] = static_cast<int32_t>(i);
+  meshbvh_topology_node(keys, n, i, children, parents);
 }
 
 __global__ void triangles_kernel(const float* __restrict__ verts, const int32_t* __restrict__ faces,
@@ -56,14 +50,7 @@ __global__ void bottom_up_kernel(const int32_t* __restrict__ children, const int
                                  BvhF4* nodes) {
   const int64_t k = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;
   if (k >= n) return;
-  int64_t p = parents[k];
-  while (p >= 0) {
-    __threadfence();  // publish this child's box before announcing arrival
-    if (atomicAdd(flags + p, 1) == 0) return;
-    __threadfence();  // the sibling's box (read with __ldcg) is visible after its arrival
-    meshbvh_emit_node(children, tris, boxes, p, max_leaf, nodes);
-    p = parents[n + p];
-  }
+  meshbvh_bottom_up(children, parents, n, max_leaf, tris, boxes, flags, nodes, k);
 }
 
 template <bool kAnyHit>

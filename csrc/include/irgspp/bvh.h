@@ -4,12 +4,12 @@
 // same functions below, so the CPU tests validate the CUDA logic; only the loops around them
 // (OpenMP vs one thread per element, sequential vs atomic bottom-up pass) differ.
 //
-// Build (Karras, "Maximizing Parallelism in the Construction of BVHs, Octrees, and k-d Trees",
-// HPG 2012): triangles are sorted by the 64-bit key (30-bit Morton code of the centroid << 32 |
-// triangle index); internal node i of the binary radix tree over the sorted keys is found
-// independently of the others (karras_internal_node); boxes are filled bottom-up, a node being
-// written by whichever child arrives second (meshbvh_emit_node). Subtrees covering at most
-// `max_leaf` triangles become leaves (their triangles are contiguous in sorted order).
+// Build (the Karras 2012 LBVH steps of lbvh.h): triangles are sorted by the 64-bit key (30-bit
+// Morton code of the centroid << 32 | triangle index); internal node i of the binary radix tree
+// over the sorted keys is found independently of the others (meshbvh_topology_node); boxes are
+// filled bottom-up, a node being written by whichever child arrives second (meshbvh_bottom_up).
+// Subtrees covering at most `max_leaf` triangles become leaves (their triangles are contiguous in
+// sorted order).
 //
 // Layout (Aila & Laine 2009 style, one 64-byte node holding both children's boxes):
 //   node i = 4 x float4
@@ -28,9 +28,9 @@
 #pragma once
 
 #include <cstdint>
-#include <cstring>
 
 #include "irgspp/common.h"
+#include "irgspp/lbvh.h"
 #include "irgspp/raytri.h"
 #include "irgspp/vec.h"
 
@@ -69,25 +69,6 @@ struct MeshHit {
   float b1, b2;  // barycentric weights of the face's 2nd and 3rd vertex (Embree's u, v)
 };
 
-IRGS_HD int32_t bvh_f2i(float f) {
-#if defined(__CUDA_ARCH__)
-  return __float_as_int(f);
-#else
-  int32_t i;
-  std::memcpy(&i, &f, sizeof(i));
-  return i;
-#endif
-}
-IRGS_HD float bvh_i2f(int32_t i) {
-#if defined(__CUDA_ARCH__)
-  return __int_as_float(i);
-#else
-  float f;
-  std::memcpy(&f, &i, sizeof(f));
-  return f;
-#endif
-}
-
 // Read-only load (texture path on the device) of a node / triangle float4.
 IRGS_HD BvhF4 bvh_ldg(const BvhF4* p) {
 #if defined(__CUDA_ARCH__)
@@ -98,29 +79,10 @@ IRGS_HD BvhF4 bvh_ldg(const BvhF4* p) {
 #endif
 }
 
-// Load of a value another thread of the same kernel may have written (bypasses the non-coherent
-// L1 on the device); used by the bottom-up pass.
-IRGS_HD float bvh_ld_coherent(const float* p) {
-#if defined(__CUDA_ARCH__)
-  return __ldcg(p);
-#else
-  return *p;
-#endif
-}
-
 // ---------------------------------------------------------------------------------------------
 // build steps
 
-// 10-bit integer -> its bits spread to every third position.
-IRGS_HD uint32_t morton_expand_bits10(uint32_t v) {
-  v &= 0x3FFu;
-  v = (v | (v << 16)) & 0x030000FFu;
-  v = (v | (v << 8)) & 0x0300F00Fu;
-  v = (v | (v << 4)) & 0x030C30C3u;
-  v = (v | (v << 2)) & 0x09249249u;
-  return v;
-}
-
+// Cell of a coordinate x in [0, 1] (mesh BVH quantisation: floor(x * 1024) clamped to [0, 1023]).
 IRGS_HD uint32_t morton_quantize10(float x) {
   const float s = rt_mul(x, 1024.0f);
   // NaN and negatives -> 0, >= 1 -> 1023.
@@ -144,56 +106,21 @@ IRGS_HD int64_t meshbvh_morton_key(Vec3 c, Vec3 lo, Vec3 inv_extent, uint32_t in
   const uint32_t x = morton_quantize10(rt_mul(rt_sub(c.x, lo.x), inv_extent.x));
   const uint32_t y = morton_quantize10(rt_mul(rt_sub(c.y, lo.y), inv_extent.y));
   const uint32_t z = morton_quantize10(rt_mul(rt_sub(c.z, lo.z), inv_extent.z));
-  const uint32_t m = (morton_expand_bits10(x) << 2) | (morton_expand_bits10(y) << 1) | morton_expand_bits10(z);
-  return static_cast<int64_t>((static_cast<uint64_t>(m) << 32) | index);
+  return static_cast<int64_t>(lbvh_morton_key(x, y, z, index));
 }
 
-IRGS_HD int bvh_clz64(uint64_t x) {
-#if defined(__CUDA_ARCH__)
-  return __clzll(static_cast<long long>(x));
-#else
-  return x == 0 ? 64 : __builtin_clzll(x);
-#endif
-}
-
-// Length of the common prefix of sorted keys i and j; -1 outside [0, n).
-IRGS_HD int karras_delta(const int64_t* keys, int64_t n, int64_t i, int64_t j) {
-  if (j < 0 || j >= n) return -1;
-  return bvh_clz64(static_cast<uint64_t>(keys[i]) ^ static_cast<uint64_t>(keys[j]));
-}
-
-// Topology of internal node i (0 <= i < n-1): child references (>= 0 internal node, < 0 leaf
-// ~k) and the range [first, last] of sorted triangles below it.
-struct KarrasNode {
-  int32_t left, right, first, last;
-};
-
-IRGS_HD KarrasNode karras_internal_node(const int64_t* keys, int64_t n, int64_t i) {
-  const int d = karras_delta(keys, n, i, i + 1) > karras_delta(keys, n, i, i - 1) ? 1 : -1;
-  const int dmin = karras_delta(keys, n, i, i - d);
-  int64_t lmax = 2;
-  while (karras_delta(keys, n, i, i + lmax * d) > dmin) lmax *= 2;
-  int64_t l = 0;
-  for (int64_t t = lmax / 2; t >= 1; t /= 2) {
-    if (karras_delta(keys, n, i, i + (l + t) * d) > dmin) l += t;
-  }
-  const int64_t j = i + l * d;
-  const int dnode = karras_delta(keys, n, i, j);
-  int64_t s = 0;
-  int64_t t = l;
-  do {
-    t = (t + 1) >> 1;
-    if (karras_delta(keys, n, i, i + (s + t) * d) > dnode) s += t;
-  } while (t > 1);
-  const int64_t gamma = i + s * d + (d < 0 ? -1 : 0);
-  const int64_t first = i < j ? i : j;
-  const int64_t last = i < j ? j : i;
-  KarrasNode k;
-  k.left = first == gamma ? ~static_cast<int32_t>(gamma) : static_cast<int32_t>(gamma);
-  k.right = last == gamma + 1 ? ~static_cast<int32_t>(gamma + 1) : static_cast<int32_t>(gamma + 1);
-  k.first = static_cast<int32_t>(first);
-  k.last = static_cast<int32_t>(last);
-  return k;
+// Internal node i (0 <= i < n-1) of the radix tree over the n sorted keys: children[4i..4i+3] =
+// (left, right, first, last) with child references >= 0 internal node, < 0 leaf ~k (sorted
+// position k) and [first, last] the sorted triangles below it; parents[k] is set for a leaf child
+// at sorted position k, parents[n + c] for an internal child c.
+IRGS_HD void meshbvh_topology_node(const int64_t* keys, int64_t n, int64_t i, int32_t* children, int32_t* parents) {
+  const LbvhRange r = lbvh_node_range(keys, n, i);
+  const int32_t split = static_cast<int32_t>(r.split);
+  children[4 * i] = lbvh_left_is_leaf(r) ? ~split : split;
+  children[4 * i + 1] = lbvh_right_is_leaf(r) ? ~(split + 1) : split + 1;
+  children[4 * i + 2] = static_cast<int32_t>(r.first);
+  children[4 * i + 3] = static_cast<int32_t>(r.last);
+  lbvh_link_parents(r, i, parents, parents + n);
 }
 
 // Triangle k of the sorted order, copied from the mesh (face = order[k]).
@@ -274,6 +201,14 @@ IRGS_HD void meshbvh_emit_node(const int32_t* children, const BvhF4* tris, float
   b[3] = fmaxf(L.hi.x, R.hi.x);
   b[4] = fmaxf(L.hi.y, R.hi.y);
   b[5] = fmaxf(L.hi.z, R.hi.z);
+}
+
+// Bottom-up pass from the leaf at sorted position k (its triangle written): climbs towards the
+// root, the second child to arrive at a node writes it (flags[n-1] start at 0).
+IRGS_HD void meshbvh_bottom_up(const int32_t* children, const int32_t* parents, int64_t n, int32_t max_leaf,
+                               const BvhF4* tris, float* boxes, int32_t* flags, BvhF4* nodes, int64_t k) {
+  lbvh_climb(flags, parents + n, parents[k],
+             [&](int64_t p) { meshbvh_emit_node(children, tris, boxes, p, max_leaf, nodes); });
 }
 
 // ---------------------------------------------------------------------------------------------

@@ -1,6 +1,7 @@
 // Binary BVH over axis-aligned boxes (used for 2D Gaussian splats): node layout, the LBVH build
-// steps (Morton codes, Karras 2012 radix tree, bottom-up refit) and stack traversal. Written once
-// for host and device: the CPU build runs the same per-item functions in loops.
+// steps (Morton codes, Karras 2012 radix tree, bottom-up refit: the shared steps of lbvh.h) and
+// stack traversal. Written once for host and device: the CPU build runs the same per-item
+// functions in loops.
 //
 // Layout. N primitives -> max(N-1, 1) internal nodes, root = node 0, 16 floats each:
 //   [0..5] left child box (lo.xyz, hi.xyz), [6..11] right child box,
@@ -14,9 +15,9 @@
 
 #include <cmath>
 #include <cstdint>
-#include <cstring>
 
 #include "irgspp/common.h"
+#include "irgspp/lbvh.h"
 #include "irgspp/vec.h"
 
 namespace irgspp {
@@ -26,26 +27,7 @@ constexpr int32_t GSBVH_EMPTY = 0x7fffffff;
 // Keys are (30-bit Morton code << 32 | primitive index): unique, so the tree depth is <= 63 and a
 // stack of 64 entries always suffices (only one child is pushed per level).
 constexpr int GSBVH_STACK = 64;
-constexpr int GSBVH_MORTON_BITS = 10;  // per axis
-
-IRGS_HD int32_t gsbvh_f2i(float f) {
-#if defined(__CUDA_ARCH__)
-  return __float_as_int(f);
-#else
-  int32_t i;
-  memcpy(&i, &f, 4);
-  return i;
-#endif
-}
-IRGS_HD float gsbvh_i2f(int32_t i) {
-#if defined(__CUDA_ARCH__)
-  return __int_as_float(i);
-#else
-  float f;
-  memcpy(&f, &i, 4);
-  return f;
-#endif
-}
+constexpr int GSBVH_MORTON_BITS = LBVH_MORTON_BITS;  // per axis
 
 struct GsF4 {
   float x, y, z, w;
@@ -61,18 +43,9 @@ IRGS_HD GsF4 gsbvh_load4(const float* p) {
 
 // ---- build -------------------------------------------------------------------------------------
 
-// Spread the low 10 bits of v so that there are two zero bits between each.
-IRGS_HD uint32_t gsbvh_expand_bits(uint32_t v) {
-  v &= 0x3ffu;
-  v = (v | (v << 16)) & 0x030000FFu;
-  v = (v | (v << 8)) & 0x0300F00Fu;
-  v = (v | (v << 4)) & 0x030C30C3u;
-  v = (v | (v << 2)) & 0x09249249u;
-  return v;
-}
-
 // Sort key of a box centre c inside the scene box [lo, lo + 1/inv_ext): Morton code of the
-// quantised centre in the high word, the primitive index in the low word.
+// quantised centre in the high word, the primitive index in the low word. (This quantisation,
+// clamp to [0, 1] then * 1023, differs from the mesh BVH's; each keeps its own.)
 IRGS_HD uint64_t gsbvh_key(const float* box, const float* scene_lo, const float* scene_inv_ext, int32_t prim) {
   uint32_t q[3];
   for (int a = 0; a < 3; ++a) {
@@ -81,98 +54,49 @@ IRGS_HD uint64_t gsbvh_key(const float* box, const float* scene_lo, const float*
     f = fminf(fmaxf(f, 0.0f), 1.0f) * float((1 << GSBVH_MORTON_BITS) - 1);
     q[a] = static_cast<uint32_t>(f);
   }
-  const uint32_t m = (gsbvh_expand_bits(q[0]) << 2) | (gsbvh_expand_bits(q[1]) << 1) | gsbvh_expand_bits(q[2]);
-  return (static_cast<uint64_t>(m) << 32) | static_cast<uint32_t>(prim);
-}
-
-IRGS_HD int gsbvh_clz64(uint64_t x) {
-#if defined(__CUDA_ARCH__)
-  return __clzll(static_cast<long long>(x));
-#else
-  return x == 0 ? 64 : __builtin_clzll(x);
-#endif
-}
-
-// Length of the common prefix of sorted keys i and j, -1 when j is outside [0, n).
-IRGS_HD int gsbvh_delta(const uint64_t* keys, int64_t n, int64_t i, int64_t j) {
-  if (j < 0 || j >= n) return -1;
-  return gsbvh_clz64(keys[i] ^ keys[j]);
+  return lbvh_morton_key(q[0], q[1], q[2], static_cast<uint32_t>(prim));
 }
 
 // Primitive index stored in the low word of a sort key.
 IRGS_HD int32_t gsbvh_key_prim(uint64_t key) { return static_cast<int32_t>(key & 0xffffffffu); }
 
 // Karras 2012: children of internal node i (0 <= i < n-1) of the radix tree over n sorted
-// unique keys. A leaf child is returned as ~prim; parents are written for both children (a leaf
-// at sorted position j has its parent at parents[n-1+j]).
-IRGS_HD void gsbvh_karras_node(const uint64_t* keys, int64_t n, int64_t i, int32_t* left, int32_t* right,
-                               int32_t* parents) {
-  const int dir = gsbvh_delta(keys, n, i, i + 1) > gsbvh_delta(keys, n, i, i - 1) ? 1 : -1;
-  const int dmin = gsbvh_delta(keys, n, i, i - dir);
-  int64_t lmax = 2;
-  while (gsbvh_delta(keys, n, i, i + lmax * dir) > dmin) lmax *= 2;
-  int64_t l = 0;
-  for (int64_t t = lmax / 2; t >= 1; t /= 2)
-    if (gsbvh_delta(keys, n, i, i + (l + t) * dir) > dmin) l += t;
-  const int64_t j = i + l * dir;
-  const int dnode = gsbvh_delta(keys, n, i, j);
-  int64_t s = 0, t = l;
-  do {
-    t = (t + 1) / 2;
-    if (gsbvh_delta(keys, n, i, i + (s + t) * dir) > dnode) s += t;
-  } while (t > 1);
-  const int64_t split = i + s * dir + (dir < 0 ? -1 : 0);
-  const int64_t first = i < j ? i : j, last = i < j ? j : i;
-  const bool left_leaf = first == split, right_leaf = last == split + 1;
-  *left = left_leaf ? ~gsbvh_key_prim(keys[split]) : static_cast<int32_t>(split);
-  *right = right_leaf ? ~gsbvh_key_prim(keys[split + 1]) : static_cast<int32_t>(split + 1);
-  parents[left_leaf ? (n - 1 + split) : split] = static_cast<int32_t>(i);
-  parents[right_leaf ? (n - 1 + split + 1) : (split + 1)] = static_cast<int32_t>(i);
+// unique keys, written into nodes[i] (slots 12, 13). A leaf child is stored as ~prim; parents are
+// written for both children (a leaf at sorted position j has its parent at parents[n-1+j]).
+IRGS_HD void gsbvh_karras_node(const uint64_t* keys, int64_t n, int64_t i, float* nodes, int32_t* parents) {
+  const LbvhRange r = lbvh_node_range(keys, n, i);
+  const int32_t left = lbvh_left_is_leaf(r) ? ~gsbvh_key_prim(keys[r.split]) : static_cast<int32_t>(r.split);
+  const int32_t right =
+      lbvh_right_is_leaf(r) ? ~gsbvh_key_prim(keys[r.split + 1]) : static_cast<int32_t>(r.split + 1);
+  lbvh_link_parents(r, i, parents + (n - 1), parents);
+  nodes[GSBVH_NODE_STRIDE * i + 12] = bvh_i2f(left);
+  nodes[GSBVH_NODE_STRIDE * i + 13] = bvh_i2f(right);
 }
 
 // A one-primitive tree: root with the leaf on the left and no right child.
 IRGS_HD void gsbvh_single_node(const uint64_t* keys, float* nodes, int32_t* parents) {
-  nodes[12] = gsbvh_i2f(~gsbvh_key_prim(keys[0]));
-  nodes[13] = gsbvh_i2f(GSBVH_EMPTY);
+  nodes[12] = bvh_i2f(~gsbvh_key_prim(keys[0]));
+  nodes[13] = bvh_i2f(GSBVH_EMPTY);
   parents[0] = -1;
 }
 
 // Write `box` into the slot of node `parent` whose child id is `child`.
 IRGS_HD void gsbvh_write_child_box(float* nodes, int32_t parent, int32_t child, const float* box) {
   float* nd = nodes + static_cast<int64_t>(parent) * GSBVH_NODE_STRIDE;
-  const int off = gsbvh_f2i(nd[12]) == child ? 0 : 6;
+  const int off = bvh_f2i(nd[12]) == child ? 0 : 6;
   for (int a = 0; a < 6; ++a) nd[off + a] = box[a];
-}
-
-// Load that sees other threads' stores after a fence (device: from L2, bypassing L1).
-IRGS_HD float gsbvh_load_coherent(const float* p) {
-#if defined(__CUDA_ARCH__)
-  return __ldcg(p);
-#else
-  return *p;
-#endif
 }
 
 // Union of the two child boxes of node i (the right one is ignored when it is GSBVH_EMPTY).
 IRGS_HD void gsbvh_node_box(const float* nodes, int32_t i, float* box) {
   const float* nd = nodes + static_cast<int64_t>(i) * GSBVH_NODE_STRIDE;
   float v[14];
-  for (int a = 0; a < 14; ++a) v[a] = gsbvh_load_coherent(nd + a);
-  const bool has_right = gsbvh_f2i(v[13]) != GSBVH_EMPTY;
+  for (int a = 0; a < 14; ++a) v[a] = bvh_ld_coherent(nd + a);
+  const bool has_right = bvh_f2i(v[13]) != GSBVH_EMPTY;
   for (int a = 0; a < 3; ++a) {
     box[a] = has_right ? fminf(v[a], v[6 + a]) : v[a];
     box[3 + a] = has_right ? fmaxf(v[3 + a], v[9 + a]) : v[3 + a];
   }
-}
-
-// Returns the old value; orders this thread's earlier stores before the increment.
-IRGS_HD int32_t gsbvh_atomic_inc(int32_t* p) {
-#if defined(__CUDA_ARCH__)
-  __threadfence();
-  return atomicAdd(p, 1);
-#else
-  return __atomic_fetch_add(p, 1, __ATOMIC_ACQ_REL);
-#endif
 }
 
 // Bottom-up refit from the leaf at sorted position j (n >= 2): writes the leaf's box into its
@@ -184,15 +108,13 @@ IRGS_HD void gsbvh_refit_leaf(float* nodes, const int32_t* parents, const int32_
   const int32_t prim = leaf_prim[j];
   int32_t p = parents[n - 1 + j];
   gsbvh_write_child_box(nodes, p, ~prim, boxes + 6 * static_cast<int64_t>(prim));
-  while (true) {
-    if (gsbvh_atomic_inc(&counters[p]) == 0) return;
-    const int32_t gp = parents[p];
-    if (gp < 0) return;
+  lbvh_climb(counters, parents, p, [&](int64_t q) {
+    const int32_t gp = parents[q];
+    if (gp < 0) return;  // the root: its box is in no parent
     float box[6];
-    gsbvh_node_box(nodes, p, box);
-    gsbvh_write_child_box(nodes, gp, p, box);
-    p = gp;
-  }
+    gsbvh_node_box(nodes, static_cast<int32_t>(q), box);
+    gsbvh_write_child_box(nodes, gp, static_cast<int32_t>(q), box);
+  });
 }
 
 // ---- traversal ---------------------------------------------------------------------------------
@@ -224,7 +146,7 @@ IRGS_HD void gsbvh_traverse(const float* nodes, int64_t num_nodes, Vec3 o, Vec3 
     const GsF4 a = gsbvh_load4(nd), b = gsbvh_load4(nd + 4), c = gsbvh_load4(nd + 8), e = gsbvh_load4(nd + 12);
     const float bl[6] = {a.x, a.y, a.z, a.w, b.x, b.y};
     const float br[6] = {b.z, b.w, c.x, c.y, c.z, c.w};
-    const int32_t cl = gsbvh_f2i(e.x), cr = gsbvh_f2i(e.y);
+    const int32_t cl = bvh_f2i(e.x), cr = bvh_f2i(e.y);
     float tl = 0.0f, trt = 0.0f;
     const bool hl = gsbvh_slab(bl, o, inv_d, t_lo, t_hi, &tl);
     const bool hr = cr != GSBVH_EMPTY && gsbvh_slab(br, o, inv_d, t_lo, t_hi, &trt);
