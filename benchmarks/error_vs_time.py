@@ -1,10 +1,24 @@
-"""RMSE against a high-sample reference vs wall time, for the native env-only estimators:
-MIS (n_cos : n_ggx : n_light = 2 : 1 : 1, as the paper's 256/128/128), cosine-only and the
-IRGS-style stratified uniform hemisphere, Nr in {4, ..., 512}, on a low-gloss and a glossy
-material set under a sun-dominated (sunrise) and a diffuse-sky (courtyard) map.
+"""Error against run time of the native env-only estimators: MIS (n_cos : n_ggx : n_light =
+2 : 1 : 1, as the paper's 256/128/128), cosine-only and the IRGS-style stratified uniform
+hemisphere, Nr in {4, ..., 512}, on a low-gloss (r in [0.5, 1], metallic in [0, 0.2]) and a
+glossy (r in [0, 0.2], metallic in [0, 1]) material set under a sun-dominated (sunrise) and a
+diffuse-sky (courtyard) map. Shading points: normals uniform on the sphere, views uniform over
+the hemisphere the normal faces, albedo U(0, 1)^3 (tests/shading_helpers.random_gbuffer).
 
-Writes benchmarks/results/error_vs_time_<device>.{json,png,md}. CPU here (a few thousand
-pixels), CUDA on the device (more pixels).
+Two error measurements, because the errors are heavy-tailed (a few pixels reflect the sun in
+their lobe; a stratified sample rarely hits sun ∩ lobe, but then enormously):
+
+- expected RMSE = sqrt(mean over P_exp pixels of each pixel's exact variance), from the closed
+  forms of tests/mis_stats.py (= infinitely many seeds per pixel), with a 95% bootstrap interval
+  over pixels. This is the statistically sound number and the one the goal of issue 5 is
+  checked on.
+- empirical RMSE against a reference over P_emp pixels x R seeds, with a 95% bootstrap interval
+  over pixels, and the spread of the single-seed ("one render") ratio over the R seeds. The
+  reference is MIS at ref_spp samples per pixel in K independent chunks; its own standard error
+  (rms over pixels and channels) is reported next to the smallest RMSE it is compared with.
+
+Wall time is one pass over the P_emp pixels. Writes benchmarks/results/error_vs_time_<device>
+.{json,md,png}. ``--device cpu`` takes ~5-10 min on 2 cores; ``--device cuda`` uses more pixels.
 """
 
 from __future__ import annotations
@@ -18,34 +32,97 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
 
 from common import parser, time_fn, write_results  # noqa: E402
+from mis_stats import bootstrap, expected_variance, mis_counts, rmse, rmse_ratio  # noqa: E402
 from shading_helpers import random_gbuffer  # noqa: E402
 
-from irgspp.envmap import EnvMap  # noqa: E402
+from irgspp.envmap import EnvMap, uv_to_dir  # noqa: E402
 from irgspp.shading.native import shade_env_mis, shade_env_stratified  # noqa: E402
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 NR = [4, 8, 16, 32, 64, 128, 256, 512]
 MATERIALS = {
     "low-gloss": dict(rough=(0.5, 1.0), metal=(0.0, 0.2)),
-    "glossy": dict(rough=(0.05, 0.2), metal=(0.0, 1.0)),
+    "glossy": dict(rough=(0.0, 0.2), metal=(0.0, 1.0)),
 }
 MAPS = {"sunrise": "sun-dominated", "courtyard": "diffuse sky"}
+METHODS = ("MIS", "cosine", "stratified")
+GOAL = ("sunrise", "glossy")
+REF_CHUNKS = 8
+# (P_emp, R, P_exp, ref_spp, probe per pass) per device kind; --quick overrides.
+SIZES = {
+    "cpu": (512, 16, 8192, 65536, (256, 128, 128)),
+    "cuda": (4096, 64, 131072, 1_048_576, (256, 128, 128)),
+    "quick": (64, 4, 256, 2048, (32, 16, 16)),
+}
 
 
-def mis_counts(n: int) -> tuple[int, int, int]:
-    return (n // 2, n // 4, n - n // 2 - n // 4)
+def _estimator(method: str, n: int, gb: dict, env, sampler):
+    if method == "MIS":
+        return lambda seed: shade_env_mis(**gb, envmap=env, counts=mis_counts(n), seed=seed, sampler=sampler)
+    if method == "cosine":
+        return lambda seed: shade_env_mis(**gb, envmap=env, counts=(n, 0, 0), seed=seed, sampler=sampler)
+    return lambda seed: shade_env_stratified(**gb, envmap=env, n_samples=n, seed=seed)
+
+
+def _reference(gb: dict, env, sampler, spp: int):
+    """MIS at spp samples in REF_CHUNKS independent chunks: (mean [P, 3] float64, rms standard error)."""
+    per = mis_counts(max(4, spp // REF_CHUNKS))
+    chunks = torch.stack(
+        [
+            shade_env_mis(**gb, envmap=env, counts=per, seed=10_000 + k, sampler=sampler).double()
+            for k in range(REF_CHUNKS)
+        ]
+    )
+    se = chunks.var(0) / REF_CHUNKS
+    return chunks.mean(0), float(se.mean().sqrt())
+
+
+def _sun_direction(env) -> torch.Tensor:
+    i, j = divmod(int(env.sampler().texel_probabilities().argmax()), env.W)
+    return uv_to_dir(torch.tensor([(j + 0.5) / env.W, (i + 0.5) / env.H], dtype=torch.float64))
+
+
+def _subsets(gb: dict, sun: torch.Tensor) -> dict[str, torch.Tensor]:
+    n, v = gb["normal"].double(), gb["wo"].double()
+    r, m = gb["roughness"], gb["metallic"]
+    sun = sun.to(n.device)
+    refl = 2 * (n * v).sum(-1, keepdim=True) * n - v
+    ang = torch.rad2deg(torch.acos((refl @ sun).clamp(-1, 1)))
+    nv = (n * v).sum(-1)
+    return {
+        "all": torch.ones_like(r, dtype=torch.bool),
+        "r < 0.05": r < 0.05,
+        "0.05 <= r < 0.1": (r >= 0.05) & (r < 0.1),
+        "r >= 0.1": r >= 0.1,
+        "metallic < 0.1": m < 0.1,
+        "metallic > 0.9": m > 0.9,
+        "n.v < 0.2": nv < 0.2,
+        "n.v > 0.8": nv > 0.8,
+        "sun above the horizon": n @ sun > 0,
+        "sun below the horizon": n @ sun <= 0,
+        "reflection within 10 deg of the sun": ang < 10,
+        "reflection > 30 deg from the sun": ang > 30,
+    }
 
 
 def main() -> None:
     p = parser(__doc__.splitlines()[0])
-    p.add_argument("--pixels", type=int, default=None)
-    p.add_argument("--ref-spp", type=int, default=8192)
+    p.add_argument("--pixels", type=int, default=None, help="P_emp: pixels of the empirical measurement")
+    p.add_argument("--reps", type=int, default=None, help="R: seeds per pixel of the empirical measurement")
+    p.add_argument(
+        "--exp-pixels", type=int, default=None, help="P_exp: pixels of the expected-RMSE measurement"
+    )
+    p.add_argument("--ref-spp", type=int, default=None)
     args = p.parse_args()
     dev = torch.device(args.device)
-    npix = args.pixels or (256 if args.quick else (1024 if dev.type == "cpu" else 65536))
+    p_emp, reps, p_exp, ref_spp, probe = SIZES[
+        "quick" if args.quick else ("cuda" if dev.type == "cuda" else "cpu")
+    ]
+    p_emp, reps = args.pixels or p_emp, args.reps or reps
+    p_exp, ref_spp = max(args.exp_pixels or p_exp, p_emp), args.ref_spp or ref_spp
     nrs = NR[:4] if args.quick else NR
-    ref_spp = 1024 if args.quick else args.ref_spp
-    rows = []
+    chunk = 4096 if dev.type == "cuda" else 512
+    rows, goal, subsets, refs = [], [], [], {}
     for map_name, kind in MAPS.items():
         env = (
             EnvMap.from_file(os.path.join(ROOT, "assets", "envmaps", f"{map_name}.exr"))
@@ -53,83 +130,164 @@ def main() -> None:
             .to(dev)
         )
         sampler = env.sampler()
-        for mat_name, rng_kw in MATERIALS.items():
-            gb = {k: v.to(dev) for k, v in random_gbuffer(npix, 0, **rng_kw).items()}
-            # Reference: MIS at ref_spp per pixel in two independent halves (their difference
-            # bounds the reference's own error, reported as ref_rmse).
-            halves = [
-                shade_env_mis(
-                    **gb, envmap=env, counts=mis_counts(ref_spp // 2), seed=10_000 + i, sampler=sampler
-                )
-                for i in range(2)
-            ]
-            ref = (halves[0] + halves[1]) / 2
-            ref_rmse = float(((halves[0] - halves[1]) ** 2).mean().sqrt() / 2)
-            for n in nrs:
-                methods = {
-                    "MIS": lambda n=n, gb=gb, env=env, sm=sampler: shade_env_mis(
-                        **gb, envmap=env, counts=mis_counts(n), seed=1, sampler=sm
-                    ),
-                    "cosine": lambda n=n, gb=gb, env=env, sm=sampler: shade_env_mis(
-                        **gb, envmap=env, counts=(n, 0, 0), seed=1, sampler=sm
-                    ),
-                    "stratified": lambda n=n, gb=gb, env=env: shade_env_stratified(
-                        **gb, envmap=env, n_samples=n, seed=1
-                    ),
-                }
-                for name, fn in methods.items():
-                    t = time_fn(fn, dev, warmup=1, repeat=3)
-                    est = fn()
-                    rmse = float(((est - ref) ** 2).mean().sqrt())
+        for mi, (mat_name, rng_kw) in enumerate(MATERIALS.items()):
+            print(f"{map_name} / {mat_name} ...", flush=True)
+            gb_all = {k: v.to(dev) for k, v in random_gbuffer(p_exp, mi, **rng_kw).items()}
+            gb = {k: v[:p_emp].contiguous() for k, v in gb_all.items()}
+            ev = expected_variance(gb_all, env, sampler, nrs, probe=probe, chunk=chunk)
+            ref, ref_se = _reference(gb, env, sampler, ref_spp)
+            refs[f"{map_name}/{mat_name}"] = ref_se
+            emp = {}  # method -> [Nr, R, P] squared error per seed and pixel (channel mean)
+            for method in METHODS:
+                per_nr = []
+                for i, n in enumerate(nrs):
+                    fn = _estimator(method, n, gb, env, sampler)
+                    t = time_fn(lambda fn=fn: fn(1), dev, warmup=1, repeat=3)
+                    sq = torch.stack([((fn(1000 + r).double() - ref) ** 2).mean(-1) for r in range(reps)])
+                    per_nr.append(sq)
+                    e, elo, ehi = bootstrap(rmse, [ev[method][i]])
+                    m, mlo, mhi = bootstrap(rmse, [sq.mean(0)])
                     rows.append(
                         {
                             "map": map_name,
                             "light": kind,
                             "materials": mat_name,
-                            "method": name,
+                            "method": method,
                             "Nr": n,
                             "ms": t["median_ms"],
-                            "rmse": rmse,
-                            "ref_rmse": ref_rmse,
-                            "pixels": npix,
+                            "rmse_expected": float(e),
+                            "rmse_expected_ci": [float(elo), float(ehi)],
+                            "rmse_empirical": float(m),
+                            "rmse_empirical_ci": [float(mlo), float(mhi)],
+                            "ref_se": ref_se,
+                            "pixels_expected": p_exp,
+                            "pixels_empirical": p_emp,
+                            "reps": reps,
+                        }
+                    )
+                emp[method] = torch.stack(per_nr)
+            # MIS / stratified ratios for every map and material set (the goal is sunrise/glossy).
+            vm, vs = ev["MIS"], ev["stratified"]
+            pt, lo, hi = bootstrap(rmse_ratio, [vm, vs])
+            rank = vs[nrs.index(16)]  # the 1% of pixels of largest stratified variance at Nr = 16
+            keep = rank < torch.quantile(rank, 0.99)
+            tp, tlo, thi = bootstrap(rmse_ratio, [vm, vs], mask=keep)
+            em, es = emp["MIS"].mean(1), emp["stratified"].mean(1)  # [Nr, P]
+            ep, elo, ehi = bootstrap(rmse_ratio, [em, es])
+            single = (emp["MIS"].mean(-1) / emp["stratified"].mean(-1)).sqrt()  # [Nr, R]
+            sq = torch.quantile(
+                single, torch.tensor([0.05, 0.5, 0.95], dtype=single.dtype, device=dev), dim=-1
+            )
+            for i, n in enumerate(nrs):
+                goal.append(
+                    {
+                        "map": map_name,
+                        "materials": mat_name,
+                        "Nr": n,
+                        "ratio_expected": float(pt[i]),
+                        "ratio_expected_ci": [float(lo[i]), float(hi[i])],
+                        "ratio_expected_trimmed": float(tp[i]),
+                        "ratio_expected_trimmed_ci": [float(tlo[i]), float(thi[i])],
+                        "ratio_empirical": float(ep[i]),
+                        "ratio_empirical_ci": [float(elo[i]), float(ehi[i])],
+                        "ratio_single_seed_q05_q50_q95": [float(sq[0, i]), float(sq[1, i]), float(sq[2, i])],
+                    }
+                )
+            if (map_name, mat_name) == GOAL:
+                i16 = nrs.index(16)
+                for name, mask in _subsets(gb_all, _sun_direction(env)).items():
+                    if int(mask.sum()) < 50:
+                        continue
+                    s_pt, s_lo, s_hi = bootstrap(rmse_ratio, [vm[i16], vs[i16]], mask=mask)
+                    px = (vm[i16, mask].clamp_min(0) / vs[i16, mask].clamp_min(1e-30)).sqrt()
+                    subsets.append(
+                        {
+                            "subset": name,
+                            "pixels": int(mask.sum()),
+                            "ratio_expected": float(s_pt),
+                            "ratio_expected_ci": [float(s_lo), float(s_hi)],
+                            "per_pixel_sd_ratio_median": float(px.median()),
+                            "per_pixel_fraction_above_quarter": float((px > 0.25).double().mean()),
                         }
                     )
     tag = "quick" if args.quick else dev.type
     out = args.out or os.path.join(ROOT, "benchmarks", "results", f"error_vs_time_{tag}.json")
-    doc = write_results(out, "error_vs_time", dev, rows, ref_spp=ref_spp, pixels=npix)
-    goal = [r for r in rows if r["map"] == "sunrise" and r["materials"] == "glossy"]
-    ratios = {}
-    for n in nrs:
-        m = next(r["rmse"] for r in goal if r["Nr"] == n and r["method"] == "MIS")
-        s = next(r["rmse"] for r in goal if r["Nr"] == n and r["method"] == "stratified")
-        ratios[n] = m / s
-    print("Goal check (sunrise, glossy r<=0.2): RMSE(MIS)/RMSE(stratified) per Nr:", ratios)
-    base = os.path.splitext(out)[0]
-    with open(base + ".md", "w") as f:
-        f.write(f"# RMSE vs time ({doc['device']}, {npix} pixels, reference {ref_spp} spp MIS)\n\n")
+    sizes = dict(pixels_expected=p_exp, pixels_empirical=p_emp, reps=reps, ref_spp=ref_spp, probe=list(probe))
+    doc = write_results(
+        out, "error_vs_time", dev, rows, goal=goal, goal_subsets_nr16=subsets, ref_se=refs, **sizes
+    )
+    _write_md(os.path.splitext(out)[0] + ".md", doc, nrs)
+    _plot(os.path.splitext(out)[0] + ".png", doc, nrs)
+
+
+def _fmt_ci(v, ci) -> str:
+    return f"{v:.4g} [{ci[0]:.3g}, {ci[1]:.3g}]"
+
+
+def _write_md(path: str, doc: dict, nrs) -> None:
+    rows, goal = doc["results"], doc["goal"]
+    with open(path, "w") as f:
         f.write(
-            "| map | materials | Nr | MIS ms | MIS RMSE | cosine ms | cosine RMSE | strat ms | strat RMSE |"
-            " MIS/strat |\n|---|---|---|---|---|---|---|---|---|---|\n"
+            f"# Shading error vs time ({doc['device']})\n\n`{doc['command']}`, {doc['date']}\n\n"
+            f"- expected RMSE: exact per-pixel variance (tests/mis_stats.py) over {doc['pixels_expected']} "
+            f"pixels, probe 2 x {tuple(doc['probe'])}; [95% bootstrap interval over pixels]\n"
+            f"- empirical RMSE: {doc['pixels_empirical']} pixels x {doc['reps']} seeds against a reference "
+            f"of {doc['ref_spp']} spp MIS ({REF_CHUNKS} chunks); [95% bootstrap interval over pixels]\n"
+            f"- reference standard error (rms over pixels, channels): "
+            + ", ".join(f"{k} {v:.3g}" for k, v in doc["ref_se"].items())
+            + "\n- ms: one pass over the empirical pixel set\n\n"
         )
-        for map_name in MAPS:
-            for mat_name in MATERIALS:
-                for n in nrs:
-                    g = {
-                        r["method"]: r
-                        for r in rows
-                        if r["map"] == map_name and r["materials"] == mat_name and r["Nr"] == n
-                    }
-                    mi, co, st = g["MIS"], g["cosine"], g["stratified"]
-                    f.write(
-                        f"| {map_name} | {mat_name} | {n} | {mi['ms']:.1f} | {mi['rmse']:.4g} | "
-                        f"{co['ms']:.1f} | {co['rmse']:.4g} | {st['ms']:.1f} | "
-                        f"{st['rmse']:.4g} | {mi['rmse'] / st['rmse']:.3f} |\n"
-                    )
         f.write(
-            "\nReference self-error (half-difference RMSE): "
-            + ", ".join(sorted({f"{r['map']}/{r['materials']}: {r['ref_rmse']:.3g}" for r in rows}))
-            + "\n"
+            "## RMSE(MIS) / RMSE(stratified) at equal Nr (goal of issue 5: <= 1/4 for sunrise / glossy)\n\n"
+            "Expected: exact variances, [95% bootstrap over pixels]; without top-1%: the same without the "
+            "1% of pixels of largest stratified variance at Nr = 16; empirical: against the reference; "
+            "one seed: the ratio of single-seed RMSEs over the empirical pixel set, quantiles over seeds.\n\n"
         )
+        f.write(
+            "| map | materials | Nr | expected ratio | without top-1% strat pixels | empirical ratio |"
+            " one seed: 5% / 50% / 95% |\n|---|---|---|---|---|---|---|\n"
+        )
+        for g in goal:
+            q = g["ratio_single_seed_q05_q50_q95"]
+            cells = [
+                g["map"],
+                g["materials"],
+                str(g["Nr"]),
+                _fmt_ci(g["ratio_expected"], g["ratio_expected_ci"]),
+                _fmt_ci(g["ratio_expected_trimmed"], g["ratio_expected_trimmed_ci"]),
+                _fmt_ci(g["ratio_empirical"], g["ratio_empirical_ci"]),
+                f"{q[0]:.3g} / {q[1]:.3g} / {q[2]:.3g}",
+            ]
+            f.write("| " + " | ".join(cells) + " |\n")
+        if doc["goal_subsets_nr16"]:
+            f.write(
+                f"\n### Subsets of {GOAL[0]} / {GOAL[1]} at Nr = 16 (expected RMSE ratio)\n\n"
+                "| subset | pixels | ratio | per-pixel sd ratio: median | per-pixel: fraction > 1/4 |\n"
+                "|---|---|---|---|---|\n"
+            )
+            for s in doc["goal_subsets_nr16"]:
+                cells = [
+                    s["subset"],
+                    str(s["pixels"]),
+                    _fmt_ci(s["ratio_expected"], s["ratio_expected_ci"]),
+                    f"{s['per_pixel_sd_ratio_median']:.3f}",
+                    f"{s['per_pixel_fraction_above_quarter']:.3f}",
+                ]
+                f.write("| " + " | ".join(cells) + " |\n")
+        f.write(
+            "\n## RMSE per method\n\n"
+            "| map | materials | Nr | method | ms | expected RMSE | empirical RMSE |\n"
+            "|---|---|---|---|---|---|---|\n"
+        )
+        for r in rows:
+            f.write(
+                f"| {r['map']} | {r['materials']} | {r['Nr']} | {r['method']} | {r['ms']:.1f} | "
+                f"{_fmt_ci(r['rmse_expected'], r['rmse_expected_ci'])} | "
+                f"{_fmt_ci(r['rmse_empirical'], r['rmse_empirical_ci'])} |\n"
+            )
+
+
+def _plot(path: str, doc: dict, nrs) -> None:
     try:
         import matplotlib
 
@@ -138,20 +296,35 @@ def main() -> None:
     except ImportError:
         print("matplotlib missing: no plot")
         return
-    fig, axes = plt.subplots(2, 2, figsize=(10, 8))
+    rows = doc["results"]
+    fig, axes = plt.subplots(2, 2, figsize=(11, 8.5))
     for ax, (map_name, mat_name) in zip(axes.flat, [(m, k) for m in MAPS for k in MATERIALS], strict=True):
-        for name in ("MIS", "cosine", "stratified"):
+        for c, name in zip(("C0", "C1", "C2"), METHODS, strict=True):
             rs = [
                 r for r in rows if r["map"] == map_name and r["materials"] == mat_name and r["method"] == name
             ]
-            ax.loglog([r["ms"] for r in rs], [r["rmse"] for r in rs], "o-", label=name)
+            x = [r["ms"] for r in rs]
+            y = [r["rmse_expected"] for r in rs]
+            yerr = [[r["rmse_expected"] - r["rmse_expected_ci"][0] for r in rs]]
+            yerr.append([r["rmse_expected_ci"][1] - r["rmse_expected"] for r in rs])
+            ax.errorbar(x, y, yerr=yerr, fmt="o-", color=c, label=f"{name} expected", capsize=2)
+            ax.loglog(
+                x, [r["rmse_empirical"] for r in rs], "x--", color=c, alpha=0.6, label=f"{name} empirical"
+            )
         ax.set_title(f"{map_name} ({MAPS[map_name]}), {mat_name}")
         ax.set_xlabel("wall time [ms]")
         ax.set_ylabel("RMSE")
-        ax.legend()
-    fig.suptitle(f"RMSE vs time, {doc['device']}, {npix} px, Nr = {nrs[0]}..{nrs[-1]}")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.legend(fontsize=7)
+    fig.suptitle(
+        f"RMSE vs time, {doc['device']}; expected: {doc['pixels_expected']} px exact variance, "
+        f"empirical: {doc['pixels_empirical']} px x {doc['reps']} seeds; Nr = {nrs[0]}..{nrs[-1]}",
+        fontsize=9,
+    )
     fig.tight_layout()
-    fig.savefig(base + ".png", dpi=100)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
 
 
 if __name__ == "__main__":

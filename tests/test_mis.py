@@ -1,15 +1,20 @@
 """MIS estimator: closed forms, convergence to a brute-force reference under real HDR maps,
 the paper's goal vs the stratified baseline, stiff cases, detached weights, light callback."""
 
+import math
 import os
 
 import pytest
 import torch
+from mis_stats import bootstrap, expected_variance, mis_counts, rmse_ratio
 from shading_helpers import random_gbuffer
 
-from irgspp.envmap import EnvMap
-from irgspp.shading.bsdf import base_reflectance
+from irgspp.envmap import EnvMap, uv_to_dir
+from irgspp.numerics import luminance, safe_normalize
+from irgspp.shading.bsdf import base_reflectance, ggx_alpha
 from irgspp.shading.mis import env_light, mis_estimate, mis_samples, stratified_estimate
+from irgspp.shading.native import shade_env_mis, shade_env_stratified
+from irgspp.shading.sampling import frame_from_normal, pdf_cosine, pdf_ggx_vndf, to_local
 from irgspp.shading.splitsum import fg_lookup
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -91,32 +96,212 @@ def test_converges_to_brute_force_reference_1e6(env_name):
     assert float(z.max()) < 5 and float((z**2).mean()) < 2.0, (float(z.max()), float((z**2).mean()))
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason="here (256 px, 64x128 map, reference 4x512-spp MIS) the ratio measures ~0.6, while "
-    "benchmarks/error_vs_time.py (1024 px, 128x256 map, 8192-spp reference) measures 0.076 at Nr=16; "
-    "heavy-tailed stratified errors make a small test unstable - open",
-)
-def test_goal_mis_quarter_of_stratified_rmse_glossy_sun():
-    env = _env("sunrise", 64)
+def test_balance_weight_is_one_over_count_weighted_pdf_sum():
+    # Eq. 6 with m_i = n_i p_i / Σ_k n_k p_k: every sample, whichever strategy drew it, is
+    # weighted 1 / Σ_k n_k p_k with ALL three strategies' pdfs at its direction (multi-sample MIS,
+    # not one-sample MIS with a strategy-selection probability).
+    env = _env("sunrise", 32)
     s = env.sampler()
-    gb = random_gbuffer(256, 11, rough=(0.05, 0.2))
-    light = env_light(env)
-    ref = torch.stack(
-        [
-            mis_estimate(**gb, light=light, counts=(256, 128, 128), seed=1000 + i, light_sampler=s)
-            for i in range(8)
-        ]
-    ).mean(0)
-    rm, rs = [], []
-    for i in range(4):
-        rm.append(
-            ((mis_estimate(**gb, light=light, counts=(8, 4, 4), seed=i, light_sampler=s) - ref) ** 2).mean()
+    gb = random_gbuffer(64, 12, rough=(0.0, 0.3))
+    counts = (5, 3, 2)
+    out = mis_samples(**gb, light=env_light(env), counts=counts, seed=3, light_sampler=s)
+    n, v = safe_normalize(gb["normal"]), safe_normalize(gb["wo"])  # as mis.py's shading frame
+    t, b = frame_from_normal(n)
+    wo = to_local(v, t, b, n).unsqueeze(1)
+    wi = out["local"]
+    p = torch.stack(
+        (pdf_cosine(wi), pdf_ggx_vndf(wo, wi, ggx_alpha(gb["roughness"]).unsqueeze(-1)), s.pdf(out["dir"])),
+        -1,
+    )
+    torch.testing.assert_close(out["pdf"], p, rtol=1e-5, atol=0)
+    den = 5 * p[..., 0] + 3 * p[..., 1] + 2 * p[..., 2]
+    own = torch.cat((p[:, :5, 0], p[:, 5:8, 1], p[:, 8:, 2]), dim=1)
+    w = torch.where(own > 0, 1 / den, torch.zeros_like(den))
+    torch.testing.assert_close(out["weight"], w, rtol=1e-5, atol=0)
+    assert float((out["weight"] > 0).double().mean()) > 0.9
+
+
+def test_env_sampler_sun_mass_matches_map():
+    # The light strategy must put the sun's share of the map's power on the sun: the probability
+    # of each texel around the sun equals that texel's share of ∫ lum(lookup(ω)) dω (the bilinear
+    # lookup spreads a one-texel sun over its 3x3 neighbourhood), by 16x16 sub-texel quadrature.
+    env = _env("sunrise", 128)
+    s = env.sampler()
+    h, w = env.H, env.W
+    k = 16
+    prob = s.texel_probabilities()
+    i0, j0 = divmod(int(prob.argmax()), w)
+    f = (torch.arange(k, dtype=torch.float64) + 0.5) / k
+    di, dj = torch.meshgrid(torch.arange(-3, 4), torch.arange(-3, 4), indexing="ij")
+    vv = ((i0 + di)[..., None, None] + f[:, None]) / h  # [7, 7, k, 1]
+    uu = ((j0 + dj)[..., None, None] + f[None, :]) / w  # [7, 7, 1, k]
+    vv, uu = torch.broadcast_tensors(vv, uu)
+    d = uv_to_dir(torch.stack((uu, vv), -1)).float()
+    lum = luminance(env.lookup(d).double())
+    dom = torch.sin(math.pi * vv) * (2 * math.pi / (w * k)) * (math.pi / (h * k))
+    local = (lum * dom).sum((-1, -2))
+    # Total ∫ lum dω of the map by the texel rule of the sampler's own tables.
+    total = float(s.integral) * 2 * math.pi * math.pi
+    share = local / total
+    got = prob[i0 - 3 : i0 + 4, j0 - 3 : j0 + 4]
+    print("sun 3x3 share: map", float(share[2:5, 2:5].sum()), "sampler", float(got[2:5, 2:5].sum()))
+    assert float(share[2:5, 2:5].sum()) > 0.5  # sunrise really is sun-dominated
+    torch.testing.assert_close(got, share, rtol=0.02, atol=2e-5)
+
+
+def test_expected_variance_formulas_match_repetitions():
+    # tests/mis_stats.py's per-pixel variances (closed forms estimated with an MIS probe) against
+    # the empirical variance over R independent seeds, on pixels whose errors are light-tailed
+    # (diffuse-sky map, low gloss), for MIS, cosine-only and stratified at square and non-square
+    # strata grids. σ of the pooled empirical variance ~ sqrt(2/R) ≈ 2%; probe noise ~ 3%.
+    env = _env("courtyard", 64)
+    s = env.sampler()
+    gb = random_gbuffer(48, 21, rough=(0.4, 1.0), metal=(0.0, 0.3))
+    nrs = [8, 16]
+    ev = expected_variance(gb, env, s, nrs, probe=(1024, 512, 512))
+    R = 1500
+    rep = {k: v.repeat(R, *([1] * (v.dim() - 1))) for k, v in gb.items()}
+    for i, n in enumerate(nrs):
+        runs = {
+            "MIS": shade_env_mis(**rep, envmap=env, counts=mis_counts(n), seed=5, sampler=s),
+            "cosine": shade_env_mis(**rep, envmap=env, counts=(n, 0, 0), seed=5, sampler=s),
+            "stratified": shade_env_stratified(**rep, envmap=env, n_samples=n, seed=5),
+        }
+        for name, x in runs.items():
+            emp = x.double().reshape(R, 48, 3).var(0).mean(-1)
+            r = float(ev[name][i].sum() / emp.sum())
+            print(name, n, "expected / empirical variance", r)
+            assert abs(r - 1) < 0.12, (name, n, r)
+
+
+def test_expected_variance_of_mis_on_sun_reflecting_pixels():
+    # The pixels that dominate the goal's MIS error: glossy lobes 0.5-5 degrees from the sun of
+    # the sunrise map. MIS is light-tailed there (its per-sample terms are bounded), so R seeds
+    # pin its variance down and must agree with the closed form.
+    env = _env("sunrise", 128)
+    s = env.sampler()
+    i, j = divmod(int(s.texel_probabilities().argmax()), env.W)
+    sun = uv_to_dir(torch.tensor([(j + 0.5) / env.W, (i + 0.5) / env.H], dtype=torch.float64))
+    g = torch.Generator().manual_seed(8)
+    p = 24
+    delta = torch.deg2rad(torch.linspace(0.5, 5.0, p, dtype=torch.float64))
+    axis = torch.nn.functional.normalize(
+        torch.linalg.cross(sun.expand(p, 3), torch.randn(p, 3, generator=g, dtype=torch.float64)), dim=-1
+    )
+    # the reflected direction: the sun rotated by delta about a random axis orthogonal to it
+    refl = (
+        sun * torch.cos(delta)[:, None]
+        + torch.linalg.cross(axis, sun.expand(p, 3)) * torch.sin(delta)[:, None]
+    )
+    wo = torch.nn.functional.normalize(torch.randn(p, 3, generator=g, dtype=torch.float64), dim=-1)
+    wo = torch.where((wo @ sun)[:, None] < -0.3, -wo, wo)
+    gb = {
+        "normal": torch.nn.functional.normalize(refl + wo, dim=-1).float(),
+        "wo": wo.float(),
+        "albedo": torch.rand(p, 3, generator=g),
+        "roughness": 0.05 + 0.15 * torch.rand(p, generator=g),
+        "metallic": torch.rand(p, generator=g),
+    }
+    ev = expected_variance(gb, env, s, [16], probe=(1024, 512, 512))
+    R = 1500
+    rep = {k: v.repeat(R, *([1] * (v.dim() - 1))) for k, v in gb.items()}
+    x = shade_env_mis(**rep, envmap=env, counts=mis_counts(16), seed=9, sampler=s)
+    emp = x.double().reshape(R, p, 3).var(0).mean(-1)
+    r = float(ev["MIS"][0].sum() / emp.sum())
+    print("sun-reflecting pixels: MIS expected / empirical variance", r, "sd", emp.sqrt().tolist())
+    assert abs(r - 1) < 0.12, r
+
+
+GOAL_NRS = (4, 16, 64)
+
+
+def _goal_population(p: int, seed: int, probe=(128, 64, 64)):
+    env = _env("sunrise", 128)
+    gb = random_gbuffer(p, seed, rough=(0.0, 0.2))
+    return gb, expected_variance(gb, env, env.sampler(), GOAL_NRS, probe=probe)
+
+
+@pytest.fixture(scope="module")
+def goal_population():
+    return _goal_population(2048, 2024)
+
+
+def _goal_check(name, vm, vs, mask=None):
+    """Criterion of the goal test (see its docstring) on the pixels in mask (default: all);
+    prints the numbers, returns the upper bounds."""
+    mask = torch.ones(vm.shape[1], dtype=torch.bool) if mask is None else mask
+    point, lo, hi = bootstrap(rmse_ratio, [vm, vs], mask=mask)
+    keep = mask & (vs[1] < torch.quantile(vs[1][mask], 0.99))
+    tp, tlo, thi = bootstrap(rmse_ratio, [vm, vs], mask=keep)
+    for i, n in enumerate(GOAL_NRS):
+        print(
+            f"{name} ({int(mask.sum())} px) Nr={n}: RMSE MIS {float(vm[i][mask].mean().sqrt()):.4g} "
+            f"strat {float(vs[i][mask].mean().sqrt()):.4g} ratio {float(point[i]):.4f} [{float(lo[i]):.4f}, "
+            f"{float(hi[i]):.4f}]; without the top 1%: {float(tp[i]):.4f} "
+            f"[{float(tlo[i]):.4f}, {float(thi[i]):.4f}]"
         )
-        rs.append(((stratified_estimate(**gb, light=light, n_samples=16, seed=i) - ref) ** 2).mean())
-    ratio = float(torch.stack(rm).mean().sqrt() / torch.stack(rs).mean().sqrt())
-    print("RMSE ratio MIS / stratified at 16 spp:", ratio)
-    assert ratio <= 0.25, ratio
+    return hi, thi
+
+
+def test_goal_mis_quarter_of_stratified_rmse_glossy_sun(goal_population):
+    """Goal of issue 5, with a stated statistical criterion.
+
+    Population: shading points with normals uniform on the sphere, view directions uniform over
+    the hemisphere the normal faces, roughness U(0, 0.2), metallic U(0, 1), albedo U(0, 1)^3,
+    under the sun-dominated "sunrise" map (56% of its power in one 128x256 texel). For each of
+    P = 2048 pixels the exact expected squared error of MIS (Nr split 2:1:1) and of the
+    stratified baseline (Nr strata) comes from tests/mis_stats.py (closed forms over an MIS
+    probe, checked against repetitions above): in effect infinitely many seeds per pixel, so the
+    only randomness left is which pixels were drawn. Criterion, at Nr = 4, 16 and 64: the upper
+    end of the 95% percentile-bootstrap interval (2000 pixel resamples) of RMSE(MIS) /
+    RMSE(stratified) = sqrt(Σ_p Var_MIS / Σ_p Var_strat) is <= 1/4, and so is the same ratio
+    with the 1% of pixels of largest stratified variance removed (a statistic that does not rest
+    on the handful of sun-reflecting pixels where the baseline is catastrophic).
+    """
+    gb, ev = goal_population
+    hi, thi = _goal_check("r in [0, 0.2]", ev["MIS"], ev["stratified"])
+    assert (hi <= 0.25).all() and (thi <= 0.25).all(), (hi, thi)
+
+
+def test_goal_holds_per_roughness_band(goal_population):
+    # The same criterion on each roughness band of the goal population (~500-1000 px each).
+    gb, ev = goal_population
+    r = gb["roughness"]
+    for lo, hi_r in ((0.0, 0.05), (0.05, 0.1), (0.1, 0.2)):
+        m = (r >= lo) & (r < hi_r)
+        hi, thi = _goal_check(f"r in [{lo}, {hi_r})", ev["MIS"], ev["stratified"], m)
+        assert (hi <= 0.25).all() and (thi <= 0.25).all(), (lo, hi_r, hi, thi)
+
+
+@pytest.mark.slow
+def test_goal_large_population_subsets():
+    # 16384 px and a finer probe; the criterion on every subset a reviewer might suspect.
+    gb, ev = _goal_population(16384, 77, probe=(256, 128, 128))
+    env = _env("sunrise", 128)
+    i, j = divmod(int(env.sampler().texel_probabilities().argmax()), env.W)
+    sun = uv_to_dir(torch.tensor([(j + 0.5) / env.W, (i + 0.5) / env.H])).float()
+    n, v, m, r = gb["normal"], gb["wo"], gb["metallic"], gb["roughness"]
+    refl = 2 * (n * v).sum(-1, keepdim=True) * n - v
+    ang = torch.rad2deg(torch.acos((refl @ sun).clamp(-1, 1)))
+    nv = (n * v).sum(-1)
+    subsets = {
+        "all": torch.ones_like(r, dtype=torch.bool),
+        "r < 0.05": r < 0.05,
+        "0.05 <= r < 0.1": (r >= 0.05) & (r < 0.1),
+        "r >= 0.1": r >= 0.1,
+        "metallic < 0.1": m < 0.1,
+        "metallic > 0.9": m > 0.9,
+        "n.v < 0.2": nv < 0.2,
+        "n.v > 0.8": nv > 0.8,
+        "sun above the horizon": n @ sun > 0,
+        "sun below the horizon": n @ sun <= 0,
+        "reflection within 10 deg of the sun": ang < 10,
+        "reflection > 30 deg from the sun": ang > 30,
+        "normal facing down": n[:, 2] < 0,
+    }
+    for name, mask in subsets.items():
+        hi, thi = _goal_check(name, ev["MIS"], ev["stratified"], mask)
+        assert (hi <= 0.25).all() and (thi <= 0.25).all(), (name, hi, thi)
 
 
 @pytest.mark.parametrize("case", ["rough_min", "rough_max", "grazing_v", "metal0", "metal1", "sun", "black"])

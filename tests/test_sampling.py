@@ -113,15 +113,30 @@ def test_ggx_vndf_chi2(rough, theta_o):
 
 @pytest.mark.parametrize("rough", [0.05, 0.3, 1.0])
 def test_ggx_pdf_integrates_to_valid_fraction(rough):
-    # ∫ pdf over a region = probability that a sample is valid and lands there (total <= 1).
+    # pdf_ggx_vndf is the density of the REFLECTED direction. The visible-normal density
+    # integrates to 1 over the visible hemisphere of m, but a fraction of the reflections of wo
+    # about those normals points below the horizon; such samples are invalid (pdf 0) and the pdf
+    # is 0 there, so ∫_{upper hemisphere} pdf = P(sample valid) < 1 at grazing views (e.g. 0.970 at
+    # θo = 1.5, r = 0.3: a 3% loss that is expected, not a bug). The test compares the integral
+    # over a cone with the fraction of valid samples inside it (σ <= 5e-4 at N = 2e5).
     alpha = ggx_alpha(torch.tensor(rough, dtype=torch.float64))
-    # theta_o = 1.5 with r = 0.3 differs by 1% (0.960 vs 0.970): open, see the report.
-    for theta_o in (0.0, 1.0, 1.45):
+    u = _u(N, 5).double()
+    for theta_o in (0.0, 1.0, 1.45, 1.5):
         wo = torch.tensor([math.sin(theta_o), 0.0, math.cos(theta_o)], dtype=torch.float64)
-        wi, pdf = sample_ggx_vndf(wo.expand(N, 3), alpha.expand(N), _u(N, 5).double())
+        wi, pdf = sample_ggx_vndf(wo.expand(N, 3), alpha.expand(N), u)
         axis, theta_max = _chi2_cone(wo, alpha)
+        # At grazing views the reflected lobe is squeezed against the horizon (dωi = 4 |wo·h| dωh,
+        # wo·h ~ cos θo): the default 32x32 sub-cells per bin (Δγ ≈ 0.008 rad there) under-resolve
+        # it, which is what made θo = 1.5, r = 0.3 read 0.960 instead of 0.970 (valid fraction
+        # 0.9698 ± 0.0004). 64 is within 2e-4 of the converged value (96, 128 and 512 agree to 3e-6).
+        sub = 64 if theta_o > 1.4 else 32
         _, mass = cone_chi2(
-            wi, lambda w, wo=wo: pdf_ggx_vndf(wo.expand_as(w), w, alpha), axis, theta_max, valid=pdf > 0
+            wi,
+            lambda w, wo=wo: pdf_ggx_vndf(wo.expand_as(w), w, alpha),
+            axis,
+            theta_max,
+            valid=pdf > 0,
+            sub=sub,
         )
         # Fraction of samples that are valid and inside the integration cone.
         inside = (wi @ axis.double()) >= math.cos(theta_max)
