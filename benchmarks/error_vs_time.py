@@ -142,10 +142,14 @@ def main() -> None:
                 per_nr = []
                 for i, n in enumerate(nrs):
                     fn = _estimator(method, n, gb, env, sampler)
-                    t = time_fn(lambda fn=fn: fn(1), dev, warmup=1, repeat=3)
+                    # The fastest of 5 passes: medians on a shared CPU measure the neighbours' load.
+                    t = time_fn(lambda fn=fn: fn(1), dev, warmup=2, repeat=5)
                     sq = torch.stack([((fn(1000 + r).double() - ref) ** 2).mean(-1) for r in range(reps)])
                     per_nr.append(sq)
                     e, elo, ehi = bootstrap(rmse, [ev[method][i]])
+                    # The same closed form on the empirical pixels only: must match the empirical
+                    # RMSE where the errors are light-tailed (MIS), and shows what pixel sampling does.
+                    e_emp = float(ev[method][i, :p_emp].mean().clamp_min(0).sqrt())
                     m, mlo, mhi = bootstrap(rmse, [sq.mean(0)])
                     rows.append(
                         {
@@ -154,9 +158,11 @@ def main() -> None:
                             "materials": mat_name,
                             "method": method,
                             "Nr": n,
-                            "ms": t["median_ms"],
+                            "ms": t["min_ms"],
+                            "ms_median": t["median_ms"],
                             "rmse_expected": float(e),
                             "rmse_expected_ci": [float(elo), float(ehi)],
+                            "rmse_expected_on_empirical_pixels": e_emp,
                             "rmse_empirical": float(m),
                             "rmse_empirical_ci": [float(mlo), float(mhi)],
                             "ref_se": ref_se,
@@ -226,6 +232,10 @@ def _fmt_ci(v, ci) -> str:
 
 def _write_md(path: str, doc: dict, nrs) -> None:
     rows, goal = doc["results"], doc["goal"]
+    ref_rel = max(
+        se / min(r["rmse_empirical"] for r in rows if f"{r['map']}/{r['materials']}" == key)
+        for key, se in doc["ref_se"].items()
+    )
     with open(path, "w") as f:
         f.write(
             f"# Shading error vs time ({doc['device']})\n\n`{doc['command']}`, {doc['date']}\n\n"
@@ -235,7 +245,8 @@ def _write_md(path: str, doc: dict, nrs) -> None:
             f"of {doc['ref_spp']} spp MIS ({REF_CHUNKS} chunks); [95% bootstrap interval over pixels]\n"
             f"- reference standard error (rms over pixels, channels): "
             + ", ".join(f"{k} {v:.3g}" for k, v in doc["ref_se"].items())
-            + "\n- ms: one pass over the empirical pixel set\n\n"
+            + f" (at most {ref_rel:.3g} of the smallest empirical RMSE it is compared with)"
+            + "\n- ms: fastest of 5 passes over the empirical pixel set\n\n"
         )
         f.write(
             "## RMSE(MIS) / RMSE(stratified) at equal Nr (goal of issue 5: <= 1/4 for sunrise / glossy)\n\n"
@@ -276,13 +287,14 @@ def _write_md(path: str, doc: dict, nrs) -> None:
                 f.write("| " + " | ".join(cells) + " |\n")
         f.write(
             "\n## RMSE per method\n\n"
-            "| map | materials | Nr | method | ms | expected RMSE | empirical RMSE |\n"
-            "|---|---|---|---|---|---|---|\n"
+            "| map | materials | Nr | method | ms | expected RMSE | expected, empirical pixels only |"
+            " empirical RMSE |\n|---|---|---|---|---|---|---|---|\n"
         )
         for r in rows:
             f.write(
                 f"| {r['map']} | {r['materials']} | {r['Nr']} | {r['method']} | {r['ms']:.1f} | "
                 f"{_fmt_ci(r['rmse_expected'], r['rmse_expected_ci'])} | "
+                f"{r['rmse_expected_on_empirical_pixels']:.4g} | "
                 f"{_fmt_ci(r['rmse_empirical'], r['rmse_empirical_ci'])} |\n"
             )
 

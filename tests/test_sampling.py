@@ -129,7 +129,7 @@ def test_ggx_pdf_integrates_to_valid_fraction(rough):
         # wo·h ~ cos θo): the default 32x32 sub-cells per bin (Δγ ≈ 0.008 rad there) under-resolve
         # it, which is what made θo = 1.5, r = 0.3 read 0.960 instead of 0.970 (valid fraction
         # 0.9698 ± 0.0004). 64 is within 2e-4 of the converged value (96, 128 and 512 agree to 3e-6).
-        sub = 64 if theta_o > 1.4 else 32
+        sub = 64 if theta_o >= 1.5 else 32
         _, mass = cone_chi2(
             wi,
             lambda w, wo=wo: pdf_ggx_vndf(wo.expand_as(w), w, alpha),
