@@ -14,7 +14,7 @@ their lobe; a stratified sample rarely hits sun ∩ lobe, but then enormously):
   checked on.
 - empirical RMSE against a reference over P_emp pixels x R seeds, with a 95% bootstrap interval
   over pixels, and the spread of the single-seed ("one render") ratio over the R seeds. The
-  reference is MIS at ref_spp samples per pixel in K independent chunks; its own standard error
+  reference is MIS at ref_spp samples per pixel in 32 independent parts; its own standard error
   (rms over pixels and channels) is reported next to the smallest RMSE it is compared with.
 
 Wall time is one pass over the P_emp pixels. Writes benchmarks/results/error_vs_time_<device>
@@ -47,7 +47,7 @@ MATERIALS = {
 MAPS = {"sunrise": "sun-dominated", "courtyard": "diffuse sky"}
 METHODS = ("MIS", "cosine", "stratified")
 GOAL = ("sunrise", "glossy")
-REF_CHUNKS = 8
+REF_COPIES = 32
 # (P_emp, R, P_exp, ref_spp, probe per pass) per device kind; --quick overrides.
 SIZES = {
     "cpu": (512, 16, 8192, 65536, (256, 128, 128)),
@@ -65,16 +65,16 @@ def _estimator(method: str, n: int, gb: dict, env, sampler):
 
 
 def _reference(gb: dict, env, sampler, spp: int):
-    """MIS at spp samples in REF_CHUNKS independent chunks: (mean [P, 3] float64, rms standard error)."""
-    per = mis_counts(max(4, spp // REF_CHUNKS))
-    chunks = torch.stack(
-        [
-            shade_env_mis(**gb, envmap=env, counts=per, seed=10_000 + k, sampler=sampler).double()
-            for k in range(REF_CHUNKS)
-        ]
-    )
-    se = chunks.var(0) / REF_CHUNKS
-    return chunks.mean(0), float(se.mean().sqrt())
+    """MIS at spp samples per pixel as REF_COPIES independent copies of each pixel (distinct RNG
+    pixel ids) in one launch, so a GPU runs P x REF_COPIES threads rather than P long ones.
+    Returns (mean [P, 3] float64, rms standard error over pixels and channels)."""
+    P = gb["normal"].shape[0]
+    rep = {k: v.repeat(REF_COPIES, *([1] * (v.dim() - 1))) for k, v in gb.items()}
+    per = mis_counts(max(4, spp // REF_COPIES))
+    est = shade_env_mis(**rep, envmap=env, counts=per, seed=10_000, sampler=sampler).double()
+    copies = est.reshape(REF_COPIES, P, 3)
+    se = copies.var(0) / REF_COPIES
+    return copies.mean(0), float(se.mean().sqrt())
 
 
 def _sun_direction(env) -> torch.Tensor:
@@ -242,7 +242,8 @@ def _write_md(path: str, doc: dict, nrs) -> None:
             f"- expected RMSE: exact per-pixel variance (tests/mis_stats.py) over {doc['pixels_expected']} "
             f"pixels, probe 2 x {tuple(doc['probe'])}; [95% bootstrap interval over pixels]\n"
             f"- empirical RMSE: {doc['pixels_empirical']} pixels x {doc['reps']} seeds against a reference "
-            f"of {doc['ref_spp']} spp MIS ({REF_CHUNKS} chunks); [95% bootstrap interval over pixels]\n"
+            f"of {doc['ref_spp']} spp MIS ({REF_COPIES} independent parts); "
+            "[95% bootstrap interval over pixels]\n"
             f"- reference standard error (rms over pixels, channels): "
             + ", ".join(f"{k} {v:.3g}" for k, v in doc["ref_se"].items())
             + f" (at most {ref_rel:.3g} of the smallest empirical RMSE it is compared with)"
