@@ -2,7 +2,10 @@
 
 Variants: guides only; the bare a-trous op on precomputed guides; a-trous (5 iterations) incl.
 guides; a-trous with demodulation and a specular input; wide window (sigma 2, 13x13 taps); a-trous
-forward + backward (transposed filter). The input frame is the tests' G-buffer factory.
+forward + backward (transposed filter); the relighting renderer's default ("split": three
+demodulated layers packed into one 12-channel cascade, 3 and 4 passes — the depth
+default_denoise_iterations picks at 400-800 px), as the bare op and through denoise_layers. The input
+frame is the tests' G-buffer factory.
   python benchmarks/bench_denoise.py --out benchmarks/results/bench_denoise.json
   python benchmarks/bench_denoise.py --quick --device cpu
 """
@@ -22,7 +25,7 @@ sys.path.insert(0, os.path.join(ROOT, "tests"))
 from common import parser, peak_memory_mb, time_fn, write_results  # noqa: E402
 from test_denoise import make_frame  # noqa: E402
 
-from irgspp.denoise import denoise, denoise_guides  # noqa: E402
+from irgspp.denoise import denoise, denoise_guides, denoise_layers  # noqa: E402
 
 
 def main() -> None:
@@ -42,6 +45,8 @@ def main() -> None:
     guide, slope = denoise_guides(depth[None], normal[None])
     op = torch.ops.irgspp.denoise_filter
     c4 = color[None].contiguous()
+    c12 = torch.rand(1, size, size, 12, generator=torch.Generator().manual_seed(2)).to(dev)
+    layers = [(color, albedo), (spec, albedo * 0.5), (spec * 0.5, albedo * 0.3)]
     variants = {
         "guides": lambda: denoise_guides(depth[None], normal[None]),
         # The bare op (5 kernels, guides precomputed): GPU time without Python-side overhead.
@@ -50,6 +55,9 @@ def main() -> None:
         "atrous5_demod_spec": lambda: denoise(color, depth, normal, albedo, specular=spec, iterations=5),
         "wide_s2_r6": lambda: denoise(color, depth, normal, mode="wide", sigma_spatial=2.0),
         "atrous5_fwd_bwd": fwd_bwd,
+        "split12ch_atrous3_op_only": lambda: op(c12, guide, slope, 0, 3, 0, 1.0, 1.0, 128.0, False),
+        "split12ch_atrous4_op_only": lambda: op(c12, guide, slope, 0, 4, 0, 1.0, 1.0, 128.0, False),
+        "split_layers_atrous4": lambda: denoise_layers(layers, depth, normal, iterations=4),
     }
     repeat = 3 if args.quick else 50
     rows = []
@@ -66,7 +74,12 @@ def main() -> None:
             }
         )
     write_results(
-        args.out, "bench_denoise", dev, rows, goal="atrous5 <= 0.5 ms per 800x800 frame on one H100"
+        args.out,
+        "bench_denoise",
+        dev,
+        rows,
+        goal="atrous5 <= 0.5 ms per 800x800 frame on one H100",
+        note="split12ch_atrous*_op_only: the relighting renderer's default denoiser (3 packed layers)",
     )
 
 

@@ -215,7 +215,7 @@ def main() -> None:
             )
             for dn in (False, True):
                 # The stratified baseline has no diffuse split: denoise it as one signal.
-                mode = "demodulate" if method == "mis" else "plain"
+                mode = "split" if method == "mis" else "plain"
                 out = finish(egb, o, denoise=dn, denoise_mode=mode, exposure=expo)
                 t_f = time_fn(
                     lambda o=o, d=dn, md=mode: finish(egb, o, denoise=d, denoise_mode=md), device, 1, 3
@@ -224,18 +224,18 @@ def main() -> None:
                 curves.append({"method": method, "spp": n, "denoise": dn, "ms": ms,
                                "psnr": psnr(out.radiance, ref_img, m)})  # fmt: skip
         print([c for c in curves if c["method"] == method], flush=True)
-    # Demodulation vs plain filtering at 16 spp (MIS).
+    # Denoise modes at 16 spp (MIS): the split-sum layers (default), albedo demodulation, plain.
     o16 = shade_gbuffer(egb, mesh, env, (8, 4, 4), seed=1)
     demod = {
         mode: psnr(finish(egb, o16, True, mode, expo).radiance, ref_img, m)
-        for mode in ("demodulate", "plain")
+        for mode in ("split", "demodulate", "plain")
     }
     # À-trous depth sweep (the default follows default_denoise_iterations(H, W)).
     sweep = {}
     for spp_s, counts_s in ((16, (8, 4, 4)), (32, (16, 8, 8))):
         o_s = shade_gbuffer(egb, mesh, env, counts_s, seed=1)
         for it in (2, 3, 4, 5, 6):
-            r_s = finish(egb, o_s, True, "demodulate", expo, denoise_options={"iterations": it})
+            r_s = finish(egb, o_s, True, "split", expo, denoise_options={"iterations": it})
             sweep[f"{spp_s}spp_iter{it}"] = psnr(r_s.radiance, ref_img, m)
 
     def get(method, spp, dn):
@@ -250,7 +250,7 @@ def main() -> None:
         "psnr_16spp_denoised": get("mis", 16, True),
         f"psnr_{top}spp": get("mis", top, False),
         f"psnr_{top}spp_denoised": get("mis", top, True),
-        "psnr_16spp_denoise_demodulate_vs_plain": demod,
+        "psnr_16spp_denoise_modes": demod,
         "denoise_iterations_default": default_denoise_iterations(eres, eres),
         "psnr_denoise_iteration_sweep": sweep,
         "reference": f"{ref_passes} x {ref_spp} spp at {eres}x{eres}",

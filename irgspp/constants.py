@@ -71,7 +71,9 @@ DENOISE_B3_FAR = 1.0 / 16.0
 # accepts the sub-footprint second-order depth changes of a gently curved surface, and float32 depth
 # rounding (~1e-7 z) is far below it.
 DENOISE_DEPTH_EPS_REL = 1e-3
-# Demodulation divides radiance by max(albedo, eps): below 1% reflectance the parts of the radiance
-# that are not proportional to albedo (specular, noise) would be amplified by more than 100x and
-# spread into the neighbours. Re-modulation multiplies by the same max(albedo, eps): exact round trip.
+# Demodulation by a factor f (an albedo or a split-sum prediction; irgspp.denoise) divides by
+# max(f, eps * mean_c(f)): a channel below 1% of the factor's channel mean would amplify the parts of
+# the radiance not proportional to it (other lobes, noise) by more than 100x relative to the pixel's
+# confidence mean_c(f), with which its ratio is weighted. Relative, so the factor's scale does not
+# matter. Re-modulation multiplies by the same clamped factor: exact round trip.
 DENOISE_ALBEDO_EPS = 1e-2

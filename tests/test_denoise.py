@@ -9,8 +9,7 @@ import pytest
 import torch
 
 from irgspp import denoise_reference as ref
-from irgspp.constants import DENOISE_ALBEDO_EPS
-from irgspp.denoise import denoise, denoise_guides, filter_radiance
+from irgspp.denoise import MAX_CHANNELS, denoise, denoise_guides, denoise_layers, filter_radiance
 
 # Parameter sets: (mode, kwargs); small so the reference (one set of image ops per tap) stays fast.
 CONFIGS = [
@@ -165,6 +164,41 @@ def test_native_transpose_is_adjoint(mode, kw):
     assert abs(lhs - rhs) <= 1e-5 * abs(lhs) + 1e-3, (lhs.item(), rhs.item())
 
 
+@pytest.mark.parametrize("channels", [1, 4, 10, MAX_CHANNELS])
+def test_multichannel_matches_reference_and_per_channel(channels):
+    color, depth, normal = make_frame(2, 18, 21, channels)
+    color = torch.rand(2, 18, 21, channels, generator=torch.Generator().manual_seed(channels))
+    guide, slope = _native_guides(depth, normal)
+    kw = dict(iterations=3, sigma_z=2.0)
+    out = filter_radiance(color, guide, slope, **kw)
+    ref_out = filter_radiance(color.double(), guide.double(), slope.double(), backend="reference", **kw)
+    torch.testing.assert_close(out.double(), ref_out, rtol=1e-4, atol=1e-5)  # as in the 3-channel test
+    # Every channel sees the same weights: equal to filtering it alone (padded to the 3-channel path).
+    for c in {0, channels - 1}:
+        one = filter_radiance(color[..., c : c + 1].expand(2, 18, 21, 3).contiguous(), guide, slope, **kw)
+        torch.testing.assert_close(out[..., c], one[..., 0], rtol=1e-6, atol=1e-7)
+    gy = torch.randn(color.shape, generator=torch.Generator().manual_seed(7))
+    c_nat = color.clone().requires_grad_()
+    filter_radiance(c_nat, guide, slope, **kw).backward(gy)
+    c_ref = color.double().requires_grad_()
+    cfg = (ref.MODE_ATROUS, 3, 3, 2.0, 2.0, 128.0)
+    ref.filter_reference(c_ref, guide.double(), slope.double(), *cfg).backward(gy.double())
+    torch.testing.assert_close(c_nat.grad.double(), c_ref.grad, rtol=1e-4, atol=1e-5)
+
+
+def test_channel_limit_matches_kernel():
+    # MAX_CHANNELS (Python) must equal DENOISE_MAX_CHANNELS (bilateral.h): the op takes 16, refuses 17.
+    _, depth, normal = make_frame(1, 6, 7, 0)
+    guide, slope = _native_guides(depth, normal)
+    op = torch.ops.irgspp.denoise_filter
+    ok = op(torch.rand(1, 6, 7, MAX_CHANNELS), guide, slope, 0, 2, 0, 1.0, 1.0, 128.0, False)
+    assert ok.shape[-1] == MAX_CHANNELS
+    with pytest.raises(RuntimeError, match="1 <= C <= 16"):
+        op(torch.rand(1, 6, 7, MAX_CHANNELS + 1), guide, slope, 0, 2, 0, 1.0, 1.0, 128.0, False)
+    with pytest.raises(ValueError, match="C <= 16"):
+        filter_radiance(torch.rand(1, 6, 7, MAX_CHANNELS + 1), guide, slope)
+
+
 # --- properties ----------------------------------------------------------------------------------
 
 
@@ -273,20 +307,76 @@ def test_background_untouched_and_never_a_tap():
 
 def test_demodulation():
     color, depth, normal = make_frame(1, 24, 26, 6)
-    albedo = torch.rand(1, 24, 26, 3, generator=torch.Generator().manual_seed(1))
-    albedo[0, 3, 3] = 0.0  # below DENOISE_ALBEDO_EPS
+    g = torch.Generator().manual_seed(1)
+    albedo = 0.05 + 0.9 * torch.rand(1, 24, 26, 3, generator=g)
+    albedo[0, 3, 3] = 0.0  # a black pixel: no confidence, kept as it is
     # Round trip: with no pass the result is the input.
     out = denoise(color, depth, normal, albedo, iterations=0)
     torch.testing.assert_close(out, color, rtol=1e-6, atol=0)
     # Radiance = albedo x constant irradiance: the texture comes back exactly after filtering.
-    lit = torch.clamp(albedo, min=DENOISE_ALBEDO_EPS) * torch.tensor([0.5, 1.0, 2.0])
-    torch.testing.assert_close(denoise(lit, depth, normal, albedo), lit, rtol=3e-6, atol=0)
+    lit = albedo * torch.tensor([0.5, 1.0, 2.0])
+    lit[0, 3, 3] = torch.tensor([7.0, 8.0, 9.0])  # black albedo but light: must neither leak nor move
+    dn = denoise(lit, depth, normal, albedo)
+    torch.testing.assert_close(dn, lit, rtol=3e-6, atol=0)
     assert (denoise(lit, depth, normal) - lit).abs().max() > 0.05  # without demodulation it is blurred
     # diffuse/specular split: demodulated diffuse + plain specular, each filtered on its own.
     spec = torch.rand(1, 24, 26, 3)
     both = denoise(color, depth, normal, albedo, specular=spec)
     parts = denoise(color, depth, normal, albedo) + denoise(spec, depth, normal)
     torch.testing.assert_close(both, parts, rtol=1e-6, atol=1e-6)
+    # A demodulated specular layer: radiance = specular albedo x constant comes back exactly too.
+    sa = 0.04 + 0.5 * torch.rand(1, 24, 26, 3, generator=g)
+    out = denoise(lit, depth, normal, albedo, specular=sa * 3.0, specular_albedo=sa)
+    torch.testing.assert_close(out, lit + sa * 3.0, rtol=3e-6, atol=1e-6)
+
+
+def test_layers_normalised_convolution():
+    """Zero-factor pixels (metal in a diffuse layer) neither contribute nor dilute; per-channel
+    factors below the relative floor are clamped (exactness holds above it)."""
+    h, w = 16, 40
+    depth = torch.ones(1, h, w)
+    normal = torch.tensor([0.0, 0.0, -1.0]).expand(1, h, w, 3).contiguous()
+    factor = torch.full((1, h, w, 3), 0.5)
+    factor[..., w // 2 :, :] = 0.0  # right half: no diffuse lobe
+    k = torch.tensor([1.0, 2.0, 3.0])
+    x = factor * k
+    out = denoise_layers([(x, factor)], depth, normal, iterations=5)
+    torch.testing.assert_close(out, x, rtol=2e-6, atol=0)  # a plain x/max(f, eps) filter darkens the left
+    # The same through the plain (factor-less) filter of the ratio: the right half's zeros leak in.
+    plain = denoise_layers([(x / factor.clamp(min=0.05), None)], depth, normal, iterations=5) * factor
+    assert (plain[..., : w // 2, :] - x[..., : w // 2, :]).abs().max() > 0.1
+    # Negative factors count as 0; a layer's background is summed raw.
+    out2 = denoise_layers([(x, -factor), (x, None)], depth, normal, iterations=2)
+    assert torch.isfinite(out2).all()
+
+
+def test_layers_pack_equals_separate_cascades():
+    color, depth, normal = make_frame(2, 20, 22, 12)
+    g = torch.Generator().manual_seed(3)
+    f1 = torch.rand(color.shape, generator=g) + 0.1
+    f2 = torch.rand(color.shape, generator=g) + 0.1
+    x2 = torch.rand(color.shape, generator=g)
+    x3 = torch.rand(color.shape, generator=g)
+    layers = [(color, f1), (x2, f2), (x3, None)]
+    packed = denoise_layers(layers, depth, normal, iterations=3)
+    separate = sum(denoise_layers([lay], depth, normal, iterations=3) for lay in layers)
+    # Same weights, same per-channel sums in a different channel order: float32 rounding only.
+    torch.testing.assert_close(packed, separate, rtol=1e-5, atol=1e-6)
+    ref = denoise_layers(
+        [(a.double(), None if b is None else b.double()) for a, b in layers],
+        depth.double(),
+        normal.double(),
+        iterations=3,
+        backend="reference",
+    )
+    torch.testing.assert_close(packed.double(), ref, rtol=1e-4, atol=1e-5)
+    # Differentiable in every layer's radiance and factor (fp64 reference, random projections).
+    args = [t.double()[:1, :6, :7].contiguous().requires_grad_() for t in (color, f1, x2)]
+    d6, n6 = depth.double()[:1, :6, :7].contiguous(), normal.double()[:1, :6, :7].contiguous()
+    fn = lambda c, f, x: denoise_layers(  # noqa: E731
+        [(c, f), (x, None)], d6, n6, iterations=2, sigma_n=16.0, backend="reference"
+    )
+    assert torch.autograd.gradcheck(fn, args, eps=1e-6, atol=1e-7, fast_mode=True)
 
 
 def test_unbatched_equals_batched():
@@ -323,6 +413,16 @@ def test_validation_errors():
         denoise(color, depth, normal, mode="wide", radius=100)
     with pytest.raises(ValueError, match="backend"):
         denoise(color, depth, normal, backend="torch")
+    with pytest.raises(ValueError, match="specular_albedo"):
+        denoise(color, depth, normal, specular_albedo=color)
+    with pytest.raises(ValueError, match="at least one"):
+        denoise_layers([], depth, normal)
+    with pytest.raises(TypeError, match=r"layers\[0\]"):
+        denoise_layers([color], depth, normal)
+    with pytest.raises(ValueError, match=r"layers\[1\] factor"):
+        denoise_layers([(color, None), (color, color[..., :2])], depth, normal)
+    with pytest.raises(ValueError, match="MAX_CHANNELS"):
+        denoise_layers([(color, color)] * 5, depth, normal)
 
 
 def test_reduces_noise_on_smooth_shading():
@@ -389,6 +489,33 @@ def test_cuda_matches_cpu_and_reference(mode, kw, seed):
         **kw,
     )
     torch.testing.assert_close(b.cpu(), a, rtol=1e-5, atol=1e-5, msg="denoise() CUDA vs CPU")
+    # Packed multi-channel cascades (the 8- and 16-channel kernel instantiations) and the layer
+    # demodulation (denoise_layers) on CUDA vs CPU, forward and backward.
+    for channels in (1, 4, 10, 16):
+        x = torch.rand(2, 40, 53, channels, generator=torch.Generator().manual_seed(channels))
+        xc = x.clone().requires_grad_()
+        xg = x.cuda().requires_grad_()
+        yc = filter_radiance(xc, g, s, mode=mode, **kw)
+        yg = filter_radiance(xg, gc, sc, mode=mode, **kw)
+        gy_c = torch.randn(x.shape, generator=torch.Generator().manual_seed(channels + 1))
+        yc.backward(gy_c)
+        yg.backward(gy_c.cuda())
+        print(f"C={channels}: max |CUDA - CPU| {(yg.detach().cpu() - yc.detach()).abs().max().item():.3g}")
+        tol = dict(rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(yg.detach().cpu(), yc.detach(), **tol, msg=f"C={channels} fwd")
+        torch.testing.assert_close(xg.grad.cpu(), xc.grad, **tol, msg=f"C={channels} bwd")
+    spec_albedo = torch.rand(color.shape, generator=torch.Generator().manual_seed(seed + 5)) + 0.05
+    layers = [(color, albedo), (gy.abs(), spec_albedo), (color * 0.5, None)]
+    lc = denoise_layers(layers, depth, normal, mask, mode=mode, **kw)
+    lg = denoise_layers(
+        [(a.cuda(), None if f is None else f.cuda()) for a, f in layers],
+        depth.cuda(),
+        normal.cuda(),
+        mask.cuda(),
+        mode=mode,
+        **kw,
+    )
+    torch.testing.assert_close(lg.cpu(), lc, rtol=1e-5, atol=1e-5, msg="denoise_layers() CUDA vs CPU")
 
 
 @pytest.mark.cuda

@@ -192,12 +192,41 @@ def test_finish_exposure_background_and_denoise():
     torch.testing.assert_close(r2.radiance[m], 2 * r1.radiance[m])
     assert torch.equal(r1.image[~m], bg.expand(int((~m).sum()), 3))
     if has_native("denoise_filter"):
-        for mode in ("demodulate", "plain"):
+        for mode in ("split", "demodulate", "plain"):
             rd = finish(gb, out, denoise=True, denoise_mode=mode, background=bg)
             assert torch.equal(rd.image[~m], r1.image[~m]), "background must stay untouched"
             assert torch.isfinite(rd.image).all()
             # The filter smooths: the foreground's pixel-to-pixel variation drops.
             assert float(rd.radiance[m].std()) <= float(r1.radiance[m].std()) * 1.01
+
+
+def test_finish_split_layers_exact_for_proportional_signals():
+    """Each split layer is demodulated by what it is proportional to: layers that are exactly factor x
+    constant come back unchanged through the filter (the wiring of the three layers to their factors).
+    The albedo-only mode blurs the same input (its specular layer is not demodulated)."""
+    if not has_native("denoise_filter"):
+        pytest.skip("native denoiser not built")
+    mesh, gb, env = _scene(w=48, h=36)
+    sh = shade_gbuffer(gb, mesh, env, (2, 1, 1), seed=0, backend="torch")
+    fd = (1.0 - gb.metallic)[..., None] * gb.albedo
+    sa, sp = sh["specular_albedo"], sh["specular_prefiltered"]
+    assert float(sa[gb.mask].min()) > 0 and float(sp[gb.mask].min()) > 0
+    dd = fd * torch.tensor([0.7, 0.8, 0.9])
+    ds = sa * sp * torch.tensor([0.5, 0.4, 0.3])
+    idf = fd * torch.tensor([0.2, 0.1, 0.3])
+    isp = sa * torch.tensor([0.05, 0.06, 0.07])
+    m = gb.mask[..., None]
+    z = lambda x: torch.where(m, x, torch.zeros_like(x))  # noqa: E731
+    shaded = {"direct": z(dd + ds), "indirect": z(idf + isp), "diffuse": z(dd + idf),
+              "direct_diffuse": z(dd), "specular_albedo": sa, "specular_prefiltered": sp}  # fmt: skip
+    want = z(dd + ds + idf + isp)
+    opts = {"iterations": 3}
+    got = finish(gb, shaded, denoise=True, denoise_options=opts).radiance
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-7)
+    old = finish(gb, shaded, denoise=True, denoise_mode="demodulate", denoise_options=opts).radiance
+    assert float((old - want).abs().max()) > 1e-3 * float(want.max())
+    with pytest.raises(ValueError, match="specular_albedo"):
+        finish(gb, {k: shaded[k] for k in ("direct", "indirect", "diffuse", "direct_diffuse")}, denoise=True)
 
 
 @pytest.mark.parametrize("backend", ["torch", pytest.param("native", marks=native)])

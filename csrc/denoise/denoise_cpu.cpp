@@ -17,8 +17,11 @@ void denoise_guides_cpu(const float* depth, const float* normal, const uint8_t* 
   }
 }
 
-void denoise_pass_cpu(const BilateralPass& P, int kind, const float* guide, const float* slope, const float* in,
-                      float* out, int64_t B, int H, int W) {
+namespace {
+
+template <int kMaxC>
+void pass_rows(const BilateralPass& P, int kind, const float* guide, const float* slope, const float* in, float* out,
+               int C, int64_t B, int H, int W) {
   const int64_t rows = B * H;
 #pragma omp parallel for schedule(dynamic, 4)
   for (int64_t r = 0; r < rows; ++r) {
@@ -27,16 +30,32 @@ void denoise_pass_cpu(const BilateralPass& P, int kind, const float* guide, cons
     const int64_t off = b * H * W;
     const float* g = guide + 4 * off;
     const float* s = slope + 2 * off;
-    const float* src = in + 3 * off;
-    float* dst = out + 3 * off;
+    const float* src = in + C * off;
+    float* dst = out + C * off;
     for (int x = 0; x < W; ++x) {
       if (kind == DENOISE_PASS_FORWARD)
-        bilateral_gather_pixel<false>(P, g, s, src, dst, H, W, y, x);
+        bilateral_gather_pixel<false, kMaxC>(P, g, s, src, dst, C, H, W, y, x);
       else if (kind == DENOISE_PASS_NORMALIZE)
-        bilateral_gather_pixel<true>(P, g, s, src, dst, H, W, y, x);
+        bilateral_gather_pixel<true, kMaxC>(P, g, s, src, dst, C, H, W, y, x);
       else
-        bilateral_scatter_pixel(P, g, s, src, dst, H, W, y, x);
+        bilateral_scatter_pixel<kMaxC>(P, g, s, src, dst, C, H, W, y, x);
     }
+  }
+}
+
+}  // namespace
+
+void denoise_pass_cpu(const BilateralPass& P, int kind, const float* guide, const float* slope, const float* in,
+                      float* out, int C, int64_t B, int H, int W) {
+  switch (denoise_channel_bound(C)) {
+    case 3:
+      pass_rows<3>(P, kind, guide, slope, in, out, C, B, H, W);
+      break;
+    case 8:
+      pass_rows<8>(P, kind, guide, slope, in, out, C, B, H, W);
+      break;
+    default:
+      pass_rows<DENOISE_MAX_CHANNELS>(P, kind, guide, slope, in, out, C, B, H, W);
   }
 }
 

@@ -25,25 +25,37 @@ __global__ void denoise_slope_kernel(const float* __restrict__ guide, float* __r
 }
 
 // One thread per pixel; taps are read through L1/L2 (the guide buffer of an 800 x 800 frame is
-// ~10 MB and stays resident in L2 across the passes of a cascade).
-template <int kKind>
+// ~10 MB and stays resident in L2 across the passes of a cascade, as does a colour buffer of up to
+// DENOISE_MAX_CHANNELS channels, ~41 MB).
+template <int kKind, int kMaxC>
 __global__ void denoise_pass_kernel(const BilateralPass P, const float* __restrict__ guide,
                                     const float* __restrict__ slope, const float* __restrict__ in,
-                                    float* __restrict__ out, int H, int W) {
+                                    float* __restrict__ out, int C, int H, int W) {
   const int x = blockIdx.x * blockDim.x + threadIdx.x;
   const int y = blockIdx.y * blockDim.y + threadIdx.y;
   if (x >= W || y >= H) return;
   const int64_t off = static_cast<int64_t>(blockIdx.z) * H * W;
   const float* g = guide + 4 * off;
   const float* s = slope + 2 * off;
-  const float* src = in + 3 * off;
-  float* dst = out + 3 * off;
+  const float* src = in + C * off;
+  float* dst = out + C * off;
   if (kKind == DENOISE_PASS_FORWARD)
-    bilateral_gather_pixel<false>(P, g, s, src, dst, H, W, y, x);
+    bilateral_gather_pixel<false, kMaxC>(P, g, s, src, dst, C, H, W, y, x);
   else if (kKind == DENOISE_PASS_NORMALIZE)
-    bilateral_gather_pixel<true>(P, g, s, src, dst, H, W, y, x);
+    bilateral_gather_pixel<true, kMaxC>(P, g, s, src, dst, C, H, W, y, x);
   else
-    bilateral_scatter_pixel(P, g, s, src, dst, H, W, y, x);
+    bilateral_scatter_pixel<kMaxC>(P, g, s, src, dst, C, H, W, y, x);
+}
+
+template <int kMaxC>
+void launch_pass(const BilateralPass& P, int kind, const float* guide, const float* slope, const float* in,
+                 float* out, int C, dim3 grid, dim3 block, cudaStream_t st, int H, int W) {
+  if (kind == DENOISE_PASS_FORWARD)
+    denoise_pass_kernel<DENOISE_PASS_FORWARD, kMaxC><<<grid, block, 0, st>>>(P, guide, slope, in, out, C, H, W);
+  else if (kind == DENOISE_PASS_NORMALIZE)
+    denoise_pass_kernel<DENOISE_PASS_NORMALIZE, kMaxC><<<grid, block, 0, st>>>(P, guide, slope, in, out, C, H, W);
+  else
+    denoise_pass_kernel<DENOISE_PASS_SCATTER, kMaxC><<<grid, block, 0, st>>>(P, guide, slope, in, out, C, H, W);
 }
 
 dim3 image_grid(int64_t B, int H, int W) {
@@ -65,16 +77,20 @@ void denoise_guides_cuda(const float* depth, const float* normal, const uint8_t*
 }
 
 void denoise_pass_cuda(const BilateralPass& P, int kind, const float* guide, const float* slope, const float* in,
-                       float* out, int64_t B, int H, int W, void* stream) {
+                       float* out, int C, int64_t B, int H, int W, void* stream) {
   if (B * H * W == 0) return;
   cudaStream_t st = static_cast<cudaStream_t>(stream);
   const dim3 grid = image_grid(B, H, W), block(kBlockX, kBlockY);
-  if (kind == DENOISE_PASS_FORWARD)
-    denoise_pass_kernel<DENOISE_PASS_FORWARD><<<grid, block, 0, st>>>(P, guide, slope, in, out, H, W);
-  else if (kind == DENOISE_PASS_NORMALIZE)
-    denoise_pass_kernel<DENOISE_PASS_NORMALIZE><<<grid, block, 0, st>>>(P, guide, slope, in, out, H, W);
-  else
-    denoise_pass_kernel<DENOISE_PASS_SCATTER><<<grid, block, 0, st>>>(P, guide, slope, in, out, H, W);
+  switch (denoise_channel_bound(C)) {
+    case 3:
+      launch_pass<3>(P, kind, guide, slope, in, out, C, grid, block, st, H, W);
+      break;
+    case 8:
+      launch_pass<8>(P, kind, guide, slope, in, out, C, grid, block, st, H, W);
+      break;
+    default:
+      launch_pass<DENOISE_MAX_CHANNELS>(P, kind, guide, slope, in, out, C, grid, block, st, H, W);
+  }
 }
 
 }  // namespace irgspp

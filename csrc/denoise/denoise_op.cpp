@@ -40,7 +40,8 @@ void check_guides_input(const at::Tensor& depth, const at::Tensor& normal, const
 
 void check_filter_input(const at::Tensor& color, const at::Tensor& guide, const at::Tensor& slope, int64_t mode,
                         int64_t iterations, int64_t radius, double sigma_spatial, double sigma_z, double sigma_n) {
-  TORCH_CHECK(color.dim() == 4 && color.size(3) == 3, "denoise_filter: color must be [B,H,W,3], got ",
+  TORCH_CHECK(color.dim() == 4 && color.size(3) >= 1 && color.size(3) <= DENOISE_MAX_CHANNELS,
+              "denoise_filter: color must be [B,H,W,C] with 1 <= C <= ", DENOISE_MAX_CHANNELS, ", got ",
               color.sizes());
   const auto B = color.size(0), H = color.size(1), W = color.size(2);
   TORCH_CHECK(guide.dim() == 4 && guide.size(0) == B && guide.size(1) == H && guide.size(2) == W &&
@@ -66,8 +67,8 @@ void check_filter_input(const at::Tensor& color, const at::Tensor& guide, const 
   TORCH_CHECK(sigma_z >= 0.0 && sigma_n >= 0.0, "denoise_filter: sigma_z and sigma_n must be >= 0");
 }
 
-using PassFn = void (*)(const BilateralPass&, int, const float*, const float*, const float*, float*, int64_t, int,
-                        int, void*);
+using PassFn = void (*)(const BilateralPass&, int, const float*, const float*, const float*, float*, int, int64_t,
+                        int, int, void*);
 
 // Forward: passes 0..K-1 in order. Transposed: passes K-1..0, each as (normalise, scatter).
 at::Tensor run_cascade(const at::Tensor& color_in, const at::Tensor& guide_in, const at::Tensor& slope_in,
@@ -76,6 +77,7 @@ at::Tensor run_cascade(const at::Tensor& color_in, const at::Tensor& guide_in, c
   const at::Tensor color = color_in.contiguous(), guide = guide_in.contiguous(), slope = slope_in.contiguous();
   const int64_t B = color.size(0);
   const int H = static_cast<int>(color.size(1)), W = static_cast<int>(color.size(2));
+  const int C = static_cast<int>(color.size(3));
   const int passes = mode == DENOISE_MODE_ATROUS ? static_cast<int>(iterations) : 1;
   if (passes == 0) return color.clone();
   at::Tensor a = at::empty_like(color), b = at::empty_like(color);
@@ -89,10 +91,10 @@ at::Tensor run_cascade(const at::Tensor& color_in, const at::Tensor& guide_in, c
                                                 static_cast<float>(sigma_spatial), static_cast<float>(sigma_z),
                                                 static_cast<float>(sigma_n));
     if (!transpose) {
-      pass(P, DENOISE_PASS_FORWARD, g, s, src, a.data_ptr<float>(), B, H, W, stream);
+      pass(P, DENOISE_PASS_FORWARD, g, s, src, a.data_ptr<float>(), C, B, H, W, stream);
     } else {
-      pass(P, DENOISE_PASS_NORMALIZE, g, s, src, u.data_ptr<float>(), B, H, W, stream);
-      pass(P, DENOISE_PASS_SCATTER, g, s, u.data_ptr<float>(), a.data_ptr<float>(), B, H, W, stream);
+      pass(P, DENOISE_PASS_NORMALIZE, g, s, src, u.data_ptr<float>(), C, B, H, W, stream);
+      pass(P, DENOISE_PASS_SCATTER, g, s, u.data_ptr<float>(), a.data_ptr<float>(), C, B, H, W, stream);
     }
     src = a.data_ptr<float>();
     std::swap(a, b);  // the result is now in b; a is free
@@ -100,9 +102,9 @@ at::Tensor run_cascade(const at::Tensor& color_in, const at::Tensor& guide_in, c
   return b;
 }
 
-void pass_cpu(const BilateralPass& P, int kind, const float* g, const float* s, const float* in, float* out,
+void pass_cpu(const BilateralPass& P, int kind, const float* g, const float* s, const float* in, float* out, int C,
               int64_t B, int H, int W, void*) {
-  denoise_pass_cpu(P, kind, g, s, in, out, B, H, W);
+  denoise_pass_cpu(P, kind, g, s, in, out, C, B, H, W);
 }
 
 const uint8_t* mask_ptr(const std::optional<at::Tensor>& m) {
@@ -132,9 +134,9 @@ at::Tensor denoise_filter_cpu_impl(const at::Tensor& color, const at::Tensor& gu
 }
 
 #ifdef IRGSPP_WITH_CUDA
-void pass_cuda(const BilateralPass& P, int kind, const float* g, const float* s, const float* in, float* out,
+void pass_cuda(const BilateralPass& P, int kind, const float* g, const float* s, const float* in, float* out, int C,
                int64_t B, int H, int W, void* stream) {
-  denoise_pass_cuda(P, kind, g, s, in, out, B, H, W, stream);
+  denoise_pass_cuda(P, kind, g, s, in, out, C, B, H, W, stream);
 }
 
 std::tuple<at::Tensor, at::Tensor> denoise_guides_cuda_impl(const at::Tensor& depth_in, const at::Tensor& normal_in,

@@ -9,7 +9,10 @@
 // metallic, normal(3)] with the barycentrics, orients the normal toward the ray's origin and
 // shades with splitsum_shade under the same map -> indirect. Contributions come from
 // mis_contribution_from; the diffuse-lobe part (eval_diffuse) is accumulated too (all samples, and
-// misses only), for the denoiser and for comparisons with a Lambertian reference renderer.
+// misses only), for the denoiser and for comparisons with a Lambertian reference renderer. Two
+// sample-free split-sum terms of the G-buffer point itself are written for the denoiser's
+// demodulation: the specular directional albedo F0 A + B and the prefiltered env radiance
+// Lpref(reflect(wo, n), r) (their product is the unoccluded split-sum specular prediction).
 #pragma once
 
 #include <cstdint>
@@ -57,6 +60,8 @@ struct RelightOut {
   float* indirect;  // [P,3]
   float* diffuse;   // [P,3] diffuse-lobe part of direct + indirect
   float* direct_diffuse;  // [P,3] diffuse-lobe part of direct (what Mitsuba's `diffuse` + `direct` renders)
+  float* specular_albedo;       // [P,3] F0 A(mu, r) + B(mu, r) at the G-buffer point
+  float* specular_prefiltered;  // [P,3] Lpref(reflect(wo, n), r) at the G-buffer point
 };
 
 void relight_cpu(const RelightArgs& a, const RelightOut& o);
@@ -135,14 +140,29 @@ struct RelightTracedRadiance {
   }
 };
 
+// Split-sum specular factors of a shaded G-buffer pixel (mu = n.wo >= MIN_COS, n and wo unit world
+// vectors): F0 A(mu, r) + B(mu, r) and Lpref(2 mu n - wo, r), the lookups of splitsum_shade.
+IRGS_HD void relight_specular_factors(const RelightArgs& a, Vec3 n, Vec3 wo, const Material& mat, float roughness,
+                                      Vec3* albedo_out, Vec3* prefiltered_out) {
+  const float mu = dot(n, wo);
+  const Vec3 refl = n * (2.0f * mu) - wo;
+  float fa, fb;
+  splitsum_fg(a.splitsum, clampf(mu, 0.0f, 1.0f), roughness, &fa, &fb);
+  *albedo_out = make_vec3(mat.f0.x * fa + fb, mat.f0.y * fa + fb, mat.f0.z * fa + fb);
+  *prefiltered_out = splitsum_specular(a.splitsum, refl, roughness);
+}
+
 IRGS_HD void relight_pixel(const RelightArgs& a, const RelightOut& o, int64_t p) {
   RelightAcc acc = relight_zero();
+  Vec3 spec_albedo = make_vec3(0.0f, 0.0f, 0.0f), spec_pref = spec_albedo;
   if (a.mask[p]) {
     const ShadingPoint sp =
         make_shading_point(relight_load3(a.normal, p), relight_load3(a.wo, p), relight_load3(a.albedo, p),
                            a.roughness[p], a.metallic[p], a.seed, static_cast<uint64_t>(a.pixel_offset + p));
     // Every f cos is 0 below this (mis_estimate_pixel skips the same pixels).
     if (sp.wo.z >= MIN_COS) {
+      relight_specular_factors(a, sp.frame.n, safe_normalize(relight_load3(a.wo, p)), sp.mat, a.roughness[p],
+                               &spec_albedo, &spec_pref);
       const Vec3 origin = relight_load3(a.position, p) + sp.frame.n * a.ray_offset;
       if (a.stratified_n > 0) {
         bool hit = false;
@@ -165,6 +185,8 @@ IRGS_HD void relight_pixel(const RelightArgs& a, const RelightOut& o, int64_t p)
   relight_store(o.indirect, p, acc.indirect);
   relight_store(o.diffuse, p, acc.diffuse);
   relight_store(o.direct_diffuse, p, acc.direct_diffuse);
+  relight_store(o.specular_albedo, p, spec_albedo);
+  relight_store(o.specular_prefiltered, p, spec_pref);
 }
 
 }  // namespace irgspp

@@ -23,7 +23,7 @@ void check_t(const at::Tensor& t, const char* name, at::ScalarType st, at::IntAr
   TORCH_CHECK(t.is_contiguous(), "relight: ", name, " must be contiguous");
 }
 
-using Out4 = std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor>;
+using Out6 = std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor>;
 
 struct Prepared {
   RelightArgs args;
@@ -145,27 +145,28 @@ Prepared prepare(RELIGHT_ARGS) {
   return r;
 }
 
-Out4 alloc(const at::Tensor& position, RelightOut* o) {
+Out6 alloc(const at::Tensor& position, RelightOut* o) {
   at::Tensor d = at::empty_like(position), i = at::empty_like(position), f = at::empty_like(position);
-  at::Tensor dd = at::empty_like(position);
-  *o = RelightOut{d.data_ptr<float>(), i.data_ptr<float>(), f.data_ptr<float>(), dd.data_ptr<float>()};
-  return {d, i, f, dd};
+  at::Tensor dd = at::empty_like(position), sa = at::empty_like(position), sp = at::empty_like(position);
+  *o = RelightOut{d.data_ptr<float>(),  i.data_ptr<float>(),  f.data_ptr<float>(),
+                  dd.data_ptr<float>(), sa.data_ptr<float>(), sp.data_ptr<float>()};
+  return {d, i, f, dd, sa, sp};
 }
 
-Out4 relight_cpu_impl(RELIGHT_ARGS) {
+Out6 relight_cpu_impl(RELIGHT_ARGS) {
   const Prepared pr = prepare(RELIGHT_PASS);
   RelightOut o;
-  Out4 r = alloc(position, &o);
+  Out6 r = alloc(position, &o);
   relight_cpu(pr.args, o);
   return r;
 }
 
 #ifdef IRGSPP_WITH_CUDA
-Out4 relight_cuda_impl(RELIGHT_ARGS) {
+Out6 relight_cuda_impl(RELIGHT_ARGS) {
   const c10::cuda::CUDAGuard guard(position.device());
   const Prepared pr = prepare(RELIGHT_PASS);
   RelightOut o;
-  Out4 r = alloc(position, &o);
+  Out6 r = alloc(position, &o);
   relight_cuda(pr.args, o, c10::cuda::getCurrentCUDAStream().stream());
   return r;
 }
@@ -179,7 +180,7 @@ TORCH_LIBRARY_FRAGMENT(irgspp, m) {
       "Tensor mask, Tensor nodes, Tensor tris, Tensor faces, Tensor vertex_attrs, Tensor env, Tensor marginal_cdf, "
       "Tensor conditional_cdf, bool env_uniform, Tensor fg_table, Tensor levels, int[] level_shapes, "
       "Tensor irradiance, int n_cos, int n_ggx, int n_light, int strat_n, int strat_theta, int strat_phi, "
-      "float strat_w, int seed, int pixel_offset, float ray_offset) -> (Tensor, Tensor, Tensor, Tensor)");
+      "float strat_w, int seed, int pixel_offset, float ray_offset) -> (Tensor, Tensor, Tensor, Tensor, Tensor, Tensor)");
 }
 TORCH_LIBRARY_IMPL(irgspp, CPU, m) { m.impl("relight", &relight_cpu_impl); }
 #ifdef IRGSPP_WITH_CUDA

@@ -12,8 +12,18 @@ stream): a ray x + RAY_OFFSET·n + t·ωi is traced against the mesh (closest hi
   (1 - m)·albedo·E(n_h) + Lpref(reflect(-ωi, n_h), r_h)·(F0·A + B), no recursion → **indirect**.
 
 Both terms use ``mis_contribution_from`` (f·cos·L·weight), summed over samples; ``diffuse`` is the
-diffuse-lobe part of the sum (eval_diffuse instead of eval_bsdf), used to denoise diffuse and
-specular separately (diffuse demodulated by the G-buffer albedo).
+diffuse-lobe part of the sum (eval_diffuse instead of eval_bsdf) and ``direct_diffuse`` that of the
+direct term. Two sample-free split-sum factors of the G-buffer point are written for the denoiser:
+``specular_albedo`` F0·A + B and ``specular_prefiltered`` Lpref(reflect(ωo, n), r).
+
+Denoising (``finish``, default ``denoise_mode="split"``): three layers filtered in one packed
+cascade (``irgspp.denoise.denoise_layers``), each demodulated by what it is proportional to:
+the diffuse lobe by (1 - m)·albedo; the direct specular by the unoccluded split-sum prediction
+(F0·A + B)·Lpref — what is left is a visibility-like ratio, smooth even where the reflections of
+the map are sharp —; the indirect specular (light from the mesh, which the map's prediction does
+not know) by F0·A + B alone. Measured on benchmarks/denoise_gap.py's scene (PSNR against the
+converged image at 16 spp): +2.7 dB at 128², +4.7 dB at 256², +4.6 dB at 400² over the previous
+"demodulate" mode.
 
 Backends: ``"native"``: one fused C++ kernel (OpenMP over pixels) / CUDA kernel (one thread per
 pixel, 8×8 blocks), csrc/relight; ``"torch"``: the torch MIS estimator with a light callback that
@@ -78,6 +88,8 @@ _TORCH_RAYS_PER_CHUNK = 1 << 14
 _BACKENDS = ("auto", "native", "torch")
 # Outputs of shade_gbuffer.
 _SHADED = ("direct", "indirect", "diffuse", "direct_diffuse")
+# Sample-free split-sum factors of the G-buffer point (for the denoiser).
+_FACTORS = ("specular_albedo", "specular_prefiltered")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -455,8 +467,10 @@ def shade_gbuffer(
     spp: (n_cos, n_ggx, n_light) or one integer (split n - 2⌊n/4⌋, ⌊n/4⌋, ⌊n/4⌋); stratified: n
     for the stratified uniform-hemisphere baseline instead of MIS; ray_offset: world units (default
     RAY_OFFSET_REL × mesh diagonal). Returns ``direct``, ``indirect``, ``diffuse`` (diffuse-lobe part
-    of their sum), ``direct_diffuse`` (diffuse-lobe part of direct), each [H,W,3] float32, 0 outside
-    the mask (the stratified baseline fills direct and indirect only).
+    of their sum), ``direct_diffuse`` (diffuse-lobe part of direct), ``specular_albedo`` (F0·A + B)
+    and ``specular_prefiltered`` (Lpref(reflect(ωo, n), r)), each [H,W,3] float32, 0 outside the
+    mask and where n·ωo < MIN_COS (the stratified baseline fills direct and indirect, and the
+    two factors).
     """
     gbuffer.validate()
     mesh = _as_mesh(mesh)
@@ -492,14 +506,21 @@ def _shade_native(gb, mesh, env, counts, n_strat, seed, off, pixel_offset):
     else:
         nt, npf, w = 0, 0, 0.0
     c = lambda x: x.detach().to(torch.float32).contiguous()  # noqa: E731
-    d, i, f, dd = native_op("relight", dev)(
+    d, i, f, dd, sa, sp = native_op("relight", dev)(
         c(gb.position), c(gb.normal), c(gb.wo), c(gb.albedo), c(gb.roughness), c(gb.metallic),
         gb.mask.contiguous(), nodes, tris, faces, attrs, env.map.data.contiguous(),
         env.sampler.marginal_cdf.contiguous(), env.sampler.conditional_cdf.contiguous(),
         bool(env.sampler.is_uniform), env.fg, env.levels_packed, env.level_shapes, env.irradiance,
         counts[0], counts[1], counts[2], n_strat, nt, npf, w, seed, pixel_offset, off,
     )  # fmt: skip
-    return {"direct": d, "indirect": i, "diffuse": f, "direct_diffuse": dd}
+    return {
+        "direct": d,
+        "indirect": i,
+        "diffuse": f,
+        "direct_diffuse": dd,
+        "specular_albedo": sa,
+        "specular_prefiltered": sp,
+    }
 
 
 def _trace_light(mesh: RelightMesh | None, env: RelightEnv, origin: Tensor, store: dict):
@@ -535,7 +556,36 @@ def _const_light(values: tuple[Tensor, Tensor]):
     return lambda _dirs: values
 
 
+def _specular_factors(gb: GBuffer, env: RelightEnv) -> dict[str, Tensor]:
+    """F0·A + B and Lpref(reflect(ωo, n), r) per shaded pixel (the lookups of shade_splitsum), 0
+    elsewhere — the fused kernel's relight_specular_factors."""
+    from ..constants import MIN_COS
+    from ..shading.bsdf import base_reflectance
+    from ..shading.splitsum import fg_lookup
+
+    n = safe_normalize(gb.normal.float())
+    v = safe_normalize(gb.wo.float())
+    mu = (n * v).sum(-1)
+    keep = (gb.mask & (mu >= MIN_COS))[..., None]
+    rough = gb.roughness.float()
+    a, b = fg_lookup(mu.clamp(0.0, 1.0), rough, env.fg)
+    f0 = base_reflectance(gb.albedo.float(), gb.metallic.float())
+    sa = f0 * a[..., None] + b[..., None]
+    sp = env.prefiltered.lookup_specular(n * (2.0 * mu[..., None]) - v, rough)
+    zero = torch.zeros_like(sa)
+    return {
+        "specular_albedo": torch.where(keep, sa, zero),
+        "specular_prefiltered": torch.where(keep, sp, zero),
+    }
+
+
 def _shade_torch(gb, mesh, env, counts, n_strat, seed, off, pixel_offset):
+    out = _shade_torch_samples(gb, mesh, env, counts, n_strat, seed, off, pixel_offset)
+    out.update(_specular_factors(gb, env))
+    return out
+
+
+def _shade_torch_samples(gb, mesh, env, counts, n_strat, seed, off, pixel_offset):
     h, w = gb.shape
     dev = gb.device
     out = {k: torch.zeros(h * w, 3, dtype=torch.float32, device=dev) for k in _SHADED}
@@ -610,7 +660,7 @@ class RelightResult:
         return dict(self.__dict__)
 
 
-_DENOISE_MODES = ("demodulate", "plain")
+_DENOISE_MODES = ("split", "demodulate", "plain")
 _DENOISE_KEYS = frozenset(("mode", "iterations", "radius", "sigma_spatial", "sigma_z", "sigma_n"))
 # Default à-trous depth: the cascade's half-width 2·(2^n - 1) px is matched to this fraction of the
 # image's shorter side, so the filter covers the same part of the scene at every resolution (n = 5,
@@ -627,26 +677,51 @@ def default_denoise_iterations(height: int, width: int) -> int:
     return int(min(max(n, 1), 5))
 
 
+def _denoise_layers(gbuffer, shaded, denoise_mode, e, direct, indirect, total):
+    """(radiance, factor) layers of ``finish``'s denoise_mode (module docstring)."""
+    if denoise_mode == "plain":
+        return [(total, None)]
+    diff = shaded["diffuse"] * e
+    if denoise_mode == "demodulate":
+        return [(diff, gbuffer.albedo.float()), (total - diff, None)]
+    missing = [k for k in _FACTORS + ("direct_diffuse",) if k not in shaded]
+    if missing:
+        raise ValueError(
+            f"denoise_mode='split' needs shaded[{missing}] (shade_gbuffer's outputs); "
+            "use denoise_mode='demodulate' or 'plain' for other inputs"
+        )
+    dd = shaded["direct_diffuse"] * e
+    sa = shaded["specular_albedo"]
+    diffuse_factor = (1.0 - gbuffer.metallic.float())[..., None] * gbuffer.albedo.float()
+    return [
+        (diff, diffuse_factor),
+        (direct - dd, sa * shaded["specular_prefiltered"]),
+        (indirect - (diff - dd), sa),
+    ]
+
+
 @torch.no_grad()
 def finish(
     gbuffer: GBuffer,
     shaded: dict[str, Tensor],
     denoise: bool = True,
-    denoise_mode: str = "demodulate",
+    denoise_mode: str = "split",
     exposure: float = 1.0,
     background: float | Sequence[float] | Tensor = 0.0,
     denoise_options: dict | None = None,
 ) -> RelightResult:
     """Exposure, denoising and compositing of ``shade_gbuffer``'s output.
 
-    denoise_mode: "demodulate" (diffuse lobe / albedo and specular filtered separately,
-    ``irgspp.denoise.denoise(diffuse, ..., albedo, specular=...)``) or "plain" (the sum filtered
-    as one). background: scalar, [3] or [H,W,3] radiance behind the object (left untouched).
-    denoise_options: keyword arguments for ``irgspp.denoise.denoise`` (mode, iterations, radius,
-    sigma_spatial, sigma_z, sigma_n); default DENOISE_OPTIONS, with ``iterations`` from
-    ``default_denoise_iterations`` (resolution-scaled) unless given.
+    denoise_mode: "split" (default: diffuse / direct specular / indirect specular layers, each
+    demodulated by its split-sum factor, one packed cascade — see the module docstring; needs
+    ``shaded``'s ``specular_albedo`` and ``specular_prefiltered``), "demodulate" (the diffuse lobe
+    / albedo plus the specular part as is) or "plain" (the sum filtered as one). background:
+    scalar, [3] or [H,W,3] radiance behind the object (left untouched). denoise_options: keyword
+    arguments for the filter (mode, iterations, radius, sigma_spatial, sigma_z, sigma_n); default
+    DENOISE_OPTIONS, with ``iterations`` from ``default_denoise_iterations`` (resolution-scaled)
+    unless given.
     """
-    from ..denoise import denoise as _denoise
+    from ..denoise import denoise_layers
 
     opts = dict(DENOISE_OPTIONS)
     if denoise_options is not None:
@@ -671,19 +746,8 @@ def finish(
     if denoise:
         depth = gbuffer.depth.float().contiguous()
         normal = gbuffer.normal.float().contiguous()
-        if denoise_mode == "demodulate":
-            diff = shaded["diffuse"] * e
-            radiance = _denoise(
-                diff,
-                depth,
-                normal,
-                gbuffer.albedo.float().contiguous(),
-                gbuffer.mask,
-                specular=(total - diff).contiguous(),
-                **opts,
-            )
-        else:
-            radiance = _denoise(total, depth, normal, mask=gbuffer.mask, **opts)
+        layers = _denoise_layers(gbuffer, shaded, denoise_mode, e, direct, indirect, total)
+        radiance = denoise_layers(layers, depth, normal, gbuffer.mask, **opts)
         radiance = torch.where(gbuffer.mask[..., None], radiance, torch.zeros_like(radiance))
     else:
         radiance = total
@@ -723,7 +787,7 @@ def relight_gbuffer(
     background: float | Sequence[float] | Tensor = 0.0,
     backend: str = "auto",
     ray_offset: float | None = None,
-    denoise_mode: str = "demodulate",
+    denoise_mode: str = "split",
     stratified: int | None = None,
     denoise_options: dict | None = None,
 ) -> RelightResult:
@@ -749,7 +813,7 @@ def relight(
     background: float | Sequence[float] | Tensor = 0.0,
     backend: str = "auto",
     ray_offset: float | None = None,
-    denoise_mode: str = "demodulate",
+    denoise_mode: str = "split",
     denoise_options: dict | None = None,
 ) -> RelightResult:
     """Relight reconstructed Gaussians under a new environment map.

@@ -1,5 +1,6 @@
 // Cross-bilateral (SVGF-style) filter weights of the paper's Eq. 7 and the per-pixel filter
 // passes, written once for the CPU and CUDA paths (== irgspp/denoise_reference.py).
+// Colour buffers: [H,W,C], any C in [1, DENOISE_MAX_CHANNELS] (see the pass functions).
 //
 // Per-pixel guide buffers (computed once per frame):
 //   guide [H,W,4] = (nx, ny, nz, z): unit normal and depth; z = 0 marks background (never a tap,
@@ -132,24 +133,42 @@ IRGS_HD void denoise_slope_pixel(const float* guide, int H, int W, int y, int x,
   slope[2 * p + 1] = sy;
 }
 
+// Colour buffers hold C channels per pixel, interleaved ([H,W,C]), 1 <= C <= DENOISE_MAX_CHANNELS;
+// every channel is filtered with the same weights (packing several signals into one buffer computes
+// the weights once for all of them). The pass functions are templated on an upper bound kMaxC of C so
+// the per-channel accumulators are fixed-size arrays (registers on the GPU); channels c >= C are
+// skipped by a compile-time-unrolled guard.
+constexpr int DENOISE_MAX_CHANNELS = 16;
+
+#if defined(__CUDACC__)
+#define IRGS_DENOISE_UNROLL _Pragma("unroll")
+#else
+#define IRGS_DENOISE_UNROLL
+#endif
+
 // Forward pass at centre p = (y, x) of one image: out[p] = sum_q w(p,q) in[q] / sum_q w(p,q)
 // (kNormOnly: out[p] = in[p] / sum_q w(p,q), the first half of the transposed pass). Background p:
-// out[p] = in[p]. C = 3 channels.
-template <bool kNormOnly>
+// out[p] = in[p].
+template <bool kNormOnly, int kMaxC>
 IRGS_HD void bilateral_gather_pixel(const BilateralPass& P, const float* guide, const float* slope,
-                                    const float* in, float* out, int H, int W, int y, int x) {
+                                    const float* in, float* out, int C, int H, int W, int y, int x) {
   const int64_t p = static_cast<int64_t>(y) * W + x;
+  const float* src_p = in + C * p;
+  float* dst_p = out + C * p;
   const float zp = guide[4 * p + 3];
   if (!(zp > 0.0f)) {
-    out[3 * p] = in[3 * p];
-    out[3 * p + 1] = in[3 * p + 1];
-    out[3 * p + 2] = in[3 * p + 2];
+    IRGS_DENOISE_UNROLL
+    for (int c = 0; c < kMaxC; ++c)
+      if (c < C) dst_p[c] = src_p[c];
     return;
   }
   const Vec3 np = denoise_load_normal(guide, p);
   const float sxp = slope[2 * p], syp = slope[2 * p + 1];
   const int R = P.radius, s = P.step;
-  float wsum = 0.0f, a0 = 0.0f, a1 = 0.0f, a2 = 0.0f;
+  float wsum = 0.0f;
+  float acc[kMaxC];
+  IRGS_DENOISE_UNROLL
+  for (int c = 0; c < kMaxC; ++c) acc[c] = 0.0f;
   for (int j = -R; j <= R; ++j) {
     const int qy = y + j * s;
     if (qy < 0 || qy >= H) continue;
@@ -164,40 +183,40 @@ IRGS_HD void bilateral_gather_pixel(const BilateralPass& P, const float* guide, 
                                                             static_cast<float>(i * s), static_cast<float>(j * s));
       wsum += w;
       if (!kNormOnly) {
-        a0 += w * in[3 * q];
-        a1 += w * in[3 * q + 1];
-        a2 += w * in[3 * q + 2];
+        const float* src_q = in + C * q;
+        IRGS_DENOISE_UNROLL
+        for (int c = 0; c < kMaxC; ++c)
+          if (c < C) acc[c] += w * src_q[c];
       }
     }
   }
   const float inv = 1.0f / wsum;
-  if (kNormOnly) {
-    out[3 * p] = in[3 * p] * inv;
-    out[3 * p + 1] = in[3 * p + 1] * inv;
-    out[3 * p + 2] = in[3 * p + 2] * inv;
-  } else {
-    out[3 * p] = a0 * inv;
-    out[3 * p + 1] = a1 * inv;
-    out[3 * p + 2] = a2 * inv;
-  }
+  IRGS_DENOISE_UNROLL
+  for (int c = 0; c < kMaxC; ++c)
+    if (c < C) dst_p[c] = kNormOnly ? src_p[c] * inv : acc[c] * inv;
 }
 
 // Second half of the transposed pass at q = (y, x): out[q] = sum_p w(p,q) u[p] over foreground centres
 // p = q - o, with u = in / sum (from bilateral_gather_pixel<true>). The weight is computed by the same
 // call, with the same arguments, as in the forward pass, so it is bitwise the forward weight.
+template <int kMaxC>
 IRGS_HD void bilateral_scatter_pixel(const BilateralPass& P, const float* guide, const float* slope,
-                                     const float* u, float* out, int H, int W, int y, int x) {
+                                     const float* u, float* out, int C, int H, int W, int y, int x) {
   const int64_t q = static_cast<int64_t>(y) * W + x;
+  float* dst_q = out + C * q;
   const float zq = guide[4 * q + 3];
   if (!(zq > 0.0f)) {  // a background pixel feeds only itself
-    out[3 * q] = u[3 * q];
-    out[3 * q + 1] = u[3 * q + 1];
-    out[3 * q + 2] = u[3 * q + 2];
+    const float* u_q = u + C * q;
+    IRGS_DENOISE_UNROLL
+    for (int c = 0; c < kMaxC; ++c)
+      if (c < C) dst_q[c] = u_q[c];
     return;
   }
   const Vec3 nq = denoise_load_normal(guide, q);
   const int R = P.radius, s = P.step;
-  float a0 = 0.0f, a1 = 0.0f, a2 = 0.0f;
+  float acc[kMaxC];
+  IRGS_DENOISE_UNROLL
+  for (int c = 0; c < kMaxC; ++c) acc[c] = 0.0f;
   for (int j = -R; j <= R; ++j) {
     const int py = y - j * s;
     if (py < 0 || py >= H) continue;
@@ -212,14 +231,19 @@ IRGS_HD void bilateral_scatter_pixel(const BilateralPass& P, const float* guide,
                           ? expf(ls)
                           : bilateral_weight(P, ls, zp, slope[2 * p], slope[2 * p + 1], denoise_load_normal(guide, p),
                                              zq, nq, static_cast<float>(i * s), static_cast<float>(j * s));
-      a0 += w * u[3 * p];
-      a1 += w * u[3 * p + 1];
-      a2 += w * u[3 * p + 2];
+      const float* u_p = u + C * p;
+      IRGS_DENOISE_UNROLL
+      for (int c = 0; c < kMaxC; ++c)
+        if (c < C) acc[c] += w * u_p[c];
     }
   }
-  out[3 * q] = a0;
-  out[3 * q + 1] = a1;
-  out[3 * q + 2] = a2;
+  IRGS_DENOISE_UNROLL
+  for (int c = 0; c < kMaxC; ++c)
+    if (c < C) dst_q[c] = acc[c];
 }
+
+// The channel bounds the launchers instantiate: 3 (one RGB signal), 8 and DENOISE_MAX_CHANNELS.
+// Returns the smallest one >= C (C in [1, DENOISE_MAX_CHANNELS]).
+inline int denoise_channel_bound(int C) { return C <= 3 ? 3 : (C <= 8 ? 8 : DENOISE_MAX_CHANNELS); }
 
 }  // namespace irgspp
