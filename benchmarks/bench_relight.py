@@ -162,12 +162,14 @@ def main() -> None:
         r = 1 if spp >= 512 else rep
         shaded = shade_gbuffer(gb, mesh, env, counts, seed=0)
         t_shade = time_fn(lambda c=counts: shade_gbuffer(gb, mesh, env, c, seed=0), device, 1, r)["median_ms"]
-        t_dn = time_fn(lambda s=shaded: finish(gb, s, denoise=True), device, 1, rep)["median_ms"]
+        t_dn = time_fn(lambda s=shaded, n=spp: finish(gb, s, denoise=True, spp=n), device, 1, rep)[
+            "median_ms"
+        ]
         t_nodn = time_fn(lambda s=shaded: finish(gb, s, denoise=False), device, 1, rep)["median_ms"]
 
         def full(c=counts, dn=True):
             g = gbuffer_from_gaussians(gs, cam)
-            return finish(g, shade_gbuffer(g, mesh, env, c, seed=0), denoise=dn)
+            return finish(g, shade_gbuffer(g, mesh, env, c, seed=0), denoise=dn, spp=sum(c))
 
         for dn in (False, True):
             t_full = time_fn(lambda c=counts, d=dn: full(c, d), device, 1, r)["median_ms"]
@@ -216,9 +218,12 @@ def main() -> None:
             for dn in (False, True):
                 # The stratified baseline has no diffuse split: denoise it as one signal.
                 mode = "split" if method == "mis" else "plain"
-                out = finish(egb, o, denoise=dn, denoise_mode=mode, exposure=expo)
+                out = finish(egb, o, denoise=dn, denoise_mode=mode, exposure=expo, spp=n)
                 t_f = time_fn(
-                    lambda o=o, d=dn, md=mode: finish(egb, o, denoise=d, denoise_mode=md), device, 1, 3
+                    lambda o=o, d=dn, md=mode, n=n: finish(egb, o, denoise=d, denoise_mode=md, spp=n),
+                    device,
+                    1,
+                    3,
                 )
                 ms = t_sh["median_ms"] + t_f["median_ms"]
                 curves.append({"method": method, "spp": n, "denoise": dn, "ms": ms,

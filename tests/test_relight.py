@@ -17,6 +17,7 @@ from irgspp.render.relight import (
     GBuffer,
     RelightEnv,
     RelightMesh,
+    default_denoise_iterations,
     finish,
     gbuffer_from_mesh,
     relight_gbuffer,
@@ -227,6 +228,27 @@ def test_finish_split_layers_exact_for_proportional_signals():
     assert float((old - want).abs().max()) > 1e-3 * float(want.max())
     with pytest.raises(ValueError, match="specular_albedo"):
         finish(gb, {k: shaded[k] for k in ("direct", "indirect", "diffuse", "direct_diffuse")}, denoise=True)
+
+
+def test_default_denoise_iterations_rule():
+    # The calibrated points of benchmarks/denoise_gap.py (16 spp: 3 passes at 128-400 px, 4 at 800;
+    # 512 spp: 1), monotone in resolution (up) and in spp (down), clamped to [1, 5].
+    d = default_denoise_iterations
+    assert [d(r, r) for r in (128, 256, 400, 800)] == [3, 3, 3, 4]
+    assert d(800, 800, 16) == d(800, 800) == d(800, 800, 4) and d(800, 800, 32) == 3
+    assert d(800, 800, 512) == 1 and d(256, 256, 512) == 1
+    sizes, spps = (8, 32, 100, 200, 500, 1000, 3000, 10**5), (1, 16, 17, 64, 512, 10**6)
+    for s in spps:
+        got = [d(r, r, s) for r in sizes]
+        assert got == sorted(got) and 1 <= min(got) and max(got) <= 5, (s, got)
+    for r in sizes:
+        got = [d(r, r, s) for s in spps]
+        assert got == sorted(got, reverse=True), (r, got)
+    assert d(200, 900) == d(200, 200)  # the shorter side
+    mesh, gb, env = _scene()
+    out = shade_gbuffer(gb, mesh, env, (2, 1, 1), seed=0, backend="torch")
+    with pytest.raises(ValueError, match="spp"):
+        finish(gb, out, spp=0)
 
 
 @pytest.mark.parametrize("backend", ["torch", pytest.param("native", marks=native)])

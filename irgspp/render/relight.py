@@ -21,9 +21,10 @@ cascade (``irgspp.denoise.denoise_layers``), each demodulated by what it is prop
 the diffuse lobe by (1 - m)·albedo; the direct specular by the unoccluded split-sum prediction
 (F0·A + B)·Lpref — what is left is a visibility-like ratio, smooth even where the reflections of
 the map are sharp —; the indirect specular (light from the mesh, which the map's prediction does
-not know) by F0·A + B alone. Measured on benchmarks/denoise_gap.py's scene (PSNR against the
-converged image at 16 spp): +2.7 dB at 128², +4.7 dB at 256², +4.6 dB at 400² over the previous
-"demodulate" mode.
+not know) by F0·A + B alone. Measured with benchmarks/denoise_gap.py (16 spp, sRGB PSNR against
+the converged image): 38.1 / 40.7 / 42.4 / 43.3 dB at 128² / 256² / 400² / 800², against 35.4 /
+36.0 / 37.8 / 37.8 dB for the previous default (albedo demodulation, fixed-fraction footprint) and
+40.5 dB for the raw 512-spp render at every size.
 
 Backends: ``"native"``: one fused C++ kernel (OpenMP over pixels) / CUDA kernel (one thread per
 pixel, 8×8 blocks), csrc/relight; ``"torch"``: the torch MIS estimator with a light callback that
@@ -68,7 +69,9 @@ __all__ = [
     "RAY_OFFSET_REL",
     "MIN_ALPHA",
     "VERTEX_ATTRS",
-    "DENOISE_FOOTPRINT_FRAC",
+    "DENOISE_FOOTPRINT_K",
+    "DENOISE_REFERENCE_SPP",
+    "DENOISE_SPP_EXPONENT",
     "default_denoise_iterations",
 ]
 
@@ -662,18 +665,39 @@ class RelightResult:
 
 _DENOISE_MODES = ("split", "demodulate", "plain")
 _DENOISE_KEYS = frozenset(("mode", "iterations", "radius", "sigma_spatial", "sigma_z", "sigma_n"))
-# Default à-trous depth: the cascade's half-width 2·(2^n - 1) px is matched to this fraction of the
-# image's shorter side, so the filter covers the same part of the scene at every resolution (n = 5,
-# SVGF's default, at 800 px). Measured on the benchmark scene at 160² against 1024 spp: 3 passes
-# (this rule) gave 32.0 dB at 16 spp and 33.0 dB at 32 spp, 5 passes 28.6 / 30.4 dB (over-blur).
-DENOISE_FOOTPRINT_FRAC = 0.09
-# Other filter settings: irgspp.denoise's defaults (σ_z = 1, σ_n = 128; σ_z = 0.5 was within 0.1 dB).
+# Default à-trous depth: n passes reach a half-width of 2·(2^n - 1) px. Per-pixel MC noise does not
+# depend on resolution while the image gets smoother per pixel, so the MSE-optimal footprint grows
+# slower than the image: for a smooth signal (bias ∝ (r/res)², variance ∝ 1/r²) it is
+# r ∝ res^(2/3). The half-width is matched to DENOISE_FOOTPRINT_K·min(H, W)^(2/3) px, calibrated on
+# benchmarks/denoise_gap.py ("split" mode, 16 spp, PSNR vs the converged image): best depths 3 at
+# 128², 256² and 400², 4 at 800² (43.3 dB vs 43.1 with 3 and 42.3 with 5); 128² and 400² sit near
+# the rounding boundaries (2 passes -0.6 dB at 128², 4 passes -0.15 dB at 400²). The previous rule
+# (a fixed fraction of the image) gave 5 at 800² and 4 at 256², both over-blurred.
+DENOISE_FOOTPRINT_K = 0.37
+# More samples per pixel, less noise: the best depth falls with spp. Above DENOISE_REFERENCE_SPP the
+# half-width is scaled by (DENOISE_REFERENCE_SPP / spp)^DENOISE_SPP_EXPONENT; measured optima (same
+# study): 256²: 3 passes at 16-32 spp, 2-3 at 64, 2 at 128, 1 at 512; 800²: 4 at 16, 3 at 32-64, 1 at
+# 512 (48.1 dB vs 44.5 with 4 passes). The exponent is far above the smooth-signal 1/6: the bias that
+# limits is that of sharp shading features (highlights, contact shadows), which grows fast with the
+# footprint. At and below 16 spp the rule is left at its 16-spp value (4-8 spp preferred the same or
+# one more pass).
+DENOISE_REFERENCE_SPP = 16
+DENOISE_SPP_EXPONENT = 0.65
+# Other filter settings: irgspp.denoise's defaults (σ_z = 1, σ_n = 128). Measured in "split" mode:
+# σ_z = 2 +0.1-0.2 dB at 128-400² with 3 passes but -0.3 dB at 800² with 4; σ_n = 64 or 256 -0.1 to
+# -0.3 dB at 256².
 DENOISE_OPTIONS: dict = {}
 
 
-def default_denoise_iterations(height: int, width: int) -> int:
-    """À-trous passes n with 2·(2^n - 1) ≈ DENOISE_FOOTPRINT_FRAC·min(H, W), clamped to [1, 5]."""
-    n = round(math.log2(0.5 * DENOISE_FOOTPRINT_FRAC * min(height, width) + 1.0))
+def default_denoise_iterations(height: int, width: int, spp: int | None = None) -> int:
+    """À-trous passes n with 2·(2^n - 1) ≈ DENOISE_FOOTPRINT_K·min(H, W)^(2/3), times
+    (DENOISE_REFERENCE_SPP / spp)^DENOISE_SPP_EXPONENT above DENOISE_REFERENCE_SPP samples per pixel,
+    clamped to [1, 5]. At ≤ 16 spp (or spp None): min(H, W) 32-126 px: 2, 127-416: 3, 417-1264: 4,
+    larger: 5; at 512 spp: 1 up to ~1400 px."""
+    half_width = DENOISE_FOOTPRINT_K * min(height, width) ** (2.0 / 3.0)
+    if spp is not None and spp > DENOISE_REFERENCE_SPP:
+        half_width *= (DENOISE_REFERENCE_SPP / spp) ** DENOISE_SPP_EXPONENT
+    n = round(math.log2(0.5 * half_width + 1.0))
     return int(min(max(n, 1), 5))
 
 
@@ -709,6 +733,7 @@ def finish(
     exposure: float = 1.0,
     background: float | Sequence[float] | Tensor = 0.0,
     denoise_options: dict | None = None,
+    spp: int | None = None,
 ) -> RelightResult:
     """Exposure, denoising and compositing of ``shade_gbuffer``'s output.
 
@@ -718,8 +743,9 @@ def finish(
     / albedo plus the specular part as is) or "plain" (the sum filtered as one). background:
     scalar, [3] or [H,W,3] radiance behind the object (left untouched). denoise_options: keyword
     arguments for the filter (mode, iterations, radius, sigma_spatial, sigma_z, sigma_n); default
-    DENOISE_OPTIONS, with ``iterations`` from ``default_denoise_iterations`` (resolution-scaled)
-    unless given.
+    DENOISE_OPTIONS, with ``iterations`` from ``default_denoise_iterations`` (scaled with the
+    resolution and, when ``spp`` — the samples per pixel ``shaded`` was rendered with — is given,
+    lighter for more samples) unless given.
     """
     from ..denoise import denoise_layers
 
@@ -732,7 +758,9 @@ def finish(
             )
         opts.update(denoise_options)
     h, w = gbuffer.shape
-    opts.setdefault("iterations", default_denoise_iterations(h, w))
+    if spp is not None and not (isinstance(spp, int) and not isinstance(spp, bool) and spp >= 1):
+        raise ValueError(f"spp must be None or an int >= 1, got {spp!r}")
+    opts.setdefault("iterations", default_denoise_iterations(h, w, spp))
 
     if denoise_mode not in _DENOISE_MODES:
         raise ValueError(f"denoise_mode must be one of {_DENOISE_MODES}, got {denoise_mode!r}")
@@ -796,7 +824,9 @@ def relight_gbuffer(
     occluders: env-only MIS). Other arguments: ``relight``."""
     env = _as_env(env, rotation)
     shaded = shade_gbuffer(gbuffer, mesh, env, spp, seed, ray_offset, stratified, backend)
-    return finish(gbuffer, shaded, denoise, denoise_mode, exposure, background, denoise_options)
+    counts, n_strat = _spp(spp, stratified)
+    n = n_strat or sum(counts)
+    return finish(gbuffer, shaded, denoise, denoise_mode, exposure, background, denoise_options, n)
 
 
 @torch.no_grad()
