@@ -492,9 +492,8 @@ def test_cuda_matches_cpu_and_reference(mode, kw, seed):
         **kw,
     )
     err_api = (b.cpu() - a).abs().max().item()
-    print(
-        f"denoise() demodulated + specular: max |CUDA - CPU| {err_api:.3g}, max |out| {a.abs().max().item():.3g}"
-    )
+    amax = a.abs().max().item()
+    print(f"denoise() demodulated + specular: max |CUDA - CPU| {err_api:.3g}, max |out| {amax:.3g}")
     # Demodulation divides by albedo (down to the albedo epsilon) and re-multiplies: rounding of the
     # filtered ratio scales with |radiance / albedo|, so the bound is relative.
     torch.testing.assert_close(b.cpu(), a, rtol=1e-4, atol=4e-5, msg=lambda m: "denoise() CUDA vs CPU\n" + m)
