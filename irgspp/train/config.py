@@ -11,7 +11,22 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
-__all__ = ["DataConfig", "Stage1Config", "Stage2Config", "RelightConfig", "TrainConfig"]
+__all__ = [
+    "DataConfig",
+    "Stage1Config",
+    "Stage2Config",
+    "RelightConfig",
+    "TrainConfig",
+    "GAUSSIAN_RAY_OFFSET",
+]
+
+# Offset (x scene extent, along the normal) of secondary rays traced through the splats (2DGRT).
+# The shading point is the alpha-blended depth of a fuzzy splat layer, under part of that layer:
+# on the demo scene after stage 1 it sits ~0.055 (2.5% of the extent) behind the true surface, and
+# at 0.01 x extent 2DGRT saw 26% of the cosine lobe occluded where the GT mesh sees 5% (0.741 vs
+# 0.947 visibility; 0.933 at 0.03, 0.948 at 0.05). IRGS uses t_min = 0.05 scene units (~0.035 x
+# extent on TensoIR objects). Larger offsets miss contact shadows closer than the offset.
+GAUSSIAN_RAY_OFFSET = 0.03
 
 
 @dataclass(frozen=True)
@@ -57,7 +72,10 @@ class Stage1Config:
     # Learned environment (mip-mapped split-sum chain built from it each iteration).
     env_height: int = 32
     env_width: int = 64
-    env_init: float = 0.5
+    # Constant initial env radiance. None (default): chosen from the photos so that the initial
+    # albedo averages 0.5 (stage1.initial_env_radiance) -- light and albedo share a scale
+    # ambiguity that the optimisation hardly moves along, so the start fixes the albedo's scale.
+    env_init: float | None = None
     env_levels: int = 6
     # Adam learning rates (3DGS / Ref-Gaussian values; means scaled by the scene extent).
     lr_means: float = 1.6e-4
@@ -94,6 +112,8 @@ class Stage1Config:
             )
         if self.densify_every < 1 or self.sh_increase_every < 1:
             raise ValueError("stage1.densify_every and stage1.sh_increase_every must be >= 1")
+        if self.env_init is not None and not self.env_init > 0:
+            raise ValueError(f"stage1.env_init must be > 0 or null (from the photos), got {self.env_init}")
 
 
 @dataclass(frozen=True)
@@ -111,8 +131,9 @@ class Stage2Config:
     # Indirect term from traced SH radiance (2DGRT); off: visibility only.
     indirect: bool = True
     trace_k: int = 16
-    # Secondary rays start this far along the normal (scene units x extent) to avoid self hits.
-    ray_offset: float = 0.01
+    # Secondary rays start this far along the normal (x scene extent) to clear the splat layer the
+    # shading point lies in (see GAUSSIAN_RAY_OFFSET).
+    ray_offset: float = GAUSSIAN_RAY_OFFSET
     env_height: int = 64
     env_width: int = 128
     # Losses (Eq. 8; IRGS weights).
@@ -155,7 +176,7 @@ class RelightConfig:
     # Where secondary rays are traced: a TSDF mesh (paper) or the Gaussians themselves (2DGRT).
     visibility: Literal["mesh", "gaussians", "none"] = "mesh"
     # Secondary-ray offset in units of the scene extent; None: the renderer's default
-    # (irgspp.render.RAY_OFFSET_REL x mesh diagonal).
+    # (irgspp.render.RAY_OFFSET_REL x mesh diagonal; GAUSSIAN_RAY_OFFSET for visibility="gaussians").
     ray_offset: float | None = None
     # TSDF voxels across the object's diameter (2 x extent); 2DGS's recipe is ~512 over the depth range.
     mesh_voxels: int = 256

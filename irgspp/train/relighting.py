@@ -24,6 +24,7 @@ from ..envmap import EnvMap
 from ..gaussians import Gaussians2D
 from ..shading.mis import mis_estimate
 from .common import render_gbuffer
+from .config import GAUSSIAN_RAY_OFFSET
 
 __all__ = ["extract_mesh", "relight_view", "renderer_name", "Relighter"]
 
@@ -128,7 +129,7 @@ class Relighter:
         }
 
     def _light(self, env: EnvMap, points: Tensor, normal: Tensor):
-        off = (0.01 if self.cfg.ray_offset is None else self.cfg.ray_offset) * self.extent
+        off = (GAUSSIAN_RAY_OFFSET if self.cfg.ray_offset is None else self.cfg.ray_offset) * self.extent
 
         def light(dirs: Tensor):
             p, s = dirs.shape[:2]

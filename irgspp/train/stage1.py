@@ -14,6 +14,11 @@ norm of each splat's screen-space gradient (``RasterOutput.means2d.grad``, in ND
 averaged over the views that saw it; above ``densify_grad`` small splats are cloned and large ones
 split in two; transparent ones are pruned; opacities are reset periodically.
 
+Initialisation: splat centres in the visual hull with the photos' colours; the learned env starts
+constant at ``env_init`` (default: ``initial_env_radiance``, so that the mean initial albedo is
+INIT_ALBEDO_MEAN) and each splat's albedo at colour / env, so the first PBR render already
+matches the photos' brightness.
+
 Simplifications (honest list): one view per iteration; no screen-size pruning (no max-radius
 output from the rasterizer); Ref-Gaussian's extra "reflection-direction" material tricks and
 its initial-stage normal propagation are not implemented.
@@ -51,6 +56,35 @@ GEOMETRY = ("means", "quats", "log_scales", "opacity_logits")
 OPACITY_RESET = 0.01
 # Initial splat size: this fraction of the mean nearest-neighbour-like spacing (extent / N^(1/3)).
 INIT_SCALE_FACTOR = 0.5
+# Albedo/light share a scale ambiguity; the constant initial light is chosen so that the mean
+# initial albedo is this value (typical diffuse reflectance of everyday objects, ~0.5 in TensoIR).
+INIT_ALBEDO_MEAN = 0.5
+# Initial albedos are clamped into the sigmoid's responsive range.
+INIT_ALBEDO_MIN = 0.05
+INIT_ALBEDO_MAX = 0.95
+
+
+# Floor of the mean foreground radiance used for the initial light (all-black photos).
+_MIN_MEAN_RADIANCE = 1e-4
+
+
+def initial_env_radiance(data: TrainData) -> float:
+    """Constant env radiance under which an albedo of INIT_ALBEDO_MEAN reproduces the mean linear
+    foreground colour of the training photos (a Lambertian under a constant env L reflects albedo·L).
+
+    The photos' exposure is arbitrary (synthetic scenes are exposure-scaled, real captures too), so
+    a fixed initial light puts the albedo off by the exposure factor, and stage 1 barely moves
+    along the albedo-light ambiguity afterwards (measured on the demo scene: a 0.5 start stayed at
+    0.45 while the photos need ~0.15, leaving the albedo 4x too dark and the dielectric specular
+    3x too bright).
+    """
+    tot = torch.zeros((), dtype=torch.float64, device=data.device)
+    cnt = 0
+    for rgb, m in zip(data.train_rgb, data.train_mask, strict=True):
+        tot = tot + rgb[m].double().sum()
+        cnt += int(m.sum()) * 3
+    mean = float(tot) / max(cnt, 1)
+    return max(mean, _MIN_MEAN_RADIANCE) / INIT_ALBEDO_MEAN
 
 
 def _param_lrs(cfg: Stage1Config, extent: float) -> dict[str, float]:
@@ -88,11 +122,13 @@ class Stage1Trainer:
             pts, colors=cols, scale=scale, opacity=cfg.init_opacity, sh_degree=cfg.sh_degree
         )
         g.quats = torch.randn(g.num, 4, generator=gen).to(self.dev)
-        g.albedo_logits = torch.logit(cols.clamp(0.05, 0.95))
+        env0 = cfg.env_init if cfg.env_init is not None else initial_env_radiance(data)
+        # Consistent start: albedo x irradiance (= env0 for a constant map) reproduces the photo colour.
+        g.albedo_logits = torch.logit((cols / env0).clamp(INIT_ALBEDO_MIN, INIT_ALBEDO_MAX))
         if not cfg.use_metallic:
             g.metallic_logits = torch.full_like(g.metallic_logits, METALLIC_OFF_LOGIT)
         self.g = g
-        self.env = LearnedEnv.constant(cfg.env_init, cfg.env_height, cfg.env_width, self.dev)
+        self.env = LearnedEnv.constant(env0, cfg.env_height, cfg.env_width, self.dev)
         self._make_optimizer()
         self._reset_stats()
 
