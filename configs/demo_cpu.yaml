@@ -22,11 +22,9 @@ stage2:
   counts: [4, 2, 2]
   env_height: 32
   env_width: 64
-  # A short stage 2 needs larger steps to move the stage-1 materials and light at all.
-  lr_albedo: 0.02
-  lr_roughness: 0.02
-  lr_metallic: 0.02
-  lr_env: 0.05
+  # Default learning rates: 4x larger ones (0.02, env 0.05) only add noise in 100 iterations of
+  # 512 pixels x 8 samples (measured on the demo scene from one stage-1 checkpoint: albedo PSNR
+  # 14.24 after stage 1 -> 13.69 with them, 14.11 without; relighting 21.39 vs 21.47).
 relight:
   counts: [8, 4, 4]
   mesh_voxels: 128
