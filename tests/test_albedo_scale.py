@@ -5,8 +5,8 @@
   demo's albedo 4x too dark after training: light and albedo share a scale ambiguity that the
   optimisation hardly moves along).
 - Stage 2's secondary rays clear the splat shell of a stage-1-like surface: with the old offset
-  (0.01 x extent) 2DGRT reported ~25% of the hemisphere occluded on a convex object, so the stage-2
-  render was 13-30% darker than the split-sum render and the photos on the demo scene.
+  (0.01 x extent) 2DGRT reported 26% of the cosine lobe occluded where the GT mesh sees 5%, so the
+  stage-2 render was 12-24% darker than the split-sum render of the same model on the demo scene.
 """
 
 from __future__ import annotations

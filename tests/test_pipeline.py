@@ -93,6 +93,8 @@ def test_evaluate_and_relight(run_dir, tmp_path):
     for k in ("nvs", "albedo", "normal", "env", "nvs_pbr", "relight"):
         assert k in res, (k, res.get("skipped"))
     assert set(res["relight"]) == {"city", "forest"}
+    # IRGS-convention albedo PSNR (linear, whole image on black) alongside the foreground sRGB one.
+    assert torch.isfinite(torch.tensor(res["albedo"]["psnr_linear_image"]))
     assert os.path.isfile(str(tmp_path / "m.md"))
     env = os.path.join(ROOT, "assets", "envmaps", "city.exr")
     out = str(tmp_path / "rel")

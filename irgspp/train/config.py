@@ -136,7 +136,10 @@ class Stage2Config:
     ray_offset: float = GAUSSIAN_RAY_OFFSET
     env_height: int = 64
     env_width: int = 128
-    # Losses (Eq. 8; IRGS weights).
+    # Losses (Eq. 8). Not IRGS's numbers: its TensoIR scripts use lambda_light 0.1 (lego 0.5) on
+    # the env radiance of the sampled directions, and smoothness 2 (lego roughness 0.1) on a Sobel
+    # gradient averaged over the whole image; here L_light is over env texels and L_s over
+    # foreground pixel pairs, so the weights do not transfer one to one (untuned).
     lambda_pbr: float = 1.0
     lambda_rgb: float = 1.0
     lambda_light: float = 0.01

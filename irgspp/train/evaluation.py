@@ -6,7 +6,9 @@ background, TensoIR / IRGS practice):
 - NVS: PSNR / SSIM of the rasterized SH radiance ("nvs") and, when relighting is on, of the PBR
   render under the learned light ("nvs_pbr", MIS + mesh, same renderer as relighting);
 - albedo: PSNR / SSIM after per-channel median scale alignment over all test views jointly
-  (``metrics.align_albedo``), PSNR over the foreground;
+  (``metrics.align_albedo``), PSNR of sRGB-encoded values over the foreground; ``psnr_linear_image``
+  is IRGS's script convention (linear values, whole image with a black background, mean over
+  views), which reads ~4 dB higher for the same albedo;
 - normal: mean angular error in degrees over the GT foreground;
 - roughness: MSE over the foreground (when GT exists);
 - relighting: PSNR / SSIM per light with relit GT, with the aligned albedo (TensoIR / IRGS);
@@ -63,8 +65,10 @@ def evaluate_model(
         m3 = mask[..., None]
         a_img = torch.where(m3, aligned, torch.full_like(aligned, bg))
         g_img = torch.where(m3, gt, torch.full_like(gt, bg))
+        blk = m3.to(aligned.dtype)
         res["albedo"] = {
             "psnr": float(M.psnr(_srgb(aligned), _srgb(gt), mask)),
+            "psnr_linear_image": _mean([M.psnr(aligned[i] * blk[i], gt[i] * blk[i]) for i in range(n)]),
             "ssim": _mean([M.ssim(_srgb(a_img[i]), _srgb(g_img[i])) for i in range(n)]),
             "scale": [float(s) for s in scale],
         }
