@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # On the GPU machine, after `bash scripts/gpu_check.sh tests` (or any in-place CUDA build): the
 # pipeline's GPU test, a timed short run to extrapolate, then the full schedule in resumable
-# chunks (each command of the device tool may run <= 10 min: train.py --resume continues).
+# chunks (so that no single command runs longer than 10 min: train.py --resume continues).
 # Results go to $OUT (else ./out/pipeline_gpu): log.jsonl, metrics.{json,md}, relit images.
 #   bash scripts/gpu_pipeline.sh test        pytest -m cuda tests/test_pipeline.py
 #   bash scripts/gpu_pipeline.sh short       2000 + 500 iterations on the demo scene, evaluate (timing)
