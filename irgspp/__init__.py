@@ -31,10 +31,26 @@ _SUBMODULES = (
 )
 
 
+# The main entry points at top level, imported on first use: name -> (submodule, attribute).
+# ``irgspp.denoise`` is the submodule and is also callable as ``irgspp.denoise(color, ...)``.
+_ENTRY_POINTS = {
+    "rasterize": ("raster", "rasterize"),
+    "GaussianTracer": ("tracing.gaussian", "GaussianTracer"),
+    "MeshTracer": ("tracing", "MeshTracer"),
+    "relight": ("render", "relight"),
+    "EnvMap": ("envmap", "EnvMap"),
+    "Camera": ("camera", "Camera"),
+    "Gaussians2D": ("gaussians", "Gaussians2D"),
+}
+
+
 def __getattr__(name: str):
     if name in _SUBMODULES:
         return importlib.import_module(f".{name}", __name__)
+    if name in _ENTRY_POINTS:
+        module, attr = _ENTRY_POINTS[name]
+        return getattr(importlib.import_module(f".{module}", __name__), attr)
     raise AttributeError(f"module 'irgspp' has no attribute {name!r}")
 
 
-__all__ = ["native_info", "has_native", "__version__", *_SUBMODULES]
+__all__ = ["native_info", "has_native", "__version__", *_SUBMODULES, *_ENTRY_POINTS]

@@ -364,3 +364,16 @@ def denoise(
         layers.append((specular, specular_albedo))
     kw = _filter_kwargs(mode, iterations, radius, sigma_spatial, sigma_z, sigma_n, backend)
     return denoise_layers(layers, depth, normal, mask, **kw)
+
+
+class _CallableModule(type(math)):
+    """Lets ``irgspp.denoise(color, depth, normal, ...)`` call :func:`denoise` while
+    ``irgspp.denoise`` stays the module (``from irgspp.denoise import denoise_layers`` works)."""
+
+    def __call__(self, *args, **kwargs):
+        return denoise(*args, **kwargs)
+
+
+import sys as _sys  # noqa: E402
+
+_sys.modules[__name__].__class__ = _CallableModule
