@@ -32,7 +32,8 @@ def test_denoise_module_is_callable():
     normal = torch.nn.functional.normalize(torch.rand(1, 12, 10, 3, generator=g) - 0.5, dim=-1)
     color = torch.rand(1, 12, 10, 3, generator=g)
     assert callable(denoise_layers)
-    torch.testing.assert_close(irgspp.denoise(color, depth, normal), denoise(color, depth, normal), rtol=0, atol=0)
+    expected = denoise(color, depth, normal)
+    torch.testing.assert_close(irgspp.denoise(color, depth, normal), expected, rtol=0, atol=0)
     with pytest.raises(ValueError):
         irgspp.denoise(color[0, 0], depth, normal)
 
