@@ -25,7 +25,7 @@ from torch import Tensor
 
 from .constants import ENV_MIN_SIN_THETA, INV_FOUR_PI, MIN_PDF, PI, TWO_PI
 from .hdrio import read_hdr_image, write_hdr_image
-from .numerics import luminance, safe_sqrt
+from .numerics import safe_sqrt
 
 __all__ = ["EnvMap", "EnvSampler", "dir_to_uv", "uv_to_dir", "ENV_MIN_SIN_THETA"]
 
@@ -35,9 +35,6 @@ _ONE_MINUS_EPS = 1.0 - 2.0**-24
 # A rotation whose shift is within this many texels of an integer is applied as an exact roll
 # (no interpolation), so φ = 2πk/W computed in floating point reproduces the texels bit-exactly.
 _INTEGER_SHIFT_TOL = 1e-6
-# Weights of the texel average of a 1D linear interpolant over one texel: ∫ hat ∗ box =
-# (1/8, 3/4, 1/8) of the left, centre and right texel values.
-_BILINEAR_MEAN_STENCIL = (0.125, 0.75, 0.125)
 
 
 # --------------------------------------------------------------------------- validation
@@ -325,94 +322,160 @@ def _find_interval(cdf: Tensor, row_start: Tensor, n: int, xi: Tensor) -> Tensor
 
 
 class EnvSampler:
-    """Piecewise-constant 2D importance sampling of an EnvMap in (u, v), by luminance × sin θ.
+    """Importance sampling of an EnvMap with a density that follows the bilinear ``lookup``.
 
-    Tables (plain tensors on the map's device, float32, built in float64 from ``data`` detached;
-    rebuild the sampler after the map changes):
+    The luminance of ``lookup`` is bilinear on *cells* whose corners are texel centres (u wraps;
+    in v the half texel next to each pole is constant, because lookup clamps v). The sampler's
+    density in (u, v) is, on every cell, the bilinear interpolant of corner weights
 
-    - ``func`` [H, W]: f_ij = Lbar_ij · sin θ_i, θ_i = (i + 0.5)π/H, where Lbar is the texel
-      luminance clamped at 0 (``filter="texel"``), or by default (``filter="bilinear"``) the mean
-      over the texel of the luminance of the bilinear ``lookup``: the (1/8, 3/4, 1/8) ⊗
-      (1/8, 3/4, 1/8) stencil with u wrapped and v clamped. The default keeps pdf > 0 wherever
-      ``lookup`` > 0 (a black texel beside a bright one still receives interpolated light), so a
-      pure light-sampling estimator stays unbiased.
-    - ``row_integral`` [H]: r_i = (1/W) Σ_j f_ij (= ∫ f du over row i).
-    - ``integral`` [] : (1/H) Σ_i r_i (= ∫∫ f du dv).
-    - ``marginal_cdf`` [H+1]: M_0 = 0, M_k = Σ_{i<k} r_i / Σ_i r_i, M_H = 1.
-    - ``conditional_cdf`` [H, W+1]: C_i,0 = 0, C_i,k = Σ_{j<k} f_ij / Σ_j f_ij, C_i,W = 1; a row
-      with Σ_j f_ij = 0 is uniform, C_i,k = k/W.
+        g = lum · s,   lum = max(0, 0.2126 r + 0.7152 g + 0.0722 b) of the texel (float32),
+                       s = sin θ of the corner's row: sin((i + 0.5)π/H) for texel row i, 0 at a pole
+
+    so that pdf(ω) = pdf_uv / (2π² sin θ) ∝ bilinear(lum · s) / sin θ: exactly proportional to
+    lum(lookup(ω)) up to how sin θ varies between the two corner rows of a cell: the ratio lies
+    in [s_lo, s_hi] / sin θ, i.e. 1 ± (π/H)·|cot θ| away from the poles (±2.5% at 45° for H = 128)
+    and within a factor 3 in the two cell rows next to the pole half-rows; inside a pole half-row
+    (density ∝ distance to the pole) it is s_1·2Hv / sin(πv) ∈ [1 - π²/(24H²), 1]. The density
+    is > 0 wherever lookup > 0 (up to the MIN_PDF / ENV_MIN_SIN_THETA cuts and float32 tables).
+
+    Cells: row r in [0, H] spans v in [lo_r, lo_r + span_r]/H with lo_0 = 0, span_0 = 1/2 (zenith
+    half texel), lo_r = r - 1/2, span_r = 1 for 1 <= r < H, lo_H = H - 1/2, span_H = 1/2 (nadir);
+    its corner rows are node rows r, r + 1 of the node table below. Column c in [0, W-1] spans u
+    in [c + 1/2, c + 3/2]/W between texel columns c and (c + 1) mod W.
+
+    Tables (plain tensors on the map's device, float32, summed in float64 from the float32
+    weights; rebuild the sampler after the map changes):
+
+    - ``node_weight`` [H+2, W]: g at node rows k = 0 (zenith, s = 0, lum of texel row 0),
+      k = 1..H (texel row k - 1) and k = H+1 (nadir, s = 0, lum of texel row H-1).
+    - ``row_integral`` [H+1]: ∫∫ over cell row r of the bilinear density f (du dv).
+    - ``integral`` [] : Σ_r row_integral_r (= ∫∫ f du dv; ∫ lum dω ≈ 2π² · integral).
+    - ``marginal_cdf`` [H+2]: cumulative row_integral, normalised (0 first, 1 last).
+    - ``conditional_cdf`` [H+1, W+1]: per cell row, cumulative cell masses (corner sums),
+      normalised; a row of zero mass is uniform, k/W.
     - ``is_uniform`` (bool): the map has zero sampling energy; uniform sphere sampling is used.
 
-    Inversion (float32; ξ = clamp(u2, 0, 1 - 2^-24)):
+    At sampling and pdf time the four corner weights of a cell are recomputed from
+    ``envmap.data`` (as float32, the same float32 operations as csrc/include/irgspp/
+    env_sampling.h, which reads the env tensor it is given), so a cell's inside always matches
+    its pdf. Inversion (float32; ξ = clamp(u2, 0, 1 - 2^-24)):
 
-        i  = largest i in [0, H-1] with M_i <= ξ1          (binary search, _find_interval)
-        dv = (ξ1 - M_i) / (M_{i+1} - M_i)   if the denominator > 0, else 0.5; dv <= 1 - 2^-24
-        j  = largest j in [0, W-1] with C_i,j <= ξ2
-        du = (ξ2 - C_i,j) / (C_i,j+1 - C_i,j)   same guards
-        u = (j + du)/W,  v = (i + dv)/H,  d = uv_to_dir(u, v)
-          = (sin θ cos φ, sin θ sin φ, cos θ), θ = πv, φ = 2π(0.5 - u)
+        r = largest r with M_r <= ξ1 (bisection);   ξ1' = (ξ1 - M_r)/(M_{r+1} - M_r)  (0.5 if 0)
+        c = largest c with C_r,c <= ξ2;             ξ2' likewise
+        t = lin(ξ1', g00 + g01, g10 + g11)          (v-marginal of the cell: linear)
+        w = lin(ξ2', g00(1-t) + g10 t, g01(1-t) + g11 t)   (u given t: linear)
+        lin(ξ, a, b) = inverse CDF of the density ∝ (1-x)a + x b on [0, 1]
+                     = ξ(a+b) / (a + sqrt((1-ξ)a² + ξb²))  (a, b scaled by max(a, b); ξ if a+b = 0)
+        u = (c + 1/2 + w)/W,  v = (lo_r + span_r t)/H,  d = uv_to_dir(u, v)
 
-    pdf of a direction d (the returned sample pdf is exactly ``pdf(d)`` of the returned d):
+    pdf of a direction d (the sample's pdf is ``pdf`` of the returned d):
 
-        (u, v) = dir_to_uv(d); j = clamp(floor(uW), 0, W-1); i = clamp(floor(vH), 0, H-1)
-        pdf_uv = (M_{i+1} - M_i) · (C_i,j+1 - C_i,j) · H · W        (exact density of the
-                                                                    inversion above)
-        sin θ  = sqrt(x² + y²) / |d|
-        pdf    = pdf_uv / (2π² sin θ)  if sin θ > ENV_MIN_SIN_THETA, else 0;  pdf < MIN_PDF -> 0
+        (u, v) = dir_to_uv(d); x = uW - 1/2, c = floor(x) mod W, w = x - floor(x);
+        y = vH - 1/2: y < 0 -> r = 0, t = 2Hv; else r = min(floor(y) + 1, H), t = y - floor(y)
+            (r = H: t = 2(y - (H - 1)))
+        q      = bilinear(g)(t, w) / mean(g00, g01, g10, g11)     (1 if the mean is 0)
+        pdf_uv = (M_{r+1} - M_r)(C_r,c+1 - C_r,c) · q · HW / span_r
+        pdf    = pdf_uv / (2π² sin θ), sin θ = sqrt(x² + y²)/|d|; 0 if sin θ <= ENV_MIN_SIN_THETA
+                 or pdf < MIN_PDF.
 
     Uniform fallback (``is_uniform``): z = 1 - 2ξ1, φ = 2πξ2, d = (√(1-z²) cos φ, √(1-z²) sin φ, z),
     pdf = 1/(4π) for every non-zero d.
+
+    ``filter`` is kept for compatibility and must be "bilinear" (the former piecewise-constant
+    "texel" tables left the interpolated halo of a bright texel unsampled and are gone).
     """
 
     def __init__(self, envmap: EnvMap, filter: str = "bilinear"):
         if not isinstance(envmap, EnvMap):
             raise TypeError(f"envmap must be an EnvMap, got {type(envmap).__name__}")
-        if filter not in ("bilinear", "texel"):
-            raise ValueError(f"filter must be 'bilinear' or 'texel', got {filter!r}")
+        if filter != "bilinear":
+            raise ValueError(f"filter must be 'bilinear', got {filter!r}")
         self.envmap = envmap
         self.filter = filter
         h, w = envmap.H, envmap.W
         dev = envmap.device
         f64 = torch.float64
         with torch.no_grad():
-            data = envmap.data.detach().to(f64)
-            if not torch.isfinite(data).all():
+            if not torch.isfinite(envmap.data).all():
                 raise ValueError("envmap.data contains NaN/Inf; cannot build sampling tables")
-            lum = luminance(data).clamp_min(0.0)
-            if filter == "bilinear":
-                lum = self._bilinear_mean(lum)
-            func = lum * torch.sin(_row_theta(h, dev, f64))[:, None]
-            row_sum = func.sum(dim=1)
+            g = self._node_weights().to(f64)  # [H+2, W]
+            if not torch.isfinite(g).all():
+                raise ValueError("envmap.data overflows float32 luminance; cannot build sampling tables")
+            cell = g[:-1] + torch.roll(g[:-1], -1, dims=1) + g[1:] + torch.roll(g[1:], -1, dims=1)  # [H+1, W]
+            span = self._span(torch.arange(h + 1, device=dev), h).to(f64)  # [H+1]
+            row_sum = cell.sum(dim=1) * span
             total = row_sum.sum()
             self.is_uniform = not bool(total > 0)
+            cs = cell.sum(dim=1)
+            cond = torch.cumsum(cell, dim=1) / torch.where(cs > 0, cs, torch.ones_like(cs))[:, None]
+            cond = torch.cat((torch.zeros(h + 1, 1, device=dev, dtype=f64), cond), dim=1)
             ramp_w = torch.arange(w + 1, device=dev, dtype=f64) / w
-            cond = (
-                torch.cumsum(func, dim=1)
-                / torch.where(row_sum > 0, row_sum, torch.ones_like(row_sum))[:, None]
-            )
-            cond = torch.cat((torch.zeros(h, 1, device=dev, dtype=f64), cond), dim=1)
-            cond = torch.where((row_sum > 0)[:, None], cond, ramp_w.expand(h, w + 1))
+            cond = torch.where((cs > 0)[:, None], cond, ramp_w.expand(h + 1, w + 1))
             cond[:, -1] = 1.0
             if self.is_uniform:
-                marg = torch.arange(h + 1, device=dev, dtype=f64) / h
+                marg = torch.arange(h + 2, device=dev, dtype=f64) / (h + 1)
             else:
                 marg = torch.cat((torch.zeros(1, device=dev, dtype=f64), torch.cumsum(row_sum, 0) / total))
             marg[-1] = 1.0
             f32 = torch.float32
-            self.func = func.to(f32)
-            self.row_integral = (row_sum / w).to(f32)
-            self.integral = (total / (h * w)).to(f32)
+            scale = 0.25 / (h * w)  # corner mean × cell area span_r / (HW)
+            self.node_weight = g.to(f32)
+            self.row_integral = (row_sum * scale).to(f32)
+            self.integral = (total * scale).to(f32)
             self.conditional_cdf = cond.clamp(0.0, 1.0).to(f32).contiguous()
             self.marginal_cdf = marg.clamp(0.0, 1.0).to(f32).contiguous()
 
+    # ----- shared float32 building blocks (mirrored in env_sampling.h)
+
     @staticmethod
-    def _bilinear_mean(lum: Tensor) -> Tensor:
-        """Texel mean of the bilinear interpolant of ``lum`` [H, W] (u wrapped, v clamped)."""
-        a, b, c = _BILINEAR_MEAN_STENCIL
-        lum = a * torch.roll(lum, 1, dims=1) + b * lum + a * torch.roll(lum, -1, dims=1)
-        up = torch.cat((lum[:1], lum[:-1]), dim=0)
-        down = torch.cat((lum[1:], lum[-1:]), dim=0)
-        return c * up + b * lum + c * down
+    def _span(r: Tensor, h: int) -> Tensor:
+        """v extent of cell row r in texel units (float32): 1/2 at the poles, else 1."""
+        pole = (r == 0) | (r == h)
+        return torch.where(pole, 0.5, 1.0).to(torch.float32)
+
+    def _node_weight_at(self, k: Tensor, j: Tensor) -> Tensor:
+        """g of node row k [...] in [0, H+1], texel column j [...] in [0, W-1] (float32)."""
+        h, w = self.H, self.W
+        i = (k - 1).clamp(0, h - 1)
+        rgb = self.envmap.data.detach().reshape(h * w, 3)[(i * w + j).reshape(-1)].float()
+        rgb = rgb.reshape(*k.shape, 3)
+        r, gc, b = rgb.unbind(-1)
+        lum = (r * 0.2126 + gc * 0.7152 + b * 0.0722).clamp_min(0.0)
+        dth = torch.tensor(PI, dtype=torch.float32, device=k.device) / h
+        s = torch.sin((i.float() + 0.5) * dth)
+        s = torch.where((k == 0) | (k == h + 1), torch.zeros_like(s), s)
+        return lum * s
+
+    def _node_weights(self) -> Tensor:
+        """The whole node table [H+2, W] float32."""
+        k = torch.arange(self.H + 2, device=self.device)[:, None].expand(self.H + 2, self.W)
+        j = torch.arange(self.W, device=self.device)[None, :].expand(self.H + 2, self.W)
+        return self._node_weight_at(k, j)
+
+    def _corners(self, r: Tensor, c: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Corner weights (g00, g01, g10, g11) of cell (r, c): rows r, r+1 x columns c, c+1 mod W."""
+        c1 = (c + 1) % self.W
+        return (
+            self._node_weight_at(r, c),
+            self._node_weight_at(r, c1),
+            self._node_weight_at(r + 1, c),
+            self._node_weight_at(r + 1, c1),
+        )
+
+    @staticmethod
+    def _lin(xi: Tensor, a: Tensor, b: Tensor) -> Tensor:
+        """Inverse CDF of the density ∝ (1-x)a + x b on [0, 1] (a, b >= 0), at xi in [0, 1)."""
+        m = torch.maximum(a, b)
+        ok = m > 0
+        mm = torch.where(ok, m, torch.ones_like(m))
+        a, b = a / mm, b / mm
+        num = xi * (a + b)
+        den = a + torch.sqrt((1.0 - xi) * a * a + xi * b * b)
+        t = num / torch.where(den > 0, den, torch.ones_like(den))
+        t = torch.where(den > 0, t, torch.zeros_like(t))
+        return torch.where(ok, t, xi).clamp(0.0, 1.0)
+
+    # ----- properties
 
     @property
     def H(self) -> int:
@@ -426,19 +489,49 @@ class EnvSampler:
     def device(self) -> torch.device:
         return self.envmap.device
 
-    def texel_probabilities(self) -> Tensor:
-        """Probability that a sample lands in each texel, [H, W] float64 (sums to 1).
-
-        (M_{i+1} - M_i)(C_i,j+1 - C_i,j), or for the uniform fallback the exact spherical-zone
-        share (cos θ_top - cos θ_bottom) / (2W). For χ² tests and diagnostics.
-        """
-        if self.is_uniform:
-            edges = torch.arange(self.H + 1, device=self.device, dtype=torch.float64) * (PI / self.H)
-            zone = (torch.cos(edges[:-1]) - torch.cos(edges[1:])) / (2.0 * self.W)
-            return zone[:, None].expand(self.H, self.W).clone()
+    def cell_probabilities(self) -> Tensor:
+        """Probability of each cell [H+1, W] float64 (sums to 1; zeros for the uniform fallback)."""
         m = self.marginal_cdf.double()
         c = self.conditional_cdf.double()
         return (m[1:] - m[:-1])[:, None] * (c[:, 1:] - c[:, :-1])
+
+    def texel_probabilities(self) -> Tensor:
+        """Probability that a sample lands in each texel's footprint, [H, W] float64 (sums to 1).
+
+        Exact integrals of the in-cell bilinear density over the four texel quarters a cell
+        overlaps; for the uniform fallback the spherical-zone share (cos θ_top - cos θ_bottom) /
+        (2W). For χ² tests and diagnostics.
+        """
+        h, w = self.H, self.W
+        dev = self.device
+        if self.is_uniform:
+            edges = torch.arange(h + 1, device=dev, dtype=torch.float64) * (PI / h)
+            zone = (torch.cos(edges[:-1]) - torch.cos(edges[1:])) / (2.0 * w)
+            return zone[:, None].expand(h, w).clone()
+        g = self.node_weight.double()
+        g00, g01 = g[:-1], torch.roll(g[:-1], -1, dims=1)
+        g10, g11 = g[1:], torch.roll(g[1:], -1, dims=1)
+        mean = 0.25 * (g00 + g01 + g10 + g11)
+        # ∫ over a half [0, 1/2] or [1/2, 1] of the hat (1 - x) or x: A[half][corner]
+        A = ((0.375, 0.125), (0.125, 0.375))
+        p_cell = self.cell_probabilities()
+        out = torch.zeros(h * w, device=dev, dtype=torch.float64)
+        rows = torch.arange(h + 1, device=dev)
+        cols = torch.arange(w, device=dev)
+        for th in (0, 1):
+            # texel row of this v half: the zenith cell is all in row 0, the nadir cell in row H-1
+            ti = torch.where(rows == 0, 0, torch.where(rows == h, h - 1, rows - 1 + th))
+            for wh in (0, 1):
+                val = A[th][0] * (A[wh][0] * g00 + A[wh][1] * g01) + A[th][1] * (
+                    A[wh][0] * g10 + A[wh][1] * g11
+                )
+                q = torch.where(mean > 0, val / torch.where(mean > 0, mean, torch.ones_like(mean)), 0.25)
+                tj = (cols + wh) % w
+                idx = ti[:, None] * w + tj[None, :]
+                out.index_add_(0, idx.reshape(-1), (p_cell * q).reshape(-1))
+        return out.reshape(h, w)
+
+    # ----- pdf and sampling
 
     def pdf(self, dirs: Tensor) -> Tensor:
         """Sampling density per unit solid angle of directions ``dirs``.
@@ -455,12 +548,27 @@ class EnvSampler:
             return torch.where(norm > 0, torch.full_like(norm, INV_FOUR_PI), torch.zeros_like(norm))
         h, w = self.H, self.W
         uv = dir_to_uv(d)
-        j = torch.floor(uv[..., 0] * w).long().clamp(0, w - 1)
-        i = torch.floor(uv[..., 1] * h).long().clamp(0, h - 1)
+        xs = uv[..., 0] * w - 0.5
+        xf = torch.floor(xs)
+        fw = (xs - xf).clamp(0.0, 1.0)
+        c = xf.long() % w
+        ys = uv[..., 1] * h - 0.5
+        yf = torch.floor(ys)
+        top = ys < 0
+        r = torch.where(top, torch.zeros_like(yf), (yf + 1).clamp(max=h)).long()
+        t = torch.where(
+            top, uv[..., 1] * float(2 * h), torch.where(r == h, (ys - float(h - 1)) * 2.0, ys - yf)
+        ).clamp(0.0, 1.0)
+        g00, g01, g10, g11 = self._corners(r, c)
+        val = (g00 * (1.0 - fw) + g01 * fw) * (1.0 - t) + (g10 * (1.0 - fw) + g11 * fw) * t
+        mean = ((g00 + g01) + (g10 + g11)) * 0.25
+        q = torch.where(
+            mean > 0, val / torch.where(mean > 0, mean, torch.ones_like(mean)), torch.ones_like(val)
+        )
         m = self.marginal_cdf
-        c = self.conditional_cdf.reshape(-1)
-        base = i * (w + 1) + j
-        pdf_uv = (m[i + 1] - m[i]) * (c[base + 1] - c[base]) * float(h * w)
+        cc = self.conditional_cdf.reshape(-1)
+        base = r * (w + 1) + c
+        pdf_uv = (m[r + 1] - m[r]) * (cc[base + 1] - cc[base]) * q * float(h * w) / self._span(r, h)
         sin_t = torch.sqrt(x * x + y * y) / torch.where(norm > 0, norm, torch.ones_like(norm))
         ok = sin_t > ENV_MIN_SIN_THETA
         pdf = pdf_uv / (2.0 * PI * PI * torch.where(ok, sin_t, torch.ones_like(sin_t)))
@@ -468,7 +576,7 @@ class EnvSampler:
         return pdf
 
     def sample(self, u2: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """Draw directions proportional to the tables.
+        """Draw directions from the density above.
 
         u2: [..., 2] float uniform numbers in [0, 1) on the map's device (clamped to
         [0, 1 - 2^-24]). Returns (dirs [..., 3] float32 unit, pdf [...] float32 per unit solid
@@ -487,20 +595,25 @@ class EnvSampler:
         else:
             h, w = self.H, self.W
             m = self.marginal_cdf
-            c = self.conditional_cdf.reshape(-1)
+            cc = self.conditional_cdf.reshape(-1)
             zero = torch.zeros_like(xi1, dtype=torch.long)
-            i = _find_interval(m, zero, h, xi1)
-            dv = self._offset(xi1, m[i], m[i + 1])
-            row = i * (w + 1)
-            j = _find_interval(c, row, w, xi2)
-            du = self._offset(xi2, c[row + j], c[row + j + 1])
-            uv = torch.stack(((j.float() + du) / w, (i.float() + dv) / h), dim=-1)
-            dirs = uv_to_dir(uv)
+            r = _find_interval(m, zero, h + 1, xi1)
+            e1 = self._offset(xi1, m[r], m[r + 1])
+            row = r * (w + 1)
+            c = _find_interval(cc, row, w, xi2)
+            e2 = self._offset(xi2, cc[row + c], cc[row + c + 1])
+            g00, g01, g10, g11 = self._corners(r, c)
+            t = self._lin(e1, g00 + g01, g10 + g11)
+            fw = self._lin(e2, g00 * (1.0 - t) + g10 * t, g01 * (1.0 - t) + g11 * t)
+            lo = torch.where(r == 0, 0.0, torch.where(r == h, h - 0.5, r.float() - 0.5))
+            v = (lo + t * self._span(r, h)) / h
+            u = (c.float() + 0.5 + fw) / w
+            dirs = uv_to_dir(torch.stack((u, v), dim=-1))
         return dirs, self.pdf(dirs), self.envmap.lookup(dirs.to(self.envmap.dtype))
 
     @staticmethod
     def _offset(xi: Tensor, lo: Tensor, hi: Tensor) -> Tensor:
-        """Continuous position (xi - lo)/(hi - lo) inside the chosen cell, in [0, 1)."""
+        """Rescaled uniform (xi - lo)/(hi - lo) inside the chosen table interval, in [0, 1)."""
         den = hi - lo
         ok = den > 0
         t = (xi - lo) / torch.where(ok, den, torch.ones_like(den))

@@ -10,6 +10,7 @@ from scipy import stats
 
 from irgspp.envmap import ENV_MIN_SIN_THETA, EnvMap, EnvSampler, _find_interval, dir_to_uv, uv_to_dir
 from irgspp.hdrio import read_exr
+from irgspp.numerics import luminance
 
 ASSETS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "assets", "envmaps")
 TWO_PI_SQ = 2.0 * math.pi**2
@@ -248,23 +249,28 @@ def _grid_integral(sampler, sub=4):
     return (pdf * TWO_PI_SQ * torch.sin(math.pi * vv)).sum().item() / (h * w * sub * sub)
 
 
-@pytest.mark.parametrize("filter", ["bilinear", "texel"])
-def test_pdf_integrates_to_one(city, filter):
-    # pdf_uv is constant per texel and the sin θ of the Jacobian cancels point by point, so the
-    # grid sum is exact up to float32 rounding (~1e-6) and points within 1e-7 rad of a pole.
-    for env in (city, sun_map(), random_map(13, 29, seed=9)):
-        s = env.sampler(filter=filter)
+def test_pdf_integrates_to_one(city):
+    # pdf_uv is bilinear on cells whose edges (texel centres, and v = 1/(2H) next to the poles)
+    # are lines of the even sub-grid, so the midpoint rule is exact on each sub-square and the sin θ
+    # of the Jacobian cancels point by point: the grid sum is exact up to float32 rounding (~1e-6).
+    for env in (
+        city,
+        sun_map(),
+        random_map(13, 29, seed=9),
+        random_map(1, 1, seed=3),
+        random_map(2, 3, seed=4),
+    ):
+        s = env.sampler()
         assert abs(s.texel_probabilities().sum().item() - 1.0) < 1e-6
         assert _grid_integral(s) == pytest.approx(1.0, abs=1e-4)
     # independent check with uniform sphere samples: E[4π pdf] = 1; 5σ of the MC estimate
-    s = random_map(13, 29, seed=9, lo=0.5).sampler(filter=filter)
+    s = random_map(13, 29, seed=9, lo=0.5).sampler()
     vals = 4 * math.pi * s.pdf(random_dirs(200_000, seed=10)).double()
     assert abs(vals.mean().item() - 1.0) < 5 * vals.std().item() / math.sqrt(vals.numel())
 
 
-@pytest.mark.parametrize("filter", ["bilinear", "texel"])
-def test_sample_pdf_consistency(city, filter):
-    s = city.sampler(filter=filter)
+def test_sample_pdf_consistency(city):
+    s = city.sampler()
     u2 = torch.rand(100_000, 2, generator=torch.Generator().manual_seed(11))
     d, pdf, rad = s.sample(u2)
     assert d.shape == (100_000, 3) and pdf.shape == (100_000,) and rad.shape == (100_000, 3)
@@ -293,9 +299,8 @@ def _chi2_pvalue(counts, expected, min_expected=5.0):
     return stats.chi2.sf(chi2, df=len(obs) - 1)
 
 
-@pytest.mark.parametrize("filter", ["bilinear", "texel"])
-def test_chi2_samples_match_pdf_on_real_map(city, filter):
-    s = city.sampler(filter=filter)
+def test_chi2_samples_match_pdf_on_real_map(city):
+    s = city.sampler()
     n = 400_000
     d, _, _ = s.sample(torch.rand(n, 2, generator=torch.Generator().manual_seed(12)))
     uv = dir_to_uv(d)
@@ -326,10 +331,9 @@ def test_chi2_uniform_fallback_and_black_map():
     assert _grid_integral(s) == pytest.approx(1.0, abs=3e-4)
 
 
-@pytest.mark.parametrize("filter", ["bilinear", "texel"])
-def test_sun_1e5_brighter_than_sky(filter):
+def test_sun_1e5_brighter_than_sky():
     env = sun_map(row=20, col=40, sun=1e5, sky=1.0)
-    s = env.sampler(filter=filter)
+    s = env.sampler()
     n = 200_000
     d, pdf, rad = s.sample(torch.rand(n, 2, generator=torch.Generator().manual_seed(15)))
     assert torch.isfinite(pdf).all() and (pdf > 0).all()
@@ -341,24 +345,79 @@ def test_sun_1e5_brighter_than_sky(filter):
     near = ((i - 20).abs() <= 1) & ((j - 40).abs() <= 1)
     probs = s.texel_probabilities()
     expect = probs[19:22, 39:42].sum().item()
-    # sun share of luminance·sinθ mass: 1e5·s20 vs the sky's Σ sinθ ≈ 128·64·2/π
-    sin_t = torch.sin((torch.arange(64) + 0.5) * math.pi / 64)
-    share = (1e5 - 1) * sin_t[20] / ((1e5 - 1) * sin_t[20] + 128 * sin_t.sum())
-    assert expect == pytest.approx(share.item(), rel=2e-3)
+    # sun share of the bilinear luminance·sinθ mass: the sun's hat has mass (1e5 - 1)·s20/(HW); the
+    # constant sky's is the trapezoid rule over the node rows, Σ_k s_k - (s_0 + s_63)/4 per column
+    # (the pole half-rows weigh the first and last texel row by 3/4). The 3x3 texels also hold
+    # ~1e-4 of sky mass.
+    sin_t = torch.sin((torch.arange(64, dtype=torch.float64) + 0.5) * math.pi / 64)
+    sky = 128 * (sin_t.sum() - 0.25 * (sin_t[0] + sin_t[-1]))
+    share = (1e5 - 1) * sin_t[20] / ((1e5 - 1) * sin_t[20] + sky)
+    assert expect == pytest.approx(share.item(), rel=2e-4)
     frac = near.double().mean().item()
     assert abs(frac - expect) < 5 * math.sqrt(expect * (1 - expect) / n)
     est = w[:, 0].double()
     rel_sd = (est.std() / est.mean()).item()
-    if filter == "bilinear":
-        # pdf ∝ the texel mean of the interpolated radiance: L/pdf only varies with the bilinear
-        # profile inside a texel (relative s.d. ≈ 1), so the mean's error is ≈ 1/√n = 0.23% and
-        # 1.5% (6σ) is a safe bound for this unbiased estimate of ∫ L dω
-        assert rel_sd < 2.0
-        torch.testing.assert_close(est.mean(), env.total_power()[0].double(), rtol=1.5e-2, atol=0)
-    else:
-        assert probs[20, 40].item() == pytest.approx(share.item(), rel=1e-4)
-        # the sun's interpolated halo lies in texels sampled at sky rate: heavy-tailed weights
-        assert rel_sd > 10.0
+    # pdf ∝ the bilinear luminance up to sin θ's variation between node rows (here < 1.3%), so
+    # L/pdf is almost constant: the light-only estimate of ∫ L dω has a tiny spread and the mean
+    # matches the map's power to the midpoint rule's O((π/H)²/24) and the MC error (~1e-4).
+    print("relative s.d. of L/pdf", rel_sd)
+    assert rel_sd < 0.05
+    torch.testing.assert_close(est.mean(), env.total_power()[0].double(), rtol=1e-3, atol=0)
+
+
+def test_pdf_proportional_to_bilinear_lookup(city):
+    # pdf · 2π² · integral / lum(lookup) = bilinear(lum · s) / (bilinear(lum) · sin θ), a weighted
+    # mean of the cell's two node-row sines over sin θ: inside [s_lo, s_hi] / sin θ in interior
+    # cells; s_1 · 2Hv / sin(πv) ≈ 1 in the pole half-rows (density ∝ v there).
+    for env in (city, random_map(16, 32, seed=21)):
+        s = env.sampler()
+        h, w = env.H, env.W
+        sub = 8
+        vs = (torch.arange(h * sub, dtype=torch.float64) + 0.5) / (h * sub)
+        us = (torch.arange(w * sub, dtype=torch.float64) + 0.5) / (w * sub)
+        vv, uu = torch.meshgrid(vs, us, indexing="ij")
+        d = uv_to_dir(torch.stack((uu, vv), -1)).float()
+        lum = luminance(env.lookup(d).double())
+        ok = lum > 1e-6 * lum.max()
+        ratio = s.pdf(d).double() * TWO_PI_SQ * float(s.integral) / lum
+        sin_v = torch.sin(math.pi * vv)
+        node = torch.sin((torch.arange(h, dtype=torch.float64) + 0.5) * math.pi / h)
+        y = vv * h - 0.5
+        r = torch.floor(y).long() + 1  # cell row; 0 and h: pole half-rows
+        pole = (r <= 0) | (r >= h)
+        lo = torch.minimum(node[(r - 1).clamp(0, h - 1)], node[r.clamp(0, h - 1)]) / sin_v
+        hi = torch.maximum(node[(r - 1).clamp(0, h - 1)], node[r.clamp(0, h - 1)]) / sin_v
+        tol = 2e-4  # float32 tables and lookups
+        inner = ok & ~pole
+        assert (ratio[inner] >= lo[inner] * (1 - tol)).all() and (ratio[inner] <= hi[inner] * (1 + tol)).all()
+        t = torch.where(r <= 0, 2 * h * vv, 2 * h * (1 - vv))
+        exp_pole = node[0] * t / sin_v
+        torch.testing.assert_close(ratio[ok & pole], exp_pole[ok & pole], rtol=tol, atol=0)
+        mid = ok & (vv > 0.25) & (vv < 0.75)
+        dev = (ratio[mid] - 1).abs().max().item()
+        lo_r, hi_r = ratio[ok].min().item(), ratio[ok].max().item()
+        print(f"{h}x{w}: max |ratio - 1| for 45-135 deg: {dev:.4f}; overall {lo_r:.3f}..{hi_r:.3f}")
+        assert dev <= 2 * math.pi / h  # |s_hi/s_lo - 1| <= (π/H) cot θ <= π/H there
+
+
+def test_sampler_small_maps_chi2():
+    # 1x1, 1xW and 2xW maps: only pole half-rows (H = 1) or no interior cell row of full height
+    # between them (H = 2); exact texel probabilities against samples.
+    for h, w, seed in ((1, 1, 1), (1, 5, 2), (2, 3, 3), (3, 1, 4)):
+        env = random_map(h, w, seed=seed, lo=0.0)
+        s = env.sampler()
+        n = 100_000
+        d, pdf, _ = s.sample(torch.rand(n, 2, generator=torch.Generator().manual_seed(seed)))
+        assert torch.isfinite(pdf).all() and (pdf > 0).all()
+        torch.testing.assert_close(s.pdf(d), pdf, rtol=1e-4, atol=0)
+        uv = dir_to_uv(d)
+        i = (uv[:, 1] * h).long().clamp(0, h - 1)
+        j = (uv[:, 0] * w).long().clamp(0, w - 1)
+        counts = torch.bincount(i * w + j, minlength=h * w).numpy().astype(np.float64)
+        # 4x4 sub-bins per texel in u would need sub-texel probabilities; texel bins suffice here
+        if h * w > 1:
+            assert _chi2_pvalue(counts, n * s.texel_probabilities().numpy()) > 1e-3
+        assert _grid_integral(s) == pytest.approx(1.0, abs=1e-4)
 
 
 def test_pdf_positive_wherever_lookup_is_positive():
@@ -370,10 +429,11 @@ def test_pdf_positive_wherever_lookup_is_positive():
     d = random_dirs(200_000, seed=16)
     lit = env.lookup(d).sum(-1) > 0
     assert lit.any()
-    # the default ("bilinear") tables cover the interpolated footprint of every bright texel
+    # the density is bilinear on the same cells as the lookup: it covers the interpolated
+    # footprint of every bright texel, including the pole half-rows and the u wrap
     assert (env.sampler().pdf(d)[lit] > 0).all()
-    # per-texel tables do not: light leaks into black neighbours that can never be sampled
-    assert (env.sampler(filter="texel").pdf(d)[lit] == 0).any()
+    # and vanishes where the lookup does (nothing is wasted on black cells)
+    assert (env.sampler().pdf(d)[~lit] == 0).all()
 
 
 def test_pdf_at_poles_and_degenerate_dirs_is_zero_not_nan(city):

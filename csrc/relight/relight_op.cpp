@@ -73,8 +73,8 @@ Prepared prepare(RELIGHT_ARGS) {
               "relight: env must be [H,W,3], got ", env.sizes());
   const int64_t eh = env.size(0), ew = env.size(1);
   check_t(env, "env", f32, {eh, ew, 3}, dev);
-  check_t(marginal, "marginal_cdf", f32, {eh + 1}, dev);
-  check_t(conditional, "conditional_cdf", f32, {eh, ew + 1}, dev);
+  check_t(marginal, "marginal_cdf", f32, {eh + 2}, dev);
+  check_t(conditional, "conditional_cdf", f32, {eh + 1, ew + 1}, dev);
   TORCH_CHECK(eh * ew < (int64_t(1) << 31), "relight: env map too large");
   TORCH_CHECK(fg.dim() == 3 && fg.size(2) == 2 && fg.size(0) >= 2 && fg.size(1) >= 2,
               "relight: fg_table must be [n_mu,n_r,2] with n >= 2, got ", fg.sizes());
@@ -111,7 +111,8 @@ Prepared prepare(RELIGHT_ARGS) {
   a.faces = faces.data_ptr<int32_t>();
   a.vattr = vattr.data_ptr<float>();
   a.env = EnvMapView{env.data_ptr<float>(), static_cast<int>(eh), static_cast<int>(ew)};
-  a.sampler = EnvSamplerView{marginal.data_ptr<float>(), conditional.data_ptr<float>(), static_cast<int>(eh),
+  a.sampler = EnvSamplerView{marginal.data_ptr<float>(), conditional.data_ptr<float>(), env.data_ptr<float>(),
+                             static_cast<int>(eh),
                              static_cast<int>(ew), env_uniform};
   SplitSumView& s = a.splitsum;
   s.fg = fg.data_ptr<float>();

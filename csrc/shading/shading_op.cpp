@@ -43,8 +43,8 @@ Prepared prepare(const at::Tensor& normal, const at::Tensor& wo, const at::Tenso
               "env must be [H,W,3], got ", env.sizes());
   const int64_t H = env.size(0), W = env.size(1);
   check_f32(env, "env", {H, W, 3}, dev);
-  check_f32(marginal, "marginal_cdf", {H + 1}, dev);
-  check_f32(conditional, "conditional_cdf", {H, W + 1}, dev);
+  check_f32(marginal, "marginal_cdf", {H + 2}, dev);
+  check_f32(conditional, "conditional_cdf", {H + 1, W + 1}, dev);
   TORCH_CHECK(n_cos >= 0 && n_ggx >= 0 && n_light >= 0 && n_cos + n_ggx + n_light > 0 &&
                   n_cos + n_ggx + n_light <= std::numeric_limits<int>::max() / 4,
               "counts must be >= 0 with a positive sum, got ", n_cos, ", ", n_ggx, ", ", n_light);
@@ -68,7 +68,8 @@ Prepared prepare(const at::Tensor& normal, const at::Tensor& wo, const at::Tenso
   a.metallic = r.metallic.data_ptr<float>();
   a.P = P;
   a.env = EnvMapView{r.env.data_ptr<float>(), static_cast<int>(H), static_cast<int>(W)};
-  a.sampler = EnvSamplerView{r.marginal.data_ptr<float>(), r.conditional.data_ptr<float>(), static_cast<int>(H),
+  a.sampler = EnvSamplerView{r.marginal.data_ptr<float>(), r.conditional.data_ptr<float>(), r.env.data_ptr<float>(),
+                             static_cast<int>(H),
                              static_cast<int>(W), env_uniform};
   a.counts = MisCounts{static_cast<int>(n_cos), static_cast<int>(n_ggx), static_cast<int>(n_light)};
   a.seed = static_cast<uint32_t>(seed);
@@ -118,8 +119,9 @@ at::Tensor shade_env_stratified_cpu_impl(const at::Tensor& normal, const at::Ten
                                          const at::Tensor& roughness, const at::Tensor& metallic,
                                          const at::Tensor& env, int64_t n_samples, int64_t seed,
                                          int64_t pixel_offset) {
-  const at::Tensor marg = at::zeros({env.size(0) + 1}, env.options());
-  const at::Tensor cond = at::zeros({env.size(0), env.size(1) + 1}, env.options());
+  // Dummy sampler tables (shapes only: no light samples are drawn).
+  const at::Tensor marg = at::zeros({env.size(0) + 2}, env.options());
+  const at::Tensor cond = at::zeros({env.size(0) + 1, env.size(1) + 1}, env.options());
   const Prepared pr = prepare(normal, wo, albedo, roughness, metallic, env, marg, cond, true, n_samples, 0, 0, seed,
                               pixel_offset);
   at::Tensor out = at::empty({pr.args.P, 3}, pr.normal.options());
@@ -149,8 +151,9 @@ at::Tensor shade_env_stratified_cuda_impl(const at::Tensor& normal, const at::Te
                                           const at::Tensor& env, int64_t n_samples, int64_t seed,
                                           int64_t pixel_offset) {
   const c10::cuda::CUDAGuard guard(normal.device());
-  const at::Tensor marg = at::zeros({env.size(0) + 1}, env.options());
-  const at::Tensor cond = at::zeros({env.size(0), env.size(1) + 1}, env.options());
+  // Dummy sampler tables (shapes only: no light samples are drawn).
+  const at::Tensor marg = at::zeros({env.size(0) + 2}, env.options());
+  const at::Tensor cond = at::zeros({env.size(0) + 1, env.size(1) + 1}, env.options());
   const Prepared pr = prepare(normal, wo, albedo, roughness, metallic, env, marg, cond, true, n_samples, 0, 0, seed,
                               pixel_offset);
   at::Tensor out = at::empty({pr.args.P, 3}, pr.normal.options());

@@ -1,7 +1,8 @@
 // Lat-long environment map lookup and importance sampling from EnvSampler's tables: twin of
 // irgspp/envmap.py (dir_to_uv, uv_to_dir, EnvMap.lookup, EnvSampler.sample/pdf; the inversion
 // formula is documented in EnvSampler's docstring). Tables are float32, row-major:
-//   data [H][W][3], marginal_cdf [H+1], conditional_cdf [H][W+1].
+//   data [H][W][3], marginal_cdf [H+2] (cell rows), conditional_cdf [H+1][W+1] (cell columns);
+// the sampler also reads data (the corner weights of a cell: luminance x sin theta).
 #pragma once
 
 #include <cmath>
@@ -26,8 +27,9 @@ struct EnvMapView {
 };
 
 struct EnvSamplerView {
-  const float* marginal;     // [H+1]
-  const float* conditional;  // [H][W+1]
+  const float* marginal;     // [H+2] over cell rows
+  const float* conditional;  // [H+1][W+1] over cell columns
+  const float* data;         // [H][W][3] the env radiance (corner weights are computed from it)
   int H, W;
   bool is_uniform;
 };
@@ -101,6 +103,42 @@ IRGS_HD float env_cell_offset(float xi, float lo, float hi) {
   return clampf(t, 0.0f, ENV_ONE_MINUS_EPS);
 }
 
+// Corner weight g = max(0, luminance) * sin(theta of the node row) of node row k in [0, H+1]
+// (0 and H+1: the poles, weight 0) and texel column j (EnvSampler._node_weight_at).
+IRGS_HD float env_node_weight(const EnvSamplerView& s, int k, int64_t j) {
+  if (k <= 0 || k >= s.H + 1) return 0.0f;
+  const int i = k - 1;
+  const float* p = s.data + 3 * (static_cast<int64_t>(i) * s.W + j);
+  const float lum = fmaxf(p[0] * 0.2126f + p[1] * 0.7152f + p[2] * 0.0722f, 0.0f);
+  const float dth = PI / static_cast<float>(s.H);
+  return lum * sinf((static_cast<float>(i) + 0.5f) * dth);
+}
+
+struct EnvCell {
+  float g00, g01, g10, g11;  // rows r, r+1 x columns c, c+1 mod W
+};
+
+IRGS_HD EnvCell env_cell_corners(const EnvSamplerView& s, int r, int64_t c) {
+  const int64_t c1 = c + 1 < s.W ? c + 1 : 0;
+  return EnvCell{env_node_weight(s, r, c), env_node_weight(s, r, c1), env_node_weight(s, r + 1, c),
+                 env_node_weight(s, r + 1, c1)};
+}
+
+// v extent of cell row r in texel units: 1/2 for the two pole half-rows, else 1.
+IRGS_HD float env_cell_span(int r, int h) { return (r == 0 || r == h) ? 0.5f : 1.0f; }
+
+// Inverse CDF of the density proportional to (1-x) a + x b on [0, 1] (a, b >= 0) at xi in [0, 1).
+IRGS_HD float env_sample_linear(float xi, float a, float b) {
+  const float m = fmaxf(a, b);
+  if (!(m > 0.0f)) return clampf(xi, 0.0f, 1.0f);
+  a = a / m;
+  b = b / m;
+  const float num = xi * (a + b);
+  const float den = a + sqrtf((1.0f - xi) * a * a + xi * b * b);
+  const float t = den > 0.0f ? num / den : 0.0f;
+  return clampf(t, 0.0f, 1.0f);
+}
+
 // Sampling density per solid angle of direction d (EnvSampler.pdf).
 IRGS_HD float env_pdf(const EnvSamplerView& s, Vec3 d) {
   const float xy2 = d.x * d.x + d.y * d.y;
@@ -109,13 +147,31 @@ IRGS_HD float env_pdf(const EnvSamplerView& s, Vec3 d) {
   const int h = s.H, w = s.W;
   float u, v;
   env_dir_to_uv(d, &u, &v);
-  int64_t j = static_cast<int64_t>(floorf(u * static_cast<float>(w)));
-  int64_t i = static_cast<int64_t>(floorf(v * static_cast<float>(h)));
-  j = j < 0 ? 0 : (j > w - 1 ? w - 1 : j);
-  i = i < 0 ? 0 : (i > h - 1 ? h - 1 : i);
-  const int64_t base = i * (w + 1) + j;
-  const float pdf_uv =
-      (s.marginal[i + 1] - s.marginal[i]) * (s.conditional[base + 1] - s.conditional[base]) * static_cast<float>(h * w);
+  const float xs = u * static_cast<float>(w) - 0.5f;
+  const float xf = floorf(xs);
+  const float fw = clampf(xs - xf, 0.0f, 1.0f);
+  int64_t c = static_cast<int64_t>(xf) % w;
+  if (c < 0) c += w;
+  const float ys = v * static_cast<float>(h) - 0.5f;
+  const float yf = floorf(ys);
+  int r;
+  float t;
+  if (ys < 0.0f) {
+    r = 0;
+    t = v * static_cast<float>(2 * h);
+  } else {
+    r = static_cast<int>(yf) + 1;
+    if (r > h) r = h;
+    t = r == h ? (ys - static_cast<float>(h - 1)) * 2.0f : ys - yf;
+  }
+  t = clampf(t, 0.0f, 1.0f);
+  const EnvCell g = env_cell_corners(s, r, c);
+  const float val = (g.g00 * (1.0f - fw) + g.g01 * fw) * (1.0f - t) + (g.g10 * (1.0f - fw) + g.g11 * fw) * t;
+  const float mean = ((g.g00 + g.g01) + (g.g10 + g.g11)) * 0.25f;
+  const float q = mean > 0.0f ? val / mean : 1.0f;
+  const int64_t base = static_cast<int64_t>(r) * (w + 1) + c;
+  const float pdf_uv = (s.marginal[r + 1] - s.marginal[r]) * (s.conditional[base + 1] - s.conditional[base]) * q *
+                       static_cast<float>(static_cast<int64_t>(h) * w) / env_cell_span(r, h);
   const float sin_t = sqrtf(xy2) / (norm > 0.0f ? norm : 1.0f);
   if (!(sin_t > ENV_MIN_SIN_THETA)) return 0.0f;
   const float pdf = pdf_uv / (ENV_TWO_PI_SQ * sin_t);
@@ -133,13 +189,17 @@ IRGS_HD Vec3 env_sample(const EnvSamplerView& s, float u0, float u1, float* pdf)
     d = make_vec3(r * cosf(phi), r * sinf(phi), z);
   } else {
     const int h = s.H, w = s.W;
-    const int i = env_find_interval(s.marginal, h, xi1);
-    const float dv = env_cell_offset(xi1, s.marginal[i], s.marginal[i + 1]);
-    const float* row = s.conditional + static_cast<int64_t>(i) * (w + 1);
-    const int j = env_find_interval(row, w, xi2);
-    const float du = env_cell_offset(xi2, row[j], row[j + 1]);
-    d = env_uv_to_dir((static_cast<float>(j) + du) / static_cast<float>(w),
-                      (static_cast<float>(i) + dv) / static_cast<float>(h));
+    const int r = env_find_interval(s.marginal, h + 1, xi1);
+    const float e1 = env_cell_offset(xi1, s.marginal[r], s.marginal[r + 1]);
+    const float* row = s.conditional + static_cast<int64_t>(r) * (w + 1);
+    const int c = env_find_interval(row, w, xi2);
+    const float e2 = env_cell_offset(xi2, row[c], row[c + 1]);
+    const EnvCell g = env_cell_corners(s, r, c);
+    const float t = env_sample_linear(e1, g.g00 + g.g01, g.g10 + g.g11);
+    const float fw = env_sample_linear(e2, g.g00 * (1.0f - t) + g.g10 * t, g.g01 * (1.0f - t) + g.g11 * t);
+    const float lo = r == 0 ? 0.0f : (r == h ? static_cast<float>(h) - 0.5f : static_cast<float>(r) - 0.5f);
+    d = env_uv_to_dir((static_cast<float>(c) + 0.5f + fw) / static_cast<float>(w),
+                      (lo + t * env_cell_span(r, h)) / static_cast<float>(h));
   }
   if (pdf) *pdf = env_pdf(s, d);
   return d;
