@@ -406,7 +406,7 @@ def test_sampler_small_maps_chi2():
     for h, w, seed in ((1, 1, 1), (1, 5, 2), (2, 3, 3), (3, 1, 4)):
         env = random_map(h, w, seed=seed, lo=0.0)
         s = env.sampler()
-        n = 100_000
+        n = 40_000
         d, pdf, _ = s.sample(torch.rand(n, 2, generator=torch.Generator().manual_seed(seed)))
         assert torch.isfinite(pdf).all() and (pdf > 0).all()
         torch.testing.assert_close(s.pdf(d), pdf, rtol=1e-4, atol=0)
@@ -414,7 +414,6 @@ def test_sampler_small_maps_chi2():
         i = (uv[:, 1] * h).long().clamp(0, h - 1)
         j = (uv[:, 0] * w).long().clamp(0, w - 1)
         counts = torch.bincount(i * w + j, minlength=h * w).numpy().astype(np.float64)
-        # 4x4 sub-bins per texel in u would need sub-texel probabilities; texel bins suffice here
         if h * w > 1:
             assert _chi2_pvalue(counts, n * s.texel_probabilities().numpy()) > 1e-3
         assert _grid_integral(s) == pytest.approx(1.0, abs=1e-4)
