@@ -99,10 +99,14 @@ def visual_hull_points(
     n: int,
     generator: torch.Generator,
     images: list[Tensor] | None = None,
+    shell: float = 0.0,
 ) -> tuple[Tensor, Tensor]:
     """n points inside the visual hull of the masks (inside the mask of every view that sees them).
 
     cameras: C Cameras; masks: C [H,W] bool; images: optional C [H,W,3] for initial colours.
+    shell: 0 = anywhere in the hull; > 0 = only within this distance (scene units) of the hull's
+    surface, estimated per point as min over views of (pixel distance to the mask's background) ×
+    depth / focal length (the distance to that view's silhouette cone, to first order).
     The search box is centred on the point closest to all optical axes, half size the smallest
     camera distance to it times tan(fov_x / 2); a point must fall inside at least half the images.
     Returns (points [n,3], colours [n,3]) on the masks' device.
@@ -118,6 +122,9 @@ def visual_hull_points(
     # Anything every view sees whole lies within distance·tan(fov/2) of the centre.
     dist = (c - centre).norm(dim=-1)
     half = min(float(d) * math.tan(0.5 * cam.fov_x) for d, cam in zip(dist, cameras, strict=True))
+    if shell < 0:
+        raise ValueError(f"shell: expected a distance >= 0 (scene units), got {shell}")
+    edt = _mask_edt(masks) if shell > 0 else None
     pts, cols = [], []
     have = 0
     # Objects fill a few percent of the box: ~30 candidates per wanted point.
@@ -128,6 +135,7 @@ def visual_hull_points(
         n_in = torch.zeros(cand.shape[0], device=dev)
         col = torch.zeros(cand.shape[0], 3, device=dev)
         seen = torch.zeros(cand.shape[0], device=dev)
+        near = torch.full((cand.shape[0],), math.inf, device=dev)
         for i, (cam, m) in enumerate(zip(cameras, masks, strict=True)):
             pix, z = cam.project(cand)
             iu, iv = torch.floor(pix[:, 0]).long(), torch.floor(pix[:, 1]).long()
@@ -136,12 +144,17 @@ def visual_hull_points(
             in_mask = m.reshape(-1)[flat]
             keep &= ~inside | in_mask
             n_in += inside.float()
+            if edt is not None:
+                dist = edt[i].reshape(-1)[flat] * z.clamp(min=0) / min(cam.fx, cam.fy)
+                near = torch.minimum(near, torch.where(inside, dist, torch.full_like(dist, math.inf)))
             if images is not None:
                 v = (inside & in_mask).float()
                 col += v[:, None] * images[i].reshape(-1, 3)[flat]
                 seen += v
         # A point must be inside the image of at least half the views (else it is unconstrained).
         keep &= n_in >= 0.5 * len(cameras)
+        if edt is not None:
+            keep &= near <= shell
         if images is not None:
             col = col / seen.clamp(min=1)[:, None]
         pts.append(cand[keep])
@@ -157,6 +170,18 @@ def visual_hull_points(
     p = torch.cat(pts)[:n]
     q = torch.cat(cols)[:n].clamp(0, 1)
     return p, q
+
+
+def _mask_edt(masks: list[Tensor]) -> list[Tensor]:
+    """Per mask [H,W] bool: float32 [H,W] Euclidean distance (pixels) of each pixel centre to the
+    nearest background pixel centre, minus half a pixel (0 on background and at the boundary)."""
+    from scipy.ndimage import distance_transform_edt
+
+    out = []
+    for m in masks:
+        d = distance_transform_edt(m.detach().cpu().numpy())
+        out.append(torch.from_numpy(d).float().sub_(0.5).clamp_(min=0).to(m.device))
+    return out
 
 
 def scene_extent(points: Tensor) -> float:

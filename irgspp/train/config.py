@@ -56,6 +56,9 @@ class Stage1Config:
     # Initialisation: points sampled in the visual hull of the training masks.
     init_points: int = 100000
     init_opacity: float = 0.1
+    # > 0: initial centres only within this fraction of the scene extent of the visual hull's
+    # surface (a shell), instead of anywhere inside the hull (0, 3DGS-style volume init).
+    init_shell: float = 0.0
     sh_degree: int = 3
     # One more SH degree every this many iterations (3DGS schedule), up to sh_degree.
     sh_increase_every: int = 1000
@@ -104,6 +107,8 @@ class Stage1Config:
             raise ValueError(f"stage1.iterations must be >= 0, got {self.iterations}")
         if not 0 <= self.sh_degree <= 3:
             raise ValueError(f"stage1.sh_degree must be 0..3, got {self.sh_degree}")
+        if self.init_shell < 0:
+            raise ValueError(f"stage1.init_shell must be >= 0, got {self.init_shell}")
         if self.init_points < 1:
             raise ValueError(f"stage1.init_points must be >= 1, got {self.init_points}")
         if self.env_width != 2 * self.env_height:

@@ -117,6 +117,16 @@ class Stage1Trainer:
             return
         pts, cols = visual_hull_points(data.train_cams, data.train_mask, cfg.init_points, gen, data.train_rgb)
         self.extent = scene_extent(pts)
+        if cfg.init_shell > 0:
+            # The extent stays the hull's (it scales learning rates and densification thresholds).
+            pts, cols = visual_hull_points(
+                data.train_cams,
+                data.train_mask,
+                cfg.init_points,
+                gen,
+                data.train_rgb,
+                shell=cfg.init_shell * self.extent,
+            )
         scale = INIT_SCALE_FACTOR * self.extent / max(pts.shape[0], 1) ** (1.0 / 3.0)
         g = Gaussians2D.from_points(
             pts, colors=cols, scale=scale, opacity=cfg.init_opacity, sh_degree=cfg.sh_degree

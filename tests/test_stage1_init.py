@@ -1,0 +1,85 @@
+"""Stage-1 initialisation: visual-hull volume vs shell init and the first-surface depth they give.
+
+The demo's stage-1 surface sat ~0.055 behind the GT surface because splat centres filled the whole
+visual hull: a ray's first splat lies about a mean free path behind the surface, and a short
+schedule cannot move it (docs/pipeline.md, "Stage-1 depth bias"). These tests pin that down on an
+analytic sphere.
+"""
+
+import pytest
+import torch
+from _mesh_factories import orbit_cameras, sphere_depth
+
+from irgspp.gaussians import Gaussians2D
+from irgspp.raster import rasterize
+from irgspp.train.common import scene_extent, visual_hull_points
+from irgspp.train.config import Stage1Config
+from irgspp.train.stage1 import INIT_SCALE_FACTOR
+
+RADIUS = 1.0
+N_POINTS = 4000
+
+
+@pytest.fixture(scope="module")
+def views():
+    cams = orbit_cameras(24, 3.0, 64, 64, fov=0.9)
+    masks = [sphere_depth(c, RADIUS) > 0 for c in cams]
+    return cams, masks
+
+
+def _points(views, shell):
+    cams, masks = views
+    g = torch.Generator().manual_seed(0)
+    return visual_hull_points(cams, masks, N_POINTS, g, shell=shell)[0]
+
+
+def test_shell_points_hug_the_hull_surface(views):
+    vol = _points(views, 0.0).norm(dim=-1)
+    shell = _points(views, 0.05).norm(dim=-1)
+    assert shell.shape[0] == N_POINTS
+    # The 24-view hull of a sphere hardly exceeds it; the shell is 0.05 thick inside the hull, up to
+    # ~1 px (0.045 here) more where the silhouette distance is quantised (measured [0.924, 1.017]).
+    lo, hi = float(shell.min()), float(shell.max())
+    print(f"shell radii [{lo:.3f}, {hi:.3f}], volume radii median {float(vol.median()):.3f}")
+    assert lo > RADIUS - 0.1 and hi < RADIUS + 0.05
+    # A volume sample fills the interior (median radius ~ 0.79 = 0.5^(1/3) for a ball).
+    assert float(vol.median()) < 0.85
+
+
+def test_shell_rejects_negative(views):
+    cams, masks = views
+    with pytest.raises(ValueError, match="shell"):
+        visual_hull_points(cams, masks, 10, torch.Generator().manual_seed(0), shell=-1.0)
+    with pytest.raises(ValueError, match="init_shell"):
+        Stage1Config(init_shell=-0.1)
+
+
+def _first_surface_bias(views, pts, opacity):
+    """Median signed (ours - GT) median depth over the GT foreground of 4 views, Stage1Trainer's
+    initial splat size, random orientations."""
+    cams, masks = views
+    ext = scene_extent(pts)
+    scale = INIT_SCALE_FACTOR * ext / pts.shape[0] ** (1.0 / 3.0)
+    g = Gaussians2D.from_points(
+        pts, colors=torch.full_like(pts, 0.5), scale=scale, opacity=opacity, sh_degree=0
+    )
+    g.quats = torch.randn(g.num, 4, generator=torch.Generator().manual_seed(1))
+    errs = []
+    for cam, m in zip(cams[:4], masks[:4], strict=True):
+        out = rasterize(**g.raster_args(), cameras=cam)
+        d = out.median_depth[0, ..., 0]
+        ok = m & (d > 0)
+        errs.append((d - sphere_depth(cam, RADIUS))[ok])
+    return float(torch.cat(errs).median())
+
+
+def test_volume_init_starts_a_mean_free_path_behind_shell_init_on_the_surface(views):
+    vol = _first_surface_bias(views, _points(views, 0.0), 0.5)
+    shell = _first_surface_bias(views, _points(views, 0.05), 0.5)
+    print(f"initial first-surface depth bias: volume {vol:+.4f}, shell {shell:+.4f} (sphere radius 1)")
+    # Measured: volume +0.27 (a mean free path of 4000 splats in the ball), shell +0.05 (its
+    # splats lie within 0.05 inside the hull, which hugs the sphere). On the demo scene (hull larger
+    # than the objects) the shell starts within 0.01 of the GT depth.
+    assert vol > 0.15
+    assert -0.02 < shell < 0.06
+    assert vol > 4 * shell
