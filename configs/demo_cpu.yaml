@@ -5,11 +5,11 @@ data:
 stage1:
   iterations: 500
   init_points: 6000
-  # Shell init: with centres anywhere in the visual hull, the first splat a ray meets lies a mean
-  # free path (~0.055 on the demo) behind the surface, and 500 iterations at the 30k-schedule
-  # position learning rate cannot move it (measured: volume init at opacity 0.5 is already 0.056
-  # behind at iteration 0, the trained 500-iteration result 0.055). Centres within 0.02 x extent
-  # of the hull's surface at opacity 0.5 start within 0.01 of the GT depth.
+  # Shell init: with centres anywhere in the visual hull, a ray's first splat lies a mean free
+  # path behind the surface (volume init at opacity 0.5: +0.056 at iteration 0). Centres within
+  # 0.02 x extent of the hull's surface at opacity 0.5 start within 0.01 of the GT depth; the
+  # optimisation still moves the surface ~0.05 inward (docs/pipeline.md, "Stage-1 depth bias"),
+  # but the normal MAE after stage 1 drops 16.4 -> 14.1 deg.
   init_shell: 0.02
   init_opacity: 0.5
   sh_degree: 1
