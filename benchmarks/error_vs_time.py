@@ -32,7 +32,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
 
 from common import parser, time_fn, write_results  # noqa: E402
-from mis_stats import bootstrap, expected_variance, mis_counts, rmse, rmse_ratio  # noqa: E402
+from mis_stats import bootstrap, expected_variance, material_subsets, mis_counts, rmse, rmse_ratio  # noqa: E402
 from shading_helpers import random_gbuffer  # noqa: E402
 
 from irgspp.envmap import EnvMap, uv_to_dir  # noqa: E402
@@ -83,26 +83,7 @@ def _sun_direction(env) -> torch.Tensor:
 
 
 def _subsets(gb: dict, sun: torch.Tensor) -> dict[str, torch.Tensor]:
-    n, v = gb["normal"].double(), gb["wo"].double()
-    r, m = gb["roughness"], gb["metallic"]
-    sun = sun.to(n.device)
-    refl = 2 * (n * v).sum(-1, keepdim=True) * n - v
-    ang = torch.rad2deg(torch.acos((refl @ sun).clamp(-1, 1)))
-    nv = (n * v).sum(-1)
-    return {
-        "all": torch.ones_like(r, dtype=torch.bool),
-        "r < 0.05": r < 0.05,
-        "0.05 <= r < 0.1": (r >= 0.05) & (r < 0.1),
-        "r >= 0.1": r >= 0.1,
-        "metallic < 0.1": m < 0.1,
-        "metallic > 0.9": m > 0.9,
-        "n.v < 0.2": nv < 0.2,
-        "n.v > 0.8": nv > 0.8,
-        "sun above the horizon": n @ sun > 0,
-        "sun below the horizon": n @ sun <= 0,
-        "reflection within 10 deg of the sun": ang < 10,
-        "reflection > 30 deg from the sun": ang > 30,
-    }
+    return material_subsets(gb, sun)
 
 
 def main() -> None:

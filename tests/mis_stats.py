@@ -204,3 +204,29 @@ def rmse(mean_sq: Tensor) -> Tensor:
 def rmse_ratio(mean_num: Tensor, mean_den: Tensor) -> Tensor:
     """sqrt(mean num / mean den), from the two pixel means (for ``bootstrap``)."""
     return (mean_num / mean_den).clamp_min(0).sqrt()
+
+
+def material_subsets(gb: dict, sun: Tensor) -> dict[str, Tensor]:
+    """Named boolean pixel masks of a G-buffer dict (normal, wo, roughness, metallic) for reporting
+    error ratios per material / geometry subset; ``sun`` [3] is the map's brightest direction."""
+    n, v = gb["normal"].double(), gb["wo"].double()
+    r, m = gb["roughness"], gb["metallic"]
+    sun = sun.to(n.device, n.dtype)
+    refl = 2 * (n * v).sum(-1, keepdim=True) * n - v
+    ang = torch.rad2deg(torch.acos((refl @ sun).clamp(-1, 1)))
+    nv = (n * v).sum(-1)
+    return {
+        "all": torch.ones_like(r, dtype=torch.bool),
+        "r < 0.05": r < 0.05,
+        "0.05 <= r < 0.1": (r >= 0.05) & (r < 0.1),
+        "r >= 0.1": r >= 0.1,
+        "metallic < 0.1": m < 0.1,
+        "metallic > 0.9": m > 0.9,
+        "n.v < 0.2": nv < 0.2,
+        "n.v > 0.8": nv > 0.8,
+        "sun above the horizon": n @ sun > 0,
+        "sun below the horizon": n @ sun <= 0,
+        "reflection within 10 deg of the sun": ang < 10,
+        "reflection > 30 deg from the sun": ang > 30,
+        "normal facing down": n[:, 2] < 0,
+    }

@@ -6,7 +6,7 @@ import os
 
 import pytest
 import torch
-from mis_stats import bootstrap, expected_variance, mis_counts, rmse_ratio
+from mis_stats import bootstrap, expected_variance, material_subsets, mis_counts, rmse_ratio
 from shading_helpers import random_gbuffer
 
 from irgspp.envmap import EnvMap, uv_to_dir
@@ -280,25 +280,7 @@ def test_goal_large_population_subsets():
     env = _env("sunrise", 128)
     i, j = divmod(int(env.sampler().texel_probabilities().argmax()), env.W)
     sun = uv_to_dir(torch.tensor([(j + 0.5) / env.W, (i + 0.5) / env.H])).float()
-    n, v, m, r = gb["normal"], gb["wo"], gb["metallic"], gb["roughness"]
-    refl = 2 * (n * v).sum(-1, keepdim=True) * n - v
-    ang = torch.rad2deg(torch.acos((refl @ sun).clamp(-1, 1)))
-    nv = (n * v).sum(-1)
-    subsets = {
-        "all": torch.ones_like(r, dtype=torch.bool),
-        "r < 0.05": r < 0.05,
-        "0.05 <= r < 0.1": (r >= 0.05) & (r < 0.1),
-        "r >= 0.1": r >= 0.1,
-        "metallic < 0.1": m < 0.1,
-        "metallic > 0.9": m > 0.9,
-        "n.v < 0.2": nv < 0.2,
-        "n.v > 0.8": nv > 0.8,
-        "sun above the horizon": n @ sun > 0,
-        "sun below the horizon": n @ sun <= 0,
-        "reflection within 10 deg of the sun": ang < 10,
-        "reflection > 30 deg from the sun": ang > 30,
-        "normal facing down": n[:, 2] < 0,
-    }
+    subsets = material_subsets(gb, sun)
     for name, mask in subsets.items():
         hi, thi = _goal_check(name, ev["MIS"], ev["stratified"], mask)
         assert (hi <= 0.25).all() and (thi <= 0.25).all(), (name, hi, thi)

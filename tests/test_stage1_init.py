@@ -46,6 +46,18 @@ def test_shell_points_hug_the_hull_surface(views):
     assert float(vol.median()) < 0.85
 
 
+def test_shell_thinner_than_a_pixel_keeps_the_boundary_pixels():
+    # 16x16 masks: one pixel is ~0.11 scene units at the sphere, so a 0.01 shell is unresolvable;
+    # it acts as half a pixel footprint instead of rejecting every candidate.
+    cams = orbit_cameras(12, 3.0, 16, 16, fov=0.9)
+    masks = [sphere_depth(c, RADIUS) > 0 for c in cams]
+    pts = visual_hull_points(cams, masks, 500, torch.Generator().manual_seed(1), shell=0.01)[0]
+    r = pts.norm(dim=-1)
+    assert pts.shape[0] == 500
+    # still a shell (about one pixel thick), not the volume (median radius ~0.79 there)
+    assert float(r.min()) > RADIUS - 0.3 and float(r.median()) > 0.88, (float(r.min()), float(r.median()))
+
+
 def test_shell_rejects_negative(views):
     cams, masks = views
     with pytest.raises(ValueError, match="shell"):

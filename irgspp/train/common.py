@@ -106,7 +106,9 @@ def visual_hull_points(
     cameras: C Cameras; masks: C [H,W] bool; images: optional C [H,W,3] for initial colours.
     shell: 0 = anywhere in the hull; > 0 = only within this distance (scene units) of the hull's
     surface, estimated per point as min over views of (pixel distance to the mask's background) ×
-    depth / focal length (the distance to that view's silhouette cone, to first order).
+    depth / focal length (the distance to that view's silhouette cone, to first order); the shell
+    is at least half a pixel footprint (depth / focal length / 2) of the view, since the masks
+    cannot resolve a thinner one.
     The search box is centred on the point closest to all optical axes, half size the smallest
     camera distance to it times tan(fov_x / 2); a point must fall inside at least half the images.
     Returns (points [n,3], colours [n,3]) on the masks' device.
@@ -145,7 +147,10 @@ def visual_hull_points(
             keep &= ~inside | in_mask
             n_in += inside.float()
             if edt is not None:
-                dist = edt[i].reshape(-1)[flat] * z.clamp(min=0) / min(cam.fx, cam.fy)
+                # Distance beyond the allowed shell in this view; the mask's half-pixel
+                # quantisation makes a shell thinner than half a pixel footprint unresolvable.
+                foot = z.clamp(min=0) / min(cam.fx, cam.fy)
+                dist = edt[i].reshape(-1)[flat] * foot - torch.clamp(0.5 * foot, min=shell)
                 near = torch.minimum(near, torch.where(inside, dist, torch.full_like(dist, math.inf)))
             if images is not None:
                 v = (inside & in_mask).float()
@@ -154,7 +159,7 @@ def visual_hull_points(
         # A point must be inside the image of at least half the views (else it is unconstrained).
         keep &= n_in >= 0.5 * len(cameras)
         if edt is not None:
-            keep &= near <= shell
+            keep &= near <= 0
         if images is not None:
             col = col / seen.clamp(min=1)[:, None]
         pts.append(cand[keep])
