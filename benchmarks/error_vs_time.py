@@ -82,10 +82,6 @@ def _sun_direction(env) -> torch.Tensor:
     return uv_to_dir(torch.tensor([(j + 0.5) / env.W, (i + 0.5) / env.H], dtype=torch.float64))
 
 
-def _subsets(gb: dict, sun: torch.Tensor) -> dict[str, torch.Tensor]:
-    return material_subsets(gb, sun)
-
-
 def main() -> None:
     p = parser(__doc__.splitlines()[0])
     p.add_argument("--pixels", type=int, default=None, help="P_emp: pixels of the empirical measurement")
@@ -182,7 +178,7 @@ def main() -> None:
                 )
             if (map_name, mat_name) == GOAL:
                 i16 = nrs.index(16)
-                for name, mask in _subsets(gb_all, _sun_direction(env)).items():
+                for name, mask in material_subsets(gb_all, _sun_direction(env)).items():
                     if int(mask.sum()) < 50:
                         continue
                     s_pt, s_lo, s_hi = bootstrap(rmse_ratio, [vm[i16], vs[i16]], mask=mask)
