@@ -543,3 +543,45 @@ def test_cuda_800x800_finite_and_adjoint():
     assert torch.isfinite(ax).all() and torch.isfinite(aty).all()
     lhs, rhs = (ax.double() * y.double()).sum(), (color.double() * aty.double()).sum()
     assert abs(lhs - rhs) <= 1e-5 * abs(lhs) + 1e-2, (lhs.item(), rhs.item())
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("channels", [1, 3, 5, 12, MAX_CHANNELS])
+def test_cuda_tiled_kernel_bitwise_equals_plain(channels):
+    # The shared-memory tiled a-trous kernel runs the same arithmetic as the plain one-thread-per-pixel
+    # kernel: outputs of every pass kind are identical bits (sizes not divisible by the 32x8 block,
+    # strides up to 2^6 > both sides, background pixels and a batch of two), and both match the CPU.
+    color, depth, normal = make_frame(2, 45, 70, channels)
+    color = torch.randn(2, 45, 70, channels, generator=torch.Generator().manual_seed(channels)).cuda()
+    g, s = denoise_guides(depth.cuda(), normal.cuda())
+    op, pick = torch.ops.irgspp.denoise_filter, torch.ops.irgspp.denoise_cuda_kernel
+    outs = {}
+    try:
+        for kernel in (1, 0):  # plain, tiled
+            pick(kernel)
+            outs[kernel] = [
+                op(color, g, s, 0, it, 0, 1.0, sz, 128.0, tr)
+                for it in (1, 3, 7)
+                for sz in (1.0, 0.3)
+                for tr in (False, True)
+            ]
+    finally:
+        pick(0)
+    for a, b in zip(outs[0], outs[1], strict=True):
+        assert torch.equal(a, b), (a - b).abs().max().item()
+    cpu = op(color.cpu(), g.cpu(), s.cpu(), 0, 7, 0, 1.0, 0.3, 128.0, True)
+    torch.testing.assert_close(outs[0][-1].cpu(), cpu, rtol=1e-4, atol=4e-5)  # float32, as the test above
+
+
+@pytest.mark.cuda
+def test_cuda_tiled_kernel_misaligned_guides_use_plain_path():
+    # Guide / slope views not 16 / 8-byte aligned run the plain kernel (same bits), not a bad load.
+    color, depth, normal = make_frame(1, 40, 50, 3)
+    g, s = denoise_guides(depth.cuda(), normal.cuda())
+    g_odd = torch.empty(g.numel() + 1, device="cuda")[1:].view_as(g).copy_(g)
+    s_odd = torch.empty(s.numel() + 1, device="cuda")[1:].view_as(s).copy_(s)
+    op = torch.ops.irgspp.denoise_filter
+    c = color.cuda()
+    assert torch.equal(
+        op(c, g_odd, s_odd, 0, 4, 0, 1.0, 1.0, 128.0, False), op(c, g, s, 0, 4, 0, 1.0, 1.0, 128.0, False)
+    )
