@@ -279,7 +279,10 @@ def denoise_layers(
         packed += [conf * ratio, conf]
         plans.append((ft, valid, conf))
     kw = _filter_kwargs(mode, iterations, radius, sigma_spatial, sigma_z, sigma_n, backend)
-    y = filter_radiance(torch.cat(packed, -1), guide, slope, **kw)
+    y = filter_radiance(packed[0] if len(packed) == 1 else torch.cat(packed, -1), guide, slope, **kw)
+    if len(layers) == 1 and plans[0] is None:
+        # One plain layer: the filter itself copies background pixels bit for bit.
+        return y if batched else y[0]
     out, total, c = None, None, 0
     for (x, _), plan in zip(layers, plans, strict=True):
         if plan is None:
