@@ -12,6 +12,15 @@ stage1:
   # but the normal MAE after stage 1 drops 16.4 -> 14.1 deg.
   init_shell: 0.02
   init_opacity: 0.5
+  # Rotations: the splats start randomly oriented (unnormalised quats of norm ~2) and Adam moves
+  # each quaternion component by at most lr per step, so at the 2DGS rate 1e-3 500 iterations turn
+  # a splat by at most ~15 deg: after stage 1 the splat normals were still 47 deg (median) off the
+  # GT surface's, as at the start. At 1e-2 they end 17 deg off. Demo (12 test views): normal MAE
+  # 14.08 -> 11.62 deg, NVS 28.73 -> 28.88 dB, relight 21.68/0.878 -> 21.50/0.881.
+  lr_quats: 0.01
+  # Normal consistency stays 0.05: on top of the rate above, 0.1 gives normal MAE 9.66 (NVS 28.57,
+  # relight 21.55/0.883) and 0.2 gives 7.87 (NVS 28.24, relight 21.55/0.882) -- each costs NVS PSNR
+  # (docs/pipeline.md, "Stage-1 normals in the short schedule").
   sh_degree: 1
   sh_increase_every: 250
   pbr_from: 100
