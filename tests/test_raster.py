@@ -22,8 +22,9 @@ def _as(scene, dtype):
     return {k: (v.to(dtype) if v is not None else None) for k, v in scene.items()}
 
 
-def _loss(out, seed):
-    """A random linear functional of every output map (+ means2d through its grad)."""
+def _loss(out, seed, pixel_weight=None):
+    """A random linear functional of every output map (+ means2d through its grad); pixel_weight
+    [C,H,W] (or None) multiplies each map's weights per pixel."""
     g = torch.Generator().manual_seed(seed)
     total = 0.0
     for name in MAPS:
@@ -31,17 +32,20 @@ def _loss(out, seed):
         if t is None:
             continue
         w = torch.randn(t.shape, generator=g).to(t)
+        if pixel_weight is not None:
+            pw = pixel_weight.to(t)
+            w = w * pw.reshape(*pw.shape, *([1] * (t.dim() - pw.dim())))
         total = total + (w * t).sum()
     return total
 
 
-def _run(scene, cams, backend, dtype, seed=0, **kw):
+def _run(scene, cams, backend, dtype, seed=0, pixel_weight=None, **kw):
     s = {
         k: (v.detach().clone().to(dtype).requires_grad_(True) if v is not None else None)
         for k, v in scene.items()
     }
     out = rasterize(**s, cameras=cams, backend=backend, **kw)
-    _loss(out, seed).backward()
+    _loss(out, seed, pixel_weight).backward()
     grads = {k: s[k].grad for k in PARAMS if s[k] is not None}
     grads["means2d"] = out.means2d.grad
     return out, grads
@@ -175,6 +179,31 @@ def _stiff_scene():
         "sh_coeffs": torch.randn(n, 4, 3, generator=g),
         "features": torch.rand(n, 2, generator=g),
     }, [cam]
+
+
+def in_plane_pixels(scene, cam, tol=1e-4):
+    """[H,W] bool: pixels whose centre ray lies in the plane of a splat whose plane contains the
+    camera centre (an exactly edge-on splat, seen as a line). There the ray-splat hit is 0/0 and
+    the result is decided by rounding: the CPU path's exactly cancelling products give no hit
+    (the low-pass value), CUDA's fused multiply-adds leave noise that can read as a faint hit."""
+    from irgspp.splat import quat_to_rotmat
+
+    n = quat_to_rotmat(scene["quats"].double())[..., :, 2]  # splat normals [N,3]
+    o = cam.center.double()
+    through = (n * (o - scene["means"].double())).sum(-1).abs() < tol
+    _, dirs = cam.generate_rays(cam.pixel_centers().double())
+    hit = torch.zeros(cam.height, cam.width, dtype=torch.bool)
+    for i in torch.nonzero(through).flatten().tolist():
+        hit |= (dirs @ n[i]).abs() < tol
+    return hit
+
+
+def test_in_plane_pixels_of_stiff_scene():
+    # The stiff scene's splat 0 (plane z = 0, camera at z = 0) is the one exactly edge-on splat:
+    # its plane holds the centre rays of pixel row 10 (y = 10.5 = cy) and of no other row.
+    scene, (cam,) = _stiff_scene()
+    m = in_plane_pixels(scene, cam)
+    assert m[10].all() and int(m.sum()) == cam.width
 
 
 @pytest.mark.parametrize("backend", ["native", "reference"])

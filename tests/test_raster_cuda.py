@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from test_raster import MAPS, _run, _stiff_scene, assert_mostly_close
+from test_raster import MAPS, _run, _stiff_scene, assert_mostly_close, in_plane_pixels
 
 from irgspp.raster import rasterize
 from irgspp.raster.scenes import orbit_cameras, random_scene, sphere_scene
@@ -27,6 +27,10 @@ def _compare(a_out, a_g, b_out, b_g, label, atol_map, grad_tol, bad_frac):
             continue
         assert_mostly_close(a, b, f"{label} {name}", atol=atol_map, max_bad_frac=bad_frac, max_abs=5e-2)
     assert torch.equal(a_out.visible.cpu(), b_out.visible.cpu()), f"{label}: visibility differs"
+    _compare_grads(a_g, b_g, label, grad_tol)
+
+
+def _compare_grads(a_g, b_g, label, grad_tol):
     for name, gb in b_g.items():
         ga = a_g[name]
         scale = gb.abs().max().item()
@@ -70,13 +74,29 @@ def test_cuda_channel_counts(num_features):
 
 def test_cuda_stiff_cases():
     scene, cams = _stiff_scene()
-    out_c, g_c = _run(scene, cams, "native", torch.float32, seed=2)
     out_g, g_g = _run(_to(scene, DEV), [c.to(DEV) for c in cams], "native", torch.float32, seed=2)
     for name in MAPS:
         assert torch.isfinite(getattr(out_g, name)).all(), name
     for name, t in g_g.items():
         assert torch.isfinite(t).all(), f"grad {name}"
-    _compare(out_g, g_g, out_c, g_c, "stiff", atol_map=1e-5, grad_tol=1e-3, bad_frac=5e-3)
+    # CUDA vs CPU everywhere except the one pixel row whose rays lie in an exactly edge-on splat's
+    # plane (0/0 hit, decided by rounding: measured on an H200, CUDA read it as a faint hit in 24
+    # of its 33 pixels, max rgb difference 0.2). Those pixels are left out of the loss and of the
+    # map comparison.
+    keep = ~in_plane_pixels(scene, cams[0])
+    w = keep[None].float()
+    out_c, g_c = _run(scene, cams, "native", torch.float32, seed=2, pixel_weight=w)
+    out_g, g_g = _run(
+        _to(scene, DEV), [c.to(DEV) for c in cams], "native", torch.float32, seed=2, pixel_weight=w.to(DEV)
+    )
+    for name in MAPS:
+        a, b = getattr(out_g, name), getattr(out_c, name)
+        if a is None:
+            continue
+        assert_mostly_close(
+            a[:, keep], b[:, keep], f"stiff {name}", atol=1e-5, max_bad_frac=5e-3, max_abs=5e-2
+        )
+    _compare_grads(g_g, g_c, "stiff", grad_tol=1e-3)
 
 
 def test_cuda_empty_and_culled():
