@@ -5,8 +5,7 @@ guides; a-trous with demodulation and a specular input; wide window (sigma 2, 13
 forward + backward (transposed filter); the relighting renderer's default ("split": three
 demodulated layers packed into one 12-channel cascade, 3 and 4 passes — the depth
 default_denoise_iterations picks at 400-800 px), as the bare op and through denoise_layers. The input
-frame is the tests' G-buffer factory. On CUDA, *_plain_kernel rows rerun four variants with the plain
-one-thread-per-pixel kernel instead of the shared-memory tiled one (same bits, for comparison).
+frame is the tests' G-buffer factory.
   python benchmarks/bench_denoise.py --out benchmarks/results/bench_denoise.json
   python benchmarks/bench_denoise.py --quick --device cpu
 """
@@ -60,21 +59,6 @@ def main() -> None:
         "split12ch_atrous4_op_only": lambda: op(c12, guide, slope, 0, 4, 0, 1.0, 1.0, 128.0, False),
         "split_layers_atrous4": lambda: denoise_layers(layers, depth, normal, iterations=4),
     }
-    if dev.type == "cuda":  # the plain (untiled) CUDA kernel on the same inputs, for comparison
-        pick = torch.ops.irgspp.denoise_cuda_kernel
-
-        def plain(fn):
-            def run():
-                pick(1)
-                try:
-                    return fn()
-                finally:
-                    pick(0)
-
-            return run
-
-        for name in ("atrous5_op_only", "atrous5", "atrous5_fwd_bwd", "split12ch_atrous4_op_only"):
-            variants[name + "_plain_kernel"] = plain(variants[name])
     repeat = 3 if args.quick else 50
     rows = []
     for name, fn in variants.items():

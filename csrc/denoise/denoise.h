@@ -25,12 +25,6 @@ void denoise_guides_cuda(const float* depth, const float* normal, const uint8_t*
                          int64_t B, int H, int W, void* stream);
 void denoise_pass_cuda(const BilateralPass& P, int kind, const float* guide, const float* slope, const float* in,
                        float* out, int C, int64_t B, int H, int W, void* stream);
-// Which CUDA kernel runs a-trous passes: the shared-memory tiled one (default) or the plain one
-// (one thread per pixel, taps through L1/L2; also used for the wide window and for guide/slope
-// buffers not 16/8-byte aligned). Both compute the same bits; the switch exists to compare them.
-enum DenoiseCudaKernel : int { DENOISE_CUDA_TILED = 0, DENOISE_CUDA_PLAIN = 1 };
-// Sets the kernel (other values are ignored) and returns the previous one.
-int denoise_set_cuda_kernel(int kernel);
 #endif
 
 }  // namespace irgspp

@@ -180,11 +180,6 @@ TORCH_LIBRARY_IMPL(irgspp, CPU, m) {
   m.impl("denoise_filter", &denoise_filter_cpu_impl);
 }
 #ifdef IRGSPP_WITH_CUDA
-int64_t denoise_cuda_kernel_op(int64_t kernel) { return denoise_set_cuda_kernel(static_cast<int>(kernel)); }
-TORCH_LIBRARY_FRAGMENT(irgspp, m) {
-  // 0 = tiled (default), 1 = plain; returns the previous choice (tests and benchmarks compare them).
-  m.def("denoise_cuda_kernel(int kernel) -> int", &denoise_cuda_kernel_op);
-}
 TORCH_LIBRARY_IMPL(irgspp, CUDA, m) {
   m.impl("denoise_guides", &denoise_guides_cuda_impl);
   m.impl("denoise_filter", &denoise_filter_cuda_impl);

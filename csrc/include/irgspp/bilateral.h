@@ -147,9 +147,9 @@ constexpr int DENOISE_MAX_CHANNELS = 16;
 #endif
 
 // Where a pass reads its taps from. The pass functions below are written once against this
-// interface (index of a pixel, its depth, unit normal, slope and colour row) so the CPU, the plain
-// CUDA kernel (global memory) and the tiled CUDA kernel (a shared-memory tile) run the same
-// arithmetic in the same order and agree bitwise. Pixel coordinates passed to index() are always
+// interface (index of a pixel, its depth, unit normal, slope and colour row); the CPU and CUDA
+// kernels read global memory through DenoiseGlobalTaps, and another tap source (e.g. a staged tile)
+// would run the same arithmetic in the same order. Pixel coordinates passed to index() are always
 // inside the image.
 struct DenoiseGlobalTaps {
   const float* guide;
