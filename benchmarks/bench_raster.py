@@ -7,7 +7,8 @@ normal-from-depth; we add our depth_to_normal to match). Reports forward and for
 milliseconds and peak CUDA memory, and compares outputs where both define them the same way (RGB,
 alpha: identical definitions; depth and normal are reported for information: gsplat's expected
 depth uses each splat's centre depth, ours the per-pixel hit depth as 2DGS; normals compared as
-alpha·normal against gsplat's unnormalised world normals).
+alpha·normal against gsplat's unnormalised world normals). Differences are also reported with every
+opacity clamped to 0.98, where the two alpha clamps (0.99 ours, 0.999 gsplat) never apply.
 
     python benchmarks/bench_raster.py --out benchmarks/results/bench_raster.json
     python benchmarks/bench_raster.py --quick --device cpu
@@ -109,7 +110,12 @@ def gsplat_fn(gs_raster, scene, cams, weights, backward: bool):
 
 def _diff(a, b):
     d = (a - b).abs()
-    return {"max": float(d.max()), "mean": float(d.mean())}
+    return {
+        "max": float(d.max()),
+        "mean": float(d.mean()),
+        "p99.9": float(torch.quantile(d.flatten()[:: max(1, d.numel() // 4_000_000)].float(), 0.999)),
+        "frac_gt_1e-4": float((d > 1e-4).float().mean()),
+    }
 
 
 def main() -> None:
@@ -181,6 +187,19 @@ def main() -> None:
                     "normal_absdiff_info": _diff(out.normal * out.alpha, normals),
                 }
             )
+            # The same with every opacity <= 0.98, so neither alpha clamp (0.99 here as in IRGS,
+            # 0.999 in gsplat) ever applies: what remains are the other definitional differences
+            # (gsplat skips a splat where the homogeneous hit has z == 0 and evaluates every splat
+            # on every pixel of its tiles; we fall back to the low-pass there and cut at each
+            # splat's alpha >= 1/255 rectangle).
+            low = dict(scene, opacities=scene["opacities"].clamp(max=0.98))
+            with torch.no_grad():
+                out_l = ours_fn(low, cams, weights, False)()
+                colors_l, alphas_l, _ = gsplat_fn(gs_raster, low, cams, weights, False)()
+            comparisons[-1]["opacity_le_0.98"] = {
+                "rgb_absdiff": _diff(out_l.rgb, colors_l[..., :3]),
+                "alpha_absdiff": _diff(out_l.alpha, alphas_l),
+            }
             print(f"[bench_raster] gsplat N={n}: {grow}\n  compare {comparisons[-1]}", flush=True)
         except Exception as e:  # pragma: no cover - keep our numbers if gsplat breaks
             gs_note += f"; gsplat failed at N={n}: {type(e).__name__}: {e}"
