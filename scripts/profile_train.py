@@ -1,0 +1,212 @@
+#!/usr/bin/env python3
+"""Where a training iteration's time goes: torch.profiler over stage-1 and stage-2 iterations.
+
+Builds the trainers from a config and scene exactly as train.py does (stage 2 starts from the
+stage-1 state after the stage-1 iterations run here, so no checkpoint is needed), runs warm-up
+iterations, then profiles a few and prints, per stage: wall ms per iteration, kernel launches
+(CUDA) or aten ops (CPU) per iteration, the operators with the largest self time (device time on
+CUDA, CPU time otherwise), and the dispatched aten ops of one iteration counted per irgspp source
+line (where launch overhead comes from). Writes <out>/profile_train.json and a .md table.
+
+    python scripts/profile_train.py --device cuda --config configs/full_gpu.yaml
+    python scripts/profile_train.py --device cpu --config configs/demo_cpu.yaml --warmup 3 --iters 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+
+def _sync(dev) -> None:
+    import torch
+
+    if dev.type == "cuda":
+        torch.cuda.synchronize(dev)
+
+
+def _op_sites(step, top: int) -> tuple[int, list[dict]]:
+    """Aten ops one call of step() dispatches (forward and autograd backward; on a GPU about one
+    kernel launch each), counted per innermost irgspp source line."""
+    import collections
+    import traceback
+
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    pkg = os.path.join(ROOT, "irgspp") + os.sep
+
+    class _Count(TorchDispatchMode):
+        def __init__(self):
+            super().__init__()
+            self.sites: collections.Counter = collections.Counter()
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            site = "(outside irgspp)"
+            for fr in reversed(traceback.extract_stack(limit=48)):
+                if fr.filename.startswith(pkg):
+                    site = f"{os.path.relpath(fr.filename, ROOT)}:{fr.lineno} {fr.name}"
+                    break
+            self.sites[site] += 1
+            return func(*args, **(kwargs or {}))
+
+    mode = _Count()
+    with mode:
+        step()
+    total = sum(mode.sites.values())
+    return total, [{"site": k, "ops": v} for k, v in mode.sites.most_common(top)]
+
+
+def _profile_stage(name: str, step, dev, warmup: int, iters: int, top: int) -> dict:
+    import torch
+    from torch.profiler import ProfilerActivity, profile
+
+    for _ in range(warmup):
+        step()
+    _sync(dev)
+    t0 = time.perf_counter()
+    for _ in range(iters):
+        step()
+    _sync(dev)
+    wall_ms = (time.perf_counter() - t0) * 1e3 / iters
+    acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if dev.type == "cuda" else [])
+    with profile(activities=acts) as prof:
+        for _ in range(iters):
+            step()
+        _sync(dev)
+    events = prof.key_averages()
+    on_gpu = dev.type == "cuda"
+
+    def self_us(e) -> float:
+        return float(e.self_device_time_total if on_gpu else e.self_cpu_time_total)
+
+    rows = sorted((e for e in events if self_us(e) > 0), key=self_us, reverse=True)
+    total_us = sum(self_us(e) for e in rows)
+    if on_gpu:
+        # Device-side events are the kernels and copies: count them per iteration.
+        launches = sum(e.count for e in events if e.device_type == torch.autograd.DeviceType.CUDA)
+    else:
+        launches = sum(e.count for e in events if e.key.startswith("aten::"))
+    table = [
+        {
+            "op": e.key[:80],
+            "calls_per_iter": e.count / iters,
+            "self_ms_per_iter": self_us(e) / 1e3 / iters,
+            "share": self_us(e) / total_us if total_us else 0.0,
+        }
+        for e in rows[:top]
+    ]
+    n_ops, sites = _op_sites(step, top)
+    res = {
+        "stage": name,
+        "dispatched_ops_per_iter": n_ops,
+        "op_sites": sites,
+        "wall_ms_per_iter": wall_ms,
+        "self_ms_per_iter": total_us / 1e3 / iters,
+        "launches_per_iter" if on_gpu else "aten_ops_per_iter": launches / iters,
+        "top": table,
+    }
+    print(
+        f"\n== {name}: {wall_ms:.2f} ms/iteration wall, {total_us / 1e3 / iters:.2f} ms self "
+        f"({'device' if on_gpu else 'CPU'}), {launches / iters:.0f} "
+        f"{'kernels' if on_gpu else 'aten ops'} per iteration"
+    )
+    for r in table:
+        ms, pct, calls = r["self_ms_per_iter"], 100 * r["share"], r["calls_per_iter"]
+        print(f"  {ms:8.3f} ms {pct:5.1f}%  x{calls:7.1f}  {r['op']}")
+    print(f"  {n_ops} dispatched aten ops per iteration; by source line:")
+    for r in sites:
+        print(f"  {r['ops']:6d}  {r['site']}")
+    return res
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--config", default=os.path.join(ROOT, "configs", "demo_cpu.yaml"))
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--scene", default=None, help="scene folder (default: the config's data.path)")
+    ap.add_argument(
+        "--stage1-iters",
+        type=int,
+        default=300,
+        help="stage-1 iterations before profiling (splat count and schedule as in training)",
+    )
+    ap.add_argument("--warmup", type=int, default=5)
+    ap.add_argument("--iters", type=int, default=5)
+    ap.add_argument("--top", type=int, default=25)
+    ap.add_argument("--out", default=os.path.join(ROOT, "out", "profile"))
+    ap.add_argument("overrides", nargs="*", help="key=value config overrides")
+    a = ap.parse_args()
+
+    import torch
+
+    from irgspp.config import load_config, to_dict
+    from irgspp.gaussians import Gaussians2D
+    from irgspp.train.common import LearnedEnv, load_train_data
+    from irgspp.train.config import TrainConfig
+    from irgspp.train.stage1 import Stage1Trainer
+    from irgspp.train.stage2 import Stage2Trainer
+
+    if a.warmup < 0 or a.iters < 1 or a.stage1_iters < 0:
+        raise SystemExit("--warmup >= 0, --iters >= 1 and --stage1-iters >= 0 are required")
+    dev = torch.device(a.device)
+    overrides = list(a.overrides) + ([f"data.path={a.scene}"] if a.scene else [])
+    cfg = load_config(TrainConfig, a.config, overrides)
+    torch.manual_seed(cfg.seed)
+    data = load_train_data(cfg.data, dev)
+    tr1 = Stage1Trainer(cfg.stage1, data, seed=cfg.seed)
+    t0 = time.perf_counter()
+    for _ in range(a.stage1_iters):
+        tr1.step()
+    _sync(dev)
+    print(f"stage 1: {a.stage1_iters} iterations in {time.perf_counter() - t0:.1f} s, {tr1.g.num} splats")
+    results = {
+        "config": os.path.relpath(a.config, ROOT),
+        "overrides": overrides,
+        "device": str(dev),
+        "splats": tr1.g.num,
+        "stage1_iterations_before": a.stage1_iters,
+    }
+    if dev.type == "cuda":
+        results["card"] = torch.cuda.get_device_name(dev)
+    results["stage1"] = _profile_stage("stage 1", tr1.step, dev, a.warmup, a.iters, a.top)
+    # Stage 2 from the stage-1 state, built as train.py builds it from a checkpoint.
+    st = {k: v.detach().clone() for k, v in tr1.state_dict()["state"].items() if torch.is_tensor(v)}
+    g = Gaussians2D(**{k[2:]: v.to(dev) for k, v in st.items() if k.startswith("g.")})
+    env1 = LearnedEnv(st["env.raw"].to(dev))
+    tr2 = Stage2Trainer(cfg.stage2, data, g, env1, tr1.extent, seed=cfg.seed)
+    results["stage2"] = _profile_stage("stage 2", tr2.step, dev, a.warmup, a.iters, a.top)
+    results["resolved_config"] = {"stage1": to_dict(cfg.stage1), "stage2": to_dict(cfg.stage2)}
+
+    os.makedirs(a.out, exist_ok=True)
+    with open(os.path.join(a.out, "profile_train.json"), "w") as f:
+        json.dump(results, f, indent=1)
+    with open(os.path.join(a.out, "profile_train.md"), "w") as f:
+        f.write(f"# Training iteration profile ({results.get('card', dev)})\n\n")
+        f.write(f"`{' '.join(sys.argv)}`; {results['splats']} splats\n")
+        for key in ("stage1", "stage2"):
+            r = results[key]
+            f.write(f"\n## {r['stage']}: {r['wall_ms_per_iter']:.2f} ms per iteration (wall)\n\n")
+            f.write("| self ms / iteration | share | calls / iteration | operator |\n|---|---|---|---|\n")
+            for row in r["top"]:
+                f.write(
+                    f"| {row['self_ms_per_iter']:.3f} | {100 * row['share']:.1f}% | "
+                    f"{row['calls_per_iter']:.1f} | `{row['op']}` |\n"
+                )
+            f.write(
+                f"\n{r['dispatched_ops_per_iter']} dispatched aten ops per iteration, by source line:\n\n"
+            )
+            f.write("| ops | source |\n|---|---|\n")
+            for row in r["op_sites"]:
+                f.write(f"| {row['ops']} | `{row['site']}` |\n")
+    print(f"\nwrote {a.out}/profile_train.{{json,md}}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
