@@ -131,3 +131,25 @@ def test_densify_respects_budget_without_holes(data):
     assert tr.g.num == 200
     tr.step()
     assert tr.g.num == 210
+
+
+def test_stage1_init_orient(data):
+    from irgspp.splat import quat_to_rotmat
+    from irgspp.train.common import visual_hull_normals
+    from irgspp.train.stage1 import Stage1Trainer
+
+    hull = Stage1Trainer(_s1(init_orient="hull"), data, seed=3)
+    again = Stage1Trainer(_s1(init_orient="hull"), data, seed=3)
+    rnd = Stage1Trainer(_s1(init_orient="random"), data, seed=3)
+    # Deterministic given the seed (to float rounding: two constructions in one process already
+    # give centres differing by ~1e-8, with either orientation).
+    torch.testing.assert_close(hull.g.quats, again.g.quats, rtol=0, atol=1e-5)
+    torch.testing.assert_close(hull.g.means, rnd.g.means, rtol=0, atol=1e-6)  # same centres
+    n_hull = quat_to_rotmat(hull.g.quats.detach())[:, :, 2]
+    ref, ok = visual_hull_normals(data.train_cams, data.train_mask, hull.g.means.detach())
+    assert float(ok.float().mean()) > 0.99
+    cos = (n_hull * ref).sum(-1)[ok]
+    assert float(cos.min()) > 1 - 1e-4, float(cos.min())
+    # A random start agrees with the hull normal only by chance.
+    cos_rnd = (quat_to_rotmat(rnd.g.quats.detach())[:, :, 2] * ref).sum(-1).abs()
+    assert float(cos_rnd.mean()) < 0.7

@@ -1,4 +1,5 @@
-"""Stage-1 initialisation: visual-hull volume vs shell init and the first-surface depth they give.
+"""Stage-1 initialisation: visual-hull volume vs shell init and the first-surface depth they give;
+splat orientations along the hull's normals.
 
 The demo's stage-1 surface sat ~0.055 behind the GT surface because splat centres filled the whole
 visual hull: a ray's first splat lies about a mean free path behind the surface, and a short
@@ -12,7 +13,8 @@ from _mesh_factories import orbit_cameras, sphere_depth
 
 from irgspp.gaussians import Gaussians2D
 from irgspp.raster import rasterize
-from irgspp.train.common import scene_extent, visual_hull_points
+from irgspp.splat import quat_to_rotmat
+from irgspp.train.common import random_quats_about, scene_extent, visual_hull_normals, visual_hull_points
 from irgspp.train.config import Stage1Config
 from irgspp.train.stage1 import INIT_SCALE_FACTOR
 
@@ -95,3 +97,71 @@ def test_volume_init_starts_a_mean_free_path_behind_shell_init_on_the_surface(vi
     assert vol > 0.15
     assert -0.02 < shell < 0.06
     assert vol > 4 * shell
+
+
+# ---- initial orientation along the visual hull (stage1.init_orient) ----------------------------
+
+
+def _angles_to_sphere_normal(pts, quats):
+    """Degrees between each splat's normal (rotation's third column) and the sphere's radial
+    direction, sign-free (splats are two-sided)."""
+    n = quat_to_rotmat(quats)[:, :, 2]
+    radial = pts / pts.norm(dim=-1, keepdim=True)
+    return torch.rad2deg(torch.acos((n * radial).sum(-1).abs().clamp(max=1.0)))
+
+
+@pytest.mark.parametrize("res,n_views,shell", [(64, 24, 0.05), (64, 24, 0.0), (32, 12, 0.05), (16, 8, 0.05)])
+def test_hull_normals_follow_the_sphere(res, n_views, shell):
+    cams = orbit_cameras(n_views, 3.0, res, res, fov=0.9)
+    masks = [sphere_depth(c, RADIUS) > 0 for c in cams]
+    pts = visual_hull_points(cams, masks, 2000, torch.Generator().manual_seed(0), shell=shell)[0]
+    normals, ok = visual_hull_normals(cams, masks, pts)
+    quats = random_quats_about(normals, torch.Generator().manual_seed(1))
+    ang = _angles_to_sphere_normal(pts, quats)
+    rnd = _angles_to_sphere_normal(
+        pts, torch.randn(pts.shape[0], 4, generator=torch.Generator().manual_seed(2))
+    )
+    # Outward: the normal points away from the centre, not merely along the radial line.
+    outward = float(((normals * pts).sum(-1) > 0).float().mean())
+    frac, frac_rnd = float((ang < 15).float().mean()), float((rnd < 15).float().mean())
+    print(
+        f"{res}px {n_views} views shell {shell}: median {float(ang.median()):.2f} deg, "
+        f"< 15 deg {frac:.3f} (random {frac_rnd:.3f}), outward {outward:.3f}"
+    )
+    # Measured: median 2.4-5.7 deg, >= 92% within 15 deg (16 px, 8 views: the hull is a coarse
+    # polyhedron there); a random start has ~3% within 15 deg (1 - cos 15).
+    assert bool(ok.all())
+    assert frac > 0.9 and float(ang.median()) < 8.0
+    assert frac_rnd < 0.1
+    assert outward > 0.99
+
+
+def test_random_quats_about_spins_the_tangents_and_keeps_the_normal():
+    g = torch.Generator().manual_seed(0)
+    n = torch.randn(500, 3, generator=g)
+    n = n / n.norm(dim=-1, keepdim=True)
+    n[0] = torch.tensor([0.0, 0.0, -1.0])  # antipodal to +z: the shortest arc is a half-turn
+    n[1] = torch.tensor([0.0, 0.0, 1.0])
+    q = random_quats_about(n, torch.Generator().manual_seed(1))
+    r = quat_to_rotmat(q)
+    torch.testing.assert_close(r[:, :, 2], n, atol=1e-5, rtol=0)
+    torch.testing.assert_close(q.norm(dim=-1), torch.ones(500), atol=1e-5, rtol=0)
+    # The in-plane turn is random: same normal, different tangents.
+    same = random_quats_about(n[1:2].expand(200, 3), torch.Generator().manual_seed(2))
+    t_u = quat_to_rotmat(same)[:, :, 0]
+    assert float(t_u[:, 0].std()) > 0.5 and float(t_u[:, 1].std()) > 0.5
+    # Deterministic given the generator.
+    torch.testing.assert_close(q, random_quats_about(n, torch.Generator().manual_seed(1)))
+
+
+def test_hull_normals_unconstrained_points_and_bad_input():
+    cams = orbit_cameras(4, 3.0, 16, 16, fov=0.9)
+    full = [torch.ones(16, 16, dtype=torch.bool) for _ in cams]  # no silhouette anywhere
+    normals, ok = visual_hull_normals(cams, full, torch.zeros(5, 3))
+    assert not bool(ok.any()) and bool((normals == 0).all())
+    with pytest.raises(ValueError, match="points"):
+        visual_hull_normals(cams, full, torch.zeros(5, 2))
+    with pytest.raises(ValueError, match="cameras, masks"):
+        visual_hull_normals(cams, full[:2], torch.zeros(5, 3))
+    with pytest.raises(ValueError, match="init_orient"):
+        Stage1Config(init_orient="sphere")

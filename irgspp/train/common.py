@@ -3,6 +3,8 @@
 - ``TrainData``: the training / test views of a Scene as tensors on one device (photos composited
   on the config's background, masks), loaded once.
 - ``visual_hull_points``: initial splat centres inside the visual hull of the training masks.
+- ``visual_hull_normals``: outward normals of that hull's surface near given points (initial
+  splat orientations).
 - ``LearnedEnv``: a lat-long environment map stored as log-radiance (positive by construction).
 - ``render_gbuffer``: one rasterization pass returning the maps every stage uses.
 """
@@ -25,6 +27,8 @@ __all__ = [
     "TrainData",
     "load_train_data",
     "visual_hull_points",
+    "visual_hull_normals",
+    "random_quats_about",
     "LearnedEnv",
     "GBuffer",
     "render_gbuffer",
@@ -37,6 +41,18 @@ METALLIC_OFF_LOGIT = -20.0
 # Visual-hull sampling: candidate batches drawn before giving up on reaching init_points.
 _HULL_MAX_ROUNDS = 50
 _HULL_BATCH = 50_000
+# Hull normals: the signed silhouette distance of each mask is blurred by a Gaussian of this sigma
+# (pixels) so that its gradient turns smoothly along the pixel staircase of a low-res silhouette.
+# Hull normals: soft-min temperature over views, in units of the point's mean pixel footprint; near
+# a hull edge the nearest silhouette cones of two views are blended instead of jumping between them.
+# Both measured on the demo's 6000 shell-init splats vs the nearest GT face normal (median angle):
+# blur 0.5 / 1 / 2 / 3 px at soft-min 0.5: 4.5 / 3.9 / 4.1 / 5.1 deg; soft-min 0.05 / 0.15 / 0.3 /
+# 0.5 / 2 / 8 at blur 1: 4.6 / 3.7 / 3.6 / 3.9 / 6.2 / 9.5 deg (a wide soft-min blends in cones
+# that are not the nearest; a hard min follows the staircase of one view).
+_HULL_NORMAL_BLUR_PX = 1.0
+_HULL_NORMAL_SOFTMIN_PX = 0.3
+# Points per chunk in visual_hull_normals: it holds C x chunk distances and gradients (C views).
+_HULL_NORMAL_CHUNK = 16_384
 
 
 @dataclass
@@ -175,6 +191,136 @@ def visual_hull_points(
     p = torch.cat(pts)[:n]
     q = torch.cat(cols)[:n].clamp(0, 1)
     return p, q
+
+
+def visual_hull_normals(cameras: list[Camera], masks: list[Tensor], points: Tensor) -> tuple[Tensor, Tensor]:
+    """Outward unit normals of the visual hull's surface near ``points``.
+
+    cameras: C Cameras; masks: C [H,W] bool; points: [N,3] float (typically visual_hull_points).
+    The hull's signed distance is estimated as in visual_hull_points' shell, smoothly: per view,
+    the signed pixel distance to the mask's boundary (+ inside, - outside; a Gaussian blur of
+    _HULL_NORMAL_BLUR_PX), bilinearly sampled at the projection and times depth / focal length
+    (the distance to that view's silhouette cone, to first order); over the views a soft-min of
+    temperature _HULL_NORMAL_SOFTMIN_PX pixel footprints. The normal is minus its gradient, i.e.
+    the direction away from the nearest hull-surface point. Why this and not the alternatives,
+    measured on the demo's 6000 shell-init splats against the nearest GT face normal (median):
+    3.6 deg here; PCA of the k nearest shell points 16.0 / 7.9 / 4.9 deg at k = 8 / 16 / 32 (the
+    shell is several splat spacings thick, the sign is left open, it needs a k-NN search and means
+    nothing for a volume init, where this still gives 4.3 deg); random rotations 60 deg. A blurred
+    occupancy's gradient would vanish deeper inside the hull than the blur.
+    Views that do not see a point, and masks without background, do not constrain it.
+    Returns (normals [N,3] float32, valid [N] bool): valid is False where no view constrains the
+    point (normal 0 there). Deterministic; follows the device of ``points``.
+    """
+    if not isinstance(points, Tensor) or points.dim() != 2 or points.shape[1] != 3:
+        got = list(points.shape) if isinstance(points, Tensor) else type(points).__name__
+        raise ValueError(f"points: expected a [N,3] tensor, got {got}")
+    if len(cameras) != len(masks) or not cameras:
+        raise ValueError(
+            f"cameras, masks: expected equal non-zero counts, got {len(cameras)} and {len(masks)}"
+        )
+    dev = points.device
+    sdf = _signed_mask_distance(masks, _HULL_NORMAL_BLUR_PX)
+    n = points.shape[0]
+    normals = torch.zeros(n, 3, device=dev, dtype=torch.float32)
+    valid = torch.zeros(n, dtype=torch.bool, device=dev)
+    for s in range(0, n, _HULL_NORMAL_CHUNK):
+        p = points[s : s + _HULL_NORMAL_CHUNK].detach().to(torch.float32)
+        m = p.shape[0]
+        vals, grads, foots = [], [], []
+        for cam, d_img in zip(cameras, sdf, strict=True):
+            if d_img is None:
+                continue
+            q = p.clone().requires_grad_(True)
+            with torch.enable_grad():
+                pix, z = cam.project(q)
+                foot = z / min(cam.fx, cam.fy)
+                grid = torch.stack([2 * pix[:, 0] / cam.width - 1, 2 * pix[:, 1] / cam.height - 1], -1)
+                d_px = torch.nn.functional.grid_sample(
+                    d_img[None, None], grid[None, None], padding_mode="border", align_corners=False
+                )[0, 0, 0]
+                d = d_px * foot
+                (g,) = torch.autograd.grad(d.sum(), q)
+            seen = (z > 0) & (pix[:, 0] >= 0) & (pix[:, 0] <= cam.width) & (pix[:, 1] >= 0)
+            seen &= pix[:, 1] <= cam.height
+            vals.append(torch.where(seen, d.detach(), torch.full_like(d, math.inf)))
+            grads.append(g)
+            foots.append(torch.where(seen, foot.detach(), torch.zeros_like(foot)))
+        if not vals:
+            continue
+        vals_t, foots_t = torch.stack(vals), torch.stack(foots)  # [C', m]
+        seen_t = torch.isfinite(vals_t)
+        tau = _HULL_NORMAL_SOFTMIN_PX * foots_t.sum(0) / seen_t.sum(0).clamp(min=1)
+        e = -vals_t / tau.clamp(min=torch.finfo(torch.float32).tiny)
+        e = e - torch.where(seen_t, e, torch.full_like(e, -math.inf)).amax(0).clamp(min=-3e38)
+        w = torch.where(seen_t, torch.exp(e), torch.zeros_like(e))
+        wsum = w.sum(0)
+        gsum = (w[..., None] * torch.stack(grads)).sum(0)
+        grad = gsum / wsum.clamp(min=torch.finfo(torch.float32).tiny)[:, None]
+        length = grad.norm(dim=-1)
+        ok = (wsum > 0) & (length > 0)
+        normals[s : s + m] = torch.where(ok[:, None], -grad / length.clamp(min=1e-30)[:, None], 0.0)
+        valid[s : s + m] = ok
+    return normals, valid
+
+
+def random_quats_about(normals: Tensor, generator: torch.Generator) -> Tensor:
+    """Unit quaternions (w, x, y, z) [N,4] whose rotation maps +z (a splat's normal, irgspp.splat)
+    onto the unit ``normals`` [N,3], with a uniformly random turn about it (the tangent axes).
+
+    Random numbers come from ``generator`` (a CPU generator) and follow the device of ``normals``.
+    """
+    if normals.dim() != 2 or normals.shape[1] != 3:
+        raise ValueError(f"normals: expected [N,3], got {list(normals.shape)}")
+    dev = normals.device
+    nrm = safe_normalize(normals.to(torch.float32))
+    # Shortest arc z -> n: q = (1 + n.z, z x n) normalised; n = -z takes a half-turn about x.
+    w = 1.0 + nrm[:, 2]
+    arc = torch.stack([w, -nrm[:, 1], nrm[:, 0], torch.zeros_like(w)], -1)
+    flip = w < 1e-6
+    arc = torch.where(flip[:, None], torch.tensor([0.0, 1.0, 0.0, 0.0], device=dev), arc)
+    arc = safe_normalize(arc)
+    half = torch.rand(nrm.shape[0], generator=generator, device="cpu").to(dev) * math.pi
+    spin = torch.stack([torch.cos(half), torch.zeros_like(half), torch.zeros_like(half), torch.sin(half)], -1)
+    # Hamilton product arc * spin: R(arc) R(spin), so the spin turns the tangents about +z first.
+    a0, a1, a2, a3 = arc.unbind(-1)
+    b0, b1, b2, b3 = spin.unbind(-1)
+    return torch.stack(
+        [
+            a0 * b0 - a1 * b1 - a2 * b2 - a3 * b3,
+            a0 * b1 + a1 * b0 + a2 * b3 - a3 * b2,
+            a0 * b2 - a1 * b3 + a2 * b0 + a3 * b1,
+            a0 * b3 + a1 * b2 - a2 * b1 + a3 * b0,
+        ],
+        -1,
+    )
+
+
+def _signed_mask_distance(masks: list[Tensor], blur_px: float) -> list[Tensor | None]:
+    """Per mask [H,W] bool: float32 [H,W] signed distance (pixels) of each pixel centre to the
+    mask's boundary (+ inside, - outside), Gaussian-blurred by ``blur_px``; None for a mask without
+    background (it constrains nothing) or without foreground."""
+    from scipy.ndimage import distance_transform_edt
+
+    r = max(1, int(math.ceil(3 * blur_px)))
+    x = torch.arange(-r, r + 1, dtype=torch.float32)
+    k = torch.exp(-0.5 * (x / blur_px) ** 2)
+    k = k / k.sum()
+    out: list[Tensor | None] = []
+    for m in masks:
+        mn = m.detach().cpu().numpy()
+        if mn.all() or not mn.any():
+            out.append(None)
+            continue
+        # Boundary halfway between pixel centres: inside +(edt - 1/2), outside -(edt - 1/2).
+        d = distance_transform_edt(mn) - distance_transform_edt(~mn)
+        d = torch.from_numpy(d).float()
+        d = torch.where(d > 0, d - 0.5, d + 0.5)
+        img = torch.nn.functional.pad(d[None, None], (r, r, r, r), mode="replicate")
+        img = torch.nn.functional.conv2d(img, k.view(1, 1, 1, -1))
+        img = torch.nn.functional.conv2d(img, k.view(1, 1, -1, 1))
+        out.append(img[0, 0].contiguous().to(m.device))
+    return out
 
 
 def _mask_edt(masks: list[Tensor]) -> list[Tensor]:

@@ -59,6 +59,9 @@ class Stage1Config:
     # > 0: initial centres only within this fraction of the scene extent of the visual hull's
     # surface (a shell), instead of anywhere inside the hull (0, 3DGS-style volume init).
     init_shell: float = 0.0
+    # Initial splat orientation: "hull" = normal along the visual hull's outward normal at the
+    # centre (random turn about it), "random" = uniformly random rotations (3DGS/2DGS).
+    init_orient: Literal["hull", "random"] = "hull"
     sh_degree: int = 3
     # One more SH degree every this many iterations (3DGS schedule), up to sh_degree.
     sh_increase_every: int = 1000
@@ -109,6 +112,8 @@ class Stage1Config:
             raise ValueError(f"stage1.sh_degree must be 0..3, got {self.sh_degree}")
         if self.init_shell < 0:
             raise ValueError(f"stage1.init_shell must be >= 0, got {self.init_shell}")
+        if self.init_orient not in ("hull", "random"):
+            raise ValueError(f"stage1.init_orient must be 'hull' or 'random', got {self.init_orient!r}")
         if self.init_points < 1:
             raise ValueError(f"stage1.init_points must be >= 1, got {self.init_points}")
         if self.env_width != 2 * self.env_height:

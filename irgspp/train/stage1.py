@@ -14,7 +14,8 @@ norm of each splat's screen-space gradient (``RasterOutput.means2d.grad``, in ND
 averaged over the views that saw it; above ``densify_grad`` small splats are cloned and large ones
 split in two; transparent ones are pruned; opacities are reset periodically.
 
-Initialisation: splat centres in the visual hull with the photos' colours; the learned env starts
+Initialisation: splat centres in the visual hull with the photos' colours, each splat's normal
+along the hull's outward normal (``init_orient``, ``visual_hull_normals``) or random; the learned env starts
 constant at ``env_init`` (default: ``initial_env_radiance``, so that the mean initial albedo is
 INIT_ALBEDO_MEAN) and each splat's albedo at colour / env, so the first PBR render already
 matches the photos' brightness.
@@ -30,6 +31,7 @@ carry everything needed to resume bit-for-bit apart from RNG streams of torch op
 from __future__ import annotations
 
 import math
+import warnings
 
 import torch
 from torch import Tensor
@@ -42,8 +44,10 @@ from .common import (
     METALLIC_OFF_LOGIT,
     LearnedEnv,
     TrainData,
+    random_quats_about,
     render_gbuffer,
     scene_extent,
+    visual_hull_normals,
     visual_hull_points,
 )
 from .config import Stage1Config
@@ -63,6 +67,9 @@ INIT_ALBEDO_MEAN = 0.5
 INIT_ALBEDO_MIN = 0.05
 INIT_ALBEDO_MAX = 0.95
 
+
+# init_orient "hull": warn when fewer splats than this fraction get a hull normal.
+_MIN_ORIENTED_FRACTION = 0.5
 
 # Floor of the mean foreground radiance used for the initial light (all-black photos).
 _MIN_MEAN_RADIANCE = 1e-4
@@ -131,7 +138,7 @@ class Stage1Trainer:
         g = Gaussians2D.from_points(
             pts, colors=cols, scale=scale, opacity=cfg.init_opacity, sh_degree=cfg.sh_degree
         )
-        g.quats = torch.randn(g.num, 4, generator=gen).to(self.dev)
+        g.quats = self._initial_quats(pts, gen)
         env0 = cfg.env_init if cfg.env_init is not None else initial_env_radiance(data)
         # Consistent start: albedo x irradiance (= env0 for a constant map) reproduces the photo colour.
         g.albedo_logits = torch.logit((cols / env0).clamp(INIT_ALBEDO_MIN, INIT_ALBEDO_MAX))
@@ -141,6 +148,23 @@ class Stage1Trainer:
         self.env = LearnedEnv.constant(env0, cfg.env_height, cfg.env_width, self.dev)
         self._make_optimizer()
         self._reset_stats()
+
+    def _initial_quats(self, pts: Tensor, gen: torch.Generator) -> Tensor:
+        """[N,4] initial rotations: random, or (init_orient "hull") normal along the visual hull's
+        outward normal at each centre with a random in-plane turn (random where no view
+        constrains the point)."""
+        rnd = torch.randn(pts.shape[0], 4, generator=gen).to(self.dev)
+        if self.cfg.init_orient == "random":
+            return rnd
+        d = self.data
+        normals, ok = visual_hull_normals(d.train_cams, d.train_mask, pts)
+        if float(ok.float().mean()) < _MIN_ORIENTED_FRACTION:
+            warnings.warn(
+                f"stage1.init_orient=hull: only {int(ok.sum())} of {ok.numel()} splats lie where a "
+                "training mask has a silhouette (masks without background?); the rest start random",
+                stacklevel=2,
+            )
+        return torch.where(ok[:, None], random_quats_about(normals, gen), rnd)
 
     # ---- optimizer ---------------------------------------------------------------------------
 
