@@ -12,14 +12,19 @@ stage1:
   # but the normal MAE after stage 1 drops 16.4 -> 14.1 deg.
   init_shell: 0.02
   init_opacity: 0.5
-  # Rotations: the splats start randomly oriented (unnormalised quats of norm ~2) and Adam moves
-  # each quaternion component by at most lr per step, so at the 2DGS rate 1e-3 500 iterations turn
-  # a splat by at most ~15 deg: after stage 1 the splat normals were still 47 deg (median) off the
-  # GT surface's, as at the start. At 1e-2 they end 17 deg off. Demo (12 test views): normal MAE
-  # 14.08 -> 11.62 deg, NVS 28.73 -> 28.88 dB, relight 21.68/0.878 -> 21.50/0.881.
+  # Orientation: each splat's normal starts along the visual hull's outward normal (init_orient:
+  # hull, the default; median angle to the nearest GT face 3.6 deg vs 60 for random rotations).
+  # Stage-1 runs (docs/pipeline.md, "Oriented stage-1 init"): normal MAE 11.60 -> 10.91 deg,
+  # held-out PSNR (2 views) 31.61 -> 31.80 at lr_quats 1e-2 / normal 0.05.
+  init_orient: hull
+  # Rotations: random starts need lr_quats 1e-2 (at the 2DGS rate 1e-3 Adam turns a splat by at
+  # most ~15 deg in 500 iterations; with random init, demo normal MAE 14.08 -> 11.62 deg, NVS
+  # 28.73 -> 28.88 dB). With the hull start, 1e-3 keeps the rotations closer to it (stage-1 MAE
+  # 9.43 deg) but costs 0.8 dB held-out PSNR (31.01 vs 31.80), so 1e-2 stays.
   lr_quats: 0.01
-  # Normal consistency stays 0.05: on top of the rate above, 0.1 gives normal MAE 9.66 (NVS 28.57,
-  # relight 21.55/0.883) and 0.2 gives 7.87 (NVS 28.24, relight 21.55/0.882) -- each costs NVS PSNR
+  # Normal consistency stays 0.05: 0.1 gives stage-1 MAE 8.73 (hull, 1e-2) / 8.19 (hull, 1e-3) at
+  # 30.86 / 31.01 dB held-out PSNR vs 31.80; with random init the whole demo gave normal MAE 9.66
+  # (NVS 28.57, relight 21.55/0.883) at 0.1 and 7.87 (NVS 28.24) at 0.2 -- each costs NVS PSNR
   # (docs/pipeline.md, "Stage-1 normals in the short schedule").
   sh_degree: 1
   sh_increase_every: 250

@@ -220,6 +220,9 @@ def visual_hull_normals(cameras: list[Camera], masks: list[Tensor], points: Tens
             f"cameras, masks: expected equal non-zero counts, got {len(cameras)} and {len(masks)}"
         )
     dev = points.device
+    other = [m.device for m in masks if m.device != dev]
+    if other:
+        raise ValueError(f"masks: expected on the device of points ({dev}), got {other[0]}")
     sdf = _signed_mask_distance(masks, _HULL_NORMAL_BLUR_PX)
     n = points.shape[0]
     normals = torch.zeros(n, 3, device=dev, dtype=torch.float32)
