@@ -29,7 +29,12 @@ stage1:
   sh_degree: 1
   sh_increase_every: 250
   pbr_from: 100
-  normal_from: 200
+  # Normal consistency from the start: the hull-oriented splats already agree with it, and
+  # without it they drift (median angle to GT 3.6 -> 25.6 deg by iteration 200). Whole demo,
+  # same machine, idle cores (NVS / albedo / normal MAE / relight): random init, from 200:
+  # 28.82 / 14.29 / 11.73 / 21.49; hull, from 200: 28.59 / 14.18 / 10.90 / 21.50; hull, from 0:
+  # 28.72 / 14.25 / 10.24 / 21.55.
+  normal_from: 0
   densify_from: 100
   densify_until: 400
   densify_every: 50
