@@ -8,7 +8,8 @@ milliseconds and peak CUDA memory, and compares outputs where both define them t
 alpha: identical definitions; depth and normal are reported for information: gsplat's expected
 depth uses each splat's centre depth, ours the per-pixel hit depth as 2DGS; normals compared as
 alpha·normal against gsplat's unnormalised world normals). Differences are also reported with every
-opacity clamped to 0.98, where the two alpha clamps (0.99 ours, 0.999 gsplat) never apply.
+opacity clamped to 0.98, where the two alpha clamps (0.99 ours, 0.999 gsplat) never apply, and
+``profiles`` lists each implementation's forward+backward time per kernel (torch.profiler).
 
     python benchmarks/bench_raster.py --out benchmarks/results/bench_raster.json
     python benchmarks/bench_raster.py --quick --device cpu
@@ -108,6 +109,29 @@ def gsplat_fn(gs_raster, scene, cams, weights, backward: bool):
     return run
 
 
+def _kernel_profile(fn, dev, iters: int = 3, top: int = 14) -> list[dict]:
+    """Self time per operator / kernel of fn() (device time on CUDA), ms per call, largest first."""
+    from torch.profiler import ProfilerActivity, profile
+
+    on_gpu = dev.type == "cuda"
+    fn()
+    acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if on_gpu else [])
+    with profile(activities=acts) as prof:
+        for _ in range(iters):
+            fn()
+        if on_gpu:
+            torch.cuda.synchronize(dev)
+
+    def self_us(e) -> float:
+        return float(e.self_device_time_total if on_gpu else e.self_cpu_time_total)
+
+    ev = sorted((e for e in prof.key_averages() if self_us(e) > 0), key=self_us, reverse=True)
+    return [
+        {"name": e.key[:90], "ms_per_call": self_us(e) / 1e3 / iters, "count_per_call": e.count / iters}
+        for e in ev[:top]
+    ]
+
+
 def _diff(a, b):
     d = (a - b).abs()
     return {
@@ -136,7 +160,7 @@ def main() -> None:
 
     cams = orbit_cameras(1, res[0], res[1], radius=3.0, fov_x=0.8, device=dev, seed=0)
     weights = _loss_weights((res[1], res[0]), dev)
-    rows, comparisons = [], []
+    rows, comparisons, profiles = [], [], []
     gs_built = False
     for n in sizes:
         scene = sphere_scene(n, seed=0, device=dev)
@@ -153,6 +177,9 @@ def main() -> None:
         row["peak_fwdbwd_mb"] = peak_memory_mb(ours_fn(scene, cams, weights, True), dev)
         rows.append(row)
         print(f"[bench_raster] irgspp N={n}: {row}", flush=True)
+        profiles.append(
+            {"impl": "irgspp", "N": n, "fwdbwd": _kernel_profile(ours_fn(scene, cams, weights, True), dev)}
+        )
         if gs_raster is None:
             continue
         try:
@@ -174,6 +201,13 @@ def main() -> None:
             grow["peak_fwd_mb"] = peak_memory_mb(gsplat_fn(gs_raster, scene, cams, weights, False), dev)
             grow["peak_fwdbwd_mb"] = peak_memory_mb(gsplat_fn(gs_raster, scene, cams, weights, True), dev)
             rows.append(grow)
+            profiles.append(
+                {
+                    "impl": "gsplat",
+                    "N": n,
+                    "fwdbwd": _kernel_profile(gsplat_fn(gs_raster, scene, cams, weights, True), dev),
+                }
+            )
             with torch.no_grad():
                 colors, alphas, normals = gsplat_fn(gs_raster, scene, cams, weights, False)()
             comparisons.append(
@@ -216,6 +250,7 @@ def main() -> None:
         image=list(res),
         gsplat=gs_note,
         comparisons=comparisons,
+        profiles=profiles,
         scene="sphere_scene (bumpy sphere, surfels tangent, SH degree 3), camera at radius 3, fov_x 0.8",
     )
 
