@@ -88,7 +88,14 @@ IRGS_HD float bilateral_weight(const BilateralPass& P, float log_spatial, float 
     lw += P.sigma_n * logf(c);
   }
   const float denom = P.sigma_z * fabsf(sxp * ox + syp * oy) + DENOISE_DEPTH_EPS_REL * zp;
+#if defined(__CUDA_ARCH__)
+  // Approximate division on the GPU (<= 2 ulp for denom in [2^-126, 2^126]; denom >= eps * z > 0 and
+  // far below 2^126): it replaces the IEEE division's multi-instruction sequence in the hottest
+  // line of the denoiser. The CPU divides exactly; the tests bound the difference.
+  lw -= __fdividef(fabsf(zp - zq), denom);
+#else
   lw -= fabsf(zp - zq) / denom;
+#endif
   return expf(lw);
 }
 
