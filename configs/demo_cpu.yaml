@@ -22,6 +22,11 @@ stage1:
   # 28.73 -> 28.88 dB). With the hull start, 1e-3 keeps the rotations closer to it (stage-1 MAE
   # 9.43 deg) but costs 0.8 dB held-out PSNR (31.01 vs 31.80), so 1e-2 stays.
   lr_quats: 0.01
+  # Metallic starts at 0.01 (logit -4.6) and Adam moves a logit by <= lr per step: at the default
+  # 5e-3 the 400 PBR iterations lift it to ~0.07 at most, so the metal torus was fitted as a dark
+  # dielectric. 0.05 here and in stage 2 (whole demo, same seeds): albedo PSNR 14.25 -> 15.17,
+  # relight 21.55 / 0.883 -> 21.78 / 0.890, normal MAE 10.24 -> 9.88, NVS 28.72 -> 28.78.
+  lr_metallic: 0.05
   # Normal consistency stays 0.05: 0.1 gives stage-1 MAE 8.73 (hull, 1e-2) / 8.19 (hull, 1e-3) at
   # 30.86 / 31.01 dB held-out PSNR vs 31.80; with random init the whole demo gave normal MAE 9.66
   # (NVS 28.57, relight 21.55/0.883) at 0.1 and 7.87 (NVS 28.24) at 0.2 -- each costs NVS PSNR
@@ -50,7 +55,9 @@ stage2:
   env_width: 64
   # Default learning rates: 4x larger ones (0.02, env 0.05) only add noise in 100 iterations of
   # 512 pixels x 8 samples (measured on the demo scene from one stage-1 checkpoint: albedo PSNR
-  # 14.24 after stage 1 -> 13.69 with them, 14.11 without; relighting 21.39 vs 21.47).
+  # 14.24 after stage 1 -> 13.69 with them, 14.11 without; relighting 21.39 vs 21.47). Metallic is
+  # the exception (see stage1.lr_metallic).
+  lr_metallic: 0.05
 relight:
   counts: [8, 4, 4]
   mesh_voxels: 128

@@ -63,6 +63,17 @@ def test_stage1_metallic_switch(data):
     assert "metallic_logits" not in {g["name"] for g in tr.opt.param_groups}
 
 
+def test_stage1_metallic_learning_rate(data):
+    from irgspp.train.stage1 import Stage1Trainer
+
+    lrs = {g["name"]: g["lr"] for g in Stage1Trainer(_s1(lr_metallic=0.05), data).opt.param_groups}
+    assert lrs["metallic_logits"] == 0.05 and lrs["roughness_logits"] == _s1().lr_materials
+    lrs = {g["name"]: g["lr"] for g in Stage1Trainer(_s1(), data).opt.param_groups}
+    assert lrs["metallic_logits"] == _s1().lr_materials  # None: the materials' rate
+    with pytest.raises(ValueError, match="lr_metallic"):
+        _s1(lr_metallic=-1.0)
+
+
 def test_stage2_gradients_and_switches(data):
     from irgspp.train.common import LearnedEnv
     from irgspp.train.stage1 import Stage1Trainer

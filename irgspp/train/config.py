@@ -91,6 +91,9 @@ class Stage1Config:
     lr_opacity: float = 5e-2
     lr_sh: float = 2.5e-3
     lr_materials: float = 5e-3
+    # Metallic logits' rate; None = lr_materials. Adam moves a logit by about lr per step at most,
+    # and metallic starts at 0.01 (logit -4.6): reaching 0.9 (+2.2) takes >= 6.8 / lr steps.
+    lr_metallic: float | None = None
     lr_env: float = 1e-2
     # Densification (3DGS/2DGS): clone small / split large splats whose mean screen-space
     # gradient exceeds densify_grad (NDC units), prune transparent ones.
@@ -112,6 +115,8 @@ class Stage1Config:
             raise ValueError(f"stage1.sh_degree must be 0..3, got {self.sh_degree}")
         if self.init_shell < 0:
             raise ValueError(f"stage1.init_shell must be >= 0, got {self.init_shell}")
+        if self.lr_metallic is not None and not self.lr_metallic >= 0:
+            raise ValueError(f"stage1.lr_metallic must be >= 0 or null, got {self.lr_metallic}")
         if self.init_orient not in ("hull", "random"):
             raise ValueError(f"stage1.init_orient must be 'hull' or 'random', got {self.init_orient!r}")
         if self.init_points < 1:

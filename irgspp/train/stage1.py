@@ -103,7 +103,9 @@ def _param_lrs(cfg: Stage1Config, extent: float) -> dict[str, float]:
         "sh": cfg.lr_sh,
         "albedo_logits": cfg.lr_materials,
         "roughness_logits": cfg.lr_materials,
-        "metallic_logits": cfg.lr_materials if cfg.use_metallic else 0.0,
+        "metallic_logits": (cfg.lr_materials if cfg.lr_metallic is None else cfg.lr_metallic)
+        if cfg.use_metallic
+        else 0.0,
         "env": cfg.lr_env,
     }
 
