@@ -25,7 +25,8 @@ stage1:
   # Metallic starts at 0.01 (logit -4.6) and Adam moves a logit by <= lr per step: at the default
   # 5e-3 the 400 PBR iterations lift it to ~0.07 at most, so the metal torus was fitted as a dark
   # dielectric. 0.05 here and in stage 2 (whole demo, same seeds): albedo PSNR 14.25 -> 15.17,
-  # relight 21.55 / 0.883 -> 21.78 / 0.890, normal MAE 10.24 -> 9.88, NVS 28.72 -> 28.78.
+  # relight 21.55 / 0.883 -> 21.78 / 0.890, normal MAE 10.24 -> 9.88, NVS 28.72 -> 28.78. Sweep
+  # (albedo / relight / NVS): 0.02: 14.71 / 21.67 / 28.59; 0.1: 15.34 / 21.76 / 28.50.
   lr_metallic: 0.05
   # Normal consistency stays 0.05: 0.1 gives stage-1 MAE 8.73 (hull, 1e-2) / 8.19 (hull, 1e-3) at
   # 30.86 / 31.01 dB held-out PSNR vs 31.80; with random init the whole demo gave normal MAE 9.66
