@@ -153,41 +153,24 @@ constexpr int DENOISE_MAX_CHANNELS = 16;
 #define IRGS_DENOISE_UNROLL
 #endif
 
-// Where a pass reads its taps from. The pass functions below are written once against this
-// interface (index of a pixel, its depth, unit normal, slope and colour row); the CPU and CUDA
-// kernels read global memory through DenoiseGlobalTaps, and another tap source (e.g. a staged tile)
-// would run the same arithmetic in the same order. Pixel coordinates passed to index() are always
-// inside the image.
-struct DenoiseGlobalTaps {
-  const float* guide;
-  const float* slope;
-  const float* color;
-  int C, W;
-  IRGS_HD int64_t index(int y, int x) const { return static_cast<int64_t>(y) * W + x; }
-  IRGS_HD float z(int64_t k) const { return guide[4 * k + 3]; }
-  IRGS_HD Vec3 normal(int64_t k) const { return denoise_load_normal(guide, k); }
-  IRGS_HD float slope_x(int64_t k) const { return slope[2 * k]; }
-  IRGS_HD float slope_y(int64_t k) const { return slope[2 * k + 1]; }
-  IRGS_HD const float* row(int64_t k) const { return color + C * k; }
-};
-
-// Forward pass at centre p = (y, x): out[p] = sum_q w(p,q) in[q] / sum_q w(p,q) (kNormOnly:
-// out[p] = in[p] / sum_q w(p,q), the first half of the transposed pass). Background p: out[p] = in[p].
-// `dst` is out's row at p.
-template <bool kNormOnly, int kMaxC, class Taps>
-IRGS_HD void bilateral_gather_at(const BilateralPass& P, const Taps& T, float* dst, int C, int H, int W, int y,
-                                 int x) {
-  const int64_t p = T.index(y, x);
-  const float* src_p = T.row(p);
-  const float zp = T.z(p);
+// Forward pass at centre p = (y, x) of one image: out[p] = sum_q w(p,q) in[q] / sum_q w(p,q)
+// (kNormOnly: out[p] = in[p] / sum_q w(p,q), the first half of the transposed pass). Background p:
+// out[p] = in[p].
+template <bool kNormOnly, int kMaxC>
+IRGS_HD void bilateral_gather_pixel(const BilateralPass& P, const float* guide, const float* slope,
+                                    const float* in, float* out, int C, int H, int W, int y, int x) {
+  const int64_t p = static_cast<int64_t>(y) * W + x;
+  const float* src_p = in + C * p;
+  float* dst_p = out + C * p;
+  const float zp = guide[4 * p + 3];
   if (!(zp > 0.0f)) {
     IRGS_DENOISE_UNROLL
     for (int c = 0; c < kMaxC; ++c)
-      if (c < C) dst[c] = src_p[c];
+      if (c < C) dst_p[c] = src_p[c];
     return;
   }
-  const Vec3 np = T.normal(p);
-  const float sxp = T.slope_x(p), syp = T.slope_y(p);
+  const Vec3 np = denoise_load_normal(guide, p);
+  const float sxp = slope[2 * p], syp = slope[2 * p + 1];
   const int R = P.radius, s = P.step;
   float wsum = 0.0f;
   float acc[kMaxC];
@@ -199,14 +182,15 @@ IRGS_HD void bilateral_gather_at(const BilateralPass& P, const Taps& T, float* d
     for (int i = -R; i <= R; ++i) {
       const int qx = x + i * s;
       if (qx < 0 || qx >= W) continue;
-      const int64_t q = T.index(qy, qx);
+      const int64_t q = static_cast<int64_t>(qy) * W + qx;
       const float ls = denoise_log_spatial(P, i, j);
       const float w = (i == 0 && j == 0) ? expf(ls)
-                                         : bilateral_weight(P, ls, zp, sxp, syp, np, T.z(q), T.normal(q),
+                                         : bilateral_weight(P, ls, zp, sxp, syp, np, guide[4 * q + 3],
+                                                            denoise_load_normal(guide, q),
                                                             static_cast<float>(i * s), static_cast<float>(j * s));
       wsum += w;
       if (!kNormOnly) {
-        const float* src_q = T.row(q);
+        const float* src_q = in + C * q;
         IRGS_DENOISE_UNROLL
         for (int c = 0; c < kMaxC; ++c)
           if (c < C) acc[c] += w * src_q[c];
@@ -216,26 +200,26 @@ IRGS_HD void bilateral_gather_at(const BilateralPass& P, const Taps& T, float* d
   const float inv = 1.0f / wsum;
   IRGS_DENOISE_UNROLL
   for (int c = 0; c < kMaxC; ++c)
-    if (c < C) dst[c] = kNormOnly ? src_p[c] * inv : acc[c] * inv;
+    if (c < C) dst_p[c] = kNormOnly ? src_p[c] * inv : acc[c] * inv;
 }
 
 // Second half of the transposed pass at q = (y, x): out[q] = sum_p w(p,q) u[p] over foreground centres
-// p = q - o, with u = in / sum (from bilateral_gather_at<true>; T's colour rows are u). The weight is
-// computed by the same call, with the same arguments, as in the forward pass, so it is bitwise the
-// forward weight. `dst` is out's row at q.
-template <int kMaxC, class Taps>
-IRGS_HD void bilateral_scatter_at(const BilateralPass& P, const Taps& T, float* dst, int C, int H, int W, int y,
-                                  int x) {
-  const int64_t q = T.index(y, x);
-  const float zq = T.z(q);
+// p = q - o, with u = in / sum (from bilateral_gather_pixel<true>). The weight is computed by the same
+// call, with the same arguments, as in the forward pass, so it is bitwise the forward weight.
+template <int kMaxC>
+IRGS_HD void bilateral_scatter_pixel(const BilateralPass& P, const float* guide, const float* slope,
+                                     const float* u, float* out, int C, int H, int W, int y, int x) {
+  const int64_t q = static_cast<int64_t>(y) * W + x;
+  float* dst_q = out + C * q;
+  const float zq = guide[4 * q + 3];
   if (!(zq > 0.0f)) {  // a background pixel feeds only itself
-    const float* u_q = T.row(q);
+    const float* u_q = u + C * q;
     IRGS_DENOISE_UNROLL
     for (int c = 0; c < kMaxC; ++c)
-      if (c < C) dst[c] = u_q[c];
+      if (c < C) dst_q[c] = u_q[c];
     return;
   }
-  const Vec3 nq = T.normal(q);
+  const Vec3 nq = denoise_load_normal(guide, q);
   const int R = P.radius, s = P.step;
   float acc[kMaxC];
   IRGS_DENOISE_UNROLL
@@ -246,15 +230,15 @@ IRGS_HD void bilateral_scatter_at(const BilateralPass& P, const Taps& T, float* 
     for (int i = -R; i <= R; ++i) {
       const int px = x - i * s;
       if (px < 0 || px >= W) continue;
-      const int64_t p = T.index(py, px);
-      const float zp = T.z(p);
+      const int64_t p = static_cast<int64_t>(py) * W + px;
+      const float zp = guide[4 * p + 3];
       if (!(zp > 0.0f)) continue;
       const float ls = denoise_log_spatial(P, i, j);
       const float w = (i == 0 && j == 0)
                           ? expf(ls)
-                          : bilateral_weight(P, ls, zp, T.slope_x(p), T.slope_y(p), T.normal(p), zq, nq,
-                                             static_cast<float>(i * s), static_cast<float>(j * s));
-      const float* u_p = T.row(p);
+                          : bilateral_weight(P, ls, zp, slope[2 * p], slope[2 * p + 1], denoise_load_normal(guide, p),
+                                             zq, nq, static_cast<float>(i * s), static_cast<float>(j * s));
+      const float* u_p = u + C * p;
       IRGS_DENOISE_UNROLL
       for (int c = 0; c < kMaxC; ++c)
         if (c < C) acc[c] += w * u_p[c];
@@ -262,22 +246,7 @@ IRGS_HD void bilateral_scatter_at(const BilateralPass& P, const Taps& T, float* 
   }
   IRGS_DENOISE_UNROLL
   for (int c = 0; c < kMaxC; ++c)
-    if (c < C) dst[c] = acc[c];
-}
-
-// The two passes on one H x W image in global memory (colour [H,W,C]).
-template <bool kNormOnly, int kMaxC>
-IRGS_HD void bilateral_gather_pixel(const BilateralPass& P, const float* guide, const float* slope,
-                                    const float* in, float* out, int C, int H, int W, int y, int x) {
-  const DenoiseGlobalTaps T{guide, slope, in, C, W};
-  bilateral_gather_at<kNormOnly, kMaxC>(P, T, out + C * T.index(y, x), C, H, W, y, x);
-}
-
-template <int kMaxC>
-IRGS_HD void bilateral_scatter_pixel(const BilateralPass& P, const float* guide, const float* slope,
-                                     const float* u, float* out, int C, int H, int W, int y, int x) {
-  const DenoiseGlobalTaps T{guide, slope, u, C, W};
-  bilateral_scatter_at<kMaxC>(P, T, out + C * T.index(y, x), C, H, W, y, x);
+    if (c < C) dst_q[c] = acc[c];
 }
 
 // The channel bounds the launchers instantiate: 3 (one RGB signal), 8 and DENOISE_MAX_CHANNELS.
