@@ -42,8 +42,8 @@ METALLIC_OFF_LOGIT = -20.0
 _HULL_MAX_ROUNDS = 50
 _HULL_BATCH = 50_000
 # Hull normals: the signed silhouette distance of each mask is blurred by a Gaussian of this sigma
-# (pixels) so that its gradient turns smoothly along the pixel staircase of a low-res silhouette.
-# Hull normals: soft-min temperature over views, in units of the point's mean pixel footprint; near
+# (pixels) so that its gradient turns smoothly along the pixel staircase of a low-res silhouette;
+# the soft-min temperature over views is in units of the point's mean pixel footprint: near
 # a hull edge the nearest silhouette cones of two views are blended instead of jumping between them.
 # Both measured on the demo's 6000 shell-init splats vs the nearest GT face normal (median angle):
 # blur 0.5 / 1 / 2 / 3 px at soft-min 0.5: 4.5 / 3.9 / 4.1 / 5.1 deg; soft-min 0.05 / 0.15 / 0.3 /
@@ -303,8 +303,6 @@ def _signed_mask_distance(masks: list[Tensor], blur_px: float) -> list[Tensor | 
     """Per mask [H,W] bool: float32 [H,W] signed distance (pixels) of each pixel centre to the
     mask's boundary (+ inside, - outside), Gaussian-blurred by ``blur_px``; None for a mask without
     background (it constrains nothing) or without foreground."""
-    from scipy.ndimage import distance_transform_edt
-
     r = max(1, int(math.ceil(3 * blur_px)))
     x = torch.arange(-r, r + 1, dtype=torch.float32)
     k = torch.exp(-0.5 * (x / blur_px) ** 2)
@@ -316,9 +314,8 @@ def _signed_mask_distance(masks: list[Tensor], blur_px: float) -> list[Tensor | 
             out.append(None)
             continue
         # Boundary halfway between pixel centres: inside +(edt - 1/2), outside -(edt - 1/2).
-        d = distance_transform_edt(mn) - distance_transform_edt(~mn)
-        d = torch.from_numpy(d).float()
-        d = torch.where(d > 0, d - 0.5, d + 0.5)
+        inside, outside = _mask_edt([m.detach().cpu(), ~m.detach().cpu()])
+        d = inside - outside
         img = torch.nn.functional.pad(d[None, None], (r, r, r, r), mode="replicate")
         img = torch.nn.functional.conv2d(img, k.view(1, 1, 1, -1))
         img = torch.nn.functional.conv2d(img, k.view(1, 1, -1, 1))
