@@ -543,3 +543,20 @@ def test_cuda_800x800_finite_and_adjoint():
     assert torch.isfinite(ax).all() and torch.isfinite(aty).all()
     lhs, rhs = (ax.double() * y.double()).sum(), (color.double() * aty.double()).sum()
     assert abs(lhs - rhs) <= 1e-5 * abs(lhs) + 1e-2, (lhs.item(), rhs.item())
+
+
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.cuda)])
+def test_guide_view_at_odd_offset(device):
+    """The CUDA kernels read a guide pixel as one 16-byte vector; a guide view whose storage starts
+    one float into its buffer (contiguous, but not 16-byte aligned) must give the same result."""
+    color, depth, normal = (t.to(device) for t in make_frame(1, 24, 31, 4))
+    g, s = denoise_guides(depth, normal)
+    buf = torch.zeros(g.numel() + 1, device=device)
+    buf[1:] = g.reshape(-1)
+    g_odd = buf[1:].view(g.shape)
+    assert g_odd.is_contiguous() and g_odd.data_ptr() % 16 != 0
+    op = torch.ops.irgspp.denoise_filter
+    for transpose in (False, True):
+        a = op(color, g, s, 0, 3, 0, 1.0, 1.0, 128.0, transpose)
+        b = op(color, g_odd, s, 0, 3, 0, 1.0, 1.0, 128.0, transpose)
+        torch.testing.assert_close(b, a, rtol=0, atol=0)

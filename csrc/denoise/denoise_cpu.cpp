@@ -19,7 +19,7 @@ void denoise_guides_cpu(const float* depth, const float* normal, const uint8_t* 
 
 namespace {
 
-template <int kMaxC>
+template <int kMaxC, int kRadius>
 void pass_rows(const BilateralPass& P, int kind, const float* guide, const float* slope, const float* in, float* out,
                int C, int64_t B, int H, int W) {
   const int64_t rows = B * H;
@@ -34,13 +34,22 @@ void pass_rows(const BilateralPass& P, int kind, const float* guide, const float
     float* dst = out + C * off;
     for (int x = 0; x < W; ++x) {
       if (kind == DENOISE_PASS_FORWARD)
-        bilateral_gather_pixel<false, kMaxC>(P, g, s, src, dst, C, H, W, y, x);
+        bilateral_gather_pixel<false, kMaxC, kRadius>(P, g, s, src, dst, C, H, W, y, x);
       else if (kind == DENOISE_PASS_NORMALIZE)
-        bilateral_gather_pixel<true, kMaxC>(P, g, s, src, dst, C, H, W, y, x);
+        bilateral_gather_pixel<true, kMaxC, kRadius>(P, g, s, src, dst, C, H, W, y, x);
       else
-        bilateral_scatter_pixel<kMaxC>(P, g, s, src, dst, C, H, W, y, x);
+        bilateral_scatter_pixel<kMaxC, kRadius>(P, g, s, src, dst, C, H, W, y, x);
     }
   }
+}
+
+template <int kMaxC>
+void pass_rows_mode(const BilateralPass& P, int kind, const float* guide, const float* slope, const float* in,
+                    float* out, int C, int64_t B, int H, int W) {
+  if (P.mode == DENOISE_MODE_ATROUS)
+    pass_rows<kMaxC, 2>(P, kind, guide, slope, in, out, C, B, H, W);
+  else
+    pass_rows<kMaxC, -1>(P, kind, guide, slope, in, out, C, B, H, W);
 }
 
 }  // namespace
@@ -49,13 +58,13 @@ void denoise_pass_cpu(const BilateralPass& P, int kind, const float* guide, cons
                       float* out, int C, int64_t B, int H, int W) {
   switch (denoise_channel_bound(C)) {
     case 3:
-      pass_rows<3>(P, kind, guide, slope, in, out, C, B, H, W);
+      pass_rows_mode<3>(P, kind, guide, slope, in, out, C, B, H, W);
       break;
     case 8:
-      pass_rows<8>(P, kind, guide, slope, in, out, C, B, H, W);
+      pass_rows_mode<8>(P, kind, guide, slope, in, out, C, B, H, W);
       break;
     default:
-      pass_rows<DENOISE_MAX_CHANNELS>(P, kind, guide, slope, in, out, C, B, H, W);
+      pass_rows_mode<DENOISE_MAX_CHANNELS>(P, kind, guide, slope, in, out, C, B, H, W);
   }
 }
 

@@ -31,7 +31,7 @@ __global__ void denoise_slope_kernel(const float* __restrict__ guide, float* __r
 // of 25) measured slower on an H200 at 800 x 800 (5 passes, 3 channels: 0.569 vs 0.510 ms;
 // forward + backward 1.905 vs 1.695 ms; 12 channels, 4 passes: 0.700 vs 0.673 ms), so it was
 // removed: the taps are presumably cache hits already, and staging only added work (not profiled).
-template <int kKind, int kMaxC>
+template <int kKind, int kMaxC, int kRadius>
 __global__ void denoise_pass_kernel(const BilateralPass P, const float* __restrict__ guide,
                                     const float* __restrict__ slope, const float* __restrict__ in,
                                     float* __restrict__ out, int C, int H, int W) {
@@ -44,22 +44,35 @@ __global__ void denoise_pass_kernel(const BilateralPass P, const float* __restri
   const float* src = in + C * off;
   float* dst = out + C * off;
   if (kKind == DENOISE_PASS_FORWARD)
-    bilateral_gather_pixel<false, kMaxC>(P, g, s, src, dst, C, H, W, y, x);
+    bilateral_gather_pixel<false, kMaxC, kRadius>(P, g, s, src, dst, C, H, W, y, x);
   else if (kKind == DENOISE_PASS_NORMALIZE)
-    bilateral_gather_pixel<true, kMaxC>(P, g, s, src, dst, C, H, W, y, x);
+    bilateral_gather_pixel<true, kMaxC, kRadius>(P, g, s, src, dst, C, H, W, y, x);
   else
-    bilateral_scatter_pixel<kMaxC>(P, g, s, src, dst, C, H, W, y, x);
+    bilateral_scatter_pixel<kMaxC, kRadius>(P, g, s, src, dst, C, H, W, y, x);
 }
 
+template <int kMaxC, int kRadius>
+void launch_pass_radius(const BilateralPass& P, int kind, const float* guide, const float* slope, const float* in,
+                        float* out, int C, dim3 grid, dim3 block, cudaStream_t st, int H, int W) {
+  if (kind == DENOISE_PASS_FORWARD)
+    denoise_pass_kernel<DENOISE_PASS_FORWARD, kMaxC, kRadius>
+        <<<grid, block, 0, st>>>(P, guide, slope, in, out, C, H, W);
+  else if (kind == DENOISE_PASS_NORMALIZE)
+    denoise_pass_kernel<DENOISE_PASS_NORMALIZE, kMaxC, kRadius>
+        <<<grid, block, 0, st>>>(P, guide, slope, in, out, C, H, W);
+  else
+    denoise_pass_kernel<DENOISE_PASS_SCATTER, kMaxC, kRadius>
+        <<<grid, block, 0, st>>>(P, guide, slope, in, out, C, H, W);
+}
+
+// A-trous passes get the unrolled 5 x 5 loop (kRadius = 2); the wide window reads P.radius.
 template <int kMaxC>
 void launch_pass(const BilateralPass& P, int kind, const float* guide, const float* slope, const float* in,
                  float* out, int C, dim3 grid, dim3 block, cudaStream_t st, int H, int W) {
-  if (kind == DENOISE_PASS_FORWARD)
-    denoise_pass_kernel<DENOISE_PASS_FORWARD, kMaxC><<<grid, block, 0, st>>>(P, guide, slope, in, out, C, H, W);
-  else if (kind == DENOISE_PASS_NORMALIZE)
-    denoise_pass_kernel<DENOISE_PASS_NORMALIZE, kMaxC><<<grid, block, 0, st>>>(P, guide, slope, in, out, C, H, W);
+  if (P.mode == DENOISE_MODE_ATROUS)
+    launch_pass_radius<kMaxC, 2>(P, kind, guide, slope, in, out, C, grid, block, st, H, W);
   else
-    denoise_pass_kernel<DENOISE_PASS_SCATTER, kMaxC><<<grid, block, 0, st>>>(P, guide, slope, in, out, C, H, W);
+    launch_pass_radius<kMaxC, -1>(P, kind, guide, slope, in, out, C, grid, block, st, H, W);
 }
 
 dim3 image_grid(int64_t B, int H, int W) {

@@ -7,6 +7,7 @@
 #include <c10/cuda/CUDAStream.h>
 #endif
 
+#include <cstdint>
 #include <optional>
 #include <tuple>
 
@@ -74,7 +75,10 @@ using PassFn = void (*)(const BilateralPass&, int, const float*, const float*, c
 at::Tensor run_cascade(const at::Tensor& color_in, const at::Tensor& guide_in, const at::Tensor& slope_in,
                        int64_t mode, int64_t iterations, int64_t radius, double sigma_spatial, double sigma_z,
                        double sigma_n, bool transpose, PassFn pass, void* stream) {
-  const at::Tensor color = color_in.contiguous(), guide = guide_in.contiguous(), slope = slope_in.contiguous();
+  const at::Tensor color = color_in.contiguous(), slope = slope_in.contiguous();
+  // The kernels read a guide pixel as one 16-byte vector: a view at an odd storage offset is copied.
+  at::Tensor guide = guide_in.contiguous();
+  if (reinterpret_cast<uintptr_t>(guide.data_ptr()) % 16 != 0) guide = guide.clone();
   const int64_t B = color.size(0);
   const int H = static_cast<int>(color.size(1)), W = static_cast<int>(color.size(2));
   const int C = static_cast<int>(color.size(3));

@@ -21,6 +21,16 @@
 #include "irgspp/numerics.h"
 #include "irgspp/vec.h"
 
+#ifndef IRGS_DENOISE_FAST_EXP
+#define IRGS_DENOISE_FAST_EXP 1
+#endif
+#ifndef IRGS_DENOISE_FAST_LOG
+#define IRGS_DENOISE_FAST_LOG 0
+#endif
+#ifndef IRGS_DENOISE_VEC_LOAD
+#define IRGS_DENOISE_VEC_LOAD 1
+#endif
+
 namespace irgspp {
 
 enum DenoiseMode : int { DENOISE_MODE_ATROUS = 0, DENOISE_MODE_WIDE = 1 };
@@ -85,7 +95,11 @@ IRGS_HD float bilateral_weight(const BilateralPass& P, float log_spatial, float 
   if (P.sigma_n > 0.0f) {
     const float c = fminf(dot(np, nq), 1.0f);
     if (!(c > 0.0f)) return 0.0f;
+#if defined(__CUDA_ARCH__) && IRGS_DENOISE_FAST_LOG
+    lw += P.sigma_n * __logf(c);
+#else
     lw += P.sigma_n * logf(c);
+#endif
   }
   const float denom = P.sigma_z * fabsf(sxp * ox + syp * oy) + DENOISE_DEPTH_EPS_REL * zp;
 #if defined(__CUDA_ARCH__)
@@ -93,14 +107,28 @@ IRGS_HD float bilateral_weight(const BilateralPass& P, float log_spatial, float 
   // far below 2^126): it replaces the IEEE division's multi-instruction sequence in the hottest
   // line of the denoiser. The CPU divides exactly; the tests bound the difference.
   lw -= __fdividef(fabsf(zp - zq), denom);
+#if IRGS_DENOISE_FAST_EXP
+  return __expf(lw);
+#else
+  return expf(lw);
+#endif
 #else
   lw -= fabsf(zp - zq) / denom;
-#endif
   return expf(lw);
+#endif
 }
 
-IRGS_HD Vec3 denoise_load_normal(const float* guide, int64_t i) {
-  return make_vec3(guide[4 * i], guide[4 * i + 1], guide[4 * i + 2]);
+// Guide pixel i: returns its depth and writes its normal. On the GPU one 16-byte load (the glue
+// hands the kernels 16-byte-aligned guide buffers).
+IRGS_HD float denoise_load_guide(const float* guide, int64_t i, Vec3& n) {
+#if defined(__CUDA_ARCH__) && IRGS_DENOISE_VEC_LOAD
+  const float4 g = __ldg(reinterpret_cast<const float4*>(guide) + i);
+  n = make_vec3(g.x, g.y, g.z);
+  return g.w;
+#else
+  n = make_vec3(guide[4 * i], guide[4 * i + 1], guide[4 * i + 2]);
+  return guide[4 * i + 3];
+#endif
 }
 
 // Guide pixel i from raw inputs: foreground = mask (if any) and finite depth > 0 and a finite normal
@@ -155,39 +183,46 @@ constexpr int DENOISE_MAX_CHANNELS = 16;
 
 // Forward pass at centre p = (y, x) of one image: out[p] = sum_q w(p,q) in[q] / sum_q w(p,q)
 // (kNormOnly: out[p] = in[p] / sum_q w(p,q), the first half of the transposed pass). Background p:
-// out[p] = in[p].
-template <bool kNormOnly, int kMaxC>
+// out[p] = in[p]. kRadius >= 0 fixes the tap radius at compile time (the a-trous passes: 2, so the
+// 5 x 5 loop unrolls with constant spatial weights); -1 reads P.radius.
+template <bool kNormOnly, int kMaxC, int kRadius>
 IRGS_HD void bilateral_gather_pixel(const BilateralPass& P, const float* guide, const float* slope,
                                     const float* in, float* out, int C, int H, int W, int y, int x) {
   const int64_t p = static_cast<int64_t>(y) * W + x;
   const float* src_p = in + C * p;
   float* dst_p = out + C * p;
-  const float zp = guide[4 * p + 3];
+  Vec3 np;
+  const float zp = denoise_load_guide(guide, p, np);
   if (!(zp > 0.0f)) {
     IRGS_DENOISE_UNROLL
     for (int c = 0; c < kMaxC; ++c)
       if (c < C) dst_p[c] = src_p[c];
     return;
   }
-  const Vec3 np = denoise_load_normal(guide, p);
   const float sxp = slope[2 * p], syp = slope[2 * p + 1];
-  const int R = P.radius, s = P.step;
+  const int R = kRadius >= 0 ? kRadius : P.radius, s = P.step;
   float wsum = 0.0f;
   float acc[kMaxC];
   IRGS_DENOISE_UNROLL
   for (int c = 0; c < kMaxC; ++c) acc[c] = 0.0f;
+  IRGS_DENOISE_UNROLL
   for (int j = -R; j <= R; ++j) {
     const int qy = y + j * s;
     if (qy < 0 || qy >= H) continue;
+    IRGS_DENOISE_UNROLL
     for (int i = -R; i <= R; ++i) {
       const int qx = x + i * s;
       if (qx < 0 || qx >= W) continue;
       const int64_t q = static_cast<int64_t>(qy) * W + qx;
       const float ls = denoise_log_spatial(P, i, j);
-      const float w = (i == 0 && j == 0) ? expf(ls)
-                                         : bilateral_weight(P, ls, zp, sxp, syp, np, guide[4 * q + 3],
-                                                            denoise_load_normal(guide, q),
-                                                            static_cast<float>(i * s), static_cast<float>(j * s));
+      float w;
+      if (i == 0 && j == 0) {
+        w = expf(ls);
+      } else {
+        Vec3 nq;
+        const float zq = denoise_load_guide(guide, q, nq);
+        w = bilateral_weight(P, ls, zp, sxp, syp, np, zq, nq, static_cast<float>(i * s), static_cast<float>(j * s));
+      }
       wsum += w;
       if (!kNormOnly) {
         const float* src_q = in + C * q;
@@ -206,12 +241,13 @@ IRGS_HD void bilateral_gather_pixel(const BilateralPass& P, const float* guide, 
 // Second half of the transposed pass at q = (y, x): out[q] = sum_p w(p,q) u[p] over foreground centres
 // p = q - o, with u = in / sum (from bilateral_gather_pixel<true>). The weight is computed by the same
 // call, with the same arguments, as in the forward pass, so it is bitwise the forward weight.
-template <int kMaxC>
+template <int kMaxC, int kRadius>
 IRGS_HD void bilateral_scatter_pixel(const BilateralPass& P, const float* guide, const float* slope,
                                      const float* u, float* out, int C, int H, int W, int y, int x) {
   const int64_t q = static_cast<int64_t>(y) * W + x;
   float* dst_q = out + C * q;
-  const float zq = guide[4 * q + 3];
+  Vec3 nq;
+  const float zq = denoise_load_guide(guide, q, nq);
   if (!(zq > 0.0f)) {  // a background pixel feeds only itself
     const float* u_q = u + C * q;
     IRGS_DENOISE_UNROLL
@@ -219,25 +255,27 @@ IRGS_HD void bilateral_scatter_pixel(const BilateralPass& P, const float* guide,
       if (c < C) dst_q[c] = u_q[c];
     return;
   }
-  const Vec3 nq = denoise_load_normal(guide, q);
-  const int R = P.radius, s = P.step;
+  const int R = kRadius >= 0 ? kRadius : P.radius, s = P.step;
   float acc[kMaxC];
   IRGS_DENOISE_UNROLL
   for (int c = 0; c < kMaxC; ++c) acc[c] = 0.0f;
+  IRGS_DENOISE_UNROLL
   for (int j = -R; j <= R; ++j) {
     const int py = y - j * s;
     if (py < 0 || py >= H) continue;
+    IRGS_DENOISE_UNROLL
     for (int i = -R; i <= R; ++i) {
       const int px = x - i * s;
       if (px < 0 || px >= W) continue;
       const int64_t p = static_cast<int64_t>(py) * W + px;
-      const float zp = guide[4 * p + 3];
+      Vec3 np;
+      const float zp = denoise_load_guide(guide, p, np);
       if (!(zp > 0.0f)) continue;
       const float ls = denoise_log_spatial(P, i, j);
       const float w = (i == 0 && j == 0)
                           ? expf(ls)
-                          : bilateral_weight(P, ls, zp, slope[2 * p], slope[2 * p + 1], denoise_load_normal(guide, p),
-                                             zq, nq, static_cast<float>(i * s), static_cast<float>(j * s));
+                          : bilateral_weight(P, ls, zp, slope[2 * p], slope[2 * p + 1], np, zq, nq,
+                                             static_cast<float>(i * s), static_cast<float>(j * s));
       const float* u_p = u + C * p;
       IRGS_DENOISE_UNROLL
       for (int c = 0; c < kMaxC; ++c)
