@@ -1,5 +1,5 @@
 // Torch glue of the 2DGS rasterizer: schemas and CPU / CUDA registrations. Tile binning and
-// sorting happen in Python (irgspp/raster/_op.py) with torch ops, shared by both devices.
+// sorting are the separate op raster_bin (csrc/raster_bin/).
 #include <ATen/ATen.h>
 #include <torch/library.h>
 

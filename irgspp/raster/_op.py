@@ -11,42 +11,28 @@ TILE_SIZE = 16  # must equal RASTER_TILE in csrc/include/irgspp/raster_math.h (t
 
 
 def bin_tiles(rect: Tensor, depth: Tensor, width: int, height: int) -> tuple[Tensor, Tensor]:
-    """Per-tile depth-sorted splat lists.
+    """Per-tile depth-sorted splat lists (native ``raster_bin`` op of the inputs' device).
 
-    rect [C,N,4] int32 pixel rectangles (x0, y0, x1, y1; empty for culled splats), depth [C,N].
-    Returns tile_start [C·TY·TX + 1] int32 (list of tile t is ids[tile_start[t]:tile_start[t+1]])
-    and ids [M] int32 flat splat indices c·N + i, sorted by (camera, tile, depth).
+    rect [C,N,4] int32 pixel rectangles (x0, y0, x1, y1) inside [0,W]x[0,H] as the preprocess
+    writes them, empty for culled splats; depth [C,N] float32 centre depths, > 0 wherever the
+    rectangle is not empty. Returns tile_start [C·TY·TX + 1] int32 (list of global tile
+    t = c·TY·TX + ty·TX + tx is ids[tile_start[t]:tile_start[t+1]]) and ids [M] int32 flat splat
+    indices c·N + i, sorted by (camera, tile, depth), equal depths in index order: the same
+    integers as ``reference.bin_tiles``. One host sync (M sizes the lists).
     """
-    C, N = depth.shape
-    dev = depth.device
-    tx_n = (width + TILE_SIZE - 1) // TILE_SIZE
-    ty_n = (height + TILE_SIZE - 1) // TILE_SIZE
-    n_tiles = C * tx_n * ty_n
-    r = rect.reshape(-1, 4).to(torch.int64)
-    tx0 = r[:, 0] // TILE_SIZE
-    ty0 = r[:, 1] // TILE_SIZE
-    tw = torch.where(r[:, 2] > r[:, 0], (r[:, 2] + TILE_SIZE - 1) // TILE_SIZE - tx0, 0)
-    th = torch.where(r[:, 3] > r[:, 1], (r[:, 3] + TILE_SIZE - 1) // TILE_SIZE - ty0, 0)
-    counts = tw * th
-    total = int(counts.sum())  # one host sync (the list length), as every tile rasterizer needs
-    if total == 0:
-        return torch.zeros(n_tiles + 1, dtype=torch.int32, device=dev), torch.zeros(
-            0, dtype=torch.int32, device=dev
-        )
-    flat = torch.repeat_interleave(torch.arange(C * N, device=dev), counts, output_size=total)
-    local = torch.arange(total, device=dev) - (torch.cumsum(counts, 0) - counts)[flat]
-    w = tw[flat]
-    tile = (flat // N) * (tx_n * ty_n) + (ty0[flat] + local // w) * tx_n + (tx0[flat] + local % w)
-    del local, w
-    # Depths of visible splats are > near > 0, so their float32 bit patterns sort like the values.
-    dbits = depth.reshape(-1).to(torch.float32).view(torch.int32).to(torch.int64)[flat]
-    # Stable: splats at exactly equal depth keep index order on every device (torch's CUDA sort of
-    # short arrays is a bitonic sort that would otherwise reorder ties, unlike the CPU path).
-    keys, order = torch.sort((tile << 32) | dbits, stable=True)
-    del dbits
-    ids = flat[order].to(torch.int32)
-    tile_start = torch.searchsorted(keys >> 32, torch.arange(n_tiles + 1, device=dev)).to(torch.int32)
-    return tile_start, ids
+    if not isinstance(rect, Tensor) or not isinstance(depth, Tensor):
+        raise TypeError(f"rect, depth: expected tensors, got {type(rect).__name__}, {type(depth).__name__}")
+    if depth.dim() != 2:
+        raise ValueError(f"depth: expected shape [C,N], got {list(depth.shape)}")
+    if rect.shape != (*depth.shape, 4):
+        raise ValueError(f"rect: expected shape [C,N,4] = {[*depth.shape, 4]}, got {list(rect.shape)}")
+    if depth.dtype != torch.float32 or rect.dtype != torch.int32:
+        raise TypeError(f"rect, depth: expected int32 and float32, got {rect.dtype} and {depth.dtype}")
+    if rect.device != depth.device:
+        raise ValueError(f"rect is on {rect.device}, depth on {depth.device}: expected one device")
+    if not (isinstance(width, int) and isinstance(height, int) and width > 0 and height > 0):
+        raise ValueError(f"width, height: expected positive ints, got {width!r}, {height!r}")
+    return native_op("raster_bin", depth.device)(rect, depth, width, height)
 
 
 class _Preprocess(torch.autograd.Function):

@@ -10,6 +10,8 @@ gradients the native backward must reproduce. The definitions are documented in
                 centre depth, the pixel rectangle, SH colour and the camera-facing world normal.
 ``composite``   per pixel: front-to-back alpha blending of per-splat channels and the raw depth
                 moments (the "raw" buffers the native render op also returns).
+``bin_tiles``   the per-tile depth-sorted splat lists the native render op walks (oracle of the
+                native ``raster_bin`` op, which must return the same integers).
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from ..constants import (
 from ..numerics import safe_normalize
 from ..sh import sh_to_radiance
 from ..splat import quat_to_rotmat, splat_cutoff_radius
+from ._op import TILE_SIZE
 
 # Entries of the raw auxiliary buffer [C,H,W,5] (same order as the native op).
 AUX_ALPHA, AUX_DEPTH, AUX_M1, AUX_M2, AUX_MEDIAN = range(5)
@@ -238,3 +241,44 @@ def composite(
         acc_all.append(acc.reshape(height, width, -1))
         aux_all.append(torch.stack([a_out, d1, m1, m2, med], dim=-1).reshape(height, width, 5))
     return torch.stack(acc_all), torch.stack(aux_all)
+
+
+def bin_tiles(rect: Tensor, depth: Tensor, width: int, height: int) -> tuple[Tensor, Tensor]:
+    """Per-tile depth-sorted splat lists in torch ops (any device): the oracle of ``raster_bin``.
+
+    rect [C,N,4] integer pixel rectangles (x0, y0, x1, y1) inside [0,W]x[0,H], empty for culled
+    splats; depth [C,N] float centre depths (compared as float32), > 0 wherever the rectangle is
+    not empty. Returns tile_start [C·TY·TX + 1] int32 (list of global tile t = c·TY·TX + ty·TX + tx
+    is ids[tile_start[t]:tile_start[t+1]]) and ids [M] int32 flat splat indices c·N + i, sorted by
+    (camera, tile, depth), equal depths in index order.
+    """
+    C, N = depth.shape
+    dev = depth.device
+    tx_n = (width + TILE_SIZE - 1) // TILE_SIZE
+    ty_n = (height + TILE_SIZE - 1) // TILE_SIZE
+    n_tiles = C * tx_n * ty_n
+    r = rect.reshape(-1, 4).to(torch.int64)
+    tx0 = r[:, 0] // TILE_SIZE
+    ty0 = r[:, 1] // TILE_SIZE
+    tw = torch.where(r[:, 2] > r[:, 0], (r[:, 2] + TILE_SIZE - 1) // TILE_SIZE - tx0, 0)
+    th = torch.where(r[:, 3] > r[:, 1], (r[:, 3] + TILE_SIZE - 1) // TILE_SIZE - ty0, 0)
+    counts = tw * th
+    total = int(counts.sum())  # one host sync (the list length), as every tile rasterizer needs
+    if total == 0:
+        return torch.zeros(n_tiles + 1, dtype=torch.int32, device=dev), torch.zeros(
+            0, dtype=torch.int32, device=dev
+        )
+    flat = torch.repeat_interleave(torch.arange(C * N, device=dev), counts, output_size=total)
+    local = torch.arange(total, device=dev) - (torch.cumsum(counts, 0) - counts)[flat]
+    w = tw[flat]
+    tile = (flat // N) * (tx_n * ty_n) + (ty0[flat] + local // w) * tx_n + (tx0[flat] + local % w)
+    del local, w
+    # Depths of visible splats are > near > 0, so their float32 bit patterns sort like the values.
+    dbits = depth.reshape(-1).to(torch.float32).view(torch.int32).to(torch.int64)[flat]
+    # Stable: splats at exactly equal depth keep index order on every device (torch's CUDA sort of
+    # short arrays is a bitonic sort that would otherwise reorder ties, unlike the CPU path).
+    keys, order = torch.sort((tile << 32) | dbits, stable=True)
+    del dbits
+    ids = flat[order].to(torch.int32)
+    tile_start = torch.searchsorted(keys >> 32, torch.arange(n_tiles + 1, device=dev)).to(torch.int32)
+    return tile_start, ids

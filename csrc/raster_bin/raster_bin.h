@@ -1,0 +1,42 @@
+// Tile binning of the 2DGS rasterizer (CPU and CUDA launchers; raw pointers, no torch).
+// Inputs: rect [C,N,4] int32 pixel rectangles (empty = culled; clipped to the image), depth [C,N]
+// float32 (centre depth, > 0 wherever the rectangle is not empty). Outputs: tile_start [C*TY*TX+1] int32 and ids [M] int32
+// (flat c*N+i), the splats of global tile t being ids[tile_start[t]:tile_start[t+1]], sorted by
+// depth with ties in index order: exactly irgspp.raster.reference.bin_tiles.
+// Both backends run in two phases because M (the number of (tile, splat) pairs) sizes the
+// buffers: count (M is read on the host), then fill.
+#pragma once
+
+#include <cstddef>
+#include <cstdint>
+
+#include "irgspp/tile_bin.h"
+
+namespace irgspp {
+
+// Per-tile counts: tile_offsets [C*TY*TX+1] int64 receives the exclusive prefix sum of the
+// number of splats per global tile (tile_offsets[last] = M). Returns M.
+int64_t raster_bin_count_cpu(const BinDims& d, const int* rect, int64_t* tile_offsets);
+// Lists from the counts above: tile_start [C*TY*TX+1], ids [M].
+void raster_bin_fill_cpu(const BinDims& d, const int* rect, const float* depth, const int64_t* tile_offsets,
+                         int* tile_start, int* ids);
+
+#ifdef IRGSPP_WITH_CUDA
+// Launchers return nullptr on success, else the CUDA error string. `stream` is a cudaStream_t
+// passed as void*; `temp` is caller-allocated device scratch of the size the *_bytes query gives.
+//
+// Phase 1: offsets [2, C*N] int64: row 0 per-splat tile counts, row 1 their inclusive prefix sum
+// (so M = offsets[1][C*N-1], read on the host). Needs C*N > 0.
+size_t raster_bin_scan_bytes_cuda(int64_t n);
+const char* raster_bin_count_cuda(const BinDims& d, const int* rect, int64_t* offsets, void* temp, size_t temp_bytes,
+                                  void* stream);
+// Phase 2: emit (key, flat index) pairs into keys0 / vals0 [M], radix-sort them on 32 + tile bits
+// (CUB, stable) ping-ponging with keys1 / vals1, and write tile_start from the sorted keys.
+// *which = 0 or 1 says whether the sorted ids ended in vals0 or vals1. Needs 0 < M < 2^31.
+size_t raster_bin_sort_bytes_cuda(const BinDims& d, int64_t m);
+const char* raster_bin_sort_cuda(const BinDims& d, const int* rect, const float* depth, const int64_t* offsets,
+                                 int64_t m, uint64_t* keys0, uint64_t* keys1, int* vals0, int* vals1, void* temp,
+                                 size_t temp_bytes, int* tile_start, int* which, void* stream);
+#endif
+
+}  // namespace irgspp

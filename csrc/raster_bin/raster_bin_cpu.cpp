@@ -1,0 +1,55 @@
+// CPU tile binning: a counting sort by global tile (splats scattered in index order), then a sort of
+// each tile's (depth bits, flat index) pairs, which is the stable depth sort of the reference.
+// Cameras own disjoint tile ranges, so the count and scatter run in parallel over cameras.
+#include <algorithm>
+#include <vector>
+
+#include "raster_bin.h"
+
+namespace irgspp {
+
+int64_t raster_bin_count_cpu(const BinDims& d, const int* rect, int64_t* tile_offsets) {
+  const int64_t per_cam = int64_t(d.tiles_x) * d.tiles_y, n_tiles = d.C * per_cam;
+  std::fill(tile_offsets, tile_offsets + n_tiles + 1, int64_t(0));
+#pragma omp parallel for schedule(static)
+  for (int64_t c = 0; c < d.C; ++c) {
+    int64_t* cnt = tile_offsets + 1 + c * per_cam;  // count of tile t lands in slot t + 1
+    for (int64_t i = 0; i < d.N; ++i) {
+      const TileRange r = splat_tile_range(rect + 4 * (c * d.N + i), d.width, d.height);
+      for (int ty = r.y0; ty < r.y1; ++ty)
+        for (int tx = r.x0; tx < r.x1; ++tx) ++cnt[int64_t(ty) * d.tiles_x + tx];
+    }
+  }
+  for (int64_t t = 0; t < n_tiles; ++t) tile_offsets[t + 1] += tile_offsets[t];
+  return tile_offsets[n_tiles];
+}
+
+void raster_bin_fill_cpu(const BinDims& d, const int* rect, const float* depth, const int64_t* tile_offsets,
+                         int* tile_start, int* ids) {
+  const int64_t per_cam = int64_t(d.tiles_x) * d.tiles_y, n_tiles = d.C * per_cam;
+  const int64_t m = tile_offsets[n_tiles];
+  for (int64_t t = 0; t <= n_tiles; ++t) tile_start[t] = static_cast<int>(tile_offsets[t]);
+  if (m == 0) return;
+  // depth bits << 32 | flat index (< 2^31, checked by the caller): sorting these integers orders a
+  // tile by depth, equal depths by index.
+  std::vector<uint64_t> keys(static_cast<size_t>(m));
+  std::vector<int64_t> cursor(tile_offsets, tile_offsets + n_tiles);
+#pragma omp parallel for schedule(static)
+  for (int64_t c = 0; c < d.C; ++c) {
+    int64_t* cur = cursor.data() + c * per_cam;
+    for (int64_t i = 0; i < d.N; ++i) {
+      const int64_t ci = c * d.N + i;
+      const TileRange r = splat_tile_range(rect + 4 * ci, d.width, d.height);
+      if (tile_range_count(r) == 0) continue;
+      const uint64_t key = (uint64_t(float_bits(depth[ci])) << 32) | uint64_t(ci);
+      for (int ty = r.y0; ty < r.y1; ++ty)
+        for (int tx = r.x0; tx < r.x1; ++tx) keys[cur[int64_t(ty) * d.tiles_x + tx]++] = key;
+    }
+  }
+#pragma omp parallel for schedule(dynamic, 64)
+  for (int64_t t = 0; t < n_tiles; ++t) std::sort(keys.begin() + tile_offsets[t], keys.begin() + tile_offsets[t + 1]);
+#pragma omp parallel for schedule(static)
+  for (int64_t j = 0; j < m; ++j) ids[j] = static_cast<int>(keys[j] & 0xffffffffu);
+}
+
+}  // namespace irgspp
