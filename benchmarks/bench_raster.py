@@ -10,6 +10,9 @@ depth uses each splat's centre depth, ours the per-pixel hit depth as 2DGS; norm
 alpha·normal against gsplat's unnormalised world normals). Differences are also reported with every
 opacity clamped to 0.98, where the two alpha clamps (0.99 ours, 0.999 gsplat) never apply, and
 ``profiles`` lists each implementation's forward+backward time per kernel (torch.profiler).
+``binning`` times the tile binning alone on each scene's preprocessed rectangles and depths: the
+torch reference ``reference.bin_tiles`` (the former implementation) vs the native ``raster_bin`` op,
+both on the device, with their peak memory and whether their outputs are identical.
 
     python benchmarks/bench_raster.py --out benchmarks/results/bench_raster.json
     python benchmarks/bench_raster.py --quick --device cpu
@@ -28,8 +31,10 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 from common import parser, peak_memory_mb, time_fn, write_results  # noqa: E402
 
+from irgspp._native import native_op  # noqa: E402
 from irgspp.camera import stack_cameras  # noqa: E402
-from irgspp.raster import depth_to_normal, rasterize  # noqa: E402
+from irgspp.raster import depth_to_normal, rasterize, reference  # noqa: E402
+from irgspp.raster._op import bin_tiles  # noqa: E402
 from irgspp.raster.scenes import orbit_cameras, sphere_scene  # noqa: E402
 
 NEAR, FAR = 0.2, 100.0
@@ -109,6 +114,41 @@ def gsplat_fn(gs_raster, scene, cams, weights, backward: bool):
     return run
 
 
+def bin_timing(scene, cams, dev, repeat: int) -> dict:
+    """Tile binning of one scene (the rectangles and depths of the native preprocess): torch
+    reference vs native op, ms (median) and peak MiB, and whether the lists are identical."""
+    cam = stack_cameras(cams)
+    w, h = cams[0].width, cams[0].height
+    degree = int(round(scene["sh_coeffs"].shape[1] ** 0.5)) - 1
+    with torch.no_grad():
+        _, _, depth, rect, _, _ = native_op("raster_preprocess", dev)(
+            scene["means"],
+            scene["quats"],
+            scene["scales"],
+            scene["opacities"],
+            scene["sh_coeffs"],
+            degree,
+            cam["world_to_cam"].float().contiguous(),
+            cam["K"].float().contiguous(),
+            cam["cam_to_world"][:, :3, 3].float().contiguous(),
+            w,
+            h,
+            NEAR,
+            FAR,
+        )
+    ref_fn = lambda: reference.bin_tiles(rect, depth, w, h)  # noqa: E731
+    nat_fn = lambda: bin_tiles(rect, depth, w, h)  # noqa: E731
+    ref, nat = ref_fn(), nat_fn()
+    row = {"N": scene["means"].shape[0], "pairs": int(nat[1].numel())}
+    row["reference_ms"] = time_fn(ref_fn, dev, warmup=2, repeat=repeat)["median_ms"]
+    row["native_ms"] = time_fn(nat_fn, dev, warmup=2, repeat=repeat)["median_ms"]
+    row["speedup"] = row["reference_ms"] / row["native_ms"]
+    row["reference_peak_mb"] = peak_memory_mb(ref_fn, dev)
+    row["native_peak_mb"] = peak_memory_mb(nat_fn, dev)
+    row["identical"] = bool(torch.equal(ref[0], nat[0]) and torch.equal(ref[1], nat[1]))
+    return row
+
+
 def _kernel_profile(fn, dev, iters: int = 3, top: int = 14) -> list[dict]:
     """Self time per operator / kernel of fn() (device time on CUDA), ms per call, largest first."""
     from torch.profiler import ProfilerActivity, profile
@@ -160,7 +200,7 @@ def main() -> None:
 
     cams = orbit_cameras(1, res[0], res[1], radius=3.0, fov_x=0.8, device=dev, seed=0)
     weights = _loss_weights((res[1], res[0]), dev)
-    rows, comparisons, profiles = [], [], []
+    rows, comparisons, profiles, binning = [], [], [], []
     gs_built = False
     for n in sizes:
         scene = sphere_scene(n, seed=0, device=dev)
@@ -180,6 +220,8 @@ def main() -> None:
         profiles.append(
             {"impl": "irgspp", "N": n, "fwdbwd": _kernel_profile(ours_fn(scene, cams, weights, True), dev)}
         )
+        binning.append(bin_timing(scene, cams, dev, repeat))
+        print(f"[bench_raster] binning N={n}: {binning[-1]}", flush=True)
         if gs_raster is None:
             continue
         try:
@@ -251,6 +293,7 @@ def main() -> None:
         gsplat=gs_note,
         comparisons=comparisons,
         profiles=profiles,
+        binning=binning,
         scene="sphere_scene (bumpy sphere, surfels tangent, SH degree 3), camera at radius 3, fov_x 0.8",
     )
 

@@ -1,6 +1,8 @@
 // CPU tile binning: a counting sort by global tile (splats scattered in index order), then a sort of
 // each tile's (depth bits, flat index) pairs, which is the stable depth sort of the reference.
-// Cameras own disjoint tile ranges, so the count and scatter run in parallel over cameras.
+// Cameras own disjoint tile ranges, so the count and scatter run in parallel over cameras; the
+// per-tile sorts run in parallel over tiles. Small inputs stay serial: a parallel region costs more
+// than they do (much more on an oversubscribed machine, where OpenMP barriers spin).
 #include <algorithm>
 #include <vector>
 
@@ -8,10 +10,14 @@
 
 namespace irgspp {
 
+namespace {
+constexpr int64_t kParallelPairs = int64_t(1) << 15;  // fewer pairs (or splat views, to count): serial
+}  // namespace
+
 int64_t raster_bin_count_cpu(const BinDims& d, const int* rect, int64_t* tile_offsets) {
   const int64_t per_cam = int64_t(d.tiles_x) * d.tiles_y, n_tiles = d.C * per_cam;
   std::fill(tile_offsets, tile_offsets + n_tiles + 1, int64_t(0));
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) if (d.C > 1 && d.C * d.N > kParallelPairs)
   for (int64_t c = 0; c < d.C; ++c) {
     int64_t* cnt = tile_offsets + 1 + c * per_cam;  // count of tile t lands in slot t + 1
     for (int64_t i = 0; i < d.N; ++i) {
@@ -34,7 +40,7 @@ void raster_bin_fill_cpu(const BinDims& d, const int* rect, const float* depth, 
   // tile by depth, equal depths by index.
   std::vector<uint64_t> keys(static_cast<size_t>(m));
   std::vector<int64_t> cursor(tile_offsets, tile_offsets + n_tiles);
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) if (d.C > 1 && m > kParallelPairs)
   for (int64_t c = 0; c < d.C; ++c) {
     int64_t* cur = cursor.data() + c * per_cam;
     for (int64_t i = 0; i < d.N; ++i) {
@@ -46,10 +52,11 @@ void raster_bin_fill_cpu(const BinDims& d, const int* rect, const float* depth, 
         for (int tx = r.x0; tx < r.x1; ++tx) keys[cur[int64_t(ty) * d.tiles_x + tx]++] = key;
     }
   }
-#pragma omp parallel for schedule(dynamic, 64)
-  for (int64_t t = 0; t < n_tiles; ++t) std::sort(keys.begin() + tile_offsets[t], keys.begin() + tile_offsets[t + 1]);
-#pragma omp parallel for schedule(static)
-  for (int64_t j = 0; j < m; ++j) ids[j] = static_cast<int>(keys[j] & 0xffffffffu);
+#pragma omp parallel for schedule(dynamic, 16) if (m > kParallelPairs)
+  for (int64_t t = 0; t < n_tiles; ++t) {
+    std::sort(keys.begin() + tile_offsets[t], keys.begin() + tile_offsets[t + 1]);
+    for (int64_t j = tile_offsets[t]; j < tile_offsets[t + 1]; ++j) ids[j] = static_cast<int>(keys[j] & 0xffffffffu);
+  }
 }
 
 }  // namespace irgspp
