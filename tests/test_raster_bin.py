@@ -156,12 +156,47 @@ def test_native_cpu_clips_rects_outside_the_image():
     _check_same(bin_tiles(rect, depth, w, h), reference.bin_tiles(clipped, depth, w, h))
 
 
+def _unsigned_bits(depth):
+    return depth.view(torch.int32).to(torch.int64) & 0xFFFFFFFF
+
+
+def test_native_cpu_sign_bit_depths_sort_as_unsigned_bits():
+    # Outside the contract (visible depths are > near > 0) the native op still returns each tile's
+    # splats, ordered by the unsigned float bits (negatives after positives; the same on CUDA);
+    # the reference's signed keys would corrupt the lists there, so it is not the oracle here.
+    w, h = 64, 48
+    rect, depth = bin_case(2, 400, w, h, 14, cull_frac=0.0)
+    g = torch.Generator().manual_seed(5)
+    flip = torch.rand(depth.shape, generator=g) < 0.3
+    depth = torch.where(flip, -depth, depth)
+    depth[0, :5] = float("nan")
+    tile_start, ids = bin_tiles(rect, depth, w, h)
+    positive, _ = bin_tiles(rect, depth.abs().nan_to_num(nan=1.0), w, h)
+    assert torch.equal(tile_start, positive)  # same tiles, same counts
+    key = _unsigned_bits(depth.reshape(-1))[ids.long()] * 2**31 + ids.long()
+    for t in range(tile_start.numel() - 1):
+        seg = key[tile_start[t] : tile_start[t + 1]]
+        assert torch.all(seg[1:] > seg[:-1]), f"tile {t} not sorted by (unsigned bits, index)"
+
+
 def test_native_cpu_non_contiguous_inputs():
     rect, depth = bin_case(2, 300, 64, 64, 13)
     rect_t = rect.transpose(0, 1).contiguous().transpose(0, 1)
     depth_t = depth.t().contiguous().t()
     assert not rect_t.is_contiguous() and not depth_t.is_contiguous()
     _check_same(bin_tiles(rect_t, depth_t, 64, 64), reference.bin_tiles(rect, depth, 64, 64))
+
+
+def _overflow_case():
+    # 9000 splats covering an 8192x8192 image (262144 tiles): M = 2.36e9 > 2^31 - 1.
+    rect = torch.tensor([0, 0, 8192, 8192], dtype=torch.int32).expand(1, 9000, 4).contiguous()
+    return rect, torch.ones(1, 9000)
+
+
+def test_native_cpu_too_many_pairs_is_a_clear_error():
+    rect, depth = _overflow_case()
+    with pytest.raises(RuntimeError, match=r"2359296000 \(tile, splat\) pairs exceed the int32"):
+        bin_tiles(rect, depth, 8192, 8192)
 
 
 def test_validation_errors():
@@ -234,21 +269,46 @@ def test_cuda_clips_and_non_contiguous():
     _check_same(got, want, "clipped, non-contiguous")
 
 
+LARGE = [
+    # ~0.9e6 pairs in one 800x800 image (2500 tiles), a fifth of the splats in exact depth ties.
+    (1, 200_000, 800, 800, {"max_extent": 50, "tie_frac": 0.2, "full_frac": 0.0}),
+    # Many tiles (8 cameras x 65536: 20 tile bits in the key) and small splats: most tiles empty.
+    (8, 20_000, 4096, 4096, {"max_extent": 40, "full_frac": 0.0}),
+    # Several cameras, each image a few tiles, every depth tied: stability across the sort passes.
+    (5, 40_000, 48, 40, {"tie_frac": 1.0, "full_frac": 0.05}),
+]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("C,N,w,h,opts", LARGE)
+def test_native_cpu_large_matches_reference(C, N, w, h, opts):
+    rect, depth = bin_case(C, N, w, h, 21, **opts)
+    _check_same(bin_tiles(rect, depth, w, h), reference.bin_tiles(rect, depth, w, h), f"C={C} N={N}")
+
+
 @pytest.mark.cuda
-@pytest.mark.parametrize(
-    "C,N,w,h,opts",
-    [
-        # ~1e6 pairs in one 800x800 image (2500 tiles), a fifth of them in exact depth ties.
-        (1, 200_000, 800, 800, {"max_extent": 50, "tie_frac": 0.2, "full_frac": 0.0}),
-        # Many tiles (8 cameras x 65536: 19 tile bits) and few, small splats: most tiles empty.
-        (8, 20_000, 4096, 4096, {"max_extent": 40, "full_frac": 0.0}),
-        # Several cameras, each image a few tiles, every depth tied: stability across the passes.
-        (5, 40_000, 48, 40, {"tie_frac": 1.0, "full_frac": 0.05}),
-    ],
-)
+@pytest.mark.parametrize("C,N,w,h,opts", LARGE)
 def test_cuda_large_matches_reference(C, N, w, h, opts):
     rect, depth = bin_case(C, N, w, h, 21, **opts)
     _cuda_vs_cpu_vs_reference(rect, depth, w, h, f"large C={C} N={N} {w}x{h}")
+
+
+@pytest.mark.cuda
+def test_cuda_sign_bit_depths_match_cpu():
+    # Outside the contract: CUDA and CPU native both order by the unsigned float bits.
+    w, h = 64, 48
+    rect, depth = bin_case(2, 400, w, h, 14, cull_frac=0.0)
+    g = torch.Generator().manual_seed(5)
+    depth = torch.where(torch.rand(depth.shape, generator=g) < 0.3, -depth, depth)
+    depth[0, :5] = float("nan")
+    _check_same(bin_tiles(rect.cuda(), depth.cuda(), w, h), bin_tiles(rect, depth, w, h), "sign-bit depths")
+
+
+@pytest.mark.cuda
+def test_cuda_too_many_pairs_is_a_clear_error():
+    rect, depth = _overflow_case()
+    with pytest.raises(RuntimeError, match=r"2359296000 \(tile, splat\) pairs exceed the int32"):
+        bin_tiles(rect.cuda(), depth.cuda(), 8192, 8192)
 
 
 @pytest.mark.cuda

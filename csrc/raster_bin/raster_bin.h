@@ -15,7 +15,8 @@
 namespace irgspp {
 
 // Per-tile counts: tile_offsets [C*TY*TX+1] int64 receives the exclusive prefix sum of the
-// number of splats per global tile (tile_offsets[last] = M). Returns M.
+// number of splats per global tile (tile_offsets[last] = M). Returns M; when M > 2^31 - 1 it
+// returns at once, tile_offsets unwritten (the caller raises).
 int64_t raster_bin_count_cpu(const BinDims& d, const int* rect, int64_t* tile_offsets);
 // Lists from the counts above: tile_start [C*TY*TX+1], ids [M].
 void raster_bin_fill_cpu(const BinDims& d, const int* rect, const float* depth, const int64_t* tile_offsets,

@@ -12,10 +12,15 @@ namespace irgspp {
 
 namespace {
 constexpr int64_t kParallelPairs = int64_t(1) << 15;  // fewer pairs (or splat views, to count): serial
+constexpr int64_t kMaxPairs = (int64_t(1) << 31) - 1;  // ids and tile_start are int32
 }  // namespace
 
 int64_t raster_bin_count_cpu(const BinDims& d, const int* rect, int64_t* tile_offsets) {
   const int64_t per_cam = int64_t(d.tiles_x) * d.tiles_y, n_tiles = d.C * per_cam;
+  // M first, per splat (cheap), so that a list too long for int32 fails before M increments.
+  int64_t m = 0;
+  for (int64_t ci = 0; ci < d.C * d.N; ++ci) m += tile_range_count(splat_tile_range(rect + 4 * ci, d.width, d.height));
+  if (m > kMaxPairs) return m;
   std::fill(tile_offsets, tile_offsets + n_tiles + 1, int64_t(0));
 #pragma omp parallel for schedule(static) if (d.C > 1 && d.C * d.N > kParallelPairs)
   for (int64_t c = 0; c < d.C; ++c) {
