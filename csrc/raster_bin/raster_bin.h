@@ -1,8 +1,10 @@
 // Tile binning of the 2DGS rasterizer (CPU and CUDA launchers; raw pointers, no torch).
 // Inputs: rect [C,N,4] int32 pixel rectangles (empty = culled; clipped to the image), depth [C,N]
-// float32 (centre depth, > 0 wherever the rectangle is not empty). Outputs: tile_start [C*TY*TX+1] int32 and ids [M] int32
-// (flat c*N+i), the splats of global tile t being ids[tile_start[t]:tile_start[t+1]], sorted by
-// depth with ties in index order: exactly irgspp.raster.reference.bin_tiles.
+// float32 (centre depth, > 0 wherever the rectangle is not empty). Outputs: tile_start
+// [C*TY*TX+1] int32 and ids [M] int32 (flat c*N+i), the splats of global tile t being
+// ids[tile_start[t]:tile_start[t+1]], sorted by depth with ties in index order: exactly
+// irgspp.raster.reference.bin_tiles. Depths with the sign bit set (outside that contract) sort as
+// unsigned bits, after the positive ones, on both backends.
 // Both backends run in two phases because M (the number of (tile, splat) pairs) sizes the
 // buffers: count (M is read on the host), then fill.
 #pragma once

@@ -1,6 +1,6 @@
 // Tile binning of splats, shared by the CPU and CUDA raster_bin kernels (twin of
 // irgspp.raster.reference.bin_tiles): which 16x16 tiles a splat's pixel rectangle touches, and the
-// 64-bit sort key (global tile << 32 | depth bits) of one (tile, splat) pair.
+// 64-bit radix-sort key (global tile << 32 | depth bits) of one (tile, splat) pair on CUDA.
 #pragma once
 
 #include <cstring>
@@ -11,9 +11,9 @@
 namespace irgspp {
 
 struct BinDims {
-  int64_t C, N;              // cameras, splats per camera
-  int width, height;         // image size in pixels
-  int tiles_x, tiles_y;      // tiles per image row / column
+  int64_t C, N;          // cameras, splats per camera
+  int width, height;     // image size in pixels
+  int tiles_x, tiles_y;  // tiles per image row / column
 };
 
 // Tiles [x0, x1) x [y0, y1) touched by a pixel rectangle (x0, y0, x1, y1); empty (all zero) when
