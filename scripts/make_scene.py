@@ -316,6 +316,135 @@ def _set_variant(variant: str, threads: int):
     return mi, variant
 
 
+# irgspp's BRDF (irgspp/shading/bsdf.py, DESIGN.md) as a Mitsuba BSDF plugin "irgspp" (``--bsdf
+# irgspp``): Lambert (1 - m)·albedo/π + GGX with α = max(r², MIN_GGX_ALPHA), Schlick Fresnel with
+# F0 = 0.04(1 - m) + albedo·m, height-correlated Smith G2; one-sided (zero unless both cosines
+# >= MIN_COS). Sampling: our lobe choice (lum F(cos θv) vs lum kd), cosine or GGX VNDF.
+IRGSPP_BSDF = "irgspp"
+
+
+def register_irgspp_bsdf(mi) -> str:
+    """Register the "irgspp" BSDF plugin for the current Mitsuba variant (idempotent); returns its
+    name. Parameters: base_color (texture, linear), roughness, metallic (textures or floats)."""
+    import drjit as dr
+
+    from irgspp.constants import DIELECTRIC_F0, MIN_COS, MIN_GGX_ALPHA
+
+    key = (IRGSPP_BSDF, mi.variant())
+    if key in _REGISTERED:
+        return IRGSPP_BSDF
+
+    def _tex(props, name, default):
+        if name in props:
+            return (
+                props.get_texture(name)
+                if props.type(name) != mi.Properties.Type.Float
+                else float(props[name])
+            )
+        return default
+
+    class IrgsppBSDF(mi.BSDF):
+        def __init__(self, props):
+            mi.BSDF.__init__(self, props)
+            self.base = _tex(props, "base_color", 0.5)
+            self.rough = _tex(props, "roughness", 0.5)
+            self.metal = _tex(props, "metallic", 0.0)
+            diff = mi.BSDFFlags.DiffuseReflection | mi.BSDFFlags.FrontSide
+            gloss = mi.BSDFFlags.GlossyReflection | mi.BSDFFlags.FrontSide
+            self.m_components = [diff, gloss]
+            self.m_flags = diff | gloss
+
+        def _eval1(self, t, si, active):
+            return mi.Float(t) if isinstance(t, float) else t.eval_1(si, active)
+
+        def _params(self, si, active):
+            base = mi.Color3f(self.base) if isinstance(self.base, float) else self.base.eval(si, active)
+            r = self._eval1(self.rough, si, active)
+            m = self._eval1(self.metal, si, active)
+            alpha = dr.maximum(r * r, MIN_GGX_ALPHA)
+            f0 = DIELECTRIC_F0 * (1.0 - m) + base * m
+            kd = (1.0 - m) * base
+            return alpha, f0, kd
+
+        @staticmethod
+        def _lam(c, a2):  # Λ'(ω) = sqrt(cos² + α² sin²)
+            return dr.sqrt(dr.maximum(c * c + a2 * (1.0 - c * c), 0.0))
+
+        def _eval_pdf(self, si, wo, active):
+            alpha, f0, kd = self._params(si, active)
+            ci = mi.Frame3f.cos_theta(si.wi)
+            co = mi.Frame3f.cos_theta(wo)
+            ok = active & (ci >= MIN_COS) & (co >= MIN_COS)
+            h = dr.normalize(si.wi + wo)
+            a2 = alpha * alpha
+            ch = mi.Frame3f.cos_theta(h)
+            dd = ch * ch * (a2 - 1.0) + 1.0
+            d = a2 / (dr.pi * dd * dd)
+            lam_i, lam_o = self._lam(ci, a2), self._lam(co, a2)
+            vis = 0.5 / dr.maximum(co * lam_i + ci * lam_o, 1e-20)
+            c5 = dr.clip(1.0 - dr.dot(wo, h), 0.0, 1.0)
+            f = f0 + (1.0 - f0) * (c5 * c5 * c5 * c5 * c5)
+            value = f * (d * vis * co) + kd * (dr.inv_pi * co)
+            # Lobe choice as irgspp's sample_bsdf: lum(F(cos θv)) / (lum(F) + lum(kd)).
+            cv = dr.clip(1.0 - ci, 0.0, 1.0)
+            fv = f0 + (1.0 - f0) * (cv * cv * cv * cv * cv)
+            ls, ld = mi.luminance(fv), mi.luminance(kd)
+            ps = dr.select(ls + ld > 0, ls / dr.maximum(ls + ld, 1e-20), 0.5)
+            pdf_ggx = dr.select(dr.dot(si.wi, h) > 0, d / (2.0 * (ci + lam_i)), 0.0)
+            pdf = ps * pdf_ggx + (1.0 - ps) * dr.inv_pi * co
+            return dr.select(ok, value, 0.0), dr.select(ok, pdf, 0.0), ps, alpha
+
+        def eval(self, ctx, si, wo, active=True):
+            return self._eval_pdf(si, wo, active)[0]
+
+        def pdf(self, ctx, si, wo, active=True):
+            return self._eval_pdf(si, wo, active)[1]
+
+        def eval_pdf(self, ctx, si, wo, active=True):
+            v, p, _, _ = self._eval_pdf(si, wo, active)
+            return v, p
+
+        def sample(self, ctx, si, sample1, sample2, active=True):
+            alpha, f0, kd = self._params(si, active)
+            ci = mi.Frame3f.cos_theta(si.wi)
+            cv = dr.clip(1.0 - ci, 0.0, 1.0)
+            fv = f0 + (1.0 - f0) * (cv * cv * cv * cv * cv)
+            ls, ld = mi.luminance(fv), mi.luminance(kd)
+            ps = dr.select(ls + ld > 0, ls / dr.maximum(ls + ld, 1e-20), 0.5)
+            distr = mi.MicrofacetDistribution(mi.MicrofacetType.GGX, alpha, True)
+            m_h, _ = distr.sample(si.wi, sample2)
+            w_ggx = mi.reflect(si.wi, m_h)
+            w_cos = mi.warp.square_to_cosine_hemisphere(sample2)
+            pick_ggx = sample1 < ps
+            wo = dr.select(pick_ggx, w_ggx, w_cos)
+            value, pdf, _, _ = self._eval_pdf(si, wo, active)
+            bs = dr.zeros(mi.BSDFSample3f)
+            bs.wo = wo
+            bs.pdf = pdf
+            bs.eta = 1.0
+            bs.sampled_type = dr.select(
+                pick_ggx,
+                mi.UInt32(+mi.BSDFFlags.GlossyReflection),
+                mi.UInt32(+mi.BSDFFlags.DiffuseReflection),
+            )
+            bs.sampled_component = dr.select(pick_ggx, mi.UInt32(1), mi.UInt32(0))
+            ok = active & (pdf > 0) & (ci >= MIN_COS)
+            return bs, dr.select(ok, value / dr.maximum(pdf, 1e-20), 0.0)
+
+        def eval_diffuse_reflectance(self, si, active=True):
+            return self._params(si, active)[2]
+
+        def to_string(self):
+            return "IrgsppBSDF[Lambert + GGX metallic, irgspp/shading/bsdf.py]"
+
+    mi.register_bsdf(IRGSPP_BSDF, lambda props: IrgsppBSDF(props))
+    _REGISTERED.add(key)
+    return IRGSPP_BSDF
+
+
+_REGISTERED: set = set()
+
+
 def _bitmap_tex(mi, arr: np.ndarray):
     a = np.ascontiguousarray(arr if arr.ndim == 3 else arr[..., None], dtype=np.float32)
     return {"type": "bitmap", "bitmap": mi.Bitmap(a), "raw": True, "filter_type": "bilinear"}
@@ -344,8 +473,9 @@ def _sensor(mi, cam: Camera, spp: int, seed_offset: int = 0):
 
 
 def _scene_dict(mi, objects: dict, bsdf_mode: str, integrator: dict, env: np.ndarray | None):
-    """bsdf_mode: 'principled' (the real materials), 'albedo' (diffuse with the base colour) or
-    'rmc' (diffuse with (roughness, metallic, 1) -> GT channels + coverage)."""
+    """bsdf_mode: 'principled' (the real materials), 'irgspp' (the same textures with irgspp's BRDF,
+    ``register_irgspp_bsdf``), 'albedo' (diffuse with the base colour) or 'rmc' (diffuse with
+    (roughness, metallic, 1) -> GT channels + coverage)."""
     d = {"type": "scene", "integrator": integrator}
     if env is not None:
         d["env"] = {
@@ -355,9 +485,9 @@ def _scene_dict(mi, objects: dict, bsdf_mode: str, integrator: dict, env: np.nda
         }
     for name, ob in objects.items():
         tex = ob["tex"]
-        if bsdf_mode == "principled":
+        if bsdf_mode in ("principled", "irgspp"):
             bsdf = {
-                "type": "principled",
+                "type": "principled" if bsdf_mode == "principled" else register_irgspp_bsdf(mi),
                 "base_color": _bitmap_tex(mi, tex["albedo"]),
                 "roughness": _bitmap_tex(mi, tex["roughness"]),
                 "metallic": _bitmap_tex(mi, tex["metallic"]),

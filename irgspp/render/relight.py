@@ -244,7 +244,7 @@ class RelightMesh:
     @classmethod
     def from_ply(cls, mesh: dict) -> RelightMesh:
         """From ``irgspp.mesh.load_mesh_ply``'s dict (vertices, faces, albedo, roughness, metallic,
-        normal)."""
+        normals; "normal" is accepted too)."""
         missing = [k for k in ("vertices", "faces", "albedo", "roughness", "metallic") if k not in mesh]
         if missing:
             raise ValueError(f"mesh dict lacks {missing}: bake materials (irgspp.mesh.bake_from_*) first")
@@ -254,7 +254,7 @@ class RelightMesh:
             mesh["albedo"],
             mesh["roughness"],
             mesh["metallic"],
-            mesh.get("normal"),
+            mesh.get("normals", mesh.get("normal")),
         )
 
     @classmethod
