@@ -22,9 +22,12 @@ Conventions (DESIGN.md, checked by tests/test_mitsuba_conventions.py):
 - Exposure: each light's scale is chosen after rendering so that <= ~1% of object pixels clip
   in 8-bit (the render is linear in the emitter, so scaling the HDR render is exact); the scale
   is recorded in gt.json and is part of the light.
-- Material model mismatch: Mitsuba's ``principled`` is Disney-style (retro-reflective diffuse,
-  its own specular tint/Fresnel), not our Lambert + GGX metallic BRDF; images are a realistic
-  target, not an exact one.
+- Material model: ``--bsdf principled`` (default; the committed scenes) is Mitsuba's Disney-style
+  ``principled`` (diffuse with Schlick-weighted retro-reflection, exact dielectric Fresnel with
+  eta 1.5, separable Smith G), not our Lambert + GGX metallic BRDF: a realistic target, not an
+  exact one. ``--bsdf irgspp`` renders the same textures with our BRDF registered as a Mitsuba
+  plugin (``register_irgspp_bsdf``), so the GT is exact for our material model
+  (scripts/oracle_relight.py measures what either choice costs).
 
 Usage:
   python scripts/make_scene.py --preset tiny --out assets/scenes/tiny
@@ -595,7 +598,7 @@ def generate(args) -> None:
     hdr: dict[str, dict[str, list[np.ndarray]]] = {}
     for light in lights:
         env = read_exr(envmap_path(light))
-        sc = mi.load_dict(_scene_dict(mi, objects, "principled", path_int, mitsuba_envmap_rows(env)))
+        sc = mi.load_dict(_scene_dict(mi, objects, args.bsdf, path_int, mitsuba_envmap_rows(env)))
         splits = ("train", "test") if light == cfg["train_light"] else ("test",)
         hdr[light] = {}
         for split in splits:
@@ -655,11 +658,18 @@ def generate(args) -> None:
             "spp": cfg["spp"],
             "aov_spp": cfg["aov_spp"],
             "integrator": path_int,
-            "bsdf": "principled",
+            "bsdf": args.bsdf,
         },
         "notes": [
-            "Images are rendered with Mitsuba's principled BSDF (Disney-style diffuse and specular), not "
-            "irgspp's Lambert + GGX metallic BRDF: a realistic, not an exact, target.",
+            (
+                "Images are rendered with Mitsuba's principled BSDF (Disney-style diffuse and specular), not "
+                "irgspp's Lambert + GGX metallic BRDF: a realistic, not an exact, target."
+            )
+            if args.bsdf == "principled"
+            else (
+                "Images are rendered with irgspp's Lambert + GGX metallic BRDF registered as a Mitsuba BSDF "
+                "(make_scene.py register_irgspp_bsdf): exact for irgspp's material model."
+            ),
             "depth.png: camera z-depth (distance along the optical axis), uint16 v/65535*15, "
             "15 = background.",
             "albedo/roughness/metallic/normal: pixel-footprint averages over the object divided by coverage.",
@@ -710,6 +720,12 @@ def main(argv=None) -> None:
     ap.add_argument("--formats", default="tensoir", help="comma list: tensoir[,nero]")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--max-depth", type=int, default=6)
+    ap.add_argument(
+        "--bsdf",
+        choices=("principled", IRGSPP_BSDF),
+        default="principled",
+        help="principled (Mitsuba's Disney-style BSDF) or irgspp (our BRDF as a Mitsuba plugin: exact GT)",
+    )
     for k in ("width", "height", "n_train", "n_test", "spp", "aov_spp"):
         ap.add_argument("--" + k.replace("_", "-"), type=int, default=None)
     args = ap.parse_args(argv)

@@ -3,6 +3,8 @@ conventions (scripts/oracle_relight.py) and make_scene.py's "irgspp" Mitsuba BSD
 
 from __future__ import annotations
 
+import dataclasses
+
 import torch
 
 from irgspp.mesh import load_mesh_ply, save_mesh_ply
@@ -194,7 +196,7 @@ def test_regions_of_view():
     assert int(r["background"].sum()) == 3
 
 
-# ---------------------------------------------------------------------------------------------- Mitsuba BSDF
+# ------------------------------------------------------------------------------------ Mitsuba BSDF
 
 
 def test_make_scene_irgspp_bsdf_matches_ours():
@@ -253,3 +255,45 @@ def test_make_scene_irgspp_bsdf_matches_ours():
             bs, w = b.sample(ctx, si, float(rng.uniform()), mi.Point2f(*rng.uniform(size=2)))
             if bs.pdf > 0:
                 np.testing.assert_allclose(np.array(w), np.array(b.eval(ctx, si, bs.wo)) / bs.pdf, rtol=1e-4)
+
+
+# ---------------------------------------------------------------------------------- Relighter offset
+
+
+def _splat_sphere_and_cameras(n=3000, res=64, views=16):
+    from irgspp.camera import Camera
+    from irgspp.gaussians import Gaussians2D
+
+    g = torch.Generator().manual_seed(0)
+    d = torch.nn.functional.normalize(torch.randn(n, 3, generator=g), dim=-1)
+    gs = Gaussians2D.from_points(d, normals=d, scale=0.07, opacity=0.9, sh_degree=0)
+    cams = []
+    for i in range(views):
+        z = -0.8 + 1.6 * (i + 0.5) / views
+        az = 2.4 * i
+        eye = [4 * math.sqrt(1 - z * z) * math.cos(az), 4 * math.sqrt(1 - z * z) * math.sin(az), 4 * z]
+        cams.append(Camera.look_at(eye, (0, 0, 0), (0, 0, 1), fov_x=math.radians(40), width=res, height=res))
+    return gs, cams
+
+
+def test_relighter_default_offset_clears_the_tsdf_mesh():
+    """A convex object relit through its own TSDF mesh must look like the unoccluded render: its
+    secondary rays have nothing to hit. The TSDF surface lies up to ~1 voxel from the rasterized
+    shading points (either side: tangent discs stick out of a curved surface, depth is
+    resampled per voxel), so an offset of 2e-3 x mesh diagonal (~0.1 voxel here) started ~44% of
+    the rays inside the mesh (demo: relighting PSNR 21.78 -> 26.00 dB with 2 voxels)."""
+    from irgspp.envmap import EnvMap
+    from irgspp.train.config import RelightConfig
+    from irgspp.train.relighting import Relighter
+
+    gs, cams = _splat_sphere_and_cameras()
+    env = EnvMap(torch.ones(16, 32, 3))
+    cfg = RelightConfig(counts=(8, 4, 4), denoise=False, mesh_voxels=64)
+    cam = cams[5]
+    mesh_r = Relighter(gs, cfg, 1.0, mesh_cameras=cams).render(cam, env, 0.0, seed=0)
+    free_r = Relighter(gs, dataclasses.replace(cfg, visibility="none"), 1.0).render(cam, env, 0.0, seed=0)
+    m = mesh_r["alpha"] > 0.99
+    ratio = float(mesh_r["rgb"][m].mean() / free_r["rgb"][m].mean())
+    assert abs(ratio - 1.0) < 0.02, (
+        f"mesh / unoccluded mean radiance {ratio:.3f}: secondary rays hit the mesh"
+    )

@@ -18,6 +18,7 @@ __all__ = [
     "RelightConfig",
     "TrainConfig",
     "GAUSSIAN_RAY_OFFSET",
+    "MESH_RAY_OFFSET_VOXELS",
 ]
 
 # Offset (x scene extent, along the normal) of secondary rays traced through the splats (2DGRT).
@@ -27,6 +28,15 @@ __all__ = [
 # 0.947 visibility; 0.933 at 0.03, 0.948 at 0.05). IRGS uses t_min = 0.05 scene units (~0.035 x
 # extent on TensoIR objects). Larger offsets miss contact shadows closer than the offset.
 GAUSSIAN_RAY_OFFSET = 0.03
+# Offset (in TSDF voxels, along the normal) of secondary rays traced against the TSDF mesh when
+# relight.ray_offset is None. The fused surface lies up to ~1 voxel from the rasterized shading
+# points, on either side (tangent discs stick out of a curved surface, the expected depth mixes a
+# fuzzy layer, each voxel resamples the depth maps): on the demo checkpoint 47-87% of the blob's
+# G-buffer points were inside the mesh by a median 0.5 voxel (90%: 0.8), and with the renderer's
+# own default (2e-3 x mesh diagonal, ~0.15 voxel) their rays hit the mesh they sit on: relighting
+# PSNR 21.78 dB; 2 voxels: 26.00 (offset sweep 0.005 / 0.01 / 0.015 / 0.03 / 0.1 x extent: 22.95 /
+# 25.67 / 25.99 / 26.00 / 26.00; scripts/oracle_relight.py --run, docs/pipeline.md).
+MESH_RAY_OFFSET_VOXELS = 2.0
 
 
 @dataclass(frozen=True)
@@ -193,8 +203,9 @@ class RelightConfig:
     denoise: bool = True
     # Where secondary rays are traced: a TSDF mesh (paper) or the Gaussians themselves (2DGRT).
     visibility: Literal["mesh", "gaussians", "none"] = "mesh"
-    # Secondary-ray offset in units of the scene extent; None: the renderer's default
-    # (irgspp.render.RAY_OFFSET_REL x mesh diagonal; GAUSSIAN_RAY_OFFSET for visibility="gaussians").
+    # Secondary-ray offset in units of the scene extent; None: MESH_RAY_OFFSET_VOXELS TSDF voxels
+    # (at least irgspp.render.RAY_OFFSET_REL x mesh diagonal) for visibility="mesh",
+    # GAUSSIAN_RAY_OFFSET for visibility="gaussians".
     ray_offset: float | None = None
     # TSDF voxels across the object's diameter (2 x extent); 2DGS's recipe is ~512 over the depth range.
     mesh_voxels: int = 256

@@ -24,7 +24,7 @@ from ..envmap import EnvMap
 from ..gaussians import Gaussians2D
 from ..shading.mis import mis_estimate
 from .common import render_gbuffer
-from .config import GAUSSIAN_RAY_OFFSET
+from .config import GAUSSIAN_RAY_OFFSET, MESH_RAY_OFFSET_VOXELS
 
 __all__ = ["extract_mesh", "relight_view", "renderer_name", "Relighter"]
 
@@ -80,6 +80,23 @@ class Relighter:
                 g.means.detach(), g.quats.detach(), g.scales.detach(), g.opacities.detach()
             )
 
+    def ray_offset(self) -> float | None:
+        """World-space offset of the secondary rays of the mesh / "none" paths: cfg.ray_offset x
+        extent when set; else, with a TSDF mesh, MESH_RAY_OFFSET_VOXELS voxels (2 x extent /
+        mesh_voxels each), at least the renderer's RAY_OFFSET_REL x mesh diagonal; None (the
+        renderer's default) without one."""
+        from ..render.relight import RAY_OFFSET_REL
+
+        cfg = self.cfg
+        if cfg.ray_offset is not None:
+            return cfg.ray_offset * self.extent
+        if cfg.visibility != "mesh":
+            return None
+        voxel = 2.0 * self.extent / cfg.mesh_voxels
+        v = self.mesh.vertices
+        diag = float((v.max(0).values - v.min(0).values).norm())
+        return max(MESH_RAY_OFFSET_VOXELS * voxel, RAY_OFFSET_REL * diag)
+
     def _relight_mesh(self, albedo_scale: Tensor | None):
         """RelightMesh with the baked materials (albedo scaled like the G-buffer's)."""
         from ..render import RelightMesh
@@ -105,7 +122,7 @@ class Relighter:
         if albedo_scale is not None:
             gb = dataclasses.replace(gb, albedo=(gb.albedo * albedo_scale).clamp(0, 1).contiguous())
         mesh = self._relight_mesh(albedo_scale) if cfg.visibility == "mesh" else None
-        off = None if cfg.ray_offset is None else cfg.ray_offset * self.extent
+        off = self.ray_offset()
         r = relight_gbuffer(
             gb,
             mesh,
