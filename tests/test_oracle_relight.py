@@ -280,20 +280,29 @@ def test_relighter_default_offset_clears_the_tsdf_mesh():
     """A convex object relit through its own TSDF mesh must look like the unoccluded render: its
     secondary rays have nothing to hit. The TSDF surface lies up to ~1 voxel from the rasterized
     shading points (either side: tangent discs stick out of a curved surface, depth is
-    resampled per voxel), so an offset of 2e-3 x mesh diagonal (~0.1 voxel here) started ~44% of
-    the rays inside the mesh (demo: relighting PSNR 21.78 -> 26.00 dB with 2 voxels)."""
+    resampled per voxel), so the former offset of 2e-3 x mesh diagonal (~0.1 voxel here) started
+    many rays inside the mesh (demo: relighting PSNR 21.78 -> 26.00 dB with 2 voxels)."""
     from irgspp.envmap import EnvMap
+    from irgspp.render.relight import RAY_OFFSET_REL
     from irgspp.train.config import RelightConfig
     from irgspp.train.relighting import Relighter
 
-    gs, cams = _splat_sphere_and_cameras()
-    env = EnvMap(torch.ones(16, 32, 3))
-    cfg = RelightConfig(counts=(8, 4, 4), denoise=False, mesh_voxels=64)
+    gs, cams = _splat_sphere_and_cameras(n=2500, res=48, views=12)
+    env = EnvMap(torch.ones(8, 16, 3))
+    cfg = RelightConfig(counts=(8, 4, 4), denoise=False, mesh_voxels=48)
     cam = cams[5]
-    mesh_r = Relighter(gs, cfg, 1.0, mesh_cameras=cams).render(cam, env, 0.0, seed=0)
-    free_r = Relighter(gs, dataclasses.replace(cfg, visibility="none"), 1.0).render(cam, env, 0.0, seed=0)
-    m = mesh_r["alpha"] > 0.99
-    ratio = float(mesh_r["rgb"][m].mean() / free_r["rgb"][m].mean())
-    assert abs(ratio - 1.0) < 0.02, (
-        f"mesh / unoccluded mean radiance {ratio:.3f}: secondary rays hit the mesh"
+    rel = Relighter(gs, cfg, 1.0, mesh_cameras=cams)
+    free = Relighter(gs, dataclasses.replace(cfg, visibility="none"), 1.0).render(cam, env, 0.0, seed=0)
+    m = free["alpha"] > 0.99
+
+    def ratio():
+        return float(rel.render(cam, env, 0.0, seed=0)["rgb"][m].mean() / free["rgb"][m].mean())
+
+    r_default = ratio()
+    assert abs(r_default - 1.0) < 0.02, f"mesh / unoccluded mean radiance {r_default:.3f}: rays hit the mesh"
+    v = rel.mesh.vertices
+    rel.cfg = dataclasses.replace(
+        cfg, ray_offset=RAY_OFFSET_REL * float((v.max(0).values - v.min(0).values).norm())
     )
+    r_former = ratio()
+    assert r_former < 0.9, f"the former offset should self-shadow this scene (ratio {r_former:.3f})"
