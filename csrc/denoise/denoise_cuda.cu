@@ -6,6 +6,7 @@ namespace irgspp {
 
 namespace {
 
+// 32 x 8 threads; 16 x 16, 64 x 4 and 32 x 4 measured within 3% of it (H100, 800 x 800).
 constexpr int kBlockX = 32;
 constexpr int kBlockY = 8;
 
@@ -31,6 +32,10 @@ __global__ void denoise_slope_kernel(const float* __restrict__ guide, float* __r
 // of 25) measured slower on an H200 at 800 x 800 (5 passes, 3 channels: 0.569 vs 0.510 ms;
 // forward + backward 1.905 vs 1.695 ms; 12 channels, 4 passes: 0.700 vs 0.673 ms), so it was
 // removed: the taps are presumably cache hits already, and staging only added work (not profiled).
+// What did help (H100, 800 x 800, 5 forward passes of 3 channels, one A/B run of the variants):
+// the compile-time 5 x 5 loop of the a-trous passes 0.486 -> 0.337 ms, the guide pixel as one
+// float4 load 0.326, __expf 0.314, __logf 0.268 (transposed cascade 0.893 -> 0.527 ms; 12 channels,
+// 3 passes 0.489 -> 0.448 ms).
 template <int kKind, int kMaxC, int kRadius>
 __global__ void denoise_pass_kernel(const BilateralPass P, const float* __restrict__ guide,
                                     const float* __restrict__ slope, const float* __restrict__ in,

@@ -21,16 +21,6 @@
 #include "irgspp/numerics.h"
 #include "irgspp/vec.h"
 
-#ifndef IRGS_DENOISE_FAST_EXP
-#define IRGS_DENOISE_FAST_EXP 1
-#endif
-#ifndef IRGS_DENOISE_FAST_LOG
-#define IRGS_DENOISE_FAST_LOG 0
-#endif
-#ifndef IRGS_DENOISE_VEC_LOAD
-#define IRGS_DENOISE_VEC_LOAD 1
-#endif
-
 namespace irgspp {
 
 enum DenoiseMode : int { DENOISE_MODE_ATROUS = 0, DENOISE_MODE_WIDE = 1 };
@@ -95,23 +85,23 @@ IRGS_HD float bilateral_weight(const BilateralPass& P, float log_spatial, float 
   if (P.sigma_n > 0.0f) {
     const float c = fminf(dot(np, nq), 1.0f);
     if (!(c > 0.0f)) return 0.0f;
-#if defined(__CUDA_ARCH__) && IRGS_DENOISE_FAST_LOG
-    lw += P.sigma_n * __logf(c);
+#if defined(__CUDA_ARCH__)
+    lw += P.sigma_n * __logf(c);  // see the fast-math note below
 #else
     lw += P.sigma_n * logf(c);
 #endif
   }
   const float denom = P.sigma_z * fabsf(sxp * ox + syp * oy) + DENOISE_DEPTH_EPS_REL * zp;
 #if defined(__CUDA_ARCH__)
-  // Approximate division on the GPU (<= 2 ulp for denom in [2^-126, 2^126]; denom >= eps * z > 0 and
-  // far below 2^126): it replaces the IEEE division's multi-instruction sequence in the hottest
-  // line of the denoiser. The CPU divides exactly; the tests bound the difference.
+  // Fast math on the GPU, where this is the denoiser's hot loop: __fdividef (<= 2 ulp; denom >= eps z
+  // > 0 and far below 2^126), __expf (lw <= 0: relative error ~2^-21 plus 2 ulp per unit of |lw|) and
+  // __logf (absolute error <= 2^-21.4 on [0.5, 2], times sigma_n: <= 5e-5 relative weight error at the
+  // default 128). The CPU evaluates the exact functions. On an H100 the five a-trous passes of an
+  // 800 x 800 frame take 0.276 ms with these against 0.337 ms with exact functions (same unrolled
+  // kernel), and differ from the CPU by at most 4.2e-6 (forward) / 2.0e-5 (transposed) on O(1)
+  // values; the CUDA tests bound the difference.
   lw -= __fdividef(fabsf(zp - zq), denom);
-#if IRGS_DENOISE_FAST_EXP
   return __expf(lw);
-#else
-  return expf(lw);
-#endif
 #else
   lw -= fabsf(zp - zq) / denom;
   return expf(lw);
@@ -121,7 +111,7 @@ IRGS_HD float bilateral_weight(const BilateralPass& P, float log_spatial, float 
 // Guide pixel i: returns its depth and writes its normal. On the GPU one 16-byte load (the glue
 // hands the kernels 16-byte-aligned guide buffers).
 IRGS_HD float denoise_load_guide(const float* guide, int64_t i, Vec3& n) {
-#if defined(__CUDA_ARCH__) && IRGS_DENOISE_VEC_LOAD
+#if defined(__CUDA_ARCH__)
   const float4 g = __ldg(reinterpret_cast<const float4*>(guide) + i);
   n = make_vec3(g.x, g.y, g.z);
   return g.w;
