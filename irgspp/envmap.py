@@ -16,6 +16,7 @@ Split-sum prefiltering lives elsewhere (shading/splitsum.py).
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 from collections.abc import Sequence
@@ -69,18 +70,21 @@ def dir_to_uv(d: Tensor) -> Tensor:
     _check_tensor(d, "d", 3)
     x, y, z = d.unbind(-1)
     r2 = x * x + y * y
-    r = safe_sqrt(r2)
+    return torch.stack(_uv_of(x, y, z, r2, safe_sqrt(r2)), dim=-1)
+
+
+def _uv_of(x: Tensor, y: Tensor, z: Tensor, r2: Tensor, r: Tensor) -> tuple[Tensor, Tensor]:
+    """(u, v) [...] of dir_to_uv from the components, r2 = x² + y² and r = sqrt(r2)."""
     pole = r2 <= 0
     # atan2(0, 0) has a NaN gradient: substitute a harmless point where the azimuth is undefined.
-    phi = torch.atan2(torch.where(pole, torch.zeros_like(y), y), torch.where(pole, torch.ones_like(x), x))
+    phi = torch.atan2(torch.where(pole, 0.0, y), torch.where(pole, 1.0, x))
     u = 0.5 - phi * (1.0 / TWO_PI)
     u = torch.where(u >= 1.0, u - 1.0, u)  # atan2 = -π gives exactly 1
     u = torch.where(u < 0.0, u + 1.0, u)
     zero = pole & (z == 0)
     # atan2(r, z) is accurate near the poles, unlike acos(z).
-    theta = torch.atan2(torch.where(zero, torch.zeros_like(r), r), torch.where(zero, torch.ones_like(z), z))
-    v = theta * (1.0 / PI)
-    return torch.stack((u, v), dim=-1)
+    theta = torch.atan2(torch.where(zero, 0.0, r), torch.where(zero, 1.0, z))
+    return u, theta * (1.0 / PI)
 
 
 def uv_to_dir(uv: Tensor) -> Tensor:
@@ -90,6 +94,11 @@ def uv_to_dir(uv: Tensor) -> Tensor:
     """
     _check_tensor(uv, "uv", 2)
     u, v = uv.unbind(-1)
+    return _dir_of(u, v)
+
+
+def _dir_of(u: Tensor, v: Tensor) -> Tensor:
+    """uv_to_dir from u, v [...]: [..., 3]."""
     phi = (0.5 - u) * TWO_PI
     theta = v * PI
     st = torch.sin(theta)
@@ -225,9 +234,12 @@ class EnvMap:
         _check_tensor(dirs, "dirs", 3)
         _check_device(dirs, self.data, "dirs")
         h, w = self.H, self.W
-        uv = dir_to_uv(dirs)
-        x = uv[..., 0] * w - 0.5
-        y = (uv[..., 1] * h - 0.5).clamp(0.0, h - 1.0)
+        dx, dy, dz = dirs.unbind(-1)
+        r2 = dx * dx + dy * dy
+        # r2 >= +0, so sqrt(r2) == safe_sqrt(r2); the safe one only for its gradient at 0.
+        u, v = _uv_of(dx, dy, dz, r2, safe_sqrt(r2) if r2.requires_grad else torch.sqrt(r2))
+        x = u * w - 0.5
+        y = (v * h - 0.5).clamp(0.0, h - 1.0)
         x0 = torch.floor(x)
         y0 = torch.floor(y).clamp(max=h - 1)
         fx = (x - x0).to(self.dtype).unsqueeze(-1)
@@ -235,14 +247,14 @@ class EnvMap:
         j0 = x0.long() % w
         j1 = (j0 + 1) % w
         i0 = y0.long()
-        i1 = (i0 + 1).clamp(max=h - 1)
-        flat = self.data.reshape(h * w, 3)
-
-        def tex(i: Tensor, j: Tensor) -> Tensor:
-            return flat[(i * w + j).reshape(-1)].reshape(*i.shape, 3)
-
-        top = tex(i0, j0) * (1 - fx) + tex(i0, j1) * fx
-        bot = tex(i1, j0) * (1 - fx) + tex(i1, j1) * fx
+        r0 = i0 * w
+        r1 = (i0 + 1).clamp(max=h - 1) * w
+        # The four texels in one gather (and one scatter in backward).
+        idx = torch.stack((r0 + j0, r0 + j1, r1 + j0, r1 + j1), dim=-1)
+        t00, t01, t10, t11 = self.data.reshape(h * w, 3)[idx].unbind(-2)
+        gx = 1 - fx
+        top = t00 * gx + t01 * fx
+        bot = t10 * gx + t11 * fx
         return top * (1 - fy) + bot * fy
 
     # ----- transforms
@@ -296,9 +308,9 @@ class EnvMap:
         out = torch.einsum("ai,ijc,bj->abc", av.to(self.dtype), self.data, au.to(self.dtype))
         return EnvMap(out)
 
-    def sampler(self, filter: str = "bilinear") -> EnvSampler:
+    def sampler(self, filter: str = "bilinear", check_finite: bool = True) -> EnvSampler:
         """Importance-sampling tables for the current ``data`` (see EnvSampler)."""
-        return EnvSampler(self, filter=filter)
+        return EnvSampler(self, filter=filter, check_finite=check_finite)
 
 
 # --------------------------------------------------------------------------- sampling
@@ -354,13 +366,15 @@ class EnvSampler:
     - ``conditional_cdf`` [H+1, W+1]: per cell row, cumulative cell masses (corner sums),
       normalised; a row of zero mass is uniform, k/W.
     - ``is_uniform`` (bool): the map has zero sampling energy; uniform sphere sampling is used.
+      Reading it waits for the device; sample/pdf do not need it (they select the fallback with
+      a device-side flag unless the constructor's checks already brought it to the host).
 
-    At sampling and pdf time the four corner weights of a cell are recomputed from
-    ``envmap.data`` (as float32, the same float32 operations as csrc/include/irgspp/
-    env_sampling.h, which reads the env tensor it is given), so a cell's inside always matches
-    its pdf. Inversion (float32; ξ = clamp(u2, 0, 1 - 2^-24)):
+    Sampling and pdf read a cell's four corner weights from ``node_weight`` (the float32
+    operations of csrc/include/irgspp/env_sampling.h, which computes them from the env tensor it
+    is given: equal up to the rounding of sin), so a cell's inside always matches its pdf.
+    Inversion (float32; ξ = clamp(u2, 0, 1 - 2^-24)):
 
-        r = largest r with M_r <= ξ1 (bisection);   ξ1' = (ξ1 - M_r)/(M_{r+1} - M_r)  (0.5 if 0)
+        r = largest r with M_r <= ξ1 (search);      ξ1' = (ξ1 - M_r)/(M_{r+1} - M_r)  (0.5 if 0)
         c = largest c with C_r,c <= ξ2;             ξ2' likewise
         t = lin(ξ1', g00 + g01, g10 + g11)          (v-marginal of the cell: linear)
         w = lin(ξ2', g00(1-t) + g10 t, g01(1-t) + g11 t)   (u given t: linear)
@@ -383,9 +397,16 @@ class EnvSampler:
 
     ``filter`` is kept for compatibility and must be "bilinear" (the former piecewise-constant
     "texel" tables left the interpolated halo of a bright texel unsampled and are gone).
+    ``check_finite`` (default True): raise ValueError for NaN/Inf in the map or its luminance;
+    each check waits for the device, so a training loop that rebuilds the sampler every step
+    passes False and watches its loss instead (a non-finite map then gives non-finite samples).
+
+    The searches are exact replacements of the bisection (``_find_interval``, the C++ twin's):
+    ``searchsorted`` over the marginal, and one ``searchsorted`` over all conditional rows keyed
+    as (row << 32 | float32 bits), which orders like (row, value) for values >= 0.
     """
 
-    def __init__(self, envmap: EnvMap, filter: str = "bilinear"):
+    def __init__(self, envmap: EnvMap, filter: str = "bilinear", check_finite: bool = True):
         if not isinstance(envmap, EnvMap):
             raise TypeError(f"envmap must be an EnvMap, got {type(envmap).__name__}")
         if filter != "bilinear":
@@ -393,87 +414,89 @@ class EnvSampler:
         self.envmap = envmap
         self.filter = filter
         h, w = envmap.H, envmap.W
-        dev = envmap.device
-        f64 = torch.float64
+        f32, f64 = torch.float32, torch.float64
+        self._k = k = _sampler_constants(h, w, str(envmap.device))
         with torch.no_grad():
-            if not torch.isfinite(envmap.data).all():
+            data = envmap.data.detach()
+            if check_finite and not torch.isfinite(data).all():
                 raise ValueError("envmap.data contains NaN/Inf; cannot build sampling tables")
-            g = self._node_weights().to(f64)  # [H+2, W]
-            if not torch.isfinite(g).all():
+            r, gc, b = data.float().unbind(-1)
+            lum = (r * 0.2126 + gc * 0.7152 + b * 0.0722).clamp_min(0.0)
+            # Node rows 0 and H+1 (the poles) have s = 0.
+            g = torch.nn.functional.pad(lum * k["sin_rows"][:, None], (0, 0, 1, 1))  # [H+2, W]
+            if check_finite and not torch.isfinite(g).all():
                 raise ValueError("envmap.data overflows float32 luminance; cannot build sampling tables")
-            cell = g[:-1] + torch.roll(g[:-1], -1, dims=1) + g[1:] + torch.roll(g[1:], -1, dims=1)  # [H+1, W]
-            span = self._span(torch.arange(h + 1, device=dev), h).to(f64)  # [H+1]
-            row_sum = cell.sum(dim=1) * span
-            total = row_sum.sum()
-            self.is_uniform = not bool(total > 0)
+            g64 = g.to(f64)
+            top, bot = g64[:-1], g64[1:]
+            cell = top + torch.roll(top, -1, dims=1) + bot + torch.roll(bot, -1, dims=1)  # [H+1, W]
             cs = cell.sum(dim=1)
-            cond = torch.cumsum(cell, dim=1) / torch.where(cs > 0, cs, torch.ones_like(cs))[:, None]
-            cond = torch.cat((torch.zeros(h + 1, 1, device=dev, dtype=f64), cond), dim=1)
-            ramp_w = torch.arange(w + 1, device=dev, dtype=f64) / w
-            cond = torch.where((cs > 0)[:, None], cond, ramp_w.expand(h + 1, w + 1))
+            row_sum = cs * k["span64"]
+            total = row_sum.sum()
+            nonzero = total > 0
+            self._uniform = ~nonzero  # device-side flag
+            # Known on the host only where a check already waited for the device.
+            self._uniform_host = bool(self._uniform) if check_finite else None
+            cond = torch.cumsum(cell, dim=1) / torch.where(cs > 0, cs, 1.0)[:, None]
+            cond = torch.nn.functional.pad(cond, (1, 0))
+            cond = torch.where((cs > 0)[:, None], cond, k["ramp_w"])
             cond[:, -1] = 1.0
-            if self.is_uniform:
-                marg = torch.arange(h + 2, device=dev, dtype=f64) / (h + 1)
-            else:
-                marg = torch.cat((torch.zeros(1, device=dev, dtype=f64), torch.cumsum(row_sum, 0) / total))
+            marg = torch.cumsum(row_sum, 0) / torch.where(nonzero, total, 1.0)
+            marg = torch.nn.functional.pad(marg, (1, 0))
+            marg = torch.where(nonzero, marg, k["ramp_h"])
             marg[-1] = 1.0
-            f32 = torch.float32
             scale = 0.25 / (h * w)  # corner mean × cell area span_r / (HW)
-            self.node_weight = g.to(f32)
+            self.node_weight = g
             self.row_integral = (row_sum * scale).to(f32)
             self.integral = (total * scale).to(f32)
             self.conditional_cdf = cond.clamp(0.0, 1.0).to(f32).contiguous()
-            self.marginal_cdf = marg.clamp(0.0, 1.0).to(f32).contiguous()
+            self.marginal_cdf = m = marg.clamp(0.0, 1.0).to(f32).contiguous()
+            c = self.conditional_cdf
+            # Per cell: the four corner weights and the cell's probability, one gather per lookup.
+            p_cell = (m[1:] - m[:-1])[:, None] * (c[:, 1:] - c[:, :-1])
+            gt, gb = g[:-1], g[1:]
+            self._cells = torch.stack(
+                (gt, torch.roll(gt, -1, dims=1), gb, torch.roll(gb, -1, dims=1), p_cell), dim=-1
+            ).reshape(-1, 5)
+            self._marg_pair = torch.stack((m[:-1], m[1:]), dim=-1)  # [H+1, 2]
+            self._cond_keys = ((k["rows"] << 32) | _float_bits(c)).reshape(-1)
 
     # ----- shared float32 building blocks (mirrored in env_sampling.h)
-
-    @staticmethod
-    def _span(r: Tensor, h: int) -> Tensor:
-        """v extent of cell row r in texel units (float32): 1/2 at the poles, else 1."""
-        pole = (r == 0) | (r == h)
-        return torch.where(pole, 0.5, 1.0).to(torch.float32)
-
-    def _node_weight_at(self, k: Tensor, j: Tensor) -> Tensor:
-        """g of node row k [...] in [0, H+1], texel column j [...] in [0, W-1] (float32)."""
-        h, w = self.H, self.W
-        i = (k - 1).clamp(0, h - 1)
-        rgb = self.envmap.data.detach().reshape(h * w, 3)[(i * w + j).reshape(-1)].float()
-        rgb = rgb.reshape(*k.shape, 3)
-        r, gc, b = rgb.unbind(-1)
-        lum = (r * 0.2126 + gc * 0.7152 + b * 0.0722).clamp_min(0.0)
-        dth = torch.tensor(PI, dtype=torch.float32, device=k.device) / h
-        s = torch.sin((i.float() + 0.5) * dth)
-        s = torch.where((k == 0) | (k == h + 1), torch.zeros_like(s), s)
-        return lum * s
-
-    def _node_weights(self) -> Tensor:
-        """The whole node table [H+2, W] float32."""
-        k = torch.arange(self.H + 2, device=self.device)[:, None].expand(self.H + 2, self.W)
-        j = torch.arange(self.W, device=self.device)[None, :].expand(self.H + 2, self.W)
-        return self._node_weight_at(k, j)
-
-    def _corners(self, r: Tensor, c: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        """Corner weights (g00, g01, g10, g11) of cell (r, c): rows r, r+1 x columns c, c+1 mod W."""
-        c1 = (c + 1) % self.W
-        return (
-            self._node_weight_at(r, c),
-            self._node_weight_at(r, c1),
-            self._node_weight_at(r + 1, c),
-            self._node_weight_at(r + 1, c1),
-        )
 
     @staticmethod
     def _lin(xi: Tensor, a: Tensor, b: Tensor) -> Tensor:
         """Inverse CDF of the density ∝ (1-x)a + x b on [0, 1] (a, b >= 0), at xi in [0, 1)."""
         m = torch.maximum(a, b)
         ok = m > 0
-        mm = torch.where(ok, m, torch.ones_like(m))
+        mm = torch.where(ok, m, 1.0)
         a, b = a / mm, b / mm
         num = xi * (a + b)
         den = a + torch.sqrt((1.0 - xi) * a * a + xi * b * b)
-        t = num / torch.where(den > 0, den, torch.ones_like(den))
-        t = torch.where(den > 0, t, torch.zeros_like(t))
+        pos = den > 0
+        t = torch.where(pos, num / torch.where(pos, den, 1.0), 0.0)
         return torch.where(ok, t, xi).clamp(0.0, 1.0)
+
+    @staticmethod
+    def _offset(xi: Tensor, lo: Tensor, hi: Tensor) -> Tensor:
+        """Rescaled uniform (xi - lo)/(hi - lo) inside the chosen table interval, in [0, 1)."""
+        den = hi - lo
+        ok = den > 0
+        t = (xi - lo) / torch.where(ok, den, 1.0)
+        return torch.where(ok, t, 0.5).clamp(0.0, _ONE_MINUS_EPS)
+
+    @staticmethod
+    def _uniform_dirs(xi1: Tensor, xi2: Tensor) -> Tensor:
+        """The uniform-sphere fallback's directions [..., 3]."""
+        z = 1.0 - 2.0 * xi1
+        s2 = 1.0 - z * z
+        r = torch.where(s2 > 0, torch.sqrt(s2), 0.0)  # safe_sqrt's values, no gradient needed
+        phi = TWO_PI * xi2
+        return torch.stack((r * torch.cos(phi), r * torch.sin(phi), z), dim=-1)
+
+    @property
+    def is_uniform(self) -> bool:
+        if self._uniform_host is None:
+            self._uniform_host = bool(self._uniform)
+        return self._uniform_host
 
     # ----- properties
 
@@ -541,39 +564,64 @@ class EnvSampler:
         """
         _check_tensor(dirs, "dirs", 3)
         _check_device(dirs, self.marginal_cdf, "dirs")
-        d = dirs.detach().float()
-        x, y, z = d.unbind(-1)
-        norm = torch.sqrt(x * x + y * y + z * z)
-        if self.is_uniform:
-            return torch.where(norm > 0, torch.full_like(norm, INV_FOUR_PI), torch.zeros_like(norm))
+        x, y, z = dirs.detach().float().unbind(-1)
+        r2 = x * x + y * y
+        norm = torch.sqrt(r2 + z * z)
+        if self._uniform_host:
+            return torch.where(norm > 0, INV_FOUR_PI, 0.0)
         h, w = self.H, self.W
-        uv = dir_to_uv(d)
-        xs = uv[..., 0] * w - 0.5
+        rxy = torch.sqrt(r2)
+        u, v = _uv_of(x, y, z, r2, rxy)
+        xs = u * w - 0.5
         xf = torch.floor(xs)
         fw = (xs - xf).clamp(0.0, 1.0)
         c = xf.long() % w
-        ys = uv[..., 1] * h - 0.5
+        ys = v * h - 0.5
         yf = torch.floor(ys)
         top = ys < 0
-        r = torch.where(top, torch.zeros_like(yf), (yf + 1).clamp(max=h)).long()
-        t = torch.where(
-            top, uv[..., 1] * float(2 * h), torch.where(r == h, (ys - float(h - 1)) * 2.0, ys - yf)
-        ).clamp(0.0, 1.0)
-        g00, g01, g10, g11 = self._corners(r, c)
-        val = (g00 * (1.0 - fw) + g01 * fw) * (1.0 - t) + (g10 * (1.0 - fw) + g11 * fw) * t
+        r = torch.where(top, 0.0, (yf + 1).clamp(max=h)).long()
+        t = torch.where(top, v * float(2 * h), torch.where(r == h, (ys - float(h - 1)) * 2.0, ys - yf))
+        t = t.clamp(0.0, 1.0)
+        g00, g01, g10, g11, p_cell = self._cells[r * w + c].unbind(-1)
+        gw = 1.0 - fw
+        val = (g00 * gw + g01 * fw) * (1.0 - t) + (g10 * gw + g11 * fw) * t
         mean = ((g00 + g01) + (g10 + g11)) * 0.25
-        q = torch.where(
-            mean > 0, val / torch.where(mean > 0, mean, torch.ones_like(mean)), torch.ones_like(val)
-        )
-        m = self.marginal_cdf
-        cc = self.conditional_cdf.reshape(-1)
-        base = r * (w + 1) + c
-        pdf_uv = (m[r + 1] - m[r]) * (cc[base + 1] - cc[base]) * q * float(h * w) / self._span(r, h)
-        sin_t = torch.sqrt(x * x + y * y) / torch.where(norm > 0, norm, torch.ones_like(norm))
+        pos = mean > 0
+        q = torch.where(pos, val / torch.where(pos, mean, 1.0), 1.0)
+        pdf_uv = p_cell * q * float(h * w) / self._k["span"][r]
+        sin_t = rxy / torch.where(norm > 0, norm, 1.0)
         ok = sin_t > ENV_MIN_SIN_THETA
-        pdf = pdf_uv / (2.0 * PI * PI * torch.where(ok, sin_t, torch.ones_like(sin_t)))
-        pdf = torch.where(ok & (pdf >= MIN_PDF), pdf, torch.zeros_like(pdf))
+        pdf = pdf_uv / (2.0 * PI * PI * torch.where(ok, sin_t, 1.0))
+        pdf = torch.where(ok & (pdf >= MIN_PDF), pdf, 0.0)
+        if self._uniform_host is None:
+            pdf = torch.where(self._uniform, torch.where(norm > 0, INV_FOUR_PI, 0.0), pdf)
         return pdf
+
+    def sample_dirs(self, u2: Tensor) -> Tensor:
+        """The directions of ``sample`` alone (no pdf, no radiance): [..., 3] float32 unit."""
+        _check_tensor(u2, "u2", 2)
+        _check_device(u2, self.marginal_cdf, "u2")
+        xi1, xi2 = u2.detach().float().clamp(0.0, _ONE_MINUS_EPS).unbind(-1)
+        if self._uniform_host:
+            return self._uniform_dirs(xi1, xi2)
+        h, w = self.H, self.W
+        r = (torch.searchsorted(self.marginal_cdf, xi1.contiguous(), right=True) - 1).clamp(0, h)
+        m0, m1 = self._marg_pair[r].unbind(-1)
+        e1 = self._offset(xi1, m0, m1)
+        row = r * (w + 1)
+        # Entries <= (r, ξ2) over all rows: the r·(W+1) of the rows above, then those of row r.
+        cnt = torch.searchsorted(self._cond_keys, (r << 32) | _float_bits(xi2), right=True)
+        c = (cnt - 1 - row).clamp(0, w - 1)
+        cc = self.conditional_cdf.reshape(-1)
+        e2 = self._offset(xi2, cc[row + c], cc[row + c + 1])
+        g00, g01, g10, g11, _ = self._cells[r * w + c].unbind(-1)
+        t = self._lin(e1, g00 + g01, g10 + g11)
+        fw = self._lin(e2, g00 * (1.0 - t) + g10 * t, g01 * (1.0 - t) + g11 * t)
+        lo, span = self._k["lo_span"][r].unbind(-1)
+        dirs = _dir_of((c.float() + 0.5 + fw) / w, (lo + t * span) / h)
+        if self._uniform_host is None:
+            dirs = torch.where(self._uniform, self._uniform_dirs(xi1, xi2), dirs)
+        return dirs
 
     def sample(self, u2: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Draw directions from the density above.
@@ -583,38 +631,36 @@ class EnvSampler:
         angle (== self.pdf(dirs)), radiance [..., 3] = envmap.lookup(dirs), differentiable
         w.r.t. envmap.data). A sample with pdf 0 is invalid: give it weight 0.
         """
-        _check_tensor(u2, "u2", 2)
-        _check_device(u2, self.marginal_cdf, "u2")
-        xi = u2.detach().float().clamp(0.0, _ONE_MINUS_EPS)
-        xi1, xi2 = xi[..., 0], xi[..., 1]
-        if self.is_uniform:
-            z = 1.0 - 2.0 * xi1
-            r = safe_sqrt(1.0 - z * z)
-            phi = TWO_PI * xi2
-            dirs = torch.stack((r * torch.cos(phi), r * torch.sin(phi), z), dim=-1)
-        else:
-            h, w = self.H, self.W
-            m = self.marginal_cdf
-            cc = self.conditional_cdf.reshape(-1)
-            zero = torch.zeros_like(xi1, dtype=torch.long)
-            r = _find_interval(m, zero, h + 1, xi1)
-            e1 = self._offset(xi1, m[r], m[r + 1])
-            row = r * (w + 1)
-            c = _find_interval(cc, row, w, xi2)
-            e2 = self._offset(xi2, cc[row + c], cc[row + c + 1])
-            g00, g01, g10, g11 = self._corners(r, c)
-            t = self._lin(e1, g00 + g01, g10 + g11)
-            fw = self._lin(e2, g00 * (1.0 - t) + g10 * t, g01 * (1.0 - t) + g11 * t)
-            lo = torch.where(r == 0, 0.0, torch.where(r == h, h - 0.5, r.float() - 0.5))
-            v = (lo + t * self._span(r, h)) / h
-            u = (c.float() + 0.5 + fw) / w
-            dirs = uv_to_dir(torch.stack((u, v), dim=-1))
+        dirs = self.sample_dirs(u2)
         return dirs, self.pdf(dirs), self.envmap.lookup(dirs.to(self.envmap.dtype))
 
-    @staticmethod
-    def _offset(xi: Tensor, lo: Tensor, hi: Tensor) -> Tensor:
-        """Rescaled uniform (xi - lo)/(hi - lo) inside the chosen table interval, in [0, 1)."""
-        den = hi - lo
-        ok = den > 0
-        t = (xi - lo) / torch.where(ok, den, torch.ones_like(den))
-        return torch.where(ok, t, torch.full_like(t, 0.5)).clamp(0.0, _ONE_MINUS_EPS)
+
+def _float_bits(x: Tensor) -> Tensor:
+    """int64 keys of float32 values >= 0 (or -0) that order as the values: their bit patterns
+    without the sign bit."""
+    return x.view(torch.int32).to(torch.int64) & 0x7FFFFFFF
+
+
+@functools.lru_cache(maxsize=16)
+def _sampler_constants(h: int, w: int, device: str) -> dict[str, Tensor]:
+    """Tables of an H×W sampler that do not depend on the map (made once per shape and device)."""
+    f32, f64 = torch.float32, torch.float64
+    with torch.inference_mode(False), torch.no_grad():
+        dev = torch.device(device)
+        i = torch.arange(h, device=dev)
+        # sin θ of the texel rows, in float32 as env_sampling.h computes it.
+        dth = torch.tensor(PI, dtype=f32, device=dev) / h
+        sin_rows = torch.sin((i.float() + 0.5) * dth)
+        r = torch.arange(h + 1, device=dev)
+        pole = (r == 0) | (r == h)
+        span = torch.where(pole, 0.5, 1.0).to(f32)  # v extent of cell row r in texel units
+        lo = torch.where(r == 0, 0.0, torch.where(r == h, h - 0.5, r.float() - 0.5))
+        return {
+            "sin_rows": sin_rows,
+            "span": span,
+            "span64": span.to(f64),
+            "lo_span": torch.stack((lo, span), dim=-1),
+            "rows": r[:, None],
+            "ramp_w": torch.arange(w + 1, device=dev, dtype=f64) / w,
+            "ramp_h": torch.arange(h + 2, device=dev, dtype=f64) / (h + 1),
+        }

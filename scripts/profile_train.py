@@ -6,7 +6,10 @@ stage-1 state after the stage-1 iterations run here, so no checkpoint is needed)
 iterations, then profiles a few and prints, per stage: wall ms per iteration, kernel launches
 (CUDA) or aten ops (CPU) per iteration, the operators with the largest self time (device time on
 CUDA, CPU time otherwise), and the dispatched aten ops of one iteration counted per irgspp source
-line (where launch overhead comes from). Writes <out>/profile_train.json and a .md table.
+line (where launch overhead comes from), and the host syncs among them (ops that make the host
+wait for a GPU: .item()/float() reads, nonzero, tensors built from host data, cross-device
+copies; on CUDA also the runtime's synchronise calls). Writes <out>/profile_train.json and a .md
+table.
 
     python scripts/profile_train.py --device cuda --config configs/full_gpu.yaml
     python scripts/profile_train.py --device cpu --config configs/demo_cpu.yaml --warmup 3 --iters 2
@@ -31,9 +34,33 @@ def _sync(dev) -> None:
         torch.cuda.synchronize(dev)
 
 
-def _op_sites(step, top: int) -> tuple[int, list[dict]]:
+# Dispatched ops that wait for the device on a GPU (counted on any device from what is dispatched):
+# a tensor read on the host (.item(), float(), bool(), int(), .tolist()), nonzero and boolean-mask
+# indexing (their output size), and tensors built from host data (torch.tensor(...): a copy from
+# pageable host memory). Copies between devices are counted where source and target differ.
+_SYNC_OPS = ("_local_scalar_dense", "nonzero", "lift_fresh", "masked_select", "unique", "equal")
+
+
+def _is_sync(func, args, kwargs) -> bool:
+    import torch
+
+    name = func.overloadpacket.__name__
+    if name in _SYNC_OPS or name.startswith("unique"):
+        return True
+    if name == "index" and len(args) > 1:
+        return any(isinstance(i, torch.Tensor) and i.dtype == torch.bool for i in args[1] if i is not None)
+    if name == "_to_copy":
+        dst = (kwargs or {}).get("device")
+        return dst is not None and torch.device(dst) != args[0].device
+    if name == "copy_":
+        return args[0].device != args[1].device
+    return False
+
+
+def _op_sites(step, top: int) -> tuple[int, list[dict], int, list[dict]]:
     """Aten ops one call of step() dispatches (forward and autograd backward; on a GPU about one
-    kernel launch each), counted per innermost irgspp source line."""
+    kernel launch each), counted per innermost irgspp source line; and the host syncs among them
+    (_is_sync), per source line."""
     import collections
     import traceback
 
@@ -45,6 +72,7 @@ def _op_sites(step, top: int) -> tuple[int, list[dict]]:
         def __init__(self):
             super().__init__()
             self.sites: collections.Counter = collections.Counter()
+            self.syncs: collections.Counter = collections.Counter()
 
         def __torch_dispatch__(self, func, types, args=(), kwargs=None):
             site = "(outside irgspp)"
@@ -53,13 +81,21 @@ def _op_sites(step, top: int) -> tuple[int, list[dict]]:
                     site = f"{os.path.relpath(fr.filename, ROOT)}:{fr.lineno} {fr.name}"
                     break
             self.sites[site] += 1
+            if _is_sync(func, args, kwargs):
+                self.syncs[f"{site} ({func.overloadpacket.__name__})"] += 1
             return func(*args, **(kwargs or {}))
 
     mode = _Count()
     with mode:
         step()
     total = sum(mode.sites.values())
-    return total, [{"site": k, "ops": v} for k, v in mode.sites.most_common(top)]
+    n_sync = sum(mode.syncs.values())
+    return (
+        total,
+        [{"site": k, "ops": v} for k, v in mode.sites.most_common(top)],
+        n_sync,
+        [{"site": k, "syncs": v} for k, v in mode.syncs.most_common()],
+    )
 
 
 def _profile_stage(name: str, step, dev, warmup: int, iters: int, top: int) -> dict:
@@ -87,9 +123,16 @@ def _profile_stage(name: str, step, dev, warmup: int, iters: int, top: int) -> d
 
     rows = sorted((e for e in events if self_us(e) > 0), key=self_us, reverse=True)
     total_us = sum(self_us(e) for e in rows)
+    runtime_syncs = None
     if on_gpu:
         # Device-side events are the kernels and copies: count them per iteration.
         launches = sum(e.count for e in events if e.device_type == torch.autograd.DeviceType.CUDA)
+        # Host waits as the CUDA runtime saw them (a blocking copy synchronises the stream too).
+        runtime_syncs = sum(
+            e.count
+            for e in events
+            if e.key in ("cudaStreamSynchronize", "cudaDeviceSynchronize", "cudaEventSynchronize")
+        )
     else:
         launches = sum(e.count for e in events if e.key.startswith("aten::"))
     table = [
@@ -101,16 +144,20 @@ def _profile_stage(name: str, step, dev, warmup: int, iters: int, top: int) -> d
         }
         for e in rows[:top]
     ]
-    n_ops, sites = _op_sites(step, top)
+    n_ops, sites, n_sync, sync_sites = _op_sites(step, top)
     res = {
         "stage": name,
         "dispatched_ops_per_iter": n_ops,
         "op_sites": sites,
+        "host_syncs_per_iter": n_sync,
+        "sync_sites": sync_sites,
         "wall_ms_per_iter": wall_ms,
         "self_ms_per_iter": total_us / 1e3 / iters,
         "launches_per_iter" if on_gpu else "aten_ops_per_iter": launches / iters,
         "top": table,
     }
+    if runtime_syncs is not None:
+        res["cuda_runtime_syncs_per_iter"] = runtime_syncs / iters
     print(
         f"\n== {name}: {wall_ms:.2f} ms/iteration wall, {total_us / 1e3 / iters:.2f} ms self "
         f"({'device' if on_gpu else 'CPU'}), {launches / iters:.0f} "
@@ -122,6 +169,10 @@ def _profile_stage(name: str, step, dev, warmup: int, iters: int, top: int) -> d
     print(f"  {n_ops} dispatched aten ops per iteration; by source line:")
     for r in sites:
         print(f"  {r['ops']:6d}  {r['site']}")
+    rt = f"; the CUDA runtime saw {runtime_syncs / iters:.0f}" if runtime_syncs is not None else ""
+    print(f"  {n_sync} host syncs per iteration (ops that wait for a GPU{rt}):")
+    for r in sync_sites:
+        print(f"  {r['syncs']:6d}  {r['site']}")
     return res
 
 
@@ -204,6 +255,10 @@ def main() -> int:
             f.write("| ops | source |\n|---|---|\n")
             for row in r["op_sites"]:
                 f.write(f"| {row['ops']} | `{row['site']}` |\n")
+            f.write(f"\n{r['host_syncs_per_iter']} host syncs per iteration, by source line:\n\n")
+            f.write("| syncs | source (op) |\n|---|---|\n")
+            for row in r["sync_sites"]:
+                f.write(f"| {row['syncs']} | `{row['site']}` |\n")
     print(f"\nwrote {a.out}/profile_train.{{json,md}}")
     return 0
 

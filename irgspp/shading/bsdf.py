@@ -17,7 +17,16 @@ from torch import Tensor
 
 from ..constants import DIELECTRIC_F0, INV_PI, MIN_COS, MIN_GGX_ALPHA, MIN_PDF
 from ..numerics import luminance
-from .sampling import dot3, ggx_d, pdf_cosine, pdf_ggx_vndf, sample_cosine, sample_ggx_vndf, smith_lambda_term
+from .sampling import (
+    dot3,
+    ggx_d,
+    pdf_cosine,
+    pdf_ggx_vndf,
+    sample_cosine,
+    sample_ggx_vndf,
+    smith_lambda_term,
+    unit_z_like,
+)
 
 __all__ = [
     "ggx_alpha",
@@ -100,11 +109,7 @@ def eval_specular(wo: Tensor, wi: Tensor, f0: Tensor, alpha: Tensor) -> Tensor:
     h = torch.stack((hx * hinv, hy * hinv, hz * hinv), dim=-1)
     # Invalid pairs get a harmless h = +z: an unnormalised tiny h would make D's denominator
     # underflow and turn the masked-out branch's gradient into NaN.
-    h = torch.where(
-        ok.unsqueeze(-1),
-        h,
-        torch.zeros_like(h) + torch.tensor([0.0, 0.0, 1.0], dtype=h.dtype, device=h.device),
-    )
+    h = torch.where(ok.unsqueeze(-1), h, unit_z_like(h))
     d = ggx_d(h, alpha)
     zo, zi = wo[..., 2], wi[..., 2]
     den = zi * smith_lambda_term(wo, alpha) + zo * smith_lambda_term(wi, alpha)

@@ -34,13 +34,13 @@ from torch import Tensor
 from ..constants import MIN_PDF, TWO_PI
 from ..numerics import safe_normalize
 from .bsdf import base_reflectance, eval_diffuse, eval_specular, ggx_alpha
-from .rng import sample_key, uniform_from_key
+from .rng import uniform_block
 from .sampling import (
+    cosine_dir,
     frame_from_normal,
+    ggx_vndf_dir,
     pdf_cosine,
     pdf_ggx_vndf,
-    sample_cosine,
-    sample_ggx_vndf,
     stratified_uniform_hemisphere,
     to_local,
     to_world,
@@ -111,10 +111,17 @@ def _pixel_ids(pixel: Tensor | None, batch: tuple[int, ...], device) -> Tensor:
 
 
 def _uniforms(seed: int, pixel: Tensor, s0: int, s1: int) -> Tensor:
-    """u [..., s1 - s0, 2] for samples s0..s1-1 of each pixel."""
-    s = torch.arange(s0, s1, device=pixel.device, dtype=torch.int64)
-    key = sample_key(seed, pixel.unsqueeze(-1), s)
-    return torch.stack((uniform_from_key(key, 0), uniform_from_key(key, 1)), dim=-1)
+    """u [..., s1 - s0, 2] for samples s0..s1-1 of each pixel (dimensions 0 and 1)."""
+    return uniform_block(seed, pixel, s0, s1, 2)
+
+
+def _light_dirs(light_sampler, u: Tensor) -> Tensor:
+    """Directions [..., S, 3] float32 of the light strategy: ``sample_dirs(u)`` where the sampler
+    has it (an EnvSampler: no pdf or radiance computed that the estimator would throw away),
+    else ``sample(u)[0]``."""
+    fn = getattr(light_sampler, "sample_dirs", None)
+    d = fn(u) if fn is not None else light_sampler.sample(u)[0]
+    return d.to(torch.float32)
 
 
 def _shading_frame(normal: Tensor, wo: Tensor):
@@ -143,8 +150,9 @@ def mis_samples(
     normal, wo: [..., 3] world unit normal and direction toward the viewer (re-normalised,
     detached); albedo [..., 3]; roughness, metallic [...]; light: see the module docstring;
     counts: (n_cos, n_ggx, n_light); seed: int in [0, 2^32); light_sampler: an object with
-    ``sample(u [..., 2]) -> (dirs, pdf, ...)`` and ``pdf(dirs) -> [...]`` (an EnvSampler),
-    required when n_light > 0; pixel: int64 [...] RNG pixel ids (default: flat index);
+    ``sample(u [..., 2]) -> (dirs, pdf, ...)`` and ``pdf(dirs) -> [...]`` (an EnvSampler; its
+    ``sample_dirs(u)`` is used where present), required when n_light > 0; pixel: integer [...]
+    RNG pixel ids (default: flat index; hashed as 64-bit patterns, see rng.uniform_block);
     lobes: "all", "diffuse" or "specular" (which part of f·cos is integrated; sampling unchanged).
 
     Returns a dict of [..., S, ·] tensors (S = sum(counts)): ``dir`` world directions [..., S, 3],
@@ -163,21 +171,22 @@ def mis_samples(
     n, t, b, wo_l = _shading_frame(normal, wo)
     alpha_d = ggx_alpha(roughness.detach().float())
     nE, tE, bE, woE = n.unsqueeze(-2), t.unsqueeze(-2), b.unsqueeze(-2), wo_l.unsqueeze(-2)
-    loc, world = [], []
+    # All uniforms of the estimator in one pass; each strategy takes its block of samples.
+    u = _uniforms(seed, pix, 0, nc + ng + nl)
+    loc = []
     if nc:
-        wl, _ = sample_cosine(_uniforms(seed, pix, 0, nc))
-        loc.append(wl)
-        world.append(to_world(wl, tE, bE, nE))
+        loc.append(cosine_dir(u[..., :nc, :]))
     if ng:
-        wl, _ = sample_ggx_vndf(woE, alpha_d.unsqueeze(-1), _uniforms(seed, pix, nc, nc + ng))
-        loc.append(wl)
-        world.append(to_world(wl, tE, bE, nE))
+        loc.append(ggx_vndf_dir(woE, alpha_d.unsqueeze(-1), u[..., nc : nc + ng, :]))
+    wi_l = wi_w = None
+    if loc:
+        wi_l = torch.cat(loc, dim=-2) if len(loc) > 1 else loc[0]
+        wi_w = to_world(wi_l, tE, bE, nE)
     if nl:
-        dl = light_sampler.sample(_uniforms(seed, pix, nc + ng, nc + ng + nl))[0].to(torch.float32)
-        world.append(dl)
-        loc.append(to_local(dl, tE, bE, nE))
-    wi_l = torch.cat(loc, dim=-2)
-    wi_w = torch.cat(world, dim=-2)
+        dl = _light_dirs(light_sampler, u[..., nc + ng :, :])
+        ll = to_local(dl, tE, bE, nE)
+        wi_l = ll if wi_l is None else torch.cat((wi_l, ll), dim=-2)
+        wi_w = dl if wi_w is None else torch.cat((wi_w, dl), dim=-2)
     p_cos = pdf_cosine(wi_l)
     p_ggx = pdf_ggx_vndf(woE, wi_l, alpha_d.unsqueeze(-1))
     p_light = light_sampler.pdf(wi_w).to(torch.float32) if nl else torch.zeros_like(p_cos)

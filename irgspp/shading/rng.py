@@ -14,6 +14,10 @@ the same numbers in any order and can be compared sample by sample. The C++/CUDA
 
 torch has no uint32 arithmetic, so here every value is an int64 holding a uint32 and products
 are split into 16-bit halves so no intermediate exceeds 2^49 (no signed overflow).
+
+``uniform_block`` draws a whole [..., S, D] block of one seed in one pass (the seed's part of
+the hash on the host, each key level once, no validation that waits for the device): the
+per-iteration path of the estimators.
 """
 
 from __future__ import annotations
@@ -21,7 +25,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-__all__ = ["hash_u32", "pixel_key", "sample_key", "uniform", "uniform_from_key", "MASK32"]
+__all__ = ["hash_u32", "pixel_key", "sample_key", "uniform", "uniform_from_key", "uniform_block", "MASK32"]
 
 MASK32 = 0xFFFFFFFF
 _GOLDEN = 0x9E3779B9
@@ -48,6 +52,15 @@ def _mix(x: Tensor) -> Tensor:
 
 def _step(h: Tensor, k: Tensor) -> Tensor:
     return _mix(((h ^ k) + _GOLDEN) & MASK32)
+
+
+def _mix_int(x: int) -> int:
+    """_mix on a Python int (the seed's part of the hash, computed on the host)."""
+    x ^= x >> 16
+    x = (x * _M1) & MASK32
+    x ^= x >> 15
+    x = (x * _M2) & MASK32
+    return x ^ (x >> 16)
 
 
 def _as_key(x, name: str, device=None) -> Tensor:
@@ -109,3 +122,25 @@ def uniform(seed, pixel, sample, dim) -> Tensor:
     p = _as_key(pixel, "pixel")
     h = _step(sample_key(seed, p), _as_key(sample, "sample", p.device) & MASK32)
     return uniform_from_key(h, dim)
+
+
+def uniform_block(seed: int, pixel: Tensor, s0: int, s1: int, dims: int) -> Tensor:
+    """float32 uniforms [..., s1 - s0, dims]: entry [..., s, d] = uniform(seed, pixel, s0 + s, d).
+
+    seed: Python int in [0, 2^32); pixel: integer tensor [...] (ids are hashed as their 64-bit
+    patterns, i.e. as uint64 in C++, so negative ids are not rejected: rejecting them would wait
+    for the device); s0 <= s1 and dims >= 1 ints. Bit-identical to ``uniform``; follows
+    pixel's device.
+    """
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= MASK32:
+        raise ValueError(f"seed must be an int in [0, 2^32), got {seed!r}")
+    if not (isinstance(s0, int) and isinstance(s1, int) and 0 <= s0 <= s1 <= MASK32 + 1):
+        raise ValueError(f"samples: expected ints 0 <= s0 <= s1 <= 2^32, got s0={s0!r}, s1={s1!r}")
+    if not (isinstance(dims, int) and dims >= 1):
+        raise ValueError(f"dims must be an int >= 1, got {dims!r}")
+    p = _as_key(pixel, "pixel")
+    h = _step(p & MASK32, _mix_int((seed + _GOLDEN) & MASK32))  # step(h0, p) = mix((h0 ^ p) + golden)
+    h = _step(h, p >> 32)
+    h = _step(h.unsqueeze(-1), torch.arange(s0, s1, device=p.device, dtype=torch.int64))
+    h = _step(h.unsqueeze(-1), torch.arange(dims, device=p.device, dtype=torch.int64))
+    return (h >> 8).to(torch.float32) * _U24

@@ -17,6 +17,8 @@ directions and the pdf of the returned direction; an invalid sample has pdf 0 (n
 
 from __future__ import annotations
 
+import functools
+
 import torch
 from torch import Tensor
 
@@ -28,10 +30,13 @@ __all__ = [
     "to_local",
     "to_world",
     "dot3",
+    "unit_z_like",
     "sample_cosine",
+    "cosine_dir",
     "pdf_cosine",
     "sample_ggx_vndf_normal",
     "sample_ggx_vndf",
+    "ggx_vndf_dir",
     "pdf_ggx_vndf",
     "ggx_d",
     "smith_lambda_term",
@@ -43,9 +48,29 @@ __all__ = [
 ]
 
 
+@functools.lru_cache(maxsize=16)
+def _unit_z_on(device: str, dtype: torch.dtype) -> Tensor:
+    with torch.inference_mode(False):
+        return torch.tensor([0.0, 0.0, 1.0], dtype=dtype, device=device)
+
+
+def unit_z_like(x: Tensor) -> Tensor:
+    """The +z axis [3] in x's dtype on x's device, made once per device and dtype: the fallback
+    direction of guarded normalisations, without a host-to-device copy per call."""
+    return _unit_z_on(str(x.device), x.dtype)
+
+
 def dot3(a: Tensor, b: Tensor) -> Tensor:
     """a·b over the last axis (size 3), summed x, y, z left to right as in vec.h's dot."""
-    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
+    p = a * b
+    return p[..., 0] + p[..., 1] + p[..., 2]
+
+
+def _sqrt0(x: Tensor) -> Tensor:
+    """safe_sqrt's values (sqrt of x > 0, else 0); without autograd in two fewer ops."""
+    if x.requires_grad:
+        return safe_sqrt(x)
+    return torch.where(x > 0, torch.sqrt(x), 0.0)
 
 
 def _stack(x: Tensor, y: Tensor, z: Tensor) -> Tensor:
@@ -91,11 +116,16 @@ def sample_cosine(u: Tensor) -> tuple[Tensor, Tensor]:
 
     Returns (wi [..., 3] unit, pdf [...] = cos θ/π, 0 when cos θ < MIN_COS).
     """
+    wi = cosine_dir(u)
+    return wi, pdf_cosine(wi)
+
+
+def cosine_dir(u: Tensor) -> Tensor:
+    """The direction of ``sample_cosine`` alone (no pdf), [..., 3]."""
     r = torch.sqrt(u[..., 0])
     phi = TWO_PI * u[..., 1]
-    z = safe_sqrt(1.0 - u[..., 0])
-    wi = _stack(r * torch.cos(phi), r * torch.sin(phi), z)
-    return wi, pdf_cosine(wi)
+    z = _sqrt0(1.0 - u[..., 0])
+    return _stack(r * torch.cos(phi), r * torch.sin(phi), z)
 
 
 def pdf_cosine(wi: Tensor) -> Tensor:
@@ -127,7 +157,7 @@ def smith_lambda_term(w: Tensor, alpha: Tensor) -> Tensor:
     """Λ'(w) = sqrt(cos²θ + α² sin²θ) = |cos θ| (1 + 2Λ(w)); [...]. Smith G1 = 2 cosθ/(cosθ + Λ')."""
     a2 = alpha * alpha
     s2 = w[..., 0] * w[..., 0] + w[..., 1] * w[..., 1]
-    return safe_sqrt(w[..., 2] * w[..., 2] + a2 * s2)
+    return _sqrt0(w[..., 2] * w[..., 2] + a2 * s2)
 
 
 def sample_ggx_vndf_normal(wo: Tensor, alpha: Tensor, u: Tensor) -> Tensor:
@@ -155,8 +185,8 @@ def sample_ggx_vndf_normal(wo: Tensor, alpha: Tensor, u: Tensor) -> Tensor:
     p1 = r * torch.cos(phi)
     p2 = r * torch.sin(phi)
     s = 0.5 * (1.0 + vz)
-    p2 = (1.0 - s) * safe_sqrt(1.0 - p1 * p1) + s * p2
-    pz = safe_sqrt(1.0 - p1 * p1 - p2 * p2)
+    p2 = (1.0 - s) * _sqrt0(1.0 - p1 * p1) + s * p2
+    pz = _sqrt0(1.0 - p1 * p1 - p2 * p2)
     nx = p1 * t1x + p2 * t2x + pz * vx
     ny = p1 * t1y + p2 * t2y + pz * vy
     nz = p2 * t2z + pz * vz
@@ -186,11 +216,7 @@ def pdf_ggx_vndf(wo: Tensor, wi: Tensor, alpha: Tensor) -> Tensor:
     okh = hn2 > 0
     hinv = torch.rsqrt(torch.where(okh, hn2, torch.ones_like(hn2)))
     h = _stack(hx * hinv, hy * hinv, hz * hinv)
-    h = torch.where(
-        okh.unsqueeze(-1),
-        h,
-        torch.zeros_like(h) + torch.tensor([0.0, 0.0, 1.0], dtype=h.dtype, device=h.device),
-    )
+    h = torch.where(okh.unsqueeze(-1), h, unit_z_like(h))
     d = ggx_d(h, alpha)
     lam = smith_lambda_term(wo, alpha)
     ok = okh & (wo[..., 2] >= MIN_COS) & (wi[..., 2] >= MIN_COS) & (dot3(wo, h) > 0)
@@ -204,16 +230,19 @@ def sample_ggx_vndf(wo: Tensor, alpha: Tensor, u: Tensor) -> tuple[Tensor, Tenso
     wo: [..., 3] local unit view direction; alpha: [...] (already clamped); u: [..., 2].
     Samples below the horizon (or wo.z < MIN_COS) get pdf 0.
     """
+    wi = ggx_vndf_dir(wo, alpha, u)
+    return wi, pdf_ggx_vndf(wo, wi, alpha)
+
+
+def ggx_vndf_dir(wo: Tensor, alpha: Tensor, u: Tensor) -> Tensor:
+    """The direction of ``sample_ggx_vndf`` alone (no pdf), [..., 3]."""
     m = sample_ggx_vndf_normal(wo, alpha, u)
     # Below the horizon the visible-normal construction is ill-conditioned (and every sample is
     # invalid anyway): mirror about +z instead, a direction below the horizon with pdf 0, so the
-    # torch and native paths agree exactly.
+    # torch and native paths agree exactly. (The mirror is about m = +z: only its z is set.)
     up = wo[..., 2:3] >= MIN_COS
-    m = torch.where(
-        up, m, torch.zeros_like(m) + torch.tensor([0.0, 0.0, 1.0], dtype=m.dtype, device=m.device)
-    )
-    wi = reflect(wo, m)
-    return wi, pdf_ggx_vndf(wo, wi, alpha)
+    m = torch.where(up, m, unit_z_like(m))
+    return reflect(wo, m)
 
 
 # --------------------------------------------------------------------------- uniform / stratified
@@ -222,7 +251,7 @@ def sample_ggx_vndf(wo: Tensor, alpha: Tensor, u: Tensor) -> tuple[Tensor, Tenso
 def sample_uniform_hemisphere(u: Tensor) -> tuple[Tensor, Tensor]:
     """Uniform hemisphere around +z: cos θ = u0, φ = 2π u1; (wi [..., 3], pdf [...] = 1/(2π))."""
     z = u[..., 0]
-    r = safe_sqrt(1.0 - z * z)
+    r = _sqrt0(1.0 - z * z)
     phi = TWO_PI * u[..., 1]
     wi = _stack(r * torch.cos(phi), r * torch.sin(phi), z)
     return wi, pdf_uniform_hemisphere(wi)

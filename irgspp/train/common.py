@@ -375,6 +375,9 @@ class GBuffer:
     roughness: Tensor  # [H,W]
     metallic: Tensor  # [H,W]
     wo: Tensor  # [H,W,3] unit direction toward the camera
+    # [H,W,5] albedo, roughness, metallic in one tensor (the three fields above are views of it):
+    # one gather or one loss over all materials gives one backward op instead of three.
+    materials: Tensor
 
 
 def render_gbuffer(
@@ -396,10 +399,9 @@ def render_gbuffer(
     out = rasterize(**args, cameras=cam, features=g.materials(), sh_degree=sh_degree)
     alpha = out.alpha[0, ..., 0]
     rgb = out.rgb[0] + (1.0 - out.alpha[0]) * background
-    feat = out.features[0]
-    albedo = feat[..., :3]
+    mat = out.features[0]
     if albedo_scale is not None:
-        albedo = (albedo * albedo_scale).clamp(0, 1)
+        mat = torch.cat(((mat[..., :3] * albedo_scale).clamp(0, 1), mat[..., 3:]), dim=-1)
     _, dirs = cam.generate_rays()
     return GBuffer(
         out=out,
@@ -407,8 +409,9 @@ def render_gbuffer(
         alpha=alpha,
         normal=safe_normalize(out.normal[0]),
         depth=out.depth[0, ..., 0],
-        albedo=albedo,
-        roughness=feat[..., 3],
-        metallic=feat[..., 4],
+        albedo=mat[..., :3],
+        roughness=mat[..., 3],
+        metallic=mat[..., 4],
         wo=-dirs.to(alpha.device),
+        materials=mat,
     )

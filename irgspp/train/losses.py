@@ -6,6 +6,9 @@ scalar tensor, finite for finite input (including empty masks, which give 0).
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Sequence
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor
@@ -25,10 +28,14 @@ def _bhwc(x: Tensor, name: str) -> Tensor:
     return x
 
 
-def _gaussian_window(size: int, sigma: float, dtype, device) -> Tensor:
-    ax = torch.arange(size, dtype=dtype, device=device) - (size - 1) / 2
-    g = torch.exp(-(ax**2) / (2 * sigma**2))
-    return g / g.sum()
+@functools.lru_cache(maxsize=16)
+def _ssim_window(size: int, sigma: float, channels: int, dtype: torch.dtype, device: str) -> Tensor:
+    """Depthwise conv weight [channels, 1, size, size]: the normalised 2-D Gaussian (made once)."""
+    with torch.inference_mode(False), torch.no_grad():
+        ax = torch.arange(size, dtype=dtype, device=device) - (size - 1) / 2
+        g = torch.exp(-(ax**2) / (2 * sigma**2))
+        g = g / g.sum()
+        return (g[:, None] * g[None, :]).expand(channels, 1, size, size).contiguous()
 
 
 def ssim(x: Tensor, y: Tensor, window: int = 11, sigma: float = 1.5) -> Tensor:
@@ -37,17 +44,14 @@ def ssim(x: Tensor, y: Tensor, window: int = 11, sigma: float = 1.5) -> Tensor:
     if x.shape != y.shape:
         raise ValueError(f"x and y must have the same shape, got {tuple(x.shape)} and {tuple(y.shape)}")
     c = x.shape[-1]
-    g = _gaussian_window(window, sigma, x.dtype, x.device)
-    w = (g[:, None] * g[None, :]).expand(c, 1, window, window).contiguous()
+    w = _ssim_window(window, float(sigma), 5 * c, x.dtype, str(x.device))
     xc, yc = x.permute(0, 3, 1, 2), y.permute(0, 3, 1, 2)
-
-    def filt(t):
-        return F.conv2d(t, w, padding=window // 2, groups=c)
-
-    mx, my = filt(xc), filt(yc)
-    sxx = filt(xc * xc) - mx * mx
-    syy = filt(yc * yc) - my * my
-    sxy = filt(xc * yc) - mx * my
+    # The five local means in one depthwise convolution (each channel is filtered on its own).
+    t = torch.cat((xc, yc, xc * xc, yc * yc, xc * yc), dim=1)
+    mx, my, fxx, fyy, fxy = F.conv2d(t, w, padding=window // 2, groups=5 * c).split(c, dim=1)
+    sxx = fxx - mx * mx
+    syy = fyy - my * my
+    sxy = fxy - mx * my
     num = (2 * mx * my + SSIM_C1) * (2 * sxy + SSIM_C2)
     den = (mx * mx + my * my + SSIM_C1) * (sxx + syy + SSIM_C2)
     return (num / den).mean()
@@ -109,6 +113,42 @@ def edge_aware_smoothness(
         total = total + (dv * w * pair).sum()
         count = count + pair.sum()
     return total / count.clamp(min=1.0)
+
+
+def edge_aware_smoothness_terms(
+    value: Tensor, groups: Sequence[int], image: Tensor, mask: Tensor | None = None, gamma: float = 1.0
+) -> Tensor:
+    """L_s of several material maps stacked along channels, sharing one guide image and mask.
+
+    value [H, W, C] with C = sum(groups) (e.g. albedo 3, roughness 1, metallic 1); image, mask as
+    in edge_aware_smoothness. Returns [K] (K = len(groups)): entry k equals
+    edge_aware_smoothness(value[..., channels of group k], image, mask, gamma) up to float
+    rounding (sums taken in another order). The guide weights and pair masks are computed once.
+    """
+    if value.dim() != 3 or image.dim() != 3 or value.shape[:2] != image.shape[:2]:
+        raise ValueError(
+            f"value [H,W,C] and image [H,W,3] must share H,W: {tuple(value.shape)}, {tuple(image.shape)}"
+        )
+    groups = [int(n) for n in groups]
+    if not groups or min(groups) < 1 or sum(groups) != value.shape[-1]:
+        raise ValueError(
+            f"groups: expected channel counts >= 1 summing to C = {value.shape[-1]}, got {groups}"
+        )
+    m = mask.to(value.dtype) if mask is not None else None
+    total = value.new_zeros(value.shape[-1])
+    count = value.new_zeros(())
+    for dim in (0, 1):
+        dv = torch.diff(value, dim=dim).abs()
+        w = torch.exp(-gamma * torch.diff(image, dim=dim).abs().mean(-1))
+        if m is not None:
+            pair = m.narrow(dim, 0, m.shape[dim] - 1) * m.narrow(dim, 1, m.shape[dim] - 1)
+            w = w * pair
+            count = count + pair.sum()
+        else:
+            count = count + w.numel()
+        total = total + (dv * w.unsqueeze(-1)).sum(dim=(0, 1))
+    per_channel = total / count.clamp(min=1.0)
+    return torch.stack([part.mean() for part in per_channel.split(groups)])
 
 
 def depth_normal_consistency(normal: Tensor, depth_normal: Tensor, alpha: Tensor | None = None) -> Tensor:

@@ -13,6 +13,7 @@ Outputs in ``out``:
 from __future__ import annotations
 
 import json
+import math
 import os
 import time
 
@@ -46,6 +47,22 @@ class _Log:
         rec = {**rec, "time": round(time.time() - self.t0, 3)}
         with open(self.path, "a") as f:
             f.write(json.dumps(rec) + "\n")
+
+
+def _host_record(rec: dict, stage: int, iteration: int) -> dict:
+    """A step's record with its tensors read back in one transfer (the loop's only wait for the
+    device between evaluations, done only where it logs or checkpoints). A non-finite loss stops
+    the run before it is checkpointed: Adam would carry the NaN into every parameter."""
+    keys = [k for k, v in rec.items() if isinstance(v, torch.Tensor)]
+    vals = torch.stack([rec[k].detach().float() for k in keys]).tolist() if keys else []
+    out = {**rec, **dict(zip(keys, vals, strict=True))}
+    if not math.isfinite(out["loss"]):
+        raise RuntimeError(
+            f"stage {stage}, iteration {iteration}: the loss is {out['loss']} (terms: "
+            f"{ {k: out[k] for k in keys} }); the run stops before checkpointing it. Resume from "
+            "the last checkpoint with lower learning rates, or check the data"
+        )
+    return out
 
 
 def _peak_mb(device: torch.device, reset: bool = False) -> float | None:
@@ -135,6 +152,8 @@ def train(
             rec = tr.step()
             it = tr.iteration
             bar.update(1)
+            if it % cfg.log_every == 0 or it % cfg.checkpoint_every == 0 or it == c1.iterations:
+                rec = _host_record(rec, 1, it)
             if it % cfg.log_every == 0 or it == c1.iterations:
                 bar.set_postfix(loss=f"{rec['loss']:.4f}", n=rec["splats"])
                 log.write({"stage": 1, "iteration": it, **rec})
@@ -204,6 +223,8 @@ def train(
             rec = tr2.step()
             it = tr2.iteration
             bar.update(1)
+            if it % cfg.log_every == 0 or it % cfg.checkpoint_every == 0 or it == c2.iterations:
+                rec = _host_record(rec, 2, it)
             if it % cfg.log_every == 0 or it == c2.iterations:
                 bar.set_postfix(loss=f"{rec['loss']:.4f}")
                 log.write({"stage": 2, "iteration": it, **rec})

@@ -32,12 +32,14 @@ from ..shading.mis import mis_estimate
 from ..tracing.gaussian import GaussianTracer
 from .common import METALLIC_OFF_LOGIT, LearnedEnv, TrainData, render_gbuffer
 from .config import Stage2Config
-from .losses import edge_aware_smoothness, masked_l1, reconstruction_loss, white_balance_light_loss
+from .losses import edge_aware_smoothness_terms, masked_l1, reconstruction_loss, white_balance_light_loss
 
 __all__ = ["Stage2Trainer", "gaussian_light"]
 
 # RNG seeds of successive iterations are spaced so their (seed, pixel, sample) streams differ.
 _SEED_STRIDE = 7919
+# Loss-term names of the smoothness of albedo, roughness, metallic (gb.materials' channel groups).
+_SMOOTH_TERMS = ("s_albedo", "s_roughness", "s_metallic")
 
 
 def gaussian_light(
@@ -79,7 +81,9 @@ class Stage2Trainer:
         self.cfg, self.data, self.dev = cfg, data, data.device
         self.iteration = 0
         self.seed = seed
-        self.gen = torch.Generator().manual_seed(seed + 1)
+        self.gen = torch.Generator().manual_seed(seed + 1)  # camera choice (on the host)
+        # Pixel subsets: drawn on the device, so choosing them does not wait for it.
+        self.pix_gen = torch.Generator(device=data.device).manual_seed(seed + 2)
         self.extent = float(extent)
         self.g = g.to(self.dev)
         if not cfg.use_metallic:
@@ -113,71 +117,99 @@ class Stage2Trainer:
                 params.append({"params": [t], "lr": lr, "name": name})
         self.env.raw.requires_grad_(True)
         params.append({"params": [self.env.raw], "lr": cfg.lr_env, "name": "env"})
-        self.opt = torch.optim.Adam(params, eps=1e-15)
+        # Fused: one kernel per parameter group, and the step counts live on the device.
+        self.opt = torch.optim.Adam(params, eps=1e-15, fused=True)
 
     @property
     def counts(self) -> tuple[int, int, int]:
         c = self.cfg.counts
         return (c[0], c[1], c[2] if self.cfg.light_sampling else 0)
 
-    def step(self) -> dict[str, float]:
+    def step(self) -> dict[str, Tensor]:
+        """One iteration. Returns the loss terms and ``loss`` as detached 0-dim tensors (reading
+        them waits for the device: the loop does it only when it logs)."""
         cfg = self.cfg
         i = int(torch.randint(len(self.data.train_cams), (1,), generator=self.gen))
         cam = self.data.train_cams[i]
         gt = self.data.train_rgb[i]
         mask = self.data.train_mask[i]
         gb = render_gbuffer(self.g, cam, self.data.background, detach_geometry=True)
-        fg = (mask & (gb.alpha > 0.5)).reshape(-1).nonzero()[:, 0]
-        terms: dict[str, Tensor] = {}
         env = self.env.envmap()
-        if fg.numel() > 0:
-            sel = torch.randperm(fg.numel(), generator=self.gen)[: cfg.num_pixels].to(self.dev)
-            pix = fg[sel]
-            pbr = self.render_pixels(gb, cam, pix, env, seed=self.seed + _SEED_STRIDE * self.iteration)
-            a = gb.alpha.reshape(-1)[pix, None]
-            pbr = pbr * a + (1 - a) * self.data.background
+        guide = linear_to_srgb(gt)  # the sRGB photo: L_c, the smoothness guide, the PBR target
+        terms: dict[str, Tensor] = {}
+        pix, valid = self.sample_pixels(mask & (gb.alpha > 0.5))
+        pbr = self.render_pixels(gb, cam, pix, env, seed=self.seed + _SEED_STRIDE * self.iteration)
+        a = gb.alpha.reshape(-1)[pix, None]
+        pbr = pbr * a + (1 - a) * self.data.background
+        if cfg.pbr_loss_srgb:
+            pbr, target = linear_to_srgb(pbr), guide.reshape(-1, 3)[pix]
+        else:
             target = gt.reshape(-1, 3)[pix]
-            if cfg.pbr_loss_srgb:
-                pbr, target = linear_to_srgb(pbr), linear_to_srgb(target)
-            terms["pbr"] = cfg.lambda_pbr * masked_l1(pbr, target)
+        terms["pbr"] = cfg.lambda_pbr * masked_l1(pbr, target, valid)
         if cfg.train_sh and cfg.lambda_rgb > 0:
-            terms["rgb"] = cfg.lambda_rgb * reconstruction_loss(linear_to_srgb(gb.rgb), linear_to_srgb(gt))
+            terms["rgb"] = cfg.lambda_rgb * reconstruction_loss(linear_to_srgb(gb.rgb), guide)
         if cfg.lambda_light > 0:
             terms["light"] = cfg.lambda_light * white_balance_light_loss(env.data)
-        guide = linear_to_srgb(gt)
-        for name, val, lam in (
-            ("s_albedo", gb.albedo, cfg.lambda_smooth_albedo),
-            ("s_roughness", gb.roughness[..., None], cfg.lambda_smooth_roughness),
-            ("s_metallic", gb.metallic[..., None], cfg.lambda_smooth_metallic if cfg.use_metallic else 0.0),
-        ):
-            if lam > 0:
-                terms[name] = lam * edge_aware_smoothness(val, guide, mask)
-        loss = sum(terms.values())
+        lams = (
+            cfg.lambda_smooth_albedo,
+            cfg.lambda_smooth_roughness,
+            cfg.lambda_smooth_metallic if cfg.use_metallic else 0.0,
+        )
+        if any(lam > 0 for lam in lams):
+            # The three maps in one pass; gb.materials is [albedo 3, roughness, metallic].
+            smooth = edge_aware_smoothness_terms(gb.materials, (3, 1, 1), guide, mask)
+            for k, (name, lam) in enumerate(zip(_SMOOTH_TERMS, lams, strict=True)):
+                if lam > 0:
+                    terms[name] = lam * smooth[k]
+        vals = torch.stack(list(terms.values()))
+        loss = vals.sum()
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         self.opt.step()
         self.iteration += 1
-        out = {k: float(v.detach()) for k, v in terms.items()}
-        out["loss"] = float(loss.detach())
+        out = dict(zip(terms, vals.detach().unbind(), strict=True))
+        out["loss"] = loss.detach()
         return out
+
+    def sample_pixels(self, fg: Tensor) -> tuple[Tensor, Tensor]:
+        """``num_pixels`` distinct random pixels of the foreground ``fg`` [H,W] bool, without a host
+        sync: (flat indices [P] int64, valid [P] bool), P = min(num_pixels, H·W).
+
+        A random permutation of all pixels restricted to the foreground, its first P entries: a
+        uniformly random subset of min(P, |fg|) foreground pixels (what ``randperm(|fg|)[:P]``
+        over the foreground drew, which needs |fg| on the host). Where the foreground has fewer
+        than P pixels the remaining slots are not valid; they repeat the first (foreground, where
+        there is one) pixel and the loss masks them out.
+        """
+        flat = fg.reshape(-1)
+        n = flat.numel()
+        key = torch.where(flat, torch.randperm(n, device=flat.device, generator=self.pix_gen), n)
+        key, pix = torch.topk(key, min(self.cfg.num_pixels, n), largest=False, sorted=True)
+        valid = key < n
+        return torch.where(valid, pix, pix[:1]), valid
 
     def render_pixels(self, gb, cam, pix: Tensor, env: EnvMap, seed: int) -> Tensor:
         """Outgoing radiance [P,3] (linear, not composited) at flat pixel indices pix [P]."""
         cfg = self.cfg
         n = gb.normal.reshape(-1, 3)[pix]
         wo = gb.wo.reshape(-1, 3)[pix]
+        mat = gb.materials.reshape(-1, gb.materials.shape[-1])[pix]
         xy = torch.stack([pix % cam.width, pix // cam.width], -1).to(torch.float32) + 0.5
         pts = cam.unproject(xy, gb.depth.reshape(-1)[pix].detach())
-        sampler = EnvMap(env.data.detach()).sampler() if self.counts[2] > 0 else None
+        sampler = None
+        if self.counts[2] > 0:
+            # Rebuilt every step (the env is learned); no finiteness checks, which would wait for
+            # the device: a non-finite env shows in the loss, which the training loop checks.
+            sampler = EnvMap(env.data.detach()).sampler(check_finite=False)
         light = gaussian_light(
             self.tracer, env, pts, n, cfg.ray_offset * self.extent, cfg.trace_k, cfg.indirect
         )
         return mis_estimate(
             n.detach(),
             wo.detach(),
-            gb.albedo.reshape(-1, 3)[pix],
-            gb.roughness.reshape(-1)[pix],
-            gb.metallic.reshape(-1)[pix],
+            mat[:, :3],
+            mat[:, 3],
+            mat[:, 4],
             light,
             self.counts,
             seed % (2**32),
@@ -195,6 +227,7 @@ class Stage2Trainer:
             "optimizer": self.opt.state_dict(),
             "extent": self.extent,
             "rng": self.gen.get_state(),
+            "rng_pixels": self.pix_gen.get_state(),
         }
 
     def load_state_dict(self, ckpt: dict) -> None:
@@ -206,5 +239,7 @@ class Stage2Trainer:
         self.opt.load_state_dict(ckpt["optimizer"])
         if "rng" in ckpt:
             self.gen.set_state(ckpt["rng"])
+        if "rng_pixels" in ckpt:
+            self.pix_gen.set_state(ckpt["rng_pixels"])
         self.iteration = int(ckpt["iteration"])
         self._make_tracer()
