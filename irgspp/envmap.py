@@ -73,18 +73,24 @@ def dir_to_uv(d: Tensor) -> Tensor:
     return torch.stack(_uv_of(x, y, z, r2, safe_sqrt(r2)), dim=-1)
 
 
-def _uv_of(x: Tensor, y: Tensor, z: Tensor, r2: Tensor, r: Tensor) -> tuple[Tensor, Tensor]:
-    """(u, v) [...] of dir_to_uv from the components, r2 = x² + y² and r = sqrt(r2)."""
-    pole = r2 <= 0
-    # atan2(0, 0) has a NaN gradient: substitute a harmless point where the azimuth is undefined.
-    phi = torch.atan2(torch.where(pole, 0.0, y), torch.where(pole, 1.0, x))
-    u = 0.5 - phi * (1.0 / TWO_PI)
+def _uv_of(
+    x: Tensor, y: Tensor, z: Tensor, r2: Tensor, r: Tensor, poles: bool = True
+) -> tuple[Tensor, Tensor]:
+    """(u, v) [...] of dir_to_uv from the components, r2 = x² + y² and r = sqrt(r2).
+
+    poles=False skips the substitutions at the poles and the zero vector (they only keep the
+    gradient finite; the values there may then differ: for callers that ignore them)."""
+    if poles:
+        pole = r2 <= 0
+        # atan2(0, 0) has a NaN gradient: substitute a harmless point where the azimuth is undefined.
+        y, x = torch.where(pole, 0.0, y), torch.where(pole, 1.0, x)
+        zero = pole & (z == 0)
+        r, z = torch.where(zero, 0.0, r), torch.where(zero, 1.0, z)
+    u = 0.5 - torch.atan2(y, x) * (1.0 / TWO_PI)
     u = torch.where(u >= 1.0, u - 1.0, u)  # atan2 = -π gives exactly 1
     u = torch.where(u < 0.0, u + 1.0, u)
-    zero = pole & (z == 0)
     # atan2(r, z) is accurate near the poles, unlike acos(z).
-    theta = torch.atan2(torch.where(zero, 0.0, r), torch.where(zero, 1.0, z))
-    return u, theta * (1.0 / PI)
+    return u, torch.atan2(r, z) * (1.0 / PI)
 
 
 def uv_to_dir(uv: Tensor) -> Tensor:
@@ -457,7 +463,6 @@ class EnvSampler:
             self._cells = torch.stack(
                 (gt, torch.roll(gt, -1, dims=1), gb, torch.roll(gb, -1, dims=1), p_cell), dim=-1
             ).reshape(-1, 5)
-            self._marg_pair = torch.stack((m[:-1], m[1:]), dim=-1)  # [H+1, 2]
             self._cond_keys = ((k["rows"] << 32) | _float_bits(c)).reshape(-1)
 
     # ----- shared float32 building blocks (mirrored in env_sampling.h)
@@ -564,14 +569,16 @@ class EnvSampler:
         """
         _check_tensor(dirs, "dirs", 3)
         _check_device(dirs, self.marginal_cdf, "dirs")
-        x, y, z = dirs.detach().float().unbind(-1)
+        # Contiguous components: on the CPU, atan2 rounds differently for strided inputs.
+        x, y, z = dirs.detach().float().movedim(-1, 0).contiguous().unbind(0)
         r2 = x * x + y * y
         norm = torch.sqrt(r2 + z * z)
         if self._uniform_host:
             return torch.where(norm > 0, INV_FOUR_PI, 0.0)
         h, w = self.H, self.W
         rxy = torch.sqrt(r2)
-        u, v = _uv_of(x, y, z, r2, rxy)
+        # No pole guards: within ENV_MIN_SIN_THETA of a pole (and at 0) the pdf is 0 whatever u, v are.
+        u, v = _uv_of(x, y, z, r2, rxy, poles=False)
         xs = u * w - 0.5
         xf = torch.floor(xs)
         fw = (xs - xf).clamp(0.0, 1.0)
@@ -606,14 +613,15 @@ class EnvSampler:
             return self._uniform_dirs(xi1, xi2)
         h, w = self.H, self.W
         r = (torch.searchsorted(self.marginal_cdf, xi1.contiguous(), right=True) - 1).clamp(0, h)
-        m0, m1 = self._marg_pair[r].unbind(-1)
-        e1 = self._offset(xi1, m0, m1)
+        m = self.marginal_cdf
+        e1 = self._offset(xi1, m[r], m[r + 1])
         row = r * (w + 1)
         # Entries <= (r, ξ2) over all rows: the r·(W+1) of the rows above, then those of row r.
         cnt = torch.searchsorted(self._cond_keys, (r << 32) | _float_bits(xi2), right=True)
         c = (cnt - 1 - row).clamp(0, w - 1)
         cc = self.conditional_cdf.reshape(-1)
-        e2 = self._offset(xi2, cc[row + c], cc[row + c + 1])
+        base = row + c
+        e2 = self._offset(xi2, cc[base], cc[base + 1])
         g00, g01, g10, g11, _ = self._cells[r * w + c].unbind(-1)
         t = self._lin(e1, g00 + g01, g10 + g11)
         fw = self._lin(e2, g00 * (1.0 - t) + g10 * t, g01 * (1.0 - t) + g11 * t)

@@ -36,17 +36,22 @@ def _sync(dev) -> None:
 
 # Dispatched ops that wait for the device on a GPU (counted on any device from what is dispatched):
 # a tensor read on the host (.item(), float(), bool(), int(), .tolist()), nonzero and boolean-mask
-# indexing (their output size), and tensors built from host data (torch.tensor(...): a copy from
-# pageable host memory). Copies between devices are counted where source and target differ.
-_SYNC_OPS = ("_local_scalar_dense", "nonzero", "lift_fresh", "masked_select", "unique", "equal")
+# indexing (their output size), and tensors built from host data (torch.tensor(...): a blocking
+# copy from pageable host memory; lift_fresh from a line that calls torch.tensor / as_tensor, not
+# the scalar of an indexed assignment, which a GPU fills without a copy). Copies between devices
+# are counted where source and target differ. On a CPU run, host reads of host-only tensors (a
+# CPU generator's draw) count too.
+_SYNC_OPS = ("_local_scalar_dense", "nonzero", "masked_select", "unique", "equal")
 
 
-def _is_sync(func, args, kwargs) -> bool:
+def _is_sync(func, args, kwargs, line: str = "") -> bool:
     import torch
 
     name = func.overloadpacket.__name__
     if name in _SYNC_OPS or name.startswith("unique"):
         return True
+    if name == "lift_fresh":
+        return "tensor(" in line
     if name == "index" and len(args) > 1:
         return any(isinstance(i, torch.Tensor) and i.dtype == torch.bool for i in args[1] if i is not None)
     if name == "_to_copy":
@@ -75,13 +80,13 @@ def _op_sites(step, top: int) -> tuple[int, list[dict], int, list[dict]]:
             self.syncs: collections.Counter = collections.Counter()
 
         def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-            site = "(outside irgspp)"
+            site, line = "(outside irgspp)", ""
             for fr in reversed(traceback.extract_stack(limit=48)):
                 if fr.filename.startswith(pkg):
-                    site = f"{os.path.relpath(fr.filename, ROOT)}:{fr.lineno} {fr.name}"
+                    site, line = f"{os.path.relpath(fr.filename, ROOT)}:{fr.lineno} {fr.name}", fr.line or ""
                     break
             self.sites[site] += 1
-            if _is_sync(func, args, kwargs):
+            if _is_sync(func, args, kwargs, line):
                 self.syncs[f"{site} ({func.overloadpacket.__name__})"] += 1
             return func(*args, **(kwargs or {}))
 

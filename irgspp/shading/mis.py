@@ -33,7 +33,7 @@ from torch import Tensor
 
 from ..constants import MIN_PDF, TWO_PI
 from ..numerics import safe_normalize
-from .bsdf import base_reflectance, eval_diffuse, eval_specular, ggx_alpha
+from .bsdf import eval_bsdf_fixed_dirs, fixed_dirs, ggx_alpha
 from .rng import uniform_block
 from .sampling import (
     cosine_dir,
@@ -188,7 +188,12 @@ def mis_samples(
         wi_l = ll if wi_l is None else torch.cat((wi_l, ll), dim=-2)
         wi_w = dl if wi_w is None else torch.cat((wi_w, dl), dim=-2)
     p_cos = pdf_cosine(wi_l)
-    p_ggx = pdf_ggx_vndf(woE, wi_l, alpha_d.unsqueeze(-1))
+    # The direction factors of f·cos, computed once; with float32 roughness (alpha == alpha_d)
+    # they also give the GGX pdf of every sample.
+    alpha = ggx_alpha(roughness.detach()).unsqueeze(-1)
+    shared = alpha.dtype == alpha_d.dtype
+    fd = fixed_dirs(woE, wi_l, alpha, with_grad=roughness.requires_grad, with_pdf=shared)
+    p_ggx = fd.pdf_ggx if shared else pdf_ggx_vndf(woE, wi_l, alpha_d.unsqueeze(-1))
     p_light = light_sampler.pdf(wi_w).to(torch.float32) if nl else torch.zeros_like(p_cos)
     pdfs = torch.stack((p_cos, p_ggx, p_light), dim=-1)
     own = torch.cat(
@@ -197,18 +202,12 @@ def mis_samples(
     )
     denom = (float(nc) * p_cos + float(ng) * p_ggx) + float(nl) * p_light
     ok = (own > 0) & (denom >= MIN_PDF)
-    weight = torch.where(ok, 1.0 / torch.where(ok, denom, torch.ones_like(denom)), torch.zeros_like(denom))
+    weight = torch.where(ok, 1.0 / torch.where(ok, denom, 1.0), 0.0)
 
-    a = albedo.unsqueeze(-2)
-    m = metallic.unsqueeze(-1)
-    alpha = ggx_alpha(roughness).unsqueeze(-1)
-    f0 = base_reflectance(a, m)
-    if lobes == "diffuse":
-        fcos = eval_diffuse(woE, wi_l, a, m)
-    elif lobes == "specular":
-        fcos = eval_specular(woE, wi_l, f0, alpha)
-    else:
-        fcos = eval_diffuse(woE, wi_l, a, m) + eval_specular(woE, wi_l, f0, alpha)
+    # The sampled directions are constants: f·cos with its closed-form backward to the materials.
+    fcos = eval_bsdf_fixed_dirs(
+        fd, albedo.unsqueeze(-2), roughness.unsqueeze(-1), metallic.unsqueeze(-1), lobes
+    )
     radiance, vis = light(wi_w)
     if tuple(radiance.shape) != tuple(wi_w.shape) or tuple(vis.shape) != tuple(wi_w.shape[:-1]):
         raise ValueError(
@@ -217,7 +216,7 @@ def mis_samples(
         )
     contrib = fcos * (radiance * (vis * weight).unsqueeze(-1))
     # A zero weight must give exactly 0 even if the callback returned Inf for that direction.
-    contrib = torch.where((weight > 0).unsqueeze(-1), contrib, torch.zeros_like(contrib))
+    contrib = torch.where((weight > 0).unsqueeze(-1), contrib, 0.0)
     return {
         "dir": wi_w,
         "local": wi_l,
@@ -278,11 +277,9 @@ def stratified_estimate(
     s = torch.arange(n_samples, device=normal.device)
     wi_l, pdf = stratified_uniform_hemisphere(s, n_samples, u)
     wi_w = to_world(wi_l, t.unsqueeze(-2), b.unsqueeze(-2), n.unsqueeze(-2))
-    woE = wo_l.unsqueeze(-2)
-    a = albedo.unsqueeze(-2)
-    m = metallic.unsqueeze(-1)
-    alpha = ggx_alpha(roughness).unsqueeze(-1)
-    fcos = eval_diffuse(woE, wi_l, a, m) + eval_specular(woE, wi_l, base_reflectance(a, m), alpha)
+    alpha = ggx_alpha(roughness.detach()).unsqueeze(-1)
+    fd = fixed_dirs(wo_l.unsqueeze(-2), wi_l, alpha, with_grad=roughness.requires_grad)
+    fcos = eval_bsdf_fixed_dirs(fd, albedo.unsqueeze(-2), roughness.unsqueeze(-1), metallic.unsqueeze(-1))
     radiance, vis = light(wi_w)
     w = torch.where(pdf > 0, torch.full_like(pdf, TWO_PI / n_samples), torch.zeros_like(pdf))
     contrib = fcos * (radiance * (vis * w).unsqueeze(-1))

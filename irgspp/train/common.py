@@ -374,7 +374,7 @@ class GBuffer:
     albedo: Tensor  # [H,W,3]
     roughness: Tensor  # [H,W]
     metallic: Tensor  # [H,W]
-    wo: Tensor  # [H,W,3] unit direction toward the camera
+    wo: Tensor | None  # [H,W,3] unit direction toward the camera (None: render_gbuffer(with_wo=False))
     # [H,W,5] albedo, roughness, metallic in one tensor (the three fields above are views of it):
     # one gather or one loss over all materials gives one backward op instead of three.
     materials: Tensor
@@ -387,11 +387,14 @@ def render_gbuffer(
     sh_degree: int | None = None,
     detach_geometry: bool = False,
     albedo_scale: Tensor | None = None,
+    with_wo: bool = True,
 ) -> GBuffer:
     """Rasterize splats ``g`` for one camera with the materials as features.
 
     detach_geometry: stop gradients into means/quats/scales/opacities (stage 2). albedo_scale [3]
-    optional multiplier (evaluation's scale alignment). Maps are normalised by alpha (Eq. 3).
+    optional multiplier (evaluation's scale alignment). with_wo: False skips the per-pixel view
+    directions (``wo`` None), for callers that shade a few pixels. Maps are normalised by alpha
+    (Eq. 3).
     """
     args = g.raster_args()
     if detach_geometry:
@@ -402,7 +405,7 @@ def render_gbuffer(
     mat = out.features[0]
     if albedo_scale is not None:
         mat = torch.cat(((mat[..., :3] * albedo_scale).clamp(0, 1), mat[..., 3:]), dim=-1)
-    _, dirs = cam.generate_rays()
+    wo = -cam.generate_rays()[1].to(alpha.device) if with_wo else None
     return GBuffer(
         out=out,
         rgb=rgb,
@@ -412,6 +415,6 @@ def render_gbuffer(
         albedo=mat[..., :3],
         roughness=mat[..., 3],
         metallic=mat[..., 4],
-        wo=-dirs.to(alpha.device),
+        wo=wo,
         materials=mat,
     )

@@ -39,22 +39,75 @@ def _ssim_window(size: int, sigma: float, channels: int, dtype: torch.dtype, dev
 
 
 def ssim(x: Tensor, y: Tensor, window: int = 11, sigma: float = 1.5) -> Tensor:
-    """Mean SSIM of x, y [(B,) H, W, C] (Gaussian window, 'valid'-free: zero-padded like 3DGS)."""
+    """Mean SSIM of x, y [(B,) H, W, C] (Gaussian window, 'valid'-free: zero-padded like 3DGS).
+
+    Differentiable w.r.t. x and y with a closed-form backward (one convolution, ~25 ops instead
+    of the ~45 autograd records through the formula; fp64 gradcheck in tests/test_train_utils.py).
+    """
     x, y = _bhwc(x, "x"), _bhwc(y, "y")
     if x.shape != y.shape:
         raise ValueError(f"x and y must have the same shape, got {tuple(x.shape)} and {tuple(y.shape)}")
     c = x.shape[-1]
     w = _ssim_window(window, float(sigma), 5 * c, x.dtype, str(x.device))
-    xc, yc = x.permute(0, 3, 1, 2), y.permute(0, 3, 1, 2)
-    # The five local means in one depthwise convolution (each channel is filtered on its own).
-    t = torch.cat((xc, yc, xc * xc, yc * yc, xc * yc), dim=1)
-    mx, my, fxx, fyy, fxy = F.conv2d(t, w, padding=window // 2, groups=5 * c).split(c, dim=1)
-    sxx = fxx - mx * mx
-    syy = fyy - my * my
-    sxy = fxy - mx * my
-    num = (2 * mx * my + SSIM_C1) * (2 * sxy + SSIM_C2)
-    den = (mx * mx + my * my + SSIM_C1) * (sxx + syy + SSIM_C2)
-    return (num / den).mean()
+    return _SsimMean.apply(x.permute(0, 3, 1, 2), y.permute(0, 3, 1, 2), w, window // 2)
+
+
+class _SsimMean(torch.autograd.Function):
+    """mean S, S = (2 mx my + C1)(2 sxy + C2) / ((mx² + my² + C1)(sxx + syy + C2)), on [B,C,H,W]
+    with the local moments from a depthwise Gaussian convolution (w: [5C,1,k,k]). Backward: the
+    per-pixel partials w.r.t. the five filtered maps, filtered once more (the zero-padded
+    symmetric convolution is its own adjoint), then the chain rule through x², y², xy."""
+
+    @staticmethod
+    def forward(ctx, xc, yc, w, pad: int):
+        c = xc.shape[1]
+        # The five local means in one depthwise convolution (each channel is filtered on its own).
+        t = torch.cat((xc, yc, xc * xc, yc * yc, xc * yc), dim=1)
+        mx, my, fxx, fyy, fxy = F.conv2d(t, w, padding=pad, groups=5 * c).split(c, dim=1)
+        sxx = fxx - mx * mx
+        syy = fyy - my * my
+        sxy = fxy - mx * my
+        a = 2 * mx * my + SSIM_C1
+        b = 2 * sxy + SSIM_C2
+        cc = mx * mx + my * my + SSIM_C1
+        d = sxx + syy + SSIM_C2
+        num = a * b
+        den = cc * d
+        s = num / den
+        ctx.pad = pad
+        ctx.save_for_backward(xc, yc, w, mx, my, a, b, cc, d, s)
+        return s.mean()
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g):
+        xc, yc, w, mx, my, a, b, cc, d, s = ctx.saved_tensors
+        need_x, need_y = ctx.needs_input_grad[:2]
+        c = xc.shape[1]
+        gs = g / s.numel()
+        inv = gs / (cc * d)
+        ga, gb = b * inv, a * inv  # d/dA, d/dB (times gs)
+        gc, gd = -s * gs / cc, -s * gs / d  # d/dC, d/dD
+        # A = 2 mx my + C1, B = 2 (fxy - mx my) + C2, C = mx² + my² + C1, D = fxx - mx² + fyy - my² + C2
+        gab, gcd = 2 * (ga - gb), 2 * (gc - gd)
+        parts, order = [], []
+        if need_x:
+            parts += [my * gab + mx * gcd, gd]  # d/d mx, d/d fxx
+            order.append("x")
+        if need_y:
+            parts += [mx * gab + my * gcd, gd]  # d/d my, d/d fyy
+            order.append("y")
+        parts.append(2 * gb)  # d/d fxy
+        k = len(parts)
+        filt = F.conv2d(torch.cat(parts, dim=1), w[: k * c], padding=ctx.pad, groups=k * c).split(c, dim=1)
+        gxy = filt[-1]
+        out = {}
+        for n, name in enumerate(order):
+            gm, gsq = filt[2 * n], filt[2 * n + 1]
+            self_, other = (xc, yc) if name == "x" else (yc, xc)
+            out[name] = gm + 2 * self_ * gsq + other * gxy
+        # w: the window (a constant); pad: an int.
+        return out.get("x"), out.get("y"), None, None
 
 
 def reconstruction_loss(pred: Tensor, gt: Tensor, dssim_weight: float = DSSIM_WEIGHT) -> Tensor:

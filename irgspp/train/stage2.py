@@ -133,7 +133,7 @@ class Stage2Trainer:
         cam = self.data.train_cams[i]
         gt = self.data.train_rgb[i]
         mask = self.data.train_mask[i]
-        gb = render_gbuffer(self.g, cam, self.data.background, detach_geometry=True)
+        gb = render_gbuffer(self.g, cam, self.data.background, detach_geometry=True, with_wo=False)
         env = self.env.envmap()
         guide = linear_to_srgb(gt)  # the sRGB photo: L_c, the smoothness guide, the PBR target
         terms: dict[str, Tensor] = {}
@@ -192,10 +192,12 @@ class Stage2Trainer:
         """Outgoing radiance [P,3] (linear, not composited) at flat pixel indices pix [P]."""
         cfg = self.cfg
         n = gb.normal.reshape(-1, 3)[pix]
-        wo = gb.wo.reshape(-1, 3)[pix]
         mat = gb.materials.reshape(-1, gb.materials.shape[-1])[pix]
         xy = torch.stack([pix % cam.width, pix // cam.width], -1).to(torch.float32) + 0.5
         pts = cam.unproject(xy, gb.depth.reshape(-1)[pix].detach())
+        # Toward the camera, from the points (mis normalises it): the pixel ray's reverse up to
+        # rounding, without rays for the whole image.
+        wo = cam.center - pts
         sampler = None
         if self.counts[2] > 0:
             # Rebuilt every step (the env is learned); no finiteness checks, which would wait for
