@@ -7,7 +7,18 @@ import pytest
 import torch
 
 from irgspp.shading import rng
-from irgspp.shading.bsdf import eval_bsdf, eval_diffuse, eval_specular, pdf_bsdf, sample_bsdf
+from irgspp.shading.bsdf import (
+    base_reflectance,
+    eval_bsdf,
+    eval_bsdf_fixed_dirs,
+    eval_diffuse,
+    eval_specular,
+    fixed_dirs,
+    ggx_alpha,
+    pdf_bsdf,
+    sample_bsdf,
+)
+from irgspp.shading.sampling import pdf_ggx_vndf
 from irgspp.shading.splitsum import fg_lookup
 
 
@@ -135,3 +146,76 @@ def test_sample_bsdf_consistency():
     f0 = 0.04 * 0.7 + 0.6 * 0.3
     exp = 0.7 * 0.6 + f0 * float(aa) + float(bb)
     assert float(wgt[:, 0].mean()) == pytest.approx(exp, abs=1e-2)
+
+
+# --------------------------------------------------------------------------- fixed directions
+
+
+def _fixed(wo, wi, a, r, m, lobes="all", pdf=False):
+    fd = fixed_dirs(wo, wi, ggx_alpha(r.detach()), with_grad=r.requires_grad, with_pdf=pdf)
+    return eval_bsdf_fixed_dirs(fd, a, r, m, lobes), fd
+
+
+def _autograd(wo, wi, a, r, m, lobes):
+    if lobes == "diffuse":
+        return eval_diffuse(wo, wi, a, m)
+    spec = eval_specular(wo, wi, base_reflectance(a, m), ggx_alpha(r))
+    return spec if lobes == "specular" else eval_diffuse(wo, wi, a, m) + spec
+
+
+def _pixel_batch(p, s, rough=None, dtype=torch.float32, seed=30):
+    """[P,1,3] views and [P,S,3] sampled directions (as mis_samples has them), [P,1] materials;
+    grazing views, exact mirrors, below-horizon and wi = -wo pairs included."""
+    wo = _dirs(p, seed, torch.float32).reshape(p, 1, 3)
+    k = min(8, p)
+    wo[:k, 0, 2] = torch.logspace(-9, -1, k)
+    wo = torch.nn.functional.normalize(wo, dim=-1)
+    wi = torch.nn.functional.normalize(
+        torch.randn(p, s, 3, generator=torch.Generator().manual_seed(seed + 1)), dim=-1
+    )
+    wi[:, 0] = wo[:, 0] * torch.tensor([-1, -1, 1.0])  # mirror: the D peak
+    wi[:, 1] = -wo[:, 0]
+    g = torch.Generator().manual_seed(seed + 2)
+    a = torch.rand(p, 1, 3, generator=g, dtype=dtype).requires_grad_()
+    r = torch.rand(p, 1, generator=g, dtype=dtype)
+    if rough is not None:
+        r = torch.full_like(r, rough)
+    m = torch.rand(p, 1, generator=g, dtype=dtype).requires_grad_()
+    return wo, wi, a, r.requires_grad_(), m
+
+
+@pytest.mark.parametrize("lobes", ["all", "diffuse", "specular"])
+@pytest.mark.parametrize("rough", [None, 0.0, 1e-2, 1.0])
+def test_fixed_dirs_equals_eval_and_autograd(lobes, rough):
+    wo, wi, a, r, m = _pixel_batch(64, 16, rough)
+    out, fd = _fixed(wo, wi, a, r, m, lobes, pdf=True)
+    ref = _autograd(wo, wi, a, r, m, lobes)
+    assert torch.equal(out, ref)  # the same float32 operations
+    assert torch.equal(fd.pdf_ggx, pdf_ggx_vndf(wo, wi, ggx_alpha(r.detach())))
+    gw = torch.randn(out.shape, generator=torch.Generator().manual_seed(31))
+    got = torch.autograd.grad((out * gw).sum(), (a, r, m), allow_unused=True)
+    exp = torch.autograd.grad((ref * gw).sum(), (a, r, m), allow_unused=True)
+    # float64 truth: at roughness 0 the mirror samples make f·cos ~1e11 and the sums over samples
+    # cancel, so both float32 gradients are only as good as their rounding; the closed form must
+    # be as accurate as autograd's.
+    a64, r64, m64 = (t.detach().double().requires_grad_() for t in (a, r, m))
+    ref64 = _autograd(wo.double(), wi.double(), a64, r64, m64, lobes)
+    true = torch.autograd.grad((ref64 * gw.double()).sum(), (a64, r64, m64), allow_unused=True)
+    for name, x, y, z in zip(("albedo", "roughness", "metallic"), got, exp, true, strict=True):
+        if y is None:  # roughness does not enter the diffuse lobe
+            assert x is None or not x.any(), name
+            continue
+        assert torch.isfinite(x).all(), name
+        err, err_autograd = float((x.double() - z).abs().max()), float((y.double() - z).abs().max())
+        assert err <= 4 * err_autograd + 1e-6 * float(z.abs().max()), (name, err, err_autograd)
+
+
+@pytest.mark.parametrize("lobes", ["all", "specular"])
+def test_fixed_dirs_gradcheck_fp64(lobes):
+    wo, wi, a, r, m = _pixel_batch(5, 4, dtype=torch.float64)
+    wo, wi = wo.double(), wi.double()
+    r = (0.05 + 0.9 * r.detach()).requires_grad_()  # away from the α clamp's kink
+    assert torch.autograd.gradcheck(lambda a, r, m: _fixed(wo, wi, a, r, m, lobes)[0], (a, r, m))
+    with pytest.raises(ValueError, match="with_grad"):
+        fd = fixed_dirs(wo, wi, ggx_alpha(r.detach()), with_grad=False)
+        eval_bsdf_fixed_dirs(fd, a, r, m)

@@ -460,3 +460,135 @@ def test_cuda_matches_cpu(city):
     torch.testing.assert_close(
         gpu.lookup(random_dirs(1000, 18).cuda()).cpu(), city.lookup(random_dirs(1000, 18))
     )
+
+
+# --------------------------------------------------------------------------- table-driven sampler
+
+
+def _reference_sample_pdf(s: EnvSampler, u2, dirs):
+    """The sampler's inversion and pdf written per sample as the C++ twin does it (bisection over
+    the tables, the four corners gathered one by one, the uniform fallback as a branch): what the
+    table-driven searchsorted / one-gather path must reproduce bit for bit."""
+    h, w = s.H, s.W
+    g = s.node_weight.reshape(-1)
+    m, cc = s.marginal_cdf, s.conditional_cdf.reshape(-1)
+
+    def corners(r, c):
+        c1 = (c + 1) % w
+        return g[r * w + c], g[r * w + c1], g[(r + 1) * w + c], g[(r + 1) * w + c1]
+
+    def span(r):
+        return torch.where((r == 0) | (r == h), 0.5, 1.0)
+
+    xi = u2.float().clamp(0.0, 1.0 - 2.0**-24)
+    xi1, xi2 = xi[..., 0], xi[..., 1]
+    if s.is_uniform:
+        z = 1.0 - 2.0 * xi1
+        rr = torch.sqrt((1.0 - z * z).clamp_min(0.0))
+        phi = 2 * math.pi * xi2
+        d = torch.stack((rr * torch.cos(phi), rr * torch.sin(phi), z), dim=-1)
+    else:
+        r = _find_interval(m, torch.zeros_like(xi1, dtype=torch.long), h + 1, xi1)
+        e1 = EnvSampler._offset(xi1, m[r], m[r + 1])
+        row = r * (w + 1)
+        c = _find_interval(cc, row, w, xi2)
+        e2 = EnvSampler._offset(xi2, cc[row + c], cc[row + c + 1])
+        g00, g01, g10, g11 = corners(r, c)
+        t = EnvSampler._lin(e1, g00 + g01, g10 + g11)
+        fw = EnvSampler._lin(e2, g00 * (1.0 - t) + g10 * t, g01 * (1.0 - t) + g11 * t)
+        lo = torch.where(r == 0, 0.0, torch.where(r == h, h - 0.5, r.float() - 0.5))
+        d = uv_to_dir(torch.stack(((c.float() + 0.5 + fw) / w, (lo + t * span(r)) / h), dim=-1))
+    x, y, z = dirs.unbind(-1)
+    norm = torch.sqrt(x * x + y * y + z * z)
+    if s.is_uniform:
+        return d, torch.where(norm > 0, 1.0 / (4 * math.pi), 0.0)
+    uv = dir_to_uv(dirs)
+    xs = uv[..., 0] * w - 0.5
+    xf = torch.floor(xs)
+    fw = (xs - xf).clamp(0.0, 1.0)
+    c = xf.long() % w
+    ys = uv[..., 1] * h - 0.5
+    yf = torch.floor(ys)
+    top = ys < 0
+    r = torch.where(top, 0.0, (yf + 1).clamp(max=h)).long()
+    t = torch.where(top, uv[..., 1] * float(2 * h), torch.where(r == h, (ys - float(h - 1)) * 2.0, ys - yf))
+    t = t.clamp(0.0, 1.0)
+    g00, g01, g10, g11 = corners(r, c)
+    val = (g00 * (1.0 - fw) + g01 * fw) * (1.0 - t) + (g10 * (1.0 - fw) + g11 * fw) * t
+    mean = ((g00 + g01) + (g10 + g11)) * 0.25
+    q = torch.where(mean > 0, val / torch.where(mean > 0, mean, 1.0), 1.0)
+    base = r * (w + 1) + c
+    pdf_uv = (m[r + 1] - m[r]) * (cc[base + 1] - cc[base]) * q * float(h * w) / span(r)
+    sin_t = torch.sqrt(x * x + y * y) / torch.where(norm > 0, norm, 1.0)
+    ok = sin_t > ENV_MIN_SIN_THETA
+    pdf = pdf_uv / (2.0 * math.pi * math.pi * torch.where(ok, sin_t, 1.0))
+    return d, torch.where(ok & (pdf >= 1e-12), pdf, 0.0)
+
+
+def _maps_for_tables():
+    g = torch.Generator().manual_seed(21)
+    rows = torch.rand(32, 64, 3, generator=g)
+    rows[3:7] = 0.0  # zero-mass cell rows: uniform conditional rows
+    cols = torch.rand(16, 32, 3, generator=g)
+    cols[:, 5:9] = 0.0  # zero-mass cells inside rows
+    return {
+        "random": EnvMap(torch.exp(2.0 * torch.randn(64, 128, 3, generator=g))),
+        "sun": sun_map(h=13, w=29, row=5, col=7, sun=1e5, sky=0.5),
+        "zero rows": EnvMap(rows),
+        "zero cells": EnvMap(cols),
+        "black": EnvMap.constant(0.0, 8, 16),
+    }
+
+
+@pytest.mark.parametrize("name", list(_maps_for_tables()))
+@pytest.mark.parametrize("check_finite", [True, False])
+def test_table_driven_sampler_equals_per_sample_reference(name, check_finite):
+    env = _maps_for_tables()[name]
+    s = EnvSampler(env, check_finite=check_finite)
+    g = torch.Generator().manual_seed(22)
+    u2 = torch.rand(50_000, 2, generator=g)
+    # the ends of the domain, and -0 (its float bits carry the sign)
+    u2[:4] = torch.tensor([[0.0, 0.0], [1.0 - 2.0**-24, 1.0 - 2.0**-24], [-0.0, -0.0], [1.0, 0.5]])
+    # uniforms exactly on table entries: the search must pick the same side of a tie
+    k = torch.randint(0, s.conditional_cdf.numel(), (2000,), generator=g)
+    u2[4:2004, 0] = s.marginal_cdf[torch.randint(0, s.H + 1, (2000,), generator=g)].clamp(max=1 - 2**-24)
+    u2[4:2004, 1] = s.conditional_cdf.reshape(-1)[k].clamp(max=1 - 2**-24)
+    d = s.sample_dirs(u2)
+    probe = torch.cat((d, random_dirs(20_000, seed=23), torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, -2.0]])))
+    p = s.pdf(probe)  # before anything reads is_uniform: without checks, via the device-side flag
+    d_ref, p_ref = _reference_sample_pdf(s, u2, probe)
+    assert torch.equal(d, d_ref)
+    assert torch.equal(p, p_ref)
+    dd, pp, rad = s.sample(u2)
+    assert torch.equal(dd, d) and torch.equal(pp, s.pdf(d)) and torch.equal(rad, env.lookup(d))
+    assert s.is_uniform == (name == "black")
+
+
+def test_sampler_without_checks_builds_the_same_tables():
+    env = random_map(16, 32, seed=24, lo=0.1)
+    a, b = EnvSampler(env), EnvSampler(env, check_finite=False)
+    for key in ("node_weight", "row_integral", "integral", "marginal_cdf", "conditional_cdf"):
+        assert torch.equal(getattr(a, key), getattr(b, key)), key
+    assert b._uniform_host is None and b.is_uniform is False  # read lazily from the device flag
+    bad = env.data.clone()
+    bad[3, 4, 1] = math.nan
+    with pytest.raises(ValueError, match="NaN"):
+        EnvSampler(EnvMap(bad))
+    EnvSampler(EnvMap(bad), check_finite=False)  # no check, no error (the training loop watches its loss)
+
+
+def test_lookup_one_gather_matches_bilinear_formula():
+    env = random_map(9, 20, seed=25)
+    d = torch.cat((random_dirs(5000, seed=26), torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, -1.0]])))
+    uv = dir_to_uv(d)
+    x = uv[:, 0] * env.W - 0.5
+    y = (uv[:, 1] * env.H - 0.5).clamp(0.0, env.H - 1.0)
+    x0, y0 = torch.floor(x), torch.floor(y).clamp(max=env.H - 1)
+    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+    j0 = x0.long() % env.W
+    j1 = (j0 + 1) % env.W
+    i0 = y0.long()
+    i1 = (i0 + 1).clamp(max=env.H - 1)
+    t = env.data
+    ref = (t[i0, j0] * (1 - fx) + t[i0, j1] * fx) * (1 - fy) + (t[i1, j0] * (1 - fx) + t[i1, j1] * fx) * fy
+    assert torch.equal(env.lookup(d), ref)

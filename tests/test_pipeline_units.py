@@ -164,3 +164,60 @@ def test_stage1_init_orient(data):
     # A random start agrees with the hull normal only by chance.
     cos_rnd = (quat_to_rotmat(rnd.g.quats.detach())[:, :, 2] * ref).sum(-1).abs()
     assert float(cos_rnd.mean()) < 0.7
+
+
+@pytest.fixture(scope="module")
+def stage2(data):
+    from irgspp.train.stage1 import Stage1Trainer
+    from irgspp.train.stage2 import Stage2Trainer
+
+    s1 = Stage1Trainer(_s1(), data)
+    s1.step()
+    cfg = Stage2Config(num_pixels=32, counts=(2, 1, 1), env_height=8, env_width=16)
+    return Stage2Trainer(cfg, data, s1.g, s1.env, s1.extent)
+
+
+def test_stage2_pixel_subsets_are_uniform_without_replacement(stage2):
+    from scipy import stats
+
+    fg = torch.zeros(12, 10, dtype=torch.bool)
+    fg[2:9, 1:7] = True  # 42 foreground pixels, P = 32 of them per draw
+    ids = fg.reshape(-1).nonzero()[:, 0]
+    hits = torch.zeros(fg.numel())
+    n = 3000
+    for _ in range(n):
+        pix, valid = stage2.sample_pixels(fg)
+        assert pix.shape == (32,) and bool(valid.all())
+        assert bool(fg.reshape(-1)[pix].all()) and pix.unique().numel() == 32
+        hits[pix] += 1
+    # every foreground pixel is drawn with probability 32/42 per draw
+    assert stats.chisquare(hits[ids].numpy()).pvalue > 1e-3
+    # fewer foreground pixels than P: all of them, the other slots repeat one and are not valid
+    small = torch.zeros_like(fg)
+    small[4, 2:7] = True
+    pix, valid = stage2.sample_pixels(small)
+    assert int(valid.sum()) == 5 and set(pix[valid].tolist()) == set(
+        small.reshape(-1).nonzero()[:, 0].tolist()
+    )
+    assert bool(small.reshape(-1)[pix].all())
+    pix, valid = stage2.sample_pixels(torch.zeros_like(fg))
+    assert not bool(valid.any())
+
+
+def test_stage2_step_returns_device_tensors_and_resumes_pixel_stream(stage2, data):
+    from irgspp.train.run import _host_record
+    from irgspp.train.stage2 import Stage2Trainer
+
+    rec = stage2.step()
+    assert all(isinstance(v, torch.Tensor) and v.dim() == 0 for v in rec.values())
+    host = _host_record(rec, 2, 1)
+    assert isinstance(host["loss"], float) and host["loss"] == pytest.approx(
+        sum(host[k] for k in rec if k != "loss")
+    )
+    with pytest.raises(RuntimeError, match="not finite|nan"):
+        _host_record({**rec, "loss": torch.tensor(float("nan"))}, 2, 7)
+    ck = {**stage2.state_dict(), "iteration": stage2.iteration}
+    fg = data.train_mask[0]
+    again = Stage2Trainer(stage2.cfg, data, stage2.g, stage2.env, stage2.extent, seed=5)
+    again.load_state_dict(ck)
+    assert torch.equal(stage2.sample_pixels(fg)[0], again.sample_pixels(fg)[0])

@@ -83,3 +83,21 @@ def test_bad_keys():
         rng.uniform(0, torch.tensor([-1]), 0, 0)
     with pytest.raises(TypeError, match="pixel"):
         rng.uniform(0, torch.zeros(3), 0, 0)
+
+
+def test_uniform_block_is_the_same_stream():
+    g = np.random.default_rng(1)
+    pix = torch.tensor([0, 1, 7, 2**32 - 1, 2**32 + 5, 2**40 + 3, 2**63 - 1, int(g.integers(0, 2**62))])
+    for seed in (0, 1, 12345, M):
+        got = rng.uniform_block(seed, pix, 3, 11, 2)
+        ref = rng.uniform(seed, pix[:, None, None], torch.arange(3, 11)[None, :, None], torch.arange(2))
+        assert got.shape == (8, 8, 2) and torch.equal(got, ref)
+    # Negative ids hash as their 64-bit patterns (uint64 in C++), not rejected: no device sync.
+    neg = rng.uniform_block(9, torch.tensor([-1, -(2**40)]), 0, 2, 1)
+    for k, p in enumerate((2**64 - 1, 2**64 - 2**40)):
+        for s in range(2):
+            assert float(neg[k, s, 0]) == (_py_hash(9, p, s, 0) >> 8) * 2.0**-24
+    with pytest.raises(ValueError, match="seed"):
+        rng.uniform_block(2**32, pix, 0, 1, 1)
+    with pytest.raises(ValueError, match="samples"):
+        rng.uniform_block(0, pix, 3, 2, 1)

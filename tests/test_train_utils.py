@@ -13,7 +13,11 @@ from irgspp.train.checkpoint import (
     save_checkpoint,
 )
 from irgspp.train.losses import (
+    SSIM_C1,
+    SSIM_C2,
+    _ssim_window,
     edge_aware_smoothness,
+    edge_aware_smoothness_terms,
     masked_l1,
     reconstruction_loss,
     ssim,
@@ -39,6 +43,47 @@ def test_ssim_identity_and_against_skimage():
     # skimage crops the 5-pixel border where the window is incomplete; we zero-pad like 3DGS.
     # Interior agreement is exact; the border changes the mean by a few 1e-2 at most here.
     assert ssim(x, y).item() == pytest.approx(ref, abs=0.03)
+
+
+def _ssim_formula(x, y, window=11, sigma=1.5):
+    """SSIM through autograd: the formula with five depthwise convolutions (the old ssim)."""
+    c = x.shape[-1]
+    w = _ssim_window(window, sigma, c, x.dtype, str(x.device))
+    xc, yc = x.permute(0, 3, 1, 2), y.permute(0, 3, 1, 2)
+
+    def filt(t):
+        return torch.nn.functional.conv2d(t, w, padding=window // 2, groups=c)
+
+    mx, my = filt(xc), filt(yc)
+    sxx, syy, sxy = filt(xc * xc) - mx * mx, filt(yc * yc) - my * my, filt(xc * yc) - mx * my
+    num = (2 * mx * my + SSIM_C1) * (2 * sxy + SSIM_C2)
+    return (num / ((mx * mx + my * my + SSIM_C1) * (sxx + syy + SSIM_C2))).mean()
+
+
+def test_ssim_closed_form_backward():
+    g = torch.Generator().manual_seed(3)
+    x = torch.rand(1, 9, 8, 2, generator=g, dtype=torch.float64, requires_grad=True)
+    y = torch.rand(1, 9, 8, 2, generator=g, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(ssim, (x, y))
+    assert torch.autograd.gradcheck(lambda x: ssim(x, y.detach()), (x,))  # the photo needs none
+    x = torch.rand(2, 33, 40, 3, generator=g, requires_grad=True)
+    y = torch.rand(2, 33, 40, 3, generator=g, requires_grad=True)
+    got, ref = ssim(x, y), _ssim_formula(x, y)
+    torch.testing.assert_close(got, ref, rtol=1e-6, atol=0)  # one convolution of 5C channels vs five
+    for a, b in zip(torch.autograd.grad(got, (x, y)), torch.autograd.grad(ref, (x, y)), strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5 * float(b.abs().max()))
+
+
+def test_smoothness_terms_equal_the_per_map_loss():
+    g = torch.Generator().manual_seed(4)
+    val = torch.rand(20, 24, 5, generator=g)
+    img = torch.rand(20, 24, 3, generator=g)
+    for mask in (torch.rand(20, 24, generator=g) > 0.3, None, torch.zeros(20, 24, dtype=torch.bool)):
+        got = edge_aware_smoothness_terms(val, (3, 1, 1), img, mask, gamma=2.0)
+        ref = [edge_aware_smoothness(v, img, mask, gamma=2.0) for v in val.split((3, 1, 1), dim=-1)]
+        torch.testing.assert_close(got, torch.stack(ref), rtol=1e-6, atol=0)  # sums in another order
+    with pytest.raises(ValueError, match="groups"):
+        edge_aware_smoothness_terms(val, (3, 1), img)
 
 
 def test_reconstruction_and_masked_l1():
