@@ -298,25 +298,33 @@ class EnvMap:
         """
         if not (isinstance(H, int) and isinstance(W, int) and H >= 1 and W >= 1):
             raise ValueError(f"H and W must be integers >= 1, got H={H!r}, W={W!r}")
-        dev = self.device
-        f64 = torch.float64
-
-        def overlap(n_out: int, n_in: int, measure) -> Tensor:
-            e_out = torch.arange(n_out + 1, device=dev, dtype=f64) / n_out
-            e_in = torch.arange(n_in + 1, device=dev, dtype=f64) / n_in
-            lo = torch.maximum(e_out[:-1, None], e_in[None, :-1])
-            hi = torch.minimum(e_out[1:, None], e_in[None, 1:])
-            wgt = torch.where(hi > lo, measure(hi) - measure(lo), torch.zeros_like(lo))
-            return wgt / wgt.sum(dim=1, keepdim=True)
-
-        au = overlap(W, self.W, lambda t: t)  # [W_out, W_in], measure du
-        av = overlap(H, self.H, lambda t: -torch.cos(PI * t))  # [H_out, H_in], measure sin θ dθ
-        out = torch.einsum("ai,ijc,bj->abc", av.to(self.dtype), self.data, au.to(self.dtype))
+        dev, dt = str(self.device), self.dtype
+        au = _overlap_weights(W, self.W, False, dev, dt)  # [W_out, W_in], measure du
+        av = _overlap_weights(H, self.H, True, dev, dt)  # [H_out, H_in], measure sin θ dθ
+        out = torch.einsum("ai,ijc,bj->abc", av, self.data, au)
         return EnvMap(out)
 
     def sampler(self, filter: str = "bilinear", check_finite: bool = True) -> EnvSampler:
         """Importance-sampling tables for the current ``data`` (see EnvSampler)."""
         return EnvSampler(self, filter=filter, check_finite=check_finite)
+
+
+@functools.lru_cache(maxsize=32)
+def _overlap_weights(n_out: int, n_in: int, polar: bool, device: str, dtype: torch.dtype) -> Tensor:
+    """[n_out, n_in] row-normalised overlaps of output and input cells on [0, 1] (float64 math),
+    in measure du (polar False) or sin θ dθ = d(-cos πv) (polar True); made once per shape."""
+    f64 = torch.float64
+    with torch.inference_mode(False), torch.no_grad():
+        e_out = torch.arange(n_out + 1, device=device, dtype=f64) / n_out
+        e_in = torch.arange(n_in + 1, device=device, dtype=f64) / n_in
+        lo = torch.maximum(e_out[:-1, None], e_in[None, :-1])
+        hi = torch.minimum(e_out[1:, None], e_in[None, 1:])
+
+        def measure(t: Tensor) -> Tensor:
+            return -torch.cos(PI * t) if polar else t
+
+        wgt = torch.where(hi > lo, measure(hi) - measure(lo), torch.zeros_like(lo))
+        return (wgt / wgt.sum(dim=1, keepdim=True)).to(dtype)
 
 
 # --------------------------------------------------------------------------- sampling

@@ -48,3 +48,28 @@ def test_differentiable_wrt_env():
     out = shade_splitsum(**gb, pre=pre)
     out.sum().backward()
     assert data.grad is not None and torch.isfinite(data.grad).all() and float(data.grad.abs().sum()) > 0
+
+
+def test_lookup_specular_two_levels_equal_every_level():
+    g = torch.Generator().manual_seed(40)
+    env = EnvMap(torch.exp(torch.randn(16, 32, 3, generator=g)).requires_grad_())
+    pre = PrefilteredEnv(env, levels=6)
+    d = torch.nn.functional.normalize(torch.randn(4000, 3, generator=g), dim=-1)
+    d[:3] = torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, -1.0], [1e-9, 0.0, 1.0]])  # poles
+    d.requires_grad_()
+    r = torch.rand(4000, generator=g)
+    r[:6] = torch.tensor([0.0, 1.0, 0.2, 0.4, 1 - 1e-6, 1.5])  # level nodes, the top, clamped
+    got = pre.lookup_specular(d, r)
+    # every level looked up, then the two of each direction blended (the former path)
+    n = len(pre.levels)
+    t = (r.clamp(0, 1) * (n - 1)).unsqueeze(-1)
+    k0 = torch.floor(t).clamp(max=n - 2)
+    vals = torch.stack([lv.lookup(d) for lv in pre.levels])
+    idx = k0.long().unsqueeze(0).expand(1, *vals.shape[1:])
+    ref = torch.gather(vals, 0, idx)[0] * (1 - (t - k0)) + torch.gather(vals, 0, idx + 1)[0] * (t - k0)
+    assert torch.equal(got, ref)
+    w = torch.randn(got.shape, generator=g)
+    ga = torch.autograd.grad((got * w).sum(), (env.data, d), retain_graph=True)
+    gb = torch.autograd.grad((ref * w).sum(), (env.data, d))
+    for x, y in zip(ga, gb, strict=True):
+        torch.testing.assert_close(x, y, rtol=1e-5, atol=1e-6 * float(y.abs().max()))

@@ -23,6 +23,8 @@ import torch
 from torch import Tensor
 
 from ..constants import MIN_GGX_ALPHA
+from ..envmap import _uv_of
+from ..numerics import safe_sqrt
 from .bsdf import eval_specular
 from .sampling import ggx_d, sample_ggx_vndf
 
@@ -143,6 +145,17 @@ def _irradiance_weights(h: int, h_src: int, device_str: str) -> Tensor:
     return (wgt / wgt.sum(dim=1, keepdim=True)).to(torch.float32)
 
 
+@functools.lru_cache(maxsize=16)
+def _level_table(shapes: tuple[tuple[int, int], ...], device: str) -> Tensor:
+    """[L, 3] int64 (H, W, offset of the level's first texel) of a packed mip chain."""
+    offs, o = [], 0
+    for h, w in shapes:
+        offs.append(o)
+        o += h * w
+    with torch.inference_mode(False):
+        return torch.tensor([(h, w, off) for (h, w), off in zip(shapes, offs, strict=True)], device=device)
+
+
 class PrefilteredEnv:
     """GGX-prefiltered mip chain + diffuse irradiance of an EnvMap (differentiable in its data).
 
@@ -167,33 +180,67 @@ class PrefilteredEnv:
             raise ValueError(f"need 2 <= min_height <= max_height, got {min_height!r}, {max_height!r}")
         self.roughness_levels = [k / (levels - 1) for k in range(levels)]
         dev = str(envmap.device)
+        srcs: dict[int, Tensor] = {}  # the map resampled once per level height (several share one)
+
+        def source(h: int) -> Tensor:
+            if h not in srcs:
+                srcs[h] = envmap.resampled(h, 2 * h).data.reshape(-1, 3)
+            return srcs[h]
+
         self.levels = [envmap]
         for r in self.roughness_levels[1:]:
             alpha = max(r * r, MIN_GGX_ALPHA)
             h = 2 ** round(math.log2(max(math.pi / (2.0 * alpha), 1.0)))
             h = int(min(max(h, min_height), max_height))
-            src = envmap.resampled(h, 2 * h)
             wgt = _ggx_filter_weights(h, float(alpha), dev).to(envmap.dtype)
-            self.levels.append(EnvMap((wgt @ src.data.reshape(-1, 3)).reshape(h, 2 * h, 3)))
+            self.levels.append(EnvMap((wgt @ source(h)).reshape(h, 2 * h, 3)))
         hs = 2 * irradiance_height
-        src = envmap.resampled(hs, 2 * hs)
         wgt = _irradiance_weights(irradiance_height, hs, dev).to(envmap.dtype)
-        self.irradiance = EnvMap(
-            (wgt @ src.data.reshape(-1, 3)).reshape(irradiance_height, 2 * irradiance_height, 3)
-        )
+        self.irradiance = EnvMap((wgt @ source(hs)).reshape(irradiance_height, 2 * irradiance_height, 3))
+        # All levels in one flat texel table, for lookups that touch two levels per direction.
+        self._packed = torch.cat([lv.data.reshape(-1, 3) for lv in self.levels])
+        self._level_tab = _level_table(tuple((lv.H, lv.W) for lv in self.levels), dev)
 
     def lookup_specular(self, dirs: Tensor, roughness: Tensor) -> Tensor:
         """Prefiltered radiance in reflection directions dirs [..., 3] at roughness [...] -> [..., 3]
         (bilinear within a level, linear between the two nearest levels)."""
         n = len(self.levels)
         t = (roughness.clamp(0.0, 1.0) * (n - 1)).unsqueeze(-1)
-        vals = torch.stack([lv.lookup(dirs) for lv in self.levels], dim=0)  # [L, ..., 3]
         k0 = torch.floor(t).clamp(max=n - 2)
         f = t - k0
-        k0 = k0.long()
-        a = torch.gather(vals, 0, k0.unsqueeze(0).expand(1, *vals.shape[1:]))[0]
-        b = torch.gather(vals, 0, (k0 + 1).unsqueeze(0).expand(1, *vals.shape[1:]))[0]
+        k0 = k0.long().squeeze(-1)
+        # Only the two levels each direction blends are looked up (EnvMap.lookup's arithmetic, the
+        # level's size per direction): the same values as looking up every level.
+        x, y, z = dirs.unbind(-1)
+        r2 = x * x + y * y
+        u, v = _uv_of(x, y, z, r2, safe_sqrt(r2))
+        a = self._lookup_level(k0, u, v)
+        b = self._lookup_level(k0 + 1, u, v)
         return a * (1 - f) + b * f
+
+    def _lookup_level(self, k: Tensor, u: Tensor, v: Tensor) -> Tensor:
+        """Bilinear lookup (EnvMap.lookup) of level k [...] at lat-long (u, v) [...] -> [..., 3]."""
+        hwo = self._level_tab[k]  # [..., 3] int64: H, W, offset into _packed
+        hl, wl, off = hwo.unbind(-1)
+        h, w = hl.to(u.dtype), wl.to(u.dtype)
+        x = u * w - 0.5
+        y = torch.minimum((v * h - 0.5).clamp(min=0.0), h - 1.0)
+        x0 = torch.floor(x)
+        y0 = torch.minimum(torch.floor(y), h - 1)
+        dt = self._packed.dtype
+        fx = (x - x0).to(dt).unsqueeze(-1)
+        fy = (y - y0).to(dt).unsqueeze(-1)
+        j0 = x0.long() % wl
+        j1 = (j0 + 1) % wl
+        i0 = y0.long()
+        r0 = off + i0 * wl
+        r1 = off + torch.minimum(i0 + 1, hl - 1) * wl
+        idx = torch.stack((r0 + j0, r0 + j1, r1 + j0, r1 + j1), dim=-1)
+        t00, t01, t10, t11 = self._packed[idx].unbind(-2)
+        gx = 1 - fx
+        top = t00 * gx + t01 * fx
+        bot = t10 * gx + t11 * fx
+        return top * (1 - fy) + bot * fy
 
     def lookup_diffuse(self, normal: Tensor) -> Tensor:
         """Irradiance / π at unit normals [..., 3] -> [..., 3] (radiance of an albedo-1 Lambertian)."""

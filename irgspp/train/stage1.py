@@ -182,7 +182,8 @@ class Stage1Trainer:
             t.requires_grad_(lrs[name] > 0)
             if lrs[name] > 0:
                 groups.append({"params": [t], "lr": lrs[name], "name": name})
-        self.opt = torch.optim.Adam(groups, eps=1e-15)
+        # Fused: one kernel per parameter group, and the step counts live on the device.
+        self.opt = torch.optim.Adam(groups, eps=1e-15, fused=True)
 
     def _set_param(self, name: str, t: Tensor) -> None:
         if name == "env":
@@ -241,18 +242,16 @@ class Stage1Trainer:
         res = {"gb": gb, "rgb": gb.rgb}
         if pbr:
             pre = PrefilteredEnv(self.env.envmap(), levels=self.cfg.env_levels)
-            # Shade covered pixels only (the env lookups dominate the cost of this pass).
-            fg = (gb.alpha.reshape(-1) > 0).nonzero()[:, 0]
-            sub = [
-                t.reshape(-1, *t.shape[2:])[fg]
-                for t in (gb.normal, gb.wo, gb.albedo, gb.roughness, gb.metallic)
-            ]
-            rad = torch.zeros(gb.alpha.numel(), 3, device=self.dev, dtype=gb.albedo.dtype)
-            rad = rad.index_put((fg,), shade_splitsum(*sub, pre)).reshape(*gb.alpha.shape, 3)
+            # Every pixel is shaded and the uncovered ones are zeroed: selecting the covered ones
+            # (nonzero) would make the host wait for the rasterizer in the middle of the step.
+            rad = shade_splitsum(gb.normal, gb.wo, gb.albedo, gb.roughness, gb.metallic, pre)
+            rad = torch.where((gb.alpha > 0)[..., None], rad, 0.0)
             res["pbr"] = rad * gb.alpha[..., None] + (1.0 - gb.alpha[..., None]) * self.data.background
         return res
 
-    def step(self) -> dict[str, float]:
+    def step(self) -> dict[str, Tensor | int]:
+        """One iteration. Returns the loss terms and ``loss`` as detached 0-dim tensors (reading
+        them waits for the device: the loop does it only when it logs) and ``splats`` (int)."""
         cfg, it = self.cfg, self.iteration
         i = int(torch.randint(len(self.data.train_cams), (1,), generator=self.gen))
         cam = self.data.train_cams[i]
@@ -271,10 +270,13 @@ class Stage1Trainer:
         if cfg.lambda_normal > 0 and it >= cfg.normal_from:
             dn = depth_to_normal(gb.out.depth, cam)
             nc = normal_consistency(gb.out.normal, dn, gb.out.alpha)[0, ..., 0]
-            terms["normal"] = cfg.lambda_normal * nc[mask].mean() if bool(mask.any()) else nc.sum() * 0
+            # Mean over the mask (0 for an empty one) without reading the mask on the host.
+            m = mask.to(nc.dtype)
+            terms["normal"] = cfg.lambda_normal * (nc * m).sum() / m.sum().clamp(min=1.0)
         if cfg.lambda_dist > 0 and it >= cfg.dist_from:
             terms["dist"] = cfg.lambda_dist * gb.out.distortion.mean()
-        loss = sum(terms.values())
+        vals = torch.stack(list(terms.values()))
+        loss = vals.sum()
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         self._accumulate(gb.out, cam.width)
@@ -282,8 +284,8 @@ class Stage1Trainer:
         self.opt.step()
         self.iteration += 1
         self._densify()
-        out = {k: float(v.detach()) for k, v in terms.items()}
-        out["loss"] = float(loss.detach())
+        out: dict[str, Tensor | int] = dict(zip(terms, vals.detach().unbind(), strict=True))
+        out["loss"] = loss.detach()
         out["splats"] = self.g.num
         return out
 
@@ -292,8 +294,9 @@ class Stage1Trainer:
             return
         vis = out.visible[0]
         gnorm = out.means2d.grad[0].norm(dim=-1) * (width / 2.0)  # pixel -> NDC units (3DGS)
-        self.grad_accum[vis] += gnorm[vis]
-        self.grad_count[vis] += 1
+        # Masked adds instead of boolean indexing (which waits for the device to count).
+        self.grad_accum += torch.where(vis, gnorm, 0.0)
+        self.grad_count += vis.to(self.grad_count.dtype)
 
     def _update_lr(self) -> None:
         cfg = self.cfg
