@@ -18,6 +18,13 @@ the material gradient through f·cos. Loss (Eq. 8):
 
 Switches: ``use_metallic`` false freezes metallic at 0; ``light_sampling`` false drops the light
 strategy (n_light -> 0); ``indirect`` false uses visibility only.
+
+Launch overhead: an iteration waits for the device only inside the rasterizer (its tile-list
+length). The pixel subset is drawn on the device (``sample_pixels``: a permutation from
+``pix_gen`` restricted to the foreground, fixed size; the same distribution as the former
+``randperm`` over the foreground on the host, but another random stream), the env sampler
+is built without its finiteness checks (run.py stops on a non-finite loss instead), and
+``step`` returns tensors. The MIS stream (rng.uniform_block) is unchanged.
 """
 
 from __future__ import annotations
@@ -241,7 +248,9 @@ class Stage2Trainer:
         self.opt.load_state_dict(ckpt["optimizer"])
         if "rng" in ckpt:
             self.gen.set_state(ckpt["rng"])
-        if "rng_pixels" in ckpt:
-            self.pix_gen.set_state(ckpt["rng_pixels"])
+        st = ckpt.get("rng_pixels")
+        # A state saved on another kind of device does not fit this generator: keep the seed's.
+        if st is not None and st.numel() == self.pix_gen.get_state().numel():
+            self.pix_gen.set_state(st)
         self.iteration = int(ckpt["iteration"])
         self._make_tracer()
