@@ -50,7 +50,7 @@ def test_densify_carries_adam_state(data):
         if st:
             assert st["exp_avg"].shape == p.shape, group["name"]
     rec = tr.step()  # keeps training after the surgery
-    assert torch.isfinite(torch.tensor(rec["loss"]))
+    assert torch.isfinite(torch.as_tensor(rec["loss"]))
     assert tr.grad_accum.shape == (tr.g.num,)
 
 
