@@ -8,6 +8,10 @@ returns f·|cos θi| (zero when either direction is below MIN_COS); pdfs are per
 The height-correlated G2/(4 cos θo cos θi) is evaluated as the "visibility"
 0.5 / (cos θi Λ'(ωo) + cos θo Λ'(ωi)), Λ'(ω) = sqrt(cos²θ + α² sin²θ), which is finite at
 grazing angles. Twin: ``csrc/include/irgspp/bsdf.h``.
+
+``fixed_dirs`` + ``eval_bsdf_fixed_dirs``: the same f·cos for direction pairs that are constants
+(Monte Carlo samples), the direction factors computed once without autograd and the gradient to
+the materials in closed form (the estimators' path: far fewer dispatched ops than autograd).
 """
 
 from __future__ import annotations

@@ -192,7 +192,8 @@ def mis_samples(
     # they also give the GGX pdf of every sample.
     alpha = ggx_alpha(roughness.detach()).unsqueeze(-1)
     shared = alpha.dtype == alpha_d.dtype
-    fd = fixed_dirs(woE, wi_l, alpha, with_grad=roughness.requires_grad, with_pdf=shared)
+    grad_r = roughness.requires_grad and lobes != "diffuse"
+    fd = fixed_dirs(woE, wi_l, alpha, with_grad=grad_r, with_pdf=shared)
     p_ggx = fd.pdf_ggx if shared else pdf_ggx_vndf(woE, wi_l, alpha_d.unsqueeze(-1))
     p_light = light_sampler.pdf(wi_w).to(torch.float32) if nl else torch.zeros_like(p_cos)
     pdfs = torch.stack((p_cos, p_ggx, p_light), dim=-1)
