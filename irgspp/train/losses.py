@@ -6,6 +6,9 @@ scalar tensor, finite for finite input (including empty masks, which give 0).
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Sequence
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor
@@ -25,32 +28,86 @@ def _bhwc(x: Tensor, name: str) -> Tensor:
     return x
 
 
-def _gaussian_window(size: int, sigma: float, dtype, device) -> Tensor:
-    ax = torch.arange(size, dtype=dtype, device=device) - (size - 1) / 2
-    g = torch.exp(-(ax**2) / (2 * sigma**2))
-    return g / g.sum()
+@functools.lru_cache(maxsize=16)
+def _ssim_window(size: int, sigma: float, channels: int, dtype: torch.dtype, device: str) -> Tensor:
+    """Depthwise conv weight [channels, 1, size, size]: the normalised 2-D Gaussian (made once)."""
+    with torch.inference_mode(False), torch.no_grad():
+        ax = torch.arange(size, dtype=dtype, device=device) - (size - 1) / 2
+        g = torch.exp(-(ax**2) / (2 * sigma**2))
+        g = g / g.sum()
+        return (g[:, None] * g[None, :]).expand(channels, 1, size, size).contiguous()
 
 
 def ssim(x: Tensor, y: Tensor, window: int = 11, sigma: float = 1.5) -> Tensor:
-    """Mean SSIM of x, y [(B,) H, W, C] (Gaussian window, 'valid'-free: zero-padded like 3DGS)."""
+    """Mean SSIM of x, y [(B,) H, W, C] (Gaussian window, 'valid'-free: zero-padded like 3DGS).
+
+    Differentiable w.r.t. x and y with a closed-form backward (one convolution, ~25 ops instead
+    of the ~45 autograd records through the formula; fp64 gradcheck in tests/test_train_utils.py).
+    """
     x, y = _bhwc(x, "x"), _bhwc(y, "y")
     if x.shape != y.shape:
         raise ValueError(f"x and y must have the same shape, got {tuple(x.shape)} and {tuple(y.shape)}")
     c = x.shape[-1]
-    g = _gaussian_window(window, sigma, x.dtype, x.device)
-    w = (g[:, None] * g[None, :]).expand(c, 1, window, window).contiguous()
-    xc, yc = x.permute(0, 3, 1, 2), y.permute(0, 3, 1, 2)
+    w = _ssim_window(window, float(sigma), 5 * c, x.dtype, str(x.device))
+    return _SsimMean.apply(x.permute(0, 3, 1, 2), y.permute(0, 3, 1, 2), w, window // 2)
 
-    def filt(t):
-        return F.conv2d(t, w, padding=window // 2, groups=c)
 
-    mx, my = filt(xc), filt(yc)
-    sxx = filt(xc * xc) - mx * mx
-    syy = filt(yc * yc) - my * my
-    sxy = filt(xc * yc) - mx * my
-    num = (2 * mx * my + SSIM_C1) * (2 * sxy + SSIM_C2)
-    den = (mx * mx + my * my + SSIM_C1) * (sxx + syy + SSIM_C2)
-    return (num / den).mean()
+class _SsimMean(torch.autograd.Function):
+    """mean S, S = (2 mx my + C1)(2 sxy + C2) / ((mx² + my² + C1)(sxx + syy + C2)), on [B,C,H,W]
+    with the local moments from a depthwise Gaussian convolution (w: [5C,1,k,k]). Backward: the
+    per-pixel partials w.r.t. the five filtered maps, filtered once more (the zero-padded
+    symmetric convolution is its own adjoint), then the chain rule through x², y², xy."""
+
+    @staticmethod
+    def forward(ctx, xc, yc, w, pad: int):
+        c = xc.shape[1]
+        # The five local means in one depthwise convolution (each channel is filtered on its own).
+        t = torch.cat((xc, yc, xc * xc, yc * yc, xc * yc), dim=1)
+        mx, my, fxx, fyy, fxy = F.conv2d(t, w, padding=pad, groups=5 * c).split(c, dim=1)
+        sxx = fxx - mx * mx
+        syy = fyy - my * my
+        sxy = fxy - mx * my
+        a = 2 * mx * my + SSIM_C1
+        b = 2 * sxy + SSIM_C2
+        cc = mx * mx + my * my + SSIM_C1
+        d = sxx + syy + SSIM_C2
+        num = a * b
+        den = cc * d
+        s = num / den
+        ctx.pad = pad
+        ctx.save_for_backward(xc, yc, w, mx, my, a, b, cc, d, s)
+        return s.mean()
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g):
+        xc, yc, w, mx, my, a, b, cc, d, s = ctx.saved_tensors
+        need_x, need_y = ctx.needs_input_grad[:2]
+        c = xc.shape[1]
+        gs = g / s.numel()
+        inv = gs / (cc * d)
+        ga, gb = b * inv, a * inv  # d/dA, d/dB (times gs)
+        gc, gd = -s * gs / cc, -s * gs / d  # d/dC, d/dD
+        # A = 2 mx my + C1, B = 2 (fxy - mx my) + C2, C = mx² + my² + C1, D = fxx - mx² + fyy - my² + C2
+        gab, gcd = 2 * (ga - gb), 2 * (gc - gd)
+        parts, order = [], []
+        if need_x:
+            parts += [my * gab + mx * gcd, gd]  # d/d mx, d/d fxx
+            order.append("x")
+        if need_y:
+            parts += [mx * gab + my * gcd, gd]  # d/d my, d/d fyy
+            order.append("y")
+        parts.append(2 * gb)  # d/d fxy
+        k = len(parts)
+        filt = F.conv2d(torch.cat(parts, dim=1), w[: k * c], padding=ctx.pad, groups=k * c).split(c, dim=1)
+        gxy = filt[-1]
+        out = {}
+        for n, name in enumerate(order):
+            gm, gsq = filt[2 * n], filt[2 * n + 1]
+            self_, other = (xc, yc) if name == "x" else (yc, xc)
+            out[name] = gm + 2 * self_ * gsq + other * gxy
+        # w: the window (a constant); pad: an int.
+        return out.get("x"), out.get("y"), None, None
 
 
 def reconstruction_loss(pred: Tensor, gt: Tensor, dssim_weight: float = DSSIM_WEIGHT) -> Tensor:
@@ -109,6 +166,42 @@ def edge_aware_smoothness(
         total = total + (dv * w * pair).sum()
         count = count + pair.sum()
     return total / count.clamp(min=1.0)
+
+
+def edge_aware_smoothness_terms(
+    value: Tensor, groups: Sequence[int], image: Tensor, mask: Tensor | None = None, gamma: float = 1.0
+) -> Tensor:
+    """L_s of several material maps stacked along channels, sharing one guide image and mask.
+
+    value [H, W, C] with C = sum(groups) (e.g. albedo 3, roughness 1, metallic 1); image, mask as
+    in edge_aware_smoothness. Returns [K] (K = len(groups)): entry k equals
+    edge_aware_smoothness(value[..., channels of group k], image, mask, gamma) up to float
+    rounding (sums taken in another order). The guide weights and pair masks are computed once.
+    """
+    if value.dim() != 3 or image.dim() != 3 or value.shape[:2] != image.shape[:2]:
+        raise ValueError(
+            f"value [H,W,C] and image [H,W,3] must share H,W: {tuple(value.shape)}, {tuple(image.shape)}"
+        )
+    groups = [int(n) for n in groups]
+    if not groups or min(groups) < 1 or sum(groups) != value.shape[-1]:
+        raise ValueError(
+            f"groups: expected channel counts >= 1 summing to C = {value.shape[-1]}, got {groups}"
+        )
+    m = mask.to(value.dtype) if mask is not None else None
+    total = value.new_zeros(value.shape[-1])
+    count = value.new_zeros(())
+    for dim in (0, 1):
+        dv = torch.diff(value, dim=dim).abs()
+        w = torch.exp(-gamma * torch.diff(image, dim=dim).abs().mean(-1))
+        if m is not None:
+            pair = m.narrow(dim, 0, m.shape[dim] - 1) * m.narrow(dim, 1, m.shape[dim] - 1)
+            w = w * pair
+            count = count + pair.sum()
+        else:
+            count = count + w.numel()
+        total = total + (dv * w.unsqueeze(-1)).sum(dim=(0, 1))
+    per_channel = total / count.clamp(min=1.0)
+    return torch.stack([part.mean() for part in per_channel.split(groups)])
 
 
 def depth_normal_consistency(normal: Tensor, depth_normal: Tensor, alpha: Tensor | None = None) -> Tensor:
