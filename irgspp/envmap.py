@@ -458,10 +458,8 @@ class EnvSampler:
             marg = torch.nn.functional.pad(marg, (1, 0))
             marg = torch.where(nonzero, marg, k["ramp_h"])
             marg[-1] = 1.0
-            scale = 0.25 / (h * w)  # corner mean × cell area span_r / (HW)
             self.node_weight = g
-            self.row_integral = (row_sum * scale).to(f32)
-            self.integral = (total * scale).to(f32)
+            self._row_sum = row_sum
             self.conditional_cdf = cond.clamp(0.0, 1.0).to(f32).contiguous()
             self.marginal_cdf = m = marg.clamp(0.0, 1.0).to(f32).contiguous()
             c = self.conditional_cdf
@@ -504,6 +502,16 @@ class EnvSampler:
         r = torch.where(s2 > 0, torch.sqrt(s2), 0.0)  # safe_sqrt's values, no gradient needed
         phi = TWO_PI * xi2
         return torch.stack((r * torch.cos(phi), r * torch.sin(phi), z), dim=-1)
+
+    @property
+    def row_integral(self) -> Tensor:
+        """[H+1] float32: ∫∫ over cell row r of the bilinear density (computed when asked)."""
+        return (self._row_sum * (0.25 / (self.H * self.W))).to(torch.float32)  # corner mean × area
+
+    @property
+    def integral(self) -> Tensor:
+        """[] float32: Σ_r row_integral_r."""
+        return (self._row_sum.sum() * (0.25 / (self.H * self.W))).to(torch.float32)
 
     @property
     def is_uniform(self) -> bool:

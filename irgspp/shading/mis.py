@@ -44,6 +44,7 @@ from .sampling import (
     stratified_uniform_hemisphere,
     to_local,
     to_world,
+    unit_z_like,
 )
 
 __all__ = ["LightFn", "env_light", "mis_samples", "mis_estimate", "stratified_estimate", "check_counts"]
@@ -125,8 +126,10 @@ def _light_dirs(light_sampler, u: Tensor) -> Tensor:
 
 
 def _shading_frame(normal: Tensor, wo: Tensor):
-    n = safe_normalize(normal.detach().float())
-    v = safe_normalize(wo.detach().float())
+    n = normal.detach().float()
+    z = unit_z_like(n)  # safe_normalize's default fallback, without building it per call
+    n = safe_normalize(n, z)
+    v = safe_normalize(wo.detach().float(), z)
     t, b = frame_from_normal(n)
     wo_l = to_local(v, t, b, n)
     return n, t, b, wo_l

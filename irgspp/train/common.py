@@ -22,6 +22,7 @@ from ..envmap import EnvMap
 from ..gaussians import Gaussians2D
 from ..numerics import safe_normalize
 from ..raster import RasterOutput, rasterize
+from ..shading.sampling import unit_z_like
 
 __all__ = [
     "TrainData",
@@ -410,7 +411,7 @@ def render_gbuffer(
         out=out,
         rgb=rgb,
         alpha=alpha,
-        normal=safe_normalize(out.normal[0]),
+        normal=safe_normalize(out.normal[0], unit_z_like(alpha)),
         depth=out.depth[0, ..., 0],
         albedo=mat[..., :3],
         roughness=mat[..., 3],
