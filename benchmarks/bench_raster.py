@@ -121,7 +121,7 @@ def bin_timing(scene, cams, dev, repeat: int) -> dict:
     w, h = cams[0].width, cams[0].height
     degree = int(round(scene["sh_coeffs"].shape[1] ** 0.5)) - 1
     with torch.no_grad():
-        _, _, depth, rect, _, _ = native_op("raster_preprocess", dev)(
+        _, _, depth, rect, _, _, _, _ = native_op("raster_preprocess", dev)(
             scene["means"],
             scene["quats"],
             scene["scales"],

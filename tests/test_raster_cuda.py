@@ -19,13 +19,24 @@ def _to(scene, device):
     return {k: (v.to(device) if v is not None else None) for k, v in scene.items()}
 
 
+_NORMALISED = ("depth", "normal", "features")  # Σ w v / alpha
+
+
 def _compare(a_out, a_g, b_out, b_g, label, atol_map, grad_tol, bad_frac):
+    alpha = b_out.alpha.detach().double().cpu()
     for name in MAPS:
         a, b = getattr(a_out, name), getattr(b_out, name)
         if a is None:
             assert b is None
             continue
-        assert_mostly_close(a, b, f"{label} {name}", atol=atol_map, max_bad_frac=bad_frac, max_abs=5e-2)
+        if name in _NORMALISED:
+            # A flipped threshold decision (one splat at alpha ~1/255) moves Σ w v by ~1/255 but the
+            # normalised map by ~1/(255·alpha): bound the outliers of alpha·map, not of the map.
+            assert_mostly_close(a, b, f"{label} {name}", atol=atol_map, max_bad_frac=bad_frac)
+            err = ((a.detach().double().cpu() - b.detach().double().cpu()).abs() * alpha).max().item()
+            assert err <= 5e-2, f"{label} {name}: max alpha-weighted error {err:.3e}"
+        else:
+            assert_mostly_close(a, b, f"{label} {name}", atol=atol_map, max_bad_frac=bad_frac, max_abs=5e-2)
     assert torch.equal(a_out.visible.cpu(), b_out.visible.cpu()), f"{label}: visibility differs"
     _compare_grads(a_g, b_g, label, grad_tol)
 
@@ -119,6 +130,33 @@ def test_cuda_needs_input_grad():
     out.features.sum().backward()
     assert scene["features"].grad.abs().sum() > 0
     assert scene["means"].grad is None and scene["sh_coeffs"].grad is None
+
+
+def test_cuda_channels_only_backward_matches_cpu():
+    """Frozen geometry (stage 2): only the feature channels need gradients, which takes the
+    weight-only CUDA backward; it must equal the CPU gradient and the full backward's."""
+    base = random_scene(3000, seed=4, sh_degree=2, num_features=5)
+    cams = orbit_cameras(2, 97, 70, seed=4)
+    g = torch.Generator().manual_seed(9)
+    wts = torch.randn(len(cams), 70, 97, 5, generator=g)
+
+    def feat_grad(scene, cams, wts, all_grads):
+        s = {k: v.detach().clone().requires_grad_(all_grads or k == "features") for k, v in scene.items()}
+        out = rasterize(**s, cameras=cams)
+        (out.features * wts).sum().backward()
+        return s["features"].grad
+
+    g_cpu = feat_grad(base, cams, wts, False)
+    dev_args = (_to(base, DEV), [c.to(DEV) for c in cams], wts.to(DEV))
+    g_only = feat_grad(*dev_args, False).cpu()
+    g_full = feat_grad(*dev_args, True).cpu()
+    scale = g_cpu.abs().max().item()
+    assert scale > 0
+    tol = dict(atol=1e-5 * scale, rtol=1e-4, max_bad_frac=1e-3)
+    assert_mostly_close(g_only, g_cpu, "features grad (channels only) vs cpu", **tol)
+    # Same walk and weights, other atomic order: agreement to float32 summation noise.
+    tol = dict(atol=2e-6 * scale, rtol=1e-5, max_bad_frac=1e-4)
+    assert_mostly_close(g_only, g_full, "features grad channels only vs full backward", **tol)
 
 
 @pytest.mark.slow

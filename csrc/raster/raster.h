@@ -1,7 +1,7 @@
 // 2DGS rasterizer launchers (CPU and CUDA). Raw pointers, contiguous float32 / int32 buffers:
 //   preprocess: means [N,3], quats [N,4], scales [N,2], opacities [N], sh [N,K,3], viewmats [C,4,4],
 //     Ks [C,3,3], campos [C,3] -> H [C,N,9], c2 [C,N,2], depth [C,N], rect [C,N,4] (int32),
-//     rgb [C,N,3], normal [C,N,3].
+//     rgb [C,N,3], normal [C,N,3], means2d [C,N,2] (projected centres), visible [C,N] (bool).
 //   render: per-tile sorted lists (tile_start [C*TY*TX+1], ids [M] flat camera*N+splat) ->
 //     acc [C,H,W,D], aux [C,H,W,5], t_final [C,H,W], last [C,H,W] (end of the processed list,
 //     absolute), median [C,H,W] (list position of the median-depth splat, -1 if none).
@@ -30,7 +30,7 @@ struct RenderDims {
 void raster_preprocess_cpu(const RasterDims& d, const float* means, const float* quats, const float* scales,
                            const float* opac, const float* sh, const float* viewmats, const float* Ks,
                            const float* campos, float* H, float* c2, float* depth, int* rect, float* rgb,
-                           float* normal);
+                           float* normal, float* means2d, bool* visible);
 void raster_preprocess_bwd_cpu(const RasterDims& d, const float* means, const float* quats, const float* scales,
                                const float* sh, const float* viewmats, const float* Ks, const float* campos,
                                const int* rect, const float* gH, const float* gc2, const float* grgb,
@@ -47,7 +47,7 @@ void raster_render_bwd_cpu(const RenderDims& d, const int* tile_start, const int
 void raster_preprocess_cuda(const RasterDims& d, const float* means, const float* quats, const float* scales,
                             const float* opac, const float* sh, const float* viewmats, const float* Ks,
                             const float* campos, float* H, float* c2, float* depth, int* rect, float* rgb,
-                            float* normal, void* stream);
+                            float* normal, float* means2d, bool* visible, void* stream);
 void raster_preprocess_bwd_cuda(const RasterDims& d, const float* means, const float* quats, const float* scales,
                                 const float* sh, const float* viewmats, const float* Ks, const float* campos,
                                 const int* rect, const float* gH, const float* gc2, const float* grgb,

@@ -10,7 +10,7 @@ namespace irgspp {
 void raster_preprocess_cpu(const RasterDims& d, const float* means, const float* quats, const float* scales,
                            const float* opac, const float* sh, const float* viewmats, const float* Ks,
                            const float* campos, float* H, float* c2, float* depth, int* rect, float* rgb,
-                           float* normal) {
+                           float* normal, float* means2d, bool* visible) {
   const int64_t total = d.C * d.N;
 #pragma omp parallel for schedule(static)
   for (int64_t ci = 0; ci < total; ++ci) {
@@ -19,6 +19,7 @@ void raster_preprocess_cpu(const RasterDims& d, const float* means, const float*
                      d.height, d.near, d.far, H + RASTER_H * ci, c2 + 2 * ci, depth + ci, rect + 4 * ci);
     splat_color_normal(means + 3 * i, quats + 4 * i, sh + int64_t(3) * d.K * i, d.degree, campos + 3 * c,
                        rgb + 3 * ci, normal + 3 * ci);
+    splat_screen_meta(H + RASTER_H * ci, rect + 4 * ci, means2d + 2 * ci, visible + ci);
   }
 }
 

@@ -24,7 +24,7 @@ __global__ void preprocess_kernel(RasterDims d, const float* __restrict__ means,
                                   const float* __restrict__ scales, const float* __restrict__ opac,
                                   const float* __restrict__ sh, const float* __restrict__ viewmats,
                                   const float* __restrict__ Ks, const float* __restrict__ campos, float* H, float* c2,
-                                  float* depth, int* rect, float* rgb, float* normal) {
+                                  float* depth, int* rect, float* rgb, float* normal, float* means2d, bool* visible) {
   const int64_t ci = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;
   if (ci >= d.C * d.N) return;
   const int64_t c = ci / d.N, i = ci % d.N;
@@ -32,9 +32,13 @@ __global__ void preprocess_kernel(RasterDims d, const float* __restrict__ means,
                    d.height, d.near, d.far, H + RASTER_H * ci, c2 + 2 * ci, depth + ci, rect + 4 * ci);
   splat_color_normal(means + 3 * i, quats + 4 * i, sh + int64_t(3) * d.K * i, d.degree, campos + 3 * c, rgb + 3 * ci,
                      normal + 3 * ci);
+  splat_screen_meta(H + RASTER_H * ci, rect + 4 * ci, means2d + 2 * ci, visible + ci);
 }
 
-__global__ void preprocess_bwd_kernel(RasterDims d, const float* __restrict__ means, const float* __restrict__ quats,
+// 128 threads per block: at ~170 registers a 256-thread block leaves one block (8 warps) per SM.
+constexpr int kPreBwdBlock = 128;
+
+__global__ void __launch_bounds__(kPreBwdBlock) preprocess_bwd_kernel(RasterDims d, const float* __restrict__ means, const float* __restrict__ quats,
                                       const float* __restrict__ scales, const float* __restrict__ sh,
                                       const float* __restrict__ viewmats, const float* __restrict__ Ks,
                                       const float* __restrict__ campos, const int* __restrict__ rect,
@@ -71,6 +75,30 @@ __device__ __forceinline__ void load_splat(SharedSplat& s, int g, const float* _
   s.id = g;
 }
 
+// Channel values of a batch staged in shared memory (CMAX <= 16: 16 KiB at most), or read from
+// global memory (warp-uniform loads) for more channels (the static shared-memory limit). Staging
+// measured on an H200 at 800^2, 1M surface splats: forward 2.83 -> 2.17 ms (6 channels), 3.89 ->
+// 2.57 ms (16); backward 5.89 -> 5.17 ms and 7.62 -> 6.19 ms.
+template <int CMAX>
+struct BatchChannels {
+  static constexpr bool kShared = CMAX <= 16;
+  float* s;
+  const float* __restrict__ ch;
+  int D;
+  __device__ __forceinline__ void load(int slot, int id) {
+    if constexpr (kShared) {
+      const float* v = ch + static_cast<int64_t>(id) * D;
+#pragma unroll
+      for (int k = 0; k < CMAX; ++k)
+        if (k < D) s[slot * CMAX + k] = __ldg(v + k);
+    }
+  }
+  __device__ __forceinline__ float get(int slot, int id, int k) const {
+    if constexpr (kShared) return s[slot * CMAX + k];
+    return __ldg(ch + static_cast<int64_t>(id) * D + k);
+  }
+};
+
 template <int CMAX>
 __global__ void __launch_bounds__(kBlock)
     render_fwd_kernel(RenderDims d, const int* __restrict__ tile_start, const int* __restrict__ ids,
@@ -79,6 +107,8 @@ __global__ void __launch_bounds__(kBlock)
                       float* __restrict__ aux, float* __restrict__ t_final, int* __restrict__ last,
                       int* __restrict__ median) {
   __shared__ SharedSplat batch[kBlock];
+  __shared__ float s_ch[BatchChannels<CMAX>::kShared ? kBlock * CMAX : 1];
+  BatchChannels<CMAX> bch{s_ch, ch, d.D};
   const int64_t c = blockIdx.z;
   const int tile = static_cast<int>((c * d.tiles_y + blockIdx.y) * d.tiles_x + blockIdx.x);
   const int tid = threadIdx.y * RASTER_TILE + threadIdx.x;
@@ -93,17 +123,20 @@ __global__ void __launch_bounds__(kBlock)
   s.done = !inside;
   for (int b0 = start; b0 < end; b0 += kBlock) {
     if (__syncthreads_count(s.done) == kBlock) break;
-    if (b0 + tid < end) load_splat(batch[tid], ids[b0 + tid], H, c2, opac, rect, d.N);
+    if (b0 + tid < end) {
+      const int id = ids[b0 + tid];
+      load_splat(batch[tid], id, H, c2, opac, rect, d.N);
+      bch.load(tid, id);
+    }
     __syncthreads();
     const int nb = min(kBlock, end - b0);
     for (int j = 0; j < nb && !s.done; ++j) {
       const SharedSplat& sp = batch[j];
       const float w = pixel_forward_step(sp.H, sp.c2x, sp.c2y, sp.o, sp.rect, x, y, d.near, d.far, b0 + j, s);
       if (w == 0.0f) continue;
-      const float* v = ch + static_cast<int64_t>(sp.id) * d.D;
 #pragma unroll
       for (int k = 0; k < CMAX; ++k)
-        if (k < d.D) a[k] += w * __ldg(v + k);
+        if (k < d.D) a[k] += w * bch.get(j, sp.id, k);
     }
     __syncthreads();
   }
@@ -119,21 +152,99 @@ __global__ void __launch_bounds__(kBlock)
   median[pix] = s.med;
 }
 
-__device__ __forceinline__ float warp_sum(float v) {
+// Reduce-scatter of NV per-lane values v[0..NV) over the warp (NV a power of two, 2..32): a
+// butterfly in which each exchange halves the values a lane still holds, so NV values cost
+// NV - 1 + (5 - log2 NV) shuffles instead of 5 per value. Afterwards lanes L with
+// L % (32 / NV) == 0 hold the warp total of value L / (32 / NV) in v[0].
+template <int NV, int O = 16>
+__device__ __forceinline__ float warp_reduce_scatter(float* v, int lane) {
+  if constexpr (O == 0) {
+    return v[0];
+  } else {
+    constexpr int half = NV * O / 32;  // values exchanged at this step (0: a plain sum step)
+    if constexpr (half > 0) {
+      // Bitwise selects: a ternary on the two values is turned into a select of their
+      // addresses, which moves the whole array to local memory.
+      const unsigned m = (lane & O) ? 0xffffffffu : 0u;  // upper lanes keep the upper half
 #pragma unroll
-  for (int o = 16; o > 0; o >>= 1) v += __shfl_down_sync(kFull, v, o);
-  return v;
+      for (int i = 0; i < half; ++i) {
+        const unsigned lo = __float_as_uint(v[i]), hi = __float_as_uint(v[i + half]);
+        const float send = __uint_as_float((lo & m) | (hi & ~m));
+        const float keep = __uint_as_float((hi & m) | (lo & ~m));
+        v[i] = keep + __shfl_xor_sync(kFull, send, O);
+      }
+    } else {
+      v[0] += __shfl_xor_sync(kFull, v[0], O);
+    }
+    return warp_reduce_scatter<NV, O / 2>(v, lane);
+  }
 }
 
-template <int CMAX>
-__global__ void __launch_bounds__(kBlock)
+// Per-splat gradient slots of the backward, in reduction order: H (9), c2 (2), opacity, then
+// the D channels. Null outputs (not needed) and exact zeros are not written.
+struct GradOut {
+  float *gH, *gc2, *gopac, *gch;
+  int64_t N;
+  int D;
+};
+
+// vals[BASE..BASE+NV) hold slots OFF + BASE.. (OFF = 12 when only channel gradients are reduced).
+template <int NV, int BASE, int OFF>
+__device__ __forceinline__ void reduce_and_add(float* vals, int lane, const GradOut& out, int64_t g) {
+  const float r = warp_reduce_scatter<NV>(vals + BASE, lane);
+  constexpr int kStride = 32 / NV;
+  if (lane % kStride != 0) return;
+  const int j = OFF + BASE + lane / kStride;
+  float* dst = nullptr;
+  if (j < RASTER_H)
+    dst = out.gH ? out.gH + RASTER_H * g + j : nullptr;
+  else if (j < RASTER_H + 2)
+    dst = out.gc2 ? out.gc2 + 2 * g + (j - RASTER_H) : nullptr;
+  else if (j == RASTER_H + 2)
+    dst = out.gopac ? out.gopac + g % out.N : nullptr;
+  else if (j - (RASTER_H + 3) < out.D)
+    dst = out.gch ? out.gch + g * out.D + (j - (RASTER_H + 3)) : nullptr;
+  if (dst && r != 0.0f) atomicAdd(dst, r);
+}
+
+// All NVALS values: groups of 16, then one of 8 and/or 4 (compile-time recursion keeps every
+// index a constant; 16-value groups keep the live registers bounded).
+template <int NVALS, int OFF, int BASE = 0>
+__device__ __forceinline__ void reduce_all(float* vals, int lane, const GradOut& out, int64_t g) {
+  constexpr int left = NVALS - BASE;
+  static_assert(left % 4 == 0, "raster bwd: value count must be a multiple of 4");
+  if constexpr (left >= 16) {
+    reduce_and_add<16, BASE, OFF>(vals, lane, out, g);
+    reduce_all<NVALS, OFF, BASE + 16>(vals, lane, out, g);
+  } else if constexpr (left >= 8) {
+    reduce_and_add<8, BASE, OFF>(vals, lane, out, g);
+    reduce_all<NVALS, OFF, BASE + 8>(vals, lane, out, g);
+  } else if constexpr (left == 4) {
+    reduce_and_add<4, BASE, OFF>(vals, lane, out, g);
+  }
+}
+
+// Up to 16 channels the backward is held to 64 registers (4 blocks of 256 per SM; H100, 800^2,
+// surface splats: 3-21% faster than the compiler's 72-87 registers at 3 blocks). With more
+// channels the reduction values alone exceed that budget.
+constexpr int bwd_min_blocks(int cmax) { return cmax <= 16 ? 4 : 1; }
+
+// GEOM: gradients of H, c2 and opacity wanted (else only the channels', e.g. materials over a
+// frozen geometry: the per-pair work is then the transmittance walk and the channel weights).
+template <int CMAX, bool GEOM>
+__global__ void __launch_bounds__(kBlock, bwd_min_blocks(CMAX))
     render_bwd_kernel(RenderDims d, const int* __restrict__ tile_start, const int* __restrict__ ids,
                       const float* __restrict__ H, const float* __restrict__ c2, const float* __restrict__ opac,
                       const int* __restrict__ rect, const float* __restrict__ ch, const float* __restrict__ t_final,
                       const int* __restrict__ last, const int* __restrict__ median, const float* __restrict__ g_acc,
                       const float* __restrict__ g_aux, float* gH, float* gc2, float* gopac, float* gch) {
+  constexpr int kOff = GEOM ? 0 : RASTER_H + 3;  // first slot held in vals
+  constexpr int kVals = RASTER_H + 3 + CMAX - kOff;
   __shared__ SharedSplat batch[kBlock];
+  __shared__ float s_ch[BatchChannels<CMAX>::kShared ? kBlock * CMAX : 1];
+  BatchChannels<CMAX> bch{s_ch, ch, d.D};
   __shared__ int s_max_last;
+  const GradOut out{gH, gc2, gopac, gch, d.N, d.D};
   const int64_t c = blockIdx.z;
   const int tile = static_cast<int>((c * d.tiles_y + blockIdx.y) * d.tiles_x + blockIdx.x);
   const int tid = threadIdx.y * RASTER_TILE + threadIdx.x;
@@ -160,46 +271,35 @@ __global__ void __launch_bounds__(kBlock)
     const int b0 = max(start, b1 - kBlock);
     const int nb = b1 - b0;
     __syncthreads();  // the previous batch is no longer read
-    if (tid < nb) load_splat(batch[tid], ids[b0 + tid], H, c2, opac, rect, d.N);
+    if (tid < nb) {
+      const int id = ids[b0 + tid];
+      load_splat(batch[tid], id, H, c2, opac, rect, d.N);
+      bch.load(tid, id);
+    }
     __syncthreads();
     for (int j = nb - 1; j >= 0; --j) {
       const int pos = b0 + j;
       const SharedSplat& sp = batch[j];
-      float lgH[RASTER_H] = {0.f, 0.f, 0.f, 0.f, 0.f, 0.f, 0.f, 0.f, 0.f}, lgc2[2] = {0.f, 0.f}, lgo = 0.f;
-      float w = 0.0f;
-      const float* v = ch + static_cast<int64_t>(sp.id) * d.D;
-      if (pos < my_last && rect_contains(sp.rect, x, y)) {
-        float gdot = 0.0f;
+      float vals[kVals];
 #pragma unroll
-        for (int k = 0; k < CMAX; ++k)
-          if (k < d.D) gdot += ga[k] * __ldg(v + k);
-        w = pixel_backward_step(sp.H, sp.c2x, sp.c2y, sp.o, sp.rect, x, y, d.near, d.far, pos == med, gdot, gx, T,
-                                acc_b, lgH, lgc2, &lgo);
+      for (int k = 0; k < kVals; ++k) vals[k] = 0.0f;
+      float w = 0.0f;
+      if (pos < my_last && rect_contains(sp.rect, x, y)) {
+        if constexpr (GEOM) {
+          float gdot = 0.0f;
+#pragma unroll
+          for (int k = 0; k < CMAX; ++k)
+            if (k < d.D) gdot += ga[k] * bch.get(j, sp.id, k);
+          w = pixel_backward_step(sp.H, sp.c2x, sp.c2y, sp.o, sp.rect, x, y, d.near, d.far, pos == med, gdot, gx,
+                                  T, acc_b, vals, vals + RASTER_H, vals + RASTER_H + 2);
+        } else {
+          w = pixel_backward_weight(sp.H, sp.c2x, sp.c2y, sp.o, sp.rect, x, y, T);
+        }
       }
       if (!__any_sync(kFull, w != 0.0f)) continue;
-      const int64_t g = sp.id;
-      if (gH) {
 #pragma unroll
-        for (int k = 0; k < RASTER_H; ++k) {
-          const float r = warp_sum(lgH[k]);
-          if (lane == 0) atomicAdd(gH + RASTER_H * g + k, r);
-        }
-        const float r0 = warp_sum(lgc2[0]), r1 = warp_sum(lgc2[1]);
-        if (lane == 0) atomicAdd(gc2 + 2 * g, r0), atomicAdd(gc2 + 2 * g + 1, r1);
-      }
-      if (gopac) {
-        const float r = warp_sum(lgo);
-        if (lane == 0) atomicAdd(gopac + g % d.N, r);
-      }
-      if (gch) {
-#pragma unroll
-        for (int k = 0; k < CMAX; ++k) {
-          if (k < d.D) {
-            const float r = warp_sum(ga[k] * w);
-            if (lane == 0) atomicAdd(gch + g * d.D + k, r);
-          }
-        }
-      }
+      for (int k = 0; k < CMAX; ++k) vals[RASTER_H + 3 + k - kOff] = ga[k] * w;
+      reduce_all<kVals, kOff>(vals, lane, out, sp.id);
     }
   }
 }
@@ -219,8 +319,12 @@ void launch_render_bwd(const RenderDims& d, const int* tile_start, const int* id
                        const int* median, const float* g_acc, const float* g_aux, float* gH, float* gc2,
                        float* gopac, float* gch, cudaStream_t stream) {
   const dim3 grid(d.tiles_x, d.tiles_y, static_cast<unsigned>(d.C)), block(RASTER_TILE, RASTER_TILE);
-  render_bwd_kernel<CMAX><<<grid, block, 0, stream>>>(d, tile_start, ids, H, c2, opac, rect, ch, t_final, last,
-                                                       median, g_acc, g_aux, gH, gc2, gopac, gch);
+  if (gH || gc2 || gopac)
+    render_bwd_kernel<CMAX, true><<<grid, block, 0, stream>>>(d, tile_start, ids, H, c2, opac, rect, ch, t_final,
+                                                               last, median, g_acc, g_aux, gH, gc2, gopac, gch);
+  else
+    render_bwd_kernel<CMAX, false><<<grid, block, 0, stream>>>(d, tile_start, ids, H, c2, opac, rect, ch, t_final,
+                                                                last, median, g_acc, g_aux, gH, gc2, gopac, gch);
 }
 
 }  // namespace
@@ -228,12 +332,13 @@ void launch_render_bwd(const RenderDims& d, const int* tile_start, const int* id
 void raster_preprocess_cuda(const RasterDims& d, const float* means, const float* quats, const float* scales,
                             const float* opac, const float* sh, const float* viewmats, const float* Ks,
                             const float* campos, float* H, float* c2, float* depth, int* rect, float* rgb,
-                            float* normal, void* stream) {
+                            float* normal, float* means2d, bool* visible, void* stream) {
   const int64_t n = d.C * d.N;
   if (n == 0) return;
   const unsigned grid = static_cast<unsigned>((n + 255) / 256);
   preprocess_kernel<<<grid, 256, 0, static_cast<cudaStream_t>(stream)>>>(d, means, quats, scales, opac, sh, viewmats,
-                                                                         Ks, campos, H, c2, depth, rect, rgb, normal);
+                                                                         Ks, campos, H, c2, depth, rect, rgb, normal,
+                                                                         means2d, visible);
 }
 
 void raster_preprocess_bwd_cuda(const RasterDims& d, const float* means, const float* quats, const float* scales,
@@ -242,8 +347,8 @@ void raster_preprocess_bwd_cuda(const RasterDims& d, const float* means, const f
                                 const float* gnormal, float* gmeans, float* gquats, float* gscales, float* gsh,
                                 void* stream) {
   if (d.N == 0) return;
-  const unsigned grid = static_cast<unsigned>((d.N + 255) / 256);
-  preprocess_bwd_kernel<<<grid, 256, 0, static_cast<cudaStream_t>(stream)>>>(
+  const unsigned grid = static_cast<unsigned>((d.N + kPreBwdBlock - 1) / kPreBwdBlock);
+  preprocess_bwd_kernel<<<grid, kPreBwdBlock, 0, static_cast<cudaStream_t>(stream)>>>(
       d, means, quats, scales, sh, viewmats, Ks, campos, rect, gH, gc2, grgb, gnormal, gmeans, gquats, gscales, gsh);
 }
 

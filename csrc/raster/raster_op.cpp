@@ -17,7 +17,7 @@ namespace irgspp {
 namespace {
 
 using at::Tensor;
-using Tensor6 = std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor>;
+using Tensor8 = std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor>;
 using Tensor5 = std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor>;
 using Tensor4 = std::tuple<Tensor, Tensor, Tensor, Tensor>;
 
@@ -68,7 +68,7 @@ Pre prepare(const Tensor& means, const Tensor& quats, const Tensor& scales, cons
 }
 
 template <bool kCuda>
-Tensor6 preprocess_impl(const Tensor& means, const Tensor& quats, const Tensor& scales, const Tensor& opac,
+Tensor8 preprocess_impl(const Tensor& means, const Tensor& quats, const Tensor& scales, const Tensor& opac,
                         const Tensor& sh, int64_t degree, const Tensor& viewmats, const Tensor& Ks,
                         const Tensor& campos, int64_t width, int64_t height, double near, double far) {
   Pre p = prepare(means, quats, scales, opac, sh, degree, viewmats, Ks, campos, width, height, near, far);
@@ -77,6 +77,7 @@ Tensor6 preprocess_impl(const Tensor& means, const Tensor& quats, const Tensor& 
   Tensor H = at::empty({C, N, RASTER_H}, fo), c2 = at::empty({C, N, 2}, fo), depth = at::empty({C, N}, fo);
   Tensor rect = at::empty({C, N, 4}, fo.dtype(at::kInt));
   Tensor rgb = at::empty({C, N, 3}, fo), normal = at::empty({C, N, 3}, fo);
+  Tensor means2d = at::empty({C, N, 2}, fo), visible = at::empty({C, N}, fo.dtype(at::kBool));
   if (C * N > 0) {
     auto args = std::make_tuple(p.means.data_ptr<float>(), p.quats.data_ptr<float>(), p.scales.data_ptr<float>(),
                                 p.opac.data_ptr<float>(), p.sh.data_ptr<float>(), p.viewmats.data_ptr<float>(),
@@ -87,16 +88,18 @@ Tensor6 preprocess_impl(const Tensor& means, const Tensor& quats, const Tensor& 
       raster_preprocess_cuda(p.d, std::get<0>(args), std::get<1>(args), std::get<2>(args), std::get<3>(args),
                              std::get<4>(args), std::get<5>(args), std::get<6>(args), std::get<7>(args),
                              H.data_ptr<float>(), c2.data_ptr<float>(), depth.data_ptr<float>(), rect.data_ptr<int>(),
-                             rgb.data_ptr<float>(), normal.data_ptr<float>(), c10::cuda::getCurrentCUDAStream().stream());
+                             rgb.data_ptr<float>(), normal.data_ptr<float>(), means2d.data_ptr<float>(),
+                             visible.data_ptr<bool>(), c10::cuda::getCurrentCUDAStream().stream());
 #endif
     } else {
       raster_preprocess_cpu(p.d, std::get<0>(args), std::get<1>(args), std::get<2>(args), std::get<3>(args),
                             std::get<4>(args), std::get<5>(args), std::get<6>(args), std::get<7>(args),
                             H.data_ptr<float>(), c2.data_ptr<float>(), depth.data_ptr<float>(), rect.data_ptr<int>(),
-                            rgb.data_ptr<float>(), normal.data_ptr<float>());
+                            rgb.data_ptr<float>(), normal.data_ptr<float>(), means2d.data_ptr<float>(),
+                            visible.data_ptr<bool>());
     }
   }
-  return {H, c2, depth, rect, rgb, normal};
+  return {H, c2, depth, rect, rgb, normal, means2d, visible};
 }
 
 c10::optional<Tensor> opt_contig(const c10::optional<Tensor>& t, const char* name, std::initializer_list<int64_t> shape,
@@ -267,7 +270,7 @@ TORCH_LIBRARY_FRAGMENT(irgspp, m) {
   m.def(
       "raster_preprocess(Tensor means, Tensor quats, Tensor scales, Tensor opacities, Tensor sh, int degree, "
       "Tensor viewmats, Tensor Ks, Tensor campos, int width, int height, float near, float far) "
-      "-> (Tensor, Tensor, Tensor, Tensor, Tensor, Tensor)");
+      "-> (Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor)");
   m.def(
       "raster_preprocess_bwd(Tensor means, Tensor quats, Tensor scales, Tensor opacities, Tensor sh, int degree, "
       "Tensor viewmats, Tensor Ks, Tensor campos, int width, int height, float near, float far, Tensor rect, "

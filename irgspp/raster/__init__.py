@@ -59,7 +59,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from ..camera import Camera, stack_cameras
+from ..camera import Camera
 from ..constants import SPLAT_FAR_PLANE, SPLAT_NEAR_PLANE
 from ..numerics import safe_normalize
 from . import reference
@@ -154,16 +154,14 @@ def rasterize(
     if not (0.0 < near_plane < far_plane):
         raise ValueError(f"near_plane, far_plane: expected 0 < near < far, got {near_plane}, {far_plane}")
     cams = [cameras] if isinstance(cameras, Camera) else list(cameras)
-    cam = stack_cameras(cams)
+    if not cams or not all(isinstance(c, Camera) for c in cams):
+        raise TypeError(f"cameras: expected a Camera or a non-empty sequence of Cameras, got {cameras!r}")
     width, height = cams[0].width, cams[0].height
     if any(c.width != width or c.height != height for c in cams):
         raise ValueError(f"cameras: all must have one size, got {[(c.width, c.height) for c in cams]}")
-    if cam["K"].device != means.device:
-        raise ValueError(f"cameras are on {cam['K'].device}, splats on {means.device}")
-    dt = means.dtype
-    viewmats = cam["world_to_cam"].to(dt).contiguous()
-    Ks = cam["K"].to(dt).contiguous()
-    campos = cam["cam_to_world"][:, :3, 3].to(dt).contiguous()
+    if any(c.device != means.device for c in cams):
+        raise ValueError(f"cameras are on {[str(c.device) for c in cams]}, splats on {means.device}")
+    viewmats, Ks, campos = _camera_tensors(cams, means.dtype)
 
     if backend == "native":
         acc, aux, meta = native_raster(
@@ -221,21 +219,80 @@ def rasterize(
     return _finish(acc, aux, meta, features is not None)
 
 
+def _camera_tensors(cams: list[Camera], dt: torch.dtype) -> tuple[Tensor, Tensor, Tensor]:
+    """viewmats [C,4,4], Ks [C,3,3], camera centres [C,3] in dtype dt, without host syncs."""
+    viewmats = torch.stack([c.world_to_cam for c in cams]).to(dt).contiguous()
+    Ks = torch.stack([c.K for c in cams]).to(dt).contiguous()
+    R, t = viewmats[:, :3, :3], viewmats[:, :3, 3:]
+    campos = (-(R.transpose(1, 2) @ t))[..., 0].contiguous()
+    return viewmats, Ks, campos
+
+
+class _Finish(torch.autograd.Function):
+    """acc [C,H,W,D], aux [C,H,W,5] -> the maps of RasterOutput, with one backward node (the maps
+    are slices and ratios of the two buffers; unfused, each slice is a backward node that writes
+    a zero buffer of the full size)."""
+
+    @staticmethod
+    def forward(ctx, acc, aux, has_features):
+        alpha = aux[..., 0:1]
+        # alpha is 0 or >= SPLAT_MIN_ALPHA (a contributing splat has alpha >= 1/255), so the
+        # division is well conditioned wherever it is taken; where alpha = 0 every sum is 0.
+        inv = 1.0 / torch.where(alpha > 0, alpha, torch.ones_like(alpha))
+        m1, m2 = aux[..., 2:3], aux[..., 3:4]
+        depth = aux[..., 1:2] * inv
+        normal = acc[..., 3:6] * inv
+        features = acc[..., 6:] * inv if has_features else None
+        distortion = alpha * m2 - m1 * m1
+        ctx.save_for_backward(aux, inv, depth, normal, features)
+        ctx.set_materialize_grads(False)
+        ctx.d = acc.shape[-1]
+        rgb, median, depth_sum = acc[..., 0:3], aux[..., 4:5], aux[..., 1:2]
+        return rgb, alpha, depth, median, normal, features, distortion, depth_sum
+
+    @staticmethod
+    def backward(ctx, g_rgb, g_alpha, g_depth, g_median, g_normal, g_feat, g_dist, g_dsum):
+        aux, inv, depth, normal, features = ctx.saved_tensors
+        z = aux.new_zeros(())
+        g = lambda t: z if t is None else t  # noqa: E731
+        shape = aux.shape[:-1]
+        g_acc = None
+        if ctx.needs_input_grad[0]:
+            parts = [g(g_rgb).expand(*shape, 3), (g(g_normal) * inv).expand(*shape, 3)]
+            if ctx.d > 6:
+                parts.append((g(g_feat) * inv).expand(*shape, ctx.d - 6))
+            g_acc = torch.cat(parts, -1)
+        g_aux = None
+        if ctx.needs_input_grad[1]:
+            alpha, m1, m2 = aux[..., 0:1], aux[..., 2:3], aux[..., 3:4]
+            # d(v / alpha)/d alpha = -(v / alpha) / alpha for depth, normal and features.
+            s = g(g_depth) * depth
+            if g_normal is not None:
+                s = s + (g_normal * normal).sum(-1, keepdim=True)
+            if g_feat is not None:
+                s = s + (g_feat * features).sum(-1, keepdim=True)
+            g0 = g(g_alpha) - s * inv
+            g1 = g(g_depth) * inv + g(g_dsum)
+            if g_dist is not None:
+                g0 = g0 + g_dist * m2
+                g2, g3 = -2.0 * m1 * g_dist, alpha * g_dist
+            else:
+                g2 = g3 = z
+            g_aux = torch.cat([t.expand(*shape, 1) for t in (g0, g1, g2, g3, g(g_median))], -1)
+        return g_acc, g_aux, None
+
+
 def _finish(acc: Tensor, aux: Tensor, meta: dict, has_features: bool) -> RasterOutput:
-    alpha = aux[..., 0:1]
-    # alpha is 0 or >= SPLAT_MIN_ALPHA (a contributing splat has alpha >= 1/255), so the division
-    # is well conditioned wherever it is taken.
-    inv = 1.0 / torch.where(alpha > 0, alpha, torch.ones_like(alpha))
-    m1, m2 = aux[..., 2:3], aux[..., 3:4]
+    rgb, alpha, depth, median, normal, features, distortion, depth_sum = _Finish.apply(acc, aux, has_features)
     return RasterOutput(
-        rgb=acc[..., 0:3],
+        rgb=rgb,
         alpha=alpha,
-        depth=aux[..., 1:2] * inv,
-        median_depth=aux[..., 4:5],
-        normal=acc[..., 3:6] * inv,
-        features=acc[..., 6:] * inv if has_features else None,
-        distortion=alpha * m2 - m1 * m1,
-        depth_sum=aux[..., 1:2],
+        depth=depth,
+        median_depth=median,
+        normal=normal,
+        features=features,
+        distortion=distortion,
+        depth_sum=depth_sum,
         means2d=meta["means2d"],
         visible=meta["visible"],
     )

@@ -41,16 +41,16 @@ class _Preprocess(torch.autograd.Function):
         ctx, means, quats, scales, opacities, sh, viewmats, Ks, campos, degree, width, height, near, far
     ):
         op = native_op("raster_preprocess", means.device)
-        H, c2, depth, rect, rgb, normal = op(
+        H, c2, depth, rect, rgb, normal, means2d, visible = op(
             means, quats, scales, opacities, sh, degree, viewmats, Ks, campos, width, height, near, far
         )
         ctx.save_for_backward(means, quats, scales, opacities, sh, viewmats, Ks, campos, rect)
         ctx.args = (degree, width, height, near, far)
-        ctx.mark_non_differentiable(depth, rect)
-        return H, c2, depth, rect, rgb, normal
+        ctx.mark_non_differentiable(depth, rect, means2d, visible)
+        return H, c2, depth, rect, rgb, normal, means2d, visible
 
     @staticmethod
-    def backward(ctx, gH, gc2, _gdepth, _grect, grgb, gnormal):
+    def backward(ctx, gH, gc2, _gdepth, _grect, grgb, gnormal, _gmeans2d, _gvisible):
         means, quats, scales, opacities, sh, viewmats, Ks, campos, rect = ctx.saved_tensors
         degree, width, height, near, far = ctx.args
         need = ctx.needs_input_grad
@@ -90,8 +90,13 @@ class _Preprocess(torch.autograd.Function):
 
 
 class _Render(torch.autograd.Function):
+    """Blending of the per-tile lists. ``means2d`` [C,N,2] (or None) is the screen-space leaf: its
+    gradient is dL/dδ for a translation δ of each splat's footprint, H -> S(δ) H with
+    S = [[1,0,δx],[0,1,δy],[0,0,1]] and c2 -> c2 + δ, i.e. Σ_j gH[r,j]·H[2,j] + gc2[r] for r = x, y
+    (its values are not used)."""
+
     @staticmethod
-    def forward(ctx, H, c2, opacities, channels, rect, tile_start, ids, width, height, near, far):
+    def forward(ctx, H, c2, opacities, channels, rect, tile_start, ids, means2d, width, height, near, far):
         op = native_op("raster_render", H.device)
         acc, aux, t_final, last, median = op(
             tile_start, ids, H, c2, opacities, rect, channels, width, height, near, far
@@ -105,9 +110,10 @@ class _Render(torch.autograd.Function):
         H, c2, opacities, channels, rect, tile_start, ids, t_final, last, median = ctx.saved_tensors
         width, height, near, far = ctx.args
         need = ctx.needs_input_grad
-        need_geom, need_opac, need_ch = need[0] or need[1], need[2], need[3]
+        need_shift = need[7]
+        need_geom, need_opac, need_ch = need[0] or need[1] or need_shift, need[2], need[3]
         if not (need_geom or need_opac or need_ch):
-            return (None,) * 11
+            return (None,) * 12
         if g_acc is None:
             g_acc = torch.zeros(*t_final.shape, channels.shape[-1], dtype=H.dtype, device=H.device)
         if g_aux is None:
@@ -134,38 +140,21 @@ class _Render(torch.autograd.Function):
             need_opac,
             need_ch,
         )
+        g_shift = None
+        if need_shift:
+            Hm, g = H.view(*H.shape[:2], 3, 3), gH.view(*H.shape[:2], 3, 3)
+            g_shift = (g[..., :2, :] * Hm[..., 2:3, :]).sum(-1) + gc2
         # rect, tile_start, ids: integer bookkeeping; width..far: not tensors.
         return (
             gH if need[0] else None,
             gc2 if need[1] else None,
             gop if need_opac else None,
             gch if need_ch else None,
-        ) + (None,) * 7
-
-
-class _ScreenShift(torch.autograd.Function):
-    """Identity on (H, c2) whose backward also gives dL/dδ for a screen-space translation δ
-    [C,N,2] (pixels) of every splat's footprint: H -> S(δ) H with S = [[1,0,δx],[0,1,δy],[0,0,1]]
-    and c2 -> c2 + δ. The gradient lands on the ``means2d`` leaf."""
-
-    @staticmethod
-    def forward(ctx, H, c2, means2d):
-        ctx.save_for_backward(H)
-        return H.view_as(H), c2.view_as(c2)
-
-    @staticmethod
-    def backward(ctx, gH, gc2):
-        (H,) = ctx.saved_tensors
-        g_shift = None
-        if ctx.needs_input_grad[2]:
-            Hm = H.reshape(*H.shape[:2], 3, 3)
-            g = gH.reshape(*H.shape[:2], 3, 3) if gH is not None else torch.zeros_like(Hm)
-            gx = (g[..., 0, :] * Hm[..., 2, :]).sum(-1)
-            gy = (g[..., 1, :] * Hm[..., 2, :]).sum(-1)
-            g_shift = torch.stack([gx, gy], dim=-1)
-            if gc2 is not None:
-                g_shift = g_shift + gc2
-        return gH, gc2, g_shift
+            None,
+            None,
+            None,
+            g_shift,
+        ) + (None,) * 4
 
 
 def native_raster(
@@ -185,20 +174,17 @@ def native_raster(
     far,
 ):
     """Native pipeline: preprocess -> bin -> render. Returns (acc [C,H,W,D], aux [C,H,W,5], pre dict)."""
-    H, c2, depth, rect, rgb, normal = _Preprocess.apply(
+    H, c2, depth, rect, rgb, normal, means2d, visible = _Preprocess.apply(
         means, quats, scales, opacities, sh, viewmats, Ks, campos, degree, width, height, near, far
     )
-    with torch.no_grad():
-        means2d = torch.stack([H[..., 2] / H[..., 8], H[..., 5] / H[..., 8]], dim=-1)
-        means2d = torch.nan_to_num(means2d, nan=0.0, posinf=0.0, neginf=0.0)
     if torch.is_grad_enabled() and (H.requires_grad or c2.requires_grad):
-        means2d.requires_grad_(True)
-        H, c2 = _ScreenShift.apply(H, c2, means2d)
+        means2d.requires_grad_(True)  # a non-differentiable output: a fresh leaf
     parts = [rgb, normal]
     if channels_extra is not None:
         parts.append(channels_extra.unsqueeze(0).expand(H.shape[0], -1, -1))
     channels = torch.cat(parts, dim=-1)
     tile_start, ids = bin_tiles(rect, depth, width, height)
-    acc, aux = _Render.apply(H, c2, opacities, channels, rect, tile_start, ids, width, height, near, far)
-    visible = (rect[..., 0] < rect[..., 2]) & (rect[..., 1] < rect[..., 3])
+    acc, aux = _Render.apply(
+        H, c2, opacities, channels, rect, tile_start, ids, means2d, width, height, near, far
+    )
     return acc, aux, {"means2d": means2d, "visible": visible, "depth": depth}

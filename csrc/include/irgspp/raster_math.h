@@ -22,6 +22,14 @@ constexpr int RASTER_H = 9;       // floats of H per splat (row-major 3x3, colum
 
 IRGS_HD float depth_to_m(float z, float near, float far) { return far / (far - near) * (1.0f - near / z); }
 IRGS_HD float depth_to_m_grad(float z, float near, float far) { return far * near / ((far - near) * z * z); }
+// Both from one reciprocal of z (the per-pair backward): m = f·(1 - near/z), dm/dz = f·near/z²,
+// f = far/(far - near) (loop invariant). Within 2 ulp of depth_to_m / depth_to_m_grad.
+IRGS_HD void depth_to_m_and_grad(float z, float near, float far, float& m, float& dm) {
+  const float f = far / (far - near), iz = 1.0f / z;
+  m = f * (1.0f - near * iz);
+  dm = f * near * iz * iz;
+}
+
 
 // Columns a = K R t_u, b = K R t_v, e = K (R mean + t) of H for one camera; also the rotation.
 IRGS_HD void splat_transform(const float* mean, const float* quat, const float* scale, const float* viewmat,
@@ -106,6 +114,15 @@ IRGS_HD bool splat_preprocess(const float* mean, const float* quat, const float*
   return true;
 }
 
+// Projected centre (H[2]/H[8], H[5]/H[8]) in pixels, 0 where not finite, and whether the splat's
+// rectangle is non-empty (it survived culling and touches the image).
+IRGS_HD void splat_screen_meta(const float* H, const int* rect, float* means2d, bool* visible) {
+  const float mx = H[2] / H[8], my = H[5] / H[8];
+  means2d[0] = mx - mx == 0.0f ? mx : 0.0f;  // x - x is NaN exactly for NaN and +-inf
+  means2d[1] = my - my == 0.0f ? my : 0.0f;
+  *visible = rect[0] < rect[2] && rect[1] < rect[3];
+}
+
 // SH colour (3DGS: max(eval + 0.5, 0), direction camera centre -> mean) and the world normal
 // flipped to face the camera. campos: camera centre [3].
 IRGS_HD void splat_color_normal(const float* mean, const float* quat, const float* sh, int degree,
@@ -143,6 +160,27 @@ IRGS_HD void quat_backward(const float* quat, const Mat3& gR, float* gq) {
   gq[1] = (gx - x * dp) * inv;
   gq[2] = (gy - y * dp) * inv;
   gq[3] = (gz - z * dp) * inv;
+}
+
+// SH colour backward for one splat: gsh[3k + c] += b_k(dir)·gc[c] and returns d(Σ_c gc[c]·colour_c)/d dir.
+template <int DEG>
+IRGS_HD Vec3 sh_color_backward(const float* sh, Vec3 dir, const float* gc, float* gsh) {
+  constexpr int nk = (DEG + 1) * (DEG + 1);
+  float bas[16], bx[16], by[16], bz[16];
+  sh_basis(DEG, dir, bas);
+  sh_basis_grad(DEG, dir, bx, by, bz);
+  Vec3 gdir = make_vec3(0.f, 0.f, 0.f);
+#if defined(__CUDA_ARCH__)
+#pragma unroll
+#endif
+  for (int k = 0; k < nk; ++k) {
+    gsh[3 * k] += bas[k] * gc[0];
+    gsh[3 * k + 1] += bas[k] * gc[1];
+    gsh[3 * k + 2] += bas[k] * gc[2];
+    const float s = sh[3 * k] * gc[0] + sh[3 * k + 1] * gc[1] + sh[3 * k + 2] * gc[2];
+    gdir += make_vec3(bx[k], by[k], bz[k]) * s;
+  }
+  return gdir;
 }
 
 // Backward of splat_preprocess (through H and c2) and splat_color_normal for one camera.
@@ -205,17 +243,12 @@ IRGS_HD void splat_backward(const float* mean, const float* quat, const float* s
     const Vec3 c = eval_sh(degree, sh, dir);
     const float gc[3] = {c.x + SH_OFFSET > 0.f ? grgb[0] : 0.f, c.y + SH_OFFSET > 0.f ? grgb[1] : 0.f,
                          c.z + SH_OFFSET > 0.f ? grgb[2] : 0.f};
-    float bas[16], bx[16], by[16], bz[16];
-    sh_basis(degree, dir, bas);
-    sh_basis_grad(degree, dir, bx, by, bz);
-    const int nk = (degree + 1) * (degree + 1);
-    Vec3 gdir = make_vec3(0.f, 0.f, 0.f);
-    for (int k = 0; k < nk; ++k) {
-      gsh[3 * k] += bas[k] * gc[0];
-      gsh[3 * k + 1] += bas[k] * gc[1];
-      gsh[3 * k + 2] += bas[k] * gc[2];
-      const float s = sh[3 * k] * gc[0] + sh[3 * k + 1] * gc[1] + sh[3 * k + 2] * gc[2];
-      gdir += make_vec3(bx[k], by[k], bz[k]) * s;
+    Vec3 gdir;
+    switch (degree) {  // a compile-time degree keeps the basis arrays in registers on the GPU
+      case 0: gdir = sh_color_backward<0>(sh, dir, gc, gsh); break;
+      case 1: gdir = sh_color_backward<1>(sh, dir, gc, gsh); break;
+      case 2: gdir = sh_color_backward<2>(sh, dir, gc, gsh); break;
+      default: gdir = sh_color_backward<3>(sh, dir, gc, gsh); break;
     }
     if (n2 > NORMALIZE_EPS2) {
       const float inv = 1.0f / sqrtf(n2);
@@ -229,7 +262,7 @@ IRGS_HD void splat_backward(const float* mean, const float* quat, const float* s
 
 struct PixelHit {
   float G, z, u, v;
-  float l1[3], l2[3], s2;
+  float l1[3], l2[3], s2, inv_s2;
   float dx, dy;
   bool use3d;
 };
@@ -253,11 +286,15 @@ IRGS_HD void pixel_eval(const float* H, float c2x, float c2y, float px, float py
   h.use3d = false;
   h.u = h.v = 0.0f;
   if (s2 != 0.0f) {
-    const float u = s0 / s2, v = s1 / s2;
+    // One reciprocal for u, v and the backward (an IEEE division costs several times a multiply
+    // on the GPU). |s2| below ~1e-38 gives inv = inf and u, v = inf or NaN: rho3d <= rho2d is
+    // then false and the low-pass branch is taken, as for s2 = 0.
+    const float inv = 1.0f / s2;
+    const float u = s0 * inv, v = s1 * inv;
     const float rho3d = u * u + v * v;
     if (rho3d <= rho2d) {
       h.use3d = true;
-      h.u = u, h.v = v;
+      h.u = u, h.v = v, h.inv_s2 = inv;
       h.G = expf(-0.5f * rho3d);
       h.z = H[6] * u + H[7] * v + H[8];
       return;
@@ -274,7 +311,7 @@ IRGS_HD void pixel_eval_backward(const float* H, float px, float py, const Pixel
     const float gu = -h.G * h.u * gG + H[6] * gz;
     const float gv = -h.G * h.v * gG + H[7] * gz;
     gH[6] += h.u * gz, gH[7] += h.v * gz, gH[8] += gz;
-    const float inv = 1.0f / h.s2;
+    const float inv = h.inv_s2;
     const float gs[3] = {gu * inv, gv * inv, -(gu * h.u + gv * h.v) * inv};
     // s = l1 x l2: g l1 = l2 x gs, g l2 = gs x l1.
     const float g1[3] = {h.l2[1] * gs[2] - h.l2[2] * gs[1], h.l2[2] * gs[0] - h.l2[0] * gs[2],
@@ -305,6 +342,17 @@ IRGS_HD float hit_alpha(float opacity, float G, bool& clamped) {
   return clamped ? SPLAT_MAX_ALPHA : a;
 }
 
+// alpha of the splat at pixel (x, y) (its hit in h), or 0 when the pixel is outside the splat's
+// rectangle or alpha < SPLAT_MIN_ALPHA (skipped).
+IRGS_HD float pixel_alpha(const float* H, float c2x, float c2y, float o, const int* rect, int x, int y, PixelHit& h,
+                          bool& clamped) {
+  clamped = false;
+  if (!rect_contains(rect, x, y)) return 0.0f;
+  pixel_eval(H, c2x, c2y, x + 0.5f, y + 0.5f, h);
+  const float alpha = hit_alpha(o, h.G, clamped);
+  return alpha < SPLAT_MIN_ALPHA ? 0.0f : alpha;
+}
+
 // Per-pixel blending state (front to back).
 struct PixelState {
   float T;            // transmittance before the next splat
@@ -324,12 +372,10 @@ IRGS_HD void pixel_state_init(PixelState& s, int start) {
 // splat does not contribute, as in 3DGS/2DGS/gsplat). The caller adds w·v to its channels.
 IRGS_HD float pixel_forward_step(const float* H, float c2x, float c2y, float o, const int* rect, int x, int y,
                                  float near, float far, int pos, PixelState& s) {
-  if (!rect_contains(rect, x, y)) return 0.0f;
   PixelHit h;
-  pixel_eval(H, c2x, c2y, x + 0.5f, y + 0.5f, h);
   bool clamped;
-  const float alpha = hit_alpha(o, h.G, clamped);
-  if (alpha < SPLAT_MIN_ALPHA) return 0.0f;
+  const float alpha = pixel_alpha(H, c2x, c2y, o, rect, x, y, h, clamped);
+  if (alpha == 0.0f) return 0.0f;
   const float test_t = s.T * (1.0f - alpha);
   if (test_t < SPLAT_T_MIN) {
     s.done = true;
@@ -358,20 +404,19 @@ IRGS_HD float pixel_forward_step(const float* H, float c2x, float c2y, float o, 
 IRGS_HD float pixel_backward_step(const float* H, float c2x, float c2y, float o, const int* rect, int x, int y,
                                   float near, float far, bool is_median, float gdot, const float* g_aux,
                                   float& T, float& acc_b, float* gH, float* gc2, float* go) {
-  if (!rect_contains(rect, x, y)) return 0.0f;
   PixelHit h;
-  const float px = x + 0.5f, py = y + 0.5f;
-  pixel_eval(H, c2x, c2y, px, py, h);
   bool clamped;
-  const float alpha = hit_alpha(o, h.G, clamped);
-  if (alpha < SPLAT_MIN_ALPHA) return 0.0f;
+  const float alpha = pixel_alpha(H, c2x, c2y, o, rect, x, y, h, clamped);
+  if (alpha == 0.0f) return 0.0f;
+  const float px = x + 0.5f, py = y + 0.5f;
   T = T / (1.0f - alpha);
   const float w = alpha * T;
-  const float m = depth_to_m(h.z, near, far);
+  float m, dm;
+  depth_to_m_and_grad(h.z, near, far, m, dm);
   const float gval = gdot + g_aux[0] + g_aux[1] * h.z + g_aux[2] * m + g_aux[3] * m * m;
   const float galpha = T * (gval - acc_b);
   acc_b = alpha * gval + (1.0f - alpha) * acc_b;
-  float gz = w * (g_aux[1] + (g_aux[2] + 2.0f * m * g_aux[3]) * depth_to_m_grad(h.z, near, far));
+  float gz = w * (g_aux[1] + (g_aux[2] + 2.0f * m * g_aux[3]) * dm);
   if (is_median) gz += g_aux[4];
   float gG = 0.0f;
   if (!clamped) {
@@ -380,6 +425,19 @@ IRGS_HD float pixel_backward_step(const float* H, float c2x, float c2y, float o,
   }
   pixel_eval_backward(H, px, py, h, gG, gz, gH, gc2);
   return w;
+}
+
+// The weight-only backward step (channel gradients alone): the same transmittance walk as
+// pixel_backward_step (T after this splat on entry, before it on exit) returning w = alpha·T, or 0
+// when the splat is skipped.
+IRGS_HD float pixel_backward_weight(const float* H, float c2x, float c2y, float o, const int* rect, int x, int y,
+                                    float& T) {
+  PixelHit h;
+  bool clamped;
+  const float alpha = pixel_alpha(H, c2x, c2y, o, rect, x, y, h, clamped);
+  if (alpha == 0.0f) return 0.0f;
+  T = T / (1.0f - alpha);
+  return alpha * T;
 }
 
 }  // namespace irgspp

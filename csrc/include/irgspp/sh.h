@@ -70,13 +70,27 @@ IRGS_HD void sh_basis_grad(int degree, Vec3 d, float* bx, float* by, float* bz) 
 }
 
 // Raw SH sum (no offset, no clamp) of `coeffs` ([K][3] floats) in direction d.
-IRGS_HD Vec3 eval_sh(int degree, const float* coeffs, Vec3 d) {
+template <int DEG>
+IRGS_HD Vec3 eval_sh_t(const float* coeffs, Vec3 d) {
   float b[16];
-  sh_basis(degree, d, b);
-  const int n = (degree + 1) * (degree + 1);
+  sh_basis(DEG, d, b);
+  constexpr int n = (DEG + 1) * (DEG + 1);
   Vec3 c = make_vec3(0.0f, 0.0f, 0.0f);
+#if defined(__CUDA_ARCH__)
+#pragma unroll
+#endif
   for (int k = 0; k < n; ++k) c += make_vec3(coeffs[3 * k], coeffs[3 * k + 1], coeffs[3 * k + 2]) * b[k];
   return c;
+}
+
+// Dispatches on the degree so that the basis stays in registers on the GPU (no local memory).
+IRGS_HD Vec3 eval_sh(int degree, const float* coeffs, Vec3 d) {
+  switch (degree) {
+    case 0: return eval_sh_t<0>(coeffs, d);
+    case 1: return eval_sh_t<1>(coeffs, d);
+    case 2: return eval_sh_t<2>(coeffs, d);
+    default: return eval_sh_t<3>(coeffs, d);
+  }
 }
 
 }  // namespace irgspp
