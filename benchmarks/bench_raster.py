@@ -172,6 +172,13 @@ def _kernel_profile(fn, dev, iters: int = 3, top: int = 14) -> list[dict]:
     ]
 
 
+def _tile_interior(h: int, w: int, dev) -> torch.Tensor:
+    """[H,W] bool: pixels at least 3 px from every 16-px tile border."""
+    ys, xs = torch.arange(h, device=dev) % 16, torch.arange(w, device=dev) % 16
+    iy, ix = (ys >= 3) & (ys <= 12), (xs >= 3) & (xs <= 12)
+    return iy[:, None] & ix[None, :]
+
+
 def _diff(a, b):
     d = (a - b).abs()
     return {
@@ -272,9 +279,17 @@ def main() -> None:
             with torch.no_grad():
                 out_l = ours_fn(low, cams, weights, False)()
                 colors_l, alphas_l, _ = gsplat_fn(gs_raster, low, cams, weights, False)()
+            # gsplat lists a splat only in the tiles its ceil(3.33 sigma) box touches, while the
+            # low-pass footprint reaches r/sqrt(2) ~ 2.4 px (alpha >= 1/255) from the centre: next
+            # to a tile border gsplat drops contributions of sub-pixel splats centred in the next
+            # tile. Pixels at least 3 px from every tile border see no such truncation.
+            inner = _tile_interior(out_l.rgb.shape[1], out_l.rgb.shape[2], dev)
             comparisons[-1]["opacity_le_0.98"] = {
                 "rgb_absdiff": _diff(out_l.rgb, colors_l[..., :3]),
                 "alpha_absdiff": _diff(out_l.alpha, alphas_l),
+                "tile_interior_fraction": float(inner.float().mean()),
+                "tile_interior_rgb_absdiff": _diff(out_l.rgb[:, inner], colors_l[..., :3][:, inner]),
+                "tile_interior_alpha_absdiff": _diff(out_l.alpha[:, inner], alphas_l[:, inner]),
             }
             print(f"[bench_raster] gsplat N={n}: {grow}\n  compare {comparisons[-1]}", flush=True)
         except Exception as e:  # pragma: no cover - keep our numbers if gsplat breaks
