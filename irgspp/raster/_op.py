@@ -177,8 +177,13 @@ def native_raster(
     H, c2, depth, rect, rgb, normal, means2d, visible = _Preprocess.apply(
         means, quats, scales, opacities, sh, viewmats, Ks, campos, degree, width, height, near, far
     )
-    if torch.is_grad_enabled() and (H.requires_grad or c2.requires_grad):
+    if torch.is_grad_enabled() and any(t.requires_grad for t in (means, quats, scales)):
         means2d.requires_grad_(True)  # a non-differentiable output: a fresh leaf
+    else:
+        # H and c2 depend on means, quats and scales alone; they require grad here only because
+        # another input of the preprocess (sh) does. Detached, the render backward skips the
+        # geometry gradients (frozen geometry: materials and SH only).
+        H, c2 = H.detach(), c2.detach()
     parts = [rgb, normal]
     if channels_extra is not None:
         parts.append(channels_extra.unsqueeze(0).expand(H.shape[0], -1, -1))

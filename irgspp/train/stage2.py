@@ -146,7 +146,9 @@ class Stage2Trainer:
         terms: dict[str, Tensor] = {}
         pix, valid = self.sample_pixels(mask & (gb.alpha > 0.5))
         pbr = self.render_pixels(gb, cam, pix, env, seed=self.seed + _SEED_STRIDE * self.iteration)
-        a = gb.alpha.reshape(-1)[pix, None]
+        # Geometry is frozen: alpha and normals carry no gradient. Gathers by index_select, whose
+        # backward is an index_add (an indexed read's backward is a sorting index_put).
+        a = gb.alpha.detach().reshape(-1).index_select(0, pix)[:, None]
         pbr = pbr * a + (1 - a) * self.data.background
         if cfg.pbr_loss_srgb:
             pbr, target = linear_to_srgb(pbr), guide.reshape(-1, 3)[pix]
@@ -198,10 +200,10 @@ class Stage2Trainer:
     def render_pixels(self, gb, cam, pix: Tensor, env: EnvMap, seed: int) -> Tensor:
         """Outgoing radiance [P,3] (linear, not composited) at flat pixel indices pix [P]."""
         cfg = self.cfg
-        n = gb.normal.reshape(-1, 3)[pix]
-        mat = gb.materials.reshape(-1, gb.materials.shape[-1])[pix]
+        n = gb.normal.detach().reshape(-1, 3).index_select(0, pix)  # frozen geometry
+        mat = gb.materials.reshape(-1, gb.materials.shape[-1]).index_select(0, pix)
         xy = torch.stack([pix % cam.width, pix // cam.width], -1).to(torch.float32) + 0.5
-        pts = cam.unproject(xy, gb.depth.reshape(-1)[pix].detach())
+        pts = cam.unproject(xy, gb.depth.detach().reshape(-1).index_select(0, pix))
         # Toward the camera, from the points (mis normalises it): the pixel ray's reverse up to
         # rounding, without rays for the whole image.
         wo = cam.center - pts
