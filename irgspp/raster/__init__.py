@@ -59,9 +59,9 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from .._native import native_op
 from ..camera import Camera
 from ..constants import SPLAT_FAR_PLANE, SPLAT_NEAR_PLANE
-from ..numerics import safe_normalize
 from . import reference
 from ._op import TILE_SIZE, native_raster
 
@@ -298,12 +298,27 @@ def _finish(acc: Tensor, aux: Tensor, meta: dict, has_features: bool) -> RasterO
     )
 
 
-def depth_to_normal(depth: Tensor, cameras: Camera | Sequence[Camera]) -> Tensor:
+class _DepthNormal(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, depth, Ks, viewmats):
+        ctx.save_for_backward(depth, Ks, viewmats)
+        return native_op("depth_normal", depth.device)(depth, Ks, viewmats)
+
+    @staticmethod
+    def backward(ctx, g):
+        depth, Ks, viewmats = ctx.saved_tensors
+        if not ctx.needs_input_grad[0]:
+            return None, None, None
+        return native_op("depth_normal_bwd", depth.device)(depth, Ks, viewmats, g.contiguous()), None, None
+
+
+def depth_to_normal(depth: Tensor, cameras: Camera | Sequence[Camera], backend: str = "native") -> Tensor:
     """World normals from a depth map by central differences of back-projected points (2DGS).
 
     depth [C,H,W,1] camera z per pixel (e.g. ``out.depth`` or 2DGS's blend of expected and median
     depth). Returns [C,H,W,3] unit normals facing the camera; the one-pixel border is 0.
-    Differentiable w.r.t. depth.
+    Differentiable w.r.t. depth. backend: "native" (one C++/CUDA kernel each way; float32) or
+    "reference" (torch ops, ``reference.depth_to_normal``; float32 or float64).
     """
     cams = [cameras] if isinstance(cameras, Camera) else list(cameras)
     if (
@@ -315,17 +330,19 @@ def depth_to_normal(depth: Tensor, cameras: Camera | Sequence[Camera]) -> Tensor
         raise ValueError(
             f"depth: expected [C,H,W,1] with C = {len(cams)}, got {getattr(depth, 'shape', None)}"
         )
-    out = torch.zeros(*depth.shape[:3], 3, dtype=depth.dtype, device=depth.device)
     for c, cam in enumerate(cams):
         if (cam.height, cam.width) != tuple(depth.shape[1:3]):
             raise ValueError(f"depth: camera {c} is {cam.width}x{cam.height}, depth is {list(depth.shape)}")
-        pix = cam.pixel_centers().to(depth)
-        pts = cam.unproject(pix, depth[c, ..., 0])  # [H,W,3] world
-        dy = pts[2:, 1:-1] - pts[:-2, 1:-1]
-        dx = pts[1:-1, 2:] - pts[1:-1, :-2]
-        n = safe_normalize(torch.linalg.cross(dy, dx, dim=-1))
-        out[c, 1:-1, 1:-1] = n
-    return out
+    if backend == "reference":
+        return reference.depth_to_normal(depth, cams)
+    if backend != "native":
+        raise ValueError(f"backend: expected 'native' or 'reference', got {backend!r}")
+    if depth.dtype != torch.float32:
+        raise TypeError(f"depth: the native backend takes float32 (the reference any), got {depth.dtype}")
+    viewmats, Ks, _ = _camera_tensors(cams, depth.dtype)
+    if viewmats.device != depth.device:
+        raise ValueError(f"cameras are on {viewmats.device}, depth on {depth.device}")
+    return _DepthNormal.apply(depth[..., 0].contiguous(), Ks, viewmats)
 
 
 def normal_consistency(normal: Tensor, depth_normal: Tensor, alpha: Tensor) -> Tensor:

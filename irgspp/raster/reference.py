@@ -282,3 +282,20 @@ def bin_tiles(rect: Tensor, depth: Tensor, width: int, height: int) -> tuple[Ten
     ids = flat[order].to(torch.int32)
     tile_start = torch.searchsorted(keys >> 32, torch.arange(n_tiles + 1, device=dev)).to(torch.int32)
     return tile_start, ids
+
+
+def depth_to_normal(depth: Tensor, cams: list) -> Tensor:
+    """Torch oracle of ``irgspp.raster.depth_to_normal`` (float32 or float64; inputs checked there).
+
+    depth [C,H,W,1] camera z; cams: C Cameras of the depth's size. Returns [C,H,W,3] world normals
+    safe_normalize((P[y+1] - P[y-1]) x (P[x+1] - P[x-1])) of the back-projected points P at
+    interior pixels, 0 on the one-pixel border.
+    """
+    out = torch.zeros(*depth.shape[:3], 3, dtype=depth.dtype, device=depth.device)
+    for c, cam in enumerate(cams):
+        pix = cam.pixel_centers().to(depth)
+        pts = cam.unproject(pix, depth[c, ..., 0])  # [H,W,3] world
+        dy = pts[2:, 1:-1] - pts[:-2, 1:-1]
+        dx = pts[1:-1, 2:] - pts[1:-1, :-2]
+        out[c, 1:-1, 1:-1] = safe_normalize(torch.linalg.cross(dy, dx, dim=-1))
+    return out
