@@ -255,9 +255,11 @@ class EnvMap:
         i0 = y0.long()
         r0 = i0 * w
         r1 = (i0 + 1).clamp(max=h - 1) * w
-        # The four texels in one gather (and one scatter in backward).
+        # The four texels in one gather; index_select's backward is an index_add (an indexed
+        # read's backward is a sorting index_put: 4.9 ms per stage-2 iteration on an H200).
         idx = torch.stack((r0 + j0, r0 + j1, r1 + j0, r1 + j1), dim=-1)
-        t00, t01, t10, t11 = self.data.reshape(h * w, 3)[idx].unbind(-2)
+        tex = self.data.reshape(h * w, 3).index_select(0, idx.reshape(-1)).reshape(*idx.shape, 3)
+        t00, t01, t10, t11 = tex.unbind(-2)
         gx = 1 - fx
         top = t00 * gx + t01 * fx
         bot = t10 * gx + t11 * fx
