@@ -122,7 +122,17 @@ def run_variant(lib, s, pre, ch, g_acc, g_aux, with_pre_bwd):
         inputs = [s[k] for k in ("means", "quats", "scales", "sh_coeffs")] + [
             pre[k] for k in ("vm", "Ks", "cp", "rect")
         ]
-        pa = (1, n, K, 3, W, H, _f(NEAR), _f(FAR), *(_p(t) for t in inputs + up + out_g))
+        pa = (
+            ctypes.c_longlong(1),
+            ctypes.c_longlong(n),
+            K,
+            3,
+            W,
+            H,
+            _f(NEAR),
+            _f(FAR),
+            *(_p(t) for t in inputs + up + out_g),
+        )
 
         def pre_bwd():
             lib.ab_preprocess_bwd(*pa)
