@@ -74,9 +74,10 @@ def run_variant(lib, s, pre, ch, g_acc, g_aux, with_pre_bwd):
     tf = torch.empty(1, H, W, device=dev)
     last = torch.empty(1, H, W, device=dev, dtype=torch.int32)
     med = torch.empty_like(last)
+    # C and N are long long in ab_api.cu: pass them as such (a bare int is a 32-bit C int).
     fa = (
-        1,
-        n,
+        ctypes.c_longlong(1),
+        ctypes.c_longlong(n),
         D,
         W,
         H,
