@@ -455,11 +455,11 @@ class EnvSampler:
             cond = torch.cumsum(cell, dim=1) / torch.where(cs > 0, cs, 1.0)[:, None]
             cond = torch.nn.functional.pad(cond, (1, 0))
             cond = torch.where((cs > 0)[:, None], cond, k["ramp_w"])
-            cond[:, -1] = 1.0
+            cond[:, -1].fill_(1.0)  # fill_: no host-to-device copy of a scalar (a sync)
             marg = torch.cumsum(row_sum, 0) / torch.where(nonzero, total, 1.0)
             marg = torch.nn.functional.pad(marg, (1, 0))
             marg = torch.where(nonzero, marg, k["ramp_h"])
-            marg[-1] = 1.0
+            marg[-1:].fill_(1.0)
             self.node_weight = g
             self._row_sum = row_sum
             self.conditional_cdf = cond.clamp(0.0, 1.0).to(f32).contiguous()
