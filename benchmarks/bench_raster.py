@@ -10,9 +10,11 @@ depth uses each splat's centre depth, ours the per-pixel hit depth as 2DGS; norm
 alpha·normal against gsplat's unnormalised world normals). Differences are also reported with every
 opacity clamped to 0.98, where the two alpha clamps (0.99 ours, 0.999 gsplat) never apply, and
 ``profiles`` lists each implementation's forward+backward time per kernel (torch.profiler).
-``binning`` times the tile binning alone on each scene's preprocessed rectangles and depths: the
-torch reference ``reference.bin_tiles`` (the former implementation) vs the native ``raster_bin`` op,
-both on the device, with their peak memory and whether their outputs are identical.
+``order_sensitivity`` measures how much our own render moves when depth sort keys shift by 1-2
+ulp (near-tied splats have no defined order), and the comparison is repeated on the pixels no such
+shift changes. ``binning`` times the tile binning alone on each scene's preprocessed rectangles
+and depths: the torch reference ``reference.bin_tiles`` (the former implementation) vs the native
+``raster_bin`` op, both on the device, with their peak memory and whether their outputs are identical.
 
     python benchmarks/bench_raster.py --out benchmarks/results/bench_raster.json
     python benchmarks/bench_raster.py --quick --device cpu
@@ -149,6 +151,66 @@ def bin_timing(scene, cams, dev, repeat: int) -> dict:
     return row
 
 
+def order_sensitivity(scene, cams, dev, trials: int = 6) -> tuple[dict, torch.Tensor]:
+    """How much our own render changes when the depth sort keys move by 1-2 ulp.
+
+    Splats whose centre depths agree to float rounding have no defined blending order: two
+    implementations that round the camera z differently (summation order, FMA) order them
+    differently, which moves RGB (order-dependent) but not alpha. Each trial re-bins with the
+    depths of a random half of the splats nudged by +-1 or +-2 ulp and renders again (native ops,
+    opacity <= 0.98 as in the comparison). Returns the stats of the largest change per pixel and
+    the [C,H,W] mask of pixels that any trial changed by more than 1e-6 (RGB or alpha).
+    """
+    w, h = cams[0].width, cams[0].height
+    cam = stack_cameras(cams)
+    op = scene["opacities"].clamp(max=0.98)
+    degree = int(round(scene["sh_coeffs"].shape[1] ** 0.5)) - 1
+    with torch.no_grad():
+        pre = native_op("raster_preprocess", dev)(
+            scene["means"],
+            scene["quats"],
+            scene["scales"],
+            op,
+            scene["sh_coeffs"],
+            degree,
+            cam["world_to_cam"].float().contiguous(),
+            cam["K"].float().contiguous(),
+            cam["cam_to_world"][:, :3, 3].float().contiguous(),
+            w,
+            h,
+            NEAR,
+            FAR,
+        )
+        Hm, c2, depth, rect, rgb, normal = pre[:6]
+        ch = torch.cat([rgb, normal], -1).contiguous()
+
+        def render(d):
+            ts, ids = bin_tiles(rect, d, w, h)
+            acc, aux, *_ = native_op("raster_render", dev)(ts, ids, Hm, c2, op, rect, ch, w, h, NEAR, FAR)
+            return acc[..., :3], aux[..., 0]
+
+        rgb0, a0 = render(depth)
+        g = torch.Generator(device=dev).manual_seed(3)
+        worst_rgb = torch.zeros_like(a0)
+        worst_a = torch.zeros_like(a0)
+        for k in range(trials):
+            d = depth
+            toward = torch.full_like(depth, float("inf") if k % 2 == 0 else float("-inf"))
+            pick = torch.rand(depth.shape, device=dev, generator=g) < 0.5
+            for _ in range(1 + k // 2 % 2):  # 1 or 2 ulp
+                d = torch.where(pick, torch.nextafter(d, toward), d)
+            rgb1, a1 = render(d)
+            worst_rgb = torch.maximum(worst_rgb, (rgb1 - rgb0).abs().amax(-1))
+            worst_a = torch.maximum(worst_a, (a1 - a0).abs())
+    inner = _tile_interior(h, w, dev)
+    stats = {
+        "trials": trials,
+        "tile_interior_rgb_change": _diff(worst_rgb[:, inner], torch.zeros_like(worst_rgb[:, inner])),
+        "tile_interior_alpha_change": _diff(worst_a[:, inner], torch.zeros_like(worst_a[:, inner])),
+    }
+    return stats, (worst_rgb > 1e-6) | (worst_a > 1e-6)
+
+
 def _kernel_profile(fn, dev, iters: int = 3, top: int = 14) -> list[dict]:
     """Self time per operator / kernel of fn() (device time on CUDA), ms per call, largest first."""
     from torch.profiler import ProfilerActivity, profile
@@ -207,7 +269,7 @@ def main() -> None:
 
     cams = orbit_cameras(1, res[0], res[1], radius=3.0, fov_x=0.8, device=dev, seed=0)
     weights = _loss_weights((res[1], res[0]), dev)
-    rows, comparisons, profiles, binning = [], [], [], []
+    rows, comparisons, profiles, binning, sensitivity = [], [], [], [], []
     gs_built = False
     for n in sizes:
         scene = sphere_scene(n, seed=0, device=dev)
@@ -229,6 +291,9 @@ def main() -> None:
         )
         binning.append(bin_timing(scene, cams, dev, repeat))
         print(f"[bench_raster] binning N={n}: {binning[-1]}", flush=True)
+        sens, tied = order_sensitivity(scene, cams, dev)
+        sensitivity.append({"N": n, **sens})
+        print(f"[bench_raster] order sensitivity N={n}: {sens}", flush=True)
         if gs_raster is None:
             continue
         try:
@@ -291,6 +356,14 @@ def main() -> None:
                 "tile_interior_rgb_absdiff": _diff(out_l.rgb[:, inner], colors_l[..., :3][:, inner]),
                 "tile_interior_alpha_absdiff": _diff(out_l.alpha[:, inner], alphas_l[:, inner]),
             }
+            # ... and leaving out the pixels whose RGB our own render changes when near-tied
+            # depth keys swap (order_sensitivity): what remains has one defined blending order.
+            untied = inner[None] & ~tied
+            comparisons[-1]["opacity_le_0.98"].update(
+                tile_interior_untied_fraction=float(untied.float().mean()),
+                tile_interior_untied_rgb_absdiff=_diff(out_l.rgb[untied], colors_l[..., :3][untied]),
+                tile_interior_untied_alpha_absdiff=_diff(out_l.alpha[untied], alphas_l[untied]),
+            )
             print(f"[bench_raster] gsplat N={n}: {grow}\n  compare {comparisons[-1]}", flush=True)
         except Exception as e:  # pragma: no cover - keep our numbers if gsplat breaks
             gs_note += f"; gsplat failed at N={n}: {type(e).__name__}: {e}"
@@ -309,6 +382,7 @@ def main() -> None:
         comparisons=comparisons,
         profiles=profiles,
         binning=binning,
+        order_sensitivity=sensitivity,
         scene="sphere_scene (bumpy sphere, surfels tangent, SH degree 3), camera at radius 3, fov_x 0.8",
     )
 
