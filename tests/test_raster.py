@@ -365,3 +365,15 @@ def test_normal_faces_camera_and_sh_direction():
     colour = out.rgb / out.alpha
     assert abs(float(colour[0, 8, 8, 0]) - (0.5 - 0.4 * c1)) < 1e-5
     assert abs(float(colour[1, 8, 8, 0]) - (0.5 + 0.4 * c1)) < 1e-5
+
+
+def test_outputs_allow_in_place_ops_under_autograd():
+    # The maps come from one fused autograd node; they are tensors of their own, so a user may
+    # modify them in place (e.g. clamp) and still backpropagate.
+    base = random_scene(300, seed=5)
+    scene = {k: (v.requires_grad_(True) if v is not None else None) for k, v in base.items()}
+    out = rasterize(**scene, cameras=orbit_cameras(1, 40, 30))
+    for t in (out.rgb, out.alpha, out.depth, out.median_depth, out.normal, out.depth_sum):
+        t.mul_(1.0)
+    (out.rgb.sum() + out.alpha.sum() + out.median_depth.sum()).backward()
+    assert scene["means"].grad is not None and torch.isfinite(scene["means"].grad).all()

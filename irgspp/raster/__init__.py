@@ -247,8 +247,9 @@ class _Finish(torch.autograd.Function):
         ctx.save_for_backward(aux, inv, depth, normal, features)
         ctx.set_materialize_grads(False)
         ctx.d = acc.shape[-1]
-        rgb, median, depth_sum = acc[..., 0:3], aux[..., 4:5], aux[..., 1:2]
-        return rgb, alpha, depth, median, normal, features, distortion, depth_sum
+        # Copies, not views: views returned by a multi-output autograd node refuse in-place ops.
+        rgb, median, depth_sum = acc[..., 0:3].clone(), aux[..., 4:5].clone(), aux[..., 1:2].clone()
+        return rgb, alpha.clone(), depth, median, normal, features, distortion, depth_sum
 
     @staticmethod
     def backward(ctx, g_rgb, g_alpha, g_depth, g_median, g_normal, g_feat, g_dist, g_dsum):
