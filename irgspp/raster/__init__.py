@@ -244,7 +244,8 @@ class _Finish(torch.autograd.Function):
         normal = acc[..., 3:6] * inv
         features = acc[..., 6:] * inv if has_features else None
         distortion = alpha * m2 - m1 * m1
-        ctx.save_for_backward(aux, inv, depth, normal, features)
+        # Inputs only (the outputs may be modified in place by the caller).
+        ctx.save_for_backward(acc, aux, inv)
         ctx.set_materialize_grads(False)
         ctx.d = acc.shape[-1]
         # Copies, not views: views returned by a multi-output autograd node refuse in-place ops.
@@ -253,7 +254,7 @@ class _Finish(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, g_rgb, g_alpha, g_depth, g_median, g_normal, g_feat, g_dist, g_dsum):
-        aux, inv, depth, normal, features = ctx.saved_tensors
+        acc, aux, inv = ctx.saved_tensors
         z = aux.new_zeros(())
         g = lambda t: z if t is None else t  # noqa: E731
         shape = aux.shape[:-1]
@@ -266,13 +267,14 @@ class _Finish(torch.autograd.Function):
         g_aux = None
         if ctx.needs_input_grad[1]:
             alpha, m1, m2 = aux[..., 0:1], aux[..., 2:3], aux[..., 3:4]
-            # d(v / alpha)/d alpha = -(v / alpha) / alpha for depth, normal and features.
-            s = g(g_depth) * depth
+            # d(v / alpha)/d alpha = -(v / alpha) / alpha for depth, normal and features, i.e.
+            # -inv² Σ g·(unnormalised sum).
+            s = g(g_depth) * aux[..., 1:2]
             if g_normal is not None:
-                s = s + (g_normal * normal).sum(-1, keepdim=True)
+                s = s + (g_normal * acc[..., 3:6]).sum(-1, keepdim=True)
             if g_feat is not None:
-                s = s + (g_feat * features).sum(-1, keepdim=True)
-            g0 = g(g_alpha) - s * inv
+                s = s + (g_feat * acc[..., 6:]).sum(-1, keepdim=True)
+            g0 = g(g_alpha) - s * (inv * inv)
             g1 = g(g_depth) * inv + g(g_dsum)
             if g_dist is not None:
                 g0 = g0 + g_dist * m2
