@@ -236,7 +236,9 @@ class PrefilteredEnv:
         r0 = off + i0 * wl
         r1 = off + torch.minimum(i0 + 1, hl - 1) * wl
         idx = torch.stack((r0 + j0, r0 + j1, r1 + j0, r1 + j1), dim=-1)
-        t00, t01, t10, t11 = self._packed[idx].unbind(-2)
+        # index_select: its backward is an index_add, not the sorting index_put of an indexed read.
+        tex = self._packed.index_select(0, idx.reshape(-1)).reshape(*idx.shape, self._packed.shape[-1])
+        t00, t01, t10, t11 = tex.unbind(-2)
         gx = 1 - fx
         top = t00 * gx + t01 * fx
         bot = t10 * gx + t11 * fx
