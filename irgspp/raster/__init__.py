@@ -221,11 +221,14 @@ def rasterize(
 
 def _camera_tensors(cams: list[Camera], dt: torch.dtype) -> tuple[Tensor, Tensor, Tensor]:
     """viewmats [C,4,4], Ks [C,3,3], camera centres [C,3] in dtype dt, without host syncs."""
-    viewmats = torch.stack([c.world_to_cam for c in cams]).to(dt).contiguous()
-    Ks = torch.stack([c.K for c in cams]).to(dt).contiguous()
-    R, t = viewmats[:, :3, :3], viewmats[:, :3, 3:]
-    campos = (-(R.transpose(1, 2) @ t))[..., 0].contiguous()
-    return viewmats, Ks, campos
+    if len(cams) == 1:  # views, no copies (the common training case)
+        viewmats, Ks = cams[0].world_to_cam[None].to(dt), cams[0].K[None].to(dt)
+    else:
+        viewmats = torch.stack([c.world_to_cam for c in cams]).to(dt)
+        Ks = torch.stack([c.K for c in cams]).to(dt)
+    # Centre -R^T t as the row vector t^T R, negated.
+    campos = -(viewmats[:, None, :3, 3] @ viewmats[:, :3, :3])[:, 0]
+    return viewmats.contiguous(), Ks.contiguous(), campos.contiguous()
 
 
 class _Finish(torch.autograd.Function):
