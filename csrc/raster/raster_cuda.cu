@@ -1,6 +1,6 @@
-// CUDA 2DGS rasterizer: tile-based forward (one 16x16 block per tile, splats staged in shared
-// memory in batches) and backward (same tiles walked back to front, per-warp reductions before
-// global atomics). Per-splat and per-pixel math lives in irgspp/raster_math.h (shared with CPU).
+// CUDA 2DGS rasterizer: tile-based forward (one 16x16 block per tile, splats and their channel
+// values staged in shared memory in batches) and backward (same tiles walked back to front; each
+// splat's gradients summed over the warp by a reduce-scatter, then one atomic per value). Per-splat and per-pixel math lives in irgspp/raster_math.h (shared with CPU).
 #include <cuda_runtime.h>
 
 #include "irgspp/raster_math.h"
