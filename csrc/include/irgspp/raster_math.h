@@ -21,9 +21,8 @@ constexpr int RASTER_AUX = 5;     // aux channels: 1 - T, Σwz, Σwm, Σwm², me
 constexpr int RASTER_H = 9;       // floats of H per splat (row-major 3x3, columns a, b, e)
 
 IRGS_HD float depth_to_m(float z, float near, float far) { return far / (far - near) * (1.0f - near / z); }
-IRGS_HD float depth_to_m_grad(float z, float near, float far) { return far * near / ((far - near) * z * z); }
-// Both from one reciprocal of z (the per-pair backward): m = f·(1 - near/z), dm/dz = f·near/z²,
-// f = far/(far - near) (loop invariant). Within 2 ulp of depth_to_m / depth_to_m_grad.
+// m and dm/dz from one reciprocal of z (the per-pair backward): m = f·(1 - near/z),
+// dm/dz = f·near/z², f = far/(far - near) (loop invariant). m is within 2 ulp of depth_to_m.
 IRGS_HD void depth_to_m_and_grad(float z, float near, float far, float& m, float& dm) {
   const float f = far / (far - near), iz = 1.0f / z;
   m = f * (1.0f - near * iz);
@@ -262,7 +261,7 @@ IRGS_HD void splat_backward(const float* mean, const float* quat, const float* s
 
 struct PixelHit {
   float G, z, u, v;
-  float l1[3], l2[3], s2, inv_s2;
+  float l1[3], l2[3], inv_s2;
   float dx, dy;
   bool use3d;
 };
@@ -279,7 +278,6 @@ IRGS_HD void pixel_eval(const float* H, float c2x, float c2y, float px, float py
   const float s0 = h.l1[1] * h.l2[2] - h.l1[2] * h.l2[1];
   const float s1 = h.l1[2] * h.l2[0] - h.l1[0] * h.l2[2];
   const float s2 = h.l1[0] * h.l2[1] - h.l1[1] * h.l2[0];
-  h.s2 = s2;
   h.dx = px - c2x;
   h.dy = py - c2y;
   const float rho2d = SPLAT_LOWPASS_INV_SQ * (h.dx * h.dx + h.dy * h.dy);
