@@ -93,6 +93,20 @@ def _uv_of(
     return u, torch.atan2(r, z) * (1.0 / PI)
 
 
+def _bilerp_rows(table: Tensor, r0: Tensor, r1: Tensor, j0: Tensor, j1: Tensor, fx: Tensor, fy: Tensor):
+    """Bilinear blend of rows table[r0+j0], [r0+j1], [r1+j0], [r1+j1] of table [M,C] with weights
+    fx, fy [..., 1] -> [..., C]. The four texels in one gather; index_select's backward is an
+    index_add (an indexed read's backward is a sorting index_put: 4.9 ms per stage-2 iteration on
+    an H200)."""
+    idx = torch.stack((r0 + j0, r0 + j1, r1 + j0, r1 + j1), dim=-1)
+    tex = table.index_select(0, idx.reshape(-1)).reshape(*idx.shape, table.shape[-1])
+    t00, t01, t10, t11 = tex.unbind(-2)
+    gx = 1 - fx
+    top = t00 * gx + t01 * fx
+    bot = t10 * gx + t11 * fx
+    return top * (1 - fy) + bot * fy
+
+
 def uv_to_dir(uv: Tensor) -> Tensor:
     """Lat-long coordinates -> unit directions (inverse of dir_to_uv).
 
@@ -255,15 +269,7 @@ class EnvMap:
         i0 = y0.long()
         r0 = i0 * w
         r1 = (i0 + 1).clamp(max=h - 1) * w
-        # The four texels in one gather; index_select's backward is an index_add (an indexed
-        # read's backward is a sorting index_put: 4.9 ms per stage-2 iteration on an H200).
-        idx = torch.stack((r0 + j0, r0 + j1, r1 + j0, r1 + j1), dim=-1)
-        tex = self.data.reshape(h * w, 3).index_select(0, idx.reshape(-1)).reshape(*idx.shape, 3)
-        t00, t01, t10, t11 = tex.unbind(-2)
-        gx = 1 - fx
-        top = t00 * gx + t01 * fx
-        bot = t10 * gx + t11 * fx
-        return top * (1 - fy) + bot * fy
+        return _bilerp_rows(self.data.reshape(h * w, 3), r0, r1, j0, j1, fx, fy)
 
     # ----- transforms
 

@@ -23,7 +23,7 @@ import torch
 from torch import Tensor
 
 from ..constants import MIN_GGX_ALPHA
-from ..envmap import _uv_of
+from ..envmap import _bilerp_rows, _uv_of
 from ..numerics import safe_sqrt
 from .bsdf import eval_specular
 from .sampling import ggx_d, sample_ggx_vndf
@@ -235,14 +235,7 @@ class PrefilteredEnv:
         i0 = y0.long()
         r0 = off + i0 * wl
         r1 = off + torch.minimum(i0 + 1, hl - 1) * wl
-        idx = torch.stack((r0 + j0, r0 + j1, r1 + j0, r1 + j1), dim=-1)
-        # index_select: its backward is an index_add, not the sorting index_put of an indexed read.
-        tex = self._packed.index_select(0, idx.reshape(-1)).reshape(*idx.shape, self._packed.shape[-1])
-        t00, t01, t10, t11 = tex.unbind(-2)
-        gx = 1 - fx
-        top = t00 * gx + t01 * fx
-        bot = t10 * gx + t11 * fx
-        return top * (1 - fy) + bot * fy
+        return _bilerp_rows(self._packed, r0, r1, j0, j1, fx, fy)
 
     def lookup_diffuse(self, normal: Tensor) -> Tensor:
         """Irradiance / π at unit normals [..., 3] -> [..., 3] (radiance of an albedo-1 Lambertian)."""
