@@ -116,28 +116,35 @@ def gsplat_fn(gs_raster, scene, cams, weights, backward: bool):
     return run
 
 
-def bin_timing(scene, cams, dev, repeat: int) -> dict:
-    """Tile binning of one scene (the rectangles and depths of the native preprocess): torch
-    reference vs native op, ms (median) and peak MiB, and whether the lists are identical."""
+def _preprocess(scene, opacities, cams, dev) -> tuple:
+    """The native preprocess of one scene (with the given opacities): H, c2, depth, rect, rgb,
+    normal."""
     cam = stack_cameras(cams)
-    w, h = cams[0].width, cams[0].height
     degree = int(round(scene["sh_coeffs"].shape[1] ** 0.5)) - 1
     with torch.no_grad():
-        _, _, depth, rect, _, _, _, _ = native_op("raster_preprocess", dev)(
+        out = native_op("raster_preprocess", dev)(
             scene["means"],
             scene["quats"],
             scene["scales"],
-            scene["opacities"],
+            opacities,
             scene["sh_coeffs"],
             degree,
             cam["world_to_cam"].float().contiguous(),
             cam["K"].float().contiguous(),
             cam["cam_to_world"][:, :3, 3].float().contiguous(),
-            w,
-            h,
+            cams[0].width,
+            cams[0].height,
             NEAR,
             FAR,
         )
+    return tuple(out[:6])
+
+
+def bin_timing(scene, cams, dev, repeat: int) -> dict:
+    """Tile binning of one scene (the rectangles and depths of the native preprocess): torch
+    reference vs native op, ms (median) and peak MiB, and whether the lists are identical."""
+    w, h = cams[0].width, cams[0].height
+    _, _, depth, rect, _, _ = _preprocess(scene, scene["opacities"], cams, dev)
     ref_fn = lambda: reference.bin_tiles(rect, depth, w, h)  # noqa: E731
     nat_fn = lambda: bin_tiles(rect, depth, w, h)  # noqa: E731
     ref, nat = ref_fn(), nat_fn()
@@ -162,26 +169,9 @@ def order_sensitivity(scene, cams, dev, trials: int = 6) -> tuple[dict, torch.Te
     the [C,H,W] mask of pixels that any trial changed by more than 1e-6 (RGB or alpha).
     """
     w, h = cams[0].width, cams[0].height
-    cam = stack_cameras(cams)
     op = scene["opacities"].clamp(max=0.98)
-    degree = int(round(scene["sh_coeffs"].shape[1] ** 0.5)) - 1
+    Hm, c2, depth, rect, rgb, normal = _preprocess(scene, op, cams, dev)
     with torch.no_grad():
-        pre = native_op("raster_preprocess", dev)(
-            scene["means"],
-            scene["quats"],
-            scene["scales"],
-            op,
-            scene["sh_coeffs"],
-            degree,
-            cam["world_to_cam"].float().contiguous(),
-            cam["K"].float().contiguous(),
-            cam["cam_to_world"][:, :3, 3].float().contiguous(),
-            w,
-            h,
-            NEAR,
-            FAR,
-        )
-        Hm, c2, depth, rect, rgb, normal = pre[:6]
         ch = torch.cat([rgb, normal], -1).contiguous()
 
         def render(d):
