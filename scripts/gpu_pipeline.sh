@@ -7,6 +7,10 @@
 #   bash scripts/gpu_pipeline.sh short       2000 + 500 iterations on the demo scene, evaluate (timing)
 #   bash scripts/gpu_pipeline.sh full        full schedule (configs/full_gpu.yaml), resumable; rerun until done
 #   SCENE=assets/scenes/tiny bash scripts/gpu_pipeline.sh full
+#   bash scripts/gpu_pipeline.sh start       full schedule + relight + evaluate in a detached process
+#                                            (setsid: it outlives this command while the machine is held)
+#   bash scripts/gpu_pipeline.sh wait [S]    follow that process for at most S s (default 560), then
+#                                            pack log, config, metrics and relit PNGs into $PACK/full.tar
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUTDIR=${OUT:-$PWD/out/pipeline_gpu}
@@ -36,5 +40,41 @@ case "${1:-short}" in
       $(for f in assets/envmaps/city.exr assets/envmaps/night.exr; do echo --env $f; done)
     $PY evaluate.py --run "$OUTDIR/full" --device cuda
     grep '"done"' "$OUTDIR/full/log.jsonl" ;;
-  *) echo "usage: $0 test|short|full"; exit 2 ;;
+  start)
+    # The whole chain in one detached shell; its pid and exit status land beside the run folder.
+    mkdir -p "$OUTDIR/full"
+    rm -f "$OUTDIR/full.rc"
+    setsid bash -c "
+      t0=\$(date +%s)
+      $PY train.py --config configs/full_gpu.yaml --out '$OUTDIR/full' --device cuda --quiet --resume \
+        data.path='$SCENE' || { echo \$? > '$OUTDIR/full.rc'; exit; }
+      echo \"train: \$(( \$(date +%s) - t0 )) s\"
+      t1=\$(date +%s)
+      $PY relight.py --run '$OUTDIR/full' --device cuda --views 4 --materials \
+        --env assets/envmaps/city.exr --env assets/envmaps/night.exr || { echo \$? > '$OUTDIR/full.rc'; exit; }
+      $PY evaluate.py --run '$OUTDIR/full' --device cuda || { echo \$? > '$OUTDIR/full.rc'; exit; }
+      echo \"relight + evaluate: \$(( \$(date +%s) - t1 )) s\"
+      echo 0 > '$OUTDIR/full.rc'
+    " >"$OUTDIR/full.log" 2>&1 < /dev/null &
+    echo $! > "$OUTDIR/full.pid"
+    echo "started pid $(cat "$OUTDIR/full.pid"); log $OUTDIR/full.log" ;;
+  wait)
+    # Poll the pid recorded by 'start' (never a process-name search), print progress every 60 s.
+    pid=$(cat "$OUTDIR/full.pid" 2>/dev/null || echo 0)
+    end=$(( $(date +%s) + ${2:-560} )); last=0
+    while [ ! -f "$OUTDIR/full.rc" ] && kill -0 "$pid" 2>/dev/null && [ "$(date +%s)" -lt "$end" ]; do
+      sleep 5
+      if [ $(( $(date +%s) - last )) -ge 60 ]; then
+        last=$(date +%s); tail -n 1 "$OUTDIR/full/log.jsonl" 2>/dev/null | cut -c1-200
+      fi
+    done
+    if [ -f "$OUTDIR/full.rc" ]; then echo "finished: exit $(cat "$OUTDIR/full.rc")"
+    elif kill -0 "$pid" 2>/dev/null; then echo "still running"
+    else echo "process gone without an exit status"; fi
+    tail -n 25 "$OUTDIR/full.log"
+    PACK=${PACK:-$OUTDIR}
+    mkdir -p "$PACK"
+    (cd "$OUTDIR" && tar cf "$PACK/full.tar" --exclude='*.pt' --exclude='*.exr' --exclude='*.ply' full.log full) \
+      && ls -la "$PACK/full.tar" ;;
+  *) echo "usage: $0 test|short|full|start|wait"; exit 2 ;;
 esac
