@@ -8,6 +8,8 @@
 #   bash scripts/gpu_check.sh bench           build + benchmarks only
 #   BENCH="bench_raster:120 bench_denoise" bash scripts/gpu_check.sh    selected benchmarks (:limit in s)
 #   TESTS="test_raster_cuda test_denoise" bash scripts/gpu_check.sh tests   selected test files
+#   SKIP_BUILD=1 ...   use the extension already built in place (never rebuild under a running process:
+#                      the in-place copy rewrites the loaded .so)
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUTDIR=${OUT:-$PWD/out}
@@ -23,11 +25,13 @@ fi
 export PYTHONPATH=$PWD:${PYTHONPATH:-}
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUTDIR/info.txt"
 
-t0=$(date +%s)
-$PY setup.py build_ext --inplace -j "$MAX_JOBS" >"$OUTDIR/build.log" 2>&1
-rc=$?
-echo "build: exit $rc in $(( $(date +%s) - t0 )) s" | tee -a "$OUTDIR/build.log"
-[ "$rc" = 0 ] || { tail -n 60 "$OUTDIR/build.log"; exit "$rc"; }
+if [ -z "${SKIP_BUILD:-}" ]; then
+  t0=$(date +%s)
+  $PY setup.py build_ext --inplace -j "$MAX_JOBS" >"$OUTDIR/build.log" 2>&1
+  rc=$?
+  echo "build: exit $rc in $(( $(date +%s) - t0 )) s" | tee -a "$OUTDIR/build.log"
+  [ "$rc" = 0 ] || { tail -n 60 "$OUTDIR/build.log"; exit "$rc"; }
+fi
 $PY -c "import irgspp, json; print(json.dumps(irgspp.native_info()))" | tee -a "$OUTDIR/info.txt"
 
 # One pytest process per test file: a kernel fault poisons its CUDA context, and separate
