@@ -1,6 +1,8 @@
 """Mesh path benchmark: BVH build, closest-hit / any-hit rays/s, Embree on the same rays, TSDF.
 
 Meshes are closed bumpy tori (tests/_mesh_factories.torus_grid) of 100k, 1M and 5M triangles.
+Each size also runs the binned-SAH build (``build="sah"``: topology on the CPU, boxes on the
+device) on the same rays; its last row carries both trees' SAH costs.
 Rays: coherent primary rays of a pinhole camera (1024² on the GPU) and incoherent secondary rays
 (4M, cosine-distributed over the hemisphere at primary hit points, shuffled). Embree (16 threads
 or all cores) traces a subset of the same rays (512² primary, 500k secondary) in the same run.
@@ -145,6 +147,20 @@ def main() -> None:
         base = dict(tris=F, backend=native)
         rows += trace_rows(dict(base, rays="primary"), tr, o, d, dev, True, repeat)
         rows += trace_rows(dict(base, rays="secondary"), tr, so, sd, dev, True, repeat)
+        # The binned-SAH topology (CPU threads) + refit on the device, on the same rays; its build
+        # time includes the host round trip.
+        t0 = time.perf_counter()
+        ts = MeshTracer(vd, fd, backend=native, build="sah")
+        if dev.type == "cuda":
+            torch.cuda.synchronize()
+        sah_ms = (time.perf_counter() - t0) * 1e3
+        sb = dict(tris=F, backend=f"{native}-sah")
+        rows.append(dict(sb, rays="-", query="build", rays_n=0, ms=sah_ms, Mrays_s=0.0, hit_frac=0.0))
+        rows += trace_rows(dict(sb, rays="primary"), ts, o, d, dev, True, repeat)
+        rows += trace_rows(dict(sb, rays="secondary"), ts, so, sd, dev, True, repeat)
+        rows[-1]["sah_cost"] = ts.sah_cost()
+        rows[-1]["lbvh_sah_cost"] = tr.sah_cost()
+        del ts
         if F == sweep_size and not quick:
             for leaf in (1, 2, 8):
                 tl = MeshTracer(vd, fd, backend=native, max_leaf=leaf)

@@ -14,6 +14,7 @@ import torch
 from _mesh_factories import random_rays, random_soup, torus_grid
 
 from irgspp import has_native
+from irgspp._native import native_op
 from irgspp.tracing import MeshTracer, intersect_reference, occluded_reference
 
 trimesh = pytest.importorskip("trimesh")
@@ -156,10 +157,11 @@ def test_leaf_sizes_and_single_triangle(max_leaf):
 
 
 @needs_native
-def test_bvh_structure_invariants():
+@pytest.mark.parametrize("build", ["lbvh", "sah"])
+def test_bvh_structure_invariants(build):
     """Every triangle is in exactly one leaf; each child box contains its subtree's triangles."""
     v, f = random_soup(500, 3)
-    tr = MeshTracer(v, f, backend="cpu", max_leaf=3)
+    tr = MeshTracer(v, f, backend="cpu", max_leaf=3, build=build)
     nodes, tris = tr.bvh_arrays()
     fl = nodes.view(torch.float32)
     seen = torch.zeros(tris.shape[0], dtype=torch.int64)
@@ -192,6 +194,83 @@ def test_bvh_structure_invariants():
     assert bool((seen == 1).all())
     face_ids = tris[:, 3]
     assert torch.equal(face_ids.sort().values, torch.arange(500, dtype=torch.int32))
+
+
+@needs_native
+@pytest.mark.parametrize("seed", [0, 1])
+def test_sah_build_matches_reference_and_lbvh(seed):
+    v, f = random_soup(3000, seed)
+    o, d = random_rays(6000, seed + 20)
+    ref_t, ref_f, _ = intersect_reference(v.double(), f, o.double(), d.double())
+    sah = MeshTracer(v, f, backend="cpu", build="sah")
+    lb = MeshTracer(v, f, backend="cpu")
+    h = sah.intersect(o, d)
+    _compare(h.t, h.face, ref_t, ref_f, "sah")
+    # Same watertight hit test on the same triangles: only the visiting order differs, and the
+    # closest hit keeps the smaller t (ties at exactly equal t may pick either face).
+    hl = lb.intersect(o, d)
+    assert torch.equal(h.t, hl.t)
+    assert (h.face == hl.face).double().mean().item() >= MIN_FACE_AGREEMENT
+    assert torch.equal(sah.occluded(o, d), lb.occluded(o, d))
+    # Deterministic: a second build (OpenMP tasks in another schedule) gives the same arrays.
+    again = MeshTracer(v, f, backend="cpu", build="sah")
+    assert all(torch.equal(a, b) for a, b in zip(sah.bvh_arrays(), again.bvh_arrays(), strict=True))
+
+
+@needs_native
+def test_sah_tree_is_cheaper_and_refits():
+    v, f = torus_grid(120, 60)
+    sah = MeshTracer(v, f, backend="cpu", build="sah")
+    lb = MeshTracer(v, f, backend="cpu")
+    # The surface-area cost the SAH build minimises is clearly below the Morton tree's.
+    assert sah.sah_cost() < 0.9 * lb.sah_cost(), (sah.sah_cost(), lb.sah_cost())
+    moved = v * torch.tensor([1.2, 0.9, 1.05])
+    sah.refit(moved)
+    o, d = random_rays(3000, 5)
+    ref_t, ref_f, _ = intersect_reference(moved.double(), f, o.double(), d.double())
+    h = sah.intersect(o, d)
+    _compare(h.t, h.face, ref_t, ref_f, "sah refit")
+
+
+@needs_native
+def test_sah_depth_bound_falls_back_to_median_splits():
+    """Triangles at exponentially spaced positions with sizes growing alike: the SAH peels a few
+    large triangles off per level and builds a deep tree (42 levels here, LBVH 19). Every path
+    must stay within the bound (62 by default, so the 64-entry traversal stack never overflows):
+    with the bound lowered to 16 the median fallback must hold it and no hit may change."""
+    n = 400
+    x = 1.2 ** torch.arange(n, dtype=torch.float64)
+    s, z = 0.05 * x, torch.zeros(n, dtype=torch.float64)  # disjoint triangles: no tied hits
+    tri = [torch.stack([x, -s, z], -1), torch.stack([x + s, s, z], -1), torch.stack([x - s, s, z], -1)]
+    v = torch.stack(tri, 1).reshape(-1, 3).float()
+    f = torch.arange(3 * n).reshape(n, 3)
+    o = torch.stack([x, z, s], -1).float()
+    d = torch.tensor([[0.0, 0.0, -1.0]]).expand(n, 3).contiguous()
+    deep = MeshTracer(v, f, backend="cpu", build="sah", max_leaf=1)
+    order, parents, children = native_op("meshbvh_sah_topology", torch.device("cpu"))(
+        v, f.int(), max_depth=16
+    )
+    nodes, tris = native_op("meshbvh_refit", torch.device("cpu"))(v, f.int(), order, parents, children, 1)
+
+    def depth(nd, i):
+        kids = [int(nd[i, 12 + c]) for c in range(2) if int(nd[i, 14 + c]) == 0]
+        return 1 + max((depth(nd, k) for k in kids), default=0)
+
+    assert 30 < depth(deep.bvh_arrays()[0], 0) <= 62
+    assert depth(nodes, 0) <= 16
+    inf, zero = torch.full((1,), math.inf), torch.zeros(1)
+    t16, f16, _ = native_op("meshbvh_intersect", torch.device("cpu"))(nodes, tris, o, d, zero, inf)
+    h = deep.intersect(o, d)
+    assert torch.equal(h.face, f16) and torch.equal(h.t, t16)
+    assert int((h.face >= 0).sum()) > n // 2
+    with pytest.raises(RuntimeError, match="max_depth"):
+        native_op("meshbvh_sah_topology", torch.device("cpu"))(v, f.int(), max_depth=8)
+
+
+def test_bad_build_raises():
+    v, f = random_soup(10, 0)
+    with pytest.raises(ValueError, match="build"):
+        MeshTracer(v, f, backend="torch", build="sbvh")
 
 
 @needs_native
@@ -271,6 +350,19 @@ def test_cuda_matches_cpu_embree_reference(seed, max_leaf):
     _compare(hg.t.cpu(), hg.face.cpu(), he.t.double(), he.face, "cuda vs embree")
     ref_t, ref_f, _ = intersect_reference(v.cuda().double(), f.cuda(), o.cuda().double(), d.cuda().double())
     _compare(hg.t.cpu(), hg.face.cpu(), ref_t.cpu(), ref_f.cpu(), "cuda vs reference")
+
+
+@pytest.mark.cuda
+def test_cuda_sah_build_matches_cpu():
+    v, f = random_soup(20_000, 7)
+    o, d = random_rays(50_000, 8)
+    cpu = MeshTracer(v, f, backend="cpu", build="sah")
+    gpu = MeshTracer(v.cuda(), f.cuda(), backend="cuda", build="sah")
+    for a, b, name in zip(cpu.bvh_arrays(), gpu.bvh_arrays(), ("nodes", "tris"), strict=True):
+        assert torch.equal(a, b.cpu()), f"SAH {name} differ between the CPU and CUDA refit"
+    hc, hg = cpu.intersect(o, d), gpu.intersect(o.cuda(), d.cuda())
+    assert torch.equal(hc.face, hg.face.cpu()) and torch.equal(hc.t, hg.t.cpu())
+    assert torch.equal(cpu.occluded(o, d), gpu.occluded(o.cuda(), d.cuda()).cpu())
 
 
 @pytest.mark.cuda

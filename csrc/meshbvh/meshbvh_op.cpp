@@ -2,6 +2,9 @@
 //
 // meshbvh_build(vertices [V,3] f32, faces [F,3] i32, max_leaf) ->
 //     (nodes [m,16] i32, tris [F,12] i32, order [F] i32, parents [F+m] i32, children [m,4] i32)
+// meshbvh_sah_topology(vertices, faces, max_depth=62) -> (order, parents, children), CPU only: a binned-SAH
+//     topology (irgspp/sah_build.h) in the form meshbvh_build's LBVH step produces; meshbvh_refit
+//     on any device then fills the nodes (a higher-quality tree for meshes that do not move).
 // meshbvh_refit(vertices, faces, order, parents, children, max_leaf) -> (nodes, tris)
 // meshbvh_intersect(nodes, tris, origins [R,3], dirs [R,3], tmin [R]|[1], tmax [R]|[1])
 //     -> (t [R] f32, face [R] i64, bary [R,2] f32)
@@ -16,9 +19,12 @@
 #include <c10/cuda/CUDAStream.h>
 #endif
 
+#include <algorithm>
+#include <cmath>
 #include <tuple>
 
 #include "irgspp/bvh.h"
+#include "irgspp/sah_build.h"
 #include "meshbvh.h"
 
 namespace irgspp {
@@ -132,6 +138,54 @@ std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor> build_impl(const Tensor& vert
                       s.flags.data_ptr<int32_t>());
   }
   return {s.nodes, s.tris, order, parents, children};
+}
+
+std::tuple<Tensor, Tensor, Tensor> sah_topology_cpu(const Tensor& verts_in, const Tensor& faces_in,
+                                                    int64_t max_depth) {
+  check_mesh(verts_in, faces_in, 1, "meshbvh_sah_topology");
+  TORCH_CHECK(verts_in.device().is_cpu(), "meshbvh_sah_topology: runs on the CPU, got ", verts_in.device());
+  const Tensor verts = verts_in.contiguous();
+  const Tensor faces = faces_in.contiguous();
+  const int64_t n = faces.size(0), V = verts.size(0);
+  const int64_t m = std::max<int64_t>(n - 1, 1);
+  TORCH_CHECK(faces.min().item<int32_t>() >= 0 && faces.max().item<int32_t>() < V,
+              "meshbvh_sah_topology: face indices must lie in [0, ", V, ")");
+  TORCH_CHECK(max_depth >= detail::ceil_log2(n) && max_depth <= SAH_MAX_DEPTH,
+              "meshbvh_sah_topology: max_depth must be in [ceil(log2 F), ", SAH_MAX_DEPTH, "] = [",
+              detail::ceil_log2(n), ", ", SAH_MAX_DEPTH, "], got ", max_depth);
+  const auto iopt = verts.options().dtype(at::kInt);
+  Tensor order = at::empty({n}, iopt);
+  Tensor children = at::empty({m, 4}, iopt);
+  Tensor parents = at::full({n + m}, -1, iopt);
+  if (n == 1) {
+    order.fill_(0);
+    children.copy_(at::tensor({~0, ~0, 0, 0}, at::kInt).view({1, 4}));
+    parents.narrow(0, 0, 1).fill_(0);
+    return {order, parents, children};
+  }
+  Tensor boxes = at::empty({n, 6}, verts.options());
+  Tensor cents = at::empty({n, 3}, verts.options());
+  const float* vp = verts.data_ptr<float>();
+  const int32_t* fp = faces.data_ptr<int32_t>();
+  float* bp = boxes.data_ptr<float>();
+  float* cp = cents.data_ptr<float>();
+#pragma omp parallel for schedule(static)
+  for (int64_t i = 0; i < n; ++i) {
+    const Vec3 c = meshbvh_centroid(vp, fp, i);  // the LBVH's centroid: same split positions
+    cp[3 * i] = c.x, cp[3 * i + 1] = c.y, cp[3 * i + 2] = c.z;
+    for (int a = 0; a < 3; ++a) {
+      float lo = INFINITY, hi = -INFINITY;
+      for (int k = 0; k < 3; ++k) {
+        const float x = vp[3 * static_cast<int64_t>(fp[3 * i + k]) + a];
+        lo = std::min(lo, x), hi = std::max(hi, x);
+      }
+      bp[6 * i + a] = lo, bp[6 * i + 3 + a] = hi;
+    }
+  }
+  int32_t* pp = parents.data_ptr<int32_t>();
+  sah_build_topology(SahInput{bp, cp, n, static_cast<int>(max_depth)}, SahOutput{order.data_ptr<int32_t>(), children.data_ptr<int32_t>(), pp,
+                                                   pp + n});
+  return {order, parents, children};
 }
 
 template <bool kCuda>
@@ -248,6 +302,7 @@ Tensor occluded_cuda(const Tensor& n, const Tensor& t, const Tensor& o, const Te
 
 TORCH_LIBRARY_FRAGMENT(irgspp, m) {
   m.def("meshbvh_build(Tensor vertices, Tensor faces, int max_leaf) -> (Tensor, Tensor, Tensor, Tensor, Tensor)");
+  m.def("meshbvh_sah_topology(Tensor vertices, Tensor faces, int max_depth=62) -> (Tensor, Tensor, Tensor)");
   m.def(
       "meshbvh_refit(Tensor vertices, Tensor faces, Tensor order, Tensor parents, Tensor children, int max_leaf) -> "
       "(Tensor, Tensor)");
@@ -258,6 +313,7 @@ TORCH_LIBRARY_FRAGMENT(irgspp, m) {
 }
 TORCH_LIBRARY_IMPL(irgspp, CPU, m) {
   m.impl("meshbvh_build", &build_impl<false>);
+  m.impl("meshbvh_sah_topology", &sah_topology_cpu);
   m.impl("meshbvh_refit", &refit_impl<false>);
   m.impl("meshbvh_intersect", &intersect_impl<false>);
   m.impl("meshbvh_occluded", &occluded_impl<false>);

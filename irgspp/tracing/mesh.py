@@ -3,7 +3,9 @@
 One API, four backends:
 
 - ``"cuda"``: our LBVH (Karras 2012) built on the GPU, traversed one ray per thread
-  (csrc/include/irgspp/bvh.h, watertight test of Woop et al. 2013 in raytri.h).
+  (csrc/include/irgspp/bvh.h, watertight test of Woop et al. 2013 in raytri.h). With
+  ``build="sah"`` the tree's topology comes from a binned-SAH build on the CPU
+  (irgspp/sah_build.h) instead; node boxes are filled on the tracer's device either way.
 - ``"cpu"``: the same BVH and the same traversal code compiled for the host (OpenMP).
 - ``"embree"``: Intel Embree through embreex (robust mode), rays split over a thread pool
   (embreex releases the GIL inside a query).
@@ -33,6 +35,13 @@ from .._native import has_native, native_op
 __all__ = ["MeshTracer", "MeshHits", "intersect_reference", "occluded_reference", "BACKENDS"]
 
 BACKENDS = ("auto", "cuda", "cpu", "embree", "torch")
+# Tree builds of the native backends: "lbvh" (Morton order, on the tracer's device, about 1 ms at
+# 1M triangles on an H100/H200) or "sah" (binned surface-area heuristic on the CPU threads: a tree
+# that costs fewer node and triangle tests per ray, for meshes traced many times).
+BUILDS = ("lbvh", "sah")
+# Relative costs of one node visit (two slab tests) and one ray-triangle test in sah_cost().
+SAH_COST_NODE = 1.0
+SAH_COST_TRIANGLE = 1.0
 
 # Subtrees of at most this many triangles become one leaf (tested with contiguous loads). The
 # build takes it as a parameter (1..8, MESHBVH_MAX_LEAF_LIMIT in bvh.h) so benchmarks can sweep it.
@@ -217,6 +226,8 @@ class MeshTracer:
     vertex_attrs: optional [V,A] float attributes interpolated at hits (albedo, roughness, ...).
     max_leaf: BVH leaf size (1..8) of the native backends.
     num_threads: Embree worker threads (default: all cores).
+    build: "lbvh" | "sah", how the native backends build their tree (BUILDS above); refit keeps
+        the topology either way.
     """
 
     def __init__(
@@ -227,12 +238,15 @@ class MeshTracer:
         vertex_attrs: Tensor | None = None,
         max_leaf: int = DEFAULT_MAX_LEAF,
         num_threads: int | None = None,
+        build: str = "lbvh",
     ) -> None:
         vertices, faces = _check_mesh(vertices, faces)
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
         if isinstance(max_leaf, bool) or not isinstance(max_leaf, int) or not 1 <= max_leaf <= 8:
             raise ValueError(f"max_leaf must be an int in [1, 8], got {max_leaf!r}")
+        if build not in BUILDS:
+            raise ValueError(f"build must be one of {BUILDS}, got {build!r}")
         self.device = vertices.device
         on_cpu = self.device.type == "cpu"
         if backend == "auto":
@@ -253,6 +267,7 @@ class MeshTracer:
         if backend == "embree" and not _embree_available():
             raise RuntimeError("backend 'embree' needs the embreex package: pip install embreex")
         self.backend = backend
+        self.build = build
         self.max_leaf = max_leaf
         self.num_threads = num_threads or os.cpu_count() or 1
         self.faces = faces.to(torch.int64)
@@ -268,10 +283,16 @@ class MeshTracer:
         self.vertices = vertices
         self._topology = None
         if self.backend in ("cuda", "cpu"):
-            op = native_op("meshbvh_build", self.device)
             v32 = vertices.to(torch.float32).contiguous()
-            nodes, tris, order, parents, children = op(v32, self._faces32, self.max_leaf)
-            self._nodes, self._tris = nodes, tris
+            if self.build == "sah":
+                topo = native_op("meshbvh_sah_topology", torch.device("cpu"))(v32.cpu(), self._faces32.cpu())
+                order, parents, children = (t.to(self.device) for t in topo)
+                refit = native_op("meshbvh_refit", self.device)
+                self._nodes, self._tris = refit(v32, self._faces32, order, parents, children, self.max_leaf)
+            else:
+                op = native_op("meshbvh_build", self.device)
+                nodes, tris, order, parents, children = op(v32, self._faces32, self.max_leaf)
+                self._nodes, self._tris = nodes, tris
             self._topology = (order, parents, children)
         elif self.backend == "embree":
             self._build_embree(vertices)
@@ -339,6 +360,30 @@ class MeshTracer:
                 f"bvh_arrays: backend {self.backend!r} has no native BVH (use 'cuda' or 'cpu')"
             )
         return self._nodes, self._tris
+
+    def sah_cost(self) -> float:
+        """Surface-area cost of the native tree: the expected number of node visits
+        (SAH_COST_NODE each) and triangle tests (SAH_COST_TRIANGLE each) of a ray that enters the
+        root box uniformly at random, sum over nodes of area(node) / area(root) x cost. Lower is a
+        better tree; it ranks builds of one mesh (ray distributions decide the actual speed)."""
+        nodes, _ = self.bvh_arrays()
+        f = nodes[:, :12].view(torch.float32).double()  # n0, n1, n2 = boxes of both children
+        ints = nodes[:, 12:]
+        counts = ints[:, 2:4]
+        # [M,2,3] lo / hi of the left and right child (n0 = L x,y; n1 = R x,y; n2 = L z, R z)
+        lo = f[:, [[0, 2, 8], [4, 6, 10]]]
+        hi = f[:, [[1, 3, 9], [5, 7, 11]]]
+        ext = (hi - lo).clamp(min=0)  # [M,2,3]
+        area = ext[..., 0] * ext[..., 1] + ext[..., 1] * ext[..., 2] + ext[..., 2] * ext[..., 0]
+        root_lo, root_hi = lo[0].amin(0), hi[0].amax(0)
+        e = (root_hi - root_lo).clamp(min=0)
+        root_area = float(e[0] * e[1] + e[1] * e[2] + e[2] * e[0])
+        if not root_area > 0:
+            return float("nan")
+        leaf = counts > 0
+        node_cost = torch.full_like(area, SAH_COST_NODE)
+        per_child = torch.where(leaf, counts.double() * SAH_COST_TRIANGLE, node_cost)
+        return SAH_COST_NODE + float((area * per_child).sum()) / root_area
 
     # ---- queries --------------------------------------------------------------------------
 
