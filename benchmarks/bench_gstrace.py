@@ -1,5 +1,7 @@
 """2DGRT benchmark: BVH build / refit, rays/s for primary and incoherent secondary rays, backward.
 
+Secondary rays are also traced through the binned-SAH tree (rows ``*_sah``, build ``build_sah``).
+
 Scenes: N splats tangent to a bumpy unit sphere (tests/gstrace_scenes.py), SH degree 1, features
 F = 5 only in the forward+backward row. Primary rays: an 800x800 pinhole camera at distance 3.
 Secondary rays: from surface points (a random point of a random splat, offset t_min = 1e-3) in
@@ -80,6 +82,23 @@ def main() -> None:
                 hits = run()["num_hits"].float().mean().item()
                 r = o.shape[0]
                 rows.append(dict(n=n, rays=name, k=k, r=r, ms=t, mrays_s=r / t * 1e-3, hits=hits))
+        # The binned-SAH tree (build="sah": topology on the CPU threads, boxes on the device) on
+        # the same secondary rays at k = 16.
+        ts = GaussianTracer(sc.means, sc.quats, sc.scales, sc.opacity, sc.sh, build="sah")
+        t_sah = time_fn(ts.rebuild, dev, warmup=1, repeat=3)["median_ms"]
+        rows.append(dict(n=n, rays="build_sah", k=0, r=0, ms=t_sah, mrays_s=0.0, hits=0.0))
+        for name, (o, d, tmin) in batches.items():
+            if name == "primary":
+                continue
+
+            def run_sah(o=o, d=d, tmin=tmin, ts=ts):
+                return ts.trace(o, d, t_min=tmin, k=16)
+
+            t = time_fn(run_sah, dev, warmup=2, repeat=5 if not quick else 3)["median_ms"]
+            hits = run_sah()["num_hits"].float().mean().item()
+            r = o.shape[0]
+            rows.append(dict(n=n, rays=name + "_sah", k=16, r=r, ms=t, mrays_s=r / t * 1e-3, hits=hits))
+        del ts
     # forward + backward (re-traversal) at the middle size, IRGS layout, SH degree 1 + 5 features
     n = sizes[1] if len(sizes) > 1 else sizes[0]
     scene = bumpy_sphere_scene(n, seed=n, nfeat=5)

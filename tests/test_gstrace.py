@@ -211,6 +211,39 @@ def test_refit_matches_rebuild_and_version_guard_cpu():
     torch.testing.assert_close(a["depth"], b["depth"], rtol=0, atol=0)
 
 
+@pytest.mark.parametrize("n", [1, 2, 17, 3000])
+def test_sah_build_traces_identically_cpu(n):
+    """The SAH tree visits boxes in another order, but hits are gathered by the (t, index) key, so
+    every output is bit-identical to the LBVH's, and so is each ray's gradient contribution
+    (their sum over rays is atomic, in thread order: equal up to float summation order)."""
+    scene = random_scene(n, 40 + n)
+    o, d = surface_rays(scene, 500, 41) if n > 100 else random_rays(200, 41)
+    outs = []
+    for build in ("lbvh", "sah"):
+        params = [t.clone().requires_grad_(True) for t in scene.tensors()]
+        tr = GaussianTracer(*params, build=build)
+        out = tr.trace(o, d, t_min=1e-3, k=8)
+        _loss(out, 3).backward()
+        outs.append((out, [p.grad for p in params]))
+    (a, ga), (b, gb) = outs
+    for key in (*KEYS, "num_hits"):
+        if key in a:
+            assert torch.equal(a[key], b[key]), key
+    for x, y in zip(ga, gb, strict=True):
+        assert (x is None and y is None) or torch.allclose(x, y, rtol=1e-5, atol=1e-6 * y.abs().max())
+    if n > 100:
+        assert a["num_hits"].float().mean() > 2
+        # refit keeps the SAH topology and tracks moved splats
+        tr = GaussianTracer(*scene.tensors(), build="sah")
+        with torch.no_grad():
+            scene.means.add_(0.03 * torch.randn_like(scene.means))
+        tr.refit()
+        c = GaussianTracer(*scene.tensors()).trace(o, d, t_min=1e-3)
+        assert torch.equal(tr.trace(o, d, t_min=1e-3)["depth"], c["depth"])
+    with pytest.raises(ValueError, match="build"):
+        GaussianTracer(*scene.tensors(), build="kd")
+
+
 def test_validation():
     scene = random_scene(10, 19)
     with pytest.raises(ValueError, match="quats"):
@@ -280,6 +313,21 @@ def test_refit_and_build_cuda():
         sc = random_scene(n, 26 + n)
         sc.means[:] *= 0.2
         compare(sc, *random_rays(64, 27, spread=0.2), device="cuda")
+
+
+@pytest.mark.cuda
+def test_sah_build_cuda_matches_cpu():
+    scene = random_scene(5000, 50)
+    o, d = surface_rays(scene, 4000, 51)
+    cpu = GaussianTracer(*scene.tensors(), build="sah")
+    gpu = GaussianTracer(*scene.to("cuda").tensors(), build="sah")
+    assert torch.equal(cpu._tree.parents, gpu._tree.parents.cpu())
+    assert torch.equal(cpu._tree.leaf_prim, gpu._tree.leaf_prim.cpu())
+    a = gpu.trace(o.cuda(), d.cuda(), t_min=1e-3)
+    b = GaussianTracer(*scene.to("cuda").tensors()).trace(o.cuda(), d.cuda(), t_min=1e-3)
+    for key in (*KEYS, "num_hits"):
+        if key in a:
+            assert torch.equal(a[key], b[key]), key
 
 
 def test_pinhole_camera_image_cpu():

@@ -12,6 +12,8 @@
 #include <vector>
 
 #include "gstrace.h"
+#include "irgspp/gsbvh.h"
+#include "irgspp/sah_build.h"
 
 namespace irgspp {
 namespace {
@@ -115,6 +117,44 @@ std::tuple<Tensor, Tensor, Tensor, Tensor> gstrace_build(const Tensor& means, co
   } else {
     gstrace_karras_cpu(sorted.data_ptr<int64_t>(), n, nodes.data_ptr<float>(), parents.data_ptr<int32_t>());
   }
+  refit_into(nodes, parents, leaf_prim, boxes, n);
+  return {nodes, parents, leaf_prim, splats};
+}
+
+// gstrace_build with a binned-SAH topology (irgspp/sah_build.h) instead of the Morton one: the splat
+// boxes go to the CPU for the topology, which comes back for the refit on the splats' device. For
+// splats that stay put over many traces (stage 2, relighting): fewer boxes per ray.
+std::tuple<Tensor, Tensor, Tensor, Tensor> gstrace_build_sah(const Tensor& means, const Tensor& quats,
+                                                             const Tensor& scales, const Tensor& opacity) {
+  TORCH_CHECK(means.dim() == 2, "gstrace_build_sah: means must be [N,3], got ", means.sizes());
+  const int64_t n = means.size(0);
+  if (n <= 1) return gstrace_build(means, quats, scales, opacity);  // no split to choose
+  GS_GUARD(means);
+  TORCH_CHECK(n < (int64_t(1) << 31) - 1, "gstrace_build_sah: too many splats (", n, ")");
+  auto [splats, boxes] = prepare(means, quats, scales, opacity);
+  const Tensor hb = boxes.cpu().contiguous();
+  const Tensor centres = ((hb.narrow(1, 0, 3) + hb.narrow(1, 3, 3)) * 0.5).contiguous();
+  const int64_t m = n - 1;
+  const auto iopt = at::TensorOptions().dtype(at::kInt);
+  Tensor perm = at::empty({n}, iopt), children = at::empty({m, 4}, iopt);
+  Tensor parents = at::empty({2 * n - 1}, iopt);  // internal nodes first, then leaves (gsbvh.h)
+  int32_t* pp = parents.data_ptr<int32_t>();
+  sah_build_topology(SahInput{hb.data_ptr<float>(), centres.data_ptr<float>(), n},
+                     SahOutput{perm.data_ptr<int32_t>(), children.data_ptr<int32_t>(), pp + m, pp});
+  // The Gaussian BVH names a leaf child by its primitive (~prim), not its sorted position.
+  Tensor nodes = at::zeros({m, 16}, hb.options());
+  float* np = nodes.data_ptr<float>();
+  const int32_t* cp = children.data_ptr<int32_t>();
+  const int32_t* prm = perm.data_ptr<int32_t>();
+  for (int64_t i = 0; i < m; ++i) {
+    for (int c = 0; c < 2; ++c) {
+      const int32_t ref = cp[4 * i + c];
+      np[GSBVH_NODE_STRIDE * i + 12 + c] = bvh_i2f(ref >= 0 ? ref : ~prm[~ref]);
+    }
+  }
+  nodes = nodes.to(means.device());
+  parents = parents.to(means.device());
+  Tensor leaf_prim = perm.to(means.device());
   refit_into(nodes, parents, leaf_prim, boxes, n);
   return {nodes, parents, leaf_prim, splats};
 }
@@ -312,6 +352,9 @@ std::vector<Tensor> gstrace_backward(const Tensor& nodes, const Tensor& splats, 
 TORCH_LIBRARY_FRAGMENT(irgspp, m) {
   m.def("gstrace_build(Tensor means, Tensor quats, Tensor scales, Tensor opacity) -> (Tensor, Tensor, Tensor, Tensor)");
   m.def(
+      "gstrace_build_sah(Tensor means, Tensor quats, Tensor scales, Tensor opacity) -> "
+      "(Tensor, Tensor, Tensor, Tensor)");
+  m.def(
       "gstrace_refit(Tensor nodes, Tensor parents, Tensor leaf_prim, Tensor means, Tensor quats, Tensor scales, "
       "Tensor opacity) -> (Tensor, Tensor)");
   m.def(
@@ -326,6 +369,7 @@ TORCH_LIBRARY_FRAGMENT(irgspp, m) {
 }
 TORCH_LIBRARY_IMPL(irgspp, CPU, m) {
   m.impl("gstrace_build", &gstrace_build);
+  m.impl("gstrace_build_sah", &gstrace_build_sah);
   m.impl("gstrace_refit", &gstrace_refit);
   m.impl("gstrace_forward", &gstrace_forward);
   m.impl("gstrace_backward", &gstrace_backward);
@@ -333,6 +377,7 @@ TORCH_LIBRARY_IMPL(irgspp, CPU, m) {
 #ifdef IRGSPP_WITH_CUDA
 TORCH_LIBRARY_IMPL(irgspp, CUDA, m) {
   m.impl("gstrace_build", &gstrace_build);
+  m.impl("gstrace_build_sah", &gstrace_build_sah);
   m.impl("gstrace_refit", &gstrace_refit);
   m.impl("gstrace_forward", &gstrace_forward);
   m.impl("gstrace_backward", &gstrace_backward);

@@ -199,7 +199,8 @@ class RelightMesh:
 
     vertices [V,3] float, faces [F,3] int (F ≥ 1); albedo [V,3], roughness [V], metallic [V];
     normals [V,3] (default: area-weighted vertex normals). ``tracer(kind)`` builds (and caches)
-    MeshTracers with vertex_attrs [V,8] = albedo, roughness, metallic, normal.
+    MeshTracers with vertex_attrs [V,8] = albedo, roughness, metallic, normal. bvh_build: the
+    native BVH's build, "lbvh" or "sah" (MeshTracer's ``build``).
     """
 
     def __init__(
@@ -210,8 +211,14 @@ class RelightMesh:
         roughness: Tensor,
         metallic: Tensor,
         normals: Tensor | None = None,
+        bvh_build: str = "lbvh",
     ):
         from ..mesh import vertex_normals
+        from ..tracing.mesh import BUILDS
+
+        if bvh_build not in BUILDS:
+            raise ValueError(f"bvh_build must be one of {BUILDS}, got {bvh_build!r}")
+        self.bvh_build = bvh_build
 
         if not isinstance(vertices, Tensor) or vertices.dim() != 2 or vertices.shape[1] != 3:
             raise ValueError(f"vertices must be a [V,3] tensor, got {_describe(vertices)}")
@@ -304,8 +311,9 @@ class RelightMesh:
         if other is not None and other.backend == backend:
             self._tracers[kind] = other
         else:
+            build = self.bvh_build if backend in ("cuda", "cpu") else "lbvh"
             self._tracers[kind] = MeshTracer(
-                self.vertices, self.faces, backend=backend, vertex_attrs=self.attrs
+                self.vertices, self.faces, backend=backend, vertex_attrs=self.attrs, build=build
             )
         return self._tracers[kind]
 

@@ -42,6 +42,8 @@ __all__ = ["GaussianTracer", "GSTRACE_MAX_K", "GSTRACE_MAX_FEATURES"]
 # so do the per-ray feature accumulators (F <= 16; IRGS++ uses 5: albedo, roughness, metallic).
 GSTRACE_MAX_K = 64
 GSTRACE_MAX_FEATURES = 16
+# Tree builds (GaussianTracer docstring).
+GS_BUILDS = ("lbvh", "sah")
 
 
 @dataclass
@@ -73,6 +75,10 @@ class GaussianTracer:
     (sh_degree+1)², degree inferred from K when None), features [N,F] optional (F <= 16: albedo,
     roughness, metallic, ...). All float32 on one device (CPU or CUDA); tensors may require grad.
 
+    build: "lbvh" (Morton-code tree built on the splats' device, ~1 ms at 300k splats) or "sah"
+    (binned surface-area heuristic on the CPU threads, boxes refitted on the device: fewer boxes
+    per ray, for splats that stay put over many traces). refit() keeps the topology either way.
+
     The tracer keeps references to the parameter tensors. After they change (optimizer step,
     in place or not), call ``refit()`` (same N) or ``rebuild()`` (any N); ``trace`` raises when an
     in-place change was not followed by one of them.
@@ -87,20 +93,25 @@ class GaussianTracer:
         sh: Tensor | None = None,
         features: Tensor | None = None,
         sh_degree: int | None = None,
+        build: str = "lbvh",
     ) -> None:
+        if build not in GS_BUILDS:
+            raise ValueError(f"build must be one of {GS_BUILDS}, got {build!r}")
+        self.build = build
         self._set(means, quats, scales, opacity, sh, features, sh_degree)
         self.rebuild()
 
     @classmethod
     def from_gaussians(
-        cls, g, features: Tensor | None = None, sh_degree: int | None = None
+        cls, g, features: Tensor | None = None, sh_degree: int | None = None, build: str = "lbvh"
     ) -> GaussianTracer:
         """From a container with means, quats, scales, opacities (or opacity) and optionally sh.
 
         ``irgspp.gaussians.Gaussians2D`` works directly (its activated ``scales`` / ``opacities``).
         """
         opacity = g.opacities if hasattr(g, "opacities") else g.opacity
-        return cls(g.means, g.quats, g.scales, opacity, getattr(g, "sh", None), features, sh_degree)
+        sh = getattr(g, "sh", None)
+        return cls(g.means, g.quats, g.scales, opacity, sh, features, sh_degree, build=build)
 
     # ---- parameters and tree ----------------------------------------------------------------
 
@@ -153,8 +164,8 @@ class GaussianTracer:
         return self.means.device
 
     def rebuild(self) -> None:
-        """Build the LBVH from scratch (use after the number of splats changed)."""
-        op = native_op("gstrace_build", self.device)
+        """Build the tree from scratch (use after the number of splats changed)."""
+        op = native_op("gstrace_build_sah" if self.build == "sah" else "gstrace_build", self.device)
         self._tree = _Tree(*op(*self._geom()))
         self._version = self._stamp()
 
