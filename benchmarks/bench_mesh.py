@@ -2,7 +2,8 @@
 
 Meshes are closed bumpy tori (tests/_mesh_factories.torus_grid) of 100k, 1M and 5M triangles.
 Each size also runs the binned-SAH build (``build="sah"``: topology on the CPU, boxes on the
-device) on the same rays; its last row carries both trees' SAH costs.
+device) on the same rays; its last row carries both trees' SAH costs. Rows ``*-w4`` trace the
+four-wide collapse of either tree (``width=4``).
 Rays: coherent primary rays of a pinhole camera (1024² on the GPU) and incoherent secondary rays
 (4M, cosine-distributed over the hemisphere at primary hit points, shuffled). Embree (16 threads
 or all cores) traces a subset of the same rays (512² primary, 500k secondary) in the same run.
@@ -72,7 +73,7 @@ def trace_rows(label, tracer, o, d, dev, native: bool, repeat: int):
     inf = torch.full((1,), math.inf, device=dev)
     zero = torch.zeros(1, device=dev)
     if native:
-        nodes, tris = tracer.bvh_arrays()
+        nodes, tris = tracer.query_arrays()
         isect, occl = native_op("meshbvh_intersect", dev), native_op("meshbvh_occluded", dev)
         fns = {
             "closest": lambda: isect(nodes, tris, o, d, zero, inf),
@@ -161,6 +162,13 @@ def main() -> None:
         rows[-1]["sah_cost"] = ts.sah_cost()
         rows[-1]["lbvh_sah_cost"] = tr.sah_cost()
         del ts
+        # Four-wide traversal (width=4, irgspp/bvh4.h) of both trees, same rays.
+        for b in ("lbvh", "sah"):
+            t4 = MeshTracer(vd, fd, backend=native, build=b, width=4)
+            lab = dict(tris=F, backend=f"{native}-{b}-w4")
+            rows += trace_rows(dict(lab, rays="primary"), t4, o, d, dev, True, repeat)
+            rows += trace_rows(dict(lab, rays="secondary"), t4, so, sd, dev, True, repeat)
+            del t4
         if F == sweep_size and not quick:
             for leaf in (1, 2, 8):
                 tl = MeshTracer(vd, fd, backend=native, max_leaf=leaf)

@@ -267,10 +267,50 @@ def test_sah_depth_bound_falls_back_to_median_splits():
         native_op("meshbvh_sah_topology", torch.device("cpu"))(v, f.int(), max_depth=8)
 
 
+@needs_native
+@pytest.mark.parametrize("build", ["lbvh", "sah"])
+@pytest.mark.parametrize("max_leaf", [1, 4])
+def test_four_wide_traversal_matches_binary(build, max_leaf):
+    """The four-wide collapse tests the binary tree's own boxes and triangles: identical t, and
+    identical faces / occlusion here (no two triangles hit at exactly equal t); also after refit
+    and for a one-triangle mesh."""
+    v, f = random_soup(3000, 11)
+    o, d = random_rays(6000, 12)
+    two = MeshTracer(v, f, backend="cpu", build=build, max_leaf=max_leaf)
+    four = MeshTracer(v, f, backend="cpu", build=build, max_leaf=max_leaf, width=4)
+    assert four._query_nodes.shape[1] == 32 and four._query_nodes.shape[0] < two._nodes.shape[0]
+    assert torch.equal(four.bvh_arrays()[0], two.bvh_arrays()[0])  # fused kernels keep the binary tree
+    a, b = two.intersect(o, d), four.intersect(o, d)
+    assert torch.equal(a.t, b.t) and torch.equal(a.face, b.face) and torch.equal(a.bary, b.bary)
+    assert torch.equal(two.occluded(o, d), four.occluded(o, d))
+    ref_t, ref_f, _ = intersect_reference(v.double(), f, o.double(), d.double())
+    _compare(b.t, b.face, ref_t, ref_f, "four-wide")
+    moved = v * 1.1 + 0.02
+    two.refit(moved)
+    four.refit(moved)
+    assert torch.equal(two.intersect(o, d).face, four.intersect(o, d).face)
+    one = MeshTracer(v, f[:1], backend="cpu", width=4)
+    ref_t, ref_f, _ = intersect_reference(v.double(), f[:1], o.double(), d.double())
+    assert torch.equal(one.intersect(o, d).face, ref_f)
+
+
+@needs_native
+def test_four_wide_watertight():
+    v, f = _icosphere(3)
+    edges = torch.cat([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    targets = torch.cat([v, 0.5 * (v[edges[:, 0]] + v[edges[:, 1]])])
+    tr = MeshTracer(v, f, backend="cpu", width=4, build="sah")
+    o = torch.zeros_like(targets)
+    assert int((tr.intersect(o, targets).face < 0).sum()) == 0, "leak through an edge / vertex"
+    assert bool(tr.occluded(o, targets).all())
+
+
 def test_bad_build_raises():
     v, f = random_soup(10, 0)
     with pytest.raises(ValueError, match="build"):
         MeshTracer(v, f, backend="torch", build="sbvh")
+    with pytest.raises(ValueError, match="width"):
+        MeshTracer(v, f, backend="torch", width=8)
 
 
 @needs_native
@@ -353,11 +393,12 @@ def test_cuda_matches_cpu_embree_reference(seed, max_leaf):
 
 
 @pytest.mark.cuda
-def test_cuda_sah_build_matches_cpu():
+@pytest.mark.parametrize("width", [2, 4])
+def test_cuda_sah_build_matches_cpu(width):
     v, f = random_soup(20_000, 7)
     o, d = random_rays(50_000, 8)
-    cpu = MeshTracer(v, f, backend="cpu", build="sah")
-    gpu = MeshTracer(v.cuda(), f.cuda(), backend="cuda", build="sah")
+    cpu = MeshTracer(v, f, backend="cpu", build="sah", width=width)
+    gpu = MeshTracer(v.cuda(), f.cuda(), backend="cuda", build="sah", width=width)
     for a, b, name in zip(cpu.bvh_arrays(), gpu.bvh_arrays(), ("nodes", "tris"), strict=True):
         assert torch.equal(a, b.cpu()), f"SAH {name} differ between the CPU and CUDA refit"
     hc, hg = cpu.intersect(o, d), gpu.intersect(o.cuda(), d.cuda())

@@ -1,6 +1,7 @@
 // CPU kernels of the mesh BVH: the same per-element functions as the CUDA path (irgspp/bvh.h),
 // looped with OpenMP; the bottom-up pass runs its leaves sequentially (same arrival rule).
 #include "irgspp/bvh.h"
+#include "irgspp/bvh4.h"
 #include "meshbvh.h"
 
 namespace irgspp {
@@ -36,15 +37,26 @@ void meshbvh_refit_cpu(const float* verts, const int32_t* faces, const int32_t* 
 }
 
 namespace {
-template <typename Fn>
-void for_each_ray(const float* nodes, const float* tris, int32_t num_nodes, int32_t num_prims, const float* origins,
-                  const float* dirs, const float* tmin, int64_t tmin_stride, const float* tmax, int64_t tmax_stride,
-                  int64_t R, Fn fn) {
-  const MeshBvhView bvh{reinterpret_cast<const BvhF4*>(nodes), reinterpret_cast<const BvhF4*>(tris), num_nodes,
-                        num_prims};
+template <typename View, typename Fn>
+void rays_loop(const View& bvh, const float* origins, const float* dirs, const float* tmin, int64_t tmin_stride,
+               const float* tmax, int64_t tmax_stride, int64_t R, Fn fn) {
 #pragma omp parallel for schedule(dynamic, 256)
   for (int64_t r = 0; r < R; ++r) {
     fn(bvh, r, load3(origins + 3 * r), load3(dirs + 3 * r), tmin[r * tmin_stride], tmax[r * tmax_stride]);
+  }
+}
+
+// fn(view, r, o, d, tmin, tmax) for every ray, with the binary (width 2) or four-wide view.
+template <typename Fn>
+void for_each_ray(const float* nodes, const float* tris, int32_t num_nodes, int32_t num_prims, const float* origins,
+                  const float* dirs, const float* tmin, int64_t tmin_stride, const float* tmax, int64_t tmax_stride,
+                  int64_t R, int width, Fn fn) {
+  const auto* n4 = reinterpret_cast<const BvhF4*>(nodes);
+  const auto* t4 = reinterpret_cast<const BvhF4*>(tris);
+  if (width == 4) {
+    rays_loop(MeshBvh4View{n4, t4, num_nodes, num_prims}, origins, dirs, tmin, tmin_stride, tmax, tmax_stride, R, fn);
+  } else {
+    rays_loop(MeshBvhView{n4, t4, num_nodes, num_prims}, origins, dirs, tmin, tmin_stride, tmax, tmax_stride, R, fn);
   }
 }
 }  // namespace
@@ -52,9 +64,9 @@ void for_each_ray(const float* nodes, const float* tris, int32_t num_nodes, int3
 void meshbvh_intersect_cpu(const float* nodes, const float* tris, int32_t num_nodes, int32_t num_prims,
                            const float* origins, const float* dirs, const float* tmin, int64_t tmin_stride,
                            const float* tmax, int64_t tmax_stride, int64_t R, float* t_out, int64_t* face_out,
-                           float* bary_out) {
-  for_each_ray(nodes, tris, num_nodes, num_prims, origins, dirs, tmin, tmin_stride, tmax, tmax_stride, R,
-               [&](const MeshBvhView& bvh, int64_t r, Vec3 o, Vec3 d, float t0, float t1) {
+                           float* bary_out, int width) {
+  for_each_ray(nodes, tris, num_nodes, num_prims, origins, dirs, tmin, tmin_stride, tmax, tmax_stride, R, width,
+               [&](const auto& bvh, int64_t r, Vec3 o, Vec3 d, float t0, float t1) {
                  MeshHit h;
                  closest_hit(bvh, o, d, t0, t1, &h);
                  t_out[r] = h.t;
@@ -66,9 +78,9 @@ void meshbvh_intersect_cpu(const float* nodes, const float* tris, int32_t num_no
 
 void meshbvh_occluded_cpu(const float* nodes, const float* tris, int32_t num_nodes, int32_t num_prims,
                           const float* origins, const float* dirs, const float* tmin, int64_t tmin_stride,
-                          const float* tmax, int64_t tmax_stride, int64_t R, bool* out) {
-  for_each_ray(nodes, tris, num_nodes, num_prims, origins, dirs, tmin, tmin_stride, tmax, tmax_stride, R,
-               [&](const MeshBvhView& bvh, int64_t r, Vec3 o, Vec3 d, float t0, float t1) {
+                          const float* tmax, int64_t tmax_stride, int64_t R, bool* out, int width) {
+  for_each_ray(nodes, tris, num_nodes, num_prims, origins, dirs, tmin, tmin_stride, tmax, tmax_stride, R, width,
+               [&](const auto& bvh, int64_t r, Vec3 o, Vec3 d, float t0, float t1) {
                  out[r] = any_hit(bvh, o, d, t0, t1);
                });
 }

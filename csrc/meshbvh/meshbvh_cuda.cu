@@ -3,6 +3,7 @@
 #include <cuda_runtime.h>
 
 #include "irgspp/bvh.h"
+#include "irgspp/bvh4.h"
 #include "meshbvh.h"
 
 namespace irgspp {
@@ -53,9 +54,9 @@ __global__ void bottom_up_kernel(const int32_t* __restrict__ children, const int
   meshbvh_bottom_up(children, parents, n, max_leaf, tris, boxes, flags, nodes, k);
 }
 
-template <bool kAnyHit>
+template <bool kAnyHit, class View>
 __global__ void __launch_bounds__(kTraceBlock)
-    trace_kernel(MeshBvhView bvh, const float* __restrict__ origins, const float* __restrict__ dirs,
+    trace_kernel(View bvh, const float* __restrict__ origins, const float* __restrict__ dirs,
                  const float* __restrict__ tmin, int64_t tmin_stride, const float* __restrict__ tmax,
                  int64_t tmax_stride, int64_t R, float* __restrict__ t_out, int64_t* __restrict__ face_out,
                  float* __restrict__ bary_out, bool* __restrict__ occluded_out) {
@@ -66,7 +67,12 @@ __global__ void __launch_bounds__(kTraceBlock)
   const float t0 = __ldg(tmin + r * tmin_stride);
   const float t1 = __ldg(tmax + r * tmax_stride);
   MeshHit h;
-  const bool found = meshbvh_traverse<kAnyHit>(bvh, o, d, t0, t1, &h);
+  bool found;
+  if constexpr (kAnyHit) {
+    found = any_hit(bvh, o, d, t0, t1);
+  } else {
+    found = closest_hit(bvh, o, d, t0, t1, &h);
+  }
   if (kAnyHit) {
     occluded_out[r] = found;
   } else {
@@ -107,22 +113,41 @@ void meshbvh_refit_cuda(const float* verts, const int32_t* faces, const int32_t*
 void meshbvh_intersect_cuda(const float* nodes, const float* tris, int32_t num_nodes, int32_t num_prims,
                             const float* origins, const float* dirs, const float* tmin, int64_t tmin_stride,
                             const float* tmax, int64_t tmax_stride, int64_t R, float* t_out, int64_t* face_out,
-                            float* bary_out, void* stream) {
+                            float* bary_out, void* stream, int width) {
   if (R <= 0) return;
-  const MeshBvhView bvh{reinterpret_cast<const BvhF4*>(nodes), reinterpret_cast<const BvhF4*>(tris), num_nodes,
-                        num_prims};
-  trace_kernel<false><<<grid_for(R, kTraceBlock), kTraceBlock, 0, static_cast<cudaStream_t>(stream)>>>(
-      bvh, origins, dirs, tmin, tmin_stride, tmax, tmax_stride, R, t_out, face_out, bary_out, nullptr);
+  const auto* n4 = reinterpret_cast<const BvhF4*>(nodes);
+  const auto* t4 = reinterpret_cast<const BvhF4*>(tris);
+  const auto s = static_cast<cudaStream_t>(stream);
+  if (width == 4) {
+    trace_kernel<false><<<grid_for(R, kTraceBlock), kTraceBlock, 0, s>>>(MeshBvh4View{n4, t4, num_nodes, num_prims},
+                                                                         origins, dirs, tmin, tmin_stride, tmax,
+                                                                         tmax_stride, R, t_out, face_out, bary_out,
+                                                                         nullptr);
+  } else {
+    trace_kernel<false><<<grid_for(R, kTraceBlock), kTraceBlock, 0, s>>>(MeshBvhView{n4, t4, num_nodes, num_prims},
+                                                                         origins, dirs, tmin, tmin_stride, tmax,
+                                                                         tmax_stride, R, t_out, face_out, bary_out,
+                                                                         nullptr);
+  }
 }
 
 void meshbvh_occluded_cuda(const float* nodes, const float* tris, int32_t num_nodes, int32_t num_prims,
                            const float* origins, const float* dirs, const float* tmin, int64_t tmin_stride,
-                           const float* tmax, int64_t tmax_stride, int64_t R, bool* out, void* stream) {
+                           const float* tmax, int64_t tmax_stride, int64_t R, bool* out, void* stream,
+                           int width) {
   if (R <= 0) return;
-  const MeshBvhView bvh{reinterpret_cast<const BvhF4*>(nodes), reinterpret_cast<const BvhF4*>(tris), num_nodes,
-                        num_prims};
-  trace_kernel<true><<<grid_for(R, kTraceBlock), kTraceBlock, 0, static_cast<cudaStream_t>(stream)>>>(
-      bvh, origins, dirs, tmin, tmin_stride, tmax, tmax_stride, R, nullptr, nullptr, nullptr, out);
+  const auto* n4 = reinterpret_cast<const BvhF4*>(nodes);
+  const auto* t4 = reinterpret_cast<const BvhF4*>(tris);
+  const auto s = static_cast<cudaStream_t>(stream);
+  if (width == 4) {
+    trace_kernel<true><<<grid_for(R, kTraceBlock), kTraceBlock, 0, s>>>(MeshBvh4View{n4, t4, num_nodes, num_prims},
+                                                                        origins, dirs, tmin, tmin_stride, tmax,
+                                                                        tmax_stride, R, nullptr, nullptr, nullptr, out);
+  } else {
+    trace_kernel<true><<<grid_for(R, kTraceBlock), kTraceBlock, 0, s>>>(MeshBvhView{n4, t4, num_nodes, num_prims},
+                                                                        origins, dirs, tmin, tmin_stride, tmax,
+                                                                        tmax_stride, R, nullptr, nullptr, nullptr, out);
+  }
 }
 
 }  // namespace irgspp

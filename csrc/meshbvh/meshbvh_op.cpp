@@ -5,6 +5,9 @@
 // meshbvh_sah_topology(vertices, faces, max_depth=62) -> (order, parents, children), CPU only: a binned-SAH
 //     topology (irgspp/sah_build.h) in the form meshbvh_build's LBVH step produces; meshbvh_refit
 //     on any device then fills the nodes (a higher-quality tree for meshes that do not move).
+// meshbvh_collapse4(nodes [m,16] i32) -> nodes4 [m4,32] i32, CPU only: the four-wide tree of
+//     irgspp/bvh4.h over the same triangles.
+// meshbvh_intersect / meshbvh_occluded take binary nodes [m,16] or four-wide nodes4 [m4,32].
 // meshbvh_refit(vertices, faces, order, parents, children, max_leaf) -> (nodes, tris)
 // meshbvh_intersect(nodes, tris, origins [R,3], dirs [R,3], tmin [R]|[1], tmax [R]|[1])
 //     -> (t [R] f32, face [R] i64, bary [R,2] f32)
@@ -22,8 +25,10 @@
 #include <algorithm>
 #include <cmath>
 #include <tuple>
+#include <vector>
 
 #include "irgspp/bvh.h"
+#include "irgspp/bvh4.h"
 #include "irgspp/sah_build.h"
 #include "meshbvh.h"
 
@@ -46,8 +51,9 @@ void check_mesh(const Tensor& verts, const Tensor& faces, int64_t max_leaf, cons
 
 void check_rays(const Tensor& nodes, const Tensor& tris, const Tensor& o, const Tensor& d, const Tensor& tmin,
                 const Tensor& tmax, const char* fn) {
-  TORCH_CHECK(nodes.dim() == 2 && nodes.size(1) == 16 && nodes.scalar_type() == at::kInt, fn,
-              ": nodes must be int32 [M,16], got ", nodes.sizes(), " ", nodes.scalar_type());
+  TORCH_CHECK(nodes.dim() == 2 && (nodes.size(1) == 16 || nodes.size(1) == 32) && nodes.scalar_type() == at::kInt,
+              fn, ": nodes must be int32 [M,16] (binary) or [M,32] (four-wide), got ", nodes.sizes(), " ",
+              nodes.scalar_type());
   TORCH_CHECK(tris.dim() == 2 && tris.size(1) == 12 && tris.scalar_type() == at::kInt, fn,
               ": tris must be int32 [F,12], got ", tris.sizes(), " ", tris.scalar_type());
   TORCH_CHECK(nodes.is_contiguous() && tris.is_contiguous(), fn, ": nodes and tris must be contiguous");
@@ -188,6 +194,75 @@ std::tuple<Tensor, Tensor, Tensor> sah_topology_cpu(const Tensor& verts_in, cons
   return {order, parents, children};
 }
 
+struct Entry4 {
+  float lo[3], hi[3];
+  int32_t ref, count;
+  double half_area() const {
+    const double dx = hi[0] - lo[0], dy = hi[1] - lo[1], dz = hi[2] - lo[2];
+    return dx * dy + dy * dz + dz * dx;
+  }
+};
+
+// Child c (0 left, 1 right) of binary node b, in the layout of bvh.h.
+Entry4 binary_child(const float* nf, const int32_t* ni, int64_t b, int c) {
+  const float* q = nf + 16 * b;
+  Entry4 e;
+  e.lo[0] = q[4 * c], e.hi[0] = q[4 * c + 1], e.lo[1] = q[4 * c + 2], e.hi[1] = q[4 * c + 3];
+  e.lo[2] = q[8 + 2 * c], e.hi[2] = q[9 + 2 * c];
+  e.ref = ni[16 * b + 12 + c];
+  e.count = ni[16 * b + 14 + c];
+  return e;
+}
+
+// Writes the four-wide node for binary node b at the next free id (preorder); returns that id.
+int32_t collapse4_node(const float* nf, const int32_t* ni, int64_t b, std::vector<int32_t>& out, int32_t& next) {
+  Entry4 list[4] = {binary_child(nf, ni, b, 0), binary_child(nf, ni, b, 1)};
+  int size = 2;
+  while (size < 4) {
+    int best = -1;
+    double area = -1.0;
+    for (int c = 0; c < size; ++c) {
+      if (list[c].count == 0 && list[c].half_area() > area) best = c, area = list[c].half_area();
+    }
+    if (best < 0) break;
+    const int64_t child = list[best].ref;
+    list[best] = binary_child(nf, ni, child, 0);
+    list[size++] = binary_child(nf, ni, child, 1);
+  }
+  const int32_t id = next++;
+  for (int c = 0; c < size; ++c) {
+    if (list[c].count == 0) list[c].ref = collapse4_node(nf, ni, list[c].ref, out, next);
+  }
+  int32_t* q = out.data() + 32 * static_cast<int64_t>(id);
+  for (int c = 0; c < 4; ++c) {
+    const bool used = c < size;
+    for (int a = 0; a < 3; ++a) {
+      q[8 * a + c] = bvh_f2i(used ? list[c].lo[a] : 0.0f);
+      q[8 * a + 4 + c] = bvh_f2i(used ? list[c].hi[a] : 0.0f);
+    }
+    q[24 + c] = used ? list[c].ref : 0;
+    q[28 + c] = used ? list[c].count : MESHBVH4_EMPTY;
+  }
+  return id;
+}
+
+Tensor collapse4_cpu(const Tensor& nodes_in) {
+  TORCH_CHECK(nodes_in.dim() == 2 && nodes_in.size(1) == 16 && nodes_in.scalar_type() == at::kInt,
+              "meshbvh_collapse4: nodes must be int32 [M,16] (binary), got ", nodes_in.sizes(), " ",
+              nodes_in.scalar_type());
+  TORCH_CHECK(nodes_in.device().is_cpu(), "meshbvh_collapse4: runs on the CPU, got ", nodes_in.device());
+  TORCH_CHECK(nodes_in.size(0) >= 1, "meshbvh_collapse4: empty tree");
+  const Tensor nodes = nodes_in.contiguous();
+  const int32_t* ni = nodes.data_ptr<int32_t>();
+  const auto* nf = reinterpret_cast<const float*>(ni);
+  std::vector<int32_t> out(32 * static_cast<size_t>(nodes.size(0)));
+  int32_t next = 0;
+  collapse4_node(nf, ni, 0, out, next);
+  Tensor res = at::empty({next, 32}, nodes.options());
+  std::copy(out.begin(), out.begin() + 32 * static_cast<int64_t>(next), res.data_ptr<int32_t>());
+  return res;
+}
+
 template <bool kCuda>
 std::tuple<Tensor, Tensor> refit_impl(const Tensor& verts_in, const Tensor& faces_in, const Tensor& order_in,
                                       const Tensor& parents_in, const Tensor& children_in, int64_t max_leaf) {
@@ -238,16 +313,17 @@ std::tuple<Tensor, Tensor, Tensor> intersect_impl(const Tensor& nodes, const Ten
   const auto* np = reinterpret_cast<const float*>(nodes.data_ptr<int32_t>());
   const auto* tp = reinterpret_cast<const float*>(tris.data_ptr<int32_t>());
   const auto nn = static_cast<int32_t>(nodes.size(0)), nt = static_cast<int32_t>(tris.size(0));
+  const int width = nodes.size(1) == 32 ? 4 : 2;
   if (kCuda) {
 #ifdef IRGSPP_WITH_CUDA
     meshbvh_intersect_cuda(np, tp, nn, nt, o.data_ptr<float>(), d.data_ptr<float>(), tmin.data_ptr<float>(), s0,
                            tmax.data_ptr<float>(), s1, R, t.data_ptr<float>(), face.data_ptr<int64_t>(),
-                           bary.data_ptr<float>(), c10::cuda::getCurrentCUDAStream().stream());
+                           bary.data_ptr<float>(), c10::cuda::getCurrentCUDAStream().stream(), width);
 #endif
   } else {
     meshbvh_intersect_cpu(np, tp, nn, nt, o.data_ptr<float>(), d.data_ptr<float>(), tmin.data_ptr<float>(), s0,
                           tmax.data_ptr<float>(), s1, R, t.data_ptr<float>(), face.data_ptr<int64_t>(),
-                          bary.data_ptr<float>());
+                          bary.data_ptr<float>(), width);
   }
   return {t, face, bary};
 }
@@ -263,15 +339,16 @@ Tensor occluded_impl(const Tensor& nodes, const Tensor& tris, const Tensor& o_in
   const auto* np = reinterpret_cast<const float*>(nodes.data_ptr<int32_t>());
   const auto* tp = reinterpret_cast<const float*>(tris.data_ptr<int32_t>());
   const auto nn = static_cast<int32_t>(nodes.size(0)), nt = static_cast<int32_t>(tris.size(0));
+  const int width = nodes.size(1) == 32 ? 4 : 2;
   if (kCuda) {
 #ifdef IRGSPP_WITH_CUDA
     meshbvh_occluded_cuda(np, tp, nn, nt, o.data_ptr<float>(), d.data_ptr<float>(), tmin.data_ptr<float>(), s0,
                           tmax.data_ptr<float>(), s1, R, out.data_ptr<bool>(),
-                          c10::cuda::getCurrentCUDAStream().stream());
+                          c10::cuda::getCurrentCUDAStream().stream(), width);
 #endif
   } else {
     meshbvh_occluded_cpu(np, tp, nn, nt, o.data_ptr<float>(), d.data_ptr<float>(), tmin.data_ptr<float>(), s0,
-                         tmax.data_ptr<float>(), s1, R, out.data_ptr<bool>());
+                         tmax.data_ptr<float>(), s1, R, out.data_ptr<bool>(), width);
   }
   return out;
 }
@@ -302,6 +379,7 @@ Tensor occluded_cuda(const Tensor& n, const Tensor& t, const Tensor& o, const Te
 
 TORCH_LIBRARY_FRAGMENT(irgspp, m) {
   m.def("meshbvh_build(Tensor vertices, Tensor faces, int max_leaf) -> (Tensor, Tensor, Tensor, Tensor, Tensor)");
+  m.def("meshbvh_collapse4(Tensor nodes) -> Tensor");
   m.def("meshbvh_sah_topology(Tensor vertices, Tensor faces, int max_depth=62) -> (Tensor, Tensor, Tensor)");
   m.def(
       "meshbvh_refit(Tensor vertices, Tensor faces, Tensor order, Tensor parents, Tensor children, int max_leaf) -> "
@@ -314,6 +392,7 @@ TORCH_LIBRARY_FRAGMENT(irgspp, m) {
 TORCH_LIBRARY_IMPL(irgspp, CPU, m) {
   m.impl("meshbvh_build", &build_impl<false>);
   m.impl("meshbvh_sah_topology", &sah_topology_cpu);
+  m.impl("meshbvh_collapse4", &collapse4_cpu);
   m.impl("meshbvh_refit", &refit_impl<false>);
   m.impl("meshbvh_intersect", &intersect_impl<false>);
   m.impl("meshbvh_occluded", &occluded_impl<false>);

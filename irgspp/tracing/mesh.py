@@ -39,6 +39,8 @@ BACKENDS = ("auto", "cuda", "cpu", "embree", "torch")
 # 1M triangles on an H100/H200) or "sah" (binned surface-area heuristic on the CPU threads: a tree
 # that costs fewer node and triangle tests per ray, for meshes traced many times).
 BUILDS = ("lbvh", "sah")
+# Traversal widths of the native backends (MeshTracer docstring).
+WIDTHS = (2, 4)
 # Relative costs of one node visit (two slab tests) and one ray-triangle test in sah_cost().
 SAH_COST_NODE = 1.0
 SAH_COST_TRIANGLE = 1.0
@@ -228,6 +230,9 @@ class MeshTracer:
     num_threads: Embree worker threads (default: all cores).
     build: "lbvh" | "sah", how the native backends build their tree (BUILDS above); refit keeps
         the topology either way.
+    width: 2 | 4, the native backends' traversal: the binary tree, or that tree collapsed to
+        four children per node (irgspp/bvh4.h, built on the CPU from the binary nodes; same hits).
+        ``bvh_arrays()`` (the fused kernels' input) is the binary tree either way.
     """
 
     def __init__(
@@ -239,6 +244,7 @@ class MeshTracer:
         max_leaf: int = DEFAULT_MAX_LEAF,
         num_threads: int | None = None,
         build: str = "lbvh",
+        width: int = 2,
     ) -> None:
         vertices, faces = _check_mesh(vertices, faces)
         if backend not in BACKENDS:
@@ -247,6 +253,8 @@ class MeshTracer:
             raise ValueError(f"max_leaf must be an int in [1, 8], got {max_leaf!r}")
         if build not in BUILDS:
             raise ValueError(f"build must be one of {BUILDS}, got {build!r}")
+        if width not in WIDTHS or isinstance(width, bool):
+            raise ValueError(f"width must be one of {WIDTHS}, got {width!r}")
         self.device = vertices.device
         on_cpu = self.device.type == "cpu"
         if backend == "auto":
@@ -268,6 +276,7 @@ class MeshTracer:
             raise RuntimeError("backend 'embree' needs the embreex package: pip install embreex")
         self.backend = backend
         self.build = build
+        self.width = width
         self.max_leaf = max_leaf
         self.num_threads = num_threads or os.cpu_count() or 1
         self.faces = faces.to(torch.int64)
@@ -294,8 +303,17 @@ class MeshTracer:
                 nodes, tris, order, parents, children = op(v32, self._faces32, self.max_leaf)
                 self._nodes, self._tris = nodes, tris
             self._topology = (order, parents, children)
+            self._collapse()
         elif self.backend == "embree":
             self._build_embree(vertices)
+
+    def _collapse(self) -> None:
+        """The nodes the queries traverse: the binary tree, or its four-wide collapse."""
+        if self.width == 4:
+            op = native_op("meshbvh_collapse4", torch.device("cpu"))
+            self._query_nodes = op(self._nodes.cpu()).to(self.device)
+        else:
+            self._query_nodes = self._nodes
 
     def _build_embree(self, vertices: Tensor) -> None:
         from embreex import rtcore_scene
@@ -330,6 +348,7 @@ class MeshTracer:
             order, parents, children = self._topology
             v32 = vertices.to(torch.float32).contiguous()
             self._nodes, self._tris = op(v32, self._faces32, order, parents, children, self.max_leaf)
+            self._collapse()
             self.vertices = vertices
         else:
             self._build(vertices)
@@ -360,6 +379,13 @@ class MeshTracer:
                 f"bvh_arrays: backend {self.backend!r} has no native BVH (use 'cuda' or 'cpu')"
             )
         return self._nodes, self._tris
+
+    def query_arrays(self) -> tuple[Tensor, Tensor]:
+        """(nodes, tris) that ``intersect`` / ``occluded`` traverse: nodes [M,16] (width 2) or
+        [M4,32] (width 4, irgspp/bvh4.h), both accepted by the ``meshbvh_intersect`` /
+        ``meshbvh_occluded`` ops. Only for the "cuda" and "cpu" backends."""
+        self.bvh_arrays()  # raises for other backends
+        return self._query_nodes, self._tris
 
     def sah_cost(self) -> float:
         """Surface-area cost of the native tree: the expected number of node visits
@@ -400,7 +426,7 @@ class MeshTracer:
             bary = torch.empty(0, 2, dtype=torch.float32, device=self.device)
         elif self.backend in ("cuda", "cpu"):
             op = native_op("meshbvh_intersect", self.device)
-            t, face, bary = op(self._nodes, self._tris, _f32(origins), _f32(dirs), tmin, tmax)
+            t, face, bary = op(self._query_nodes, self._tris, _f32(origins), _f32(dirs), tmin, tmax)
         elif self.backend == "embree":
             t, face, bary = self._embree_intersect(origins, dirs, tmin, tmax)
         else:
@@ -415,7 +441,7 @@ class MeshTracer:
             return torch.empty(0, dtype=torch.bool, device=self.device)
         if self.backend in ("cuda", "cpu"):
             op = native_op("meshbvh_occluded", self.device)
-            return op(self._nodes, self._tris, _f32(origins), _f32(dirs), tmin, tmax)
+            return op(self._query_nodes, self._tris, _f32(origins), _f32(dirs), tmin, tmax)
         if self.backend == "embree":
             return self._embree_run(origins, dirs, tmin, tmax, occluded=True)
         return occluded_reference(self.vertices, self.faces, origins, dirs, tmin, tmax)
