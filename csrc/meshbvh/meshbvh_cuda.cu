@@ -110,44 +110,44 @@ void meshbvh_refit_cuda(const float* verts, const int32_t* faces, const int32_t*
                                                                      flags, reinterpret_cast<BvhF4*>(nodes));
 }
 
+namespace {
+// One launch of trace_kernel over the binary (width 2) or four-wide (width 4) nodes.
+template <bool kAnyHit>
+void launch_trace(const float* nodes, const float* tris, int32_t num_nodes, int32_t num_prims,
+                  const float* origins, const float* dirs, const float* tmin, int64_t tmin_stride,
+                  const float* tmax, int64_t tmax_stride, int64_t R, float* t_out, int64_t* face_out,
+                  float* bary_out, bool* occluded_out, void* stream, int width) {
+  if (R <= 0) return;
+  const auto* n4 = reinterpret_cast<const BvhF4*>(nodes);
+  const auto* t4 = reinterpret_cast<const BvhF4*>(tris);
+  const dim3 grid(grid_for(R, kTraceBlock));
+  const auto s = static_cast<cudaStream_t>(stream);
+  if (width == 4) {
+    trace_kernel<kAnyHit><<<grid, kTraceBlock, 0, s>>>(MeshBvh4View{n4, t4, num_nodes, num_prims}, origins, dirs,
+                                                       tmin, tmin_stride, tmax, tmax_stride, R, t_out, face_out,
+                                                       bary_out, occluded_out);
+  } else {
+    trace_kernel<kAnyHit><<<grid, kTraceBlock, 0, s>>>(MeshBvhView{n4, t4, num_nodes, num_prims}, origins, dirs,
+                                                       tmin, tmin_stride, tmax, tmax_stride, R, t_out, face_out,
+                                                       bary_out, occluded_out);
+  }
+}
+}  // namespace
+
 void meshbvh_intersect_cuda(const float* nodes, const float* tris, int32_t num_nodes, int32_t num_prims,
                             const float* origins, const float* dirs, const float* tmin, int64_t tmin_stride,
                             const float* tmax, int64_t tmax_stride, int64_t R, float* t_out, int64_t* face_out,
                             float* bary_out, void* stream, int width) {
-  if (R <= 0) return;
-  const auto* n4 = reinterpret_cast<const BvhF4*>(nodes);
-  const auto* t4 = reinterpret_cast<const BvhF4*>(tris);
-  const auto s = static_cast<cudaStream_t>(stream);
-  if (width == 4) {
-    trace_kernel<false><<<grid_for(R, kTraceBlock), kTraceBlock, 0, s>>>(MeshBvh4View{n4, t4, num_nodes, num_prims},
-                                                                         origins, dirs, tmin, tmin_stride, tmax,
-                                                                         tmax_stride, R, t_out, face_out, bary_out,
-                                                                         nullptr);
-  } else {
-    trace_kernel<false><<<grid_for(R, kTraceBlock), kTraceBlock, 0, s>>>(MeshBvhView{n4, t4, num_nodes, num_prims},
-                                                                         origins, dirs, tmin, tmin_stride, tmax,
-                                                                         tmax_stride, R, t_out, face_out, bary_out,
-                                                                         nullptr);
-  }
+  launch_trace<false>(nodes, tris, num_nodes, num_prims, origins, dirs, tmin, tmin_stride, tmax, tmax_stride, R,
+                      t_out, face_out, bary_out, nullptr, stream, width);
 }
 
 void meshbvh_occluded_cuda(const float* nodes, const float* tris, int32_t num_nodes, int32_t num_prims,
                            const float* origins, const float* dirs, const float* tmin, int64_t tmin_stride,
                            const float* tmax, int64_t tmax_stride, int64_t R, bool* out, void* stream,
                            int width) {
-  if (R <= 0) return;
-  const auto* n4 = reinterpret_cast<const BvhF4*>(nodes);
-  const auto* t4 = reinterpret_cast<const BvhF4*>(tris);
-  const auto s = static_cast<cudaStream_t>(stream);
-  if (width == 4) {
-    trace_kernel<true><<<grid_for(R, kTraceBlock), kTraceBlock, 0, s>>>(MeshBvh4View{n4, t4, num_nodes, num_prims},
-                                                                        origins, dirs, tmin, tmin_stride, tmax,
-                                                                        tmax_stride, R, nullptr, nullptr, nullptr, out);
-  } else {
-    trace_kernel<true><<<grid_for(R, kTraceBlock), kTraceBlock, 0, s>>>(MeshBvhView{n4, t4, num_nodes, num_prims},
-                                                                        origins, dirs, tmin, tmin_stride, tmax,
-                                                                        tmax_stride, R, nullptr, nullptr, nullptr, out);
-  }
+  launch_trace<true>(nodes, tris, num_nodes, num_prims, origins, dirs, tmin, tmin_stride, tmax, tmax_stride, R,
+                     nullptr, nullptr, nullptr, out, stream, width);
 }
 
 }  // namespace irgspp

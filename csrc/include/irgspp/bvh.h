@@ -237,18 +237,52 @@ IRGS_HD float bvh_slab(float lox, float hix, float loy, float hiy, float loz, fl
   return tn;
 }
 
-// Closest hit (kAnyHit = false) or any hit (true) with t in [tmin, tmax]. Returns whether a hit
-// was found; fills *hit (closest: the nearest one; any-hit: the first one found).
-template <bool kAnyHit>
-IRGS_HD bool meshbvh_traverse(const MeshBvhView& bvh, Vec3 o, Vec3 d, float tmin, float tmax, MeshHit* hit) {
+// Clears *hit; false when the ray can hit nothing (empty tree, empty t range, degenerate ray),
+// else the sheared ray of the watertight test and the clamped reciprocal direction.
+IRGS_HD bool bvh_begin_ray(int32_t num_prims, Vec3 o, Vec3 d, float tmin, float tmax, MeshHit* hit,
+                           WatertightRay* wr, Vec3* inv) {
   hit->t = INFINITY;
   hit->face = -1;
   hit->b1 = 0.0f;
   hit->b2 = 0.0f;
-  if (bvh.num_prims <= 0 || !(tmin <= tmax)) return false;
-  const WatertightRay wr = make_watertight_ray(o, d);
-  if (!wr.valid) return false;
-  const Vec3 inv = make_vec3(bvh_safe_inv(d.x), bvh_safe_inv(d.y), bvh_safe_inv(d.z));
+  if (num_prims <= 0 || !(tmin <= tmax)) return false;
+  *wr = make_watertight_ray(o, d);
+  if (!wr->valid) return false;
+  *inv = make_vec3(bvh_safe_inv(d.x), bvh_safe_inv(d.y), bvh_safe_inv(d.z));
+  return true;
+}
+
+// Tests the leaf's triangles [first, first + count) with t in [tmin, *tbest]; each hit lowers
+// *tbest and is written to *hit. Returns whether one was found (any-hit: stops at the first).
+template <bool kAnyHit>
+IRGS_HD bool bvh_leaf(const BvhF4* tris, const WatertightRay& wr, int32_t first, int32_t count, float tmin,
+                      float* tbest, MeshHit* hit) {
+  bool found = false;
+  for (int32_t k = first; k < first + count; ++k) {
+    const BvhF4* tp = tris + 3 * static_cast<int64_t>(k);
+    const BvhF4 a = bvh_ldg(tp), b = bvh_ldg(tp + 1), e = bvh_ldg(tp + 2);
+    float t, b1, b2;
+    if (intersect_triangle_watertight(wr, make_vec3(a.x, a.y, a.z), make_vec3(b.x, b.y, b.z),
+                                      make_vec3(e.x, e.y, e.z), tmin, *tbest, &t, &b1, &b2)) {
+      found = true;
+      *tbest = t;
+      hit->t = t;
+      hit->face = bvh_f2i(a.w);
+      hit->b1 = b1;
+      hit->b2 = b2;
+      if (kAnyHit) return true;
+    }
+  }
+  return found;
+}
+
+// Closest hit (kAnyHit = false) or any hit (true) with t in [tmin, tmax]. Returns whether a hit
+// was found; fills *hit (closest: the nearest one; any-hit: the first one found).
+template <bool kAnyHit>
+IRGS_HD bool meshbvh_traverse(const MeshBvhView& bvh, Vec3 o, Vec3 d, float tmin, float tmax, MeshHit* hit) {
+  WatertightRay wr;
+  Vec3 inv;
+  if (!bvh_begin_ray(bvh.num_prims, o, d, tmin, tmax, hit, &wr, &inv)) return false;
   int32_t stack[MESHBVH_STACK_SIZE];
   int sp = 0;
   int32_t node = 0;
@@ -273,20 +307,9 @@ IRGS_HD bool meshbvh_traverse(const MeshBvhView& bvh, Vec3 o, Vec3 d, float tmin
         trav[c] = true;
         continue;
       }
-      for (int32_t k = refs[c]; k < refs[c] + counts[c]; ++k) {
-        const BvhF4* tp = bvh.tris + 3 * static_cast<int64_t>(k);
-        const BvhF4 a = bvh_ldg(tp), b = bvh_ldg(tp + 1), e = bvh_ldg(tp + 2);
-        float t, b1, b2;
-        if (intersect_triangle_watertight(wr, make_vec3(a.x, a.y, a.z), make_vec3(b.x, b.y, b.z),
-                                          make_vec3(e.x, e.y, e.z), tmin, tbest, &t, &b1, &b2)) {
-          found = true;
-          tbest = t;
-          hit->t = t;
-          hit->face = bvh_f2i(a.w);
-          hit->b1 = b1;
-          hit->b2 = b2;
-          if (kAnyHit) return true;
-        }
+      if (bvh_leaf<kAnyHit>(bvh.tris, wr, refs[c], counts[c], tmin, &tbest, hit)) {
+        found = true;
+        if (kAnyHit) return true;
       }
     }
     // A leaf hit may have moved tbest closer than an internal child's box.

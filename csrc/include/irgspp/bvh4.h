@@ -46,14 +46,9 @@ IRGS_HD float bvh4_get(const BvhF4& q, int c) { return c == 0 ? q.x : c == 1 ? q
 // Closest hit (kAnyHit = false) or any hit (true) with t in [tmin, tmax]; as meshbvh_traverse.
 template <bool kAnyHit>
 IRGS_HD bool meshbvh4_traverse(const MeshBvh4View& bvh, Vec3 o, Vec3 d, float tmin, float tmax, MeshHit* hit) {
-  hit->t = INFINITY;
-  hit->face = -1;
-  hit->b1 = 0.0f;
-  hit->b2 = 0.0f;
-  if (bvh.num_prims <= 0 || !(tmin <= tmax)) return false;
-  const WatertightRay wr = make_watertight_ray(o, d);
-  if (!wr.valid) return false;
-  const Vec3 inv = make_vec3(bvh_safe_inv(d.x), bvh_safe_inv(d.y), bvh_safe_inv(d.z));
+  WatertightRay wr;
+  Vec3 inv;
+  if (!bvh_begin_ray(bvh.num_prims, o, d, tmin, tmax, hit, &wr, &inv)) return false;
   int32_t stack[MESHBVH4_STACK_SIZE];
   int sp = 0;
   int32_t node = 0;
@@ -78,21 +73,9 @@ IRGS_HD bool meshbvh4_traverse(const MeshBvh4View& bvh, Vec3 o, Vec3 d, float tm
     for (int c = 0; c < 4; ++c) {
       const int32_t count = bvh_f2i(bvh4_get(ct, c));
       if (!hits[c] || count <= 0) continue;
-      const int32_t first = bvh_f2i(bvh4_get(rf, c));
-      for (int32_t k = first; k < first + count; ++k) {
-        const BvhF4* tp = bvh.tris + 3 * static_cast<int64_t>(k);
-        const BvhF4 a = bvh_ldg(tp), b = bvh_ldg(tp + 1), e = bvh_ldg(tp + 2);
-        float t, b1, b2;
-        if (intersect_triangle_watertight(wr, make_vec3(a.x, a.y, a.z), make_vec3(b.x, b.y, b.z),
-                                          make_vec3(e.x, e.y, e.z), tmin, tbest, &t, &b1, &b2)) {
-          found = true;
-          tbest = t;
-          hit->t = t;
-          hit->face = bvh_f2i(a.w);
-          hit->b1 = b1;
-          hit->b2 = b2;
-          if (kAnyHit) return true;
-        }
+      if (bvh_leaf<kAnyHit>(bvh.tris, wr, bvh_f2i(bvh4_get(rf, c)), count, tmin, &tbest, hit)) {
+        found = true;
+        if (kAnyHit) return true;
       }
     }
     // Internal children still in reach, nearest first (insertion into at most four slots).
