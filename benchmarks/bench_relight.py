@@ -77,7 +77,8 @@ def build_scene(device, subdiv: int, n_splats: int, plane_cells: int):
     f = torch.cat([fs, fp + vs.shape[0]])
     on = torch.cat([torch.ones(vs.shape[0], dtype=torch.bool), torch.zeros(vp.shape[0], dtype=torch.bool)])
     alb, r, m = _materials(v, on)
-    mesh = RelightMesh(v.to(device), f.to(device), alb.to(device), r.to(device), m.to(device))
+    dv = [x.to(device) for x in (v, f, alb, r, m)]
+    mesh = RelightMesh(*dv, bvh_build="lbvh")
     # Splats: random points on the sphere (bumped, normals from the mesh's smooth shape) + plane.
     g = torch.Generator().manual_seed(0)
     n_sph = int(n_splats * 0.8)
@@ -181,7 +182,8 @@ def main() -> None:
             })  # fmt: skip
             print(rows[-1], flush=True)
 
-    # The same frame with the binned-SAH BVH (RelightMesh(bvh_build="sah")): shading time at 16 spp.
+    # The same frame with the binned-SAH BVH (RelightMesh(bvh_build="sah")): shading time at 16 and
+    # 32 spp. The main rows use bvh_build="lbvh" (build_scene), so the two compare.
     ms = RelightMesh(mesh.vertices, mesh.faces, mesh.attrs[:, 0:3], mesh.attrs[:, 3], mesh.attrs[:, 4],
                      mesh.attrs[:, 5:8], bvh_build="sah")  # fmt: skip
     t0 = time.perf_counter()

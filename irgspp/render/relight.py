@@ -200,7 +200,9 @@ class RelightMesh:
     vertices [V,3] float, faces [F,3] int (F ≥ 1); albedo [V,3], roughness [V], metallic [V];
     normals [V,3] (default: area-weighted vertex normals). ``tracer(kind)`` builds (and caches)
     MeshTracers with vertex_attrs [V,8] = albedo, roughness, metallic, normal. bvh_build: the
-    native BVH's build, "lbvh" or "sah" (MeshTracer's ``build``).
+    native BVH's build, "lbvh" or "sah" (MeshTracer's ``build``), or "auto": "sah" for the CPU BVH
+    (shading 20% faster at 256², 2 cores, bench_relight_cpu.json) and "lbvh" on the GPU (where the
+    SAH tree has not been measured yet).
     """
 
     def __init__(
@@ -211,13 +213,13 @@ class RelightMesh:
         roughness: Tensor,
         metallic: Tensor,
         normals: Tensor | None = None,
-        bvh_build: str = "lbvh",
+        bvh_build: str = "auto",
     ):
         from ..mesh import vertex_normals
         from ..tracing.mesh import BUILDS
 
-        if bvh_build not in BUILDS:
-            raise ValueError(f"bvh_build must be one of {BUILDS}, got {bvh_build!r}")
+        if bvh_build not in (*BUILDS, "auto"):
+            raise ValueError(f"bvh_build must be 'auto' or one of {BUILDS}, got {bvh_build!r}")
         self.bvh_build = bvh_build
 
         if not isinstance(vertices, Tensor) or vertices.dim() != 2 or vertices.shape[1] != 3:
@@ -311,7 +313,9 @@ class RelightMesh:
         if other is not None and other.backend == backend:
             self._tracers[kind] = other
         else:
-            build = self.bvh_build if backend in ("cuda", "cpu") else "lbvh"
+            build = self.bvh_build
+            if build == "auto" or backend not in ("cuda", "cpu"):
+                build = "sah" if backend == "cpu" else "lbvh"
             self._tracers[kind] = MeshTracer(
                 self.vertices, self.faces, backend=backend, vertex_attrs=self.attrs, build=build
             )
