@@ -26,8 +26,9 @@
 
 namespace irgspp {
 
-// Candidate planes per axis are the borders between SAH_BINS equal bins of the centroid extent:
-// 32 is within a few percent of the full sweep's tree cost at a fraction of its time.
+// Candidate planes per axis are the borders between SAH_BINS equal bins of the centroid extent.
+// Measured on a 1M-triangle torus (MeshTracer.sah_cost, leaf size 4; build on 2 cores):
+// 12 / 32 / 64 bins give tree cost 67.6 / 67.1 / 66.8 (LBVH 82.7) in 0.96 / 1.27 / 1.77 s.
 constexpr int SAH_BINS = 32;
 // Ranges of at least this many primitives build their two subtrees as separate OpenMP tasks.
 constexpr int64_t SAH_TASK_MIN = 8192;
