@@ -200,9 +200,10 @@ class RelightMesh:
     vertices [V,3] float, faces [F,3] int (F ≥ 1); albedo [V,3], roughness [V], metallic [V];
     normals [V,3] (default: area-weighted vertex normals). ``tracer(kind)`` builds (and caches)
     MeshTracers with vertex_attrs [V,8] = albedo, roughness, metallic, normal. bvh_build: the
-    native BVH's build, "lbvh" or "sah" (MeshTracer's ``build``), or "auto": "sah" for the CPU BVH
-    (shading 20% faster at 256², 2 cores, bench_relight_cpu.json) and "lbvh" on the GPU (where the
-    SAH tree has not been measured yet).
+    native BVH's build, "lbvh" or "sah" (MeshTracer's ``build``), or "auto" (the default): "sah" for
+    the native BVH on either device. Measured: 16-spp shading of 1.32M triangles at 800² 8.72 ->
+    7.21 ms on an H100 (benchmarks/results/logs/h100_2026-12-14_sah_gstrace_relight.log), 703 ->
+    559 ms at 256² on 2 CPU cores; the build costs ~0.5-1.3 s more, once per mesh.
     """
 
     def __init__(
@@ -315,7 +316,7 @@ class RelightMesh:
         else:
             build = self.bvh_build
             if build == "auto" or backend not in ("cuda", "cpu"):
-                build = "sah" if backend == "cpu" else "lbvh"
+                build = "sah" if backend in ("cuda", "cpu") else "lbvh"
             self._tracers[kind] = MeshTracer(
                 self.vertices, self.faces, backend=backend, vertex_attrs=self.attrs, build=build
             )
