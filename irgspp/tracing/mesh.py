@@ -35,11 +35,14 @@ from .._native import has_native, native_op
 __all__ = ["MeshTracer", "MeshHits", "intersect_reference", "occluded_reference", "BACKENDS"]
 
 BACKENDS = ("auto", "cuda", "cpu", "embree", "torch")
-# Tree builds of the native backends: "lbvh" (Morton order, on the tracer's device, about 1 ms at
-# 1M triangles on an H100/H200) or "sah" (binned surface-area heuristic on the CPU threads: a tree
-# that costs fewer node and triangle tests per ray, for meshes traced many times).
+# Tree builds of the native backends: "lbvh" (Morton order, on the tracer's device, 0.7 ms at 1M
+# triangles on an H100) or "sah" (binned surface-area heuristic on the CPU threads, ~0.5 s at 1M on
+# 16 cores: for meshes traced many times). H100, 1M-triangle torus, 4M incoherent rays: closest hit
+# 759 -> 965 M rays/s, any hit 1.18 -> 1.56 G (benchmarks/results/logs/h100_2026-12-14_*).
 BUILDS = ("lbvh", "sah")
-# Traversal widths of the native backends (MeshTracer docstring).
+# Traversal widths of the native backends (MeshTracer docstring). Width 4 on the SAH tree, same
+# H100 run: closest hit 965 -> 1049 M rays/s, any hit 1.56 -> 1.36 G, primary closest 1.90 -> 2.29 G;
+# on CPU cores it is 10-15% slower than width 2.
 WIDTHS = (2, 4)
 # Relative costs of one node visit (two slab tests) and one ray-triangle test in sah_cost().
 SAH_COST_NODE = 1.0
