@@ -11,10 +11,12 @@ alpha·normal against gsplat's unnormalised world normals). Differences are also
 opacity clamped to 0.98, where the two alpha clamps (0.99 ours, 0.999 gsplat) never apply, and
 ``profiles`` lists each implementation's forward+backward time per kernel (torch.profiler).
 ``order_sensitivity`` measures how much our own render moves when depth sort keys shift by 1-2
-ulp (near-tied splats have no defined order), and the comparison is repeated on the pixels no such
-shift changes. ``binning`` times the tile binning alone on each scene's preprocessed rectangles
-and depths: the torch reference ``reference.bin_tiles`` (the former implementation) vs the native
-``raster_bin`` op, both on the device, with their peak memory and whether their outputs are identical.
+ulp (near-tied splats have no defined order) and when every alpha moves by 3e-5 relative (splats
+at the 1/255 cut are blended by one implementation and not the other), and the comparison is
+repeated on the pixels no such change moves. ``binning`` times the tile binning alone on each
+scene's preprocessed rectangles and depths: the torch reference ``reference.bin_tiles`` (the
+former implementation) vs the native ``raster_bin`` op, both on the device, with their peak memory
+and whether their outputs are identical.
 
     python benchmarks/bench_raster.py --out benchmarks/results/bench_raster.json
     python benchmarks/bench_raster.py --quick --device cpu
@@ -158,15 +160,29 @@ def bin_timing(scene, cams, dev, repeat: int) -> dict:
     return row
 
 
-def order_sensitivity(scene, cams, dev, trials: int = 6) -> tuple[dict, torch.Tensor]:
-    """How much our own render changes when the depth sort keys move by 1-2 ulp.
+# Relative change of every alpha in the threshold control: the size of the difference between two
+# float formulas for the same splat-plane hit (ours vs gsplat's homogeneous intersection) at the
+# alpha >= 1/255 edge. With it our own render changes alpha on 2-4e-5 of tile-interior pixels by up
+# to 0.0034 (CPU, same scenes), as large as what is left of the alpha difference against gsplat.
+THRESHOLD_REL = 3e-5
+# Change of a pixel under that scaling beyond which it counts as a splat crossing the cut.
+THRESHOLD_FLIP = 5e-5
+
+
+def order_sensitivity(scene, cams, dev, trials: int = 12) -> tuple[dict, torch.Tensor]:
+    """How much our own render changes when the depth sort keys move by 1-2 ulp, and when every
+    alpha moves by THRESHOLD_REL (relative).
 
     Splats whose centre depths agree to float rounding have no defined blending order: two
     implementations that round the camera z differently (summation order, FMA) order them
-    differently, which moves RGB (order-dependent) but not alpha. Each trial re-bins with the
-    depths of a random half of the splats nudged by +-1 or +-2 ulp and renders again (native ops,
-    opacity <= 0.98 as in the comparison). Returns the stats of the largest change per pixel and
-    the [C,H,W] mask of pixels that any trial changed by more than 1e-6 (RGB or alpha).
+    differently, which moves RGB (order-dependent) but not alpha. Each ordering trial re-bins with
+    the depths of a random half of the splats nudged by +-1 or +-2 ulp and renders again (native
+    ops, opacity <= 0.98 as in the comparison). A splat whose alpha lies within float differences
+    of the 1/255 cut is in one implementation's blend and not in the other's, which moves alpha
+    too: two more renders with opacity x (1 +- THRESHOLD_REL). Returns the stats of the largest
+    change per pixel (ordering and threshold separately) and the [C,H,W] mask of pixels that any
+    trial changed by more than 1e-6 (RGB or alpha) or the threshold renders by more than
+    THRESHOLD_FLIP.
     """
     w, h = cams[0].width, cams[0].height
     op = scene["opacities"].clamp(max=0.98)
@@ -174,9 +190,9 @@ def order_sensitivity(scene, cams, dev, trials: int = 6) -> tuple[dict, torch.Te
     with torch.no_grad():
         ch = torch.cat([rgb, normal], -1).contiguous()
 
-        def render(d):
+        def render(d, o=op):
             ts, ids = bin_tiles(rect, d, w, h)
-            acc, aux, *_ = native_op("raster_render", dev)(ts, ids, Hm, c2, op, rect, ch, w, h, NEAR, FAR)
+            acc, aux, *_ = native_op("raster_render", dev)(ts, ids, Hm, c2, o, rect, ch, w, h, NEAR, FAR)
             return acc[..., :3], aux[..., 0]
 
         rgb0, a0 = render(depth)
@@ -192,13 +208,31 @@ def order_sensitivity(scene, cams, dev, trials: int = 6) -> tuple[dict, torch.Te
             rgb1, a1 = render(d)
             worst_rgb = torch.maximum(worst_rgb, (rgb1 - rgb0).abs().amax(-1))
             worst_a = torch.maximum(worst_a, (a1 - a0).abs())
+        thr_rgb = torch.zeros_like(a0)
+        thr_a = torch.zeros_like(a0)
+        for sign in (1.0, -1.0):
+            rgb1, a1 = render(depth, (op * (1.0 + sign * THRESHOLD_REL)).contiguous())
+            thr_rgb = torch.maximum(thr_rgb, (rgb1 - rgb0).abs().amax(-1))
+            thr_a = torch.maximum(thr_a, (a1 - a0).abs())
     inner = _tile_interior(h, w, dev)
+    zeros = torch.zeros_like(worst_rgb[:, inner])
     stats = {
         "trials": trials,
-        "tile_interior_rgb_change": _diff(worst_rgb[:, inner], torch.zeros_like(worst_rgb[:, inner])),
-        "tile_interior_alpha_change": _diff(worst_a[:, inner], torch.zeros_like(worst_a[:, inner])),
+        "tile_interior_rgb_change": _diff(worst_rgb[:, inner], zeros),
+        "tile_interior_alpha_change": _diff(worst_a[:, inner], zeros),
+        "threshold_rel": THRESHOLD_REL,
+        "threshold_tile_interior_rgb_change": _diff(thr_rgb[:, inner], zeros),
+        "threshold_tile_interior_alpha_change": _diff(thr_a[:, inner], zeros),
     }
-    return stats, (worst_rgb > 1e-6) | (worst_a > 1e-6)
+    # Ordering: 1e-6, far below the 1e-4 criterion and far above the float noise of one render vs
+    # another. Threshold: the scaled alphas move every pixel smoothly by up to ~THRESHOLD_REL
+    # (2.4e-5 at most on the quick scenes, which have no splat at the cut); a splat crossing the
+    # cut moves it by up to alpha_min * T = 1/255 * T, so pixels beyond 5e-5 are the flips.
+    mask = (worst_rgb > 1e-6) | (worst_a > 1e-6) | (thr_rgb > THRESHOLD_FLIP) | (thr_a > THRESHOLD_FLIP)
+    stats["threshold_flip_fraction"] = float(
+        ((thr_rgb > THRESHOLD_FLIP) | (thr_a > THRESHOLD_FLIP))[:, inner].float().mean()
+    )
+    return stats, mask
 
 
 def _kernel_profile(fn, dev, iters: int = 3, top: int = 14) -> list[dict]:
@@ -346,8 +380,9 @@ def main() -> None:
                 "tile_interior_rgb_absdiff": _diff(out_l.rgb[:, inner], colors_l[..., :3][:, inner]),
                 "tile_interior_alpha_absdiff": _diff(out_l.alpha[:, inner], alphas_l[:, inner]),
             }
-            # ... and leaving out the pixels whose RGB our own render changes when near-tied
-            # depth keys swap (order_sensitivity): what remains has one defined blending order.
+            # ... and leaving out the pixels our own render changes when near-tied depth keys swap
+            # or alphas move across the 1/255 cut by float-level amounts (order_sensitivity): what
+            # remains has one defined blending order and one defined set of blended splats.
             untied = inner[None] & ~tied
             comparisons[-1]["opacity_le_0.98"].update(
                 tile_interior_untied_fraction=float(untied.float().mean()),
