@@ -101,9 +101,17 @@ class Stage2Trainer:
         self._make_tracer()
 
     def _make_tracer(self) -> None:
+        # Geometry is frozen in stage 2: the tree is built once, so the SAH build pays (same hits
+        # as the LBVH tree, bit for bit; 2DGRT incoherent rays at 300k splats 70.1 -> 75.8 M/s on
+        # an H100, benchmarks/results/logs/h100_2026-12-14_sah_gstrace_relight.log).
         g = self.g
         self.tracer = GaussianTracer(
-            g.means.detach(), g.quats.detach(), g.scales.detach(), g.opacities.detach(), sh=g.sh.detach()
+            g.means.detach(),
+            g.quats.detach(),
+            g.scales.detach(),
+            g.opacities.detach(),
+            sh=g.sh.detach(),
+            build="sah",
         )
 
     def _make_optimizer(self) -> None:
