@@ -2,8 +2,8 @@
 //
 // meshbvh_build(vertices [V,3] f32, faces [F,3] i32, max_leaf) ->
 //     (nodes [m,16] i32, tris [F,12] i32, order [F] i32, parents [F+m] i32, children [m,4] i32)
-// meshbvh_sah_topology(vertices, faces, max_depth=62) -> (order, parents, children), CPU only: a binned-SAH
-//     topology (irgspp/sah_build.h) in the form meshbvh_build's LBVH step produces; meshbvh_refit
+// meshbvh_sah_topology(vertices, faces, max_depth=62) -> (order, parents, children), CPU only: a
+//     binned-SAH topology (irgspp/sah_build.h) in the form meshbvh_build's LBVH step produces; meshbvh_refit
 //     on any device then fills the nodes (a higher-quality tree for meshes that do not move).
 // meshbvh_collapse4(nodes [m,16] i32) -> nodes4 [m4,32] i32, CPU only: the four-wide tree of
 //     irgspp/bvh4.h over the same triangles.
@@ -189,8 +189,8 @@ std::tuple<Tensor, Tensor, Tensor> sah_topology_cpu(const Tensor& verts_in, cons
     }
   }
   int32_t* pp = parents.data_ptr<int32_t>();
-  sah_build_topology(SahInput{bp, cp, n, static_cast<int>(max_depth)}, SahOutput{order.data_ptr<int32_t>(), children.data_ptr<int32_t>(), pp,
-                                                   pp + n});
+  sah_build_topology(SahInput{bp, cp, n, static_cast<int>(max_depth)},
+                     SahOutput{order.data_ptr<int32_t>(), children.data_ptr<int32_t>(), pp, pp + n});
   return {order, parents, children};
 }
 

@@ -77,8 +77,7 @@ struct SahBox {
   }
 };
 
-// Best split of perm[first..last] (at least 2 primitives): returns the last position of the left
-// part after partitioning perm in place.
+// Smallest b with 2^b >= c.
 inline int ceil_log2(int64_t c) {
   int b = 0;
   while ((int64_t{1} << b) < c) ++b;
@@ -94,6 +93,14 @@ inline int64_t median_split(const SahInput& in, int32_t* perm, int64_t first, in
     return cp < cq || (cp == cq && p < q);
   });
   return mid - 1;
+}
+
+// Bin of coordinate c in [lo, lo + SAH_BINS / scale]: clamped to the bins, 0 for a NaN (whose
+// int conversion would be undefined).
+inline int sah_bin(float c, float lo, float scale) {
+  const float x = (c - lo) * scale;
+  if (!(x > 0.0f)) return 0;
+  return x >= static_cast<float>(SAH_BINS - 1) ? SAH_BINS - 1 : static_cast<int>(x);
 }
 
 // Best split of perm[first..last] (at least 2 primitives, the node at `depth`, root 0): returns the
@@ -126,7 +133,7 @@ inline int64_t sah_split(const SahInput& in, int32_t* perm, int64_t first, int64
     const float* b = in.boxes + 6 * p;
     for (int a = 0; a < 3; ++a) {
       if (scale[a] == 0.0f) continue;
-      const int bin = std::min(SAH_BINS - 1, std::max(0, static_cast<int>((c[a] - cmin[a]) * scale[a])));
+      const int bin = sah_bin(c[a], cmin[a], scale[a]);
       bins[a][bin].grow(b);
       ++counts[a][bin];
     }
@@ -168,9 +175,7 @@ inline int64_t sah_split(const SahInput& in, int32_t* perm, int64_t first, int64
     return median_split(in, perm, first, last, wide);
   }
   int32_t* mid = std::partition(perm + first, perm + last + 1, [&](int32_t p) {
-    const float c = in.centroids[3 * static_cast<int64_t>(p) + a];
-    const int bin = std::min(SAH_BINS - 1, std::max(0, static_cast<int>((c - cmin[a]) * scale[a])));
-    return bin <= best_bin;
+    return sah_bin(in.centroids[3 * static_cast<int64_t>(p) + a], cmin[a], scale[a]) <= best_bin;
   });
   return (mid - perm) - 1;
 }
