@@ -41,21 +41,12 @@ case "${1:-short}" in
     $PY evaluate.py --run "$OUTDIR/full" --device cuda
     grep '"done"' "$OUTDIR/full/log.jsonl" ;;
   start)
-    # The whole chain in one detached shell; its pid and exit status land beside the run folder.
+    # The 'full' mode without its time limit, in a detached shell; its pid and exit status land
+    # beside the run folder.
     mkdir -p "$OUTDIR/full"
     rm -f "$OUTDIR/full.rc"
-    setsid bash -c "
-      t0=\$(date +%s)
-      $PY train.py --config configs/full_gpu.yaml --out '$OUTDIR/full' --device cuda --quiet --resume \
-        data.path='$SCENE' || { echo \$? > '$OUTDIR/full.rc'; exit; }
-      echo \"train: \$(( \$(date +%s) - t0 )) s\"
-      t1=\$(date +%s)
-      $PY relight.py --run '$OUTDIR/full' --device cuda --views 4 --materials \
-        --env assets/envmaps/city.exr --env assets/envmaps/night.exr || { echo \$? > '$OUTDIR/full.rc'; exit; }
-      $PY evaluate.py --run '$OUTDIR/full' --device cuda || { echo \$? > '$OUTDIR/full.rc'; exit; }
-      echo \"relight + evaluate: \$(( \$(date +%s) - t1 )) s\"
-      echo 0 > '$OUTDIR/full.rc'
-    " >"$OUTDIR/full.log" 2>&1 < /dev/null &
+    setsid bash -c 'OUT="$1" LIMIT=1000000 bash "$2" full; echo $? > "$1/full.rc"' _ "$OUTDIR" "$PWD/scripts/gpu_pipeline.sh" \
+      >"$OUTDIR/full.log" 2>&1 </dev/null &
     echo $! > "$OUTDIR/full.pid"
     echo "started pid $(cat "$OUTDIR/full.pid"); log $OUTDIR/full.log" ;;
   wait)

@@ -314,9 +314,7 @@ class RelightMesh:
         if other is not None and other.backend == backend:
             self._tracers[kind] = other
         else:
-            build = self.bvh_build
-            if build == "auto" or backend not in ("cuda", "cpu"):
-                build = "sah" if backend in ("cuda", "cpu") else "lbvh"
+            build = "sah" if self.bvh_build == "auto" else self.bvh_build  # only native backends use it
             self._tracers[kind] = MeshTracer(
                 self.vertices, self.faces, backend=backend, vertex_attrs=self.attrs, build=build
             )
