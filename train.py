@@ -39,7 +39,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = load_config(TrainConfig, a.config, a.overrides)
         res = train(cfg, a.out, torch.device(a.device), stages=a.stage, resume=a.resume, quiet=a.quiet)
-    except (ConfigError, CheckpointError, FileNotFoundError, FileExistsError) as e:
+    except (ConfigError, CheckpointError, FileNotFoundError, FileExistsError, ImportError) as e:
         print(f"train.py: error: {e}", file=sys.stderr)
         return 2
     times = ", ".join(f"{k} {v:.1f}" for k, v in res.items() if k.endswith(("_s", "_mb")) and v is not None)

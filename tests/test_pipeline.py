@@ -133,6 +133,16 @@ def test_missing_data_errors(tmp_path, capsys):
     assert evaluate_script.main(["--run", str(tmp_path)]) == 2  # no checkpoint there
 
 
+def test_missing_exr_writer_fails_before_training(tmp_path, capsys, monkeypatch):
+    # Each stage ends by writing an EXR env map: without OpenEXR the run must stop at once (a GPU
+    # run once lost its whole stage 1 to this), before any output folder is made.
+    monkeypatch.setitem(sys.modules, "OpenEXR", None)
+    out = tmp_path / "o"
+    assert train_script.main(["--config", CFG, "--out", str(out), "--quiet", *FAST]) == 2
+    assert "openexr" in capsys.readouterr().err
+    assert not out.exists()
+
+
 @needs_native
 def test_incompatible_and_corrupt_checkpoint(run_dir, tmp_path, capsys):
     import shutil

@@ -107,6 +107,19 @@ def _progress(total: int, start: int, desc: str, quiet: bool):
     return tqdm(total=total, initial=start, desc=desc, disable=quiet, dynamic_ncols=True)
 
 
+def _require_output_writers() -> None:
+    """Fail before training, not after it: each stage ends by writing its learned env as EXR
+    (OpenEXR). Without the module a GPU run died after its 15-minute stage 1 (checkpoint kept,
+    outputs not written)."""
+    try:
+        import OpenEXR  # noqa: F401
+    except ImportError as e:
+        raise ImportError(
+            "train needs the 'openexr' package to write the learned environment maps (.exr); "
+            "install it with `pip install openexr` (it is a dependency of irgspp)"
+        ) from e
+
+
 def train(
     cfg: TrainConfig,
     out: str,
@@ -125,6 +138,7 @@ def train(
 
     if stages not in ("all", "1", "2"):
         raise ValueError(f"stages must be 'all', '1' or '2', got {stages!r}")
+    _require_output_writers()
     os.makedirs(out, exist_ok=True)
     torch.manual_seed(cfg.seed)
     save_config(cfg, os.path.join(out, "config.yaml"))
