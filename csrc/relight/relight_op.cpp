@@ -12,6 +12,7 @@
 #include <vector>
 
 #include "relight.h"
+#include "../splitsum/splitsum_view.h"
 
 namespace irgspp {
 namespace {
@@ -79,9 +80,6 @@ Prepared prepare(RELIGHT_ARGS) {
   TORCH_CHECK(fg.dim() == 3 && fg.size(2) == 2 && fg.size(0) >= 2 && fg.size(1) >= 2,
               "relight: fg_table must be [n_mu,n_r,2] with n >= 2, got ", fg.sizes());
   check_t(fg, "fg_table", f32, {fg.size(0), fg.size(1), 2}, dev);
-  const int64_t L = static_cast<int64_t>(level_shapes.size()) / 2;
-  TORCH_CHECK(static_cast<int64_t>(level_shapes.size()) == 2 * L && L >= 2 && L <= SPLITSUM_MAX_LEVELS,
-              "relight: level_shapes must hold (H_k, W_k) for 2..", SPLITSUM_MAX_LEVELS, " levels");
   TORCH_CHECK(irradiance.dim() == 3 && irradiance.size(2) == 3, "relight: irradiance must be [h,w,3], got ",
               irradiance.sizes());
   check_t(irradiance, "irradiance", f32, {irradiance.size(0), irradiance.size(1), 3}, dev);
@@ -119,17 +117,7 @@ Prepared prepare(RELIGHT_ARGS) {
   s.n_mu = static_cast<int>(fg.size(0));
   s.n_r = static_cast<int>(fg.size(1));
   s.levels = levels.data_ptr<float>();
-  s.num_levels = static_cast<int>(L);
-  int64_t off = 0;
-  for (int64_t k = 0; k < SPLITSUM_MAX_LEVELS; ++k) {
-    s.level_h[k] = k < L ? static_cast<int>(level_shapes[2 * k]) : 0;
-    s.level_w[k] = k < L ? static_cast<int>(level_shapes[2 * k + 1]) : 0;
-    s.level_off[k] = off;
-    if (k < L) {
-      TORCH_CHECK(s.level_h[k] >= 1 && s.level_w[k] >= 1, "relight: level ", k, " has an empty shape");
-      off += 3 * static_cast<int64_t>(s.level_h[k]) * s.level_w[k];
-    }
-  }
+  const int64_t off = splitsum_fill_levels(s, level_shapes, "relight");
   TORCH_CHECK(levels.scalar_type() == f32 && levels.dim() == 1 && levels.numel() == off && levels.device() == dev &&
                   levels.is_contiguous(),
               "relight: levels must be a contiguous float32 [", off, "] tensor on ", dev, ", got ", levels.sizes());

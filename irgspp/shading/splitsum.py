@@ -145,6 +145,61 @@ def _irradiance_weights(h: int, h_src: int, device_str: str) -> Tensor:
     return (wgt / wgt.sum(dim=1, keepdim=True)).to(torch.float32)
 
 
+# Largest combined weight matrix PrefilteredEnv builds (floats; 2^25 = 128 MiB in float32): beyond
+# it (large max_height) the levels are filtered one matmul each.
+_MAX_COMBINED_WEIGHTS = 1 << 25
+
+
+def _box_resample_matrix(h: int, h_src: int, device_str: str) -> Tensor:
+    """[h*2h, h_src*2h_src] float64 dense form of EnvMap.resampled from h_src x 2h_src rows."""
+    from ..envmap import _overlap_weights
+
+    f64 = torch.float64
+    av = _overlap_weights(h, h_src, True, device_str, f64)  # [h, h_src]
+    au = _overlap_weights(2 * h, 2 * h_src, False, device_str, f64)  # [2h, 2h_src]
+    return torch.einsum("ai,bj->abij", av, au).reshape(h * 2 * h, h_src * 2 * h_src)
+
+
+@functools.lru_cache(maxsize=8)
+def _combined_weights(
+    heights: tuple[int, ...], alphas: tuple[float, ...], h_irr: int, h_c: int, device_str: str
+) -> Tensor:
+    """[rows, h_c*2h_c] float32: the GGX levels (heights, alphas) then the irradiance map, each
+    as filter weights times the box resampling from the common h_c x 2h_c source. Exact (to
+    rounding) because h_c's texel grid refines every level's: a box average over a coarse texel
+    is the measure-weighted mean of the fine texels' box averages."""
+    with torch.inference_mode(False), torch.no_grad():
+        parts = []
+        for h, a in zip(heights, alphas, strict=True):
+            w = _ggx_filter_weights(h, a, device_str).double()
+            parts.append(w if h == h_c else w @ _box_resample_matrix(h, h_c, device_str))
+        w = _irradiance_weights(h_irr, 2 * h_irr, device_str).double()
+        parts.append(w if 2 * h_irr == h_c else w @ _box_resample_matrix(2 * h_irr, h_c, device_str))
+        return torch.cat(parts).to(torch.float32).contiguous()
+
+
+class _ApplyWeights(torch.autograd.Function):
+    """W @ x for constant weights W [R, S] and x [S, C], backward (gᵀW)ᵀ: torch's Wᵀ @ g for a
+    skinny g takes a slow CPU path (43 ms vs 4 ms for a [3072, 2048] W on 2 cores)."""
+
+    @staticmethod
+    def forward(ctx, w, x):
+        ctx.save_for_backward(w)
+        return w @ x
+
+    @staticmethod
+    def backward(ctx, g):
+        (w,) = ctx.saved_tensors
+        return None, (g.t() @ w).t()
+
+
+@functools.lru_cache(maxsize=8)
+def _fg_table_on(device_str: str) -> Tensor:
+    """fg_table() on a device, made once (a constant: no host copy per shading call)."""
+    with torch.inference_mode(False), torch.no_grad():
+        return fg_table(device=device_str, dtype=torch.float32).contiguous()
+
+
 @functools.lru_cache(maxsize=16)
 def _level_table(shapes: tuple[tuple[int, int], ...], device: str) -> Tensor:
     """[L, 3] int64 (H, W, offset of the level's first texel) of a packed mip chain."""
@@ -184,19 +239,36 @@ class PrefilteredEnv:
 
         def source(h: int) -> Tensor:
             if h not in srcs:
-                srcs[h] = envmap.resampled(h, 2 * h).data.reshape(-1, 3)
+                same = (envmap.H, envmap.W) == (h, 2 * h)  # resampling to its own grid is the identity
+                srcs[h] = (envmap.data if same else envmap.resampled(h, 2 * h).data).reshape(-1, 3)
             return srcs[h]
 
-        self.levels = [envmap]
+        heights, alphas = [], []
         for r in self.roughness_levels[1:]:
             alpha = max(r * r, MIN_GGX_ALPHA)
             h = 2 ** round(math.log2(max(math.pi / (2.0 * alpha), 1.0)))
-            h = int(min(max(h, min_height), max_height))
-            wgt = _ggx_filter_weights(h, float(alpha), dev).to(envmap.dtype)
-            self.levels.append(EnvMap((wgt @ source(h)).reshape(h, 2 * h, 3)))
-        hs = 2 * irradiance_height
-        wgt = _irradiance_weights(irradiance_height, hs, dev).to(envmap.dtype)
-        self.irradiance = EnvMap((wgt @ source(hs)).reshape(irradiance_height, 2 * irradiance_height, 3))
+            heights.append(int(min(max(h, min_height), max_height)))
+            alphas.append(float(alpha))
+        h_irr, hs = irradiance_height, 2 * irradiance_height
+        h_c = max(max(heights), hs)
+        rows = sum(2 * h * h for h in heights) + 2 * h_irr * h_irr
+        self.levels = [envmap]
+        if all(h_c % h == 0 for h in (*heights, hs)) and rows * 2 * h_c * h_c <= _MAX_COMBINED_WEIGHTS:
+            # Every filtered level and the irradiance map in one matmul from one resampled source
+            # (the map's autograd graph: a few ops instead of a few per level).
+            wgt = _combined_weights(tuple(heights), tuple(alphas), h_irr, h_c, dev).to(envmap.dtype)
+            out = _ApplyWeights.apply(wgt, source(h_c))
+            o = 0
+            for h in heights:
+                self.levels.append(EnvMap(out[o : o + 2 * h * h].reshape(h, 2 * h, 3)))
+                o += 2 * h * h
+            self.irradiance = EnvMap(out[o:].reshape(h_irr, 2 * h_irr, 3))
+        else:
+            for h, alpha in zip(heights, alphas, strict=True):
+                wgt = _ggx_filter_weights(h, alpha, dev).to(envmap.dtype)
+                self.levels.append(EnvMap(_ApplyWeights.apply(wgt, source(h)).reshape(h, 2 * h, 3)))
+            wgt = _irradiance_weights(h_irr, hs, dev).to(envmap.dtype)
+            self.irradiance = EnvMap(_ApplyWeights.apply(wgt, source(hs)).reshape(h_irr, 2 * h_irr, 3))
         # All levels in one flat texel table, for lookups that touch two levels per direction.
         self._packed = torch.cat([lv.data.reshape(-1, 3) for lv in self.levels])
         self._level_tab = _level_table(tuple((lv.H, lv.W) for lv in self.levels), dev)
@@ -242,14 +314,52 @@ class PrefilteredEnv:
         return self.irradiance.lookup(normal)
 
 
+class _SplitSumNative(torch.autograd.Function):
+    """The fused op (csrc/splitsum): one kernel each way instead of ~150 torch ops forward."""
+
+    @staticmethod
+    def forward(ctx, normal, wo, albedo, roughness, metallic, fg, levels, level_shapes, irradiance):
+        from .._native import native_op
+
+        args = (normal, wo, albedo, roughness, metallic, fg, levels, level_shapes, irradiance)
+        ctx.level_shapes = level_shapes
+        ctx.save_for_backward(normal, wo, albedo, roughness, metallic, fg, levels, irradiance)
+        return native_op("splitsum_shade", normal.device)(*args)
+
+    @staticmethod
+    def backward(ctx, g):
+        from .._native import native_op
+
+        normal, wo, albedo, roughness, metallic, fg, levels, irradiance = ctx.saved_tensors
+        gn, ga, gr, gm, gl, gi = native_op("splitsum_shade_bwd", normal.device)(
+            g.contiguous(), normal, wo, albedo, roughness, metallic, fg, levels, ctx.level_shapes, irradiance
+        )
+        return gn, None, ga, gr, gm, None, gl, None, gi
+
+
 def shade_splitsum(
-    normal: Tensor, wo: Tensor, albedo: Tensor, roughness: Tensor, metallic: Tensor, pre: PrefilteredEnv
+    normal: Tensor,
+    wo: Tensor,
+    albedo: Tensor,
+    roughness: Tensor,
+    metallic: Tensor,
+    pre: PrefilteredEnv,
+    backend: str = "reference",
 ) -> Tensor:
     """Split-sum outgoing radiance [..., 3]: (1 - m)·albedo·E(n) + Lpref(R, r)·(F0·A + B).
 
     normal, wo: [..., 3] unit world vectors (wo toward the viewer); albedo [..., 3]; roughness,
     metallic [...]. Differentiable w.r.t. materials and the env map behind ``pre``.
+
+    backend: "reference" (torch ops, any float dtype, differentiable w.r.t. everything) or
+    "native" (one C++/CUDA kernel forward, one backward: float32; the same values to float32
+    rounding and the same gradients w.r.t. normal, materials and ``pre``'s levels and irradiance;
+    ``wo`` must not require a gradient).
     """
+    if backend == "native":
+        return _shade_splitsum_native(normal, wo, albedo, roughness, metallic, pre)
+    if backend != "reference":
+        raise ValueError(f"backend: expected 'reference' or 'native', got {backend!r}")
     from .bsdf import base_reflectance
 
     mu = (normal * wo).sum(-1)
@@ -260,3 +370,47 @@ def shade_splitsum(
     diff = (1.0 - metallic).unsqueeze(-1) * albedo * pre.lookup_diffuse(normal)
     out = diff + spec
     return torch.where((mu > 0).unsqueeze(-1), out, torch.zeros_like(out))
+
+
+def _shade_splitsum_native(normal, wo, albedo, roughness, metallic, pre: PrefilteredEnv) -> Tensor:
+    if not isinstance(pre, PrefilteredEnv):
+        raise TypeError(f"pre must be a PrefilteredEnv, got {type(pre).__name__}")
+    batch = normal.shape[:-1]
+    for name, t, last in (
+        ("normal", normal, 3),
+        ("wo", wo, 3),
+        ("albedo", albedo, 3),
+        ("roughness", roughness, None),
+        ("metallic", metallic, None),
+    ):
+        if not isinstance(t, Tensor):
+            raise TypeError(f"{name} must be a tensor, got {type(t).__name__}")
+        want = (*batch, last) if last else batch
+        if tuple(t.shape) != tuple(want):
+            raise ValueError(
+                f"{name}: expected shape {list(want)} (normal is {list(normal.shape)}), got {list(t.shape)}"
+            )
+        if t.dtype != torch.float32:
+            raise TypeError(f"{name}: the native backend takes float32 (the reference any), got {t.dtype}")
+        if t.device != normal.device:
+            raise ValueError(f"{name} is on {t.device}, normal on {normal.device}")
+    if wo.requires_grad:
+        raise ValueError("backend='native' gives no gradient w.r.t. wo; detach it or use backend='reference'")
+    if pre._packed.device != normal.device or pre._packed.dtype != torch.float32:
+        raise ValueError(
+            f"pre's maps are {pre._packed.dtype} on {pre._packed.device}; the native backend needs float32 "
+            f"on {normal.device}"
+        )
+    shapes = [v for lv in pre.levels for v in (lv.H, lv.W)]
+    out = _SplitSumNative.apply(
+        normal.reshape(-1, 3),
+        wo.reshape(-1, 3),
+        albedo.reshape(-1, 3),
+        roughness.reshape(-1),
+        metallic.reshape(-1),
+        _fg_table_on(str(normal.device)),
+        pre._packed.reshape(-1),
+        shapes,
+        pre.irradiance.data,
+    )
+    return out.reshape(*batch, 3)

@@ -93,6 +93,10 @@ class Stage1Config:
     # ambiguity that the optimisation hardly moves along, so the start fixes the albedo's scale.
     env_init: float | None = None
     env_levels: int = 6
+    # Split-sum shading of the PBR term: "native" = the fused C++/CUDA op (one kernel forward, one
+    # backward), "reference" = the torch ops of shading/splitsum.py (same values and gradients to
+    # float32 rounding; ~900 more dispatched ops per iteration, which dominate a GPU iteration).
+    splitsum_backend: Literal["native", "reference"] = "native"
     # Adam learning rates (3DGS / Ref-Gaussian values; means scaled by the scene extent).
     lr_means: float = 1.6e-4
     lr_means_final: float = 1.6e-6
@@ -129,6 +133,10 @@ class Stage1Config:
             raise ValueError(f"stage1.lr_metallic must be >= 0 or null, got {self.lr_metallic}")
         if self.init_orient not in ("hull", "random"):
             raise ValueError(f"stage1.init_orient must be 'hull' or 'random', got {self.init_orient!r}")
+        if self.splitsum_backend not in ("native", "reference"):
+            raise ValueError(
+                f"stage1.splitsum_backend must be 'native' or 'reference', got {self.splitsum_backend!r}"
+            )
         if self.init_points < 1:
             raise ValueError(f"stage1.init_points must be >= 1, got {self.init_points}")
         if self.env_width != 2 * self.env_height:

@@ -244,7 +244,9 @@ class Stage1Trainer:
             pre = PrefilteredEnv(self.env.envmap(), levels=self.cfg.env_levels)
             # Every pixel is shaded and the uncovered ones are zeroed: selecting the covered ones
             # (nonzero) would make the host wait for the rasterizer in the middle of the step.
-            rad = shade_splitsum(gb.normal, gb.wo, gb.albedo, gb.roughness, gb.metallic, pre)
+            rad = shade_splitsum(
+                gb.normal, gb.wo, gb.albedo, gb.roughness, gb.metallic, pre, backend=self.cfg.splitsum_backend
+            )
             rad = torch.where((gb.alpha > 0)[..., None], rad, 0.0)
             res["pbr"] = rad * gb.alpha[..., None] + (1.0 - gb.alpha[..., None]) * self.data.background
         return res

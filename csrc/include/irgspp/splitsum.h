@@ -33,11 +33,20 @@ struct SplitSumView {
   EnvMapView irradiance;
 };
 
-// (A, B) at cos theta_o = mu and roughness r, bilinear and clamped (fg_lookup).
-IRGS_HD void splitsum_fg(const SplitSumView& s, float mu, float r, float* a_out, float* b_out) {
+// (A, B) at cos theta_o = mu and roughness r, bilinear and clamped (fg_lookup), and their
+// derivatives w.r.t. mu (before the clamp) and r (the backward of splitsum_grad.h; unused ones
+// compile away).
+struct FgTap {
+  float a, b, da_dmu, db_dmu, da_dr, db_dr;
+};
+
+IRGS_HD FgTap splitsum_fg_tap(const SplitSumView& s, float mu, float r) {
   const int n_mu = s.n_mu, n_r = s.n_r;
-  const float x = clampf(mu * static_cast<float>(n_mu) - 0.5f, 0.0f, static_cast<float>(n_mu) - 1.0f);
-  const float y = clampf(r * static_cast<float>(n_r - 1), 0.0f, static_cast<float>(n_r) - 1.0f);
+  const float muc = clampf(mu, 0.0f, 1.0f);
+  const float x_raw = muc * static_cast<float>(n_mu) - 0.5f;
+  const float y_raw = r * static_cast<float>(n_r - 1);
+  const float x = clampf(x_raw, 0.0f, static_cast<float>(n_mu) - 1.0f);
+  const float y = clampf(y_raw, 0.0f, static_cast<float>(n_r) - 1.0f);
   const float x0 = fminf(floorf(x), static_cast<float>(n_mu - 2));
   const float y0 = fminf(floorf(y), static_cast<float>(n_r - 2));
   const float fx = x - x0, fy = y - y0;
@@ -46,12 +55,25 @@ IRGS_HD void splitsum_fg(const SplitSumView& s, float mu, float r, float* a_out,
   const float* t10 = s.fg + 2 * ((i0 + 1) * n_r + j0);
   const float* t01 = s.fg + 2 * (i0 * n_r + j0 + 1);
   const float* t11 = s.fg + 2 * ((i0 + 1) * n_r + j0 + 1);
-  float v[2];
+  const bool mu_in = mu >= 0.0f && mu <= 1.0f;
+  const float sx =
+      (mu_in && x_raw >= 0.0f && x_raw <= static_cast<float>(n_mu) - 1.0f) ? static_cast<float>(n_mu) : 0.0f;
+  const float sy = (y_raw >= 0.0f && y_raw <= static_cast<float>(n_r) - 1.0f) ? static_cast<float>(n_r - 1) : 0.0f;
+  float v[2], dx[2], dy[2];
   for (int c = 0; c < 2; ++c) {
-    v[c] = (t00[c] * (1.0f - fx) + t10[c] * fx) * (1.0f - fy) + (t01[c] * (1.0f - fx) + t11[c] * fx) * fy;
+    const float lo = t00[c] * (1.0f - fx) + t10[c] * fx;  // at j0
+    const float hi = t01[c] * (1.0f - fx) + t11[c] * fx;  // at j0 + 1
+    v[c] = lo * (1.0f - fy) + hi * fy;
+    dx[c] = ((t10[c] - t00[c]) * (1.0f - fy) + (t11[c] - t01[c]) * fy) * sx;
+    dy[c] = (hi - lo) * sy;
   }
-  *a_out = v[0];
-  *b_out = v[1];
+  return FgTap{v[0], v[1], dx[0], dx[1], dy[0], dy[1]};
+}
+
+IRGS_HD void splitsum_fg(const SplitSumView& s, float mu, float r, float* a_out, float* b_out) {
+  const FgTap t = splitsum_fg_tap(s, mu, r);
+  *a_out = t.a;
+  *b_out = t.b;
 }
 
 IRGS_HD EnvMapView splitsum_level(const SplitSumView& s, int k) {
