@@ -192,6 +192,7 @@ def main() -> int:
         default=300,
         help="stage-1 iterations before profiling (splat count and schedule as in training)",
     )
+    ap.add_argument("--stages", default="12", choices=["1", "2", "12"], help="which stages to profile")
     ap.add_argument("--warmup", type=int, default=5)
     ap.add_argument("--iters", type=int, default=5)
     ap.add_argument("--top", type=int, default=25)
@@ -230,13 +231,15 @@ def main() -> int:
     }
     if dev.type == "cuda":
         results["card"] = torch.cuda.get_device_name(dev)
-    results["stage1"] = _profile_stage("stage 1", tr1.step, dev, a.warmup, a.iters, a.top)
-    # Stage 2 from the stage-1 state, built as train.py builds it from a checkpoint.
-    st = {k: v.detach().clone() for k, v in tr1.state_dict()["state"].items() if torch.is_tensor(v)}
-    g = Gaussians2D(**{k[2:]: v.to(dev) for k, v in st.items() if k.startswith("g.")})
-    env1 = LearnedEnv(st["env.raw"].to(dev))
-    tr2 = Stage2Trainer(cfg.stage2, data, g, env1, tr1.extent, seed=cfg.seed)
-    results["stage2"] = _profile_stage("stage 2", tr2.step, dev, a.warmup, a.iters, a.top)
+    if "1" in a.stages:
+        results["stage1"] = _profile_stage("stage 1", tr1.step, dev, a.warmup, a.iters, a.top)
+    if "2" in a.stages:
+        # Stage 2 from the stage-1 state, built as train.py builds it from a checkpoint.
+        st = {k: v.detach().clone() for k, v in tr1.state_dict()["state"].items() if torch.is_tensor(v)}
+        g = Gaussians2D(**{k[2:]: v.to(dev) for k, v in st.items() if k.startswith("g.")})
+        env1 = LearnedEnv(st["env.raw"].to(dev))
+        tr2 = Stage2Trainer(cfg.stage2, data, g, env1, tr1.extent, seed=cfg.seed)
+        results["stage2"] = _profile_stage("stage 2", tr2.step, dev, a.warmup, a.iters, a.top)
     results["resolved_config"] = {"stage1": to_dict(cfg.stage1), "stage2": to_dict(cfg.stage2)}
 
     os.makedirs(a.out, exist_ok=True)
@@ -246,6 +249,8 @@ def main() -> int:
         f.write(f"# Training iteration profile ({results.get('card', dev)})\n\n")
         f.write(f"`{' '.join(sys.argv)}`; {results['splats']} splats\n")
         for key in ("stage1", "stage2"):
+            if key not in results:
+                continue
             r = results[key]
             f.write(f"\n## {r['stage']}: {r['wall_ms_per_iter']:.2f} ms per iteration (wall)\n\n")
             f.write("| self ms / iteration | share | calls / iteration | operator |\n|---|---|---|---|\n")
