@@ -72,6 +72,16 @@ def test_train_writes_outputs(run_dir):
 
 
 @needs_native
+def test_eval_right_after_an_opacity_reset_is_marked(tmp_path):
+    # Resets at iterations 2 (< densify_until = 4) but not at 4; evals at 2 and 4.
+    over = [*FAST, "stage1.opacity_reset_every=2", "eval_every=2", "stage2.iterations=0"]
+    out = str(tmp_path / "r")
+    assert train_script.main(["--config", CFG, "--out", out, "--quiet", "--stage", "1", *over]) == 0
+    evals = [json.loads(x) for x in open(os.path.join(out, "log.jsonl")) if "psnr_test_rgb" in x]
+    assert {r["iteration"]: r.get("after_opacity_reset", False) for r in evals} == {2: True, 4: False}
+
+
+@needs_native
 def test_resume_continues(run_dir, tmp_path):
     import shutil
 

@@ -174,7 +174,10 @@ def train(
             if cfg.eval_every and (it % cfg.eval_every == 0 or it == c1.iterations):
                 p = held_out_psnr(lambda c: tr.render(c, pbr=False)["rgb"], data, cfg.eval_views)
                 q = held_out_psnr(lambda c: tr.render(c)["pbr"], data, cfg.eval_views)
-                log.write({"stage": 1, "iteration": it, "psnr_test_rgb": p, "psnr_test_pbr": q})
+                rec_eval = {"stage": 1, "iteration": it, "psnr_test_rgb": p, "psnr_test_pbr": q}
+                if tr.opacity_reset_at(it):
+                    rec_eval["after_opacity_reset"] = True  # opacities just clamped: not representative
+                log.write(rec_eval)
             if it % cfg.checkpoint_every == 0 or it == c1.iterations:
                 result["checkpoint"] = save_checkpoint(
                     checkpoint_path(out, "stage1", it),

@@ -330,7 +330,7 @@ class Stage1Trainer:
             keep = ~split & (self.g.opacities > cfg.prune_opacity)
             self._replace(keep, extra)
             self._reset_stats()
-        if cfg.opacity_reset_every > 0 and it % cfg.opacity_reset_every == 0 and it < cfg.densify_until:
+        if self.opacity_reset_at(it):
             lo = math.log(OPACITY_RESET / (1 - OPACITY_RESET))
             self.g.opacity_logits.data.clamp_(max=lo)
             for group in self.opt.param_groups:
@@ -339,6 +339,13 @@ class Stage1Trainer:
                     if st:
                         st["exp_avg"].zero_()
                         st["exp_avg_sq"].zero_()
+
+    def opacity_reset_at(self, it: int) -> bool:
+        """Whether the step that ends at iteration ``it`` resets the opacities (3DGS schedule): a
+        view rendered right after one is nearly transparent (held-out PSNR ~12 dB on the demo
+        scene), which the training log marks."""
+        cfg = self.cfg
+        return cfg.opacity_reset_every > 0 and it % cfg.opacity_reset_every == 0 and it < cfg.densify_until
 
     def _clone_split(self, clone: Tensor, split: Tensor) -> dict[str, Tensor] | None:
         if not bool(clone.any()) and not bool(split.any()):
