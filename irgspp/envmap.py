@@ -522,6 +522,12 @@ class EnvSampler:
         return (self._row_sum.sum() * (0.25 / (self.H * self.W))).to(torch.float32)
 
     @property
+    def uniform_flag(self) -> Tensor:
+        """[] bool on the map's device: True when the map is black (sampling falls back to uniform
+        directions). ``is_uniform`` is the same on the host (reading it may wait for the device)."""
+        return self._uniform
+
+    @property
     def is_uniform(self) -> bool:
         if self._uniform_host is None:
             self._uniform_host = bool(self._uniform)

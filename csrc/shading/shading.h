@@ -21,7 +21,9 @@ struct ShadeEnvArgs {
   EnvSamplerView sampler;  // tables only read when counts.n_light > 0
   MisCounts counts;
   uint32_t seed;
-  int64_t pixel_offset;    // RNG pixel id of row p is pixel_offset + p
+  int64_t pixel_offset;    // RNG pixel id of row p is pixel_offset + p ...
+  const int64_t* pixel_ids = nullptr;  // ... or pixel_ids[p] where given
+  const bool* uniform_flag = nullptr;  // where given, sampler.is_uniform is read from here (device)
 };
 
 // Stratified baseline parameters: n samples in an n_theta x n_phi grid, w = 2 pi / n.
@@ -40,7 +42,18 @@ struct MisDebugOut {
   float* contrib;   // [P,S,3]
 };
 
+// Outputs of mis_directions: the samples' directions, local directions, pdfs and balance weights
+// (mis_draw: no light query, no BSDF), and each pixel's local view direction.
+struct MisDirsOut {
+  float* dir;       // [P,S,3] world
+  float* local;     // [P,S,3] in the shading frame
+  float* pdf;       // [P,S,3] cosine, GGX, light
+  float* weight;    // [P,S]
+  float* wo_local;  // [P,3]
+};
+
 void shade_env_mis_cpu(const ShadeEnvArgs& a, float* out);
+void mis_directions_cpu(const ShadeEnvArgs& a, const MisDirsOut& o);
 void shade_env_stratified_cpu(const ShadeEnvArgs& a, const StratifiedParams& sp, float* out);
 void mis_sample_debug_cpu(const ShadeEnvArgs& a, const MisDebugOut& o);
 
@@ -49,6 +62,7 @@ void mis_sample_debug_cpu(const ShadeEnvArgs& a, const MisDebugOut& o);
 void shade_env_mis_cuda(const ShadeEnvArgs& a, float* out, void* stream);
 void shade_env_stratified_cuda(const ShadeEnvArgs& a, const StratifiedParams& sp, float* out, void* stream);
 void mis_sample_debug_cuda(const ShadeEnvArgs& a, const MisDebugOut& o, void* stream);
+void mis_directions_cuda(const ShadeEnvArgs& a, const MisDirsOut& o, void* stream);
 #endif
 
 // Shared per-pixel bodies (host and device).
@@ -56,8 +70,8 @@ IRGS_HD ShadingPoint shade_point_at(const ShadeEnvArgs& a, int64_t p) {
   const Vec3 n = make_vec3(a.normal[3 * p], a.normal[3 * p + 1], a.normal[3 * p + 2]);
   const Vec3 v = make_vec3(a.wo[3 * p], a.wo[3 * p + 1], a.wo[3 * p + 2]);
   const Vec3 alb = make_vec3(a.albedo[3 * p], a.albedo[3 * p + 1], a.albedo[3 * p + 2]);
-  return make_shading_point(n, v, alb, a.roughness[p], a.metallic[p], a.seed,
-                            static_cast<uint64_t>(a.pixel_offset + p));
+  const int64_t id = a.pixel_ids != nullptr ? a.pixel_ids[p] : a.pixel_offset + p;
+  return make_shading_point(n, v, alb, a.roughness[p], a.metallic[p], a.seed, static_cast<uint64_t>(id));
 }
 
 IRGS_HD void shade_env_mis_pixel(const ShadeEnvArgs& a, int64_t p, float* out) {
@@ -118,6 +132,35 @@ IRGS_HD void mis_debug_pixel(const ShadeEnvArgs& a, int64_t p, const MisDebugOut
     if (a.counts.n_light > 0) mis_debug_sample(a, EnvLightSampler{a.sampler}, sp, p, s, o);
     else mis_debug_sample(a, NoLightSampler{}, sp, p, s, o);
   }
+}
+
+template <class LightSampler>
+IRGS_HD void mis_directions_with(const ShadeEnvArgs& a, const LightSampler& ls, int64_t p, const MisDirsOut& o) {
+  const ShadingPoint sp = shade_point_at(a, p);
+  const int S = a.counts.total();
+  for (int s = 0; s < S; ++s) {
+    const int64_t k = p * S + s;
+    const MisSample smp = mis_draw(sp, a.counts, ls, s);
+    const float d3[3] = {smp.dir.x, smp.dir.y, smp.dir.z};
+    const float l3[3] = {smp.local.x, smp.local.y, smp.local.z};
+    const float p3[3] = {smp.pdf_cos, smp.pdf_ggx, smp.pdf_light};
+    for (int i = 0; i < 3; ++i) {
+      o.dir[3 * k + i] = d3[i];
+      o.local[3 * k + i] = l3[i];
+      o.pdf[3 * k + i] = p3[i];
+    }
+    o.weight[k] = smp.weight;
+  }
+  o.wo_local[3 * p] = sp.wo.x;
+  o.wo_local[3 * p + 1] = sp.wo.y;
+  o.wo_local[3 * p + 2] = sp.wo.z;
+}
+
+IRGS_HD void mis_directions_pixel(const ShadeEnvArgs& a, int64_t p, const MisDirsOut& o) {
+  EnvSamplerView sv = a.sampler;
+  if (a.uniform_flag != nullptr) sv.is_uniform = *a.uniform_flag;
+  if (a.counts.n_light > 0) mis_directions_with(a, EnvLightSampler{sv}, p, o);
+  else mis_directions_with(a, NoLightSampler{}, p, o);
 }
 
 }  // namespace irgspp

@@ -17,4 +17,9 @@ void mis_sample_debug_cpu(const ShadeEnvArgs& a, const MisDebugOut& o) {
   for (int64_t p = 0; p < a.P; ++p) mis_debug_pixel(a, p, o);
 }
 
+void mis_directions_cpu(const ShadeEnvArgs& a, const MisDirsOut& o) {
+#pragma omp parallel for schedule(dynamic, 64)
+  for (int64_t p = 0; p < a.P; ++p) mis_directions_pixel(a, p, o);
+}
+
 }  // namespace irgspp

@@ -26,6 +26,12 @@ __global__ void mis_sample_debug_kernel(const ShadeEnvArgs a, const MisDebugOut 
   mis_debug_pixel(a, p, o);
 }
 
+__global__ void mis_directions_kernel(const ShadeEnvArgs a, const MisDirsOut o) {
+  const int64_t p = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;
+  if (p >= a.P) return;
+  mis_directions_pixel(a, p, o);
+}
+
 unsigned grid_for(int64_t n) { return static_cast<unsigned>((n + kBlock - 1) / kBlock); }
 }  // namespace
 
@@ -42,6 +48,11 @@ void shade_env_stratified_cuda(const ShadeEnvArgs& a, const StratifiedParams& st
 void mis_sample_debug_cuda(const ShadeEnvArgs& a, const MisDebugOut& o, void* stream) {
   if (a.P == 0) return;
   mis_sample_debug_kernel<<<grid_for(a.P), kBlock, 0, static_cast<cudaStream_t>(stream)>>>(a, o);
+}
+
+void mis_directions_cuda(const ShadeEnvArgs& a, const MisDirsOut& o, void* stream) {
+  if (a.P == 0) return;
+  mis_directions_kernel<<<grid_for(a.P), kBlock, 0, static_cast<cudaStream_t>(stream)>>>(a, o);
 }
 
 }  // namespace irgspp

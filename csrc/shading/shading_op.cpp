@@ -137,6 +137,46 @@ Debug mis_sample_debug_cpu_impl(SHADE_ARGS) {
   return r;
 }
 
+using Dirs = std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor>;
+
+// The directions depend on the normal, the view and the roughness only: normal and roughness
+// stand in for the albedo and metallic arguments of prepare (read into the unused Material).
+template <bool kCuda>
+Dirs mis_directions_impl(const at::Tensor& normal, const at::Tensor& wo, const at::Tensor& roughness,
+                         const at::Tensor& env, const at::Tensor& marginal, const at::Tensor& conditional,
+                         const at::Tensor& env_uniform, int64_t n_cos, int64_t n_ggx, int64_t n_light, int64_t seed,
+                         const at::Tensor& pixel) {
+  Prepared pr = prepare(normal, wo, normal, roughness, roughness, env, marginal, conditional, false, n_cos, n_ggx,
+                        n_light, seed, 0);
+  // The sampler's "uniform" flag as a device tensor: no host read (a sync) of it.
+  TORCH_CHECK(env_uniform.scalar_type() == at::kBool && env_uniform.numel() == 1 &&
+                  env_uniform.device() == normal.device(),
+              "mis_directions: env_uniform must be one bool on ", normal.device(), ", got ", env_uniform.scalar_type(),
+              " ", env_uniform.sizes(), " on ", env_uniform.device());
+  const at::Tensor flag = env_uniform.contiguous();
+  pr.args.uniform_flag = flag.data_ptr<bool>();
+  const int64_t P = pr.args.P, S = pr.args.counts.total();
+  TORCH_CHECK(pixel.scalar_type() == at::kLong && pixel.dim() == 1 && pixel.size(0) == P && pixel.device() == normal.device(),
+              "mis_directions: pixel must be int64 [", P, "] on ", normal.device(), ", got ", pixel.scalar_type(), " ",
+              pixel.sizes(), " on ", pixel.device());
+  const at::Tensor ids = pixel.contiguous();
+  pr.args.pixel_ids = ids.data_ptr<int64_t>();
+  auto opt = pr.normal.options();
+  at::Tensor dir = at::empty({P, S, 3}, opt), local = at::empty({P, S, 3}, opt), pdf = at::empty({P, S, 3}, opt);
+  at::Tensor w = at::empty({P, S}, opt), wo_l = at::empty({P, 3}, opt);
+  const MisDirsOut o{dir.data_ptr<float>(), local.data_ptr<float>(), pdf.data_ptr<float>(), w.data_ptr<float>(),
+                     wo_l.data_ptr<float>()};
+  if constexpr (kCuda) {
+#ifdef IRGSPP_WITH_CUDA
+    const c10::cuda::CUDAGuard guard(normal.device());
+    mis_directions_cuda(pr.args, o, c10::cuda::getCurrentCUDAStream().stream());
+#endif
+  } else {
+    mis_directions_cpu(pr.args, o);
+  }
+  return {dir, local, pdf, w, wo_l};
+}
+
 #ifdef IRGSPP_WITH_CUDA
 at::Tensor shade_env_mis_cuda_impl(SHADE_ARGS) {
   const c10::cuda::CUDAGuard guard(normal.device());
@@ -186,17 +226,23 @@ TORCH_LIBRARY_FRAGMENT(irgspp, m) {
       "mis_sample_debug(Tensor normal, Tensor wo, Tensor albedo, Tensor roughness, Tensor metallic, Tensor env, "
       "Tensor marginal_cdf, Tensor conditional_cdf, bool env_uniform, int n_cos, int n_ggx, int n_light, int seed, "
       "int pixel_offset) -> (Tensor, Tensor, Tensor, Tensor, Tensor, Tensor)");
+  m.def(
+      "mis_directions(Tensor normal, Tensor wo, Tensor roughness, Tensor env, Tensor marginal_cdf, "
+      "Tensor conditional_cdf, Tensor env_uniform, int n_cos, int n_ggx, int n_light, int seed, Tensor pixel) "
+      "-> (Tensor, Tensor, Tensor, Tensor, Tensor)");
 }
 TORCH_LIBRARY_IMPL(irgspp, CPU, m) {
   m.impl("shade_env_mis", &shade_env_mis_cpu_impl);
   m.impl("shade_env_stratified", &shade_env_stratified_cpu_impl);
   m.impl("mis_sample_debug", &mis_sample_debug_cpu_impl);
+  m.impl("mis_directions", &mis_directions_impl<false>);
 }
 #ifdef IRGSPP_WITH_CUDA
 TORCH_LIBRARY_IMPL(irgspp, CUDA, m) {
   m.impl("shade_env_mis", &shade_env_mis_cuda_impl);
   m.impl("shade_env_stratified", &shade_env_stratified_cuda_impl);
   m.impl("mis_sample_debug", &mis_sample_debug_cuda_impl);
+  m.impl("mis_directions", &mis_directions_impl<true>);
 }
 #endif
 

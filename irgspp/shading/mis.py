@@ -135,42 +135,10 @@ def _shading_frame(normal: Tensor, wo: Tensor):
     return n, t, b, wo_l
 
 
-def mis_samples(
-    normal: Tensor,
-    wo: Tensor,
-    albedo: Tensor,
-    roughness: Tensor,
-    metallic: Tensor,
-    light: LightFn,
-    counts: Sequence[int],
-    seed: int,
-    light_sampler=None,
-    pixel: Tensor | None = None,
-    lobes: str = "all",
-) -> dict[str, Tensor]:
-    """Every sample of the MIS estimator, for tests and diagnostics (``mis_estimate`` sums them).
-
-    normal, wo: [..., 3] world unit normal and direction toward the viewer (re-normalised,
-    detached); albedo [..., 3]; roughness, metallic [...]; light: see the module docstring;
-    counts: (n_cos, n_ggx, n_light); seed: int in [0, 2^32); light_sampler: an object with
-    ``sample(u [..., 2]) -> (dirs, pdf, ...)`` and ``pdf(dirs) -> [...]`` (an EnvSampler; its
-    ``sample_dirs(u)`` is used where present), required when n_light > 0; pixel: integer [...]
-    RNG pixel ids (default: flat index; hashed as 64-bit patterns, see rng.uniform_block);
-    lobes: "all", "diffuse" or "specular" (which part of f·cos is integrated; sampling unchanged).
-
-    Returns a dict of [..., S, ·] tensors (S = sum(counts)): ``dir`` world directions [..., S, 3],
-    ``local`` the same in the (t, b, n) frame, ``pdf`` [..., S, 3] (cosine, GGX, light pdfs at
-    the sample), ``fcos`` [..., S, 3] f·cos θi, ``radiance`` [..., S, 3], ``visibility`` [..., S],
-    ``weight`` [..., S] = 1/Σ n_k p_k (detached, 0 if invalid), ``contrib`` [..., S, 3].
-    """
-    batch = _check_gbuffer(normal, wo, albedo, roughness, metallic)
-    nc, ng, nl = check_counts(counts)
-    if lobes not in ("all", "diffuse", "specular"):
-        raise ValueError(f"lobes must be 'all', 'diffuse' or 'specular', got {lobes!r}")
-    if nl > 0 and light_sampler is None:
-        raise ValueError("counts has n_light > 0 but no light_sampler was given")
-    dev = normal.device
-    pix = _pixel_ids(pixel, batch, dev)
+def _reference_directions(normal, wo, roughness, light_sampler, counts, seed, pix, alpha, grad_r):
+    """The torch sampling block of mis_samples: (dirs, local dirs, pdfs, weights, local wo [..., 1, 3],
+    the fixed_dirs factors)."""
+    nc, ng, nl = counts
     n, t, b, wo_l = _shading_frame(normal, wo)
     alpha_d = ggx_alpha(roughness.detach().float())
     nE, tE, bE, woE = n.unsqueeze(-2), t.unsqueeze(-2), b.unsqueeze(-2), wo_l.unsqueeze(-2)
@@ -193,9 +161,7 @@ def mis_samples(
     p_cos = pdf_cosine(wi_l)
     # The direction factors of f·cos, computed once; with float32 roughness (alpha == alpha_d)
     # they also give the GGX pdf of every sample.
-    alpha = ggx_alpha(roughness.detach()).unsqueeze(-1)
     shared = alpha.dtype == alpha_d.dtype
-    grad_r = roughness.requires_grad and lobes != "diffuse"
     fd = fixed_dirs(woE, wi_l, alpha, with_grad=grad_r, with_pdf=shared)
     p_ggx = fd.pdf_ggx if shared else pdf_ggx_vndf(woE, wi_l, alpha_d.unsqueeze(-1))
     p_light = light_sampler.pdf(wi_w).to(torch.float32) if nl else torch.zeros_like(p_cos)
@@ -207,6 +173,110 @@ def mis_samples(
     denom = (float(nc) * p_cos + float(ng) * p_ggx) + float(nl) * p_light
     ok = (own > 0) & (denom >= MIN_PDF)
     weight = torch.where(ok, 1.0 / torch.where(ok, denom, 1.0), 0.0)
+    return wi_w, wi_l, pdfs, weight, woE, fd
+
+
+def _native_directions(normal, wo, roughness, light_sampler, counts, seed, pix, batch):
+    """mis_directions: (dirs, local dirs, pdfs, weights) [..., S, ·] and local wo [..., 3]."""
+    from .._native import native_op
+
+    nc, ng, nl = counts
+    for name, x in (("normal", normal), ("wo", wo), ("roughness", roughness)):
+        if x.dtype != torch.float32:
+            raise TypeError(f"{name}: the native backend takes float32 (the reference any), got {x.dtype}")
+    if nl:
+        from ..envmap import EnvSampler
+
+        if not isinstance(light_sampler, EnvSampler):
+            raise TypeError(
+                f"backend='native' samples the light with an EnvSampler, got {type(light_sampler).__name__}"
+            )
+        env = light_sampler.envmap.data.detach().float()
+        marg, cond = light_sampler.marginal_cdf, light_sampler.conditional_cdf
+        uniform = light_sampler.uniform_flag  # on the device: the kernel reads it, no host sync
+    else:  # tables of the right shapes, never read
+        env = torch.zeros(1, 1, 3, device=normal.device)
+        marg, cond = torch.zeros(3, device=normal.device), torch.zeros(2, 2, device=normal.device)
+        uniform = torch.ones((), dtype=torch.bool, device=normal.device)
+    S = nc + ng + nl
+    d, loc, pdf, w, wo_l = native_op("mis_directions", normal.device)(
+        normal.detach().reshape(-1, 3),
+        wo.detach().reshape(-1, 3),
+        roughness.detach().reshape(-1),
+        env,
+        marg,
+        cond,
+        uniform,
+        nc,
+        ng,
+        nl,
+        seed,
+        pix.reshape(-1),
+    )
+    return (
+        d.reshape(*batch, S, 3),
+        loc.reshape(*batch, S, 3),
+        pdf.reshape(*batch, S, 3),
+        w.reshape(*batch, S),
+        wo_l.reshape(*batch, 3),
+    )
+
+
+def mis_samples(
+    normal: Tensor,
+    wo: Tensor,
+    albedo: Tensor,
+    roughness: Tensor,
+    metallic: Tensor,
+    light: LightFn,
+    counts: Sequence[int],
+    seed: int,
+    light_sampler=None,
+    pixel: Tensor | None = None,
+    lobes: str = "all",
+    backend: str = "reference",
+) -> dict[str, Tensor]:
+    """Every sample of the MIS estimator, for tests and diagnostics (``mis_estimate`` sums them).
+
+    normal, wo: [..., 3] world unit normal and direction toward the viewer (re-normalised,
+    detached); albedo [..., 3]; roughness, metallic [...]; light: see the module docstring;
+    counts: (n_cos, n_ggx, n_light); seed: int in [0, 2^32); light_sampler: an object with
+    ``sample(u [..., 2]) -> (dirs, pdf, ...)`` and ``pdf(dirs) -> [...]`` (an EnvSampler; its
+    ``sample_dirs(u)`` is used where present), required when n_light > 0; pixel: integer [...]
+    RNG pixel ids (default: flat index; hashed as 64-bit patterns, see rng.uniform_block);
+    lobes: "all", "diffuse" or "specular" (which part of f·cos is integrated; sampling unchanged).
+    backend: "reference" (torch ops) or "native": the directions, pdfs and weights from one
+    C++/CUDA kernel (``mis_directions``: the same RNG stream and formulas, equal to float32
+    rounding; float32 inputs, an EnvSampler as light_sampler); f·cos, the light callback and
+    the gradients are the same code either way.
+
+    Returns a dict of [..., S, ·] tensors (S = sum(counts)): ``dir`` world directions [..., S, 3],
+    ``local`` the same in the (t, b, n) frame, ``pdf`` [..., S, 3] (cosine, GGX, light pdfs at
+    the sample), ``fcos`` [..., S, 3] f·cos θi, ``radiance`` [..., S, 3], ``visibility`` [..., S],
+    ``weight`` [..., S] = 1/Σ n_k p_k (detached, 0 if invalid), ``contrib`` [..., S, 3].
+    """
+    batch = _check_gbuffer(normal, wo, albedo, roughness, metallic)
+    nc, ng, nl = check_counts(counts)
+    if lobes not in ("all", "diffuse", "specular"):
+        raise ValueError(f"lobes must be 'all', 'diffuse' or 'specular', got {lobes!r}")
+    if nl > 0 and light_sampler is None:
+        raise ValueError("counts has n_light > 0 but no light_sampler was given")
+    if backend not in ("reference", "native"):
+        raise ValueError(f"backend: expected 'reference' or 'native', got {backend!r}")
+    dev = normal.device
+    pix = _pixel_ids(pixel, batch, dev)
+    alpha = ggx_alpha(roughness.detach()).unsqueeze(-1)
+    grad_r = roughness.requires_grad and lobes != "diffuse"
+    if backend == "native":
+        wi_w, wi_l, pdfs, weight, wo_l = _native_directions(
+            normal, wo, roughness, light_sampler, (nc, ng, nl), seed, pix, batch
+        )
+        woE = wo_l.unsqueeze(-2)
+        fd = fixed_dirs(woE, wi_l, alpha, with_grad=grad_r, with_pdf=False)
+    else:
+        wi_w, wi_l, pdfs, weight, woE, fd = _reference_directions(
+            normal, wo, roughness, light_sampler, (nc, ng, nl), seed, pix, alpha, grad_r
+        )
 
     # The sampled directions are constants: f·cos with its closed-form backward to the materials.
     fcos = eval_bsdf_fixed_dirs(
@@ -245,6 +315,7 @@ def mis_estimate(
     light_sampler=None,
     pixel: Tensor | None = None,
     lobes: str = "all",
+    backend: str = "reference",
 ) -> Tensor:
     """Balance-heuristic MIS estimate of outgoing radiance, [..., 3] (arguments: mis_samples).
 
@@ -252,7 +323,7 @@ def mis_estimate(
     callback's radiance depends on (e.g. an env map being learned); normal and wo are constants.
     """
     out = mis_samples(
-        normal, wo, albedo, roughness, metallic, light, counts, seed, light_sampler, pixel, lobes
+        normal, wo, albedo, roughness, metallic, light, counts, seed, light_sampler, pixel, lobes, backend
     )
     return out["contrib"].sum(dim=-2)
 

@@ -164,6 +164,10 @@ class Stage2Config:
     # Indirect term from traced SH radiance (2DGRT); off: visibility only.
     indirect: bool = True
     trace_k: int = 16
+    # MIS sampling block (directions, pdfs, balance weights): "native" = one C++/CUDA kernel
+    # (mis_directions), "reference" = the torch ops of shading/mis.py (same RNG stream and
+    # formulas, equal to float32 rounding; ~350 more dispatched ops per iteration).
+    mis_backend: Literal["native", "reference"] = "native"
     # Secondary rays start this far along the normal (x scene extent) to clear the splat layer the
     # shading point lies in (see GAUSSIAN_RAY_OFFSET).
     ray_offset: float = GAUSSIAN_RAY_OFFSET
@@ -201,6 +205,8 @@ class Stage2Config:
             )
         if not 1 <= self.trace_k <= 64:
             raise ValueError(f"stage2.trace_k must be in [1, 64], got {self.trace_k}")
+        if self.mis_backend not in ("native", "reference"):
+            raise ValueError(f"stage2.mis_backend must be 'native' or 'reference', got {self.mis_backend!r}")
 
 
 @dataclass(frozen=True)

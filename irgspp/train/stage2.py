@@ -234,6 +234,7 @@ class Stage2Trainer:
             seed % (2**32),
             light_sampler=sampler,
             pixel=pix,
+            backend=cfg.mis_backend,
         )
 
     # ---- state -------------------------------------------------------------------------------
