@@ -377,3 +377,29 @@ def test_outputs_allow_in_place_ops_under_autograd():
         t.mul_(1.0)
     (out.rgb.sum() + out.alpha.sum() + out.median_depth.sum()).backward()
     assert scene["means"].grad is not None and torch.isfinite(scene["means"].grad).all()
+
+
+def test_camera_tensor_cache_follows_in_place_changes_and_modes():
+    from irgspp.raster import _camera_tensors
+
+    cam = orbit_cameras(1, 16, 12, radius=3.0, fov_x=0.8, device="cpu", seed=0)[0]
+    vm, K, c = _camera_tensors([cam], torch.float32)
+    assert _camera_tensors([cam], torch.float32)[0] is vm  # cached
+    torch.testing.assert_close(c[0], cam.center)
+    with torch.no_grad():
+        cam.world_to_cam[0, 3] += 0.5  # in place: the cache must notice
+    vm2, _, c2 = _camera_tensors([cam], torch.float32)
+    assert vm2 is not vm
+    torch.testing.assert_close(c2[0], cam.center)
+    assert _camera_tensors([cam], torch.float64)[0].dtype == torch.float64
+    # Made under inference mode, still usable where autograd saves it.
+    cam2 = orbit_cameras(1, 16, 12, radius=3.0, fov_x=0.8, device="cpu", seed=1)[0]
+    with torch.inference_mode():
+        vm3 = _camera_tensors([cam2], torch.float32)[0]
+    assert not vm3.is_inference()
+    w = torch.ones(4, 4, requires_grad=True)
+    (w * vm3[0]).sum().backward()
+    # Camera gradients are never cached away.
+    K = cam2.K.clone().requires_grad_()
+    cam3 = Camera._unchecked(K, cam2.world_to_cam, cam2.width, cam2.height, None)
+    assert _camera_tensors([cam3], torch.float32)[1].requires_grad

@@ -53,6 +53,7 @@ Gradients flow to means, quats, scales, opacities, sh_coeffs and features (not t
 
 from __future__ import annotations
 
+import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -219,9 +220,33 @@ def rasterize(
     return _finish(acc, aux, meta, features is not None)
 
 
+# Per-camera viewmats / Ks / centre of single-camera calls (training renders one view per step, two
+# calls each): keyed by the camera object, valid while its K and pose tensors are unchanged
+# (their in-place version counters) and nothing asks for camera gradients.
+_CAMERA_CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
 def _camera_tensors(cams: list[Camera], dt: torch.dtype) -> tuple[Tensor, Tensor, Tensor]:
     """viewmats [C,4,4], Ks [C,3,3], camera centres [C,3] in dtype dt, without host syncs."""
-    if len(cams) == 1:  # views, no copies (the common training case)
+    if len(cams) != 1:
+        return _camera_tensors_of(cams, dt)
+    cam = cams[0]
+    if cam.K.requires_grad or cam.world_to_cam.requires_grad:
+        return _camera_tensors_of(cams, dt)
+    key = (dt, cam.K._version, cam.world_to_cam._version)
+    hit = _CAMERA_CACHE.get(cam)
+    if hit is not None and hit[0] == key:
+        return hit[1]
+    # Normal tensors even under inference mode (a cached inference tensor could not be saved for
+    # a later backward).
+    with torch.inference_mode(False), torch.no_grad():
+        res = _camera_tensors_of(cams, dt)
+    _CAMERA_CACHE[cam] = (key, res)
+    return res
+
+
+def _camera_tensors_of(cams: list[Camera], dt: torch.dtype) -> tuple[Tensor, Tensor, Tensor]:
+    if len(cams) == 1:  # views, no copies
         viewmats, Ks = cams[0].world_to_cam[None].to(dt), cams[0].K[None].to(dt)
     else:
         viewmats = torch.stack([c.world_to_cam for c in cams]).to(dt)
