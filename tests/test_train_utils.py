@@ -74,6 +74,23 @@ def test_ssim_closed_form_backward():
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5 * float(b.abs().max()))
 
 
+def test_per_image_losses_equal_separate_calls():
+    g = torch.Generator().manual_seed(5)
+    x = torch.rand(2, 21, 17, 3, generator=g, requires_grad=True)
+    gt = torch.rand(21, 17, 3, generator=g)
+    got = reconstruction_loss(x, gt, per_image=True)
+    ref = torch.stack([reconstruction_loss(x[i], gt) for i in range(2)])
+    torch.testing.assert_close(got, ref, rtol=1e-6, atol=0)
+    w = torch.tensor([0.7, 1.3])
+    ga = torch.autograd.grad((got * w).sum(), x)[0]
+    gb = torch.autograd.grad((ref * w).sum(), x)[0]
+    torch.testing.assert_close(ga, gb, rtol=1e-5, atol=1e-7)
+    # fp64 gradcheck of the per-image SSIM with one photo broadcast against two renders
+    x64 = torch.rand(2, 7, 6, 2, generator=g, dtype=torch.float64, requires_grad=True)
+    y64 = torch.rand(7, 6, 2, generator=g, dtype=torch.float64)
+    assert torch.autograd.gradcheck(lambda a: ssim(a, y64, per_image=True), (x64,))
+
+
 def test_smoothness_terms_equal_the_per_map_loss():
     g = torch.Generator().manual_seed(4)
     val = torch.rand(20, 24, 5, generator=g)

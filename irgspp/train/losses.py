@@ -38,23 +38,28 @@ def _ssim_window(size: int, sigma: float, channels: int, dtype: torch.dtype, dev
         return (g[:, None] * g[None, :]).expand(channels, 1, size, size).contiguous()
 
 
-def ssim(x: Tensor, y: Tensor, window: int = 11, sigma: float = 1.5) -> Tensor:
+def ssim(x: Tensor, y: Tensor, window: int = 11, sigma: float = 1.5, per_image: bool = False) -> Tensor:
     """Mean SSIM of x, y [(B,) H, W, C] (Gaussian window, 'valid'-free: zero-padded like 3DGS).
 
-    Differentiable w.r.t. x and y with a closed-form backward (one convolution, ~25 ops instead
-    of the ~45 autograd records through the formula; fp64 gradcheck in tests/test_train_utils.py).
+    y may have batch 1 against x's B (one photo against several renders of it). per_image: the
+    [B] means of each image instead of their overall mean. Differentiable w.r.t. x and y with a
+    closed-form backward (one convolution, ~25 ops instead of the ~45 autograd records through the
+    formula; fp64 gradcheck in tests/test_train_utils.py).
     """
     x, y = _bhwc(x, "x"), _bhwc(y, "y")
+    if y.shape[0] == 1 and x.shape[0] > 1 and y.shape[1:] == x.shape[1:]:
+        y = y.expand_as(x)
     if x.shape != y.shape:
         raise ValueError(f"x and y must have the same shape, got {tuple(x.shape)} and {tuple(y.shape)}")
     c = x.shape[-1]
     w = _ssim_window(window, float(sigma), 5 * c, x.dtype, str(x.device))
-    return _SsimMean.apply(x.permute(0, 3, 1, 2), y.permute(0, 3, 1, 2), w, window // 2)
+    s = _SsimMean.apply(x.permute(0, 3, 1, 2), y.permute(0, 3, 1, 2), w, window // 2)
+    return s if per_image else s.mean()
 
 
 class _SsimMean(torch.autograd.Function):
-    """mean S, S = (2 mx my + C1)(2 sxy + C2) / ((mx² + my² + C1)(sxx + syy + C2)), on [B,C,H,W]
-    with the local moments from a depthwise Gaussian convolution (w: [5C,1,k,k]). Backward: the
+    """[B] per-image means of S = (2 mx my + C1)(2 sxy + C2) / ((mx² + my² + C1)(sxx + syy + C2)),
+    on [B,C,H,W] with the local moments from a depthwise Gaussian convolution (w: [5C,1,k,k]). Backward: the
     per-pixel partials w.r.t. the five filtered maps, filtered once more (the zero-padded
     symmetric convolution is its own adjoint), then the chain rule through x², y², xy."""
 
@@ -76,7 +81,7 @@ class _SsimMean(torch.autograd.Function):
         s = num / den
         ctx.pad = pad
         ctx.save_for_backward(xc, yc, w, mx, my, a, b, cc, d, s)
-        return s.mean()
+        return s.mean(dim=(1, 2, 3))
 
     @staticmethod
     @torch.autograd.function.once_differentiable
@@ -84,7 +89,7 @@ class _SsimMean(torch.autograd.Function):
         xc, yc, w, mx, my, a, b, cc, d, s = ctx.saved_tensors
         need_x, need_y = ctx.needs_input_grad[:2]
         c = xc.shape[1]
-        gs = g / s.numel()
+        gs = g.reshape(-1, 1, 1, 1) / s[0].numel()  # g: [B], one per image
         inv = gs / (cc * d)
         ga, gb = b * inv, a * inv  # d/dA, d/dB (times gs)
         gc, gd = -s * gs / cc, -s * gs / d  # d/dC, d/dD
@@ -110,12 +115,22 @@ class _SsimMean(torch.autograd.Function):
         return out.get("x"), out.get("y"), None, None
 
 
-def reconstruction_loss(pred: Tensor, gt: Tensor, dssim_weight: float = DSSIM_WEIGHT) -> Tensor:
-    """L_c: (1 - λ)·L1 + λ·(1 - SSIM) between rendered radiance and the photo."""
-    l1 = (pred - gt).abs().mean()
+def reconstruction_loss(
+    pred: Tensor, gt: Tensor, dssim_weight: float = DSSIM_WEIGHT, per_image: bool = False
+) -> Tensor:
+    """L_c: (1 - λ)·L1 + λ·(1 - SSIM) between rendered radiance and the photo.
+
+    per_image: pred [B, H, W, C] against one gt [H, W, C] (or [B, ...]) -> the [B] losses of each
+    image, in one pass (stage 1 scores its SH and PBR renders of a view together).
+    """
+    if per_image:
+        p4 = _bhwc(pred, "pred")
+        l1 = (p4 - gt).abs().mean(dim=(1, 2, 3))
+    else:
+        l1 = (pred - gt).abs().mean()
     if dssim_weight == 0:
         return l1
-    return (1 - dssim_weight) * l1 + dssim_weight * (1 - ssim(pred, gt))
+    return (1 - dssim_weight) * l1 + dssim_weight * (1 - ssim(pred, gt, per_image=per_image))
 
 
 def masked_l1(pred: Tensor, gt: Tensor, mask: Tensor | None = None) -> Tensor:

@@ -264,9 +264,14 @@ class Stage1Trainer:
         gb = r["gb"]
         gt_s = linear_to_srgb(gt)
         terms: dict[str, Tensor] = {}
-        terms["rgb"] = cfg.lambda_rgb * reconstruction_loss(linear_to_srgb(r["rgb"]), gt_s, cfg.dssim)
         if use_pbr:
-            terms["pbr"] = cfg.lambda_pbr * reconstruction_loss(linear_to_srgb(r["pbr"]), gt_s, cfg.dssim)
+            # Both renders of the view against the photo in one pass (one sRGB encode, one SSIM).
+            both = linear_to_srgb(torch.stack((r["rgb"], r["pbr"])))
+            lc = reconstruction_loss(both, gt_s, cfg.dssim, per_image=True)
+            l_rgb, l_pbr = lc.unbind()
+            terms["rgb"], terms["pbr"] = cfg.lambda_rgb * l_rgb, cfg.lambda_pbr * l_pbr
+        else:
+            terms["rgb"] = cfg.lambda_rgb * reconstruction_loss(linear_to_srgb(r["rgb"]), gt_s, cfg.dssim)
         if cfg.lambda_mask > 0:
             terms["mask"] = cfg.lambda_mask * mask_loss(gb.alpha, self.data.train_alpha[i].clamp(0, 1))
         if cfg.lambda_normal > 0 and it >= cfg.normal_from:
