@@ -18,8 +18,10 @@ A ``Camera`` lives on the device of its tensors; ``cam.to(device)`` moves it.
 
 from __future__ import annotations
 
+import functools
 import math
 import operator
+import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -488,6 +490,8 @@ class Camera:
         ``return_depth_scale`` the cosine to the optical axis [...] (see ``ray_to_depth_scale``).
         """
         if pixels is None:
+            if not (self.K.requires_grad or self.world_to_cam.requires_grad):
+                return self._all_pixel_rays(return_depth_scale)
             pixels = self.pixel_centers()
         else:
             pixels = _check_pixels(pixels)
@@ -498,6 +502,21 @@ class Camera:
         origins = self.center.to(d_cam.dtype).expand_as(dirs).contiguous()
         if return_depth_scale:
             return origins, dirs, inv_len
+        return origins, dirs
+
+    def _all_pixel_rays(self, return_depth_scale: bool):
+        """generate_rays() for every pixel centre in a few ops: the cached homogeneous pixel grid
+        times one per-camera 3x3 matrix (K^-1 then R^T, cached while K and the pose are unchanged),
+        normalised. The same rays as the per-pixel formulas to float32 rounding (a training step
+        renders one view: ~45 fewer dispatched ops per call)."""
+        grid = _pixel_grid(self.width, self.height, str(self.device))  # [H*W, 3]
+        m = _ray_matrix(self)
+        d_world = grid @ m  # (K^-1 p)^T R = R^T K^-1 p as a row
+        inv_len = torch.rsqrt((d_world * d_world).sum(-1))
+        dirs = (d_world * inv_len[:, None]).reshape(self.height, self.width, 3)
+        origins = self.center.expand_as(dirs).contiguous()
+        if return_depth_scale:
+            return origins, dirs, inv_len.reshape(self.height, self.width)
         return origins, dirs
 
     def ray_to_depth_scale(self, pixels: Tensor | None = None) -> Tensor:
@@ -682,3 +701,35 @@ def _check_pixels_depth(pixels, depth, name: str) -> tuple[Tensor, Tensor]:
             f"{list(pixels.shape)}"
         ) from e
     return pixels.expand(*shape, 2), depth.expand(shape)
+
+
+@functools.lru_cache(maxsize=8)
+def _pixel_grid(width: int, height: int, device: str) -> Tensor:
+    """[H*W, 3] float32 (x + 0.5, y + 0.5, 1) of every pixel centre, row-major (made once)."""
+    with torch.inference_mode(False), torch.no_grad():
+        xs = torch.arange(width, dtype=torch.float32, device=device) + 0.5
+        ys = torch.arange(height, dtype=torch.float32, device=device) + 0.5
+        yy, xx = torch.meshgrid(ys, xs, indexing="ij")
+        return torch.stack([xx, yy, torch.ones_like(xx)], dim=-1).reshape(-1, 3)
+
+
+# Per camera: (K and pose versions, the [3,3] matrix (R^T K^-1)^T = K^-T R).
+_RAY_MATRICES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _ray_matrix(cam: Camera) -> Tensor:
+    key = (cam.K._version, cam.world_to_cam._version)
+    hit = _RAY_MATRICES.get(cam)
+    if hit is not None and hit[0] == key:
+        return hit[1]
+    with torch.inference_mode(False), torch.no_grad():
+        K = cam.K.double()
+        fx, s, cx, fy, cy = K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]
+        # K^-1 of the upper-triangular pinhole matrix in closed form (float64, then float32).
+        kinv = torch.zeros(3, 3, dtype=torch.float64, device=K.device)
+        kinv[0, 0], kinv[0, 1], kinv[0, 2] = 1.0 / fx, -s / (fx * fy), (s * cy - cx * fy) / (fx * fy)
+        kinv[1, 1], kinv[1, 2] = 1.0 / fy, -cy / fy
+        kinv[2, 2] = 1.0
+        m = (kinv.T @ cam.rotation.double()).to(torch.float32)
+    _RAY_MATRICES[cam] = (key, m)
+    return m

@@ -193,7 +193,13 @@ def main() -> int:
         help="stage-1 iterations before profiling (splat count and schedule as in training)",
     )
     ap.add_argument("--stages", default="12", choices=["1", "2", "12"], help="which stages to profile")
-    ap.add_argument("--warmup", type=int, default=5)
+    ap.add_argument(
+        "--warmup",
+        type=int,
+        default=None,
+        help="iterations before timing (default: 3 per training view, at most 300, so that every "
+        "view has been rendered once and per-camera caches are warm, as in a long run)",
+    )
     ap.add_argument("--iters", type=int, default=5)
     ap.add_argument("--top", type=int, default=25)
     ap.add_argument("--out", default=os.path.join(ROOT, "out", "profile"))
@@ -209,13 +215,15 @@ def main() -> int:
     from irgspp.train.stage1 import Stage1Trainer
     from irgspp.train.stage2 import Stage2Trainer
 
-    if a.warmup < 0 or a.iters < 1 or a.stage1_iters < 0:
+    if (a.warmup is not None and a.warmup < 0) or a.iters < 1 or a.stage1_iters < 0:
         raise SystemExit("--warmup >= 0, --iters >= 1 and --stage1-iters >= 0 are required")
     dev = torch.device(a.device)
     overrides = list(a.overrides) + ([f"data.path={a.scene}"] if a.scene else [])
     cfg = load_config(TrainConfig, a.config, overrides)
     torch.manual_seed(cfg.seed)
     data = load_train_data(cfg.data, dev)
+    if a.warmup is None:
+        a.warmup = min(300, 3 * len(data.train_cams))
     tr1 = Stage1Trainer(cfg.stage1, data, seed=cfg.seed)
     t0 = time.perf_counter()
     for _ in range(a.stage1_iters):

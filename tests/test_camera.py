@@ -414,3 +414,26 @@ def test_bad_call_arguments_raise():
         stack_cameras([cam, "cam"])
     with pytest.raises(TypeError, match="single Camera"):
         stack_cameras(cam)
+
+
+def test_all_pixel_rays_fast_path_equals_per_pixel_formulas():
+    from irgspp.raster.scenes import orbit_cameras
+
+    base = orbit_cameras(1, 40, 30, radius=3.0, fov_x=0.8, device="cpu", seed=0)[0]
+    K = base.K.clone()
+    K[0, 1] = 0.7  # skew honoured
+    cam = Camera(K, base.world_to_cam.clone(), 40, 30)
+    for _ in range(2):  # the second pass: cached matrix, after an in-place pose change
+        o, d, sc = cam.generate_rays(return_depth_scale=True)
+        o2, d2, sc2 = cam.generate_rays(cam.pixel_centers(), return_depth_scale=True)
+        torch.testing.assert_close(d, d2, rtol=0, atol=1e-6)
+        torch.testing.assert_close(sc, sc2, rtol=0, atol=1e-6)
+        torch.testing.assert_close(o, o2, rtol=0, atol=0)
+        with torch.no_grad():
+            cam.world_to_cam[:3, :3] = cam.world_to_cam[:3, :3][[1, 2, 0]]  # another rotation
+            cam.world_to_cam[2, 3] += 0.3
+    # Camera gradients: the per-pixel path, differentiable.
+    Kg = K.clone().requires_grad_()
+    camg = Camera._unchecked(Kg, base.world_to_cam, 40, 30, None)
+    camg.generate_rays()[1].sum().backward()
+    assert Kg.grad is not None and torch.isfinite(Kg.grad).all()
