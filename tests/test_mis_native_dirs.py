@@ -60,6 +60,26 @@ def test_native_samples_match_reference(sun_env, counts):
 
 
 @needs_native
+def test_kernel_direction_factors_equal_fixed_dirs(sun_env):
+    from irgspp.shading.bsdf import fixed_dirs, ggx_alpha
+
+    gb, pix = _inputs(4000, 7)
+    s = sun_env.sampler()
+    d, loc, pdf, w, wo_l, fac = torch.ops.irgspp.mis_directions(
+        gb["normal"], gb["wo"], gb["roughness"], sun_env.data, s.marginal_cdf, s.conditional_cdf,
+        s.uniform_flag, 8, 4, 4, 11, pix,
+    )  # fmt: skip
+    ref = fixed_dirs(wo_l[:, None], loc, ggx_alpha(gb["roughness"])[:, None], with_grad=True)
+    for k, name in enumerate(("zd", "scal", "w", "dscal")):
+        got, exp = fac[..., k], getattr(ref, name)
+        scale = float(exp.abs().max())
+        # D at small alpha is stiff (|dscal| up to ~1e9): compare relative to each value's size.
+        bad = (got - exp).abs() > 1e-5 * exp.abs() + 1e-6 * scale
+        assert float(bad.double().mean()) <= 1e-3, (name, int(bad.sum()))
+        assert torch.isfinite(got).all(), name
+
+
+@needs_native
 def test_native_estimate_and_gradients(sun_env):
     gb, pix = _inputs(2000, 2)
     sampler = sun_env.sampler()

@@ -50,6 +50,7 @@ struct MisDirsOut {
   float* pdf;       // [P,S,3] cosine, GGX, light
   float* weight;    // [P,S]
   float* wo_local;  // [P,3]
+  float* factors;   // [P,S,4] fixed_dir_factors: zd, scal, w, dscal
 };
 
 void shade_env_mis_cpu(const ShadeEnvArgs& a, float* out);
@@ -150,6 +151,11 @@ IRGS_HD void mis_directions_with(const ShadeEnvArgs& a, const LightSampler& ls, 
       o.pdf[3 * k + i] = p3[i];
     }
     o.weight[k] = smp.weight;
+    const FixedDirFactors f = fixed_dir_factors(sp.wo, smp.local, sp.mat.alpha);
+    o.factors[4 * k] = f.zd;
+    o.factors[4 * k + 1] = f.scal;
+    o.factors[4 * k + 2] = f.w;
+    o.factors[4 * k + 3] = f.dscal;
   }
   o.wo_local[3 * p] = sp.wo.x;
   o.wo_local[3 * p + 1] = sp.wo.y;

@@ -137,7 +137,7 @@ Debug mis_sample_debug_cpu_impl(SHADE_ARGS) {
   return r;
 }
 
-using Dirs = std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor>;
+using Dirs = std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor>;
 
 // The directions depend on the normal, the view and the roughness only: normal and roughness
 // stand in for the albedo and metallic arguments of prepare (read into the unused Material).
@@ -163,9 +163,9 @@ Dirs mis_directions_impl(const at::Tensor& normal, const at::Tensor& wo, const a
   pr.args.pixel_ids = ids.data_ptr<int64_t>();
   auto opt = pr.normal.options();
   at::Tensor dir = at::empty({P, S, 3}, opt), local = at::empty({P, S, 3}, opt), pdf = at::empty({P, S, 3}, opt);
-  at::Tensor w = at::empty({P, S}, opt), wo_l = at::empty({P, 3}, opt);
+  at::Tensor w = at::empty({P, S}, opt), wo_l = at::empty({P, 3}, opt), fac = at::empty({P, S, 4}, opt);
   const MisDirsOut o{dir.data_ptr<float>(), local.data_ptr<float>(), pdf.data_ptr<float>(), w.data_ptr<float>(),
-                     wo_l.data_ptr<float>()};
+                     wo_l.data_ptr<float>(), fac.data_ptr<float>()};
   if constexpr (kCuda) {
 #ifdef IRGSPP_WITH_CUDA
     const c10::cuda::CUDAGuard guard(normal.device());
@@ -174,7 +174,7 @@ Dirs mis_directions_impl(const at::Tensor& normal, const at::Tensor& wo, const a
   } else {
     mis_directions_cpu(pr.args, o);
   }
-  return {dir, local, pdf, w, wo_l};
+  return {dir, local, pdf, w, wo_l, fac};
 }
 
 #ifdef IRGSPP_WITH_CUDA
@@ -229,7 +229,7 @@ TORCH_LIBRARY_FRAGMENT(irgspp, m) {
   m.def(
       "mis_directions(Tensor normal, Tensor wo, Tensor roughness, Tensor env, Tensor marginal_cdf, "
       "Tensor conditional_cdf, Tensor env_uniform, int n_cos, int n_ggx, int n_light, int seed, Tensor pixel) "
-      "-> (Tensor, Tensor, Tensor, Tensor, Tensor)");
+      "-> (Tensor, Tensor, Tensor, Tensor, Tensor, Tensor)");
 }
 TORCH_LIBRARY_IMPL(irgspp, CPU, m) {
   m.impl("shade_env_mis", &shade_env_mis_cpu_impl);

@@ -33,7 +33,7 @@ from torch import Tensor
 
 from ..constants import MIN_PDF, TWO_PI
 from ..numerics import safe_normalize
-from .bsdf import eval_bsdf_fixed_dirs, fixed_dirs, ggx_alpha
+from .bsdf import FixedDirs, eval_bsdf_fixed_dirs, fixed_dirs, ggx_alpha
 from .rng import uniform_block
 from .sampling import (
     cosine_dir,
@@ -177,7 +177,8 @@ def _reference_directions(normal, wo, roughness, light_sampler, counts, seed, pi
 
 
 def _native_directions(normal, wo, roughness, light_sampler, counts, seed, pix, batch):
-    """mis_directions: (dirs, local dirs, pdfs, weights) [..., S, ·] and local wo [..., 3]."""
+    """mis_directions: (dirs, local dirs, pdfs, weights) [..., S, ·] and the f·cos direction
+    factors (FixedDirs, computed in the kernel from the same float32 operations as fixed_dirs)."""
     from .._native import native_op
 
     nc, ng, nl = counts
@@ -199,7 +200,7 @@ def _native_directions(normal, wo, roughness, light_sampler, counts, seed, pix, 
         marg, cond = torch.zeros(3, device=normal.device), torch.zeros(2, 2, device=normal.device)
         uniform = torch.ones((), dtype=torch.bool, device=normal.device)
     S = nc + ng + nl
-    d, loc, pdf, w, wo_l = native_op("mis_directions", normal.device)(
+    d, loc, pdf, w, _, fac = native_op("mis_directions", normal.device)(
         normal.detach().reshape(-1, 3),
         wo.detach().reshape(-1, 3),
         roughness.detach().reshape(-1),
@@ -213,12 +214,13 @@ def _native_directions(normal, wo, roughness, light_sampler, counts, seed, pix, 
         seed,
         pix.reshape(-1),
     )
+    zd, scal, sw, dscal = fac.reshape(*batch, S, 4).unbind(-1)
     return (
         d.reshape(*batch, S, 3),
         loc.reshape(*batch, S, 3),
         pdf.reshape(*batch, S, 3),
         w.reshape(*batch, S),
-        wo_l.reshape(*batch, 3),
+        FixedDirs(zd, scal, sw, dscal, None),
     )
 
 
@@ -268,11 +270,11 @@ def mis_samples(
     alpha = ggx_alpha(roughness.detach()).unsqueeze(-1)
     grad_r = roughness.requires_grad and lobes != "diffuse"
     if backend == "native":
-        wi_w, wi_l, pdfs, weight, wo_l = _native_directions(
+        wi_w, wi_l, pdfs, weight, fd = _native_directions(
             normal, wo, roughness, light_sampler, (nc, ng, nl), seed, pix, batch
         )
-        woE = wo_l.unsqueeze(-2)
-        fd = fixed_dirs(woE, wi_l, alpha, with_grad=grad_r, with_pdf=False)
+        if not grad_r:
+            fd.dscal = None
     else:
         wi_w, wi_l, pdfs, weight, woE, fd = _reference_directions(
             normal, wo, roughness, light_sampler, (nc, ng, nl), seed, pix, alpha, grad_r

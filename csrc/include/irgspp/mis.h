@@ -93,6 +93,48 @@ IRGS_HD MisSample mis_draw(const ShadingPoint& sp, const MisCounts& c, const Lig
   return r;
 }
 
+// The direction factors of f cos for a fixed (wo, wi) pair in the shading frame and GGX alpha:
+// twin of irgspp/shading/bsdf.py's fixed_dirs (same operations and guards). zd: cos theta_i where
+// both cosines >= MIN_COS, else 0; scal: D vis cos theta_i (0 where invalid); w: Schlick weight
+// (1 - wi.h)^5; dscal: d scal / d alpha.
+struct FixedDirFactors {
+  float zd, scal, w, dscal;
+};
+
+IRGS_HD FixedDirFactors fixed_dir_factors(Vec3 wo, Vec3 wi, float alpha) {
+  const float zo = wo.z, zi = wi.z;
+  const bool valid = zo >= MIN_COS && zi >= MIN_COS;
+  const Vec3 hv = wo + wi;
+  const float hn2 = dot(hv, hv);
+  const bool ok = valid && hn2 > 0.0f;
+  const float hinv = 1.0f / sqrtf(ok ? hn2 : 1.0f);
+  const Vec3 h = ok ? hv * hinv : make_vec3(0.0f, 0.0f, 1.0f);
+  const float a2 = alpha * alpha;
+  const float mz = h.z, mz2 = h.z * h.z, s2h = h.x * h.x + h.y * h.y;
+  float den_d = a2 * mz2 + s2h;
+  const bool okd = mz > 0.0f && den_d > 0.0f;
+  den_d = okd ? den_d : 1.0f;
+  const float d = okd ? a2 * INV_PI / (den_d * den_d) : 0.0f;
+  const float s2o = wo.x * wo.x + wo.y * wo.y, s2i = wi.x * wi.x + wi.y * wi.y;
+  const float qo = wo.z * wo.z + a2 * s2o, qi = wi.z * wi.z + a2 * s2i;
+  const float lo = qo > 0.0f ? sqrtf(qo) : 0.0f, li = qi > 0.0f ? sqrtf(qi) : 0.0f;
+  const float den = zi * lo + zo * li;
+  const bool okv = ok && den > 0.0f;
+  const float vis = 0.5f / (okv ? den : 1.0f);
+  FixedDirFactors f;
+  f.scal = okv ? d * vis * zi : 0.0f;
+  const float dd = okd ? (s2h - a2 * mz2) * INV_PI / (den_d * den_d * den_d) : 0.0f;
+  const float dlo = qo > 0.0f ? s2o / (2.0f * lo) : 0.0f;
+  const float dli = qi > 0.0f ? s2i / (2.0f * li) : 0.0f;
+  const float dvis = vis * (zi * dlo + zo * dli) / (okv ? den : 1.0f);
+  f.dscal = okv ? (dd * vis - d * dvis) * zi * (2.0f * alpha) : 0.0f;
+  f.zd = valid ? zi : 0.0f;
+  const float c = 1.0f - clampf(dot(wi, h), 0.0f, 1.0f);
+  const float c2 = c * c;
+  f.w = c2 * c2 * c;
+  return f;
+}
+
 IRGS_HD Vec3 mis_fcos(const ShadingPoint& sp, const MisSample& smp) { return eval_bsdf(sp.mat, sp.wo, smp.local); }
 
 // f cos * L * V * weight for a drawn sample whose incident light the caller already queried.
