@@ -244,15 +244,27 @@ class EnvMap:
 
     # ----- evaluation
 
-    def lookup(self, dirs: Tensor) -> Tensor:
+    def lookup(self, dirs: Tensor, backend: str = "reference") -> Tensor:
         """Bilinear radiance lookup, wrapping in u and clamping in v (no blending across a pole).
 
         dirs: [..., 3] float on ``data``'s device, need not be unit length.
         Returns [..., 3] in ``data``'s dtype; differentiable w.r.t. ``data`` (and ``dirs``).
         A direction at a texel centre returns that texel.
+        backend: "reference" (torch ops) or "native" (one C++/CUDA kernel each way, float32; the
+        same values to float32 rounding and the same gradient w.r.t. ``data``; ``dirs`` must not
+        require a gradient).
         """
         _check_tensor(dirs, "dirs", 3)
         _check_device(dirs, self.data, "dirs")
+        if backend == "native":
+            if dirs.requires_grad:
+                raise ValueError("backend='native': no gradient w.r.t. dirs; detach them or use 'reference'")
+            if self.data.dtype != torch.float32 or dirs.dtype != torch.float32:
+                raise TypeError(f"backend='native' takes float32; data {self.data.dtype}, dirs {dirs.dtype}")
+            out = _NativeLookup.apply(self.data, dirs.reshape(-1, 3))
+            return out.reshape(*dirs.shape[:-1], 3)
+        if backend != "reference":
+            raise ValueError(f"backend: expected 'reference' or 'native', got {backend!r}")
         h, w = self.H, self.W
         dx, dy, dz = dirs.unbind(-1)
         r2 = dx * dx + dy * dy
@@ -315,6 +327,26 @@ class EnvMap:
     def sampler(self, filter: str = "bilinear", check_finite: bool = True) -> EnvSampler:
         """Importance-sampling tables for the current ``data`` (see EnvSampler)."""
         return EnvSampler(self, filter=filter, check_finite=check_finite)
+
+
+class _NativeLookup(torch.autograd.Function):
+    """EnvMap.lookup as one op each way (csrc/envlookup); gradient w.r.t. the map only."""
+
+    @staticmethod
+    def forward(ctx, data, dirs):
+        from ._native import native_op
+
+        ctx.save_for_backward(data, dirs)
+        return native_op("env_lookup", dirs.device)(data, dirs)
+
+    @staticmethod
+    def backward(ctx, g):
+        from ._native import native_op
+
+        data, dirs = ctx.saved_tensors
+        if not ctx.needs_input_grad[0]:
+            return None, None
+        return native_op("env_lookup_bwd", dirs.device)(g.contiguous(), data, dirs), None
 
 
 @functools.lru_cache(maxsize=32)

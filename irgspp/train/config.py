@@ -164,9 +164,10 @@ class Stage2Config:
     # Indirect term from traced SH radiance (2DGRT); off: visibility only.
     indirect: bool = True
     trace_k: int = 16
-    # MIS sampling block (directions, pdfs, balance weights): "native" = one C++/CUDA kernel
-    # (mis_directions), "reference" = the torch ops of shading/mis.py (same RNG stream and
-    # formulas, equal to float32 rounding; ~350 more dispatched ops per iteration).
+    # MIS sampling block (directions, pdfs, balance weights, f·cos direction factors) and the
+    # env lookup of the incident light: "native" = C++/CUDA kernels (mis_directions, env_lookup),
+    # "reference" = the torch ops of shading/mis.py and EnvMap.lookup (same RNG stream and
+    # formulas, equal to float32 rounding; ~750 more dispatched ops per iteration).
     mis_backend: Literal["native", "reference"] = "native"
     # Secondary rays start this far along the normal (x scene extent) to clear the splat layer the
     # shading point lies in (see GAUSSIAN_RAY_OFFSET).

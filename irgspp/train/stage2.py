@@ -50,12 +50,20 @@ _SMOOTH_TERMS = ("s_albedo", "s_roughness", "s_metallic")
 
 
 def gaussian_light(
-    tracer: GaussianTracer, env: EnvMap, points: Tensor, normal: Tensor, offset: float, k: int, indirect: bool
+    tracer: GaussianTracer,
+    env: EnvMap,
+    points: Tensor,
+    normal: Tensor,
+    offset: float,
+    k: int,
+    indirect: bool,
+    env_backend: str = "reference",
 ):
     """LightFn for mis_estimate: incident radiance from env + 2DGRT at surface points.
 
     points, normal: [P,3] (normal unit, world). Returns a callback dirs [P,S,3] ->
     (radiance [P,S,3] = (1 - α)·env(dirs) + traced SH radiance (detached), visibility ones [P,S]).
+    env_backend: EnvMap.lookup's backend for the env term (the directions are constants).
     """
 
     def light(dirs: Tensor) -> tuple[Tensor, Tensor]:
@@ -65,7 +73,7 @@ def gaussian_light(
         with torch.no_grad():
             tr = tracer.trace(o, d.detach(), k=k)
         vis = (1.0 - tr["alpha"]).reshape(p, s, 1)
-        rad = vis * env.lookup(dirs)
+        rad = vis * env.lookup(dirs.detach() if env_backend == "native" else dirs, backend=env_backend)
         if indirect and "rgb" in tr:
             rad = rad + tr["rgb"].reshape(p, s, 3)
         return rad, torch.ones(p, s, dtype=dirs.dtype, device=dirs.device)
@@ -221,7 +229,14 @@ class Stage2Trainer:
             # the device: a non-finite env shows in the loss, which the training loop checks.
             sampler = EnvMap(env.data.detach()).sampler(check_finite=False)
         light = gaussian_light(
-            self.tracer, env, pts, n, cfg.ray_offset * self.extent, cfg.trace_k, cfg.indirect
+            self.tracer,
+            env,
+            pts,
+            n,
+            cfg.ray_offset * self.extent,
+            cfg.trace_k,
+            cfg.indirect,
+            env_backend=cfg.mis_backend,
         )
         return mis_estimate(
             n.detach(),
