@@ -8,6 +8,8 @@
 #   bash scripts/gpu_check.sh bench           build + benchmarks only
 #   BENCH="bench_raster:120 bench_denoise" bash scripts/gpu_check.sh    selected benchmarks (:limit in s)
 #   TESTS="test_raster_cuda test_denoise" bash scripts/gpu_check.sh tests   selected test files
+#   bash scripts/gpu_check.sh profile         build + profile_train.py on the demo scene (both stages, PBR and
+#                                            normal terms on), fused training ops vs their torch references
 #   SKIP_BUILD=1 ...   use the extension already built in place (never rebuild under a running process:
 #                      the in-place copy rewrites the loaded .so)
 set -uo pipefail
@@ -33,6 +35,17 @@ if [ -z "${SKIP_BUILD:-}" ]; then
   [ "$rc" = 0 ] || { tail -n 60 "$OUTDIR/build.log"; exit "$rc"; }
 fi
 $PY -c "import irgspp, json; print(json.dumps(irgspp.native_info()))" | tee -a "$OUTDIR/info.txt"
+
+if [ "${1:-}" = profile ]; then
+  for b in native reference; do
+    echo "== profile_train, backends $b"
+    $PY scripts/profile_train.py --device cuda --config configs/full_gpu.yaml --scene assets/scenes/demo \
+      --stage1-iters 200 --iters 10 --out "$OUTDIR/profile_$b" stage1.pbr_from=0 stage1.normal_from=0 \
+      stage1.splitsum_backend=$b stage2.mis_backend=$b 2>&1 | grep -E "^== |kernels per iteration|dispatched" \
+      | tee -a "$OUTDIR/profile.log"
+  done
+  exit 0
+fi
 
 # One pytest process per test file: a kernel fault poisons its CUDA context, and separate
 # processes keep one broken kernel from failing every other file's tests.
