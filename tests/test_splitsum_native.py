@@ -160,3 +160,44 @@ def test_native_cuda_matches_cpu_and_reference():
         # Per-pixel gradients: same arithmetic; texel sums: atomics in another order.
         _close(g_gpu[k].cpu(), g_cpu[k], 1e-5, f"{k} vs CPU")
         _close(g_gpu[k], g_ref[k], 2e-5, f"{k} vs reference")
+
+
+@needs_native
+def test_stage1_pbr_loss_gradients_equal_across_backends():
+    # The whole PBR term of a stage-1 state (raster -> G-buffer -> prefiltered learned env ->
+    # split-sum -> sRGB L_c): every parameter's gradient is the same with either backend.
+    import dataclasses
+    import os
+
+    from irgspp.config import load_config
+    from irgspp.numerics import linear_to_srgb
+    from irgspp.train.common import load_train_data
+    from irgspp.train.config import TrainConfig
+    from irgspp.train.losses import reconstruction_loss
+    from irgspp.train.stage1 import Stage1Trainer
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    over = [f"data.path={os.path.join(root, 'assets', 'scenes', 'tiny')}", "data.resolution=2",
+            "stage1.init_points=2000", "stage1.pbr_from=0", "stage1.densify_from=1000"]  # fmt: skip
+    cfg = load_config(TrainConfig, os.path.join(root, "configs", "demo_cpu.yaml"), over)
+    data = load_train_data(cfg.data, torch.device("cpu"))
+    tr = Stage1Trainer(cfg.stage1, data, seed=0)
+    for _ in range(30):
+        tr.step()
+    cam, gt = data.train_cams[1], data.train_rgb[1]
+    grads = {}
+    for b in ("reference", "native"):
+        tr.cfg = dataclasses.replace(cfg.stage1, splitsum_backend=b)
+        params = {k: p for k, p in tr._params().items() if p.requires_grad}
+        pbr = tr.render(cam, tr.active_sh_degree(), pbr=True)["pbr"]
+        loss = reconstruction_loss(linear_to_srgb(pbr), linear_to_srgb(gt), cfg.stage1.dssim)
+        grads[b] = dict(
+            zip(params, torch.autograd.grad(loss, list(params.values()), allow_unused=True), strict=True)
+        )
+    for k, ref in grads["reference"].items():
+        nat = grads["native"][k]
+        if ref is None:
+            assert nat is None, k
+            continue
+        rel = float((nat - ref).norm() / ref.norm().clamp_min(1e-30))
+        assert rel < 1e-4, (k, rel)  # ~1e-6 measured on the demo scene
