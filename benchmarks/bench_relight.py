@@ -182,23 +182,26 @@ def main() -> None:
             })  # fmt: skip
             print(rows[-1], flush=True)
 
-    # The same frame with the binned-SAH BVH (RelightMesh(bvh_build="sah")): shading time at 16 and
-    # 32 spp. The main rows use bvh_build="lbvh" (build_scene), so the two compare.
-    ms = RelightMesh(mesh.vertices, mesh.faces, mesh.attrs[:, 0:3], mesh.attrs[:, 3], mesh.attrs[:, 4],
-                     mesh.attrs[:, 5:8], bvh_build="sah")  # fmt: skip
-    t0 = time.perf_counter()
-    ms.native_arrays()
-    sync(device)
-    t_sah_build = (time.perf_counter() - t0) * 1e3
-    for spp in (16, 32):
-        c = SPP_CONFIGS[spp]
-        t_s = time_fn(lambda c=c: shade_gbuffer(gb, ms, env, c, seed=0), device, 1, rep)["median_ms"]
-        rows.append({"spp": spp, "counts": "/".join(map(str, c)) + " sah-bvh", "denoise": False, "res": res,
-                     "raster_ms": t_raster, "shade_ms": t_s, "denoise_ms": 0.0, "finish_ms": 0.0,
-                     "total_ms": t_raster + t_s, "fps": 1e3 / (t_raster + t_s),
-                     "Mrays_per_s": fg * spp / (t_s * 1e3), "bvh_build_ms": t_sah_build})  # fmt: skip
-        print(rows[-1], flush=True)
-    del ms
+    # The same frame with the binned-SAH BVH (RelightMesh(bvh_build="sah")), binary and four-wide
+    # traversal: shading time at 16 and 32 spp. The main rows use bvh_build="lbvh" (build_scene),
+    # so the three compare.
+    for width, tag in ((2, " sah-bvh"), (4, " sah-bvh4")):
+        ms = RelightMesh(mesh.vertices, mesh.faces, mesh.attrs[:, 0:3], mesh.attrs[:, 3], mesh.attrs[:, 4],
+                         mesh.attrs[:, 5:8], bvh_build="sah", bvh_width=width)  # fmt: skip
+        t0 = time.perf_counter()
+        ms.native_arrays()
+        sync(device)
+        t_sah_build = (time.perf_counter() - t0) * 1e3
+        for spp in (16, 32):
+            c = SPP_CONFIGS[spp]
+            fn = lambda c=c, ms=ms: shade_gbuffer(gb, ms, env, c, seed=0)  # noqa: E731
+            t_s = time_fn(fn, device, 1, rep)["median_ms"]
+            rows.append({"spp": spp, "counts": "/".join(map(str, c)) + tag, "denoise": False, "res": res,
+                         "raster_ms": t_raster, "shade_ms": t_s, "denoise_ms": 0.0, "finish_ms": 0.0,
+                         "total_ms": t_raster + t_s, "fps": 1e3 / (t_raster + t_s),
+                         "Mrays_per_s": fg * spp / (t_s * 1e3), "bvh_build_ms": t_sah_build})  # fmt: skip
+            print(rows[-1], flush=True)
+        del ms
 
     if device.type == "cpu":
         # The torch estimator path (previews; traces with the mesh's query tracer), same G-buffer, 16 spp.

@@ -14,7 +14,7 @@ from irgspp.render.relight import GBuffer, RelightEnv, RelightMesh, gbuffer_from
 pytestmark = pytest.mark.cuda
 
 
-def _scene(device, w=96, h=72, sun=0.0):
+def _scene(device, w=96, h=72, sun=0.0, width=2):
     v, f, s = sphere_on_plane(3, 4, bumps=0.05)
     alb, r, m = vertex_materials(v, s)
     mesh_cpu = RelightMesh(v, f, alb, r, m)
@@ -22,7 +22,7 @@ def _scene(device, w=96, h=72, sun=0.0):
     gb_cpu = gbuffer_from_mesh(mesh_cpu, cam, smooth_normals=True)
     env_cpu = RelightEnv(sky_sun_env(32, sun=sun))
     mesh_gpu = RelightMesh(v.to(device), f.to(device), alb.to(device), r.to(device), m.to(device),
-                           normals=mesh_cpu.attrs[:, 5:8].to(device))  # fmt: skip
+                           normals=mesh_cpu.attrs[:, 5:8].to(device), bvh_width=width)  # fmt: skip
     gb_gpu = GBuffer(**{k: t.to(device) for k, t in gb_cpu.__dict__.items()})
     env_gpu = RelightEnv(sky_sun_env(32, sun=sun).to(device))
     return (mesh_cpu, gb_cpu, env_cpu), (mesh_gpu, gb_gpu, env_gpu), cam
@@ -48,9 +48,10 @@ def _compare(a: dict, b: dict, noise: torch.Tensor, mask: torch.Tensor, what: st
 @pytest.mark.skipif(
     not torch.cuda.is_available() or not has_native("relight", "cuda"), reason="needs CUDA build"
 )
-@pytest.mark.parametrize("sun", [0.0, 1e5])
-def test_cuda_matches_cpu_mis(sun):
-    (mc, gc, ec), (mg, gg, eg), _ = _scene("cuda", sun=sun)
+@pytest.mark.parametrize("sun,width", [(0.0, 2), (1e5, 2), (1e5, 4)])
+def test_cuda_matches_cpu_mis(sun, width):
+    # width 4: the GPU kernel on the four-wide tree against the CPU kernel on the binary one.
+    (mc, gc, ec), (mg, gg, eg), _ = _scene("cuda", sun=sun, width=width)
     counts = (8, 4, 4)
     a = shade_gbuffer(gg, mg, eg, counts, seed=11, backend="native")
     b = shade_gbuffer(gc, mc, ec, counts, seed=11, backend="native")
@@ -58,7 +59,7 @@ def test_cuda_matches_cpu_mis(sun):
     reps = torch.stack([shade_gbuffer(gg, mg, eg, counts, seed=s, backend="native")["direct"][gg.mask].mean(0)
                         for s in range(20, 24)])  # fmt: skip
     noise = reps.std(0).max()
-    _compare(a, b, noise, gc.mask, f"mis sun={sun}")
+    _compare(a, b, noise, gc.mask, f"mis sun={sun} width={width}")
 
 
 @pytest.mark.skipif(

@@ -19,6 +19,7 @@
 
 #include "irgspp/bsdf.h"
 #include "irgspp/bvh.h"
+#include "irgspp/bvh4.h"
 #include "irgspp/env_sampling.h"
 #include "irgspp/mis.h"
 #include "irgspp/splitsum.h"
@@ -38,8 +39,12 @@ struct RelightArgs {
   const float* metallic;   // [P]
   const uint8_t* mask;     // [P] 1 = shade, 0 = skip (outputs 0)
   int64_t H, W;
-  // Mesh: BVH + faces [F,3] int32 + vertex attributes [V,8]; bvh.num_prims = 0 means no mesh.
+  // Mesh: BVH + faces [F,3] int32 + vertex attributes [V,8]; num_prims = 0 means no mesh. The
+  // binary tree (bvh) or its four-wide collapse (bvh4, bvh_width 4): the launchers pick the
+  // traversal at compile time (relight_pixel<View>), never per ray.
   MeshBvhView bvh;
+  MeshBvh4View bvh4;
+  int bvh_width;
   const int32_t* faces;
   const float* vattr;
   // Light.
@@ -71,10 +76,24 @@ void relight_cuda(const RelightArgs& a, const RelightOut& o, void* stream);
 
 IRGS_HD Vec3 relight_load3(const float* p, int64_t i) { return make_vec3(p[3 * i], p[3 * i + 1], p[3 * i + 2]); }
 
+// The tree a launcher traverses: relight_bvh<MeshBvhView>(a) or relight_bvh<MeshBvh4View>(a).
+template <class View>
+IRGS_HD const View& relight_bvh(const RelightArgs& a);
+template <>
+IRGS_HD const MeshBvhView& relight_bvh<MeshBvhView>(const RelightArgs& a) {
+  return a.bvh;
+}
+template <>
+IRGS_HD const MeshBvh4View& relight_bvh<MeshBvh4View>(const RelightArgs& a) {
+  return a.bvh4;
+}
+
 // Incident radiance along (o, d): env on a miss, split-sum of the hit otherwise; *hit_out tells which.
+template <class View>
 IRGS_HD Vec3 relight_incident(const RelightArgs& a, Vec3 o, Vec3 d, bool* hit_out) {
   MeshHit h;
-  if (a.bvh.num_prims <= 0 || !closest_hit(a.bvh, o, d, 0.0f, INFINITY, &h)) {
+  const View& bvh = relight_bvh<View>(a);
+  if (bvh.num_prims <= 0 || !closest_hit(bvh, o, d, 0.0f, INFINITY, &h)) {
     *hit_out = false;
     return env_lookup(a.env, d);
   }
@@ -108,7 +127,7 @@ IRGS_HD void relight_store(float* out, int64_t p, Vec3 v) {
   out[3 * p + 2] = v.z;
 }
 
-template <class LightSampler>
+template <class View, class LightSampler>
 IRGS_HD RelightAcc relight_mis(const RelightArgs& a, const ShadingPoint& sp, Vec3 origin, const LightSampler& ls) {
   RelightAcc acc = relight_zero();
   const int n = a.counts.total();
@@ -116,7 +135,7 @@ IRGS_HD RelightAcc relight_mis(const RelightArgs& a, const ShadingPoint& sp, Vec
     const MisSample smp = mis_draw(sp, a.counts, ls, s);
     if (!(smp.weight > 0.0f)) continue;
     bool hit;
-    const Vec3 L = relight_incident(a, origin, smp.dir, &hit);
+    const Vec3 L = relight_incident<View>(a, origin, smp.dir, &hit);
     const Vec3 c = mis_contribution_from(sp, smp, L, 1.0f);
     const Vec3 cd = eval_diffuse(sp.mat, sp.wo, smp.local) * (L * smp.weight);
     if (hit) {
@@ -130,13 +149,14 @@ IRGS_HD RelightAcc relight_mis(const RelightArgs& a, const ShadingPoint& sp, Vec
   return acc;
 }
 
+template <class View>
 struct RelightTracedRadiance {
   const RelightArgs* a;
   Vec3 origin;
   bool* hit;
   IRGS_HD Vec3 operator()(Vec3 d, float* visibility) const {
     *visibility = 1.0f;
-    return relight_incident(*a, origin, d, hit);
+    return relight_incident<View>(*a, origin, d, hit);
   }
 };
 
@@ -152,6 +172,7 @@ IRGS_HD void relight_specular_factors(const RelightArgs& a, Vec3 n, Vec3 wo, con
   *prefiltered_out = splitsum_specular(a.splitsum, refl, roughness);
 }
 
+template <class View>
 IRGS_HD void relight_pixel(const RelightArgs& a, const RelightOut& o, int64_t p) {
   RelightAcc acc = relight_zero();
   Vec3 spec_albedo = make_vec3(0.0f, 0.0f, 0.0f), spec_pref = spec_albedo;
@@ -166,7 +187,7 @@ IRGS_HD void relight_pixel(const RelightArgs& a, const RelightOut& o, int64_t p)
       const Vec3 origin = relight_load3(a.position, p) + sp.frame.n * a.ray_offset;
       if (a.stratified_n > 0) {
         bool hit = false;
-        const RelightTracedRadiance rad{&a, origin, &hit};
+        const RelightTracedRadiance<View> rad{&a, origin, &hit};
         for (int s = 0; s < a.stratified_n; ++s) {
           const Vec3 c = stratified_contribution(sp, s, a.strat_theta, a.strat_phi, a.strat_w, rad);
           if (hit) acc.indirect += c;
@@ -175,9 +196,9 @@ IRGS_HD void relight_pixel(const RelightArgs& a, const RelightOut& o, int64_t p)
         }
         // The stratified baseline is only used for error-vs-time curves: no diffuse split.
       } else if (a.counts.n_light > 0) {
-        acc = relight_mis(a, sp, origin, EnvLightSampler{a.sampler});
+        acc = relight_mis<View>(a, sp, origin, EnvLightSampler{a.sampler});
       } else {
-        acc = relight_mis(a, sp, origin, NoLightSampler{});
+        acc = relight_mis<View>(a, sp, origin, NoLightSampler{});
       }
     }
   }

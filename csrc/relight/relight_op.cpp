@@ -58,10 +58,11 @@ Prepared prepare(RELIGHT_ARGS) {
   check_t(roughness, "roughness", f32, {H, W}, dev);
   check_t(metallic, "metallic", f32, {H, W}, dev);
   check_t(mask, "mask", at::kBool, {H, W}, dev);
-  TORCH_CHECK(nodes.dim() == 2 && nodes.size(1) == 16, "relight: nodes must be [M,16], got ", nodes.sizes());
+  TORCH_CHECK(nodes.dim() == 2 && (nodes.size(1) == 16 || nodes.size(1) == 32),
+              "relight: nodes must be [M,16] (binary) or [M,32] (four-wide), got ", nodes.sizes());
   TORCH_CHECK(tris.dim() == 2 && tris.size(1) == 12, "relight: tris must be [F,12], got ", tris.sizes());
-  const int64_t M = nodes.size(0), F = tris.size(0);
-  check_t(nodes, "nodes", at::kInt, {M, 16}, dev);
+  const int64_t M = nodes.size(0), F = tris.size(0), NW = nodes.size(1);
+  check_t(nodes, "nodes", at::kInt, {M, NW}, dev);
   check_t(tris, "tris", at::kInt, {F, 12}, dev);
   check_t(faces, "faces", at::kInt, {F, 3}, dev);
   TORCH_CHECK(vattr.dim() == 2 && vattr.size(1) == RELIGHT_VERTEX_ATTRS, "relight: vertex_attrs must be [V,8], got ",
@@ -103,9 +104,14 @@ Prepared prepare(RELIGHT_ARGS) {
   a.mask = reinterpret_cast<const uint8_t*>(mask.data_ptr<bool>());  // bool is one byte, 0 or 1
   a.H = H;
   a.W = W;
-  a.bvh = MeshBvhView{reinterpret_cast<const BvhF4*>(nodes.data_ptr<int32_t>()),
-                      reinterpret_cast<const BvhF4*>(tris.data_ptr<int32_t>()), static_cast<int32_t>(M),
-                      static_cast<int32_t>(F)};
+  const BvhF4* node_ptr = reinterpret_cast<const BvhF4*>(nodes.data_ptr<int32_t>());
+  const BvhF4* tri_ptr = reinterpret_cast<const BvhF4*>(tris.data_ptr<int32_t>());
+  a.bvh_width = NW == 32 ? 4 : 2;
+  // The other view stays empty (num_prims 0): the launcher traverses only the given one.
+  a.bvh = MeshBvhView{NW == 16 ? node_ptr : nullptr, tri_ptr, NW == 16 ? static_cast<int32_t>(M) : 0,
+                      NW == 16 ? static_cast<int32_t>(F) : 0};
+  a.bvh4 = MeshBvh4View{NW == 32 ? node_ptr : nullptr, tri_ptr, NW == 32 ? static_cast<int32_t>(M) : 0,
+                        NW == 32 ? static_cast<int32_t>(F) : 0};
   a.faces = faces.data_ptr<int32_t>();
   a.vattr = vattr.data_ptr<float>();
   a.env = EnvMapView{env.data_ptr<float>(), static_cast<int>(eh), static_cast<int>(ew)};

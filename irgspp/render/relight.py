@@ -203,7 +203,10 @@ class RelightMesh:
     native BVH's build, "lbvh" or "sah" (MeshTracer's ``build``), or "auto" (the default): "sah" for
     the native BVH on either device. Measured: 16-spp shading of 1.32M triangles at 800² 8.72 ->
     7.21 ms on an H100 (benchmarks/results/logs/h100_2026-12-14_sah_gstrace_relight.log), 703 ->
-    559 ms at 256² on 2 CPU cores; the build costs ~0.5-1.3 s more, once per mesh.
+    559 ms at 256² on 2 CPU cores; the build costs ~0.5-1.3 s more, once per mesh. bvh_width: 2
+    (default) or 4: the relighting kernel then traverses the four-wide collapse of that tree
+    (closest hit +9% on an H100 in bench_mesh at 1M triangles; 10-15% slower on CPU cores; its
+    effect on the relighting kernel is not measured yet). Same hits either way.
     """
 
     def __init__(
@@ -215,13 +218,17 @@ class RelightMesh:
         metallic: Tensor,
         normals: Tensor | None = None,
         bvh_build: str = "auto",
+        bvh_width: int = 2,
     ):
         from ..mesh import vertex_normals
-        from ..tracing.mesh import BUILDS
+        from ..tracing.mesh import BUILDS, WIDTHS
 
         if bvh_build not in (*BUILDS, "auto"):
             raise ValueError(f"bvh_build must be 'auto' or one of {BUILDS}, got {bvh_build!r}")
+        if bvh_width not in WIDTHS or isinstance(bvh_width, bool):
+            raise ValueError(f"bvh_width must be one of {WIDTHS}, got {bvh_width!r}")
         self.bvh_build = bvh_build
+        self.bvh_width = bvh_width
 
         if not isinstance(vertices, Tensor) or vertices.dim() != 2 or vertices.shape[1] != 3:
             raise ValueError(f"vertices must be a [V,3] tensor, got {_describe(vertices)}")
@@ -310,20 +317,23 @@ class RelightMesh:
                 backend = "embree"
             except ImportError:
                 backend = "cpu"
+        width = self.bvh_width if kind == "native" else 2
         other = self._tracers.get("query" if kind == "native" else "native")
-        if other is not None and other.backend == backend:
+        # A query tracer may traverse either width (same hits); the kernel's must have bvh_width.
+        if other is not None and other.backend == backend and (kind == "query" or other.width == width):
             self._tracers[kind] = other
         else:
             build = "sah" if self.bvh_build == "auto" else self.bvh_build  # only native backends use it
             self._tracers[kind] = MeshTracer(
-                self.vertices, self.faces, backend=backend, vertex_attrs=self.attrs, build=build
+                self.vertices, self.faces, backend=backend, vertex_attrs=self.attrs, build=build, width=width
             )
         return self._tracers[kind]
 
     def native_arrays(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        """(nodes [M,16] int32, tris [F,12] int32, faces [F,3] int32, attrs [V,8] float32)."""
+        """(nodes [M,16] (bvh_width 2) or [M4,32] (4) int32, tris [F,12] int32, faces [F,3] int32,
+        attrs [V,8] float32)."""
         if "_arrays" not in self.__dict__:
-            nodes, tris = self.tracer("native").bvh_arrays()
+            nodes, tris = self.tracer("native").query_arrays()
             self._arrays = (
                 nodes.contiguous(),
                 tris.contiguous(),
