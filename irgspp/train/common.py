@@ -401,9 +401,12 @@ def render_gbuffer(
     if detach_geometry:
         args = {k: (v if k == "sh_coeffs" else v.detach()) for k, v in args.items()}
     out = rasterize(**args, cameras=cam, features=g.materials(), sh_degree=sh_degree)
-    alpha = out.alpha[0, ..., 0]
-    rgb = out.rgb[0] + (1.0 - out.alpha[0]) * background
-    mat = out.features[0]
+    # One camera: squeeze the batch (and channel) dims. Views whose backward is a view too; an
+    # index [0] records a SelectBackward that allocates and fills a zero gradient (two kernels).
+    alpha4 = out.alpha.squeeze(0)
+    alpha = alpha4.squeeze(-1)
+    rgb = out.rgb.squeeze(0) + (1.0 - alpha4) * background
+    mat = out.features.squeeze(0)
     if albedo_scale is not None:
         mat = torch.cat(((mat[..., :3] * albedo_scale).clamp(0, 1), mat[..., 3:]), dim=-1)
     wo = -cam.generate_rays()[1].to(alpha.device) if with_wo else None
@@ -411,8 +414,8 @@ def render_gbuffer(
         out=out,
         rgb=rgb,
         alpha=alpha,
-        normal=safe_normalize(out.normal[0], unit_z_like(alpha)),
-        depth=out.depth[0, ..., 0],
+        normal=safe_normalize(out.normal.squeeze(0), unit_z_like(alpha)),
+        depth=out.depth.squeeze(0).squeeze(-1),
         albedo=mat[..., :3],
         roughness=mat[..., 3],
         metallic=mat[..., 4],

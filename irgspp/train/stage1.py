@@ -276,7 +276,7 @@ class Stage1Trainer:
             terms["mask"] = cfg.lambda_mask * mask_loss(gb.alpha, self.data.train_alpha[i].clamp(0, 1))
         if cfg.lambda_normal > 0 and it >= cfg.normal_from:
             dn = depth_to_normal(gb.out.depth, cam)
-            nc = normal_consistency(gb.out.normal, dn, gb.out.alpha)[0, ..., 0]
+            nc = normal_consistency(gb.out.normal, dn, gb.out.alpha).squeeze(0).squeeze(-1)
             # Mean over the mask (0 for an empty one) without reading the mask on the host.
             m = mask.to(nc.dtype)
             terms["normal"] = cfg.lambda_normal * (nc * m).sum() / m.sum().clamp(min=1.0)
