@@ -160,3 +160,30 @@ def test_checkpoint_round_trip_and_errors(tmp_path):
     torch.save({"model": 1}, foreign)
     with pytest.raises(CheckpointError, match="not an irgspp"):
         load_checkpoint(str(foreign))
+
+
+def test_separable_gaussian_filter_equals_the_2d_window():
+    import torch.nn.functional as F
+
+    from irgspp.train.losses import _gauss_filter, _ssim_window
+
+    t = torch.rand(2, 6, 23, 19, generator=torch.Generator().manual_seed(7))
+    w = _ssim_window(11, 1.5, 15, torch.float32, "cpu")
+    ref = F.conv2d(t, w[:6], padding=5, groups=6)  # the GPU path's single convolution
+    torch.testing.assert_close(_gauss_filter(t, w, 5, 1.5), ref, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.cuda
+def test_ssim_cuda_matches_cpu():
+    if not torch.cuda.is_available():
+        pytest.skip("needs a CUDA GPU")
+    g = torch.Generator().manual_seed(8)
+    x = torch.rand(2, 40, 33, 3, generator=g, requires_grad=True)
+    y = torch.rand(40, 33, 3, generator=g)
+    a = ssim(x, y, per_image=True)
+    (ga,) = torch.autograd.grad(a.sum(), x)
+    xc = x.detach().cuda().requires_grad_()
+    b = ssim(xc, y.cuda(), per_image=True)
+    (gb,) = torch.autograd.grad(b.sum(), xc)
+    torch.testing.assert_close(b.cpu(), a.detach(), rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(gb.cpu(), ga, rtol=1e-4, atol=1e-6)

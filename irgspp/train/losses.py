@@ -32,10 +32,37 @@ def _bhwc(x: Tensor, name: str) -> Tensor:
 def _ssim_window(size: int, sigma: float, channels: int, dtype: torch.dtype, device: str) -> Tensor:
     """Depthwise conv weight [channels, 1, size, size]: the normalised 2-D Gaussian (made once)."""
     with torch.inference_mode(False), torch.no_grad():
-        ax = torch.arange(size, dtype=dtype, device=device) - (size - 1) / 2
-        g = torch.exp(-(ax**2) / (2 * sigma**2))
-        g = g / g.sum()
+        g = _gauss_1d(size, sigma, dtype, device)
         return (g[:, None] * g[None, :]).expand(channels, 1, size, size).contiguous()
+
+
+def _gauss_1d(size: int, sigma: float, dtype: torch.dtype, device: str) -> Tensor:
+    ax = torch.arange(size, dtype=dtype, device=device) - (size - 1) / 2
+    g = torch.exp(-(ax**2) / (2 * sigma**2))
+    return g / g.sum()
+
+
+@functools.lru_cache(maxsize=16)
+def _ssim_window_1d(size: int, sigma: float, channels: int, dtype: torch.dtype, device: str):
+    """The same Gaussian as two depthwise 1-D weights ([C,1,1,size], [C,1,size,1]), made once."""
+    with torch.inference_mode(False), torch.no_grad():
+        g = _gauss_1d(size, sigma, dtype, device)
+        return (
+            g.reshape(1, 1, 1, size).expand(channels, 1, 1, size).contiguous(),
+            g.reshape(1, 1, size, 1).expand(channels, 1, size, 1).contiguous(),
+        )
+
+
+def _gauss_filter(t: Tensor, w: Tensor, pad: int, sigma: float) -> Tensor:
+    """Depthwise zero-padded Gaussian filter of t [B, C, H, W] with the window w [C', 1, k, k]
+    (its first C channels). On the GPU one 2-D convolution (one kernel); on CPU cores the separable
+    pair of 1-D convolutions, 2k instead of k² taps (the same filter: the window is an outer
+    product and zero padding commutes with it; sums in another order): 5x less time at k = 11."""
+    c = t.shape[1]
+    if t.device.type == "cuda":
+        return F.conv2d(t, w[:c], padding=pad, groups=c)
+    wx, wy = _ssim_window_1d(w.shape[-1], sigma, c, t.dtype, str(t.device))
+    return F.conv2d(F.conv2d(t, wx, padding=(0, pad), groups=c), wy, padding=(pad, 0), groups=c)
 
 
 def ssim(x: Tensor, y: Tensor, window: int = 11, sigma: float = 1.5, per_image: bool = False) -> Tensor:
@@ -53,7 +80,7 @@ def ssim(x: Tensor, y: Tensor, window: int = 11, sigma: float = 1.5, per_image: 
         raise ValueError(f"x and y must have the same shape, got {tuple(x.shape)} and {tuple(y.shape)}")
     c = x.shape[-1]
     w = _ssim_window(window, float(sigma), 5 * c, x.dtype, str(x.device))
-    s = _SsimMean.apply(x.permute(0, 3, 1, 2), y.permute(0, 3, 1, 2), w, window // 2)
+    s = _SsimMean.apply(x.permute(0, 3, 1, 2), y.permute(0, 3, 1, 2), w, window // 2, float(sigma))
     return s if per_image else s.mean()
 
 
@@ -64,11 +91,11 @@ class _SsimMean(torch.autograd.Function):
     symmetric convolution is its own adjoint), then the chain rule through x², y², xy."""
 
     @staticmethod
-    def forward(ctx, xc, yc, w, pad: int):
+    def forward(ctx, xc, yc, w, pad: int, sigma: float):
         c = xc.shape[1]
         # The five local means in one depthwise convolution (each channel is filtered on its own).
         t = torch.cat((xc, yc, xc * xc, yc * yc, xc * yc), dim=1)
-        mx, my, fxx, fyy, fxy = F.conv2d(t, w, padding=pad, groups=5 * c).split(c, dim=1)
+        mx, my, fxx, fyy, fxy = _gauss_filter(t, w, pad, sigma).split(c, dim=1)
         sxx = fxx - mx * mx
         syy = fyy - my * my
         sxy = fxy - mx * my
@@ -79,7 +106,7 @@ class _SsimMean(torch.autograd.Function):
         num = a * b
         den = cc * d
         s = num / den
-        ctx.pad = pad
+        ctx.pad, ctx.sigma = pad, sigma
         ctx.save_for_backward(xc, yc, w, mx, my, a, b, cc, d, s)
         return s.mean(dim=(1, 2, 3))
 
@@ -103,16 +130,15 @@ class _SsimMean(torch.autograd.Function):
             parts += [mx * gab + my * gcd, gd]  # d/d my, d/d fyy
             order.append("y")
         parts.append(2 * gb)  # d/d fxy
-        k = len(parts)
-        filt = F.conv2d(torch.cat(parts, dim=1), w[: k * c], padding=ctx.pad, groups=k * c).split(c, dim=1)
+        filt = _gauss_filter(torch.cat(parts, dim=1), w, ctx.pad, ctx.sigma).split(c, dim=1)
         gxy = filt[-1]
         out = {}
         for n, name in enumerate(order):
             gm, gsq = filt[2 * n], filt[2 * n + 1]
             self_, other = (xc, yc) if name == "x" else (yc, xc)
             out[name] = gm + 2 * self_ * gsq + other * gxy
-        # w: the window (a constant); pad: an int.
-        return out.get("x"), out.get("y"), None, None
+        # w: the window (a constant); pad, sigma: numbers.
+        return out.get("x"), out.get("y"), None, None, None
 
 
 def reconstruction_loss(
