@@ -504,6 +504,17 @@ class Camera:
             return origins, dirs, inv_len
         return origins, dirs
 
+    def pixel_directions(self) -> Tensor:
+        """[H,W,3] float32 unit world directions through every pixel centre: ``generate_rays()[1]``
+        without materialising the origins (differentiable w.r.t. K and the pose like it)."""
+        if self.K.requires_grad or self.world_to_cam.requires_grad:
+            return self.generate_rays()[1]
+        grid = _pixel_grid(self.width, self.height, str(self.device))
+        d_world = grid @ _ray_matrix(self)
+        return (d_world * torch.rsqrt((d_world * d_world).sum(-1, keepdim=True))).reshape(
+            self.height, self.width, 3
+        )
+
     def _all_pixel_rays(self, return_depth_scale: bool):
         """generate_rays() for every pixel centre in a few ops: the cached homogeneous pixel grid
         times one per-camera 3x3 matrix (K^-1 then R^T, cached while K and the pose are unchanged),

@@ -432,6 +432,7 @@ def test_all_pixel_rays_fast_path_equals_per_pixel_formulas():
         with torch.no_grad():
             cam.world_to_cam[:3, :3] = cam.world_to_cam[:3, :3][[1, 2, 0]]  # another rotation
             cam.world_to_cam[2, 3] += 0.3
+    torch.testing.assert_close(cam.pixel_directions(), cam.generate_rays()[1], rtol=0, atol=1e-6)
     # Camera gradients: the per-pixel path, differentiable.
     Kg = K.clone().requires_grad_()
     camg = Camera._unchecked(Kg, base.world_to_cam, 40, 30, None)

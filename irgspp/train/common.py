@@ -409,7 +409,7 @@ def render_gbuffer(
     mat = out.features.squeeze(0)
     if albedo_scale is not None:
         mat = torch.cat(((mat[..., :3] * albedo_scale).clamp(0, 1), mat[..., 3:]), dim=-1)
-    wo = -cam.generate_rays()[1].to(alpha.device) if with_wo else None
+    wo = -cam.pixel_directions().to(alpha.device) if with_wo else None
     return GBuffer(
         out=out,
         rgb=rgb,
