@@ -509,25 +509,25 @@ class Camera:
         without materialising the origins (differentiable w.r.t. K and the pose like it)."""
         if self.K.requires_grad or self.world_to_cam.requires_grad:
             return self.generate_rays()[1]
-        grid = _pixel_grid(self.width, self.height, str(self.device))
-        d_world = grid @ _ray_matrix(self)
-        return (d_world * torch.rsqrt((d_world * d_world).sum(-1, keepdim=True))).reshape(
-            self.height, self.width, 3
-        )
+        return self._grid_dirs()[0]
 
-    def _all_pixel_rays(self, return_depth_scale: bool):
-        """generate_rays() for every pixel centre in a few ops: the cached homogeneous pixel grid
-        times one per-camera 3x3 matrix (K^-1 then R^T, cached while K and the pose are unchanged),
-        normalised. The same rays as the per-pixel formulas to float32 rounding (a training step
-        renders one view: ~45 fewer dispatched ops per call)."""
+    def _grid_dirs(self) -> tuple[Tensor, Tensor]:
+        """Unit world directions [H,W,3] and 1/|K^-1 p| [H,W] of every pixel centre in a few ops:
+        the cached homogeneous pixel grid times one per-camera 3x3 matrix (K^-1 then R^T, cached
+        while K and the pose are unchanged), normalised. The same rays as the per-pixel formulas
+        to float32 rounding (a training step renders one view: ~45 fewer dispatched ops per call)."""
         grid = _pixel_grid(self.width, self.height, str(self.device))  # [H*W, 3]
-        m = _ray_matrix(self)
-        d_world = grid @ m  # (K^-1 p)^T R = R^T K^-1 p as a row
+        d_world = grid @ _ray_matrix(self)  # (K^-1 p)^T R = R^T K^-1 p as a row
         inv_len = torch.rsqrt((d_world * d_world).sum(-1))
         dirs = (d_world * inv_len[:, None]).reshape(self.height, self.width, 3)
+        return dirs, inv_len.reshape(self.height, self.width)
+
+    def _all_pixel_rays(self, return_depth_scale: bool):
+        """generate_rays() for every pixel centre (see _grid_dirs)."""
+        dirs, inv_len = self._grid_dirs()
         origins = self.center.expand_as(dirs).contiguous()
         if return_depth_scale:
-            return origins, dirs, inv_len.reshape(self.height, self.width)
+            return origins, dirs, inv_len
         return origins, dirs
 
     def ray_to_depth_scale(self, pixels: Tensor | None = None) -> Tensor:
@@ -724,23 +724,35 @@ def _pixel_grid(width: int, height: int, device: str) -> Tensor:
         return torch.stack([xx, yy, torch.ones_like(xx)], dim=-1).reshape(-1, 3)
 
 
-# Per camera: (K and pose versions, the [3,3] matrix (R^T K^-1)^T = K^-T R).
 _RAY_MATRICES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
-def _ray_matrix(cam: Camera) -> Tensor:
-    key = (cam.K._version, cam.world_to_cam._version)
-    hit = _RAY_MATRICES.get(cam)
-    if hit is not None and hit[0] == key:
+def cached_per_camera(store: weakref.WeakKeyDictionary, cam: Camera, key: tuple, make):
+    """``make()`` for ``cam``, cached in ``store`` while K and the pose are unchanged (their
+    in-place version counters) and ``key`` is the same; made outside inference mode without
+    autograd (a cached inference tensor could not be saved for a later backward). Callers that
+    need camera gradients must not use it."""
+    full = (cam.K._version, cam.world_to_cam._version, *key)
+    hit = store.get(cam)
+    if hit is not None and hit[0] == full:
         return hit[1]
     with torch.inference_mode(False), torch.no_grad():
-        K = cam.K.double()
-        fx, s, cx, fy, cy = K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]
-        # K^-1 of the upper-triangular pinhole matrix in closed form (float64, then float32).
-        kinv = torch.zeros(3, 3, dtype=torch.float64, device=K.device)
-        kinv[0, 0], kinv[0, 1], kinv[0, 2] = 1.0 / fx, -s / (fx * fy), (s * cy - cx * fy) / (fx * fy)
-        kinv[1, 1], kinv[1, 2] = 1.0 / fy, -cy / fy
-        kinv[2, 2] = 1.0
-        m = (kinv.T @ cam.rotation.double()).to(torch.float32)
-    _RAY_MATRICES[cam] = (key, m)
-    return m
+        val = make()
+    store[cam] = (full, val)
+    return val
+
+
+def _ray_matrix(cam: Camera) -> Tensor:
+    """Per camera: the [3,3] matrix (R^T K^-1)^T = K^-T R, cached."""
+    return cached_per_camera(_RAY_MATRICES, cam, (), lambda: _make_ray_matrix(cam))
+
+
+def _make_ray_matrix(cam: Camera) -> Tensor:
+    K = cam.K.double()
+    fx, s, cx, fy, cy = K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]
+    # K^-1 of the upper-triangular pinhole matrix in closed form (float64, then float32).
+    kinv = torch.zeros(3, 3, dtype=torch.float64, device=K.device)
+    kinv[0, 0], kinv[0, 1], kinv[0, 2] = 1.0 / fx, -s / (fx * fy), (s * cy - cx * fy) / (fx * fy)
+    kinv[1, 1], kinv[1, 2] = 1.0 / fy, -cy / fy
+    kinv[2, 2] = 1.0
+    return (kinv.T @ cam.rotation.double()).to(torch.float32)

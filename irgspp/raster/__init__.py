@@ -61,7 +61,7 @@ import torch
 from torch import Tensor
 
 from .._native import native_op
-from ..camera import Camera
+from ..camera import Camera, cached_per_camera
 from ..constants import SPLAT_FAR_PLANE, SPLAT_NEAR_PLANE
 from . import reference
 from ._op import TILE_SIZE, native_raster
@@ -233,16 +233,7 @@ def _camera_tensors(cams: list[Camera], dt: torch.dtype) -> tuple[Tensor, Tensor
     cam = cams[0]
     if cam.K.requires_grad or cam.world_to_cam.requires_grad:
         return _camera_tensors_of(cams, dt)
-    key = (dt, cam.K._version, cam.world_to_cam._version)
-    hit = _CAMERA_CACHE.get(cam)
-    if hit is not None and hit[0] == key:
-        return hit[1]
-    # Normal tensors even under inference mode (a cached inference tensor could not be saved for
-    # a later backward).
-    with torch.inference_mode(False), torch.no_grad():
-        res = _camera_tensors_of(cams, dt)
-    _CAMERA_CACHE[cam] = (key, res)
-    return res
+    return cached_per_camera(_CAMERA_CACHE, cam, (dt,), lambda: _camera_tensors_of(cams, dt))
 
 
 def _camera_tensors_of(cams: list[Camera], dt: torch.dtype) -> tuple[Tensor, Tensor, Tensor]:
