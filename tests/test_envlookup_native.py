@@ -45,6 +45,23 @@ def test_native_lookup_matches_reference(hw):
 
 
 @needs_native
+def test_native_lookup_nonfinite_directions():
+    # A NaN direction gives a NaN row (as the torch lookup does) through a valid texel index, not an
+    # undefined float-to-integer cast; an infinite one is a direction like any other; finite rows
+    # beside them are untouched.
+    data = torch.exp(torch.randn(8, 16, 3, generator=torch.Generator().manual_seed(4)))
+    env = EnvMap(data)
+    nan = float("nan")
+    dirs = torch.tensor([[nan, 0.0, 1.0], [0.3, -0.2, 0.9], [1.0, nan, 0.0], [nan, nan, nan], [float("inf"), 0, 0]])
+    ref = env.lookup(dirs)
+    nat = env.lookup(dirs, backend="native")
+    assert torch.equal(torch.isnan(nat), torch.isnan(ref))
+    assert torch.isnan(nat[[0, 2, 3]]).all()
+    fin = ~torch.isnan(ref)
+    torch.testing.assert_close(nat[fin], ref[fin], rtol=1e-5, atol=1e-6)
+
+
+@needs_native
 def test_native_lookup_errors():
     env = EnvMap(torch.rand(8, 16, 3))
     with pytest.raises(ValueError, match="no gradient w.r.t. dirs"):

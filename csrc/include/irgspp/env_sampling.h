@@ -65,8 +65,7 @@ IRGS_HD Vec3 env_lookup(const EnvMapView& env, Vec3 d) {
   const float x0 = floorf(x);
   const float y0 = fminf(floorf(y), static_cast<float>(h - 1));
   const float fx = x - x0, fy = y - y0;
-  int64_t j0 = static_cast<int64_t>(x0) % w;
-  if (j0 < 0) j0 += w;
+  const int64_t j0 = wrap_column(x0, w);
   const int64_t j1 = (j0 + 1) % w;
   const int64_t i0 = static_cast<int64_t>(y0);
   const int64_t i1 = i0 + 1 < h ? i0 + 1 : h - 1;
@@ -150,13 +149,12 @@ IRGS_HD float env_pdf(const EnvSamplerView& s, Vec3 d) {
   const float xs = u * static_cast<float>(w) - 0.5f;
   const float xf = floorf(xs);
   const float fw = clampf(xs - xf, 0.0f, 1.0f);
-  int64_t c = static_cast<int64_t>(xf) % w;
-  if (c < 0) c += w;
+  const int64_t c = wrap_column(xf, w);
   const float ys = v * static_cast<float>(h) - 0.5f;
   const float yf = floorf(ys);
   int r;
   float t;
-  if (ys < 0.0f) {
+  if (!(ys >= 0.0f)) {  // also a NaN row: no float-to-int cast of NaN below
     r = 0;
     t = v * static_cast<float>(2 * h);
   } else {

@@ -55,8 +55,7 @@ IRGS_HD EnvTap env_tap(const EnvMapView& env, Vec3 d) {
   const float sy = (y_raw >= 0.0f && y_raw <= static_cast<float>(h) - 1.0f) ? static_cast<float>(h) : 0.0f;
   t.dfx = make_vec3(sx * du_dx, sx * du_dy, 0.0f);
   t.dfy = make_vec3(sy * dv_dr * dr_dx, sy * dv_dr * dr_dy, sy * dv_dz);
-  int64_t j0 = static_cast<int64_t>(x0) % w;
-  if (j0 < 0) j0 += w;
+  const int64_t j0 = wrap_column(x0, w);
   const int64_t j1 = (j0 + 1) % w;
   const int64_t i0 = static_cast<int64_t>(y0);
   const int64_t i1 = i0 + 1 < h ? i0 + 1 : h - 1;
