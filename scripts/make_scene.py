@@ -54,6 +54,7 @@ if str(ROOT) not in sys.path:
 from irgspp.camera import Camera  # noqa: E402
 from irgspp.data import imageio as dio  # noqa: E402
 from irgspp.data._common import write_json  # noqa: E402
+from irgspp.data.gt_render import MIN_COVERAGE  # noqa: E402  (below it a pixel's GT is undefined, stored 0)
 from irgspp.data.tensoir import write_tensoir_view  # noqa: E402
 
 # Mitsuba envmap frame -> our Z-up lat-long convention (DESIGN.md, Mitsuba facts).
@@ -64,8 +65,6 @@ SENSOR_FLIP = np.diag([-1.0, 1.0, -1.0, 1.0])
 NEAR_CLIP = 1e-3
 # Fraction of object pixels allowed to clip (max channel > 1) after exposure.
 CLIP_FRACTION = 0.01
-# Coverage below which a pixel's GT (albedo, normal, ...) is undefined and stored as 0.
-MIN_COVERAGE = 1e-3
 ENVMAP_DIR = ROOT / "assets" / "envmaps"
 
 PRESETS = {

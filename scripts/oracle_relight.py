@@ -61,6 +61,7 @@ if str(ROOT) not in sys.path:
 from irgspp import metrics as M  # noqa: E402
 from irgspp.data import load_scene  # noqa: E402
 from irgspp.data.gt_mesh import box_downsample, load_gt_mesh  # noqa: E402
+from irgspp.data.gt_render import render_premultiplied, straight_alpha  # noqa: E402
 from irgspp.numerics import linear_to_srgb, srgb_to_linear  # noqa: E402
 from irgspp.render import GBuffer, RelightEnv, finish, shade_gbuffer  # noqa: E402
 from irgspp.train.config import RelightConfig  # noqa: E402
@@ -94,9 +95,7 @@ def png_roundtrip(prem: torch.Tensor, cov: torch.Tensor, bg: float = BACKGROUND)
     """What make_scene.py writes and the loader reads back, composited as evaluate.py does:
     alpha quantised to 8 bit, straight colour = prem / alpha (0 below MIN_COVERAGE), sRGB 8 bit
     (clipped to [0, 1]), decoded to linear, then rgb·a + (1 - a)·bg."""
-    a = torch.round(cov.clamp(0, 1) * 255.0) / 255.0
-    ok = (a > 1e-3)[..., None]
-    straight = torch.where(ok, prem / a.clamp_min(1e-3)[..., None], torch.zeros_like(prem))
+    straight, a = straight_alpha(prem, cov)
     enc = torch.round(linear_to_srgb(straight) * 255.0) / 255.0
     return srgb_to_linear(enc) * a[..., None] + (1.0 - a[..., None]) * bg
 
@@ -114,17 +113,6 @@ def psnr_of_mse(mse: float) -> float:
 
 def shade(gb: GBuffer, mesh, env: RelightEnv, spp, seed: int) -> dict[str, torch.Tensor]:
     return shade_gbuffer(gb, mesh, env, spp, seed=seed, backend="auto")
-
-
-def oracle_render(gb_ss: GBuffer, ss: int, mesh, env, spp: int, seed: int) -> dict[str, torch.Tensor]:
-    """Supersampled GT-mesh render -> per-pixel premultiplied total / direct radiance + coverage."""
-    out = shade(gb_ss, mesh, env, spp, seed)
-    hit = gb_ss.alpha[..., None]
-    return {
-        "prem": box_downsample((out["direct"] + out["indirect"]) * hit, ss),
-        "prem_direct": box_downsample(out["direct"] * hit, ss),
-        "cov": box_downsample(gb_ss.alpha, ss),
-    }
 
 
 def maps_gbuffer(scene, i: int, gb_ss: GBuffer, ss: int, cam) -> GBuffer:
@@ -561,7 +549,7 @@ def run(args) -> dict:
             env, acc = envs[light], accs[light]
             rgb, a = scene.relit("test", i, light)
             gt_img = rgb * a[..., None] + (1 - a[..., None]) * BACKGROUND
-            o = oracle_render(gb_ss, ss, mesh, env, args.spp, args.seed)
+            o = render_premultiplied(gb_ss, ss, mesh, env, args.spp, args.seed)
             img = composite(o["prem"], o["cov"])
             acc.add("oracle", img, gt_img, regions)
             if not in_detail:
@@ -570,7 +558,7 @@ def run(args) -> dict:
             acc.add("direct", composite(o["prem_direct"], o["cov"]), gt_img, regions)
             acc.add("oracle_png", png_roundtrip(o["prem"], o["cov"]), gt_img)
             acc.add("oracle_gt_alpha", _with_alpha(o["prem"], o["cov"], a), gt_img)
-            oc = oracle_render(gb_c, 1, mesh, env, args.centre_spp, args.seed)
+            oc = render_premultiplied(gb_c, 1, mesh, env, args.centre_spp, args.seed)
             acc.add("centre", composite(oc["prem"], oc["cov"]), gt_img, regions)
             sh = shade(gb_m, mesh, env, args.centre_spp, args.seed)
             rad = sh["direct"] + sh["indirect"]
@@ -585,7 +573,7 @@ def run(args) -> dict:
                 fin = finish(gbx, sh, denoise=rcfg.denoise, background=BACKGROUND, spp=sum(pipe_counts))
                 acc.add("swap: " + name, fin.image, gt_img, regions)
             if mit is not None:
-                o2 = oracle_render(gb_ss, ss, mesh, env, args.spp, args.seed + 1)
+                o2 = render_premultiplied(gb_ss, ss, mesh, env, args.spp, args.seed + 1)
                 mitsuba_breakdown(
                     mit, light, scene.lights[light].scale, cam, i, gt, args, o, o2, img, gt_img, masks, acc
                 )

@@ -14,12 +14,15 @@ vertex normals, (u, v) texture coordinates) and its linear 8-bit textures
 - ``relight_mesh()``: the ``RelightMesh`` secondary rays hit, with the textures sampled at the
   vertices (vertex materials are all a ``RelightMesh`` holds: finer texture detail is lost at
   secondary hits only) and the PLY's vertex normals.
+- ``to(device)``: the same mesh on another device (``load_gt_mesh`` reads onto the CPU); both
+  methods above follow the mesh's device (on a GPU: the native CUDA BVH).
 
 ``box_downsample(x, s)`` averages s×s blocks (Mitsuba's box pixel filter over a uniform grid).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -137,16 +140,29 @@ class GTMesh:
             fs.append(o.faces + base)
             uvs.append(o.uv)
             ns.append(o.normals)
-            fo.append(torch.full((o.faces.shape[0],), k, dtype=torch.int64))
+            fo.append(torch.full((o.faces.shape[0],), k, dtype=torch.int64, device=o.faces.device))
             base += o.vertices.shape[0]
         self.vertices = torch.cat(vs).float().contiguous()
         self.faces = torch.cat(fs).long().contiguous()
         self.uv = torch.cat(uvs).float()
         self.normals = torch.cat(ns).float()
         self.face_object = torch.cat(fo)
-        self.vertex_object = torch.cat([torch.full((o.vertices.shape[0],), k) for k, o in enumerate(objects)])
+        self.vertex_object = torch.cat(
+            [torch.full((o.vertices.shape[0],), k, device=o.vertices.device) for k, o in enumerate(objects)]
+        )
         self._tracer = None
         self._relight_mesh = None
+
+    @property
+    def device(self) -> torch.device:
+        return self.vertices.device
+
+    def to(self, device) -> GTMesh:
+        """The same objects (meshes and textures) on ``device``; tracers are built there anew."""
+        fields = ("vertices", "faces", "uv", "normals", "albedo", "roughness", "metallic")
+        return GTMesh(
+            [dataclasses.replace(o, **{f: getattr(o, f).to(device) for f in fields}) for o in self.objects]
+        )
 
     def tracer(self):
         """MeshTracer (Embree on CPU when installed) with vertex attrs [V,5] = uv, normal."""
@@ -161,9 +177,9 @@ class GTMesh:
         """Textures of object ``obj`` [R] (int, -1 = none) at ``uv`` [R,2]: albedo [R,3],
         roughness [R], metallic [R] (0 where obj < 0)."""
         r = uv.shape[0]
-        alb = torch.zeros(r, 3)
-        rough = torch.zeros(r)
-        met = torch.zeros(r)
+        alb = torch.zeros(r, 3, device=uv.device)
+        rough = torch.zeros(r, device=uv.device)
+        met = torch.zeros(r, device=uv.device)
         for k, o in enumerate(self.objects):
             sel = obj == k
             if bool(sel.any()):
@@ -183,7 +199,8 @@ class GTMesh:
 
     @torch.no_grad()
     def gbuffer(self, camera, supersample: int = 1):
-        """(GBuffer [H·s, W·s], object id [H·s, W·s] int64, -1 on a miss) for ``camera`` (CPU).
+        """(GBuffer [H·s, W·s], object id [H·s, W·s] int64, -1 on a miss) for ``camera``, on the
+        mesh's device (the camera is moved there).
 
         Rays through the centres of an s×s sub-pixel grid (s = supersample); alpha is 1 on hits.
         """
@@ -192,7 +209,7 @@ class GTMesh:
 
         if not (isinstance(supersample, int) and supersample >= 1):
             raise ValueError(f"supersample must be an int >= 1, got {supersample!r}")
-        cam = camera if supersample == 1 else camera.scaled(supersample)
+        cam = (camera if supersample == 1 else camera.scaled(supersample)).to(self.device)
         o, d, scale = cam.generate_rays(return_depth_scale=True)
         h, w = cam.height, cam.width
         hits = self.tracer().intersect(o.reshape(-1, 3), d.reshape(-1, 3))
