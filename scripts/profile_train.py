@@ -205,6 +205,7 @@ def main() -> int:
     ap.add_argument("--out", default=os.path.join(ROOT, "out", "profile"))
     ap.add_argument("overrides", nargs="*", help="key=value config overrides")
     a = ap.parse_args()
+    os.makedirs(a.out, exist_ok=True)  # before the profiling, so a bad --out fails at once
 
     import torch
 
@@ -250,7 +251,6 @@ def main() -> int:
         results["stage2"] = _profile_stage("stage 2", tr2.step, dev, a.warmup, a.iters, a.top)
     results["resolved_config"] = {"stage1": to_dict(cfg.stage1), "stage2": to_dict(cfg.stage2)}
 
-    os.makedirs(a.out, exist_ok=True)
     with open(os.path.join(a.out, "profile_train.json"), "w") as f:
         json.dump(results, f, indent=1)
     with open(os.path.join(a.out, "profile_train.md"), "w") as f:
