@@ -83,5 +83,17 @@ def test_native_lookup_cuda_matches_cpu():
     wt = torch.randn(100000, 3, generator=torch.Generator().manual_seed(6))
     v_cpu, g_cpu = _run(data, dirs, "native", wt)
     v_gpu, g_gpu = _run(data.cuda(), dirs.cuda(), "native", wt.cuda())
-    torch.testing.assert_close(v_gpu.cpu(), v_cpu, rtol=1e-5, atol=1e-6)
-    torch.testing.assert_close(g_gpu.cpu(), g_cpu, rtol=1e-4, atol=1e-5 * float(g_cpu.abs().max()))
+    # nvcc contracts x = u*W - 0.5 into one FMA (the host build has -ffp-contract=off) and CUDA's
+    # atan2f is within 2 ulp: the texel coordinate differs by a few ulp of W, i.e. every bilinear
+    # weight by at most DX (measured on an H100: 0.5% of the values beyond 1e-5 relative, the largest
+    # 1.5e-4 = 3e-6 x the largest texel step). Values: within DX x the largest step between adjacent
+    # texels; gradients: within DX x the |weight| mass each texel receives (its gradient for |wt|)
+    # x 4 (a tap weight can move from 0 to DX) plus 1e-6 of the largest.
+    dx = 8.0 * data.shape[1] * 2.0**-24
+    step = max(float(data.diff(dim=0).abs().max()), float(data.diff(dim=1).abs().max()))
+    dv = (v_gpu.cpu() - v_cpu).abs()
+    assert float(dv.max()) <= dx * step, (float(dv.max()), dx * step)
+    assert float((dv <= 1e-6 + 1e-5 * v_cpu.abs()).float().mean()) > 0.99
+    _, g_mass = _run(data, dirs, "native", wt.abs())
+    dg = (g_gpu.cpu() - g_cpu).abs()
+    assert bool((dg <= 4 * dx * g_mass + 1e-6 * float(g_cpu.abs().max())).all()), float(dg.max())
