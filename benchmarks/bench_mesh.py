@@ -3,7 +3,8 @@
 Meshes are closed bumpy tori (tests/_mesh_factories.torus_grid) of 100k, 1M and 5M triangles.
 Each size also runs the binned-SAH build (``build="sah"``: topology on the CPU, boxes on the
 device) on the same rays; its last row carries both trees' SAH costs. Rows ``*-w4`` trace the
-four-wide collapse of either tree (``width=4``).
+four-wide collapse of either tree (``width=4``), rows ``*-w8q`` the compressed eight-wide one
+(``width=8``, irgspp/bvh8q.h).
 Rays: coherent primary rays of a pinhole camera (1024² on the GPU) and incoherent secondary rays
 (4M, cosine-distributed over the hemisphere at primary hit points, shuffled). Embree (16 threads
 or all cores) traces a subset of the same rays (512² primary, 500k secondary) in the same run.
@@ -162,10 +163,11 @@ def main() -> None:
         rows[-1]["sah_cost"] = ts.sah_cost()
         rows[-1]["lbvh_sah_cost"] = tr.sah_cost()
         del ts
-        # Four-wide traversal (width=4, irgspp/bvh4.h) of both trees, same rays.
-        for b in ("lbvh", "sah"):
-            t4 = MeshTracer(vd, fd, backend=native, build=b, width=4)
-            lab = dict(tris=F, backend=f"{native}-{b}-w4")
+        # Four-wide (width=4, irgspp/bvh4.h) and compressed eight-wide (width=8, irgspp/bvh8q.h)
+        # traversal of both trees, same rays.
+        for b, w in (("lbvh", 4), ("sah", 4), ("lbvh", 8), ("sah", 8)):
+            t4 = MeshTracer(vd, fd, backend=native, build=b, width=w)
+            lab = dict(tris=F, backend=f"{native}-{b}-" + ("w4" if w == 4 else "w8q"))
             rows += trace_rows(dict(lab, rays="primary"), t4, o, d, dev, True, repeat)
             rows += trace_rows(dict(lab, rays="secondary"), t4, so, sd, dev, True, repeat)
             del t4

@@ -182,10 +182,10 @@ def main() -> None:
             })  # fmt: skip
             print(rows[-1], flush=True)
 
-    # The same frame with the binned-SAH BVH (RelightMesh(bvh_build="sah")), binary and four-wide
-    # traversal: shading time at 16 and 32 spp. The main rows use bvh_build="lbvh" (build_scene),
-    # so the three compare.
-    for width, tag in ((2, " sah-bvh"), (4, " sah-bvh4")):
+    # The same frame with the binned-SAH BVH (RelightMesh(bvh_build="sah")), binary, four-wide and
+    # compressed eight-wide traversal: shading time at 16 and 32 spp. The main rows use
+    # bvh_build="lbvh" (build_scene), so the four compare.
+    for width, tag in ((2, " sah-bvh"), (4, " sah-bvh4"), (8, " sah-bvh8q")):
         ms = RelightMesh(mesh.vertices, mesh.faces, mesh.attrs[:, 0:3], mesh.attrs[:, 3], mesh.attrs[:, 4],
                          mesh.attrs[:, 5:8], bvh_build="sah", bvh_width=width)  # fmt: skip
         t0 = time.perf_counter()

@@ -267,42 +267,80 @@ def test_sah_depth_bound_falls_back_to_median_splits():
         native_op("meshbvh_sah_topology", torch.device("cpu"))(v, f.int(), max_depth=8)
 
 
+_WIDE_ROW = {4: 32, 8: 24}  # int32 words per node: bvh4.h, bvh8q.h
+
+
 @needs_native
+@pytest.mark.parametrize("width", [4, 8])
 @pytest.mark.parametrize("build", ["lbvh", "sah"])
-@pytest.mark.parametrize("max_leaf", [1, 4])
-def test_four_wide_traversal_matches_binary(build, max_leaf):
-    """The four-wide collapse tests the binary tree's own boxes and triangles: identical t, and
-    identical faces / occlusion here (no two triangles hit at exactly equal t); also after refit
-    and for a one-triangle mesh."""
+@pytest.mark.parametrize("max_leaf", [1, 4, 8])
+def test_wide_traversal_matches_binary(width, build, max_leaf):
+    """The four-wide collapse tests the binary tree's own boxes, the compressed eight-wide one
+    boxes containing them; both the same triangles: identical t, and identical faces / occlusion
+    here (no two triangles hit at exactly equal t); also after refit and for a one-triangle mesh."""
     v, f = random_soup(3000, 11)
     o, d = random_rays(6000, 12)
     two = MeshTracer(v, f, backend="cpu", build=build, max_leaf=max_leaf)
-    four = MeshTracer(v, f, backend="cpu", build=build, max_leaf=max_leaf, width=4)
-    assert four._query_nodes.shape[1] == 32 and four._query_nodes.shape[0] < two._nodes.shape[0]
-    assert torch.equal(four.bvh_arrays()[0], two.bvh_arrays()[0])  # fused kernels keep the binary tree
-    a, b = two.intersect(o, d), four.intersect(o, d)
+    wide = MeshTracer(v, f, backend="cpu", build=build, max_leaf=max_leaf, width=width)
+    assert wide._query_nodes.shape[1] == _WIDE_ROW[width] and wide._query_nodes.shape[0] < two._nodes.shape[0]
+    assert torch.equal(wide.bvh_arrays()[0], two.bvh_arrays()[0])  # fused kernels keep the binary tree
+    a, b = two.intersect(o, d), wide.intersect(o, d)
     assert torch.equal(a.t, b.t) and torch.equal(a.face, b.face) and torch.equal(a.bary, b.bary)
-    assert torch.equal(two.occluded(o, d), four.occluded(o, d))
+    assert torch.equal(two.occluded(o, d), wide.occluded(o, d))
     ref_t, ref_f, _ = intersect_reference(v.double(), f, o.double(), d.double())
-    _compare(b.t, b.face, ref_t, ref_f, "four-wide")
+    _compare(b.t, b.face, ref_t, ref_f, f"{width}-wide")
+    # t ranges cut inside the boxes: the culling by tmin / tmax is as conservative as the binary tree's
+    t0 = torch.rand(o.shape[0], generator=torch.Generator().manual_seed(5)) * 2
+    t1 = t0 + torch.rand(o.shape[0], generator=torch.Generator().manual_seed(6)) * 3
+    a, b = two.intersect(o, d, t_min=t0, t_max=t1), wide.intersect(o, d, t_min=t0, t_max=t1)
+    assert torch.equal(a.t, b.t) and torch.equal(a.face, b.face)
+    assert torch.equal(two.occluded(o, d, t_min=t0, t_max=t1), wide.occluded(o, d, t_min=t0, t_max=t1))
     moved = v * 1.1 + 0.02
     two.refit(moved)
-    four.refit(moved)
-    assert torch.equal(two.intersect(o, d).face, four.intersect(o, d).face)
-    one = MeshTracer(v, f[:1], backend="cpu", width=4)
+    wide.refit(moved)
+    assert torch.equal(two.intersect(o, d).face, wide.intersect(o, d).face)
+    one = MeshTracer(v, f[:1], backend="cpu", width=width)
     ref_t, ref_f, _ = intersect_reference(v.double(), f[:1], o.double(), d.double())
     assert torch.equal(one.intersect(o, d).face, ref_f)
 
 
 @needs_native
-def test_four_wide_watertight():
+@pytest.mark.parametrize("width", [4, 8])
+def test_wide_watertight(width):
     v, f = _icosphere(3)
     edges = torch.cat([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
     targets = torch.cat([v, 0.5 * (v[edges[:, 0]] + v[edges[:, 1]])])
-    tr = MeshTracer(v, f, backend="cpu", width=4, build="sah")
+    tr = MeshTracer(v, f, backend="cpu", width=width, build="sah")
     o = torch.zeros_like(targets)
     assert int((tr.intersect(o, targets).face < 0).sum()) == 0, "leak through an edge / vertex"
     assert bool(tr.occluded(o, targets).all())
+
+
+@needs_native
+@pytest.mark.parametrize("scale", [1e-6, 1.0, 1e5])
+def test_eight_wide_quantised_boxes_contain_the_binary_boxes(scale):
+    """Decoded 8-bit child boxes of every compressed node contain the boxes of the binary subtrees
+    they stand for (checked through the traversal: axis-parallel rays grazing every vertex of a
+    flat, thin and large-offset mesh find the same hits as on the binary tree)."""
+    g = torch.Generator().manual_seed(3)
+    v = (torch.rand(600, 3, generator=g) - 0.5) * scale + torch.tensor([1e3 * scale, -7.0 * scale, 0.0])
+    v[:, 2] = v[:, 2] * 1e-3  # nearly flat in z: thin boxes on that axis
+    f = torch.randint(0, 600, (400, 3), generator=g)
+    f = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])]
+    two = MeshTracer(v, f, backend="cpu", build="sah", max_leaf=1)
+    eight = MeshTracer(v, f, backend="cpu", build="sah", max_leaf=1, width=8)
+    # Rays along +z through every vertex and through triangle centroids, from below the mesh.
+    targets = torch.cat([v, v[f].mean(1)])
+    o = targets.clone()
+    o[:, 2] = -1.0 * scale
+    d = torch.zeros_like(o)
+    d[:, 2] = 1.0
+    a, b = two.intersect(o, d), eight.intersect(o, d)
+    # Same t everywhere; a ray through a shared vertex hits its triangles at exactly equal t, so
+    # face ids are compared on the centroid rays only.
+    assert torch.equal(a.t, b.t) and torch.equal(a.face >= 0, b.face >= 0)
+    assert torch.equal(a.face[v.shape[0] :], b.face[v.shape[0] :])
+    assert int((a.face >= 0).sum()) >= f.shape[0]  # every centroid ray hits something
 
 
 def test_bad_build_raises():
@@ -310,7 +348,7 @@ def test_bad_build_raises():
     with pytest.raises(ValueError, match="build"):
         MeshTracer(v, f, backend="torch", build="sbvh")
     with pytest.raises(ValueError, match="width"):
-        MeshTracer(v, f, backend="torch", width=8)
+        MeshTracer(v, f, backend="torch", width=3)
 
 
 @needs_native
@@ -393,7 +431,7 @@ def test_cuda_matches_cpu_embree_reference(seed, max_leaf):
 
 
 @pytest.mark.cuda
-@pytest.mark.parametrize("width", [2, 4])
+@pytest.mark.parametrize("width", [2, 4, 8])
 def test_cuda_sah_build_matches_cpu(width):
     v, f = random_soup(20_000, 7)
     o, d = random_rays(50_000, 8)

@@ -72,20 +72,22 @@ def test_native_matches_torch_per_pixel():
 
 
 @native
-def test_four_wide_tree_gives_the_same_image():
-    # The kernel traversing the four-wide collapse finds the same closest hits as on the binary tree.
+@pytest.mark.parametrize("width,row", [(4, 32), (8, 24)])
+def test_wide_tree_gives_the_same_image(width, row):
+    # The kernel traversing the four-wide (or compressed eight-wide) collapse finds the same closest
+    # hits as on the binary tree.
     mesh2, gb, env = _scene(sun=30.0)
     v, f, s = sphere_on_plane(2, 2)
     alb, r, m = vertex_materials(v, s)
-    mesh4 = RelightMesh(v, f, alb, r, m, bvh_width=4)
-    assert mesh4.native_arrays()[0].shape[1] == 32 and mesh2.native_arrays()[0].shape[1] == 16
+    mesh_w = RelightMesh(v, f, alb, r, m, bvh_width=width)
+    assert mesh_w.native_arrays()[0].shape[1] == row and mesh2.native_arrays()[0].shape[1] == 16
     a = shade_gbuffer(gb, mesh2, env, (8, 4, 4), seed=5, backend="native")
-    b = shade_gbuffer(gb, mesh4, env, (8, 4, 4), seed=5, backend="native")
+    b = shade_gbuffer(gb, mesh_w, env, (8, 4, 4), seed=5, backend="native")
     assert float(a["indirect"].abs().sum()) > 0
     for k in a:
         assert torch.equal(a[k], b[k]), k
     with pytest.raises(ValueError, match="bvh_width"):
-        RelightMesh(v, f, alb, r, m, bvh_width=8)
+        RelightMesh(v, f, alb, r, m, bvh_width=3)
 
 
 @native

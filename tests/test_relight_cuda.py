@@ -48,9 +48,10 @@ def _compare(a: dict, b: dict, noise: torch.Tensor, mask: torch.Tensor, what: st
 @pytest.mark.skipif(
     not torch.cuda.is_available() or not has_native("relight", "cuda"), reason="needs CUDA build"
 )
-@pytest.mark.parametrize("sun,width", [(0.0, 2), (1e5, 2), (1e5, 4)])
+@pytest.mark.parametrize("sun,width", [(0.0, 2), (1e5, 2), (1e5, 4), (1e5, 8)])
 def test_cuda_matches_cpu_mis(sun, width):
-    # width 4: the GPU kernel on the four-wide tree against the CPU kernel on the binary one.
+    # width 4 / 8: the GPU kernel on the four-wide / compressed eight-wide tree against the CPU kernel
+    # on the binary one.
     (mc, gc, ec), (mg, gg, eg), _ = _scene("cuda", sun=sun, width=width)
     counts = (8, 4, 4)
     a = shade_gbuffer(gg, mg, eg, counts, seed=11, backend="native")

@@ -2,6 +2,7 @@
 // looped with OpenMP; the bottom-up pass runs its leaves sequentially (same arrival rule).
 #include "irgspp/bvh.h"
 #include "irgspp/bvh4.h"
+#include "irgspp/bvh8q.h"
 #include "meshbvh.h"
 
 namespace irgspp {
@@ -46,7 +47,8 @@ void rays_loop(const View& bvh, const float* origins, const float* dirs, const f
   }
 }
 
-// fn(view, r, o, d, tmin, tmax) for every ray, with the binary (width 2) or four-wide view.
+// fn(view, r, o, d, tmin, tmax) for every ray, with the binary (width 2), four-wide or compressed
+// eight-wide (width 8) view.
 template <typename Fn>
 void for_each_ray(const float* nodes, const float* tris, int32_t num_nodes, int32_t num_prims, const float* origins,
                   const float* dirs, const float* tmin, int64_t tmin_stride, const float* tmax, int64_t tmax_stride,
@@ -55,6 +57,9 @@ void for_each_ray(const float* nodes, const float* tris, int32_t num_nodes, int3
   const auto* t4 = reinterpret_cast<const BvhF4*>(tris);
   if (width == 4) {
     rays_loop(MeshBvh4View{n4, t4, num_nodes, num_prims}, origins, dirs, tmin, tmin_stride, tmax, tmax_stride, R, fn);
+  } else if (width == 8) {
+    rays_loop(MeshBvh8qView{n4, t4, num_nodes, num_prims}, origins, dirs, tmin, tmin_stride, tmax, tmax_stride, R,
+              fn);
   } else {
     rays_loop(MeshBvhView{n4, t4, num_nodes, num_prims}, origins, dirs, tmin, tmin_stride, tmax, tmax_stride, R, fn);
   }

@@ -4,6 +4,7 @@
 
 #include "irgspp/bvh.h"
 #include "irgspp/bvh4.h"
+#include "irgspp/bvh8q.h"
 #include "meshbvh.h"
 
 namespace irgspp {
@@ -111,7 +112,7 @@ void meshbvh_refit_cuda(const float* verts, const int32_t* faces, const int32_t*
 }
 
 namespace {
-// One launch of trace_kernel over the binary (width 2) or four-wide (width 4) nodes.
+// One launch of trace_kernel over the binary (width 2), four-wide (4) or compressed eight-wide (8) nodes.
 template <bool kAnyHit>
 void launch_trace(const float* nodes, const float* tris, int32_t num_nodes, int32_t num_prims,
                   const float* origins, const float* dirs, const float* tmin, int64_t tmin_stride,
@@ -124,6 +125,10 @@ void launch_trace(const float* nodes, const float* tris, int32_t num_nodes, int3
   const auto s = static_cast<cudaStream_t>(stream);
   if (width == 4) {
     trace_kernel<kAnyHit><<<grid, kTraceBlock, 0, s>>>(MeshBvh4View{n4, t4, num_nodes, num_prims}, origins, dirs,
+                                                       tmin, tmin_stride, tmax, tmax_stride, R, t_out, face_out,
+                                                       bary_out, occluded_out);
+  } else if (width == 8) {
+    trace_kernel<kAnyHit><<<grid, kTraceBlock, 0, s>>>(MeshBvh8qView{n4, t4, num_nodes, num_prims}, origins, dirs,
                                                        tmin, tmin_stride, tmax, tmax_stride, R, t_out, face_out,
                                                        bary_out, occluded_out);
   } else {

@@ -7,7 +7,10 @@
 //     on any device then fills the nodes (a higher-quality tree for meshes that do not move).
 // meshbvh_collapse4(nodes [m,16] i32) -> nodes4 [m4,32] i32, CPU only: the four-wide tree of
 //     irgspp/bvh4.h over the same triangles.
-// meshbvh_intersect / meshbvh_occluded take binary nodes [m,16] or four-wide nodes4 [m4,32].
+// meshbvh_collapse8q(nodes [m,16] i32) -> nodes8 [m8,24] i32, CPU only: the compressed eight-wide tree
+//     of irgspp/bvh8q.h over the same triangles.
+// meshbvh_intersect / meshbvh_occluded take binary nodes [m,16], four-wide nodes4 [m4,32] or
+//     compressed eight-wide nodes8 [m8,24].
 // meshbvh_refit(vertices, faces, order, parents, children, max_leaf) -> (nodes, tris)
 // meshbvh_intersect(nodes, tris, origins [R,3], dirs [R,3], tmin [R]|[1], tmax [R]|[1])
 //     -> (t [R] f32, face [R] i64, bary [R,2] f32)
@@ -29,6 +32,7 @@
 
 #include "irgspp/bvh.h"
 #include "irgspp/bvh4.h"
+#include "irgspp/bvh8q.h"
 #include "irgspp/sah_build.h"
 #include "meshbvh.h"
 
@@ -51,9 +55,11 @@ void check_mesh(const Tensor& verts, const Tensor& faces, int64_t max_leaf, cons
 
 void check_rays(const Tensor& nodes, const Tensor& tris, const Tensor& o, const Tensor& d, const Tensor& tmin,
                 const Tensor& tmax, const char* fn) {
-  TORCH_CHECK(nodes.dim() == 2 && (nodes.size(1) == 16 || nodes.size(1) == 32) && nodes.scalar_type() == at::kInt,
-              fn, ": nodes must be int32 [M,16] (binary) or [M,32] (four-wide), got ", nodes.sizes(), " ",
-              nodes.scalar_type());
+  TORCH_CHECK(nodes.dim() == 2 &&
+                  (nodes.size(1) == 16 || nodes.size(1) == 32 || nodes.size(1) == MESHBVH8Q_NODE_WORDS) &&
+                  nodes.scalar_type() == at::kInt,
+              fn, ": nodes must be int32 [M,16] (binary), [M,32] (four-wide) or [M,24] (compressed eight-wide), got ",
+              nodes.sizes(), " ", nodes.scalar_type());
   TORCH_CHECK(tris.dim() == 2 && tris.size(1) == 12 && tris.scalar_type() == at::kInt, fn,
               ": tris must be int32 [F,12], got ", tris.sizes(), " ", tris.scalar_type());
   TORCH_CHECK(nodes.is_contiguous() && tris.is_contiguous(), fn, ": nodes and tris must be contiguous");
@@ -214,11 +220,14 @@ Entry4 binary_child(const float* nf, const int32_t* ni, int64_t b, int c) {
   return e;
 }
 
-// Writes the four-wide node for binary node b at the next free id (preorder); returns that id.
-int32_t collapse4_node(const float* nf, const int32_t* ni, int64_t b, std::vector<int32_t>& out, int32_t& next) {
-  Entry4 list[4] = {binary_child(nf, ni, b, 0), binary_child(nf, ni, b, 1)};
+// Up to W entries for binary node b: its two children, then the internal entry of largest surface
+// area replaced by its two children until W entries or only leaves remain (bvh4.h, bvh8q.h).
+template <int W>
+int collapse_entries(const float* nf, const int32_t* ni, int64_t b, Entry4* list) {
+  list[0] = binary_child(nf, ni, b, 0);
+  list[1] = binary_child(nf, ni, b, 1);
   int size = 2;
-  while (size < 4) {
+  while (size < W) {
     int best = -1;
     double area = -1.0;
     for (int c = 0; c < size; ++c) {
@@ -229,11 +238,11 @@ int32_t collapse4_node(const float* nf, const int32_t* ni, int64_t b, std::vecto
     list[best] = binary_child(nf, ni, child, 0);
     list[size++] = binary_child(nf, ni, child, 1);
   }
-  const int32_t id = next++;
-  for (int c = 0; c < size; ++c) {
-    if (list[c].count == 0) list[c].ref = collapse4_node(nf, ni, list[c].ref, out, next);
-  }
-  int32_t* q = out.data() + 32 * static_cast<int64_t>(id);
+  return size;
+}
+
+// Four-wide node (bvh4.h layout) of `size` entries at row q.
+void write_node4(const Entry4* list, int size, int32_t* q) {
   for (int c = 0; c < 4; ++c) {
     const bool used = c < size;
     for (int a = 0; a < 3; ++a) {
@@ -243,24 +252,93 @@ int32_t collapse4_node(const float* nf, const int32_t* ni, int64_t b, std::vecto
     q[24 + c] = used ? list[c].ref : 0;
     q[28 + c] = used ? list[c].count : MESHBVH4_EMPTY;
   }
+}
+
+// Compressed eight-wide node (bvh8q.h layout) of `size` entries at row q. Every bound is checked
+// with the traversal's own decode, so the decoded boxes contain the entries' boxes exactly.
+void write_node8q(const Entry4* list, int size, int32_t* q) {
+  std::fill(q, q + MESHBVH8Q_NODE_WORDS, 0);
+  uint32_t ebits = 0;
+  for (int a = 0; a < 3; ++a) {
+    float lo = list[0].lo[a], hi = list[0].hi[a];
+    for (int c = 1; c < size; ++c) lo = std::min(lo, list[c].lo[a]), hi = std::max(hi, list[c].hi[a]);
+    const double ext = static_cast<double>(hi) - static_cast<double>(lo);
+    int e = ext > 0.0 ? static_cast<int>(std::ceil(std::log2(ext / 255.0))) : -126;
+    e = std::min(std::max(e, -126), 127);
+    while (e < 127 && bvh8q_decode(lo, bvh8q_scale(static_cast<uint32_t>(e + 127)), 255u) < hi) ++e;
+    TORCH_CHECK(bvh8q_decode(lo, bvh8q_scale(static_cast<uint32_t>(e + 127)), 255u) >= hi,
+                "meshbvh_collapse8q: a node box too large to quantise (axis ", a, ": ", lo, " .. ", hi, ")");
+    // One step below the bound the ceil / floor estimate could be off by: settle it in float32.
+    while (e > -126 && bvh8q_decode(lo, bvh8q_scale(static_cast<uint32_t>(e + 126)), 255u) >= hi) --e;
+    const uint32_t eb = static_cast<uint32_t>(e + 127);
+    const float sc = bvh8q_scale(eb);
+    ebits |= eb << (8 * a);
+    q[a] = bvh_f2i(lo);
+    for (int c = 0; c < size; ++c) {
+      const double rl = (static_cast<double>(list[c].lo[a]) - lo) / sc;
+      const double rh = (static_cast<double>(list[c].hi[a]) - lo) / sc;
+      uint32_t ql = static_cast<uint32_t>(std::min(std::max(std::floor(rl), 0.0), 255.0));
+      uint32_t qh = static_cast<uint32_t>(std::min(std::max(std::ceil(rh), 0.0), 255.0));
+      while (ql > 0 && bvh8q_decode(lo, sc, ql) > list[c].lo[a]) --ql;
+      while (qh < 255 && bvh8q_decode(lo, sc, qh) < list[c].hi[a]) ++qh;
+      TORCH_CHECK(bvh8q_decode(lo, sc, ql) <= list[c].lo[a] && bvh8q_decode(lo, sc, qh) >= list[c].hi[a],
+                  "meshbvh_collapse8q: quantisation failed (internal error)");
+      const int wl = 4 + 4 * a + c / 4, sh = 8 * (c & 3);
+      q[wl] = static_cast<int32_t>(static_cast<uint32_t>(q[wl]) | (ql << sh));
+      q[wl + 2] = static_cast<int32_t>(static_cast<uint32_t>(q[wl + 2]) | (qh << sh));
+    }
+  }
+  q[3] = static_cast<int32_t>(ebits);
+  for (int c = 0; c < 8; ++c) {
+    if (c >= size) {
+      q[16 + c] = MESHBVH8Q_EMPTY;
+      continue;
+    }
+    TORCH_CHECK(list[c].ref >= 0 && list[c].ref <= MESHBVH8Q_MAX_REF && list[c].count >= 0 && list[c].count <= 15,
+                "meshbvh_collapse8q: node / triangle index ", list[c].ref, " or leaf size ", list[c].count,
+                " beyond the format (< 2^27, <= 15)");
+    q[16 + c] = (list[c].ref << 4) | list[c].count;
+  }
+}
+
+// Writes the W-wide node for binary node b at the next free id (preorder); returns that id.
+template <int W, int kWords>
+int32_t collapse_node(const float* nf, const int32_t* ni, int64_t b, std::vector<int32_t>& out, int32_t& next) {
+  Entry4 list[W];
+  const int size = collapse_entries<W>(nf, ni, b, list);
+  const int32_t id = next++;
+  for (int c = 0; c < size; ++c) {
+    if (list[c].count == 0) list[c].ref = collapse_node<W, kWords>(nf, ni, list[c].ref, out, next);
+  }
+  int32_t* q = out.data() + kWords * static_cast<int64_t>(id);
+  if constexpr (W == 4) {
+    write_node4(list, size, q);
+  } else {
+    write_node8q(list, size, q);
+  }
   return id;
 }
 
-Tensor collapse4_cpu(const Tensor& nodes_in) {
-  TORCH_CHECK(nodes_in.dim() == 2 && nodes_in.size(1) == 16 && nodes_in.scalar_type() == at::kInt,
-              "meshbvh_collapse4: nodes must be int32 [M,16] (binary), got ", nodes_in.sizes(), " ",
-              nodes_in.scalar_type());
-  TORCH_CHECK(nodes_in.device().is_cpu(), "meshbvh_collapse4: runs on the CPU, got ", nodes_in.device());
-  TORCH_CHECK(nodes_in.size(0) >= 1, "meshbvh_collapse4: empty tree");
+template <int W, int kWords>
+Tensor collapse_cpu(const Tensor& nodes_in, const char* fn) {
+  TORCH_CHECK(nodes_in.dim() == 2 && nodes_in.size(1) == 16 && nodes_in.scalar_type() == at::kInt, fn,
+              ": nodes must be int32 [M,16] (binary), got ", nodes_in.sizes(), " ", nodes_in.scalar_type());
+  TORCH_CHECK(nodes_in.device().is_cpu(), fn, ": runs on the CPU, got ", nodes_in.device());
+  TORCH_CHECK(nodes_in.size(0) >= 1, fn, ": empty tree");
   const Tensor nodes = nodes_in.contiguous();
   const int32_t* ni = nodes.data_ptr<int32_t>();
   const auto* nf = reinterpret_cast<const float*>(ni);
-  std::vector<int32_t> out(32 * static_cast<size_t>(nodes.size(0)));
+  std::vector<int32_t> out(kWords * static_cast<size_t>(nodes.size(0)));
   int32_t next = 0;
-  collapse4_node(nf, ni, 0, out, next);
-  Tensor res = at::empty({next, 32}, nodes.options());
-  std::copy(out.begin(), out.begin() + 32 * static_cast<int64_t>(next), res.data_ptr<int32_t>());
+  collapse_node<W, kWords>(nf, ni, 0, out, next);
+  Tensor res = at::empty({next, kWords}, nodes.options());
+  std::copy(out.begin(), out.begin() + kWords * static_cast<int64_t>(next), res.data_ptr<int32_t>());
   return res;
+}
+
+Tensor collapse4_cpu(const Tensor& nodes) { return collapse_cpu<4, 32>(nodes, "meshbvh_collapse4"); }
+Tensor collapse8q_cpu(const Tensor& nodes) {
+  return collapse_cpu<8, MESHBVH8Q_NODE_WORDS>(nodes, "meshbvh_collapse8q");
 }
 
 template <bool kCuda>
@@ -313,7 +391,7 @@ std::tuple<Tensor, Tensor, Tensor> intersect_impl(const Tensor& nodes, const Ten
   const auto* np = reinterpret_cast<const float*>(nodes.data_ptr<int32_t>());
   const auto* tp = reinterpret_cast<const float*>(tris.data_ptr<int32_t>());
   const auto nn = static_cast<int32_t>(nodes.size(0)), nt = static_cast<int32_t>(tris.size(0));
-  const int width = nodes.size(1) == 32 ? 4 : 2;
+  const int width = nodes.size(1) == 32 ? 4 : nodes.size(1) == MESHBVH8Q_NODE_WORDS ? 8 : 2;
   if (kCuda) {
 #ifdef IRGSPP_WITH_CUDA
     meshbvh_intersect_cuda(np, tp, nn, nt, o.data_ptr<float>(), d.data_ptr<float>(), tmin.data_ptr<float>(), s0,
@@ -339,7 +417,7 @@ Tensor occluded_impl(const Tensor& nodes, const Tensor& tris, const Tensor& o_in
   const auto* np = reinterpret_cast<const float*>(nodes.data_ptr<int32_t>());
   const auto* tp = reinterpret_cast<const float*>(tris.data_ptr<int32_t>());
   const auto nn = static_cast<int32_t>(nodes.size(0)), nt = static_cast<int32_t>(tris.size(0));
-  const int width = nodes.size(1) == 32 ? 4 : 2;
+  const int width = nodes.size(1) == 32 ? 4 : nodes.size(1) == MESHBVH8Q_NODE_WORDS ? 8 : 2;
   if (kCuda) {
 #ifdef IRGSPP_WITH_CUDA
     meshbvh_occluded_cuda(np, tp, nn, nt, o.data_ptr<float>(), d.data_ptr<float>(), tmin.data_ptr<float>(), s0,
@@ -380,6 +458,7 @@ Tensor occluded_cuda(const Tensor& n, const Tensor& t, const Tensor& o, const Te
 TORCH_LIBRARY_FRAGMENT(irgspp, m) {
   m.def("meshbvh_build(Tensor vertices, Tensor faces, int max_leaf) -> (Tensor, Tensor, Tensor, Tensor, Tensor)");
   m.def("meshbvh_collapse4(Tensor nodes) -> Tensor");
+  m.def("meshbvh_collapse8q(Tensor nodes) -> Tensor");
   m.def("meshbvh_sah_topology(Tensor vertices, Tensor faces, int max_depth=62) -> (Tensor, Tensor, Tensor)");
   m.def(
       "meshbvh_refit(Tensor vertices, Tensor faces, Tensor order, Tensor parents, Tensor children, int max_leaf) -> "
@@ -393,6 +472,7 @@ TORCH_LIBRARY_IMPL(irgspp, CPU, m) {
   m.impl("meshbvh_build", &build_impl<false>);
   m.impl("meshbvh_sah_topology", &sah_topology_cpu);
   m.impl("meshbvh_collapse4", &collapse4_cpu);
+  m.impl("meshbvh_collapse8q", &collapse8q_cpu);
   m.impl("meshbvh_refit", &refit_impl<false>);
   m.impl("meshbvh_intersect", &intersect_impl<false>);
   m.impl("meshbvh_occluded", &occluded_impl<false>);

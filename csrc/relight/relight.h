@@ -20,6 +20,7 @@
 #include "irgspp/bsdf.h"
 #include "irgspp/bvh.h"
 #include "irgspp/bvh4.h"
+#include "irgspp/bvh8q.h"
 #include "irgspp/env_sampling.h"
 #include "irgspp/mis.h"
 #include "irgspp/splitsum.h"
@@ -40,10 +41,12 @@ struct RelightArgs {
   const uint8_t* mask;     // [P] 1 = shade, 0 = skip (outputs 0)
   int64_t H, W;
   // Mesh: BVH + faces [F,3] int32 + vertex attributes [V,8]; num_prims = 0 means no mesh. The
-  // binary tree (bvh) or its four-wide collapse (bvh4, bvh_width 4): the launchers pick the
-  // traversal at compile time (relight_pixel<View>), never per ray.
+  // binary tree (bvh), its four-wide collapse (bvh4, bvh_width 4) or its compressed eight-wide
+  // collapse (bvh8q, bvh_width 8): the launchers pick the traversal at compile time
+  // (relight_pixel<View>), never per ray.
   MeshBvhView bvh;
   MeshBvh4View bvh4;
+  MeshBvh8qView bvh8q;
   int bvh_width;
   const int32_t* faces;
   const float* vattr;
@@ -76,7 +79,7 @@ void relight_cuda(const RelightArgs& a, const RelightOut& o, void* stream);
 
 IRGS_HD Vec3 relight_load3(const float* p, int64_t i) { return make_vec3(p[3 * i], p[3 * i + 1], p[3 * i + 2]); }
 
-// The tree a launcher traverses: relight_bvh<MeshBvhView>(a) or relight_bvh<MeshBvh4View>(a).
+// The tree a launcher traverses: relight_bvh<MeshBvhView | MeshBvh4View | MeshBvh8qView>(a).
 template <class View>
 IRGS_HD const View& relight_bvh(const RelightArgs& a);
 template <>
@@ -86,6 +89,10 @@ IRGS_HD const MeshBvhView& relight_bvh<MeshBvhView>(const RelightArgs& a) {
 template <>
 IRGS_HD const MeshBvh4View& relight_bvh<MeshBvh4View>(const RelightArgs& a) {
   return a.bvh4;
+}
+template <>
+IRGS_HD const MeshBvh8qView& relight_bvh<MeshBvh8qView>(const RelightArgs& a) {
+  return a.bvh8q;
 }
 
 // Incident radiance along (o, d): env on a miss, split-sum of the hit otherwise; *hit_out tells which.

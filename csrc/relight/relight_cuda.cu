@@ -25,6 +25,8 @@ void relight_cuda(const RelightArgs& a, const RelightOut& o, void* stream) {
   const dim3 grid(static_cast<unsigned>((a.W + kTile - 1) / kTile), static_cast<unsigned>((a.H + kTile - 1) / kTile));
   if (a.bvh_width == 4) {
     relight_kernel<MeshBvh4View><<<grid, block, 0, static_cast<cudaStream_t>(stream)>>>(a, o);
+  } else if (a.bvh_width == 8) {
+    relight_kernel<MeshBvh8qView><<<grid, block, 0, static_cast<cudaStream_t>(stream)>>>(a, o);
   } else {
     relight_kernel<MeshBvhView><<<grid, block, 0, static_cast<cudaStream_t>(stream)>>>(a, o);
   }

@@ -58,8 +58,10 @@ Prepared prepare(RELIGHT_ARGS) {
   check_t(roughness, "roughness", f32, {H, W}, dev);
   check_t(metallic, "metallic", f32, {H, W}, dev);
   check_t(mask, "mask", at::kBool, {H, W}, dev);
-  TORCH_CHECK(nodes.dim() == 2 && (nodes.size(1) == 16 || nodes.size(1) == 32),
-              "relight: nodes must be [M,16] (binary) or [M,32] (four-wide), got ", nodes.sizes());
+  TORCH_CHECK(nodes.dim() == 2 &&
+                  (nodes.size(1) == 16 || nodes.size(1) == 32 || nodes.size(1) == MESHBVH8Q_NODE_WORDS),
+              "relight: nodes must be [M,16] (binary), [M,32] (four-wide) or [M,24] (compressed eight-wide), got ",
+              nodes.sizes());
   TORCH_CHECK(tris.dim() == 2 && tris.size(1) == 12, "relight: tris must be [F,12], got ", tris.sizes());
   const int64_t M = nodes.size(0), F = tris.size(0), NW = nodes.size(1);
   check_t(nodes, "nodes", at::kInt, {M, NW}, dev);
@@ -106,12 +108,15 @@ Prepared prepare(RELIGHT_ARGS) {
   a.W = W;
   const BvhF4* node_ptr = reinterpret_cast<const BvhF4*>(nodes.data_ptr<int32_t>());
   const BvhF4* tri_ptr = reinterpret_cast<const BvhF4*>(tris.data_ptr<int32_t>());
-  a.bvh_width = NW == 32 ? 4 : 2;
+  a.bvh_width = NW == 32 ? 4 : NW == MESHBVH8Q_NODE_WORDS ? 8 : 2;
   // The other view stays empty (num_prims 0): the launcher traverses only the given one.
   a.bvh = MeshBvhView{NW == 16 ? node_ptr : nullptr, tri_ptr, NW == 16 ? static_cast<int32_t>(M) : 0,
                       NW == 16 ? static_cast<int32_t>(F) : 0};
   a.bvh4 = MeshBvh4View{NW == 32 ? node_ptr : nullptr, tri_ptr, NW == 32 ? static_cast<int32_t>(M) : 0,
                         NW == 32 ? static_cast<int32_t>(F) : 0};
+  const bool w8 = NW == MESHBVH8Q_NODE_WORDS;
+  a.bvh8q = MeshBvh8qView{w8 ? node_ptr : nullptr, tri_ptr, w8 ? static_cast<int32_t>(M) : 0,
+                          w8 ? static_cast<int32_t>(F) : 0};
   a.faces = faces.data_ptr<int32_t>();
   a.vattr = vattr.data_ptr<float>();
   a.env = EnvMapView{env.data_ptr<float>(), static_cast<int>(eh), static_cast<int>(ew)};

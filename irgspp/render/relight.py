@@ -206,7 +206,8 @@ class RelightMesh:
     559 ms at 256² on 2 CPU cores; the build costs ~0.5-1.3 s more, once per mesh. bvh_width: 2
     (default) or 4: the relighting kernel then traverses the four-wide collapse of that tree
     (closest hit +9% on an H100 in bench_mesh at 1M triangles; 10-15% slower on CPU cores; its
-    effect on the relighting kernel is not measured yet). Same hits either way.
+    effect on the relighting kernel is not measured yet); or 8: the compressed eight-wide tree
+    (irgspp/bvh8q.h; GPU speed not measured yet). Same hits either way.
     """
 
     def __init__(
@@ -330,8 +331,8 @@ class RelightMesh:
         return self._tracers[kind]
 
     def native_arrays(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        """(nodes [M,16] (bvh_width 2) or [M4,32] (4) int32, tris [F,12] int32, faces [F,3] int32,
-        attrs [V,8] float32)."""
+        """(nodes [M,16] (bvh_width 2), [M4,32] (4) or [M8,24] (8) int32, tris [F,12] int32,
+        faces [F,3] int32, attrs [V,8] float32)."""
         if "_arrays" not in self.__dict__:
             nodes, tris = self.tracer("native").query_arrays()
             self._arrays = (

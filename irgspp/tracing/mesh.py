@@ -42,8 +42,9 @@ BACKENDS = ("auto", "cuda", "cpu", "embree", "torch")
 BUILDS = ("lbvh", "sah")
 # Traversal widths of the native backends (MeshTracer docstring). Width 4 on the SAH tree, same
 # H100 run: closest hit 965 -> 1049 M rays/s, any hit 1.56 -> 1.36 G, primary closest 1.90 -> 2.29 G;
-# on CPU cores it is 10-15% slower than width 2.
-WIDTHS = (2, 4)
+# on CPU cores it is 10-15% slower than width 2. Width 8: the compressed eight-wide tree of
+# irgspp/bvh8q.h (96-byte nodes, 8-bit child boxes); same hits; its GPU speed is not measured yet.
+WIDTHS = (2, 4, 8)
 # Relative costs of one node visit (two slab tests) and one ray-triangle test in sah_cost().
 SAH_COST_NODE = 1.0
 SAH_COST_TRIANGLE = 1.0
@@ -233,8 +234,9 @@ class MeshTracer:
     num_threads: Embree worker threads (default: all cores).
     build: "lbvh" | "sah", how the native backends build their tree (BUILDS above); refit keeps
         the topology either way.
-    width: 2 | 4, the native backends' traversal: the binary tree, or that tree collapsed to
-        four children per node (irgspp/bvh4.h, built on the CPU from the binary nodes; same hits).
+    width: 2 | 4 | 8, the native backends' traversal: the binary tree, that tree collapsed to
+        four children per node (irgspp/bvh4.h), or to eight per node with 8-bit quantised child
+        boxes (irgspp/bvh8q.h); both collapses are built on the CPU from the binary nodes; same hits.
         ``bvh_arrays()`` (the fused kernels' input) is the binary tree either way.
     """
 
@@ -311,9 +313,10 @@ class MeshTracer:
             self._build_embree(vertices)
 
     def _collapse(self) -> None:
-        """The nodes the queries traverse: the binary tree, or its four-wide collapse."""
-        if self.width == 4:
-            op = native_op("meshbvh_collapse4", torch.device("cpu"))
+        """The nodes the queries traverse: the binary tree, or its four- or eight-wide collapse."""
+        if self.width in (4, 8):
+            name = "meshbvh_collapse4" if self.width == 4 else "meshbvh_collapse8q"
+            op = native_op(name, torch.device("cpu"))
             self._query_nodes = op(self._nodes.cpu()).to(self.device)
         else:
             self._query_nodes = self._nodes
@@ -384,9 +387,9 @@ class MeshTracer:
         return self._nodes, self._tris
 
     def query_arrays(self) -> tuple[Tensor, Tensor]:
-        """(nodes, tris) that ``intersect`` / ``occluded`` traverse: nodes [M,16] (width 2) or
-        [M4,32] (width 4, irgspp/bvh4.h), both accepted by the ``meshbvh_intersect`` /
-        ``meshbvh_occluded`` ops. Only for the "cuda" and "cpu" backends."""
+        """(nodes, tris) that ``intersect`` / ``occluded`` traverse: nodes [M,16] (width 2),
+        [M4,32] (width 4, irgspp/bvh4.h) or [M8,24] (width 8, irgspp/bvh8q.h), all accepted by the
+        ``meshbvh_intersect`` / ``meshbvh_occluded`` ops. Only for the "cuda" and "cpu" backends."""
         self.bvh_arrays()  # raises for other backends
         return self._query_nodes, self._tris
 

@@ -27,6 +27,7 @@
 #include <cstdint>
 
 #include "irgspp/bvh.h"
+#include "irgspp/bvh_wide.h"
 
 namespace irgspp {
 
@@ -43,66 +44,32 @@ struct MeshBvh4View {
 
 IRGS_HD float bvh4_get(const BvhF4& q, int c) { return c == 0 ? q.x : c == 1 ? q.y : c == 2 ? q.z : q.w; }
 
-// Closest hit (kAnyHit = false) or any hit (true) with t in [tmin, tmax]; as meshbvh_traverse.
-template <bool kAnyHit>
-IRGS_HD bool meshbvh4_traverse(const MeshBvh4View& bvh, Vec3 o, Vec3 d, float tmin, float tmax, MeshHit* hit) {
-  WatertightRay wr;
-  Vec3 inv;
-  if (!bvh_begin_ray(bvh.num_prims, o, d, tmin, tmax, hit, &wr, &inv)) return false;
-  int32_t stack[MESHBVH4_STACK_SIZE];
-  int sp = 0;
-  int32_t node = 0;
-  float tbest = tmax;
-  bool found = false;
-  while (true) {
-    const BvhF4* np = bvh.nodes + MESHBVH4_NODE_F4 * static_cast<int64_t>(node);
+// Loads node `node` and tests its four child boxes (bvh_wide.h's Loader).
+struct MeshBvh4Loader {
+  const BvhF4* nodes;
+  IRGS_HD void operator()(int32_t node, Vec3 o, Vec3 inv, float tmin, float tbest, WideChildren<4>* ch) const {
+    const BvhF4* np = nodes + MESHBVH4_NODE_F4 * static_cast<int64_t>(node);
     const BvhF4 lx = bvh_ldg(np), hx = bvh_ldg(np + 1), ly = bvh_ldg(np + 2), hy = bvh_ldg(np + 3);
     const BvhF4 lz = bvh_ldg(np + 4), hz = bvh_ldg(np + 5), rf = bvh_ldg(np + 6), ct = bvh_ldg(np + 7);
-    float tn[4];
-    bool hits[4];
 #if defined(__CUDA_ARCH__)
 #pragma unroll
 #endif
     for (int c = 0; c < 4; ++c) {
       const int32_t count = bvh_f2i(bvh4_get(ct, c));
-      tn[c] = bvh_slab(bvh4_get(lx, c), bvh4_get(hx, c), bvh4_get(ly, c), bvh4_get(hy, c), bvh4_get(lz, c),
-                       bvh4_get(hz, c), o, inv, tmin, tbest, &hits[c]);
-      hits[c] = hits[c] && count != MESHBVH4_EMPTY;
+      bool hit;
+      ch->tn[c] = bvh_slab(bvh4_get(lx, c), bvh4_get(hx, c), bvh4_get(ly, c), bvh4_get(hy, c), bvh4_get(lz, c),
+                           bvh4_get(hz, c), o, inv, tmin, tbest, &hit);
+      ch->count[c] = hit ? count : MESHBVH4_EMPTY;
+      ch->ref[c] = bvh_f2i(bvh4_get(rf, c));
     }
-    // Leaves first: a hit there lowers tbest, which can cull the internal children below.
-    for (int c = 0; c < 4; ++c) {
-      const int32_t count = bvh_f2i(bvh4_get(ct, c));
-      if (!hits[c] || count <= 0) continue;
-      if (bvh_leaf<kAnyHit>(bvh.tris, wr, bvh_f2i(bvh4_get(rf, c)), count, tmin, &tbest, hit)) {
-        found = true;
-        if (kAnyHit) return true;
-      }
-    }
-    // Internal children still in reach, nearest first (insertion into at most four slots).
-    int32_t ids[4];
-    float ds[4];
-    int n_in = 0;
-    for (int c = 0; c < 4; ++c) {
-      if (!hits[c] || bvh_f2i(bvh4_get(ct, c)) != 0 || !(tn[c] <= tbest)) continue;
-      int pos = n_in++;
-      while (pos > 0 && ds[pos - 1] > tn[c]) {
-        ds[pos] = ds[pos - 1];
-        ids[pos] = ids[pos - 1];
-        --pos;
-      }
-      ds[pos] = tn[c];
-      ids[pos] = bvh_f2i(bvh4_get(rf, c));
-    }
-    if (n_in == 0) {
-      if (sp == 0) break;
-      node = stack[--sp];
-      continue;
-    }
-    for (int j = n_in - 1; j >= 1; --j)
-      if (sp < MESHBVH4_STACK_SIZE) stack[sp++] = ids[j];  // guard never fires (header comment)
-    node = ids[0];
   }
-  return found;
+};
+
+// Closest hit (kAnyHit = false) or any hit (true) with t in [tmin, tmax]; as meshbvh_traverse.
+template <bool kAnyHit>
+IRGS_HD bool meshbvh4_traverse(const MeshBvh4View& bvh, Vec3 o, Vec3 d, float tmin, float tmax, MeshHit* hit) {
+  return bvh_wide_traverse<kAnyHit, 4, MESHBVH4_STACK_SIZE>(bvh.tris, bvh.num_prims, MeshBvh4Loader{bvh.nodes}, o,
+                                                            d, tmin, tmax, hit);
 }
 
 IRGS_HD bool closest_hit(const MeshBvh4View& bvh, Vec3 o, Vec3 d, float tmin, float tmax, MeshHit* hit) {

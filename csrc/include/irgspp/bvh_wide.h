@@ -1,0 +1,81 @@
+// Traversal of a wide mesh BVH (up to W children per node), written once for host and device and
+// for every wide node format: the four-wide tree of bvh4.h and the compressed eight-wide tree of
+// bvh8q.h differ only in how a node is loaded and its child boxes tested (the Loader below).
+//
+// Per visited node: every child box in reach is tested; leaf children are tested first (a hit
+// there lowers tbest, which can cull the internal children), then the internal children still in
+// reach are ordered nearest first by insertion, the nearest is visited next and the others pushed.
+// Every box of a wide tree contains the binary tree's box of the same subtree, so a ray visits the
+// leaves the binary traversal needs (and maybe more): the closest hit has the same t (face ids may
+// differ only between triangles hit at exactly equal t).
+#pragma once
+
+#include <cstdint>
+
+#include "irgspp/bvh.h"
+
+namespace irgspp {
+
+// Child slots of one wide node after its box tests: count -1 empty (or missed), 0 internal node
+// `ref`, >= 1 leaf of triangles [ref, ref + count); tn the box entry distance of a hit child.
+template <int W>
+struct WideChildren {
+  float tn[W];
+  int32_t ref[W];
+  int32_t count[W];
+};
+
+// Closest hit (kAnyHit = false) or any hit (true) with t in [tmin, tmax]; as meshbvh_traverse.
+// load(node, o, inv, tmin, tbest, &children) tests node's child boxes against [tmin, tbest] and
+// marks missed or empty slots with count -1. kStack bounds the stack (the formats' headers say why
+// it suffices; the guard never fires).
+template <bool kAnyHit, int W, int kStack, class Loader>
+IRGS_HD bool bvh_wide_traverse(const BvhF4* tris, int32_t num_prims, const Loader& load, Vec3 o, Vec3 d,
+                               float tmin, float tmax, MeshHit* hit) {
+  WatertightRay wr;
+  Vec3 inv;
+  if (!bvh_begin_ray(num_prims, o, d, tmin, tmax, hit, &wr, &inv)) return false;
+  int32_t stack[kStack];
+  int sp = 0;
+  int32_t node = 0;
+  float tbest = tmax;
+  bool found = false;
+  while (true) {
+    WideChildren<W> ch;
+    load(node, o, inv, tmin, tbest, &ch);
+    // Leaves first: a hit there lowers tbest, which can cull the internal children below.
+    for (int c = 0; c < W; ++c) {
+      if (ch.count[c] <= 0) continue;
+      if (bvh_leaf<kAnyHit>(tris, wr, ch.ref[c], ch.count[c], tmin, &tbest, hit)) {
+        found = true;
+        if (kAnyHit) return true;
+      }
+    }
+    // Internal children still in reach, nearest first (insertion into at most W slots).
+    int32_t ids[W];
+    float ds[W];
+    int n_in = 0;
+    for (int c = 0; c < W; ++c) {
+      if (ch.count[c] != 0 || !(ch.tn[c] <= tbest)) continue;
+      int pos = n_in++;
+      while (pos > 0 && ds[pos - 1] > ch.tn[c]) {
+        ds[pos] = ds[pos - 1];
+        ids[pos] = ids[pos - 1];
+        --pos;
+      }
+      ds[pos] = ch.tn[c];
+      ids[pos] = ch.ref[c];
+    }
+    if (n_in == 0) {
+      if (sp == 0) break;
+      node = stack[--sp];
+      continue;
+    }
+    for (int j = n_in - 1; j >= 1; --j)
+      if (sp < kStack) stack[sp++] = ids[j];  // guard never fires (kStack argument above)
+    node = ids[0];
+  }
+  return found;
+}
+
+}  // namespace irgspp
