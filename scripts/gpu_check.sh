@@ -10,6 +10,8 @@
 #   TESTS="test_raster_cuda test_denoise" bash scripts/gpu_check.sh tests   selected test files
 #   bash scripts/gpu_check.sh profile         build + profile_train.py on the demo scene (both stages, PBR and
 #                                            normal terms on), fused training ops vs their torch references
+#   SPLATS=150000 PROFILE_SCENE=/tmp/demo800 bash scripts/gpu_check.sh profile
+#                                            the same at a late-training state of 150k splats on the GT surface
 #   SKIP_BUILD=1 ...   use the extension already built in place (never rebuild under a running process:
 #                      the in-place copy rewrites the loaded .so)
 set -uo pipefail
@@ -37,11 +39,16 @@ fi
 $PY -c "import irgspp, json; print(json.dumps(irgspp.native_info()))" | tee -a "$OUTDIR/info.txt"
 
 if [ "${1:-}" = profile ]; then
-  for b in native reference; do
-    echo "== profile_train, backends $b"
-    $PY scripts/profile_train.py --device cuda --config configs/full_gpu.yaml --scene assets/scenes/demo \
-      --stage1-iters 200 --iters 10 --out "$OUTDIR/profile_$b" stage1.pbr_from=0 stage1.normal_from=0 \
-      stage1.splitsum_backend=$b stage2.mis_backend=$b 2>&1 | grep -E "^== |kernels per iteration|dispatched" \
+  # PROFILE_SCENE (default the demo scene), PROFILE_BACKENDS (default "native reference"),
+  # SPLATS=N: profile a late-training state of N splats on the scene's GT surface
+  # (profile_train.py --splats-from-gt) instead of the state after 200 stage-1 iterations.
+  if [ -n "${SPLATS:-}" ]; then start="--splats-from-gt $SPLATS --stage1-iters 0"
+  else start="--stage1-iters 200 stage1.pbr_from=0 stage1.normal_from=0"; fi
+  for b in ${PROFILE_BACKENDS:-native reference}; do
+    echo "== profile_train, backends $b, ${PROFILE_SCENE:-assets/scenes/demo}, ${SPLATS:-short-run} splats"
+    $PY scripts/profile_train.py --device cuda --config configs/full_gpu.yaml --scene "${PROFILE_SCENE:-assets/scenes/demo}" \
+      --iters 10 --out "$OUTDIR/profile_$b${SPLATS:+_$SPLATS}" $start \
+      stage1.splitsum_backend=$b stage2.mis_backend=$b 2>&1 | grep -E "^== |^stage 1|kernels per iteration|dispatched" \
       | tee -a "$OUTDIR/profile.log"
   done
   exit 0

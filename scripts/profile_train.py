@@ -181,6 +181,41 @@ def _profile_stage(name: str, step, dev, warmup: int, iters: int, top: int) -> d
     return res
 
 
+def _gt_surface_state(tr1, cfg, n: int, at_iteration: int | None) -> None:
+    """Replace the trainer's splats by n splats on the GT surface (--splats-from-gt)."""
+    import torch
+
+    from irgspp.data.gt_mesh import load_gt_mesh
+    from irgspp.gaussians import Gaussians2D
+
+    mesh = load_gt_mesh(cfg.data.path)
+    smp = mesh.sample_surface(n, torch.Generator().manual_seed(cfg.seed))
+    v, f = mesh.vertices, mesh.faces
+    cross = torch.linalg.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]], dim=-1)
+    area = float(cross.norm(dim=-1).sum())
+    scale = 0.5 * (0.5 * area / n) ** 0.5
+    dev = tr1.dev
+    g = Gaussians2D.from_points(
+        smp["points"],
+        smp["normals"],
+        colors=smp["albedo"],
+        scale=scale,
+        opacity=0.9,
+        sh_degree=cfg.stage1.sh_degree,
+    )
+    eps = 1e-3
+    g.albedo_logits = torch.logit(smp["albedo"].clamp(eps, 1 - eps))
+    g.roughness_logits = torch.logit(smp["roughness"].clamp(eps, 1 - eps))
+    if cfg.stage1.use_metallic:
+        g.metallic_logits = torch.logit(smp["metallic"].clamp(eps, 1 - eps))
+    else:
+        g.metallic_logits = torch.full_like(g.metallic_logits, tr1.g.metallic_logits.flatten()[0].item())
+    tr1.g = g.to(dev)
+    tr1._make_optimizer()
+    tr1._reset_stats()
+    tr1.iteration = cfg.stage1.densify_until if at_iteration is None else at_iteration
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", default=os.path.join(ROOT, "configs", "demo_cpu.yaml"))
@@ -192,6 +227,18 @@ def main() -> int:
         default=300,
         help="stage-1 iterations before profiling (splat count and schedule as in training)",
     )
+    ap.add_argument(
+        "--splats-from-gt",
+        type=int,
+        default=0,
+        metavar="N",
+        help="instead of a short stage-1 run: N splats placed on the scene's GT mesh (a make_scene.py "
+        "scene: gt.json, meshes/, textures/), tangent to it with its albedo / roughness / metallic, "
+        "scale sqrt(area / N) / 2, opacity 0.9, and the schedule at --at-iteration (default: "
+        "stage1.densify_until: every loss term on, full SH degree, no more densification), i.e. "
+        "a late-training state of a realistic size without training to it (timing only)",
+    )
+    ap.add_argument("--at-iteration", type=int, default=None, help="stage-1 iteration of --splats-from-gt")
     ap.add_argument("--stages", default="12", choices=["1", "2", "12"], help="which stages to profile")
     ap.add_argument(
         "--warmup",
@@ -226,6 +273,9 @@ def main() -> int:
     if a.warmup is None:
         a.warmup = min(300, 3 * len(data.train_cams))
     tr1 = Stage1Trainer(cfg.stage1, data, seed=cfg.seed)
+    if a.splats_from_gt > 0:
+        _gt_surface_state(tr1, cfg, a.splats_from_gt, a.at_iteration)
+        print(f"stage 1: {tr1.g.num} splats on the GT surface, schedule at iteration {tr1.iteration}")
     t0 = time.perf_counter()
     for _ in range(a.stage1_iters):
         tr1.step()
@@ -237,6 +287,8 @@ def main() -> int:
         "device": str(dev),
         "splats": tr1.g.num,
         "stage1_iterations_before": a.stage1_iters,
+        "splats_from_gt": a.splats_from_gt,
+        "stage1_iteration_profiled": tr1.iteration,
     }
     if dev.type == "cuda":
         results["card"] = torch.cuda.get_device_name(dev)

@@ -306,3 +306,25 @@ def test_relighter_default_offset_clears_the_tsdf_mesh():
     )
     r_former = ratio()
     assert r_former < 0.9, f"the former offset should self-shadow this scene (ratio {r_former:.3f})"
+
+
+def test_gt_mesh_sample_surface():
+    """Area-uniform samples lie on the mesh (distance ~0 to the nearest face plane hit along the
+    normal), their normals are unit, materials come from the textures, and the draws follow the
+    generator."""
+    gm = load_gt_mesh(TINY)
+    s = gm.sample_surface(2000, torch.Generator().manual_seed(0))
+    assert s["points"].shape == (2000, 3) and s["albedo"].shape == (2000, 3)
+    assert s["roughness"].shape == (2000,) and s["metallic"].shape == (2000,)
+    torch.testing.assert_close(s["normals"].norm(dim=-1), torch.ones(2000))
+    # A ray from just outside along -normal hits the surface at the offset distance.
+    o = s["points"] + 1e-3 * s["normals"]
+    h = gm.tracer().intersect(o, -s["normals"])
+    hit = h.face >= 0
+    assert float(hit.float().mean()) > 0.99
+    assert float((h.t[hit] - 1e-3).abs().max()) < 2e-4
+    assert float(s["albedo"].min()) >= 0 and float(s["albedo"].max()) <= 1 and float(s["albedo"].std()) > 0.01
+    again = gm.sample_surface(2000, torch.Generator().manual_seed(0))
+    assert torch.equal(again["points"], s["points"])
+    with pytest.raises(ValueError, match="n must be"):
+        gm.sample_surface(0)

@@ -188,6 +188,27 @@ class GTMesh:
                 met[sel] = sample_texture(o.metallic, uv[sel])
         return alb, rough, met
 
+    def sample_surface(self, n: int, generator: torch.Generator | None = None) -> dict[str, Tensor]:
+        """``n`` points uniformly by area over the merged surface: points [n,3], interpolated unit
+        vertex normals [n,3], the textures there: albedo [n,3], roughness [n], metallic [n]
+        (float32, on the mesh's device; the draws use ``generator`` on the CPU)."""
+        if n < 1:
+            raise ValueError(f"sample_surface: n must be >= 1, got {n}")
+        v, f = self.vertices.cpu(), self.faces.cpu()
+        tri = v[f]  # [F,3,3]
+        area = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], dim=-1).norm(dim=-1)
+        face = torch.multinomial(area / area.sum(), n, replacement=True, generator=generator)
+        r1, r2 = torch.rand(2, n, generator=generator)
+        s1 = r1.sqrt()
+        w = torch.stack([1.0 - s1, s1 * (1.0 - r2), s1 * r2], dim=-1)  # uniform barycentrics
+        fi = f[face]
+        dev = self.device
+        interp = lambda a: (a.cpu()[fi] * w[..., None]).sum(1).to(dev)  # noqa: E731
+        nrm = interp(self.normals)
+        nrm = nrm / nrm.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        alb, rough, met = self.materials(interp(self.uv), self.face_object[face.to(dev)])
+        return {"points": interp(v), "normals": nrm, "albedo": alb, "roughness": rough, "metallic": met}
+
     def relight_mesh(self):
         """RelightMesh with the textures sampled at the vertices and the PLY vertex normals."""
         if self._relight_mesh is None:
