@@ -1,6 +1,7 @@
 """2DGRT benchmark: BVH build / refit, rays/s for primary and incoherent secondary rays, backward.
 
-Secondary rays are also traced through the binned-SAH tree (rows ``*_sah``, build ``build_sah``).
+Secondary rays are also traced through the binned-SAH tree (rows ``*_sah``, build ``build_sah``);
+rows ``*_kregs`` repeat a measurement with the registers k-buffer layout (``kbuffer="registers"``).
 
 Scenes: N splats tangent to a bumpy unit sphere (tests/gstrace_scenes.py), SH degree 1, features
 F = 5 only in the forward+backward row. Primary rays: an 800x800 pinhole camera at distance 3.
@@ -91,13 +92,16 @@ def main() -> None:
             if name == "primary":
                 continue
 
-            def run_sah(o=o, d=d, tmin=tmin, ts=ts):
-                return ts.trace(o, d, t_min=tmin, k=16)
+            # Both k-buffer layouts (trace(kbuffer=...)): rows *_sah and *_sah_kregs.
+            for kb, tag in (("local", "_sah"), ("registers", "_sah_kregs")):
 
-            t = time_fn(run_sah, dev, warmup=2, repeat=5 if not quick else 3)["median_ms"]
-            hits = run_sah()["num_hits"].float().mean().item()
-            r = o.shape[0]
-            rows.append(dict(n=n, rays=name + "_sah", k=16, r=r, ms=t, mrays_s=r / t * 1e-3, hits=hits))
+                def run_sah(o=o, d=d, tmin=tmin, ts=ts, kb=kb):
+                    return ts.trace(o, d, t_min=tmin, k=16, kbuffer=kb)
+
+                t = time_fn(run_sah, dev, warmup=2, repeat=5 if not quick else 3)["median_ms"]
+                hits = run_sah()["num_hits"].float().mean().item()
+                r = o.shape[0]
+                rows.append(dict(n=n, rays=name + tag, k=16, r=r, ms=t, mrays_s=r / t * 1e-3, hits=hits))
         del ts
     # forward + backward (re-traversal) at the middle size, IRGS layout, SH degree 1 + 5 features
     n = sizes[1] if len(sizes) > 1 else sizes[0]
@@ -107,20 +111,21 @@ def main() -> None:
     tr = GaussianTracer(*params)
     o, d = secondary_rays(scene, *layout, seed=3, device=dev)
 
-    def fwd():
+    def fwd(kb="local"):
         with torch.no_grad():
-            return tr.trace(o, d, t_min=1e-3, k=16)
+            return tr.trace(o, d, t_min=1e-3, k=16, kbuffer=kb)
 
-    def fwd_bwd():
-        out = tr.trace(o, d, t_min=1e-3, k=16)
+    def fwd_bwd(kb="local"):
+        out = tr.trace(o, d, t_min=1e-3, k=16, kbuffer=kb)
         loss = out["rgb"].sum() + out["features"].sum() + out["alpha"].sum() + out["depth"].sum()
         loss.backward()
 
-    t_f = time_fn(fwd, dev, warmup=2, repeat=5)["median_ms"]
-    t_fb = time_fn(fwd_bwd, dev, warmup=2, repeat=5)["median_ms"]
     r = o.shape[0]
-    rows.append(dict(n=n, rays="fwd_F5", k=16, r=r, ms=t_f, mrays_s=r / t_f * 1e-3, hits=0.0))
-    rows.append(dict(n=n, rays="fwd+bwd_F5", k=16, r=r, ms=t_fb, mrays_s=r / t_fb * 1e-3, hits=0.0))
+    for kb, tag in (("local", ""), ("registers", "_kregs")):
+        t_f = time_fn(lambda kb=kb: fwd(kb), dev, warmup=2, repeat=5)["median_ms"]
+        t_fb = time_fn(lambda kb=kb: fwd_bwd(kb), dev, warmup=2, repeat=5)["median_ms"]
+        rows.append(dict(n=n, rays="fwd_F5" + tag, k=16, r=r, ms=t_f, mrays_s=r / t_f * 1e-3, hits=0.0))
+        rows.append(dict(n=n, rays="fwd+bwd_F5" + tag, k=16, r=r, ms=t_fb, mrays_s=r / t_fb * 1e-3, hits=0.0))
     mem = peak_memory_mb(fwd_bwd, dev)
     write_results(args.out, "gstrace", dev, rows, fwd_bwd_peak_mb=mem, backward="re-traversal")
 

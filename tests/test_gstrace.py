@@ -258,7 +258,57 @@ def test_validation():
         tr.trace(o.double(), d)
 
 
+def _same_for_both_kbuffers(scene, o, d, device, k, **kw):
+    """The registers k-buffer layout meets the same hits in the same order as the local one: every
+    output and the per-ray gradients bit for bit; per-splat gradients to float rounding (they are
+    summed over rays by atomics in no fixed order, so two runs of one layout differ as much)."""
+    outs, grads = [], []
+    for kb in ("local", "registers"):
+        out, params = _trace_native(scene, o, d, device, k=k, grad=True, kbuffer=kb, **kw)
+        _loss(out, 3).backward()
+        outs.append(out)
+        grads.append([None if p is None or p.grad is None else p.grad for p in params])
+    for key in (*KEYS, "num_hits"):
+        if key in outs[0]:
+            assert torch.equal(outs[0][key], outs[1][key]), key
+    for j, (a, b) in enumerate(zip(*grads, strict=True)):
+        assert (a is None) == (b is None)
+        if a is None:
+            continue
+        if j >= len(grads[0]) - 2:  # origins, dirs
+            assert torch.equal(a, b)
+        else:
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6 * float(b.abs().max()))
+    return outs[0]
+
+
+@pytest.mark.parametrize("k", [1, 5, 8, 16, 32])
+def test_registers_kbuffer_matches_local_cpu(k):
+    # k = 32 is beyond the registers layout (GSTRACE_MAX_K_REGS = 16): it falls back to "local".
+    scene = random_scene(800, 4)
+    o, d = random_rays(600, 5)
+    _same_for_both_kbuffers(scene, o, d, "cpu", k)
+    st = stacked_scene(64)  # more hits than k, tied depths: several rounds per ray
+    g = torch.Generator().manual_seed(8)
+    o = torch.cat([torch.rand(60, 2, generator=g) * 0.4 - 0.2, torch.full((60, 1), -1.0)], -1)
+    d = torch.nn.functional.normalize(
+        torch.cat([torch.randn(60, 2, generator=g) * 0.05, torch.ones(60, 1)], -1), dim=-1
+    )
+    out = _same_for_both_kbuffers(st, o, d, "cpu", k)
+    assert out["num_hits"].min() >= 60
+    with pytest.raises(ValueError, match="kbuffer"):
+        GaussianTracer(*scene.tensors()).trace(o, d, kbuffer="shared")
+
+
 # ---- CUDA (run on the device) ----------------------------------------------------------------
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("k", [8, 16])
+def test_registers_kbuffer_matches_local_cuda(k):
+    scene = random_scene(3000, 6)
+    o, d = random_rays(4000, 7)
+    _same_for_both_kbuffers(scene, o, d, "cuda", k)
 
 
 @pytest.mark.cuda

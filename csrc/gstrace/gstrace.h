@@ -12,6 +12,8 @@ namespace irgspp {
 // IRGS++); a fixed cap keeps per-ray accumulators in registers / local memory.
 constexpr int GSTRACE_MAX_FEATURES = 16;
 constexpr int GSTRACE_MAX_K = 64;
+// Largest k the registers k-buffer layout is compiled for (3 x KCAP live values per ray).
+constexpr int GSTRACE_MAX_K_REGS = 16;
 
 struct GsScene {
   const float* nodes;
@@ -28,6 +30,7 @@ struct GsTraceFwdArgs {
   const float *origins, *dirs, *tmin, *tmax;  // [R,3], [R,3], [R], [R]
   int64_t r;
   int k;
+  int kbuf;  // k-buffer layout: 0 local arrays, 1 registers (k <= GSTRACE_MAX_K_REGS; else 0)
   float t_trans;
   // outputs: rgb [R,3] (nullptr without SH), feat_out [R,F], normal [R,3], depth, alpha, trans [R],
   // nhits [R] int32
@@ -40,6 +43,7 @@ struct GsTraceBwdArgs {
   const float *origins, *dirs, *tmin, *tmax;
   int64_t r;
   int k;
+  int kbuf;  // as GsTraceFwdArgs::kbuf
   float t_trans;
   const float *means, *quats, *scales, *opacity;  // raw parameters [N,3], [N,4], [N,2], [N]
   // forward outputs (rgb may be nullptr without SH) and upstream gradients of the same shapes
@@ -48,6 +52,28 @@ struct GsTraceBwdArgs {
   // accumulated gradients (zero-initialised; nullptr = not wanted): g_means..g_opacity together
   float *g_means, *g_quats, *g_scales, *g_opacity, *g_sh, *g_feat_in, *g_origins, *g_dirs;
 };
+
+// Calls f.template operator()<KCAP, kRegs>() for the k-buffer a launch of (k, kbuf) uses: KCAP the
+// smallest of 8, 16, 32, GSTRACE_MAX_K holding k; the registers layout only for k <= GSTRACE_MAX_K_REGS.
+template <class F>
+void gstrace_dispatch_k(int k, int kbuf, F&& f) {
+  const bool regs = kbuf == 1 && k <= GSTRACE_MAX_K_REGS;
+  if (k <= 8) {
+    if (regs)
+      f.template operator()<8, true>();
+    else
+      f.template operator()<8, false>();
+  } else if (k <= 16) {
+    if (regs)
+      f.template operator()<16, true>();
+    else
+      f.template operator()<16, false>();
+  } else if (k <= 32) {
+    f.template operator()<32, false>();
+  } else {
+    f.template operator()<GSTRACE_MAX_K, false>();
+  }
+}
 
 void gstrace_prepare_cpu(const float* means, const float* quats, const float* scales, const float* opacity,
                          int64_t n, float* splats, float* boxes);

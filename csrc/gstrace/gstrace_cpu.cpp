@@ -39,38 +39,18 @@ void gstrace_refit_cpu(float* nodes, const int32_t* parents, const int32_t* leaf
   for (int64_t j = 0; j < n; ++j) gsbvh_refit_leaf(nodes, parents, leaf_prim, boxes, counters, n, j);
 }
 
-template <int KCAP>
-static void forward_loop(const GsTraceFwdArgs& a) {
-#pragma omp parallel for schedule(dynamic, 64)
-  for (int64_t i = 0; i < a.r; ++i) gstrace_forward_ray<KCAP>(a.scene, a, i);
-}
-
-template <int KCAP>
-static void backward_loop(const GsTraceBwdArgs& a) {
-#pragma omp parallel for schedule(dynamic, 64)
-  for (int64_t i = 0; i < a.r; ++i) gstrace_backward_ray<KCAP>(a.scene, a, i);
-}
-
 void gstrace_forward_cpu(const GsTraceFwdArgs& a) {
-  if (a.k <= 8)
-    forward_loop<8>(a);
-  else if (a.k <= 16)
-    forward_loop<16>(a);
-  else if (a.k <= 32)
-    forward_loop<32>(a);
-  else
-    forward_loop<GSTRACE_MAX_K>(a);
+  gstrace_dispatch_k(a.k, a.kbuf, [&]<int KCAP, bool kRegs>() {
+#pragma omp parallel for schedule(dynamic, 64)
+    for (int64_t i = 0; i < a.r; ++i) gstrace_forward_ray<KCAP, kRegs>(a.scene, a, i);
+  });
 }
 
 void gstrace_backward_cpu(const GsTraceBwdArgs& a) {
-  if (a.k <= 8)
-    backward_loop<8>(a);
-  else if (a.k <= 16)
-    backward_loop<16>(a);
-  else if (a.k <= 32)
-    backward_loop<32>(a);
-  else
-    backward_loop<GSTRACE_MAX_K>(a);
+  gstrace_dispatch_k(a.k, a.kbuf, [&]<int KCAP, bool kRegs>() {
+#pragma omp parallel for schedule(dynamic, 64)
+    for (int64_t i = 0; i < a.r; ++i) gstrace_backward_ray<KCAP, kRegs>(a.scene, a, i);
+  });
 }
 
 }  // namespace irgspp

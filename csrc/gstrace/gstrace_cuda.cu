@@ -54,19 +54,39 @@ __global__ void refit_kernel(float* nodes, const int32_t* __restrict__ parents, 
   gsbvh_refit_leaf(nodes, parents, leaf_prim, boxes, counters, n, j);
 }
 
-template <int KCAP>
+template <int KCAP, bool kRegs>
 __global__ void __launch_bounds__(kTraceBlock) forward_kernel(const GsTraceFwdArgs a) {
   const int64_t i = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;
   if (i >= a.r) return;
-  gstrace_forward_ray<KCAP>(a.scene, a, i);
+  gstrace_forward_ray<KCAP, kRegs>(a.scene, a, i);
 }
 
-template <int KCAP>
+template <int KCAP, bool kRegs>
 __global__ void __launch_bounds__(kTraceBlock) backward_kernel(const GsTraceBwdArgs a) {
   const int64_t i = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;
   if (i >= a.r) return;
-  gstrace_backward_ray<KCAP>(a.scene, a, i);
+  gstrace_backward_ray<KCAP, kRegs>(a.scene, a, i);
 }
+
+// Host-side functors for gstrace_dispatch_k (nvcc host code: no templated lambdas needed).
+struct ForwardLaunch {
+  const GsTraceFwdArgs& a;
+  unsigned g;
+  cudaStream_t s;
+  template <int KCAP, bool kRegs>
+  void operator()() const {
+    forward_kernel<KCAP, kRegs><<<g, kTraceBlock, 0, s>>>(a);
+  }
+};
+struct BackwardLaunch {
+  const GsTraceBwdArgs& a;
+  unsigned g;
+  cudaStream_t s;
+  template <int KCAP, bool kRegs>
+  void operator()() const {
+    backward_kernel<KCAP, kRegs><<<g, kTraceBlock, 0, s>>>(a);
+  }
+};
 
 }  // namespace
 
@@ -99,30 +119,12 @@ void gstrace_refit_cuda(float* nodes, const int32_t* parents, const int32_t* lea
 
 void gstrace_forward_cuda(const GsTraceFwdArgs& a, void* stream) {
   if (a.r == 0) return;
-  const unsigned g = grid_for(a.r, kTraceBlock);
-  cudaStream_t s = static_cast<cudaStream_t>(stream);
-  if (a.k <= 8)
-    forward_kernel<8><<<g, kTraceBlock, 0, s>>>(a);
-  else if (a.k <= 16)
-    forward_kernel<16><<<g, kTraceBlock, 0, s>>>(a);
-  else if (a.k <= 32)
-    forward_kernel<32><<<g, kTraceBlock, 0, s>>>(a);
-  else
-    forward_kernel<GSTRACE_MAX_K><<<g, kTraceBlock, 0, s>>>(a);
+  gstrace_dispatch_k(a.k, a.kbuf, ForwardLaunch{a, grid_for(a.r, kTraceBlock), static_cast<cudaStream_t>(stream)});
 }
 
 void gstrace_backward_cuda(const GsTraceBwdArgs& a, void* stream) {
   if (a.r == 0) return;
-  const unsigned g = grid_for(a.r, kTraceBlock);
-  cudaStream_t s = static_cast<cudaStream_t>(stream);
-  if (a.k <= 8)
-    backward_kernel<8><<<g, kTraceBlock, 0, s>>>(a);
-  else if (a.k <= 16)
-    backward_kernel<16><<<g, kTraceBlock, 0, s>>>(a);
-  else if (a.k <= 32)
-    backward_kernel<32><<<g, kTraceBlock, 0, s>>>(a);
-  else
-    backward_kernel<GSTRACE_MAX_K><<<g, kTraceBlock, 0, s>>>(a);
+  gstrace_dispatch_k(a.k, a.kbuf, BackwardLaunch{a, grid_for(a.r, kTraceBlock), static_cast<cudaStream_t>(stream)});
 }
 
 }  // namespace irgspp

@@ -227,7 +227,7 @@ void check_rays(const Tensor& origins, const Tensor& dirs, const Tensor& tmin, c
 std::vector<Tensor> gstrace_forward(const Tensor& nodes, const Tensor& splats, const std::optional<Tensor>& sh,
                                     const std::optional<Tensor>& features, const Tensor& origins,
                                     const Tensor& dirs, const Tensor& tmin, const Tensor& tmax, int64_t k,
-                                    double t_trans, int64_t sh_degree) {
+                                    double t_trans, int64_t sh_degree, int64_t kbuf) {
   GS_GUARD(splats);
   GsTraceFwdArgs a;
   a.scene = make_scene(nodes, splats, sh, features, sh_degree);
@@ -244,6 +244,8 @@ std::vector<Tensor> gstrace_forward(const Tensor& nodes, const Tensor& splats, c
   a.tmax = tmax.data_ptr<float>();
   a.r = r;
   a.k = static_cast<int>(k);
+  TORCH_CHECK(kbuf == 0 || kbuf == 1, "gstrace: kbuf must be 0 (local arrays) or 1 (registers), got ", kbuf);
+  a.kbuf = static_cast<int>(kbuf);
   a.t_trans = static_cast<float>(t_trans);
   a.rgb = sh.has_value() ? rgb.data_ptr<float>() : nullptr;
   a.feat_out = feat.data_ptr<float>();
@@ -273,7 +275,7 @@ std::vector<Tensor> gstrace_backward(const Tensor& nodes, const Tensor& splats, 
                                      const Tensor& g_rgb, const Tensor& g_feat, const Tensor& g_normal,
                                      const Tensor& g_depth, const Tensor& g_alpha, int64_t k, double t_trans,
                                      int64_t sh_degree, bool need_geom, bool need_sh, bool need_feat,
-                                     bool need_rays) {
+                                     bool need_rays, int64_t kbuf) {
   GS_GUARD(splats);
   GsTraceBwdArgs a;
   a.scene = make_scene(nodes, splats, sh, features, sh_degree);
@@ -314,6 +316,8 @@ std::vector<Tensor> gstrace_backward(const Tensor& nodes, const Tensor& splats, 
   a.tmax = tmax.data_ptr<float>();
   a.r = r;
   a.k = static_cast<int>(k);
+  TORCH_CHECK(kbuf == 0 || kbuf == 1, "gstrace: kbuf must be 0 (local arrays) or 1 (registers), got ", kbuf);
+  a.kbuf = static_cast<int>(kbuf);
   a.t_trans = static_cast<float>(t_trans);
   a.means = m.data_ptr<float>();
   a.quats = q.data_ptr<float>();
@@ -359,13 +363,13 @@ TORCH_LIBRARY_FRAGMENT(irgspp, m) {
       "Tensor opacity) -> (Tensor, Tensor)");
   m.def(
       "gstrace_forward(Tensor nodes, Tensor splats, Tensor? sh, Tensor? features, Tensor origins, Tensor dirs, "
-      "Tensor t_min, Tensor t_max, int k, float t_trans, int sh_degree) -> Tensor[]");
+      "Tensor t_min, Tensor t_max, int k, float t_trans, int sh_degree, int kbuf=0) -> Tensor[]");
   m.def(
       "gstrace_backward(Tensor nodes, Tensor splats, Tensor means, Tensor quats, Tensor scales, Tensor opacity, "
       "Tensor? sh, Tensor? features, Tensor origins, Tensor dirs, Tensor t_min, Tensor t_max, Tensor out_rgb, "
       "Tensor out_feat, Tensor out_normal, Tensor out_depth, Tensor out_trans, Tensor g_rgb, Tensor g_feat, "
       "Tensor g_normal, Tensor g_depth, Tensor g_alpha, int k, float t_trans, int sh_degree, bool need_geom, "
-      "bool need_sh, bool need_feat, bool need_rays) -> Tensor[]");
+      "bool need_sh, bool need_feat, bool need_rays, int kbuf=0) -> Tensor[]");
 }
 TORCH_LIBRARY_IMPL(irgspp, CPU, m) {
   m.impl("gstrace_build", &gstrace_build);

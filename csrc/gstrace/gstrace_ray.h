@@ -3,7 +3,9 @@
 // and meets exactly the hits the forward pass blended, in the same order.
 #pragma once
 
+#include <cmath>
 #include <cstdint>
+#include <type_traits>
 
 #include "gstrace.h"
 #include "irgspp/common.h"
@@ -40,52 +42,125 @@ IRGS_HD GsRay gstrace_load_ray(const float* origins, const float* dirs, const fl
   return r;
 }
 
+// (t, splat index) keys: a < b.
+IRGS_HD bool gs_key_less(float ta, int32_t ia, float tb, int32_t ib) { return ta < tb || (ta == tb && ia < ib); }
+
+// The march's k-buffer (the k <= KCAP smallest keys of a round, sorted), two layouts with one
+// interface and identical contents:
+// - GsKBufLocal: arrays filled by insertion at a run-time position (local memory on a GPU);
+// - GsKBufRegs: every slot addressed at compile time (insertion = one compare-and-swap pass over
+//   the KCAP slots, pop = a shift), so the buffer can live in registers (kbuf = 1 of the ops).
+template <int KCAP>
+struct GsKBufLocal {
+  float kt[KCAP], ka[KCAP];
+  int32_t ki[KCAP];
+  int cnt = 0, head = 0;
+  IRGS_HD void clear() { cnt = 0, head = 0; }
+  IRGS_HD int count() const { return cnt; }
+  // Offers a hit to a buffer of capacity k; once full, *t_hi is the k-th key's t (culls farther boxes).
+  IRGS_HD void offer(float t, float al, int32_t prim, int k, float* t_hi) {
+    if (cnt == k && !gs_key_less(t, prim, kt[k - 1], ki[k - 1])) return;
+    int pos = cnt < k ? cnt : k - 1;
+    while (pos > 0 && gs_key_less(t, prim, kt[pos - 1], ki[pos - 1])) {
+      kt[pos] = kt[pos - 1];
+      ka[pos] = ka[pos - 1];
+      ki[pos] = ki[pos - 1];
+      --pos;
+    }
+    kt[pos] = t;
+    ka[pos] = al;
+    ki[pos] = prim;
+    if (cnt < k) ++cnt;
+    if (cnt == k) *t_hi = kt[k - 1];
+  }
+  // The smallest key not popped yet (call at most count() times per round).
+  IRGS_HD void pop(float* t, float* al, int32_t* prim) {
+    *t = kt[head], *al = ka[head], *prim = ki[head];
+    ++head;
+  }
+};
+
+template <int KCAP>
+struct GsKBufRegs {
+  float kt[KCAP], ka[KCAP];
+  int32_t ki[KCAP];
+  int cnt = 0;
+  float tk = INFINITY;  // the k-th key once full (early reject without the pass)
+  int32_t ik = 0x7fffffff;
+  IRGS_HD void clear() {
+    cnt = 0, tk = INFINITY, ik = 0x7fffffff;
+#if defined(__CUDA_ARCH__)
+#pragma unroll
+#endif
+    for (int j = 0; j < KCAP; ++j) kt[j] = INFINITY, ka[j] = 0.0f, ki[j] = 0x7fffffff;
+  }
+  IRGS_HD int count() const { return cnt; }
+  IRGS_HD void offer(float t, float al, int32_t prim, int k, float* t_hi) {
+    if (cnt == k && !gs_key_less(t, prim, tk, ik)) return;
+    float ct = t, ca = al;
+    int32_t ci = prim;
+    // Slots >= k stay empty; the key pushed past slot k-1 (the old k-th) is dropped.
+#if defined(__CUDA_ARCH__)
+#pragma unroll
+#endif
+    for (int j = 0; j < KCAP; ++j) {
+      if (j < k && gs_key_less(ct, ci, kt[j], ki[j])) {
+        const float st = kt[j], sa = ka[j];
+        const int32_t si = ki[j];
+        kt[j] = ct, ka[j] = ca, ki[j] = ci;
+        ct = st, ca = sa, ci = si;
+      }
+      if (j == k - 1) tk = kt[j], ik = ki[j];
+    }
+    if (cnt < k) ++cnt;
+    if (cnt == k) *t_hi = tk;
+  }
+  IRGS_HD void pop(float* t, float* al, int32_t* prim) {
+    *t = kt[0], *al = ka[0], *prim = ki[0];
+#if defined(__CUDA_ARCH__)
+#pragma unroll
+#endif
+    for (int j = 0; j + 1 < KCAP; ++j) kt[j] = kt[j + 1], ka[j] = ka[j + 1], ki[j] = ki[j + 1];
+    kt[KCAP - 1] = INFINITY, ka[KCAP - 1] = 0.0f, ki[KCAP - 1] = 0x7fffffff;
+  }
+};
+
 // Hits are ordered by the key (t, splat index), so equal t never makes a re-traversal skip or
-// repeat a hit. Each round gathers the k smallest keys above the last processed one (a sorted
-// insertion buffer; once full, its worst t culls farther boxes), blends them in order and stops
-// when T < t_trans (right after the hit that crossed it); a round that found fewer than k hits is
-// the last. on_hit(prim, t, alpha, T_before) is called for every blended hit.
-template <int KCAP, class OnHit>
+// repeat a hit. Each round gathers the k smallest keys above the last processed one (the k-buffer
+// KBuf; once full, its worst t culls farther boxes), blends them in order and stops when
+// T < t_trans (right after the hit that crossed it); a round that found fewer than k hits is the
+// last. on_hit(prim, t, alpha, T_before) is called for every blended hit.
+template <class KBuf, class OnHit>
 IRGS_HD float gstrace_march(const GsScene& sc, const GsRay& ray, int k, float t_trans, bool* terminated,
                             int32_t* nhits, OnHit&& on_hit) {
   float T = 1.0f;
   int32_t total = 0;
   float t_last = ray.t_min;
   int32_t i_last = 0x7fffffff;  // first round: only t > t_min, which the hit test enforces
-  float kt[KCAP];
-  float ka[KCAP];
-  int32_t ki[KCAP];
+  KBuf buf;
   *terminated = false;
   if (!(ray.dlen > 0.0f)) {
     *nhits = 0;
     return T;
   }
   while (true) {
-    int cnt = 0;
+    buf.clear();
     float t_hi = ray.t_max;
     gsbvh_traverse(sc.nodes, sc.num_nodes, ray.o, ray.d, t_last, t_hi, [&](int32_t prim) {
       SplatHit h;
       if (!raysplat_hit(sc.splats + static_cast<int64_t>(prim) * RAYSPLAT_STRIDE, ray.o, ray.d, ray.dlen, ray.t_min,
                         ray.t_max, &h))
         return;
-      if (h.t < t_last || (h.t == t_last && prim <= i_last)) return;  // already processed
-      if (cnt == k && (h.t > kt[k - 1] || (h.t == kt[k - 1] && prim > ki[k - 1]))) return;
-      int pos = cnt < k ? cnt : k - 1;
-      while (pos > 0 && (kt[pos - 1] > h.t || (kt[pos - 1] == h.t && ki[pos - 1] > prim))) {
-        kt[pos] = kt[pos - 1];
-        ka[pos] = ka[pos - 1];
-        ki[pos] = ki[pos - 1];
-        --pos;
-      }
-      kt[pos] = h.t;
-      ka[pos] = h.alpha;
-      ki[pos] = prim;
-      if (cnt < k) ++cnt;
-      if (cnt == k) t_hi = kt[k - 1];
+      if (!gs_key_less(t_last, i_last, h.t, prim)) return;  // already processed
+      buf.offer(h.t, h.alpha, prim, k, &t_hi);
     });
+    const int cnt = buf.count();
+    float t = 0.0f, al = 0.0f;
+    int32_t prim = 0;
     for (int j = 0; j < cnt; ++j) {
-      on_hit(ki[j], kt[j], ka[j], T);
-      T *= 1.0f - ka[j];
+      buf.pop(&t, &al, &prim);
+      on_hit(prim, t, al, T);
+      T *= 1.0f - al;
       ++total;
       if (T < t_trans) {
         *terminated = true;
@@ -94,12 +169,16 @@ IRGS_HD float gstrace_march(const GsScene& sc, const GsRay& ray, int k, float t_
       }
     }
     if (cnt < k) break;
-    t_last = kt[k - 1];
-    i_last = ki[k - 1];
+    t_last = t;  // the k-th key, blended last
+    i_last = prim;
   }
   *nhits = total;
   return T;
 }
+
+// KBuf for KCAP slots: registers layout when kRegs.
+template <int KCAP, bool kRegs>
+using GsKBuf = typename std::conditional<kRegs, GsKBufRegs<KCAP>, GsKBufLocal<KCAP>>::type;
 
 // SH basis of the ray's unit direction (nb = (degree+1)^2 values), zero terms when no SH.
 IRGS_HD int gstrace_basis(const GsScene& sc, Vec3 dh, float* basis) {
@@ -108,7 +187,7 @@ IRGS_HD int gstrace_basis(const GsScene& sc, Vec3 dh, float* basis) {
   return (sc.sh_degree + 1) * (sc.sh_degree + 1);
 }
 
-template <int KCAP>
+template <int KCAP, bool kRegs>
 IRGS_HD void gstrace_forward_ray(const GsScene& sc, const GsTraceFwdArgs& a, int64_t i) {
   const GsRay ray = gstrace_load_ray(a.origins, a.dirs, a.tmin, a.tmax, i);
   const Vec3 dh = ray.dlen > 0.0f ? ray.d / ray.dlen : make_vec3(0.0f, 0.0f, 1.0f);
@@ -119,8 +198,8 @@ IRGS_HD void gstrace_forward_ray(const GsScene& sc, const GsTraceFwdArgs& a, int
   for (int f = 0; f < sc.nfeat; ++f) feat[f] = 0.0f;
   bool term;
   int32_t nh;
-  const float T = gstrace_march<KCAP>(sc, ray, a.k, a.t_trans, &term, &nh, [&](int32_t prim, float t, float al,
-                                                                              float Tb) {
+  const float T = gstrace_march<GsKBuf<KCAP, kRegs>>(sc, ray, a.k, a.t_trans, &term, &nh, [&](int32_t prim, float t,
+                                                                                             float al, float Tb) {
     const float w = al * Tb;
     const float* sp = sc.splats + static_cast<int64_t>(prim) * RAYSPLAT_STRIDE;
     const Vec3 n = make_vec3(sp[12], sp[13], sp[14]);
@@ -153,7 +232,7 @@ IRGS_HD void gstrace_forward_ray(const GsScene& sc, const GsTraceFwdArgs& a, int
 // Backward of one ray: re-traverse; for each blended hit i with weight w_i = α_i T_i,
 // dC/dα_i = c_i T_i − (Σ_{j>i} w_j c_j)/(1 − α_i) (the tail sum is C − C_upto_i, C from the
 // forward pass), then through α = o·exp(−(u²+v²)/2), the plane hit t and the rotation.
-template <int KCAP>
+template <int KCAP, bool kRegs>
 IRGS_HD void gstrace_backward_ray(const GsScene& sc, const GsTraceBwdArgs& a, int64_t i) {
   const GsRay ray = gstrace_load_ray(a.origins, a.dirs, a.tmin, a.tmax, i);
   if (!(ray.dlen > 0.0f)) return;
@@ -197,7 +276,8 @@ IRGS_HD void gstrace_backward_ray(const GsScene& sc, const GsTraceBwdArgs& a, in
   Vec3 g_o = make_vec3(0.0f, 0.0f, 0.0f), g_d = make_vec3(0.0f, 0.0f, 0.0f);
   bool term2;
   int32_t nh;
-  gstrace_march<KCAP>(sc, ray, a.k, a.t_trans, &term2, &nh, [&](int32_t prim, float t, float al, float Tb) {
+  gstrace_march<GsKBuf<KCAP, kRegs>>(sc, ray, a.k, a.t_trans, &term2, &nh, [&](int32_t prim, float t, float al,
+                                                                               float Tb) {
     const int64_t p = prim;
     const float w = al * Tb;
     const Mat3 R = quat_to_rotmat(a.quats[4 * p], a.quats[4 * p + 1], a.quats[4 * p + 2], a.quats[4 * p + 3]);

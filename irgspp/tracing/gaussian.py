@@ -44,6 +44,8 @@ GSTRACE_MAX_K = 64
 GSTRACE_MAX_FEATURES = 16
 # Tree builds (GaussianTracer docstring).
 GS_BUILDS = ("lbvh", "sah")
+# k-buffer layouts of the native kernels (GaussianTracer.trace(kbuffer=...)), csrc/gstrace/gstrace_ray.h.
+KBUFFERS = ("local", "registers")
 
 
 @dataclass
@@ -200,12 +202,16 @@ class GaussianTracer:
         t_max: float | Tensor = float("inf"),
         k: int = 16,
         t_transmittance: float = SPLAT_T_MIN,
+        kbuffer: str = "local",
     ) -> dict[str, Tensor]:
         """Trace R rays o + t·d, t in (t_min, t_max), through the splats.
 
         origins [R,3], dirs [R,3] float32 on the tracer's device (dirs non-zero, need not be unit:
         t and depth are in units of |dirs|; SH is evaluated at dirs/|dirs|); t_min, t_max floats
-        or [R] tensors; k the k-buffer size (1..64); t_transmittance the stopping threshold.
+        or [R] tensors; k the k-buffer size (1..64); t_transmittance the stopping threshold;
+        kbuffer the native kernels' k-buffer layout (KBUFFERS: "local" arrays, or "registers" for
+        k <= 16, every slot at a compile-time index: more registers per ray, no local memory;
+        identical results; which is faster on a GPU is not measured yet; k > 16 uses "local").
         Returns a dict (float32): ``rgb`` [R,3] (SH radiance max(SH(d)+0.5, 0) blended; only with
         sh), ``features`` [R,F] (only with features), ``normal`` [R,3] (splat normals turned to
         face the ray origin, blended, not renormalised), ``depth`` [R] (blended t), ``alpha`` [R]
@@ -227,6 +233,8 @@ class GaussianTracer:
                 raise TypeError(f"{name}: expected float32, got {t.dtype}")
         if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= GSTRACE_MAX_K:
             raise ValueError(f"k: expected an int in [1, {GSTRACE_MAX_K}], got {k!r}")
+        if kbuffer not in KBUFFERS:
+            raise ValueError(f"kbuffer: expected one of {KBUFFERS}, got {kbuffer!r}")
         if not (0.0 <= float(t_transmittance) < 1.0):
             raise ValueError(f"t_transmittance: expected a float in [0, 1), got {t_transmittance}")
         tmin = _per_ray(t_min, r, dev, "t_min")
@@ -236,6 +244,7 @@ class GaussianTracer:
         outs = _TraceFn.apply(
             self._tree,
             int(k),
+            KBUFFERS.index(kbuffer),
             float(t_transmittance),
             self.sh_degree,
             sh is not None,
@@ -279,6 +288,7 @@ class _TraceFn(torch.autograd.Function):
         ctx,
         tree,
         k,
+        kbuf,
         t_trans,
         sh_degree,
         has_sh,
@@ -295,9 +305,9 @@ class _TraceFn(torch.autograd.Function):
         tmax,
     ):
         op = native_op("gstrace_forward", o.device)
-        outs = op(tree.nodes, tree.splats, sh, feats, o, d, tmin, tmax, k, t_trans, sh_degree)
+        outs = op(tree.nodes, tree.splats, sh, feats, o, d, tmin, tmax, k, t_trans, sh_degree, kbuf)
         rgb, feat, normal, depth, alpha, trans, nhits = outs
-        ctx.tree, ctx.k, ctx.t_trans, ctx.sh_degree = tree, k, t_trans, sh_degree
+        ctx.tree, ctx.k, ctx.kbuf, ctx.t_trans, ctx.sh_degree = tree, k, kbuf, t_trans, sh_degree
         ctx.has_sh, ctx.has_feat = has_sh, has_feat
         ctx.save_for_backward(
             means, quats, scales, opacity, sh, feats, o, d, tmin, tmax, rgb, feat, normal, depth, trans
@@ -311,6 +321,7 @@ class _TraceFn(torch.autograd.Function):
             ctx.saved_tensors
         )
         nig = ctx.needs_input_grad
+        nig = nig[:2] + nig[3:]  # without kbuf's entry: the indices below are the other inputs'
         need_geom = any(nig[6:10])
         need_sh = ctx.has_sh and nig[10]
         need_feat = ctx.has_feat and nig[11]
@@ -326,11 +337,11 @@ class _TraceFn(torch.autograd.Function):
             sh.detach() if sh is not None else None, feats.detach() if feats is not None else None,
             o, d, tmin, tmax, rgb, feat, normal, depth, trans,
             z(g_rgb, rgb), z(g_feat, feat), z(g_normal, normal), z(g_depth, depth), z(g_alpha, depth),
-            ctx.k, ctx.t_trans, ctx.sh_degree, need_geom, need_sh, need_feat, need_rays,
+            ctx.k, ctx.t_trans, ctx.sh_degree, need_geom, need_sh, need_feat, need_rays, ctx.kbuf,
         )  # fmt: skip
-        # tree, k, t_trans, sh_degree, has_sh, has_feat and t_min/t_max get no gradient.
+        # tree, k, kbuf, t_trans, sh_degree, has_sh, has_feat and t_min/t_max get no gradient.
         return (
-            None, None, None, None, None, None,
+            None, None, None, None, None, None, None,
             gm if nig[6] else None, gq if nig[7] else None, gs if nig[8] else None, go if nig[9] else None,
             gsh if need_sh else None, gf if need_feat else None,
             gor if nig[12] else None, gdir if nig[13] else None,
