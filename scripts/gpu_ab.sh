@@ -1,0 +1,54 @@
+#!/usr/bin/env bash
+# On the GPU machine, one command of at most ~9 minutes: build, the CUDA tests of the kernel
+# variants that have only run on CPU so far, then their A/B benchmarks against the defaults in the
+# same process where possible, then the per-iteration training profile at a realistic splat count.
+# Every step has its own time limit and appends to $OUT/ab.log at once, and $OUT/results.tar is
+# rewritten after each step, so a step that runs out of time loses only itself. Few files come
+# back from the machine: everything is in ab.log and results.tar.
+#   bash scripts/gpu_ab.sh                 all steps
+#   STEPS="tests mesh gstrace" bash scripts/gpu_ab.sh      (BUDGET=570 s by default for all steps)
+# Steps: build, tests (mesh tracer / relight / 2DGRT / env lookup CUDA tests), mesh (bench_mesh at
+# 1M triangles: width 2 / 4 / 8q rows), gstrace (bench_gstrace: local vs registers k-buffer rows),
+# relight (bench_relight: sah-bvh / bvh4 / bvh8q rows), profile (profile_train, 150k splats on the
+# demo scene's GT surface, fused ops only).
+set -uo pipefail
+cd "$(dirname "$0")/.."
+OUTDIR=${OUT:-$PWD/out/ab}
+mkdir -p "$OUTDIR" "$OUTDIR/results"
+LOG="$OUTDIR/ab.log"
+STEPS=${STEPS:-build tests mesh gstrace relight profile}
+PY=${PY:-python3}
+export PYTHONUNBUFFERED=1
+if ls .whl/*.whl >/dev/null 2>&1 && ! ls /tmp/site/OpenEXR* >/dev/null 2>&1; then
+  $PY -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site .whl/*.whl
+fi
+[ -d /tmp/site ] && export PYTHONPATH=/tmp/site:${PYTHONPATH:-}
+export PYTHONPATH=$PWD:${PYTHONPATH:-}
+t_start=$(date +%s)
+
+BUDGET=${BUDGET:-570}  # seconds for the whole script: a step gets at most what is left of it
+
+step() {  # step NAME LIMIT_S COMMAND...: run COMMAND under a limit, log it, repack the results
+  local name=$1 lim=$2
+  shift 2
+  echo " $STEPS " | grep -q " $name " || return 0
+  local left=$(( BUDGET - ($(date +%s) - t_start) ))
+  if [ "$left" -lt 20 ]; then echo "== $name: skipped (${left} s of the budget left)" | tee -a "$LOG"; return 0; fi
+  [ "$lim" -gt "$left" ] && lim=$left
+  echo "== $name (limit ${lim} s, $(( $(date +%s) - t_start )) s in, $(date -u +%FT%TZ))" | tee -a "$LOG"
+  timeout "$lim" "$@" 2>&1 | tee -a "$LOG" | tail -n 40
+  echo "== $name: exit ${PIPESTATUS[0]}" | tee -a "$LOG"
+  tar cf "$OUTDIR/results.tar" -C "$OUTDIR" results
+}
+
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee -a "$LOG"
+git log -1 --format='commit %h %s' 2>/dev/null | tee -a "$LOG"
+step build 240 env OUT="$OUTDIR/build" TESTS=none bash scripts/gpu_check.sh tests
+step tests 150 $PY -m pytest -q -m cuda -x tests/test_mesh_tracer.py tests/test_relight_cuda.py tests/test_gstrace.py \
+  tests/test_envlookup_native.py
+step mesh 150 $PY benchmarks/bench_mesh.py --sizes 1000000 --out "$OUTDIR/results/bench_mesh_1m.json"
+step gstrace 120 $PY benchmarks/bench_gstrace.py --out "$OUTDIR/results/bench_gstrace.json"
+step relight 150 $PY benchmarks/bench_relight.py --out "$OUTDIR/results/bench_relight.json"
+step profile 150 $PY scripts/profile_train.py --device cuda --config configs/full_gpu.yaml --scene assets/scenes/demo \
+  --splats-from-gt 150000 --stage1-iters 0 --iters 10 --out "$OUTDIR/results/profile_150k"
+echo "done in $(( $(date +%s) - t_start )) s" | tee -a "$LOG"
