@@ -124,6 +124,69 @@ def test_gaussian_light_shadows():
     torch.testing.assert_close(rad[0, 1], torch.full((3,), 2.0))
 
 
+@pytest.mark.parametrize("backend", ["reference", "native"])
+def test_gaussian_light_skips_below_horizon_exactly(backend):
+    """Directions below the shading horizon are not traced (a splat under the surface would shadow
+    them), and the MIS estimate and its gradients are bit-identical to tracing every direction."""
+    from irgspp import native_info
+    from irgspp.shading.mis import mis_estimate
+    from irgspp.tracing.gaussian import GaussianTracer
+    from irgspp.train.stage2 import gaussian_light
+
+    if backend == "native" and "mis_directions" not in native_info()["ops"]:
+        pytest.skip("irgspp._C without mis_directions")
+    g = torch.Generator().manual_seed(0)
+    n = 400
+    # Opaque splats in the planes z = 1 and z = -1 around surface points near the origin.
+    means = torch.cat([torch.rand(n, 3, generator=g) * 4 - 2, torch.rand(n, 3, generator=g) * 4 - 2])
+    means[:n, 2], means[n:, 2] = 1.0, -1.0
+    quats = torch.tensor([[1.0, 0.0, 0.0, 0.0]]).expand(2 * n, 4).contiguous()
+    tracer = GaussianTracer(
+        means,
+        quats,
+        torch.full((2 * n, 2), 0.3),
+        torch.full((2 * n,), 0.9),
+        sh=torch.rand(2 * n, 1, 3, generator=g),
+    )
+    env_data = torch.exp(torch.randn(16, 32, 3, generator=g))
+    p = 64
+    pts = torch.rand(p, 3, generator=g) - 0.5
+    pts[:, 2] = 0.0
+    nrm = torch.nn.functional.normalize(
+        torch.randn(p, 3, generator=g) * 0.3 + torch.tensor([0.0, 0.0, 1.0]), dim=-1
+    )
+    wo = torch.nn.functional.normalize(torch.randn(p, 3, generator=g) * 0.5 + nrm, dim=-1)
+    results = []
+    for skip in (True, False):
+        env = EnvMap(env_data.clone().requires_grad_())
+        alb = torch.rand(p, 3, generator=torch.Generator().manual_seed(1)).requires_grad_()
+        rough = torch.rand(p, generator=torch.Generator().manual_seed(2)).requires_grad_()
+        met = torch.rand(p, generator=torch.Generator().manual_seed(3)).requires_grad_()
+        light = gaussian_light(
+            tracer, env, pts, nrm, 1e-3, 8, True, env_backend=backend, skip_below_horizon=skip
+        )
+        est = mis_estimate(
+            nrm, wo, alb, rough, met, light, (8, 4, 4), 7, light_sampler=env.sampler(), backend=backend
+        )
+        grads = torch.autograd.grad(est.sum(), (alb, rough, met, env.data))
+        results.append((est.detach(), grads))
+        below = torch.tensor([[[0.0, 0.0, -1.0]]]).expand(1, 1, 3)
+        rad, _ = gaussian_light(tracer, env, pts[:1], torch.tensor([[0.0, 0.0, 1.0]]), 1e-3, 8, True,
+                                skip_below_horizon=skip)(below)  # fmt: skip
+        unshadowed = env.lookup(below.reshape(1, 3)).detach()
+        assert torch.equal(rad.detach().reshape(1, 3), unshadowed) == skip
+    (a, ga), (b, gb) = results
+    assert float(a.abs().sum()) > 0
+    assert torch.equal(a, b)
+    for x, y in zip(ga[:3], gb[:3], strict=True):
+        assert torch.equal(x, y)
+    # The env texels' gradient: the native lookup's backward adds by atomics in no fixed order.
+    if backend == "native":
+        torch.testing.assert_close(ga[3], gb[3], rtol=1e-6, atol=1e-7 * float(gb[3].abs().max()))
+    else:
+        assert torch.equal(ga[3], gb[3])
+
+
 def test_densify_respects_budget_without_holes(data):
     from irgspp.train.stage1 import Stage1Trainer
 

@@ -45,6 +45,10 @@ __all__ = ["Stage2Trainer", "gaussian_light"]
 
 # RNG seeds of successive iterations are spaced so their (seed, pixel, sample) streams differ.
 _SEED_STRIDE = 7919
+# gaussian_light skips directions with dirs·n below -this: far beyond the rounding between the
+# world dot product and the shading frame's cosine (~1e-7), so every skipped direction has a zero
+# BRDF (cos < MIN_COS there).
+HORIZON_SKIP_COS = 1e-5
 # Loss-term names of the smoothness of albedo, roughness, metallic (gb.materials' channel groups).
 _SMOOTH_TERMS = ("s_albedo", "s_roughness", "s_metallic")
 
@@ -58,12 +62,18 @@ def gaussian_light(
     k: int,
     indirect: bool,
     env_backend: str = "reference",
+    skip_below_horizon: bool = True,
 ):
     """LightFn for mis_estimate: incident radiance from env + 2DGRT at surface points.
 
     points, normal: [P,3] (normal unit, world). Returns a callback dirs [P,S,3] ->
     (radiance [P,S,3] = (1 - α)·env(dirs) + traced SH radiance (detached), visibility ones [P,S]).
     env_backend: EnvMap.lookup's backend for the env term (the directions are constants).
+    skip_below_horizon: directions with dirs·normal < -HORIZON_SKIP_COS are not traced (an empty
+    t range: radiance = env, no SH term). The BRDF is zero for them (its cosine is < MIN_COS in
+    the shading frame, whose z is this normal up to rounding far below HORIZON_SKIP_COS), so the
+    estimate and its gradients are unchanged; about half of the light samples and some GGX
+    samples are such directions.
     """
 
     def light(dirs: Tensor) -> tuple[Tensor, Tensor]:
@@ -71,7 +81,12 @@ def gaussian_light(
         o = (points + offset * normal).unsqueeze(1).expand(p, s, 3).reshape(-1, 3).contiguous()
         d = dirs.reshape(-1, 3).contiguous()
         with torch.no_grad():
-            tr = tracer.trace(o, d.detach(), k=k)
+            t_max: float | Tensor = float("inf")
+            if skip_below_horizon:
+                cos = (dirs.detach() * normal.detach().unsqueeze(1)).sum(-1).reshape(-1)
+                # t_max < t_min = 0: the root box test fails, nothing is traversed.
+                t_max = torch.where(cos >= -HORIZON_SKIP_COS, float("inf"), -1.0)
+            tr = tracer.trace(o, d.detach(), t_max=t_max, k=k)
         vis = (1.0 - tr["alpha"]).reshape(p, s, 1)
         rad = vis * env.lookup(dirs.detach() if env_backend == "native" else dirs, backend=env_backend)
         if indirect and "rgb" in tr:
