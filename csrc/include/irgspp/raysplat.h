@@ -2,7 +2,9 @@
 // irgspp/tracing/gaussian_reference.py). A splat is stored for traversal as 16 floats
 // ("prepared splat"):
 //   [0..2] mean, [3] opacity (0 when a scale is <= 0: such a splat is never hit),
-//   [4..6] R[:,0]/s0, [8..10] R[:,1]/s1, [12..14] n = R[:,2]; [7], [11], [15] unused.
+//   [4..6] R[:,0]/s0, [8..10] R[:,1]/s1, [12..14] n = R[:,2];
+//   [7] q_max = 2 ln(opacity / SPLAT_MIN_ALPHA): u² + v² beyond it (with a margin) cannot reach the
+//   min alpha, so the hit test rejects it before the exp; [11], [15] unused.
 // Its bound is the disc of radius cutoff·s (cutoff = sqrt(2 ln(o/α_min))) in its plane, as an AABB.
 #pragma once
 
@@ -22,6 +24,9 @@ constexpr int RAYSPLAT_STRIDE = 16;
 constexpr float RAYSPLAT_BOX_PAD_REL = 1e-2f;
 constexpr float RAYSPLAT_BOX_PAD_ABS = 1e-6f;
 
+// Relative and absolute margin of the q_max pre-reject in raysplat_hit.
+constexpr float RAYSPLAT_QMAX_MARGIN = 1e-4f;
+
 struct SplatHit {
   float t, alpha;
 };
@@ -39,7 +44,8 @@ IRGS_HD void raysplat_prepare(const float* mean, const float* quat, const float*
     out[8 + a] = r.m[a][1] * is1;
     out[12 + a] = r.m[a][2];
   }
-  out[7] = out[11] = out[15] = 0.0f;
+  out[7] = good ? 2.0f * logf(opacity / SPLAT_MIN_ALPHA) : -INFINITY;
+  out[11] = out[15] = 0.0f;
   const float cut = good ? splat_cutoff_radius(opacity) : 0.0f;
   const float ss0 = good ? s0 : 0.0f, ss1 = good ? s1 : 0.0f;
   const float pad_r = RAYSPLAT_BOX_PAD_REL * cut * fmaxf(ss0, ss1);
@@ -67,7 +73,12 @@ IRGS_HD bool raysplat_hit(const float* sp, Vec3 o, Vec3 d, float dlen, float t_m
   const Vec3 diff = o + d * t - mu;
   const float u = dot(diff, make_vec3(sp[4], sp[5], sp[6]));
   const float v = dot(diff, make_vec3(sp[8], sp[9], sp[10]));
-  const float alpha = fminf(SPLAT_MAX_ALPHA, op * expf(-0.5f * (u * u + v * v)));
+  const float q = u * u + v * v;
+  // Conservative pre-reject: beyond q_max (1 + 1e-4) + 1e-4 the alpha is below the minimum by a
+  // relative 5e-5 (q_max + 1) or more, far past the float error of the exact test below, which
+  // alone decides every other case: the accepted hits are exactly those without this line.
+  if (q > sp[7] * (1.0f + RAYSPLAT_QMAX_MARGIN) + RAYSPLAT_QMAX_MARGIN) return false;
+  const float alpha = fminf(SPLAT_MAX_ALPHA, op * expf(-0.5f * q));
   if (!(alpha >= SPLAT_MIN_ALPHA)) return false;
   hit->t = t;
   hit->alpha = alpha;
