@@ -10,13 +10,13 @@
 # Steps: build, tests (mesh tracer / relight / 2DGRT / env lookup CUDA tests), mesh (bench_mesh at
 # 1M triangles: width 2 / 4 / 8q rows), gstrace (bench_gstrace: local vs registers k-buffer rows),
 # relight (bench_relight: sah-bvh / bvh4 / bvh8q rows), profile (profile_train, 150k splats on the
-# demo scene's GT surface, fused ops only).
+# demo scene's GT surface, fused ops only), profile_noskip (its stage 2 tracing every direction).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUTDIR=${OUT:-$PWD/out/ab}
 mkdir -p "$OUTDIR" "$OUTDIR/results"
 LOG="$OUTDIR/ab.log"
-STEPS=${STEPS:-build tests mesh gstrace relight profile}
+STEPS=${STEPS:-build tests mesh gstrace relight profile profile_noskip}
 PY=${PY:-python3}
 export PYTHONUNBUFFERED=1
 if ls .whl/*.whl >/dev/null 2>&1 && ! ls /tmp/site/OpenEXR* >/dev/null 2>&1; then
@@ -51,4 +51,8 @@ step gstrace 120 $PY benchmarks/bench_gstrace.py --out "$OUTDIR/results/bench_gs
 step relight 150 $PY benchmarks/bench_relight.py --out "$OUTDIR/results/bench_relight.json"
 step profile 150 $PY scripts/profile_train.py --device cuda --config configs/full_gpu.yaml --scene assets/scenes/demo \
   --splats-from-gt 150000 --stage1-iters 0 --iters 10 --out "$OUTDIR/results/profile_150k"
+# Stage 2 again with every MIS direction traced (the default skips those below the horizon).
+step profile_noskip 90 $PY scripts/profile_train.py --device cuda --config configs/full_gpu.yaml --scene assets/scenes/demo \
+  --splats-from-gt 150000 --stage1-iters 0 --stages 2 --iters 10 --out "$OUTDIR/results/profile_150k_noskip" \
+  stage2.skip_below_horizon=false
 echo "done in $(( $(date +%s) - t_start )) s" | tee -a "$LOG"

@@ -236,7 +236,9 @@ def main() -> int:
         "scene: gt.json, meshes/, textures/), tangent to it with its albedo / roughness / metallic, "
         "scale sqrt(area / N) / 2, opacity 0.9, and the schedule at --at-iteration (default: "
         "stage1.densify_until: every loss term on, full SH degree, no more densification), i.e. "
-        "a late-training state of a realistic size without training to it (timing only)",
+        "a late-training state of a realistic size without training to it (timing only; a "
+        "surface shell without the semi-transparent interior splats of a trained state, so its "
+        "stage-2 tracing cost is a lower bound)",
     )
     ap.add_argument("--at-iteration", type=int, default=None, help="stage-1 iteration of --splats-from-gt")
     ap.add_argument("--stages", default="12", choices=["1", "2", "12"], help="which stages to profile")

@@ -164,6 +164,9 @@ class Stage2Config:
     # Indirect term from traced SH radiance (2DGRT); off: visibility only.
     indirect: bool = True
     trace_k: int = 16
+    # Do not trace MIS directions below the shading horizon (zero BRDF: same estimate and
+    # gradients, stage2.gaussian_light); false traces every direction (for A/B timing only).
+    skip_below_horizon: bool = True
     # MIS sampling block (directions, pdfs, balance weights, f·cos direction factors) and the
     # env lookup of the incident light: "native" = C++/CUDA kernels (mis_directions, env_lookup),
     # "reference" = the torch ops of shading/mis.py and EnvMap.lookup (same RNG stream and

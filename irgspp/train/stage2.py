@@ -252,6 +252,7 @@ class Stage2Trainer:
             cfg.trace_k,
             cfg.indirect,
             env_backend=cfg.mis_backend,
+            skip_below_horizon=cfg.skip_below_horizon,
         )
         return mis_estimate(
             n.detach(),
