@@ -190,10 +190,7 @@ def _gt_surface_state(tr1, cfg, n: int, at_iteration: int | None) -> None:
 
     mesh = load_gt_mesh(cfg.data.path)
     smp = mesh.sample_surface(n, torch.Generator().manual_seed(cfg.seed))
-    v, f = mesh.vertices, mesh.faces
-    cross = torch.linalg.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]], dim=-1)
-    area = float(cross.norm(dim=-1).sum())
-    scale = 0.5 * (0.5 * area / n) ** 0.5
+    scale = 0.5 * (smp["area"] / n) ** 0.5
     dev = tr1.dev
     g = Gaussians2D.from_points(
         smp["points"],
@@ -265,8 +262,10 @@ def main() -> int:
     from irgspp.train.stage1 import Stage1Trainer
     from irgspp.train.stage2 import Stage2Trainer
 
-    if (a.warmup is not None and a.warmup < 0) or a.iters < 1 or a.stage1_iters < 0:
-        raise SystemExit("--warmup >= 0, --iters >= 1 and --stage1-iters >= 0 are required")
+    if (a.warmup is not None and a.warmup < 0) or a.iters < 1 or a.stage1_iters < 0 or a.splats_from_gt < 0:
+        raise SystemExit(
+            "--warmup >= 0, --iters >= 1, --stage1-iters >= 0 and --splats-from-gt >= 0 are required"
+        )
     dev = torch.device(a.device)
     overrides = list(a.overrides) + ([f"data.path={a.scene}"] if a.scene else [])
     cfg = load_config(TrainConfig, a.config, overrides)

@@ -317,6 +317,7 @@ def test_gt_mesh_sample_surface():
     assert s["points"].shape == (2000, 3) and s["albedo"].shape == (2000, 3)
     assert s["roughness"].shape == (2000,) and s["metallic"].shape == (2000,)
     torch.testing.assert_close(s["normals"].norm(dim=-1), torch.ones(2000))
+    assert s["area"] > 0
     # A ray from just outside along -normal hits the surface at the offset distance.
     o = s["points"] + 1e-3 * s["normals"]
     h = gm.tracer().intersect(o, -s["normals"])

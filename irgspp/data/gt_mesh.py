@@ -191,7 +191,8 @@ class GTMesh:
     def sample_surface(self, n: int, generator: torch.Generator | None = None) -> dict[str, Tensor]:
         """``n`` points uniformly by area over the merged surface: points [n,3], interpolated unit
         vertex normals [n,3], the textures there: albedo [n,3], roughness [n], metallic [n]
-        (float32, on the mesh's device; the draws use ``generator`` on the CPU)."""
+        (float32, on the mesh's device; the draws use ``generator`` on the CPU), and ``area``, the
+        surface's total area (a float)."""
         if n < 1:
             raise ValueError(f"sample_surface: n must be >= 1, got {n}")
         v, f = self.vertices.cpu(), self.faces.cpu()
@@ -207,7 +208,14 @@ class GTMesh:
         nrm = interp(self.normals)
         nrm = nrm / nrm.norm(dim=-1, keepdim=True).clamp_min(1e-12)
         alb, rough, met = self.materials(interp(self.uv), self.face_object[face.to(dev)])
-        return {"points": interp(v), "normals": nrm, "albedo": alb, "roughness": rough, "metallic": met}
+        return {
+            "points": interp(v),
+            "normals": nrm,
+            "albedo": alb,
+            "roughness": rough,
+            "metallic": met,
+            "area": 0.5 * float(area.sum()),
+        }
 
     def relight_mesh(self):
         """RelightMesh with the textures sampled at the vertices and the PLY vertex normals."""

@@ -69,6 +69,9 @@ struct MeshHit {
   float b1, b2;  // barycentric weights of the face's 2nd and 3rd vertex (Embree's u, v)
 };
 
+// Component c (0..3: x, y, z, w) of a node float4; c is a compile-time constant in unrolled loops.
+IRGS_HD float bvh_f4_get(const BvhF4& q, int c) { return c == 0 ? q.x : c == 1 ? q.y : c == 2 ? q.z : q.w; }
+
 // Read-only load (texture path on the device) of a node / triangle float4.
 IRGS_HD BvhF4 bvh_ldg(const BvhF4* p) {
 #if defined(__CUDA_ARCH__)

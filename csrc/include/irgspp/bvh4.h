@@ -42,8 +42,6 @@ struct MeshBvh4View {
   int32_t num_prims;
 };
 
-IRGS_HD float bvh4_get(const BvhF4& q, int c) { return c == 0 ? q.x : c == 1 ? q.y : c == 2 ? q.z : q.w; }
-
 // Loads node `node` and tests its four child boxes (bvh_wide.h's Loader).
 struct MeshBvh4Loader {
   const BvhF4* nodes;
@@ -55,12 +53,12 @@ struct MeshBvh4Loader {
 #pragma unroll
 #endif
     for (int c = 0; c < 4; ++c) {
-      const int32_t count = bvh_f2i(bvh4_get(ct, c));
+      const int32_t count = bvh_f2i(bvh_f4_get(ct, c));
       bool hit;
-      ch->tn[c] = bvh_slab(bvh4_get(lx, c), bvh4_get(hx, c), bvh4_get(ly, c), bvh4_get(hy, c), bvh4_get(lz, c),
-                           bvh4_get(hz, c), o, inv, tmin, tbest, &hit);
+      ch->tn[c] = bvh_slab(bvh_f4_get(lx, c), bvh_f4_get(hx, c), bvh_f4_get(ly, c), bvh_f4_get(hy, c),
+                           bvh_f4_get(lz, c), bvh_f4_get(hz, c), o, inv, tmin, tbest, &hit);
       ch->count[c] = hit ? count : MESHBVH4_EMPTY;
-      ch->ref[c] = bvh_f2i(bvh4_get(rf, c));
+      ch->ref[c] = bvh_f2i(bvh_f4_get(rf, c));
     }
   }
 };

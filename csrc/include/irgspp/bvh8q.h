@@ -60,11 +60,7 @@ IRGS_HD uint32_t bvh8q_byte(float w0, float w1, int c) {
   return (w >> (8 * (c & 3))) & 0xffu;
 }
 
-IRGS_HD int32_t bvh8q_word(const BvhF4& a, const BvhF4& b, int c) {
-  const BvhF4& q = c < 4 ? a : b;
-  const int k = c & 3;
-  return bvh_f2i(k == 0 ? q.x : k == 1 ? q.y : k == 2 ? q.z : q.w);
-}
+IRGS_HD int32_t bvh8q_word(const BvhF4& a, const BvhF4& b, int c) { return bvh_f2i(bvh_f4_get(c < 4 ? a : b, c & 3)); }
 
 // Loads node `node` and tests its eight child boxes (bvh_wide.h's Loader).
 struct MeshBvh8qLoader {
