@@ -7,7 +7,8 @@
 # back from the machine: everything is in ab.log and results.tar.
 #   bash scripts/gpu_ab.sh                 all steps
 #   STEPS="tests mesh gstrace" bash scripts/gpu_ab.sh      (BUDGET=570 s by default for all steps)
-# Steps: build, tests (mesh tracer / relight / 2DGRT / env lookup CUDA tests), mesh (bench_mesh at
+# Steps: build, tests (mesh tracer / relight / 2DGRT / env lookup CUDA tests), gsplat
+# (benchmarks/gsplat_semantics.py --cuda: the rasterizer's outputs against gsplat), mesh (bench_mesh at
 # 1M triangles: width 2 / 4 / 8q rows), gstrace (bench_gstrace: local vs registers k-buffer rows),
 # relight (bench_relight: sah-bvh / bvh4 / bvh8q rows), profile (profile_train, 150k splats on the
 # demo scene's GT surface, fused ops only), profile_noskip (its stage 2 tracing every direction).
@@ -16,9 +17,9 @@ cd "$(dirname "$0")/.."
 OUTDIR=${OUT:-$PWD/out/ab}
 mkdir -p "$OUTDIR" "$OUTDIR/results"
 LOG="$OUTDIR/ab.log"
-STEPS=${STEPS:-build tests mesh gstrace relight profile profile_noskip}
+STEPS=${STEPS:-build tests gsplat mesh gstrace relight profile profile_noskip}
 PY=${PY:-python3}
-export PYTHONUNBUFFERED=1
+export PYTHONUNBUFFERED=1 MAX_JOBS=${MAX_JOBS:-16} TORCH_CUDA_ARCH_LIST=${TORCH_CUDA_ARCH_LIST:-9.0}
 if ls .whl/*.whl >/dev/null 2>&1 && ! ls /tmp/site/OpenEXR* >/dev/null 2>&1; then
   $PY -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site .whl/*.whl
 fi
@@ -46,6 +47,10 @@ git log -1 --format='commit %h %s' 2>/dev/null | tee -a "$LOG"
 step build 240 env OUT="$OUTDIR/build" TESTS=none bash scripts/gpu_check.sh tests
 step tests 150 $PY -m pytest -q -m cuda -x tests/test_mesh_tracer.py tests/test_relight_cuda.py tests/test_gstrace.py \
   tests/test_envlookup_native.py
+# The rasterizer against the real gsplat (JIT-compiles it first, ~70-120 s): our render binned on
+# gsplat's own depth keys and the float64 cut / stop / grazing diagnostics of every pixel > 1e-4.
+step gsplat 330 $PY benchmarks/gsplat_semantics.py --cuda --sizes 1000000 100000 300000 \
+  --out "$OUTDIR/results/gsplat_check.json"
 step mesh 150 $PY benchmarks/bench_mesh.py --sizes 1000000 --out "$OUTDIR/results/bench_mesh_1m.json"
 step gstrace 120 $PY benchmarks/bench_gstrace.py --out "$OUTDIR/results/bench_gstrace.json"
 step relight 150 $PY benchmarks/bench_relight.py --out "$OUTDIR/results/bench_relight.json"
