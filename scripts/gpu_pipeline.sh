@@ -11,12 +11,18 @@
 #                                            (setsid: it outlives this command while the machine is held)
 #   bash scripts/gpu_pipeline.sh wait [S]    follow that process for at most S s (default 560), then
 #                                            pack log, config, metrics and relit PNGs into $PACK/full.tar
+#   DEVICE=cpu CONFIG=configs/demo_cpu.yaml SCENE=assets/scenes/tiny EXTRA="stage1.iterations=60 \
+#     stage2.iterations=20" bash scripts/gpu_pipeline.sh start     the same chain, small, on a CPU (~25 s)
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUTDIR=${OUT:-$PWD/out/pipeline_gpu}
 SCENE=${SCENE:-assets/scenes/demo}
 PY=${PY:-python3}
 LIMIT=${LIMIT:-540}
+# DEVICE / CONFIG / EXTRA (config overrides) let the same chain run small on a CPU to check it.
+DEVICE=${DEVICE:-cuda}
+CONFIG=${CONFIG:-configs/full_gpu.yaml}
+EXTRA=${EXTRA:-}
 export PYTHONUNBUFFERED=1
 # Carried wheels (OpenEXR, plyfile, trimesh, ...), as gpu_check.sh installs them: that script's
 # PYTHONPATH does not reach this one, and train.py needs OpenEXR for its env maps.
@@ -39,14 +45,14 @@ case "${1:-short}" in
     grep '"done"' "$OUTDIR/short/log.jsonl" ;;
   full)
     # Each call trains for at most LIMIT seconds, then evaluates once training has finished.
-    timeout "$LIMIT" $PY train.py --config configs/full_gpu.yaml --out "$OUTDIR/full" --device cuda --quiet \
-      --resume data.path="$SCENE"
+    timeout "$LIMIT" $PY train.py --config "$CONFIG" --out "$OUTDIR/full" --device "$DEVICE" --quiet \
+      --resume data.path="$SCENE" $EXTRA
     rc=$?
     if [ "$rc" = 124 ]; then echo "not finished: run 'full' again to resume"; exit 0; fi
     [ "$rc" = 0 ] || exit "$rc"
-    $PY relight.py --run "$OUTDIR/full" --device cuda --views 4 --materials \
+    $PY relight.py --run "$OUTDIR/full" --device "$DEVICE" --views 4 --materials \
       $(for f in assets/envmaps/city.exr assets/envmaps/night.exr; do echo --env $f; done)
-    $PY evaluate.py --run "$OUTDIR/full" --device cuda
+    $PY evaluate.py --run "$OUTDIR/full" --device "$DEVICE"
     grep '"done"' "$OUTDIR/full/log.jsonl" ;;
   start)
     # The 'full' mode without its time limit, in a detached shell; its pid and exit status land
