@@ -27,6 +27,7 @@ import torch
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
+from bench_raster import _kernel_profile  # noqa: E402
 from common import parser, time_fn, write_results  # noqa: E402
 from relight_helpers import icosphere, look_camera, sky_sun_env  # noqa: E402
 
@@ -159,6 +160,12 @@ def main() -> None:
     fg = int(gb.mask.sum())
     configs = {16: SPP_CONFIGS[16], 32: SPP_CONFIGS[32]} if quick else SPP_CONFIGS
     t_raster = time_fn(lambda: gbuffer_from_gaussians(gs, cam), device, warmup=1, repeat=rep)["median_ms"]
+    # Where the G-buffer's time goes (self time per operator / kernel): on an H200 it took 4.6 ms
+    # against bench_raster's 1.4 ms forward at 300k splats, while on CPU the two scenes cost about
+    # the same (0.97 vs 0.82 s at 800x800), so the difference is GPU-specific.
+    raster_profile = _kernel_profile(lambda: gbuffer_from_gaussians(gs, cam), device, top=10)
+    top = [(r["name"][:60], round(r["ms_per_call"], 3)) for r in raster_profile]
+    print("G-buffer profile (ms per call):", top, flush=True)
     for spp, counts in configs.items():
         r = 1 if spp >= 512 else rep
         shaded = shade_gbuffer(gb, mesh, env, counts, seed=0)
@@ -288,7 +295,7 @@ def main() -> None:
         out_path, "relight", device, rows,
         scene={"triangles": int(mesh.faces.shape[0]), "splats": gs.num, "resolution": res,
                "foreground_pixels": fg, "bvh_build_ms": t_bvh * 1e3, "env_prep_ms": t_env * 1e3},
-        error_vs_time=curves, goals=goals,
+        error_vs_time=curves, goals=goals, gbuffer_profile=raster_profile,
     )  # fmt: skip
     _plot(
         curves,
