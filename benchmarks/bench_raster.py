@@ -10,13 +10,14 @@ depth uses each splat's centre depth, ours the per-pixel hit depth as 2DGS; norm
 alpha·normal against gsplat's unnormalised world normals). Differences are also reported with every
 opacity clamped to 0.98, where the two alpha clamps (0.99 ours, 0.999 gsplat) never apply, and
 ``profiles`` lists each implementation's forward+backward time per kernel (torch.profiler).
-``order_sensitivity`` measures how much our own render moves when depth sort keys shift by 1-2
-ulp (near-tied splats have no defined order) and when every alpha moves by 3e-5 relative (splats
-at the 1/255 cut are blended by one implementation and not the other), and the comparison is
-repeated on the pixels no such change moves. ``binning`` times the tile binning alone on each
-scene's preprocessed rectangles and depths: the torch reference ``reference.bin_tiles`` (the
-former implementation) vs the native ``raster_bin`` op, both on the device, with their peak memory
-and whether their outputs are identical.
+``order_sensitivity`` finds the pixels of our own render that float32 rounding differences can move:
+every pair of splats whose depth keys are within 4 ulp swapped (deterministic renders; near-tied
+splats have no common order between two implementations), and every opacity moved by 1e-3
+relative (splats at the 1/255 cut or blend steps at the T stop, included by one implementation
+and not the other); the comparison is repeated on the pixels no such change moves. ``binning``
+times the tile binning alone on each scene's preprocessed rectangles and depths: the torch
+reference ``reference.bin_tiles`` (the former implementation) vs the native ``raster_bin`` op, both
+on the device, with their peak memory and whether their outputs are identical.
 
     python benchmarks/bench_raster.py --out benchmarks/results/bench_raster.json
     python benchmarks/bench_raster.py --quick --device cpu
@@ -160,29 +161,44 @@ def bin_timing(scene, cams, dev, repeat: int) -> dict:
     return row
 
 
-# Relative change of every alpha in the threshold control: the size of the difference between two
-# float formulas for the same splat-plane hit (ours vs gsplat's homogeneous intersection) at the
-# alpha >= 1/255 edge. With it our own render changes alpha on 2-4e-5 of tile-interior pixels by up
-# to 0.0034 (CPU, same scenes), as large as what is left of the alpha difference against gsplat.
-THRESHOLD_REL = 3e-5
-# Change of a pixel under that scaling beyond which it counts as a splat crossing the cut.
+# Depth keys within this many ulp of each other count as having no common order between two
+# float32 implementations (each rounds a centre's camera z within ~2 ulp of the exact value; on
+# the bench scenes gsplat's keys and ours differ by <= 2 ulp, docs/raster_vs_gsplat.md).
+ORDER_GAP_ULP = 4
+# Relative change of every opacity in the cut / stop probe: two float32 evaluations of o·G at the
+# alpha >= 1/255 cut differ by up to ~4.4e-4 relative on the bench scenes, and T·(1 - alpha) at the
+# T < 1e-4 stop moves by ~alpha/(1 - alpha) times this.
+THRESHOLD_REL = 1e-3
+# A pixel whose second difference under that scaling exceeds this counts as a flip (a splat
+# crossing the cut, or a blend step crossing the stop, on one side only).
 THRESHOLD_FLIP = 5e-5
+# Splats seen this close to edge-on (|cos| between the normal and the view direction to the
+# centre) have ill-conditioned float32 hits (~1e-3 relative between two evaluations): the pixels
+# of their rectangles are left out too.
+GRAZE_COS = 0.05
 
 
-def order_sensitivity(scene, cams, dev, trials: int = 12) -> tuple[dict, torch.Tensor]:
-    """How much our own render changes when the depth sort keys move by 1-2 ulp, and when every
-    alpha moves by THRESHOLD_REL (relative).
+def order_sensitivity(scene, cams, dev) -> tuple[dict, torch.Tensor]:
+    """The pixels of our own render that float32 rounding differences between two implementations
+    of the same definition can move by more than noise: the order of near-tied depth keys, and
+    splats or blend steps at the alpha cut / transmittance stop.
 
-    Splats whose centre depths agree to float rounding have no defined blending order: two
-    implementations that round the camera z differently (summation order, FMA) order them
-    differently, which moves RGB (order-dependent) but not alpha. Each ordering trial re-bins with
-    the depths of a random half of the splats nudged by +-1 or +-2 ulp and renders again (native
-    ops, opacity <= 0.98 as in the comparison). A splat whose alpha lies within float differences
-    of the 1/255 cut is in one implementation's blend and not in the other's, which moves alpha
-    too: two more renders with opacity x (1 +- THRESHOLD_REL). Returns the stats of the largest
-    change per pixel (ordering and threshold separately) and the [C,H,W] mask of pixels that any
-    trial changed by more than 1e-6 (RGB or alpha) or the threshold renders by more than
-    THRESHOLD_FLIP.
+    Ordering, deterministic: for every bit b of the splat index and s in {0, 1}, the depth keys of
+    the splats whose bit b is s move back by ORDER_GAP_ULP + 1 ulp and the scene is re-binned and
+    rendered. Two splats whose keys are within ORDER_GAP_ULP ulp differ in some bit b, and the
+    render that moves only the front one of them swaps them, whatever their index order; no pair
+    further apart is ever swapped. 2·ceil(log2 N) renders (native ops, opacity <= 0.98 as in the
+    comparison).
+    Cut and stop: two renders with every opacity × (1 ± THRESHOLD_REL). A smooth change is odd in
+    the perturbation to first order, so the second difference r(+) + r(-) - 2·r(0) is
+    O(THRESHOLD_REL²), while a splat crossing the 1/255 cut or a step crossing the T < 1e-4 stop
+    on one side only jumps it by up to alpha_min·T or the skipped weight; pixels beyond
+    THRESHOLD_FLIP are flips.
+    Edge-on splats: no perturbation finds them; the rectangles of visible splats with
+    |cos(normal, view)| < GRAZE_COS are left out (a coarse superset of the pixels they weigh on).
+    Returns the stats of the largest change per pixel (ordering and threshold separately) and the
+    [C,H,W] mask of pixels that any ordering render changed by more than 1e-6 (RGB or alpha), the
+    threshold probe flagged, or a grazing splat's rectangle covers.
     """
     w, h = cams[0].width, cams[0].height
     op = scene["opacities"].clamp(max=0.98)
@@ -196,43 +212,66 @@ def order_sensitivity(scene, cams, dev, trials: int = 12) -> tuple[dict, torch.T
             return acc[..., :3], aux[..., 0]
 
         rgb0, a0 = render(depth)
-        g = torch.Generator(device=dev).manual_seed(3)
+        n = depth.shape[-1]
+        idx = torch.arange(n, device=dev)
+        back = torch.full_like(depth, float("inf"))
         worst_rgb = torch.zeros_like(a0)
         worst_a = torch.zeros_like(a0)
-        for k in range(trials):
-            d = depth
-            toward = torch.full_like(depth, float("inf") if k % 2 == 0 else float("-inf"))
-            pick = torch.rand(depth.shape, device=dev, generator=g) < 0.5
-            for _ in range(1 + k // 2 % 2):  # 1 or 2 ulp
-                d = torch.where(pick, torch.nextafter(d, toward), d)
-            rgb1, a1 = render(d)
-            worst_rgb = torch.maximum(worst_rgb, (rgb1 - rgb0).abs().amax(-1))
-            worst_a = torch.maximum(worst_a, (a1 - a0).abs())
-        thr_rgb = torch.zeros_like(a0)
-        thr_a = torch.zeros_like(a0)
-        for sign in (1.0, -1.0):
-            rgb1, a1 = render(depth, (op * (1.0 + sign * THRESHOLD_REL)).contiguous())
-            thr_rgb = torch.maximum(thr_rgb, (rgb1 - rgb0).abs().amax(-1))
-            thr_a = torch.maximum(thr_a, (a1 - a0).abs())
+        renders = 0
+        for b in range(max(1, (n - 1).bit_length())):
+            for s in (0, 1):
+                pick = (((idx >> b) & 1) == s)[None].expand_as(depth)
+                d = depth
+                for _ in range(ORDER_GAP_ULP + 1):
+                    d = torch.where(pick, torch.nextafter(d, back), d)
+                rgb1, a1 = render(d.contiguous())
+                renders += 1
+                worst_rgb = torch.maximum(worst_rgb, (rgb1 - rgb0).abs().amax(-1))
+                worst_a = torch.maximum(worst_a, (a1 - a0).abs())
+        rgb_p, a_p = render(depth, (op * (1.0 + THRESHOLD_REL)).contiguous())
+        rgb_m, a_m = render(depth, (op * (1.0 - THRESHOLD_REL)).contiguous())
+        thr_rgb = (rgb_p + rgb_m - 2 * rgb0).abs().amax(-1)
+        thr_a = (a_p + a_m - 2 * a0).abs()
     inner = _tile_interior(h, w, dev)
     zeros = torch.zeros_like(worst_rgb[:, inner])
+    flip = (thr_rgb > THRESHOLD_FLIP) | (thr_a > THRESHOLD_FLIP)
     stats = {
-        "trials": trials,
+        "order_renders": renders,
+        "order_gap_ulp": ORDER_GAP_ULP,
         "tile_interior_rgb_change": _diff(worst_rgb[:, inner], zeros),
         "tile_interior_alpha_change": _diff(worst_a[:, inner], zeros),
         "threshold_rel": THRESHOLD_REL,
-        "threshold_tile_interior_rgb_change": _diff(thr_rgb[:, inner], zeros),
-        "threshold_tile_interior_alpha_change": _diff(thr_a[:, inner], zeros),
+        "threshold_tile_interior_rgb_second_difference": _diff(thr_rgb[:, inner], zeros),
+        "threshold_tile_interior_alpha_second_difference": _diff(thr_a[:, inner], zeros),
+        "threshold_flip_fraction": float(flip[:, inner].float().mean()),
     }
+    graze = _grazing_mask(scene["means"], normal, rect, cams, h, w)
+    stats["grazing_tile_interior_fraction"] = float(graze[:, inner].float().mean())
     # Ordering: 1e-6, far below the 1e-4 criterion and far above the float noise of one render vs
-    # another. Threshold: the scaled alphas move every pixel smoothly by up to ~THRESHOLD_REL
-    # (2.4e-5 at most on the quick scenes, which have no splat at the cut); a splat crossing the
-    # cut moves it by up to alpha_min * T = 1/255 * T, so pixels beyond 5e-5 are the flips.
-    mask = (worst_rgb > 1e-6) | (worst_a > 1e-6) | (thr_rgb > THRESHOLD_FLIP) | (thr_a > THRESHOLD_FLIP)
-    stats["threshold_flip_fraction"] = float(
-        ((thr_rgb > THRESHOLD_FLIP) | (thr_a > THRESHOLD_FLIP))[:, inner].float().mean()
-    )
+    # another (a re-binned render of unchanged keys is bit-identical).
+    mask = (worst_rgb > 1e-6) | (worst_a > 1e-6) | flip | graze
+    stats["masked_tile_interior_fraction"] = float(mask[:, inner].float().mean())
     return stats, mask
+
+
+def _grazing_mask(means, normal, rect, cams, h: int, w: int) -> torch.Tensor:
+    """[C,H,W] bool: pixels inside the rectangle of a visible splat seen within GRAZE_COS of
+    edge-on (normal [C,N,3] and rect [C,N,4] = x0, y0, x1, y1 exclusive, of the preprocess)."""
+    out = []
+    for c, cam in enumerate(cams):
+        view = means - cam.center.to(means)
+        cos = (normal[c] * view).sum(-1).abs() / view.norm(dim=-1).clamp_min(1e-30)
+        r = rect[c].long()
+        sel = (cos < GRAZE_COS) & (r[:, 2] > r[:, 0]) & (r[:, 3] > r[:, 1])
+        x0, y0, x1, y1 = r[sel].unbind(-1)
+        # 2D difference array: +1 at (y0, x0) and (y1, x1), -1 at (y0, x1) and (y1, x0)
+        d = torch.zeros((h + 1) * (w + 1), dtype=torch.int32, device=means.device)
+        one = torch.ones_like(x0, dtype=torch.int32)
+        for yy, xx, sgn in ((y0, x0, 1), (y1, x1, 1), (y0, x1, -1), (y1, x0, -1)):
+            d.index_add_(0, yy * (w + 1) + xx, sgn * one)
+        cover = d.reshape(h + 1, w + 1).cumsum(0).cumsum(1)[:h, :w]
+        out.append(cover > 0)
+    return torch.stack(out)
 
 
 def _kernel_profile(fn, dev, iters: int = 3, top: int = 14) -> list[dict]:
