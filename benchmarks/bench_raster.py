@@ -297,11 +297,15 @@ def _kernel_profile(fn, dev, iters: int = 3, top: int = 14) -> list[dict]:
     ]
 
 
-def _tile_interior(h: int, w: int, dev) -> torch.Tensor:
-    """[H,W] bool: pixels at least 3 px from every 16-px tile border."""
-    ys, xs = torch.arange(h, device=dev) % 16, torch.arange(w, device=dev) % 16
-    iy, ix = (ys >= 3) & (ys <= 12), (xs >= 3) & (xs <= 12)
-    return iy[:, None] & ix[None, :]
+def _tile_interior_1d(n: int, dev=None, margin: int = 3) -> torch.Tensor:
+    """[n] bool: rows (or columns) whose index within its 16-px tile is in [margin, 15 - margin]."""
+    m = torch.arange(n, device=dev) % 16
+    return (m >= margin) & (m <= 15 - margin)
+
+
+def _tile_interior(h: int, w: int, dev=None, margin: int = 3) -> torch.Tensor:
+    """[H,W] bool: pixels at least `margin` px (pixel index) from every 16-px tile border."""
+    return _tile_interior_1d(h, dev, margin)[:, None] & _tile_interior_1d(w, dev, margin)[None, :]
 
 
 def _diff(a, b):

@@ -39,6 +39,8 @@ import torch
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
+from bench_raster import _preprocess, _tile_interior, _tile_interior_1d  # noqa: E402
+
 from irgspp._native import native_op  # noqa: E402
 from irgspp.camera import stack_cameras  # noqa: E402
 from irgspp.raster._op import bin_tiles  # noqa: E402
@@ -200,11 +202,6 @@ def tile_members(trange, ntx, nty):
 # per pixel
 
 
-def _interior(n):
-    m = torch.arange(n) % TILE
-    return (m >= 3) & (m <= 12)
-
-
 def pixel_terms(M, c2, px, py, dt, gsplat_order=True):
     """rho3d, rho2d, zero-cross flag for pixels (px, py) [P] and splats (M [U,3,3], c2 [U,2]),
     in dt. gsplat: h_u = px·w - u, h_v = py·w - v, s = cross(h_u, h_v), (s.x/s.z, s.y/s.z)."""
@@ -254,24 +251,8 @@ def blend(alpha_raw, member, keys, colors, maxalpha, stop_le, T_MIN=1e-4):
 
 
 def native_state(scene, cams, width, height):
-    cam = stack_cameras(cams)
-    dev = torch.device("cpu")
-    pre = native_op("raster_preprocess", dev)(
-        scene["means"],
-        scene["quats"],
-        scene["scales"],
-        scene["opacities"],
-        scene["sh_coeffs"],
-        3,
-        cam["world_to_cam"].float().contiguous(),
-        cam["K"].float().contiguous(),
-        cam["cam_to_world"][:, :3, 3].float().contiguous(),
-        width,
-        height,
-        NEAR,
-        FAR,
-    )
-    Hm, c2, depth, rect, rgb, normal = pre[:6]
+    """Our native CPU preprocess of one camera (bench_raster._preprocess), unbatched."""
+    Hm, c2, depth, rect, rgb, normal = _preprocess(scene, scene["opacities"], cams, torch.device("cpu"))
     return {
         "H": Hm[0],
         "c2": c2[0],
@@ -279,7 +260,7 @@ def native_state(scene, cams, width, height):
         "rect": rect[0],
         "rgb": rgb[0],
         "normal": normal[0],
-        "cam": cam,
+        "cam": stack_cameras(cams),
     }
 
 
@@ -361,7 +342,7 @@ def emulate(scene, st, width, height, modes, interior_only=True, diag=True, tile
     view = scene["means"].double() - campos
     nrm = quat_rot(scene["quats"], F64)[..., :, 2]
     cosv = ((nrm * view).sum(-1) / view.norm(dim=-1)).abs()
-    iy, ix = _interior(height), _interior(width)
+    iy, ix = _tile_interior_1d(height), _tile_interior_1d(width)
     for ty in range(nty):
         for tx in range(ntx):
             t = ty * ntx + tx
@@ -521,7 +502,7 @@ def analyse(n, width, height, seed=0, probe=True, small_reference=False):
     st = native_state(scene, cams, width, height)
     A = native_render(st, scene["opacities"], width, height)
     out, dg, aux = emulate(scene, st, width, height, MODES)
-    inner = _interior(height)[:, None] & _interior(width)[None, :]
+    inner = _tile_interior(height, width)
     res = {"N": n, "image": [width, height]}
     # keys: how far apart the modelled CUDA depth keys are
     k = aux["keys"]
@@ -643,14 +624,6 @@ def analyse(n, width, height, seed=0, probe=True, small_reference=False):
     return res
 
 
-def _interior_mask(height, width, margin):
-    """[H,W] bool: pixels whose index within its 16-px tile is in [margin, 15 - margin]."""
-    my, mx = torch.arange(height) % TILE, torch.arange(width) % TILE
-    return ((my >= margin) & (my <= TILE - 1 - margin))[:, None] & (
-        (mx >= margin) & (mx <= TILE - 1 - margin)
-    )[None, :]
-
-
 def gskeys_check(n, width=800, height=800, margin=3):
     """The recommended comparison on the emulation: our native render binned on gsplat's (modelled)
     keys vs gs32, on the interior of the given tile margin, unmasked and with the float64
@@ -667,7 +640,7 @@ def gskeys_check(n, width=800, height=800, margin=3):
     A, Ag = (A[0].double(), A[1].double()), (Ag[0].double(), Ag[1].double())
     ovis = (st["rect"][:, 2] > st["rect"][:, 0]) & (st["rect"][:, 3] > st["rect"][:, 1])
     gvis = aux["g64"]["valid"]
-    inner = _interior_mask(height, width, margin)
+    inner = _tile_interior(height, width, margin=margin)
     d0, d1 = pixdiff(A, R["gs32"]), pixdiff(Ag, R["gs32"])
     m = (dg["cut_rel"] < 1e-3) | (dg["term_rel"] < 1e-3) | (dg["graze_w"] > 0.02)
     bad = ((d1 > 1e-4) & inner & ~m).nonzero().tolist()
@@ -700,7 +673,7 @@ def border_check(n, width=800, height=800):
     return {
         "N": n,
         **{f"border_dist={k}": _stats(d, dist == k) for k in (0.5, 1.5, 2.5, 3.5)},
-        "interior_3px": _stats(d, _interior_mask(height, width, 3)),
+        "interior_3px": _stats(d, _tile_interior(height, width)),
     }
 
 
@@ -733,7 +706,7 @@ def cuda_check(sizes, out_path, width=800, height=800, dev="cuda", gs_fn=None):
     cams = orbit_cameras(1, width, height, radius=3.0, fov_x=0.8, device=dev, seed=0)
     cams_cpu = orbit_cameras(1, width, height, radius=3.0, fov_x=0.8, device="cpu", seed=0)
     cam = stack_cameras(cams)
-    inner = (_interior(height)[:, None] & _interior(width)[None, :]).to(dev)
+    inner = _tile_interior(height, width, dev)
     results = []
     for n in sizes:
         t0 = time.time()
