@@ -681,10 +681,83 @@ def border_check(n, width=800, height=800):
 CUT_REL, TERM_REL, GRAZE_COS, GRAZE_W = 1e-3, 1e-3, 0.05, 0.02
 
 
+# The fourth rule (added after the first H100 run, where one pixel of 750k met none of the three):
+# both float32 renders within 1e-4 of float64 evaluations of their own definitions that agree to
+# DEF64_TOL at the pixel: the two define the pixel the same way and each is accurate to 1e-4; only
+# their rounding errors, of opposite signs, add up to more than 1e-4.
+DEF64_TOL, F32_TOL = 1e-7, 1e-4
+
+
+def explained_by(row: dict) -> str | None:
+    """The first rule that explains a bad pixel from its float64 diagnostics, or None: "cut"
+    (a splat within CUT_REL of the 1/255 cut), "stop" (a blend step within TERM_REL of the T stop),
+    "grazing" (weight > GRAZE_W of splats with |cos| < GRAZE_COS), "rounding" (the fourth rule
+    above; needs the row's "ours64_vs_gs64")."""
+    if row["cut_rel"] < CUT_REL:
+        return "cut"
+    if row["term_rel"] < TERM_REL:
+        return "stop"
+    if row["graze_w"] > GRAZE_W:
+        return "grazing"
+    d64 = row.get("ours64_vs_gs64")
+    accurate = row.get("ours_vs_ours64", math.inf) < F32_TOL and row.get("gs_vs_gs64", math.inf) < F32_TOL
+    if d64 is not None and d64 < DEF64_TOL and accurate:
+        return "rounding"
+    return None
+
+
 def explained(row: dict) -> bool:
-    """True where a pixel's float64 diagnostics put it within float32 rounding of a discontinuity
-    of the blend (cut, stop) or on a grazing splat: CUT_REL / TERM_REL / GRAZE_W."""
-    return row["cut_rel"] < CUT_REL or row["term_rel"] < TERM_REL or row["graze_w"] > GRAZE_W
+    """True where explained_by() names a rule."""
+    return explained_by(row) is not None
+
+
+def _tally(res: dict) -> None:
+    """The keys control's bad pixels (diff_gskeys > 1e-4) against the rules, into res."""
+    gk = [r for r in res["bad_pixels"] if r["diff_gskeys"] > 1e-4]
+    by = [explained_by(r) for r in gk]
+    unexplained = [r for r, b in zip(gk, by, strict=True) if b is None]
+    res["gskeys_bad_explained"] = len(gk) - len(unexplained)
+    res["gskeys_bad_unexplained"] = len(unexplained)
+    res["gskeys_unexplained_max"] = max((r["diff_gskeys"] for r in unexplained), default=0.0)
+    res["gskeys_bad_by_rule"] = {k: by.count(k) for k in ("cut", "stop", "grazing", "rounding")}
+
+
+def _pix64(outm: dict, y: int, x: int) -> float:
+    """float64 gap at one pixel between our definitions on gsplat's keys and gsplat's own."""
+    a, b = outm["ours64_gskeys"], outm["gs64"]
+    pa = (a[0][y, x][None, None], a[1][y, x][None, None])
+    pb = (b[0][y, x][None, None], b[1][y, x][None, None])
+    return float(pixdiff(pa, pb)[0, 0])
+
+
+def reexplain(in_path: str, out_path: str, width: int = 800, height: int = 800) -> list:
+    """A cuda_check() JSON measured before the "rounding" rule existed: adds each bad pixel's
+    "ours64_vs_gs64" (float64, recomputed here on the CPU for the same scenes: sphere_scene(N,
+    seed=0), opacity <= 0.98, the bench camera) and "rule", and redoes the tally. The measured
+    fields (diffs, ours_vs_ours64, gs_vs_gs64) are kept as they are."""
+    with open(in_path) as f:
+        results = json.load(f)
+    cams = orbit_cameras(1, width, height, radius=3.0, fov_x=0.8, device="cpu", seed=0)
+    ntx = (width + TILE - 1) // TILE
+    for res in results:
+        rows = res["bad_pixels"]
+        if rows:
+            scene = sphere_scene(res["N"], seed=0, device="cpu")
+            sc = dict(scene, opacities=scene["opacities"].clamp(max=0.98).contiguous())
+            st = native_state(sc, cams, width, height)
+            tiles = {(r["y"] // TILE) * ntx + r["x"] // TILE for r in rows}
+            modes = {k: MODES[k] for k in ("gs64", "ours64_gskeys")}
+            outm, _, _ = emulate(sc, st, width, height, modes, tiles=tiles)
+            for r in rows:
+                r["ours64_vs_gs64"] = _pix64(outm, r["y"], r["x"])
+                r["rule"] = explained_by(r)
+        _tally(res)
+        res["reexplained_on"] = "cpu (float64 fields only)"
+        brief = {k: v for k, v in res.items() if k not in ("bad_pixels", "ours", "ours_gskeys")}
+        print(json.dumps(brief), flush=True)
+    with open(out_path, "w") as f:
+        json.dump(results, f, indent=1)
+    return results
 
 
 def cuda_check(sizes, out_path, width=800, height=800, dev="cuda", gs_fn=None):
@@ -788,7 +861,7 @@ def cuda_check(sizes, out_path, width=800, height=800, dev="cuda", gs_fn=None):
         if tiles:
             sc = {k: v.cpu() for k, v in low.items()}
             st = native_state(sc, cams_cpu, width, height)
-            modes = {"ours64": MODES["ours64"], "gs64": MODES["gs64"]}
+            modes = {k: MODES[k] for k in ("ours64", "gs64", "ours64_gskeys")}
             outm, dg, _ = emulate(sc, st, width, height, modes, tiles=set(tiles))
             for y, x in bad:
                 rows.append(
@@ -820,17 +893,13 @@ def cuda_check(sizes, out_path, width=800, height=800, dev="cuda", gs_fn=None):
                                 (outm["gs64"][0][y, x][None, None], outm["gs64"][1][y, x][None, None]),
                             )[0, 0]
                         ),
+                        "ours64_vs_gs64": _pix64(outm, y, x),
                     }
                 )
         res["bad_pixels"] = rows
-        # The keys control's bad pixels against the float64 rules of the report: a splat within
-        # 1e-3 (relative) of the 1/255 cut, a blend step within 1e-3 of the T stop, or a grazing
-        # splat (|cos| < 0.05) of weight > 0.02. A pixel none of them names is unexplained.
-        gk = [r for r in rows if r["diff_gskeys"] > 1e-4]
-        unexplained = [r for r in gk if not explained(r)]
-        res["gskeys_bad_explained"] = len(gk) - len(unexplained)
-        res["gskeys_bad_unexplained"] = len(unexplained)
-        res["gskeys_unexplained_max"] = max((r["diff_gskeys"] for r in unexplained), default=0.0)
+        # The keys control's bad pixels against the float64 rules (explained_by). A pixel none of
+        # them names is unexplained.
+        _tally(res)
         res["seconds"] = time.time() - t0
         results.append(res)
         print(json.dumps({k: v for k, v in res.items() if k != "bad_pixels"}), flush=True)
@@ -858,7 +927,13 @@ def main():
         help="gskeys_check() per size with this tile margin (3: the bench's interior, 1: wider)",
     )
     ap.add_argument("--border", action="store_true", help="border_check() per size")
+    ap.add_argument(
+        "--reexplain", metavar="JSON", default=None, help="redo the rules of a --cuda JSON on the CPU"
+    )
     a = ap.parse_args()
+    if a.reexplain:
+        reexplain(a.reexplain, a.out or a.reexplain)
+        return
     if a.cuda:
         cuda_check(a.sizes, a.out or "gsplat_cuda_check.json")
         return

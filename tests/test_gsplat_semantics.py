@@ -37,3 +37,34 @@ def test_explained_rules():
     assert gs.explained(dict(base, term_rel=5e-4))
     assert gs.explained(dict(base, graze_w=0.05))
     assert not gs.explained(dict(base, cut_rel=2e-3, term_rel=2e-3, graze_w=0.01))
+
+
+def test_rounding_rule_needs_agreeing_float64_and_accurate_float32():
+    base = {"cut_rel": 1.0, "term_rel": 1.0, "graze_w": 0.0, "ours_vs_ours64": 5.3e-5, "gs_vs_gs64": 5.7e-5}
+    assert gs.explained_by(base) is None  # no float64 gap measured: the rule cannot apply
+    assert gs.explained_by(dict(base, ours64_vs_gs64=0.0)) == "rounding"
+    assert gs.explained_by(dict(base, ours64_vs_gs64=1e-5)) is None  # the definitions differ there
+    assert gs.explained_by(dict(base, ours64_vs_gs64=0.0, gs_vs_gs64=2e-4)) is None  # gsplat off by > 1e-4
+    assert gs.explained_by(dict(base, ours64_vs_gs64=0.0, cut_rel=1e-4)) == "cut"  # earlier rules first
+
+
+def test_reexplain_adds_the_float64_gap_and_redoes_the_tally(tmp_path):
+    import json
+
+    # A cuda_check-shaped record for a small scene: two fake bad pixels in the tile interior.
+    rows = [
+        {"y": 20, "x": 21, "diff": 2e-4, "diff_gskeys": 2e-4, "cut_rel": 1.0, "term_rel": 1.0, "graze_w": 0.0,
+         "ours_vs_ours64": 9e-5, "gs_vs_gs64": 9e-5},
+        {"y": 40, "x": 52, "diff": 2e-4, "diff_gskeys": 2e-4, "cut_rel": 1.0, "term_rel": 1.0, "graze_w": 0.0,
+         "ours_vs_ours64": 3e-4, "gs_vs_gs64": 1e-5},
+    ]  # fmt: skip
+    src = tmp_path / "check.json"
+    src.write_text(json.dumps([{"N": 3000, "bad_pixels": rows}]))
+    out = gs.reexplain(str(src), str(tmp_path / "out.json"), width=80, height=64)
+    r = out[0]
+    for row in r["bad_pixels"]:
+        assert row["ours64_vs_gs64"] == 0.0  # no definitional difference applies on this scene
+    assert [row["rule"] for row in r["bad_pixels"]] == ["rounding", None]
+    assert r["gskeys_bad_explained"] == 1 and r["gskeys_bad_unexplained"] == 1
+    assert r["gskeys_unexplained_max"] == 2e-4
+    assert json.loads((tmp_path / "out.json").read_text())[0]["gskeys_bad_by_rule"]["rounding"] == 1
