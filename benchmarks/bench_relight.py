@@ -79,7 +79,7 @@ def build_scene(device, subdiv: int, n_splats: int, plane_cells: int):
     on = torch.cat([torch.ones(vs.shape[0], dtype=torch.bool), torch.zeros(vp.shape[0], dtype=torch.bool)])
     alb, r, m = _materials(v, on)
     dv = [x.to(device) for x in (v, f, alb, r, m)]
-    mesh = RelightMesh(*dv, bvh_build="lbvh")
+    mesh = RelightMesh(*dv)  # the default tree (binned SAH, binary)
     # Splats: random points on the sphere (bumped, normals from the mesh's smooth shape) + plane.
     g = torch.Generator().manual_seed(0)
     n_sph = int(n_splats * 0.8)
@@ -191,16 +191,16 @@ def main() -> None:
             })  # fmt: skip
             print(rows[-1], flush=True)
 
-    # The same frame with the binned-SAH BVH (RelightMesh(bvh_build="sah")), binary, four-wide and
-    # compressed eight-wide traversal: shading time at 16 and 32 spp. The main rows use
-    # bvh_build="lbvh" (build_scene), so the four compare.
-    for width, tag in ((2, " sah-bvh"), (4, " sah-bvh4"), (8, " sah-bvh8q")):
+    # The same frame on the other trees: the LBVH (RelightMesh(bvh_build="lbvh")), and the SAH tree
+    # traversed four-wide and as the compressed eight-wide tree: shading time at 16 and 32 spp. The
+    # main rows use RelightMesh's default (binned SAH, binary), so the four compare.
+    for build, width, tag in (("lbvh", 2, " lbvh"), ("sah", 4, " sah-bvh4"), ("sah", 8, " sah-bvh8q")):
         ms = RelightMesh(mesh.vertices, mesh.faces, mesh.attrs[:, 0:3], mesh.attrs[:, 3], mesh.attrs[:, 4],
-                         mesh.attrs[:, 5:8], bvh_build="sah", bvh_width=width)  # fmt: skip
+                         mesh.attrs[:, 5:8], bvh_build=build, bvh_width=width)  # fmt: skip
         t0 = time.perf_counter()
         ms.native_arrays()
         sync(device)
-        t_sah_build = (time.perf_counter() - t0) * 1e3
+        t_tree_build = (time.perf_counter() - t0) * 1e3
         for spp in (16, 32):
             c = SPP_CONFIGS[spp]
             fn = lambda c=c, ms=ms: shade_gbuffer(gb, ms, env, c, seed=0)  # noqa: E731
@@ -208,7 +208,7 @@ def main() -> None:
             rows.append({"spp": spp, "counts": "/".join(map(str, c)) + tag, "denoise": False, "res": res,
                          "raster_ms": t_raster, "shade_ms": t_s, "denoise_ms": 0.0, "finish_ms": 0.0,
                          "total_ms": t_raster + t_s, "fps": 1e3 / (t_raster + t_s),
-                         "Mrays_per_s": fg * spp / (t_s * 1e3), "bvh_build_ms": t_sah_build})  # fmt: skip
+                         "Mrays_per_s": fg * spp / (t_s * 1e3), "bvh_build_ms": t_tree_build})  # fmt: skip
             print(rows[-1], flush=True)
         del ms
 

@@ -201,13 +201,13 @@ class RelightMesh:
     normals [V,3] (default: area-weighted vertex normals). ``tracer(kind)`` builds (and caches)
     MeshTracers with vertex_attrs [V,8] = albedo, roughness, metallic, normal. bvh_build: the
     native BVH's build, "lbvh" or "sah" (MeshTracer's ``build``), or "auto" (the default): "sah" for
-    the native BVH on either device. Measured: 16-spp shading of 1.32M triangles at 800² 8.72 ->
-    7.21 ms on an H100 (benchmarks/results/logs/h100_2026-12-14_sah_gstrace_relight.log), 703 ->
-    559 ms at 256² on 2 CPU cores; the build costs ~0.5-1.3 s more, once per mesh. bvh_width: 2
-    (default) or 4: the relighting kernel then traverses the four-wide collapse of that tree
-    (closest hit +9% on an H100 in bench_mesh at 1M triangles; 10-15% slower on CPU cores; its
-    effect on the relighting kernel is not measured yet); or 8: the compressed eight-wide tree
-    (irgspp/bvh8q.h; GPU speed not measured yet). Same hits either way.
+    the native BVH on either device. Measured: 16-spp shading of 1.32M triangles at 800² on an H100
+    7.37 ms on the LBVH, 6.25 ms on the SAH tree (bench_relight, commit 52d4eb6), 703 -> 559 ms at
+    256² on 2 CPU cores; the build costs ~0.4-1.3 s more, once per mesh. bvh_width: 2 (default),
+    4 (the kernel traverses the four-wide collapse of that tree) or 8 (the compressed eight-wide
+    tree, irgspp/bvh8q.h). Both are slower in this kernel on the H100: 7.46 and 17.5 ms (in
+    bench_mesh's closest-hit kernel the four-wide tree is 17% faster, the eight-wide one 25% slower).
+    Same hits either way.
     """
 
     def __init__(
