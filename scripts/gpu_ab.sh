@@ -10,14 +10,16 @@
 # Steps: build, tests (mesh tracer / relight / 2DGRT / env lookup CUDA tests), gsplat
 # (benchmarks/gsplat_semantics.py --cuda: the rasterizer's outputs against gsplat), mesh (bench_mesh at
 # 1M triangles: width 2 / 4 / 8q rows), gstrace (bench_gstrace: local vs registers k-buffer rows),
-# relight (bench_relight: sah-bvh / bvh4 / bvh8q rows), profile (profile_train, 150k splats on the
-# demo scene's GT surface, fused ops only), profile_noskip (its stage 2 tracing every direction).
+# relight (bench_relight: default SAH tree + lbvh / bvh4 / bvh8q rows), profile (profile_train, 150k
+# splats on the demo scene's GT surface, fused ops only), profile_noskip (its stage 2 tracing every
+# direction), profile800 (the goal's image size: an 8-view 800x800 copy of the demo scene rendered by
+# make_scene_fast.py, then profile_train with 300k splats on its GT surface).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUTDIR=${OUT:-$PWD/out/ab}
 mkdir -p "$OUTDIR" "$OUTDIR/results"
 LOG="$OUTDIR/ab.log"
-STEPS=${STEPS:-build tests gsplat mesh gstrace relight profile profile_noskip}
+STEPS=${STEPS:-build tests gsplat mesh gstrace relight profile profile_noskip profile800}
 PY=${PY:-python3}
 export PYTHONUNBUFFERED=1 MAX_JOBS=${MAX_JOBS:-16} TORCH_CUDA_ARCH_LIST=${TORCH_CUDA_ARCH_LIST:-9.0}
 if ls .whl/*.whl >/dev/null 2>&1 && ! ls /tmp/site/OpenEXR* >/dev/null 2>&1; then
@@ -60,4 +62,8 @@ step profile 150 $PY scripts/profile_train.py --device cuda --config configs/ful
 step profile_noskip 90 $PY scripts/profile_train.py --device cuda --config configs/full_gpu.yaml --scene assets/scenes/demo \
   --splats-from-gt 150000 --stage1-iters 0 --stages 2 --iters 10 --out "$OUTDIR/results/profile_150k_noskip" \
   stage2.skip_below_horizon=false
+step profile800 200 bash -c "$PY scripts/make_scene_fast.py --like assets/scenes/demo --out /tmp/s800 --width 800 \
+  --height 800 --n-train 8 --n-test 1 --device cuda --supersample 1 --spp 16 --quiet --force && $PY scripts/profile_train.py \
+  --device cuda --config configs/full_gpu.yaml --scene /tmp/s800 --splats-from-gt 300000 --iters 10 \
+  --out $OUTDIR/results/profile_800_300k"
 echo "done in $(( $(date +%s) - t_start )) s" | tee -a "$LOG"

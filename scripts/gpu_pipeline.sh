@@ -8,9 +8,11 @@
 #   bash scripts/gpu_pipeline.sh full        full schedule (configs/full_gpu.yaml), resumable; rerun until done
 #   SCENE=assets/scenes/tiny bash scripts/gpu_pipeline.sh full
 #   bash scripts/gpu_pipeline.sh start       full schedule + relight + evaluate in a detached process
-#                                            (setsid: it outlives this command while the machine is held)
+#                                            (setsid: it outlives this command while the machine is held),
+#                                            in $RUNDIR (default /tmp/irgspp_pipeline: not under $OUT,
+#                                            which may be a fresh folder for every command)
 #   bash scripts/gpu_pipeline.sh wait [S]    follow that process for at most S s (default 560), then
-#                                            pack log, config, metrics and relit PNGs into $PACK/full.tar
+#                                            pack log, config, metrics and relit PNGs into $OUT/full.tar
 #   DEVICE=cpu CONFIG=configs/demo_cpu.yaml SCENE=assets/scenes/tiny EXTRA="stage1.iterations=60 \
 #     stage2.iterations=20" bash scripts/gpu_pipeline.sh start     the same chain, small, on a CPU (~25 s)
 set -uo pipefail
@@ -23,6 +25,7 @@ LIMIT=${LIMIT:-540}
 DEVICE=${DEVICE:-cuda}
 CONFIG=${CONFIG:-configs/full_gpu.yaml}
 EXTRA=${EXTRA:-}
+RUNDIR=${RUNDIR:-/tmp/irgspp_pipeline}
 export PYTHONUNBUFFERED=1
 # Carried wheels (OpenEXR, plyfile, trimesh, ...), as gpu_check.sh installs them: that script's
 # PYTHONPATH does not reach this one, and train.py needs OpenEXR for its env maps.
@@ -57,29 +60,27 @@ case "${1:-short}" in
   start)
     # The 'full' mode without its time limit, in a detached shell; its pid and exit status land
     # beside the run folder.
-    mkdir -p "$OUTDIR/full"
-    rm -f "$OUTDIR/full.rc"
-    setsid bash -c 'OUT="$1" LIMIT=1000000 bash "$2" full; echo $? > "$1/full.rc"' _ "$OUTDIR" "$PWD/scripts/gpu_pipeline.sh" \
-      >"$OUTDIR/full.log" 2>&1 </dev/null &
-    echo $! > "$OUTDIR/full.pid"
-    echo "started pid $(cat "$OUTDIR/full.pid"); log $OUTDIR/full.log" ;;
+    mkdir -p "$RUNDIR/full"
+    rm -f "$RUNDIR/full.rc"
+    setsid bash -c 'OUT="$1" LIMIT=1000000 bash "$2" full; echo $? > "$1/full.rc"' _ "$RUNDIR" "$PWD/scripts/gpu_pipeline.sh" \
+      >"$RUNDIR/full.log" 2>&1 </dev/null &
+    echo $! > "$RUNDIR/full.pid"
+    echo "started pid $(cat "$RUNDIR/full.pid"); log $RUNDIR/full.log" ;;
   wait)
     # Poll the pid recorded by 'start' (never a process-name search), print progress every 60 s.
-    pid=$(cat "$OUTDIR/full.pid" 2>/dev/null || echo 0)
+    pid=$(cat "$RUNDIR/full.pid" 2>/dev/null || echo 0)
     end=$(( $(date +%s) + ${2:-560} )); last=0
-    while [ ! -f "$OUTDIR/full.rc" ] && kill -0 "$pid" 2>/dev/null && [ "$(date +%s)" -lt "$end" ]; do
+    while [ ! -f "$RUNDIR/full.rc" ] && kill -0 "$pid" 2>/dev/null && [ "$(date +%s)" -lt "$end" ]; do
       sleep 5
       if [ $(( $(date +%s) - last )) -ge 60 ]; then
-        last=$(date +%s); tail -n 1 "$OUTDIR/full/log.jsonl" 2>/dev/null | cut -c1-200
+        last=$(date +%s); tail -n 1 "$RUNDIR/full/log.jsonl" 2>/dev/null | cut -c1-200
       fi
     done
-    if [ -f "$OUTDIR/full.rc" ]; then echo "finished: exit $(cat "$OUTDIR/full.rc")"
+    if [ -f "$RUNDIR/full.rc" ]; then echo "finished: exit $(cat "$RUNDIR/full.rc")"
     elif kill -0 "$pid" 2>/dev/null; then echo "still running"
     else echo "process gone without an exit status"; fi
-    tail -n 25 "$OUTDIR/full.log"
-    PACK=${PACK:-$OUTDIR}
-    mkdir -p "$PACK"
-    (cd "$OUTDIR" && tar cf "$PACK/full.tar" --exclude='*.pt' --exclude='*.exr' --exclude='*.ply' full.log full) \
-      && ls -la "$PACK/full.tar" ;;
+    tail -n 25 "$RUNDIR/full.log"
+    (cd "$RUNDIR" && tar cf "$OUTDIR/full.tar" --exclude='*.pt' --exclude='*.exr' --exclude='*.ply' full.log full) \
+      && ls -la "$OUTDIR/full.tar" ;;
   *) echo "usage: $0 test|short|full|start|wait"; exit 2 ;;
 esac

@@ -211,7 +211,8 @@ class GaussianTracer:
         or [R] tensors; k the k-buffer size (1..64); t_transmittance the stopping threshold;
         kbuffer the native kernels' k-buffer layout (KBUFFERS: "local" arrays, or "registers" for
         k <= 16, every slot at a compile-time index: more registers per ray, no local memory;
-        identical results; which is faster on a GPU is not measured yet; k > 16 uses "local").
+        identical results; on an H100 "registers" runs at about half the speed of "local", e.g.
+        36.6 vs 75.6 M incoherent rays/s at 300k splats, so "local" is the default; k > 16 uses "local").
         Returns a dict (float32): ``rgb`` [R,3] (SH radiance max(SH(d)+0.5, 0) blended; only with
         sh), ``features`` [R,F] (only with features), ``normal`` [R,3] (splat normals turned to
         face the ray origin, blended, not renormalised), ``depth`` [R] (blended t), ``alpha`` [R]
