@@ -176,6 +176,11 @@ def main() -> None:
             "median_ms"
         ]
         t_nodn = time_fn(lambda s=shaded: finish(gb, s, denoise=False), device, 1, rep)["median_ms"]
+        # The same denoised finish through its torch ops (backend="torch") instead of the two fused
+        # glue ops (the default): same image, same filter; what the fusion saves.
+        t_dn_torch = time_fn(
+            lambda s=shaded, n=spp: finish(gb, s, denoise=True, spp=n, backend="torch"), device, 1, rep
+        )["median_ms"]
 
         def full(c=counts, dn=True):
             g = gbuffer_from_gaussians(gs, cam)
@@ -187,7 +192,7 @@ def main() -> None:
                 "spp": spp, "counts": "/".join(map(str, counts)), "denoise": dn, "res": res,
                 "raster_ms": t_raster, "shade_ms": t_shade, "denoise_ms": t_dn if dn else 0.0,
                 "finish_ms": t_dn if dn else t_nodn, "total_ms": t_full, "fps": 1e3 / t_full,
-                "Mrays_per_s": fg * spp / (t_shade * 1e3),
+                "Mrays_per_s": fg * spp / (t_shade * 1e3), "denoise_torch_glue_ms": t_dn_torch if dn else 0.0,
             })  # fmt: skip
             print(rows[-1], flush=True)
 

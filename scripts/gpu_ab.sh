@@ -7,7 +7,7 @@
 # back from the machine: everything is in ab.log and results.tar.
 #   bash scripts/gpu_ab.sh                 all steps
 #   STEPS="tests mesh gstrace" bash scripts/gpu_ab.sh      (BUDGET=570 s by default for all steps)
-# Steps: build, tests (mesh tracer / relight / 2DGRT / env lookup CUDA tests), gsplat
+# Steps: build, tests (mesh tracer / relight / 2DGRT / env lookup / fused finish CUDA tests), gsplat
 # (benchmarks/gsplat_semantics.py --cuda: the rasterizer's outputs against gsplat), mesh (bench_mesh at
 # 1M triangles: width 2 / 4 / 8q rows), gstrace (bench_gstrace: local vs registers k-buffer rows),
 # relight (bench_relight: default SAH tree + lbvh / bvh4 / bvh8q rows), profile (profile_train, 150k
@@ -48,7 +48,7 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | 
 git log -1 --format='commit %h %s' 2>/dev/null | tee -a "$LOG"
 step build 240 env OUT="$OUTDIR/build" TESTS=none bash scripts/gpu_check.sh tests
 step tests 150 $PY -m pytest -q -m cuda -x tests/test_mesh_tracer.py tests/test_relight_cuda.py tests/test_gstrace.py \
-  tests/test_envlookup_native.py
+  tests/test_envlookup_native.py tests/test_relight_finish.py
 # The rasterizer against the real gsplat (JIT-compiles it first, ~70-120 s): our render binned on
 # gsplat's own depth keys and the float64 cut / stop / grazing diagnostics of every pixel > 1e-4.
 step gsplat 330 $PY benchmarks/gsplat_semantics.py --cuda --sizes 1000000 100000 300000 \

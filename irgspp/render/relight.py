@@ -40,6 +40,7 @@ reuse it across frames); ``exposure`` scales all radiance outputs linearly.
 
 from __future__ import annotations
 
+import inspect
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -723,6 +724,69 @@ def default_denoise_iterations(height: int, width: int, spp: int | None = None) 
     return int(min(max(n, 1), 5))
 
 
+def _background(background, h: int, w: int, dev) -> Tensor:
+    """finish's background as an [H,W,3] float32 tensor (a view where it is broadcast)."""
+    bg = torch.as_tensor(background, dtype=torch.float32, device=dev)
+    if bg.dim() == 0 or tuple(bg.shape) == (3,):
+        bg = bg.reshape(-1).expand(3) if bg.dim() == 0 else bg
+        return bg.reshape(1, 1, 3).expand(h, w, 3)
+    if tuple(bg.shape) != (h, w, 3):
+        raise ValueError(f"background must be a scalar, [3] or [H,W,3] = [{h},{w},3], got {list(bg.shape)}")
+    return bg
+
+
+def _finish_fused(gbuffer, shaded, e: float, opts: dict, background) -> RelightResult:
+    """finish() for denoise_mode="split" with the two native glue ops (same arithmetic)."""
+    from ..denoise import _filter_kwargs, denoise_guides, denoise_layers, filter_radiance
+
+    missing = [k for k in _FACTORS + ("direct_diffuse", "diffuse") if k not in shaded]
+    if missing:
+        raise ValueError(
+            f"denoise_mode='split' needs shaded[{missing}] (shade_gbuffer's outputs); "
+            "use denoise_mode='demodulate' or 'plain' for other inputs"
+        )
+    h, w = gbuffer.shape
+    dev = gbuffer.device
+    bg = _background(background, h, w, dev)
+    c = lambda t: t.float().contiguous()  # noqa: E731
+    ins = [c(shaded[k]) for k in ("direct", "indirect", "diffuse", "direct_diffuse")]
+    ins += [
+        c(shaded["specular_albedo"]),
+        c(shaded["specular_prefiltered"]),
+        c(gbuffer.albedo),
+        c(gbuffer.metallic),
+    ]
+    mask = gbuffer.mask.contiguous()
+    guide, slope = denoise_guides(c(gbuffer.depth)[None], c(gbuffer.normal)[None], mask[None])
+    packed = native_op("relight_finish_pack", dev)(*ins, e)
+    # The filter settings denoise_layers would use: opts over its own defaults.
+    params = inspect.signature(denoise_layers).parameters
+    full = {k: opts.get(k, params[k].default) for k in sorted(_DENOISE_KEYS)}
+    kw = _filter_kwargs(backend="native", **full)
+    y = filter_radiance(packed[None], guide, slope, **kw)[0]
+    radiance, image = native_op("relight_finish_unpack", dev)(
+        y.contiguous(), *ins, e, guide[0].contiguous(), mask, c(gbuffer.alpha), bg.contiguous()
+    )
+    return _result(gbuffer, image, radiance, ins[0] * e, ins[1] * e)
+
+
+def _result(gbuffer, image, radiance, direct, indirect) -> RelightResult:
+    """A RelightResult of finish's images and the G-buffer's maps."""
+    return RelightResult(
+        image=image,
+        radiance=radiance,
+        direct=direct,
+        indirect=indirect,
+        albedo=gbuffer.albedo,
+        roughness=gbuffer.roughness,
+        metallic=gbuffer.metallic,
+        normal=gbuffer.normal,
+        depth=gbuffer.depth,
+        alpha=gbuffer.alpha,
+        mask=gbuffer.mask,
+    )
+
+
 def _denoise_layers(gbuffer, shaded, denoise_mode, e, direct, indirect, total):
     """(radiance, factor) layers of ``finish``'s denoise_mode (module docstring)."""
     if denoise_mode == "plain":
@@ -756,6 +820,7 @@ def finish(
     background: float | Sequence[float] | Tensor = 0.0,
     denoise_options: dict | None = None,
     spp: int | None = None,
+    backend: str = "auto",
 ) -> RelightResult:
     """Exposure, denoising and compositing of ``shade_gbuffer``'s output.
 
@@ -767,7 +832,11 @@ def finish(
     arguments for the filter (mode, iterations, radius, sigma_spatial, sigma_z, sigma_n); default
     DENOISE_OPTIONS, with ``iterations`` from ``default_denoise_iterations`` (scaled with the
     resolution and, when ``spp`` — the samples per pixel ``shaded`` was rendered with — is given,
-    lighter for more samples) unless given.
+    lighter for more samples) unless given. backend: for denoise_mode="split", "native" packs the
+    three layers for the filter and unpacks and composites its output in two fused ops
+    (``relight_finish_pack`` / ``relight_finish_unpack``, csrc/relight_finish; ~110 fewer dispatched
+    torch ops per frame), "torch" runs the same arithmetic as torch ops, "auto" (default) the
+    native ops where built. Both give the same image (bit for bit on the CPU).
     """
     from ..denoise import denoise_layers
 
@@ -788,8 +857,17 @@ def finish(
         raise ValueError(f"denoise_mode must be one of {_DENOISE_MODES}, got {denoise_mode!r}")
     if not (isinstance(exposure, (int, float)) and math.isfinite(exposure) and exposure >= 0):
         raise ValueError(f"exposure must be a finite number >= 0, got {exposure!r}")
+    if backend not in ("auto", "native", "torch"):
+        raise ValueError(f"backend must be 'auto', 'native' or 'torch', got {backend!r}")
     dev = gbuffer.device
     e = float(exposure)
+    fused = denoise and denoise_mode == "split" and backend != "torch"
+    if fused and not has_native("relight_finish_pack", dev):
+        if backend == "native":
+            native_op("relight_finish_pack", dev)  # raises, naming what is missing
+        fused = False
+    if fused:
+        return _finish_fused(gbuffer, shaded, e, opts, background)
     direct = shaded["direct"] * e
     indirect = shaded["indirect"] * e
     total = direct + indirect
@@ -801,27 +879,10 @@ def finish(
         radiance = torch.where(gbuffer.mask[..., None], radiance, torch.zeros_like(radiance))
     else:
         radiance = total
-    bg = torch.as_tensor(background, dtype=torch.float32, device=dev)
-    if bg.dim() == 0 or tuple(bg.shape) == (3,):
-        bg = bg.reshape(-1).expand(3) if bg.dim() == 0 else bg
-        bg = bg.reshape(1, 1, 3).expand(h, w, 3)
-    elif tuple(bg.shape) != (h, w, 3):
-        raise ValueError(f"background must be a scalar, [3] or [H,W,3] = [{h},{w},3], got {list(bg.shape)}")
+    bg = _background(background, h, w, dev)
     a = gbuffer.alpha.float()[..., None]
     image = torch.where(gbuffer.mask[..., None], a * radiance + (1.0 - a) * bg, bg)
-    return RelightResult(
-        image=image,
-        radiance=radiance,
-        direct=direct,
-        indirect=indirect,
-        albedo=gbuffer.albedo,
-        roughness=gbuffer.roughness,
-        metallic=gbuffer.metallic,
-        normal=gbuffer.normal,
-        depth=gbuffer.depth,
-        alpha=gbuffer.alpha,
-        mask=gbuffer.mask,
-    )
+    return _result(gbuffer, image, radiance, direct, indirect)
 
 
 @torch.no_grad()
