@@ -392,21 +392,23 @@ def gbuffer_from_gaussians(gaussians, camera: Camera, min_alpha: float = MIN_ALP
     depth = out.depth[0, ..., 0]
     alpha = out.alpha[0, ..., 0]
     mask = (alpha > min_alpha) & (depth > 0)
-    pix = camera.pixel_centers()
-    _, dirs = camera.generate_rays()
-    position = camera.unproject(pix, depth)
+    # Unit pixel rays and 1/|K^-1 p| from the camera's cached grid: the point at camera z `depth`
+    # is centre + dirs·depth/inv_len (= unproject(pixel_centers(), depth) to float32 rounding, in
+    # ~30 fewer dispatched ops).
+    dirs, inv_len = camera._grid_dirs()
+    position = camera.center + dirs * (depth / inv_len)[..., None]
     normal = safe_normalize(out.normal[0])
     fg = mask[..., None]
     return GBuffer(
-        position=torch.where(fg, position, torch.zeros_like(position)).contiguous(),
-        normal=torch.where(fg, normal, torch.zeros_like(normal)).contiguous(),
-        wo=(-dirs).contiguous(),
+        position=torch.where(fg, position, 0.0),
+        normal=torch.where(fg, normal, 0.0),
+        wo=-dirs,
         albedo=feat[..., 0:3].contiguous(),
         roughness=feat[..., 3].contiguous(),
         metallic=feat[..., 4].contiguous(),
-        depth=torch.where(mask, depth, torch.zeros_like(depth)).contiguous(),
-        alpha=torch.where(mask, alpha, torch.zeros_like(alpha)).contiguous(),
-        mask=mask.contiguous(),
+        depth=torch.where(mask, depth, 0.0),
+        alpha=torch.where(mask, alpha, 0.0),
+        mask=mask,
     )
 
 
