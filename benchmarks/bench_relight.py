@@ -160,11 +160,10 @@ def main() -> None:
     fg = int(gb.mask.sum())
     configs = {16: SPP_CONFIGS[16], 32: SPP_CONFIGS[32]} if quick else SPP_CONFIGS
     t_raster = time_fn(lambda: gbuffer_from_gaussians(gs, cam), device, warmup=1, repeat=rep)["median_ms"]
-    # Where the G-buffer's time goes (self time per operator / kernel). On an H200 it took 4.6 ms
-    # against bench_raster's 1.4 ms forward at 300k splats. This scene has 1.9x the tile-splat
-    # pairs of bench_raster's (928k vs 477k at 800x800; longest tile list 2578 vs 1519: the ground
-    # plane seen at a slant), which a tile's GPU block walks until all its pixels terminate; on
-    # CPU, where each pixel stops on its own, the two cost about the same (0.97 vs 0.82 s).
+    # Where the G-buffer's time goes (self time per operator / kernel). On an H100 at 52d4eb6:
+    # 2.07 ms in all, the render kernel 1.13 ms (this scene has 1.9x the tile-splat pairs of
+    # bench_raster's 300k scene, 928k vs 477k, whose forward takes 1.33 ms in all), the rest
+    # binning, sort and torch glue. An older H200 run took 4.6 ms.
     raster_profile = _kernel_profile(lambda: gbuffer_from_gaussians(gs, cam), device, top=10)
     top = [(r["name"][:60], round(r["ms_per_call"], 3)) for r in raster_profile]
     print("G-buffer profile (ms per call):", top, flush=True)
