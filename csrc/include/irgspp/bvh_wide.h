@@ -4,7 +4,9 @@
 //
 // Per visited node: every child box in reach is tested; leaf children are tested first (a hit
 // there lowers tbest, which can cull the internal children), then the internal children still in
-// reach are ordered nearest first by insertion, the nearest is visited next and the others pushed.
+// reach are ordered nearest first (four-wide: by insertion; eight-wide: a sorting network on
+// (distance, ref) keys that stays in registers on the GPU), the nearest is visited next and the
+// others pushed.
 // Every box of a wide tree contains the binary tree's box of the same subtree, so a ray visits the
 // leaves the binary traversal needs (and maybe more): the closest hit has the same t (face ids may
 // differ only between triangles hit at exactly equal t).
@@ -25,6 +27,33 @@ struct WideChildren {
   int32_t count[W];
 };
 
+// Sort key of a child in reach: its box entry distance as an order-preserving uint32 (the float's
+// bits with the sign handled) above its ref, so that ascending keys are nearest first (ties by ref);
+// ~0 for a slot not to visit.
+IRGS_HD uint64_t bvh_wide_key(float tn, int32_t ref) {
+  uint32_t u = static_cast<uint32_t>(bvh_f2i(tn));
+  u = (u & 0x80000000u) ? ~u : (u | 0x80000000u);
+  return (static_cast<uint64_t>(u) << 32) | static_cast<uint32_t>(ref);
+}
+
+IRGS_HD void bvh_cswap(uint64_t& a, uint64_t& b) {
+  const uint64_t lo = a < b ? a : b, hi = a < b ? b : a;
+  a = lo;
+  b = hi;
+}
+
+// Batcher's odd-even merge sort of eight keys: 19 compare-exchanges at fixed positions, so on the
+// GPU the keys stay in registers (an insertion sort indexes its arrays at run time, which puts
+// them in local memory).
+IRGS_HD void bvh_sort8(uint64_t k[8]) {
+  bvh_cswap(k[0], k[1]), bvh_cswap(k[2], k[3]), bvh_cswap(k[4], k[5]), bvh_cswap(k[6], k[7]);
+  bvh_cswap(k[0], k[2]), bvh_cswap(k[1], k[3]), bvh_cswap(k[4], k[6]), bvh_cswap(k[5], k[7]);
+  bvh_cswap(k[1], k[2]), bvh_cswap(k[5], k[6]);
+  bvh_cswap(k[0], k[4]), bvh_cswap(k[1], k[5]), bvh_cswap(k[2], k[6]), bvh_cswap(k[3], k[7]);
+  bvh_cswap(k[2], k[4]), bvh_cswap(k[3], k[5]);
+  bvh_cswap(k[1], k[2]), bvh_cswap(k[3], k[4]), bvh_cswap(k[5], k[6]);
+}
+
 // Closest hit (kAnyHit = false) or any hit (true) with t in [tmin, tmax]; as meshbvh_traverse.
 // load(node, o, inv, tmin, tbest, &children) tests node's child boxes against [tmin, tbest] and
 // marks missed or empty slots with count -1. kStack bounds the stack (the formats' headers say why
@@ -44,12 +73,48 @@ IRGS_HD bool bvh_wide_traverse(const BvhF4* tris, int32_t num_prims, const Loade
     WideChildren<W> ch;
     load(node, o, inv, tmin, tbest, &ch);
     // Leaves first: a hit there lowers tbest, which can cull the internal children below.
-    for (int c = 0; c < W; ++c) {
-      if (ch.count[c] <= 0) continue;
+    // leaf(c): tests slot c if it is a leaf in reach; true when an any-hit query can stop.
+    auto leaf = [&](int c) -> bool {
+      if (ch.count[c] <= 0) return false;
       if (bvh_leaf<kAnyHit>(tris, wr, ch.ref[c], ch.count[c], tmin, &tbest, hit)) {
         found = true;
         if (kAnyHit) return true;
       }
+      return false;
+    };
+    if constexpr (W == 8) {
+      // Unrolled, so that the slots' fields keep fixed register indices on the GPU.
+#if defined(__CUDA_ARCH__)
+#pragma unroll
+#endif
+      for (int c = 0; c < 8; ++c)
+        if (leaf(c)) return true;
+    } else {
+      for (int c = 0; c < W; ++c)
+        if (leaf(c)) return true;
+    }
+    if constexpr (W == 8) {
+      // Internal children still in reach, nearest first: a sorting network on (distance, ref)
+      // keys, every index fixed at compile time.
+      uint64_t k[8];
+#if defined(__CUDA_ARCH__)
+#pragma unroll
+#endif
+      for (int c = 0; c < 8; ++c)
+        k[c] = (ch.count[c] == 0 && ch.tn[c] <= tbest) ? bvh_wide_key(ch.tn[c], ch.ref[c]) : ~uint64_t(0);
+      bvh_sort8(k);
+      if (k[0] == ~uint64_t(0)) {
+        if (sp == 0) break;
+        node = stack[--sp];
+        continue;
+      }
+#if defined(__CUDA_ARCH__)
+#pragma unroll
+#endif
+      for (int j = 7; j >= 1; --j)
+        if (k[j] != ~uint64_t(0) && sp < kStack) stack[sp++] = static_cast<int32_t>(static_cast<uint32_t>(k[j]));
+      node = static_cast<int32_t>(static_cast<uint32_t>(k[0]));
+      continue;
     }
     // Internal children still in reach, nearest first (insertion into at most W slots).
     int32_t ids[W];
