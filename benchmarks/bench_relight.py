@@ -195,6 +195,24 @@ def main() -> None:
             })  # fmt: skip
             print(rows[-1], flush=True)
 
+    # The relighting kernel compiled for at least 8 resident blocks per SM (128 registers, no
+    # spills) instead of ptxas's own choice (80 registers and spills for the binary tree):
+    # IRGSPP_RELIGHT_MINBLOCKS=8, default tree, same image.
+    if device.type == "cuda":
+        os.environ["IRGSPP_RELIGHT_MINBLOCKS"] = "8"
+        try:
+            for spp in (16, 32):
+                c = SPP_CONFIGS[spp]
+                fn = lambda c=c: shade_gbuffer(gb, mesh, env, c, seed=0)  # noqa: E731
+                t_s = time_fn(fn, device, 1, rep)["median_ms"]
+                rows.append({"spp": spp, "counts": "/".join(map(str, c)) + " minblocks8", "denoise": False,
+                             "res": res, "raster_ms": t_raster, "shade_ms": t_s, "denoise_ms": 0.0,
+                             "finish_ms": 0.0, "total_ms": t_raster + t_s, "fps": 1e3 / (t_raster + t_s),
+                             "Mrays_per_s": fg * spp / (t_s * 1e3)})  # fmt: skip
+                print(rows[-1], flush=True)
+        finally:
+            del os.environ["IRGSPP_RELIGHT_MINBLOCKS"]
+
     # The same frame on the other trees: the LBVH (RelightMesh(bvh_build="lbvh")), and the SAH tree
     # traversed four-wide and as the compressed eight-wide tree: shading time at 16 and 32 spp. The
     # main rows use RelightMesh's default (binned SAH, binary), so the four compare.

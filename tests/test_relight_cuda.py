@@ -66,6 +66,21 @@ def test_cuda_matches_cpu_mis(sun, width):
 @pytest.mark.skipif(
     not torch.cuda.is_available() or not has_native("relight", "cuda"), reason="needs CUDA build"
 )
+@pytest.mark.parametrize("width", [2, 4, 8])
+def test_cuda_register_variant_is_the_same_kernel(width, monkeypatch):
+    """IRGSPP_RELIGHT_MINBLOCKS=8 (the kernel compiled for at least 8 resident blocks) gives the
+    same outputs bit for bit: only the register allocation differs."""
+    _, (mg, gg, eg), _ = _scene("cuda", sun=1e5, width=width)
+    a = shade_gbuffer(gg, mg, eg, (8, 4, 4), seed=3, backend="native")
+    monkeypatch.setenv("IRGSPP_RELIGHT_MINBLOCKS", "8")
+    b = shade_gbuffer(gg, mg, eg, (8, 4, 4), seed=3, backend="native")
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+
+
+@pytest.mark.skipif(
+    not torch.cuda.is_available() or not has_native("relight", "cuda"), reason="needs CUDA build"
+)
 def test_cuda_matches_cpu_stratified_and_no_mesh():
     (mc, gc, ec), (mg, gg, eg), _ = _scene("cuda")
     a = shade_gbuffer(gg, mg, eg, stratified=16, seed=4, backend="native")

@@ -1,5 +1,7 @@
 #include <cuda_runtime.h>
 
+#include <cstdlib>
+
 #include "relight.h"
 
 namespace irgspp {
@@ -17,18 +19,42 @@ __global__ void __launch_bounds__(kTile* kTile) relight_kernel(const RelightArgs
   if (x >= a.W || y >= a.H) return;
   relight_pixel<View>(a, o, y * a.W + x);
 }
+
+// The same kernel with room for more registers. Left to itself, ptxas gives the binary-tree kernel
+// 80 registers and spills (sm_90: 556 bytes of spill stores) for 12 resident blocks per SM; asked
+// for at least 8 blocks it takes 128 registers and spills 24 bytes. Which is faster is a GPU
+// measurement: IRGSPP_RELIGHT_MINBLOCKS=8 selects this one (bench_relight's "minblocks8" rows).
+template <class View>
+__global__ void __launch_bounds__(kTile* kTile, 8) relight_kernel_mb8(const RelightArgs a, const RelightOut o) {
+  const int64_t x = blockIdx.x * static_cast<int64_t>(kTile) + threadIdx.x;
+  const int64_t y = blockIdx.y * static_cast<int64_t>(kTile) + threadIdx.y;
+  if (x >= a.W || y >= a.H) return;
+  relight_pixel<View>(a, o, y * a.W + x);
+}
+
+template <class View>
+void launch(const RelightArgs& a, const RelightOut& o, dim3 grid, dim3 block, cudaStream_t s, bool mb8) {
+  if (mb8) {
+    relight_kernel_mb8<View><<<grid, block, 0, s>>>(a, o);
+  } else {
+    relight_kernel<View><<<grid, block, 0, s>>>(a, o);
+  }
+}
 }  // namespace
 
 void relight_cuda(const RelightArgs& a, const RelightOut& o, void* stream) {
   if (a.H <= 0 || a.W <= 0) return;
   const dim3 block(kTile, kTile);
   const dim3 grid(static_cast<unsigned>((a.W + kTile - 1) / kTile), static_cast<unsigned>((a.H + kTile - 1) / kTile));
+  const char* env = std::getenv("IRGSPP_RELIGHT_MINBLOCKS");
+  const bool mb8 = env != nullptr && env[0] == '8' && env[1] == '\0';
+  const cudaStream_t s = static_cast<cudaStream_t>(stream);
   if (a.bvh_width == 4) {
-    relight_kernel<MeshBvh4View><<<grid, block, 0, static_cast<cudaStream_t>(stream)>>>(a, o);
+    launch<MeshBvh4View>(a, o, grid, block, s, mb8);
   } else if (a.bvh_width == 8) {
-    relight_kernel<MeshBvh8qView><<<grid, block, 0, static_cast<cudaStream_t>(stream)>>>(a, o);
+    launch<MeshBvh8qView>(a, o, grid, block, s, mb8);
   } else {
-    relight_kernel<MeshBvhView><<<grid, block, 0, static_cast<cudaStream_t>(stream)>>>(a, o);
+    launch<MeshBvhView>(a, o, grid, block, s, mb8);
   }
 }
 
