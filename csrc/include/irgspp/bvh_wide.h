@@ -4,9 +4,9 @@
 //
 // Per visited node: every child box in reach is tested; leaf children are tested first (a hit
 // there lowers tbest, which can cull the internal children), then the internal children still in
-// reach are ordered nearest first (four-wide: by insertion; eight-wide: a sorting network on
-// (distance, ref) keys that stays in registers on the GPU), the nearest is visited next and the
-// others pushed.
+// reach are ordered nearest first by a sorting network on (distance, ref) keys (it stays in
+// registers on the GPU, where an insertion sort's run-time indices put its arrays in local
+// memory), the nearest is visited next and the others pushed.
 // Every box of a wide tree contains the binary tree's box of the same subtree, so a ray visits the
 // leaves the binary traversal needs (and maybe more): the closest hit has the same t (face ids may
 // differ only between triangles hit at exactly equal t).
@@ -40,6 +40,13 @@ IRGS_HD void bvh_cswap(uint64_t& a, uint64_t& b) {
   const uint64_t lo = a < b ? a : b, hi = a < b ? b : a;
   a = lo;
   b = hi;
+}
+
+// Optimal sorting network of four keys (5 compare-exchanges), fixed positions as below.
+IRGS_HD void bvh_sort4(uint64_t k[4]) {
+  bvh_cswap(k[0], k[1]), bvh_cswap(k[2], k[3]);
+  bvh_cswap(k[0], k[2]), bvh_cswap(k[1], k[3]);
+  bvh_cswap(k[1], k[2]);
 }
 
 // Batcher's odd-even merge sort of eight keys: 19 compare-exchanges at fixed positions, so on the
@@ -82,63 +89,38 @@ IRGS_HD bool bvh_wide_traverse(const BvhF4* tris, int32_t num_prims, const Loade
       }
       return false;
     };
-    if constexpr (W == 8) {
-      // Unrolled, so that the slots' fields keep fixed register indices on the GPU.
+    // Unrolled, so that the slots' fields keep fixed register indices on the GPU.
 #if defined(__CUDA_ARCH__)
 #pragma unroll
 #endif
-      for (int c = 0; c < 8; ++c)
-        if (leaf(c)) return true;
-    } else {
-      for (int c = 0; c < W; ++c)
-        if (leaf(c)) return true;
-    }
-    if constexpr (W == 8) {
-      // Internal children still in reach, nearest first: a sorting network on (distance, ref)
-      // keys, every index fixed at compile time.
-      uint64_t k[8];
+    for (int c = 0; c < W; ++c)
+      if (leaf(c)) return true;
+    // Internal children still in reach, nearest first: a sorting network on (distance, ref)
+    // keys, every index fixed at compile time.
+    static_assert(W == 4 || W == 8, "bvh_wide_traverse: four- or eight-wide nodes");
+    uint64_t k[W];
 #if defined(__CUDA_ARCH__)
 #pragma unroll
 #endif
-      for (int c = 0; c < 8; ++c)
-        k[c] = (ch.count[c] == 0 && ch.tn[c] <= tbest) ? bvh_wide_key(ch.tn[c], ch.ref[c]) : ~uint64_t(0);
+    for (int c = 0; c < W; ++c)
+      k[c] = (ch.count[c] == 0 && ch.tn[c] <= tbest) ? bvh_wide_key(ch.tn[c], ch.ref[c]) : ~uint64_t(0);
+    if constexpr (W == 8) {
       bvh_sort8(k);
-      if (k[0] == ~uint64_t(0)) {
-        if (sp == 0) break;
-        node = stack[--sp];
-        continue;
-      }
-#if defined(__CUDA_ARCH__)
-#pragma unroll
-#endif
-      for (int j = 7; j >= 1; --j)
-        if (k[j] != ~uint64_t(0) && sp < kStack) stack[sp++] = static_cast<int32_t>(static_cast<uint32_t>(k[j]));
-      node = static_cast<int32_t>(static_cast<uint32_t>(k[0]));
-      continue;
+    } else {
+      bvh_sort4(k);
     }
-    // Internal children still in reach, nearest first (insertion into at most W slots).
-    int32_t ids[W];
-    float ds[W];
-    int n_in = 0;
-    for (int c = 0; c < W; ++c) {
-      if (ch.count[c] != 0 || !(ch.tn[c] <= tbest)) continue;
-      int pos = n_in++;
-      while (pos > 0 && ds[pos - 1] > ch.tn[c]) {
-        ds[pos] = ds[pos - 1];
-        ids[pos] = ids[pos - 1];
-        --pos;
-      }
-      ds[pos] = ch.tn[c];
-      ids[pos] = ch.ref[c];
-    }
-    if (n_in == 0) {
+    if (k[0] == ~uint64_t(0)) {
       if (sp == 0) break;
       node = stack[--sp];
       continue;
     }
-    for (int j = n_in - 1; j >= 1; --j)
-      if (sp < kStack) stack[sp++] = ids[j];  // guard never fires (kStack argument above)
-    node = ids[0];
+    // The rest farthest first, so the nearest is on top (the guard never fires: kStack above).
+#if defined(__CUDA_ARCH__)
+#pragma unroll
+#endif
+    for (int j = W - 1; j >= 1; --j)
+      if (k[j] != ~uint64_t(0) && sp < kStack) stack[sp++] = static_cast<int32_t>(static_cast<uint32_t>(k[j]));
+    node = static_cast<int32_t>(static_cast<uint32_t>(k[0]));
   }
   return found;
 }
