@@ -41,15 +41,27 @@ def _sync(dev) -> None:
 # the scalar of an indexed assignment, which a GPU fills without a copy). Copies between devices
 # are counted where source and target differ. On a CPU run, host reads of host-only tensors (a
 # CPU generator's draw) count too.
+# Syncs inside native ops are invisible to the dispatch-level count; the CUDA runtime count
+# (cudaStreamSynchronize etc.) includes them and the profiler's own one per timed block.
+_NATIVE_SYNC_NOTE = (
+    "Not counted above: syncs inside native ops (raster_bin reads M, the number of tile-splat pairs, "
+    "once per render to size its lists); the CUDA runtime count includes them, and one sync per "
+    "timed block of iterations from the profiler itself."
+)
 _SYNC_OPS = ("_local_scalar_dense", "nonzero", "masked_select", "unique", "equal")
 
 
-def _is_sync(func, args, kwargs, line: str = "") -> bool:
+def _is_sync(func, args, kwargs, line: str = "", on_gpu: bool = False) -> bool:
+    """Whether the op makes the host wait for the device. on_gpu: the run is on a GPU, so a
+    value-reading op on a CPU tensor (e.g. int() of a CPU generator's draw) waits for nothing; on
+    a CPU run every such op counts (it would read a GPU tensor in a GPU run, or not: the tool
+    cannot tell)."""
     import torch
 
     name = func.overloadpacket.__name__
     if name in _SYNC_OPS or name.startswith("unique"):
-        return True
+        first = args[0] if args else None
+        return not (on_gpu and isinstance(first, torch.Tensor) and first.device.type == "cpu")
     if name == "lift_fresh":
         return "tensor(" in line
     if name == "index" and len(args) > 1:
@@ -62,7 +74,7 @@ def _is_sync(func, args, kwargs, line: str = "") -> bool:
     return False
 
 
-def _op_sites(step, top: int) -> tuple[int, list[dict], int, list[dict]]:
+def _op_sites(step, top: int, on_gpu: bool = False) -> tuple[int, list[dict], int, list[dict]]:
     """Aten ops one call of step() dispatches (forward and autograd backward; on a GPU about one
     kernel launch each), counted per innermost irgspp source line; and the host syncs among them
     (_is_sync), per source line."""
@@ -86,7 +98,7 @@ def _op_sites(step, top: int) -> tuple[int, list[dict], int, list[dict]]:
                     site, line = f"{os.path.relpath(fr.filename, ROOT)}:{fr.lineno} {fr.name}", fr.line or ""
                     break
             self.sites[site] += 1
-            if _is_sync(func, args, kwargs, line):
+            if _is_sync(func, args, kwargs, line, on_gpu):
                 self.syncs[f"{site} ({func.overloadpacket.__name__})"] += 1
             return func(*args, **(kwargs or {}))
 
@@ -149,7 +161,7 @@ def _profile_stage(name: str, step, dev, warmup: int, iters: int, top: int) -> d
         }
         for e in rows[:top]
     ]
-    n_ops, sites, n_sync, sync_sites = _op_sites(step, top)
+    n_ops, sites, n_sync, sync_sites = _op_sites(step, top, on_gpu)
     res = {
         "stage": name,
         "dispatched_ops_per_iter": n_ops,
@@ -174,10 +186,11 @@ def _profile_stage(name: str, step, dev, warmup: int, iters: int, top: int) -> d
     print(f"  {n_ops} dispatched aten ops per iteration; by source line:")
     for r in sites:
         print(f"  {r['ops']:6d}  {r['site']}")
-    rt = f"; the CUDA runtime saw {runtime_syncs / iters:.0f}" if runtime_syncs is not None else ""
+    rt = f"; the CUDA runtime saw {runtime_syncs / iters:.1f}" if runtime_syncs is not None else ""
     print(f"  {n_sync} host syncs per iteration (ops that wait for a GPU{rt}):")
     for r in sync_sites:
         print(f"  {r['syncs']:6d}  {r['site']}")
+    print(f"  {_NATIVE_SYNC_NOTE}")
     return res
 
 
@@ -330,6 +343,7 @@ def main() -> int:
             f.write("| syncs | source (op) |\n|---|---|\n")
             for row in r["sync_sites"]:
                 f.write(f"| {row['syncs']} | `{row['site']}` |\n")
+            f.write(f"\n{_NATIVE_SYNC_NOTE}\n")
     print(f"\nwrote {a.out}/profile_train.{{json,md}}")
     return 0
 
