@@ -195,6 +195,13 @@ def main() -> None:
             })  # fmt: skip
             print(rows[-1], flush=True)
 
+    def shade_row(spp: int, tag: str, t_s: float) -> dict:
+        """A shading-only row (no denoiser) of spp samples taking t_s ms; tag names the variant."""
+        return {"spp": spp, "counts": "/".join(map(str, SPP_CONFIGS[spp])) + tag, "denoise": False,
+                "res": res, "raster_ms": t_raster, "shade_ms": t_s, "denoise_ms": 0.0, "finish_ms": 0.0,
+                "total_ms": t_raster + t_s, "fps": 1e3 / (t_raster + t_s),
+                "Mrays_per_s": fg * spp / (t_s * 1e3)}  # fmt: skip
+
     # The relighting kernel compiled for at least 8 resident blocks per SM (128 registers, no
     # spills) instead of ptxas's own choice (80 registers and spills for the binary tree):
     # IRGSPP_RELIGHT_MINBLOCKS=8, default tree, same image.
@@ -204,11 +211,7 @@ def main() -> None:
             for spp in (16, 32):
                 c = SPP_CONFIGS[spp]
                 fn = lambda c=c: shade_gbuffer(gb, mesh, env, c, seed=0)  # noqa: E731
-                t_s = time_fn(fn, device, 1, rep)["median_ms"]
-                rows.append({"spp": spp, "counts": "/".join(map(str, c)) + " minblocks8", "denoise": False,
-                             "res": res, "raster_ms": t_raster, "shade_ms": t_s, "denoise_ms": 0.0,
-                             "finish_ms": 0.0, "total_ms": t_raster + t_s, "fps": 1e3 / (t_raster + t_s),
-                             "Mrays_per_s": fg * spp / (t_s * 1e3)})  # fmt: skip
+                rows.append(shade_row(spp, " minblocks8", time_fn(fn, device, 1, rep)["median_ms"]))
                 print(rows[-1], flush=True)
         finally:
             del os.environ["IRGSPP_RELIGHT_MINBLOCKS"]
@@ -226,11 +229,9 @@ def main() -> None:
         for spp in (16, 32):
             c = SPP_CONFIGS[spp]
             fn = lambda c=c, ms=ms: shade_gbuffer(gb, ms, env, c, seed=0)  # noqa: E731
-            t_s = time_fn(fn, device, 1, rep)["median_ms"]
-            rows.append({"spp": spp, "counts": "/".join(map(str, c)) + tag, "denoise": False, "res": res,
-                         "raster_ms": t_raster, "shade_ms": t_s, "denoise_ms": 0.0, "finish_ms": 0.0,
-                         "total_ms": t_raster + t_s, "fps": 1e3 / (t_raster + t_s),
-                         "Mrays_per_s": fg * spp / (t_s * 1e3), "bvh_build_ms": t_tree_build})  # fmt: skip
+            rows.append(
+                dict(shade_row(spp, tag, time_fn(fn, device, 1, rep)["median_ms"]), bvh_build_ms=t_tree_build)
+            )
             print(rows[-1], flush=True)
         del ms
 

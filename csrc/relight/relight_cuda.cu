@@ -11,25 +11,29 @@ namespace {
 // so their BVH traversals and env texel fetches stay coherent.
 constexpr int kTile = 8;
 
-// Args are passed by value (a few hundred bytes of kernel parameters).
+// This thread's pixel of an 8x8 tile.
 template <class View>
-__global__ void __launch_bounds__(kTile* kTile) relight_kernel(const RelightArgs a, const RelightOut o) {
+__device__ __forceinline__ void relight_thread(const RelightArgs& a, const RelightOut& o) {
   const int64_t x = blockIdx.x * static_cast<int64_t>(kTile) + threadIdx.x;
   const int64_t y = blockIdx.y * static_cast<int64_t>(kTile) + threadIdx.y;
   if (x >= a.W || y >= a.H) return;
   relight_pixel<View>(a, o, y * a.W + x);
 }
 
+// Args are passed by value (a few hundred bytes of kernel parameters).
+template <class View>
+__global__ void __launch_bounds__(kTile* kTile) relight_kernel(const RelightArgs a, const RelightOut o) {
+  relight_thread<View>(a, o);
+}
+
 // The same kernel with room for more registers. Left to itself, ptxas gives the binary-tree kernel
 // 80 registers and spills (sm_90: 556 bytes of spill stores) for 12 resident blocks per SM; asked
 // for at least 8 blocks it takes 128 registers and spills 24 bytes. Which is faster is a GPU
-// measurement: IRGSPP_RELIGHT_MINBLOCKS=8 selects this one (bench_relight's "minblocks8" rows).
+// measurement: IRGSPP_RELIGHT_MINBLOCKS=8 selects this one (bench_relight's "minblocks8" rows);
+// any other value, or none, the default.
 template <class View>
 __global__ void __launch_bounds__(kTile* kTile, 8) relight_kernel_mb8(const RelightArgs a, const RelightOut o) {
-  const int64_t x = blockIdx.x * static_cast<int64_t>(kTile) + threadIdx.x;
-  const int64_t y = blockIdx.y * static_cast<int64_t>(kTile) + threadIdx.y;
-  if (x >= a.W || y >= a.H) return;
-  relight_pixel<View>(a, o, y * a.W + x);
+  relight_thread<View>(a, o);
 }
 
 template <class View>

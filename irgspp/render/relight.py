@@ -40,6 +40,7 @@ reuse it across frames); ``exposure`` scales all radiance outputs linearly.
 
 from __future__ import annotations
 
+import functools
 import inspect
 import math
 from collections.abc import Sequence
@@ -737,16 +738,30 @@ def _background(background, h: int, w: int, dev) -> Tensor:
     return bg
 
 
-def _finish_fused(gbuffer, shaded, e: float, opts: dict, background) -> RelightResult:
-    """finish() for denoise_mode="split" with the two native glue ops (same arithmetic)."""
-    from ..denoise import _filter_kwargs, denoise_guides, denoise_layers, filter_radiance
-
+def _check_split_inputs(shaded: dict) -> None:
+    """denoise_mode="split" reads these of shade_gbuffer's outputs (besides direct / indirect)."""
     missing = [k for k in _FACTORS + ("direct_diffuse", "diffuse") if k not in shaded]
     if missing:
         raise ValueError(
             f"denoise_mode='split' needs shaded[{missing}] (shade_gbuffer's outputs); "
             "use denoise_mode='demodulate' or 'plain' for other inputs"
         )
+
+
+@functools.cache
+def _filter_defaults() -> dict:
+    """denoise_layers' own defaults of the filter settings finish passes on (read once)."""
+    from ..denoise import denoise_layers
+
+    params = inspect.signature(denoise_layers).parameters
+    return {k: params[k].default for k in sorted(_DENOISE_KEYS)}
+
+
+def _finish_fused(gbuffer, shaded, e: float, opts: dict, background) -> RelightResult:
+    """finish() for denoise_mode="split" with the two native glue ops (same arithmetic)."""
+    from ..denoise import _filter_kwargs, denoise_guides, filter_radiance
+
+    _check_split_inputs(shaded)
     h, w = gbuffer.shape
     dev = gbuffer.device
     bg = _background(background, h, w, dev)
@@ -762,9 +777,7 @@ def _finish_fused(gbuffer, shaded, e: float, opts: dict, background) -> RelightR
     guide, slope = denoise_guides(c(gbuffer.depth)[None], c(gbuffer.normal)[None], mask[None])
     packed = native_op("relight_finish_pack", dev)(*ins, e)
     # The filter settings denoise_layers would use: opts over its own defaults.
-    params = inspect.signature(denoise_layers).parameters
-    full = {k: opts.get(k, params[k].default) for k in sorted(_DENOISE_KEYS)}
-    kw = _filter_kwargs(backend="native", **full)
+    kw = _filter_kwargs(backend="native", **{**_filter_defaults(), **opts})
     y = filter_radiance(packed[None], guide, slope, **kw)[0]
     radiance, image = native_op("relight_finish_unpack", dev)(
         y.contiguous(), *ins, e, guide[0].contiguous(), mask, c(gbuffer.alpha), bg.contiguous()
@@ -796,12 +809,7 @@ def _denoise_layers(gbuffer, shaded, denoise_mode, e, direct, indirect, total):
     diff = shaded["diffuse"] * e
     if denoise_mode == "demodulate":
         return [(diff, gbuffer.albedo.float()), (total - diff, None)]
-    missing = [k for k in _FACTORS + ("direct_diffuse",) if k not in shaded]
-    if missing:
-        raise ValueError(
-            f"denoise_mode='split' needs shaded[{missing}] (shade_gbuffer's outputs); "
-            "use denoise_mode='demodulate' or 'plain' for other inputs"
-        )
+    _check_split_inputs(shaded)
     dd = shaded["direct_diffuse"] * e
     sa = shaded["specular_albedo"]
     diffuse_factor = (1.0 - gbuffer.metallic.float())[..., None] * gbuffer.albedo.float()
