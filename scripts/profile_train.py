@@ -44,9 +44,11 @@ def _sync(dev) -> None:
 # Syncs inside native ops are invisible to the dispatch-level count; the CUDA runtime count
 # (cudaStreamSynchronize etc.) includes them and the profiler's own one per timed block.
 _NATIVE_SYNC_NOTE = (
-    "Not counted above: syncs inside native ops (raster_bin reads M, the number of tile-splat pairs, "
-    "once per render to size its lists); the CUDA runtime count includes them, and one sync per "
-    "timed block of iterations from the profiler itself."
+    "Not counted above: syncs inside native ops (the exact raster_bin reads M, the number of "
+    "tile-splat pairs, to size its lists: once per render with sync_free_binning=false, once per "
+    "change of the splat count otherwise; BinCapacity waits for an M only when more than "
+    "max_pending renders are unread); the CUDA runtime count includes them, and one sync per timed "
+    "block of iterations from the profiler itself."
 )
 _SYNC_OPS = ("_local_scalar_dense", "nonzero", "masked_select", "unique", "equal")
 

@@ -7,6 +7,10 @@
 // unsigned bits, after the positive ones, on both backends.
 // Both backends run in two phases because M (the number of (tile, splat) pairs) sizes the
 // buffers: count (M is read on the host), then fill.
+// The capacity variant (raster_bin_capacity) sizes the lists by a caller-given capacity instead, so
+// the host never reads M: the lists hold the first min(M, cap) pairs in slot order (splats in
+// index order, each splat's tiles row-major), then sorted as above; ids [cap] is -1 past them and
+// M comes back as a device tensor. With M <= cap the lists equal the exact ones.
 #pragma once
 
 #include <cstddef>
@@ -23,6 +27,10 @@ int64_t raster_bin_count_cpu(const BinDims& d, const int* rect, int64_t* tile_of
 // Lists from the counts above: tile_start [C*TY*TX+1], ids [M].
 void raster_bin_fill_cpu(const BinDims& d, const int* rect, const float* depth, const int64_t* tile_offsets,
                          int* tile_start, int* ids);
+// Capacity variant when M > cap: the first cap pairs in slot order, stably sorted by (tile, depth
+// bits): tile_start [C*TY*TX+1] (last entry cap), ids [cap]. Serial (an overflow path).
+void raster_bin_fill_truncated_cpu(const BinDims& d, const int* rect, const float* depth, int64_t cap,
+                                   int* tile_start, int* ids);
 
 #ifdef IRGSPP_WITH_CUDA
 // Launchers return nullptr on success, else the CUDA error string. `stream` is a cudaStream_t
@@ -33,13 +41,16 @@ void raster_bin_fill_cpu(const BinDims& d, const int* rect, const float* depth, 
 size_t raster_bin_scan_bytes_cuda(int64_t n);
 const char* raster_bin_count_cuda(const BinDims& d, const int* rect, int64_t* offsets, void* temp, size_t temp_bytes,
                                   void* stream);
-// Phase 2: emit (key, flat index) pairs into keys0 / vals0 [M], radix-sort them on 32 + tile bits
-// (CUB, stable) ping-ponging with keys1 / vals1, and write tile_start from the sorted keys.
-// *which = 0 or 1 says whether the sorted ids ended in vals0 or vals1. Needs 0 < M < 2^31.
+// Phase 2: emit (key, flat index) pairs into keys0 / vals0 [slots], radix-sort them on 32 + tile
+// bits (CUB, stable) ping-ponging with keys1 / vals1, and write tile_start from the sorted keys.
+// *which = 0 or 1 says whether the sorted ids ended in vals0 or vals1. Exact lists: slots = M,
+// pad = false. Capacity lists: slots = the capacity, pad = true (M stays on the device: slots past
+// it get a key after every tile's and id -1; the first `slots` pairs are kept when M > slots).
+// Scratch: raster_bin_sort_bytes_cuda(d, slots). Needs 0 < slots < 2^31.
 size_t raster_bin_sort_bytes_cuda(const BinDims& d, int64_t m);
 const char* raster_bin_sort_cuda(const BinDims& d, const int* rect, const float* depth, const int64_t* offsets,
-                                 int64_t m, uint64_t* keys0, uint64_t* keys1, int* vals0, int* vals1, void* temp,
-                                 size_t temp_bytes, int* tile_start, int* which, void* stream);
+                                 int64_t slots, bool pad, uint64_t* keys0, uint64_t* keys1, int* vals0, int* vals1,
+                                 void* temp, size_t temp_bytes, int* tile_start, int* which, void* stream);
 #endif
 
 }  // namespace irgspp

@@ -4,6 +4,7 @@
 // per-tile sorts run in parallel over tiles. Small inputs stay serial: a parallel region costs more
 // than they do (much more on an oversubscribed machine, where OpenMP barriers spin).
 #include <algorithm>
+#include <utility>
 #include <vector>
 
 #include "raster_bin.h"
@@ -62,6 +63,30 @@ void raster_bin_fill_cpu(const BinDims& d, const int* rect, const float* depth, 
     std::sort(keys.begin() + tile_offsets[t], keys.begin() + tile_offsets[t + 1]);
     for (int64_t j = tile_offsets[t]; j < tile_offsets[t + 1]; ++j) ids[j] = static_cast<int>(keys[j] & 0xffffffffu);
   }
+}
+
+void raster_bin_fill_truncated_cpu(const BinDims& d, const int* rect, const float* depth, int64_t cap,
+                                   int* tile_start, int* ids) {
+  const int64_t per_cam = int64_t(d.tiles_x) * d.tiles_y, n_tiles = d.C * per_cam;
+  // (global tile << 32 | depth bits, flat index) in slot order, the first cap of them.
+  std::vector<std::pair<uint64_t, int>> pairs;
+  pairs.reserve(static_cast<size_t>(cap));
+  for (int64_t ci = 0; ci < d.C * d.N && int64_t(pairs.size()) < cap; ++ci) {
+    const TileRange r = splat_tile_range(rect + 4 * ci, d.width, d.height);
+    const int64_t base = (ci / d.N) * per_cam;
+    for (int ty = r.y0; ty < r.y1 && int64_t(pairs.size()) < cap; ++ty)
+      for (int tx = r.x0; tx < r.x1 && int64_t(pairs.size()) < cap; ++tx)
+        pairs.emplace_back(bin_key(base + int64_t(ty) * d.tiles_x + tx, depth[ci]), static_cast<int>(ci));
+  }
+  std::stable_sort(pairs.begin(), pairs.end(),
+                   [](const std::pair<uint64_t, int>& a, const std::pair<uint64_t, int>& b) { return a.first < b.first; });
+  int64_t j = 0;
+  for (int64_t t = 0; t <= n_tiles; ++t) {
+    while (j < int64_t(pairs.size()) && static_cast<int64_t>(pairs[j].first >> 32) < t) ++j;
+    tile_start[t] = static_cast<int>(j);
+  }
+  for (size_t k = 0; k < pairs.size(); ++k) ids[k] = pairs[k].second;
+  for (int64_t k = static_cast<int64_t>(pairs.size()); k < cap; ++k) ids[k] = -1;
 }
 
 }  // namespace irgspp

@@ -65,8 +65,9 @@ from ..camera import Camera, cached_per_camera
 from ..constants import SPLAT_FAR_PLANE, SPLAT_NEAR_PLANE
 from . import reference
 from ._op import TILE_SIZE, native_raster
+from .binning import BinCapacity
 
-__all__ = ["RasterOutput", "rasterize", "depth_to_normal", "normal_consistency", "TILE_SIZE"]
+__all__ = ["BinCapacity", "RasterOutput", "rasterize", "depth_to_normal", "normal_consistency", "TILE_SIZE"]
 
 
 @dataclass
@@ -83,6 +84,9 @@ class RasterOutput:
     depth_sum: Tensor
     means2d: Tensor
     visible: Tensor
+    # rasterize(binning=...): 0-d bool on the device, False when the tile lists overflowed their
+    # capacity (the image misses splats; see irgspp.raster.binning); None for exact lists.
+    bin_complete: Tensor | None = None
 
 
 def _check(t, name: str, shape: tuple, n: int | None, dtypes) -> Tensor:
@@ -114,6 +118,7 @@ def rasterize(
     near_plane: float = SPLAT_NEAR_PLANE,
     far_plane: float = SPLAT_FAR_PLANE,
     backend: str = "native",
+    binning: BinCapacity | None = None,
 ) -> RasterOutput:
     """Rasterize 2D Gaussian splats into image-space maps for each camera.
 
@@ -125,11 +130,18 @@ def rasterize(
     near_plane / far_plane: culling planes (centre depth) and the depth-distortion mapping.
     backend: "native" (C++/CUDA op for the inputs' device; raises if not built) or "reference"
     (dense pure torch, small scenes only, float64 capable). Tensors must be float32 for "native"
-    (float32 or float64 for "reference") and on one device.
+    (float32 or float64 for "reference") and on one device. binning: an
+    ``irgspp.raster.binning.BinCapacity`` kept across renders ("native" only): tile lists sized
+    without a host sync; check ``RasterOutput.bin_complete``.
     Returns a RasterOutput (every map [C,H,W,·] float; see the module docstring).
     """
     if backend not in ("native", "reference"):
         raise ValueError(f"backend: expected 'native' or 'reference', got {backend!r}")
+    if binning is not None:
+        if not isinstance(binning, BinCapacity):
+            raise TypeError(f"binning: expected a BinCapacity or None, got {type(binning).__name__}")
+        if backend != "native":
+            raise ValueError("binning: applies to the native backend only")
     dts = (torch.float32,) if backend == "native" else (torch.float32, torch.float64)
     _check(means, "means", (None, 3), None, dts)
     n = means.shape[0]
@@ -180,6 +192,7 @@ def rasterize(
             height,
             float(near_plane),
             float(far_plane),
+            binning,
         )
     else:
         pre = reference.preprocess(
@@ -317,6 +330,7 @@ def _finish(acc: Tensor, aux: Tensor, meta: dict, has_features: bool) -> RasterO
         depth_sum=depth_sum,
         means2d=meta["means2d"],
         visible=meta["visible"],
+        bin_complete=meta.get("complete"),
     )
 
 

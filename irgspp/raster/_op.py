@@ -20,6 +20,11 @@ def bin_tiles(rect: Tensor, depth: Tensor, width: int, height: int) -> tuple[Ten
     indices c·N + i, sorted by (camera, tile, depth), equal depths in index order: the same
     integers as ``reference.bin_tiles``. One host sync (M sizes the lists).
     """
+    _check_bin_inputs(rect, depth, width, height)
+    return native_op("raster_bin", depth.device)(rect, depth, width, height)
+
+
+def _check_bin_inputs(rect, depth, width, height) -> None:
     if not isinstance(rect, Tensor) or not isinstance(depth, Tensor):
         raise TypeError(f"rect, depth: expected tensors, got {type(rect).__name__}, {type(depth).__name__}")
     if depth.dim() != 2:
@@ -32,7 +37,6 @@ def bin_tiles(rect: Tensor, depth: Tensor, width: int, height: int) -> tuple[Ten
         raise ValueError(f"rect is on {rect.device}, depth on {depth.device}: expected one device")
     if not (isinstance(width, int) and isinstance(height, int) and width > 0 and height > 0):
         raise ValueError(f"width, height: expected positive ints, got {width!r}, {height!r}")
-    return native_op("raster_bin", depth.device)(rect, depth, width, height)
 
 
 class _Preprocess(torch.autograd.Function):
@@ -172,8 +176,12 @@ def native_raster(
     height,
     near,
     far,
+    binning=None,
 ):
-    """Native pipeline: preprocess -> bin -> render. Returns (acc [C,H,W,D], aux [C,H,W,5], pre dict)."""
+    """Native pipeline: preprocess -> bin -> render. Returns (acc [C,H,W,D], aux [C,H,W,5], pre dict).
+
+    binning: None (exact lists, one host sync) or a ``binning.BinCapacity`` (no sync on most
+    renders; the dict's "complete" is then its 0-d bool tensor, or None for an exact binning)."""
     H, c2, depth, rect, rgb, normal, means2d, visible = _Preprocess.apply(
         means, quats, scales, opacities, sh, viewmats, Ks, campos, degree, width, height, near, far
     )
@@ -188,8 +196,12 @@ def native_raster(
     if channels_extra is not None:
         parts.append(channels_extra.unsqueeze(0).expand(H.shape[0], -1, -1))
     channels = torch.cat(parts, dim=-1)
-    tile_start, ids = bin_tiles(rect, depth, width, height)
+    if binning is None:
+        tile_start, ids = bin_tiles(rect, depth, width, height)
+        complete = None
+    else:
+        tile_start, ids, complete = binning.bin(rect, depth, width, height)
     acc, aux = _Render.apply(
         H, c2, opacities, channels, rect, tile_start, ids, means2d, width, height, near, far
     )
-    return acc, aux, {"means2d": means2d, "visible": visible, "depth": depth}
+    return acc, aux, {"means2d": means2d, "visible": visible, "depth": depth, "complete": complete}

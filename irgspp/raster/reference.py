@@ -252,6 +252,20 @@ def bin_tiles(rect: Tensor, depth: Tensor, width: int, height: int) -> tuple[Ten
     is ids[tile_start[t]:tile_start[t+1]]) and ids [M] int32 flat splat indices c·N + i, sorted by
     (camera, tile, depth), equal depths in index order.
     """
+    tile_start, ids, _ = _bin(rect, depth, width, height, None)
+    return tile_start, ids
+
+
+def bin_tiles_capacity(
+    rect: Tensor, depth: Tensor, width: int, height: int, capacity: int
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Oracle of ``raster_bin_capacity``: the lists of the first ``capacity`` (tile, splat) pairs in
+    slot order (splats in index order, each splat's tiles row-major), sorted as in ``bin_tiles``;
+    ids padded with -1 to ``capacity``; and M [1] int64 (every pair, kept or not)."""
+    return _bin(rect, depth, width, height, capacity)
+
+
+def _bin(rect: Tensor, depth: Tensor, width: int, height: int, capacity: int | None):
     C, N = depth.shape
     dev = depth.device
     tx_n = (width + TILE_SIZE - 1) // TILE_SIZE
@@ -264,12 +278,18 @@ def bin_tiles(rect: Tensor, depth: Tensor, width: int, height: int) -> tuple[Ten
     th = torch.where(r[:, 3] > r[:, 1], (r[:, 3] + TILE_SIZE - 1) // TILE_SIZE - ty0, 0)
     counts = tw * th
     total = int(counts.sum())  # one host sync (the list length), as every tile rasterizer needs
-    if total == 0:
-        return torch.zeros(n_tiles + 1, dtype=torch.int32, device=dev), torch.zeros(
-            0, dtype=torch.int32, device=dev
+    kept = total if capacity is None else min(total, capacity)
+    m = torch.tensor([total], dtype=torch.int64, device=dev)
+    pad = 0 if capacity is None else capacity - kept
+    if kept == 0:
+        return (
+            torch.zeros(n_tiles + 1, dtype=torch.int32, device=dev),
+            torch.full((pad,), -1, dtype=torch.int32, device=dev),
+            m,
         )
-    flat = torch.repeat_interleave(torch.arange(C * N, device=dev), counts, output_size=total)
-    local = torch.arange(total, device=dev) - (torch.cumsum(counts, 0) - counts)[flat]
+    # Pairs in slot order (splat index order, each splat's tiles row-major); the first `kept`.
+    flat = torch.repeat_interleave(torch.arange(C * N, device=dev), counts, output_size=total)[:kept]
+    local = torch.arange(kept, device=dev) - (torch.cumsum(counts, 0) - counts)[flat]
     w = tw[flat]
     tile = (flat // N) * (tx_n * ty_n) + (ty0[flat] + local // w) * tx_n + (tx0[flat] + local % w)
     del local, w
@@ -281,7 +301,9 @@ def bin_tiles(rect: Tensor, depth: Tensor, width: int, height: int) -> tuple[Ten
     del dbits
     ids = flat[order].to(torch.int32)
     tile_start = torch.searchsorted(keys >> 32, torch.arange(n_tiles + 1, device=dev)).to(torch.int32)
-    return tile_start, ids
+    if pad:
+        ids = torch.cat([ids, torch.full((pad,), -1, dtype=torch.int32, device=dev)])
+    return tile_start, ids, m
 
 
 def depth_to_normal(depth: Tensor, cams: list) -> Tensor:

@@ -389,18 +389,20 @@ def render_gbuffer(
     detach_geometry: bool = False,
     albedo_scale: Tensor | None = None,
     with_wo: bool = True,
+    binning=None,
 ) -> GBuffer:
     """Rasterize splats ``g`` for one camera with the materials as features.
 
     detach_geometry: stop gradients into means/quats/scales/opacities (stage 2). albedo_scale [3]
     optional multiplier (evaluation's scale alignment). with_wo: False skips the per-pixel view
-    directions (``wo`` None), for callers that shade a few pixels. Maps are normalised by alpha
-    (Eq. 3).
+    directions (``wo`` None), for callers that shade a few pixels. binning: a
+    ``raster.BinCapacity`` for training steps (``out.bin_complete`` says whether the lists were
+    complete); None: exact lists. Maps are normalised by alpha (Eq. 3).
     """
     args = g.raster_args()
     if detach_geometry:
         args = {k: (v if k == "sh_coeffs" else v.detach()) for k, v in args.items()}
-    out = rasterize(**args, cameras=cam, features=g.materials(), sh_degree=sh_degree)
+    out = rasterize(**args, cameras=cam, features=g.materials(), sh_degree=sh_degree, binning=binning)
     # One camera: squeeze the batch (and channel) dims. Views whose backward is a view too; an
     # index [0] records a SelectBackward that allocates and fills a zero gradient (two kernels).
     alpha4 = out.alpha.squeeze(0)

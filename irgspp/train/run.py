@@ -49,6 +49,15 @@ class _Log:
             f.write(json.dumps(rec) + "\n")
 
 
+def _bin_stats(tr) -> dict:
+    """Tile-list counters of a trainer's BinCapacity (no wait): renders binned exactly (one sync
+    each) and renders whose lists overflowed (no gradient); empty with exact binning."""
+    if getattr(tr, "binner", None) is None:
+        return {}
+    st = tr.binner.stats()
+    return {"bin_exact": st["exact"], "bin_overflows": st["overflows"]}
+
+
 def _host_record(rec: dict, stage: int, iteration: int) -> dict:
     """A step's record with its tensors read back in one transfer (the loop's only wait for the
     device between evaluations, done only where it logs or checkpoints). A non-finite loss stops
@@ -170,7 +179,7 @@ def train(
                 rec = _host_record(rec, 1, it)
             if it % cfg.log_every == 0 or it == c1.iterations:
                 bar.set_postfix(loss=f"{rec['loss']:.4f}", n=rec["splats"])
-                log.write({"stage": 1, "iteration": it, **rec})
+                log.write({"stage": 1, "iteration": it, **rec, **_bin_stats(tr)})
             if cfg.eval_every and (it % cfg.eval_every == 0 or it == c1.iterations):
                 p = held_out_psnr(lambda c: tr.render(c, pbr=False)["rgb"], data, cfg.eval_views)
                 q = held_out_psnr(lambda c: tr.render(c)["pbr"], data, cfg.eval_views)
@@ -206,6 +215,7 @@ def train(
                 "seconds": result["stage1_s"],
                 "splats": tr.g.num,
                 "peak_mb": result["stage1_peak_mb"],
+                **_bin_stats(tr),
             }
         )
 
@@ -244,7 +254,7 @@ def train(
                 rec = _host_record(rec, 2, it)
             if it % cfg.log_every == 0 or it == c2.iterations:
                 bar.set_postfix(loss=f"{rec['loss']:.4f}")
-                log.write({"stage": 2, "iteration": it, **rec})
+                log.write({"stage": 2, "iteration": it, **rec, **_bin_stats(tr2)})
             if cfg.eval_every and (it % cfg.eval_every == 0 or it == c2.iterations):
                 p = held_out_psnr(
                     lambda c: render_gbuffer(tr2.g, c, data.background).rgb, data, cfg.eval_views
@@ -273,7 +283,13 @@ def train(
         result["stage2_s"] = time.time() - t0
         result["stage2_peak_mb"] = _peak_mb(device)
         log.write(
-            {"stage": 2, "done": True, "seconds": result["stage2_s"], "peak_mb": result["stage2_peak_mb"]}
+            {
+                "stage": 2,
+                "done": True,
+                "seconds": result["stage2_s"],
+                "peak_mb": result["stage2_peak_mb"],
+                **_bin_stats(tr2),
+            }
         )
     return result
 

@@ -38,7 +38,7 @@ from torch import Tensor
 
 from ..gaussians import Gaussians2D
 from ..numerics import linear_to_srgb
-from ..raster import depth_to_normal, normal_consistency
+from ..raster import BinCapacity, depth_to_normal, normal_consistency
 from ..shading.splitsum import PrefilteredEnv, shade_splitsum
 from .common import (
     METALLIC_OFF_LOGIT,
@@ -121,6 +121,7 @@ class Stage1Trainer:
         self.iteration = 0
         gen = torch.Generator().manual_seed(seed)
         self.gen = gen
+        self.binner = BinCapacity() if cfg.sync_free_binning else None
         if checkpoint is not None:
             self.load_state_dict(checkpoint)
             return
@@ -236,9 +237,10 @@ class Stage1Trainer:
         it = self.iteration if it is None else it
         return min(self.cfg.sh_degree, it // self.cfg.sh_increase_every)
 
-    def render(self, cam, sh_degree: int | None = None, pbr: bool = True) -> dict[str, Tensor]:
-        """SH radiance and split-sum PBR images ([H,W,3] linear, on the background) of one view."""
-        gb = render_gbuffer(self.g, cam, self.data.background, sh_degree=sh_degree)
+    def render(self, cam, sh_degree: int | None = None, pbr: bool = True, binning=None) -> dict[str, Tensor]:
+        """SH radiance and split-sum PBR images ([H,W,3] linear, on the background) of one view.
+        binning: the training step's BinCapacity (None, e.g. for evaluation: exact tile lists)."""
+        gb = render_gbuffer(self.g, cam, self.data.background, sh_degree=sh_degree, binning=binning)
         res = {"gb": gb, "rgb": gb.rgb}
         if pbr:
             pre = PrefilteredEnv(self.env.envmap(), levels=self.cfg.env_levels)
@@ -260,7 +262,7 @@ class Stage1Trainer:
         gt = self.data.train_rgb[i]
         mask = self.data.train_mask[i]
         use_pbr = it >= cfg.pbr_from
-        r = self.render(cam, self.active_sh_degree(), pbr=use_pbr)
+        r = self.render(cam, self.active_sh_degree(), pbr=use_pbr, binning=self.binner)
         gb = r["gb"]
         gt_s = linear_to_srgb(gt)
         terms: dict[str, Tensor] = {}
@@ -284,8 +286,10 @@ class Stage1Trainer:
             terms["dist"] = cfg.lambda_dist * gb.out.distortion.mean()
         vals = torch.stack(list(terms.values()))
         loss = vals.sum()
+        # Overflowed tile lists (the render misses splats): no gradient from this view.
+        obj = loss if gb.out.bin_complete is None else loss * gb.out.bin_complete
         self.opt.zero_grad(set_to_none=True)
-        loss.backward()
+        obj.backward()
         self._accumulate(gb.out, cam.width)
         self._update_lr()
         self.opt.step()

@@ -35,6 +35,7 @@ from torch import Tensor
 from ..envmap import EnvMap
 from ..gaussians import Gaussians2D
 from ..numerics import linear_to_srgb
+from ..raster import BinCapacity
 from ..shading.mis import mis_estimate
 from ..tracing.gaussian import GaussianTracer
 from .common import METALLIC_OFF_LOGIT, LearnedEnv, TrainData, render_gbuffer
@@ -112,6 +113,7 @@ class Stage2Trainer:
         self.iteration = 0
         self.seed = seed
         self.gen = torch.Generator().manual_seed(seed + 1)  # camera choice (on the host)
+        self.binner = BinCapacity() if cfg.sync_free_binning else None
         # Pixel subsets: drawn on the device, so choosing them does not wait for it.
         self.pix_gen = torch.Generator(device=data.device).manual_seed(seed + 2)
         self.extent = float(extent)
@@ -171,7 +173,9 @@ class Stage2Trainer:
         cam = self.data.train_cams[i]
         gt = self.data.train_rgb[i]
         mask = self.data.train_mask[i]
-        gb = render_gbuffer(self.g, cam, self.data.background, detach_geometry=True, with_wo=False)
+        gb = render_gbuffer(
+            self.g, cam, self.data.background, detach_geometry=True, with_wo=False, binning=self.binner
+        )
         env = self.env.envmap()
         guide = linear_to_srgb(gt)  # the sRGB photo: L_c, the smoothness guide, the PBR target
         terms: dict[str, Tensor] = {}
@@ -203,8 +207,10 @@ class Stage2Trainer:
                     terms[name] = lam * smooth[k]
         vals = torch.stack(list(terms.values()))
         loss = vals.sum()
+        # Overflowed tile lists (the render misses splats): no gradient from this view.
+        obj = loss if gb.out.bin_complete is None else loss * gb.out.bin_complete
         self.opt.zero_grad(set_to_none=True)
-        loss.backward()
+        obj.backward()
         self.opt.step()
         self.iteration += 1
         out = dict(zip(terms, vals.detach().unbind(), strict=True))
