@@ -117,6 +117,16 @@ def _op_sites(step, top: int, on_gpu: bool = False) -> tuple[int, list[dict], in
     )
 
 
+def _bin_report(tr) -> dict | None:
+    """The trainer's BinCapacity counters over warm-up and timed iterations (None: exact binning)."""
+    if getattr(tr, "binner", None) is None:
+        return None
+    tr.binner.flush()
+    st = tr.binner.stats()
+    print(f"  tile binning: {st}")
+    return st
+
+
 def _profile_stage(name: str, step, dev, warmup: int, iters: int, top: int) -> dict:
     import torch
     from torch.profiler import ProfilerActivity, profile
@@ -310,6 +320,7 @@ def main() -> int:
         results["card"] = torch.cuda.get_device_name(dev)
     if "1" in a.stages:
         results["stage1"] = _profile_stage("stage 1", tr1.step, dev, a.warmup, a.iters, a.top)
+        results["stage1"]["binning"] = _bin_report(tr1)
     if "2" in a.stages:
         # Stage 2 from the stage-1 state, built as train.py builds it from a checkpoint.
         st = {k: v.detach().clone() for k, v in tr1.state_dict()["state"].items() if torch.is_tensor(v)}
@@ -317,6 +328,7 @@ def main() -> int:
         env1 = LearnedEnv(st["env.raw"].to(dev))
         tr2 = Stage2Trainer(cfg.stage2, data, g, env1, tr1.extent, seed=cfg.seed)
         results["stage2"] = _profile_stage("stage 2", tr2.step, dev, a.warmup, a.iters, a.top)
+        results["stage2"]["binning"] = _bin_report(tr2)
     results["resolved_config"] = {"stage1": to_dict(cfg.stage1), "stage2": to_dict(cfg.stage2)}
 
     with open(os.path.join(a.out, "profile_train.json"), "w") as f:
