@@ -11,8 +11,8 @@
 # (benchmarks/gsplat_semantics.py --cuda: the rasterizer's outputs against gsplat), mesh (bench_mesh at
 # 1M triangles: width 2 / 4 / 8q rows), gstrace (bench_gstrace: local vs registers k-buffer rows),
 # relight (bench_relight: default SAH tree + lbvh / bvh4 / bvh8q rows), profile (profile_train, 150k
-# splats on the demo scene's GT surface, fused ops only), profile_exactbin (the same with the exact
-# tile binning: one host sync per iteration), profile_noskip (its stage 2 tracing every
+# splats on the demo scene's GT surface, fused ops only), profile_capbin (the same with the sync-free
+# capacity tile binning), profile_noskip (its stage 2 tracing every
 # direction), profile800 (the goal's image size: an 8-view 800x800 copy of the demo scene rendered by
 # make_scene_fast.py, then profile_train with 300k splats on its GT surface).
 set -uo pipefail
@@ -20,7 +20,7 @@ cd "$(dirname "$0")/.."
 OUTDIR=${OUT:-$PWD/out/ab}
 mkdir -p "$OUTDIR" "$OUTDIR/results"
 LOG="$OUTDIR/ab.log"
-STEPS=${STEPS:-build tests gsplat mesh gstrace relight profile profile_exactbin profile_noskip profile800}
+STEPS=${STEPS:-build tests gsplat mesh gstrace relight profile profile_capbin profile_noskip profile800}
 PY=${PY:-python3}
 export PYTHONUNBUFFERED=1 MAX_JOBS=${MAX_JOBS:-16} TORCH_CUDA_ARCH_LIST=${TORCH_CUDA_ARCH_LIST:-9.0}
 if ls .whl/*.whl >/dev/null 2>&1 && ! ls /tmp/site/OpenEXR* >/dev/null 2>&1; then
@@ -59,11 +59,11 @@ step gstrace 120 $PY benchmarks/bench_gstrace.py --out "$OUTDIR/results/bench_gs
 step relight 150 $PY benchmarks/bench_relight.py --out "$OUTDIR/results/bench_relight.json"
 step profile 150 $PY scripts/profile_train.py --device cuda --config configs/full_gpu.yaml --scene assets/scenes/demo \
   --splats-from-gt 150000 --stage1-iters 0 --iters 10 --out "$OUTDIR/results/profile_150k"
-# Both stages again with the exact tile binning (one host sync per iteration): the A/B of the
-# sync-free capacity binning that the profile step above uses.
-step profile_exactbin 150 $PY scripts/profile_train.py --device cuda --config configs/full_gpu.yaml --scene assets/scenes/demo \
-  --splats-from-gt 150000 --stage1-iters 0 --iters 10 --out "$OUTDIR/results/profile_150k_exactbin" \
-  stage1.sync_free_binning=false stage2.sync_free_binning=false
+# Both stages again with the sync-free capacity binning (opt-in; the profile step above uses the
+# exact binning, one host sync per iteration): its A/B. If it wins, make it the default.
+step profile_capbin 150 $PY scripts/profile_train.py --device cuda --config configs/full_gpu.yaml --scene assets/scenes/demo \
+  --splats-from-gt 150000 --stage1-iters 0 --iters 10 --out "$OUTDIR/results/profile_150k_capbin" \
+  stage1.sync_free_binning=true stage2.sync_free_binning=true
 # Stage 2 again with every MIS direction traced (the default skips those below the horizon).
 step profile_noskip 90 $PY scripts/profile_train.py --device cuda --config configs/full_gpu.yaml --scene assets/scenes/demo \
   --splats-from-gt 150000 --stage1-iters 0 --stages 2 --iters 10 --out "$OUTDIR/results/profile_150k_noskip" \

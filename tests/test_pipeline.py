@@ -45,6 +45,8 @@ FAST = [
     "eval_every=4",
     "eval_views=1",
     "checkpoint_every=2",
+    "stage1.sync_free_binning=true",
+    "stage2.sync_free_binning=true",
 ]
 
 needs_native = pytest.mark.skipif(not native_info()["built"], reason="irgspp._C not built")
@@ -66,7 +68,7 @@ def test_train_writes_outputs(run_dir):
     recs = [json.loads(line) for line in open(os.path.join(run_dir, "log.jsonl"))]
     assert any("psnr_test_rgb" in r and r["psnr_test_rgb"] is not None for r in recs)
     assert all(torch.isfinite(torch.tensor(r["loss"])) for r in recs if "loss" in r)
-    # Capacity binning (the default): both stages report their exact binnings and overflows.
+    # Capacity binning (switched on in FAST): both stages report their exact binnings and overflows.
     done = {r["stage"]: r for r in recs if r.get("done")}
     assert done[1]["bin_exact"] >= 1 and done[2]["bin_exact"] == 1, done
     assert done[1]["bin_overflows"] >= 0 and done[2]["bin_overflows"] == 0, done

@@ -193,6 +193,7 @@ def test_stage1_overflowed_step_adds_no_gradient():
         env_height=8,
         env_width=16,
         densify_from=10**6,
+        sync_free_binning=True,
     )
     tr = Stage1Trainer(cfg, data, seed=0)
     tr.step()  # exact binning; sets the capacity

@@ -99,9 +99,9 @@ class Stage1Config:
     splitsum_backend: Literal["native", "reference"] = "native"
     # Tile lists sized from earlier iterations' pair counts (irgspp.raster.binning.BinCapacity): no
     # host sync per iteration, one per densification step; an iteration whose lists overflow their
-    # capacity adds no gradient (counted as bin_overflows in the log). false: exact lists, one sync
-    # per iteration.
-    sync_free_binning: bool = True
+    # capacity adds no gradient (counted as bin_overflows in the log). false (default): exact
+    # lists, one sync per iteration. Opt-in until its CUDA path has run on a GPU (CPU-tested only).
+    sync_free_binning: bool = False
     # Adam learning rates (3DGS / Ref-Gaussian values; means scaled by the scene extent).
     lr_means: float = 1.6e-4
     lr_means_final: float = 1.6e-6
@@ -177,8 +177,8 @@ class Stage2Config:
     # "reference" = the torch ops of shading/mis.py and EnvMap.lookup (same RNG stream and
     # formulas, equal to float32 rounding; ~750 more dispatched ops per iteration).
     mis_backend: Literal["native", "reference"] = "native"
-    # Tile lists without a host sync per iteration, as stage1.sync_free_binning.
-    sync_free_binning: bool = True
+    # Tile lists without a host sync per iteration, as stage1.sync_free_binning (opt-in).
+    sync_free_binning: bool = False
     # Secondary rays start this far along the normal (x scene extent) to clear the splat layer the
     # shading point lies in (see GAUSSIAN_RAY_OFFSET).
     ray_offset: float = GAUSSIAN_RAY_OFFSET

@@ -19,10 +19,10 @@ the material gradient through f·cos. Loss (Eq. 8):
 Switches: ``use_metallic`` false freezes metallic at 0; ``light_sampling`` false drops the light
 strategy (n_light -> 0); ``indirect`` false uses visibility only.
 
-Launch overhead: an iteration does not wait for the device. The rasterizer's tile lists are sized
-by ``raster.BinCapacity`` from earlier iterations' pair counts (``sync_free_binning``; the exact
-binning, which reads the list length on the host, runs only on the first iteration, and a step
-whose lists overflowed adds no gradient). The pixel subset is drawn on the device (``sample_pixels``: a permutation from
+Launch overhead: an iteration waits for the device only inside the rasterizer (its tile-list
+length), and not at all with ``sync_free_binning`` (opt-in): the lists are then sized by
+``raster.BinCapacity`` from earlier iterations' pair counts (the exact binning runs only on the
+first iteration; a step whose lists overflowed adds no gradient). The pixel subset is drawn on the device (``sample_pixels``: a permutation from
 ``pix_gen`` restricted to the foreground, fixed size; the same distribution as the former
 ``randperm`` over the foreground on the host, but another random stream), the env sampler
 is built without its finiteness checks (run.py stops on a non-finite loss instead), and
