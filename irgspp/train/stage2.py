@@ -22,11 +22,11 @@ strategy (n_light -> 0); ``indirect`` false uses visibility only.
 Launch overhead: an iteration waits for the device only inside the rasterizer (its tile-list
 length), and not at all with ``sync_free_binning`` (opt-in): the lists are then sized by
 ``raster.BinCapacity`` from earlier iterations' pair counts (the exact binning runs only on the
-first iteration; a step whose lists overflowed adds no gradient). The pixel subset is drawn on the device (``sample_pixels``: a permutation from
-``pix_gen`` restricted to the foreground, fixed size; the same distribution as the former
-``randperm`` over the foreground on the host, but another random stream), the env sampler
-is built without its finiteness checks (run.py stops on a non-finite loss instead), and
-``step`` returns tensors. The MIS stream (rng.uniform_block) is unchanged.
+first iteration; a step whose lists overflowed adds no gradient). The pixel subset is drawn
+on the device (``sample_pixels``: a permutation from ``pix_gen`` restricted to the foreground,
+fixed size; the same distribution as the former ``randperm`` over the foreground on the host, but
+another random stream), the env sampler is built without its finiteness checks (run.py stops on
+a non-finite loss instead), and ``step`` returns tensors. The MIS stream (rng.uniform_block) is unchanged.
 """
 
 from __future__ import annotations
