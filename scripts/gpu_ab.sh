@@ -7,20 +7,22 @@
 # back from the machine: everything is in ab.log and results.tar.
 #   bash scripts/gpu_ab.sh                 all steps
 #   STEPS="tests mesh gstrace" bash scripts/gpu_ab.sh      (BUDGET=570 s by default for all steps)
-# Steps: build, tests (mesh tracer / relight / 2DGRT / env lookup / fused finish CUDA tests), gsplat
-# (benchmarks/gsplat_semantics.py --cuda: the rasterizer's outputs against gsplat), mesh (bench_mesh at
-# 1M triangles: width 2 / 4 / 8q rows), gstrace (bench_gstrace: local vs registers k-buffer rows),
-# relight (bench_relight: default SAH tree + lbvh / bvh4 / bvh8q rows), profile (profile_train, 150k
-# splats on the demo scene's GT surface, fused ops only), profile_capbin (the same with the sync-free
-# capacity tile binning), profile_noskip (its stage 2 tracing every
-# direction), profile800 (the goal's image size: an 8-view 800x800 copy of the demo scene rendered by
-# make_scene_fast.py, then profile_train with 300k splats on its GT surface).
+# Steps, in the order they run (the most needed first, so a short budget still gets them): build,
+# tests (mesh tracer / relight / 2DGRT / env lookup / fused finish / tile binning CUDA tests),
+# profile (profile_train, 150k splats on the demo scene's GT surface, exact tile binning),
+# profile_capbin (the same with the sync-free capacity binning), profile800 / profile800_capbin (the
+# goal's image size: an 8-view 800x800 copy of the demo scene rendered by make_scene_fast.py, then
+# profile_train with 300k splats on its GT surface, both binnings), relight (bench_relight: default
+# SAH tree + lbvh / bvh4 / bvh8q and minblocks8 rows), mesh (bench_mesh at 1M triangles: width
+# 2 / 4 / 8q rows), gstrace (bench_gstrace: local vs registers k-buffer rows), profile_noskip (stage
+# 2 tracing every direction); gsplat (benchmarks/gsplat_semantics.py --cuda, the rasterizer's
+# outputs against gsplat) only when STEPS names it.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUTDIR=${OUT:-$PWD/out/ab}
 mkdir -p "$OUTDIR" "$OUTDIR/results"
 LOG="$OUTDIR/ab.log"
-STEPS=${STEPS:-build tests gsplat mesh gstrace relight profile profile_capbin profile_noskip profile800}
+STEPS=${STEPS:-build tests profile profile_capbin profile800 profile800_capbin relight mesh gstrace profile_noskip}
 PY=${PY:-python3}
 export PYTHONUNBUFFERED=1 MAX_JOBS=${MAX_JOBS:-16} TORCH_CUDA_ARCH_LIST=${TORCH_CUDA_ARCH_LIST:-9.0}
 if ls .whl/*.whl >/dev/null 2>&1 && ! ls /tmp/site/OpenEXR* >/dev/null 2>&1; then
@@ -50,13 +52,6 @@ git log -1 --format='commit %h %s' 2>/dev/null | tee -a "$LOG"
 step build 240 env OUT="$OUTDIR/build" TESTS=none bash scripts/gpu_check.sh tests
 step tests 150 $PY -m pytest -q -m cuda -x tests/test_mesh_tracer.py tests/test_relight_cuda.py tests/test_gstrace.py \
   tests/test_envlookup_native.py tests/test_relight_finish.py tests/test_raster_bin.py tests/test_raster_bin_capacity.py
-# The rasterizer against the real gsplat (JIT-compiles it first, ~70-120 s): our render binned on
-# gsplat's own depth keys and the float64 cut / stop / grazing diagnostics of every pixel > 1e-4.
-step gsplat 330 $PY benchmarks/gsplat_semantics.py --cuda --sizes 1000000 100000 300000 \
-  --out "$OUTDIR/results/gsplat_check.json"
-step mesh 150 $PY benchmarks/bench_mesh.py --sizes 1000000 --out "$OUTDIR/results/bench_mesh_1m.json"
-step gstrace 120 $PY benchmarks/bench_gstrace.py --out "$OUTDIR/results/bench_gstrace.json"
-step relight 150 $PY benchmarks/bench_relight.py --out "$OUTDIR/results/bench_relight.json"
 step profile 150 $PY scripts/profile_train.py --device cuda --config configs/full_gpu.yaml --scene assets/scenes/demo \
   --splats-from-gt 150000 --stage1-iters 0 --iters 10 --out "$OUTDIR/results/profile_150k"
 # Both stages again with the sync-free capacity binning (opt-in; the profile step above uses the
@@ -64,12 +59,23 @@ step profile 150 $PY scripts/profile_train.py --device cuda --config configs/ful
 step profile_capbin 150 $PY scripts/profile_train.py --device cuda --config configs/full_gpu.yaml --scene assets/scenes/demo \
   --splats-from-gt 150000 --stage1-iters 0 --iters 10 --out "$OUTDIR/results/profile_150k_capbin" \
   stage1.sync_free_binning=true stage2.sync_free_binning=true
-# Stage 2 again with every MIS direction traced (the default skips those below the horizon).
-step profile_noskip 90 $PY scripts/profile_train.py --device cuda --config configs/full_gpu.yaml --scene assets/scenes/demo \
-  --splats-from-gt 150000 --stage1-iters 0 --stages 2 --iters 10 --out "$OUTDIR/results/profile_150k_noskip" \
-  stage2.skip_below_horizon=false
 step profile800 200 bash -c "$PY scripts/make_scene_fast.py --like assets/scenes/demo --out /tmp/s800 --width 800 \
   --height 800 --n-train 8 --n-test 1 --device cuda --supersample 1 --spp 16 --quiet --force && $PY scripts/profile_train.py \
   --device cuda --config configs/full_gpu.yaml --scene /tmp/s800 --splats-from-gt 300000 --iters 10 \
   --out $OUTDIR/results/profile_800_300k"
+step profile800_capbin 120 $PY scripts/profile_train.py --device cuda --config configs/full_gpu.yaml --scene /tmp/s800 \
+  --splats-from-gt 300000 --iters 10 --out "$OUTDIR/results/profile_800_300k_capbin" \
+  stage1.sync_free_binning=true stage2.sync_free_binning=true
+step relight 150 $PY benchmarks/bench_relight.py --out "$OUTDIR/results/bench_relight.json"
+step mesh 150 $PY benchmarks/bench_mesh.py --sizes 1000000 --out "$OUTDIR/results/bench_mesh_1m.json"
+step gstrace 120 $PY benchmarks/bench_gstrace.py --out "$OUTDIR/results/bench_gstrace.json"
+# Stage 2 again with every MIS direction traced (the default skips those below the horizon).
+step profile_noskip 90 $PY scripts/profile_train.py --device cuda --config configs/full_gpu.yaml --scene assets/scenes/demo \
+  --splats-from-gt 150000 --stage1-iters 0 --stages 2 --iters 10 --out "$OUTDIR/results/profile_150k_noskip" \
+  stage2.skip_below_horizon=false
+# The rasterizer against the real gsplat (JIT-compiles it first, ~70-120 s): our render binned on
+# gsplat's own depth keys and the float64 cut / stop / grazing diagnostics of every pixel > 1e-4.
+# Not in the default steps (#4 settled at 52d4eb6); STEPS="... gsplat" runs it.
+step gsplat 330 $PY benchmarks/gsplat_semantics.py --cuda --sizes 1000000 100000 300000 \
+  --out "$OUTDIR/results/gsplat_check.json"
 echo "done in $(( $(date +%s) - t_start )) s" | tee -a "$LOG"
