@@ -85,7 +85,7 @@ class BinCapacity:
 
     def stats(self) -> dict[str, int | None]:
         """Counters and the current capacity (reads pending M values that are ready; no wait)."""
-        self._drain(wait=False)
+        self._drain()
         return {
             "capacity": self.capacity,
             "exact": self.exact,
@@ -97,7 +97,7 @@ class BinCapacity:
 
     def flush(self) -> None:
         """Wait for every pending M and account for it (e.g. before logging ``overflows``)."""
-        self._drain(wait=True, keep=0)
+        self._drain(keep=0)
 
     def bin(
         self, rect: Tensor, depth: Tensor, width: int, height: int
@@ -105,7 +105,7 @@ class BinCapacity:
         """(tile_start, ids, complete): ``complete`` is None for an exact binning, else a 0-d bool
         tensor on the device, False when the lists were truncated."""
         key = (tuple(depth.shape), width, height, depth.device)
-        self._drain(wait=False)
+        self._drain()
         if self.capacity is None or key != self._key:
             tile_start, ids = bin_tiles(rect, depth, width, height)
             self._key = key
@@ -124,17 +124,18 @@ class BinCapacity:
             ev = torch.cuda.Event()
             ev.record()
             self._pending.append((ev, buf, cap))
-            self._drain(wait=True, keep=self.max_pending)
+            self._drain(keep=self.max_pending)
         return tile_start, ids, complete
 
-    def _drain(self, wait: bool, keep: int | None = None) -> None:
+    def _drain(self, keep: int | None = None) -> None:
+        """Account for every pending M whose copy has landed; with ``keep``, wait for the oldest
+        ones until at most ``keep`` stay pending."""
         while self._pending:
             ev, buf, cap = self._pending[0]
-            must = wait and keep is not None and len(self._pending) > keep
-            if not must and not ev.query():
-                break
-            if must:
+            if keep is not None and len(self._pending) > keep:
                 ev.synchronize()
+            elif not ev.query():
+                break
             self._pending.popleft()
             m = int(buf[0])
             self._free.append(buf)
