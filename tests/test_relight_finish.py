@@ -111,5 +111,10 @@ def test_fused_finish_cuda_matches_cpu_torch_path():
         img = other.image.cpu()
         assert torch.equal(torch.isnan(img), torch.isnan(ref.image))
         # float32 rounding of the GPU filter and torch's GPU mean (a few ulp, relative)
-        assert torch.allclose(img[fin], ref.image[fin], rtol=1e-5, atol=1e-6)
+        d = (img - ref.image).abs().nan_to_num(0.0)
+        worst = torch.nonzero(d == d.max())[0].tolist()
+        assert torch.allclose(img[fin], ref.image[fin], rtol=1e-5, atol=1e-6), (
+            f"max |diff| {d.max().item():.3g} at {worst}: {img[tuple(worst)].item()!r} vs "
+            f"{ref.image[tuple(worst)].item()!r}; {(d > 1e-5 * ref.image.abs() + 1e-6).sum().item()} values off"
+        )
     assert torch.allclose(got.image.cpu()[fin], tor.image.cpu()[fin], rtol=1e-5, atol=1e-6)
