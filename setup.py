@@ -68,9 +68,15 @@ def _extension():
     # use explicitly rounded operations.
     cxx = ["-O3", "-std=c++20", "-fopenmp", "-ffp-contract=off"]
     link = ["-fopenmp"]
+    # Raster tile edge (8, 16 or 32 pixels; default 8, raster_math.h says why): a build-time
+    # choice, for A/B measurements.
+    tile = os.environ.get("IRGSPP_RASTER_TILE", "8").strip()
+    if tile not in ("8", "16", "32"):
+        sys.exit(f"irgspp: IRGSPP_RASTER_TILE must be 8, 16 or 32, got {tile!r}")
+    tile_def = [("IRGSPP_RASTER_TILE", tile)]
     if with_cuda:
         archs = os.environ.setdefault("TORCH_CUDA_ARCH_LIST", "9.0")
-        defines = [("IRGSPP_WITH_CUDA", "1"), ("IRGSPP_CUDA_ARCHS", f'"{archs}"')]
+        defines = [("IRGSPP_WITH_CUDA", "1"), ("IRGSPP_CUDA_ARCHS", f'"{archs}"')] + tile_def
         nvcc = ["-O3", "-std=c++17", "--expt-relaxed-constexpr", "-lineinfo"]
         return CUDAExtension(
             "irgspp._C",
@@ -81,7 +87,12 @@ def _extension():
             extra_link_args=link,
         )
     return CppExtension(
-        "irgspp._C", cpp, include_dirs=include, extra_compile_args={"cxx": cxx}, extra_link_args=link
+        "irgspp._C",
+        cpp,
+        include_dirs=include,
+        define_macros=tile_def,
+        extra_compile_args={"cxx": cxx},
+        extra_link_args=link,
     )
 
 

@@ -3,6 +3,7 @@
 #include <torch/extension.h>
 
 #include "irgspp/constants.h"
+#include "irgspp/raster_math.h"
 
 #ifndef IRGSPP_CUDA_ARCHS
 #define IRGSPP_CUDA_ARCHS ""
@@ -45,6 +46,7 @@ py::dict build_info() {
   c["DENOISE_DEPTH_EPS_REL"] = irgspp::DENOISE_DEPTH_EPS_REL;
   c["DENOISE_ALBEDO_EPS"] = irgspp::DENOISE_ALBEDO_EPS;
   d["constants"] = c;
+  d["raster_tile"] = irgspp::RASTER_TILE;  // build-time choice (IRGSPP_RASTER_TILE), not a shared constant
   return d;
 }
 

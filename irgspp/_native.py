@@ -30,7 +30,8 @@ def native_info() -> dict:
 
     Returns a dict: ``built`` (bool), ``cuda`` (CUDA kernels compiled in), ``cuda_archs``,
     ``cuda_available`` (a GPU is visible now), ``ops`` (registered torch.ops.irgspp names),
-    ``error`` (why the extension could not be loaded, or None), ``constants`` (compiled values).
+    ``error`` (why the extension could not be loaded, or None), ``constants`` (compiled values),
+    ``raster_tile`` (the rasterizer's tile edge this build was compiled with).
     """
     mod = _load()
     info: dict = {
@@ -39,7 +40,7 @@ def native_info() -> dict:
         "cuda_available": torch.cuda.is_available(),
     }
     if mod is None:
-        info.update(cuda=False, cuda_archs="", ops=[], constants={})
+        info.update(cuda=False, cuda_archs="", ops=[], constants={}, raster_tile=None)
         return info
     info.update(mod.build_info())
     info["ops"] = sorted(

@@ -8,7 +8,8 @@
 #   bash scripts/gpu_ab.sh                 all steps
 #   STEPS="tests mesh gstrace" bash scripts/gpu_ab.sh      (BUDGET=570 s by default for all steps)
 # Steps, in the order they run (the most needed first, so a short budget still gets them): build,
-# tests (mesh tracer / relight / 2DGRT / env lookup / fused finish / tile binning CUDA tests),
+# tests (mesh tracer / relight / 2DGRT / env lookup / fused finish / tile binning / SSIM CUDA tests),
+# ssim (bench_ssim: SSIM's window as one 2-D convolution vs the separable pair),
 # profile (profile_train, 150k splats on the demo scene's GT surface, exact tile binning),
 # profile_capbin (the same with the sync-free capacity binning), profile800 / profile800_capbin (the
 # goal's image size: an 8-view 800x800 copy of the demo scene rendered by make_scene_fast.py, then
@@ -22,7 +23,7 @@ cd "$(dirname "$0")/.."
 OUTDIR=${OUT:-$PWD/out/ab}
 mkdir -p "$OUTDIR" "$OUTDIR/results"
 LOG="$OUTDIR/ab.log"
-STEPS=${STEPS:-build tests profile profile_capbin profile800 profile800_capbin relight mesh gstrace profile_noskip}
+STEPS=${STEPS:-build tests ssim profile profile_capbin profile800 profile800_capbin relight mesh gstrace profile_noskip}
 PY=${PY:-python3}
 export PYTHONUNBUFFERED=1 MAX_JOBS=${MAX_JOBS:-16} TORCH_CUDA_ARCH_LIST=${TORCH_CUDA_ARCH_LIST:-9.0}
 if ls .whl/*.whl >/dev/null 2>&1 && ! ls /tmp/site/OpenEXR* >/dev/null 2>&1; then
@@ -50,8 +51,12 @@ step() {  # step NAME LIMIT_S COMMAND...: run COMMAND under a limit, log it, rep
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee -a "$LOG"
 git log -1 --format='commit %h %s' 2>/dev/null | tee -a "$LOG"
 step build 240 env OUT="$OUTDIR/build" TESTS=none bash scripts/gpu_check.sh tests
-step tests 150 $PY -m pytest -q -m cuda -x tests/test_mesh_tracer.py tests/test_relight_cuda.py tests/test_gstrace.py \
-  tests/test_envlookup_native.py tests/test_relight_finish.py tests/test_raster_bin.py tests/test_raster_bin_capacity.py
+step tests 150 $PY -m pytest -q -m cuda tests/test_mesh_tracer.py tests/test_relight_cuda.py tests/test_gstrace.py \
+  tests/test_envlookup_native.py tests/test_relight_finish.py tests/test_raster_bin.py tests/test_raster_bin_capacity.py \
+  tests/test_train_utils.py
+# SSIM's Gaussian window as one 2-D convolution (the CUDA default) vs the separable pair: if the
+# pair wins at 400-800², make it the CUDA default (irgspp.train.losses.SSIM_FILTER).
+step ssim 60 $PY benchmarks/bench_ssim.py --out "$OUTDIR/results/bench_ssim.json"
 step profile 150 $PY scripts/profile_train.py --device cuda --config configs/full_gpu.yaml --scene assets/scenes/demo \
   --splats-from-gt 150000 --stage1-iters 0 --iters 10 --out "$OUTDIR/results/profile_150k"
 # Both stages again with the sync-free capacity binning (opt-in; the profile step above uses the

@@ -72,6 +72,14 @@ def test_compiled_constants_match_python():
         assert value == pytest.approx(getattr(constants, name), rel=1e-6), name
 
 
+def test_raster_tile_of_the_build():
+    tile = irgspp.native_info()["raster_tile"]
+    assert tile in (8, 16, 32)
+    from irgspp.raster import TILE_SIZE
+
+    assert TILE_SIZE == tile
+
+
 def test_header_constants_match_python():
     text = open(os.path.join(ROOT, "csrc", "include", "irgspp", "constants.h")).read()
     found = dict(re.findall(r"constexpr float (\w+) = ([^;]+);", text))

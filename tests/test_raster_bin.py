@@ -134,7 +134,8 @@ def test_native_cpu_no_pairs(C, N):
     depth = torch.rand(C, N)
     tile_start, ids = bin_tiles(rect, depth, 40, 20)
     _check_same((tile_start, ids), reference.bin_tiles(rect, depth, 40, 20))
-    assert tile_start.shape == (C * 3 * 2 + 1,) and ids.shape == (0,) and not tile_start.any()
+    n_tiles = C * -(-40 // TILE_SIZE) * -(-20 // TILE_SIZE)
+    assert tile_start.shape == (n_tiles + 1,) and ids.shape == (0,) and not tile_start.any()
 
 
 def test_native_cpu_one_camera_empty_between_others():
@@ -188,14 +189,17 @@ def test_native_cpu_non_contiguous_inputs():
 
 
 def _overflow_case():
-    # 9000 splats covering an 8192x8192 image (262144 tiles): M = 2.36e9 > 2^31 - 1.
-    rect = torch.tensor([0, 0, 8192, 8192], dtype=torch.int32).expand(1, 9000, 4).contiguous()
-    return rect, torch.ones(1, 9000)
+    # Splats covering an 8192x8192 image, enough of them for M > 2^31 - 1 at any tile edge (at 16:
+    # 262144 tiles x 9000 splats = 2.36e9). Returns rect, depth, M.
+    tiles = (8192 // TILE_SIZE) ** 2
+    n = max(9000, 2**31 // tiles + 1000)
+    rect = torch.tensor([0, 0, 8192, 8192], dtype=torch.int32).expand(1, n, 4).contiguous()
+    return rect, torch.ones(1, n), tiles * n
 
 
 def test_native_cpu_too_many_pairs_is_a_clear_error():
-    rect, depth = _overflow_case()
-    with pytest.raises(RuntimeError, match=r"2359296000 \(tile, splat\) pairs exceed the int32"):
+    rect, depth, m = _overflow_case()
+    with pytest.raises(RuntimeError, match=rf"{m} \(tile, splat\) pairs exceed the int32"):
         bin_tiles(rect, depth, 8192, 8192)
 
 
@@ -306,8 +310,8 @@ def test_cuda_sign_bit_depths_match_cpu():
 
 @pytest.mark.cuda
 def test_cuda_too_many_pairs_is_a_clear_error():
-    rect, depth = _overflow_case()
-    with pytest.raises(RuntimeError, match=r"2359296000 \(tile, splat\) pairs exceed the int32"):
+    rect, depth, m = _overflow_case()
+    with pytest.raises(RuntimeError, match=rf"{m} \(tile, splat\) pairs exceed the int32"):
         bin_tiles(rect.cuda(), depth.cuda(), 8192, 8192)
 
 

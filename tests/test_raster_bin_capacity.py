@@ -14,7 +14,7 @@ import pytest
 import torch
 from test_raster_bin import CASES, bin_case
 
-from irgspp.raster import BinCapacity, rasterize, reference
+from irgspp.raster import TILE_SIZE, BinCapacity, rasterize, reference
 from irgspp.raster._op import bin_tiles
 from irgspp.raster.binning import bin_tiles_capacity
 from irgspp.raster.scenes import orbit_cameras, random_scene
@@ -60,9 +60,10 @@ def test_enough_capacity_gives_the_exact_lists(name):
 def test_truncation_keeps_the_first_slots():
     # Two splats covering 2 x 2 tiles each, the second nearer: capacity 5 keeps the first splat's 4
     # tiles and the second's top-left one; sorted, that tile lists the nearer splat first.
-    rect = torch.tensor([[[0, 0, 32, 32], [0, 0, 32, 32]]], dtype=torch.int32)
+    e = 2 * TILE_SIZE
+    rect = torch.tensor([[[0, 0, e, e], [0, 0, e, e]]], dtype=torch.int32)
     depth = torch.tensor([[2.0, 1.0]])
-    ts, ids, m = bin_tiles_capacity(rect, depth, 32, 32, 5)
+    ts, ids, m = bin_tiles_capacity(rect, depth, e, e, 5)
     assert int(m[0]) == 8
     assert ts.tolist() == [0, 2, 3, 4, 5]
     assert ids.tolist() == [1, 0, 0, 0, 0]

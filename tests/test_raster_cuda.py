@@ -1,6 +1,6 @@
 """2DGS rasterizer on CUDA: CUDA vs CPU (same fp32 math, different summation order / FMA) and CUDA
 vs the float64 reference, forward and every gradient, on random scenes with N >= 1000, several
-cameras and non-square images whose sizes are not multiples of the 16-pixel tile; stiff cases."""
+cameras and non-square images whose sizes are not multiples of the tile edge (8 or 16); stiff cases."""
 
 from __future__ import annotations
 

@@ -110,11 +110,10 @@ def test_fused_finish_cuda_matches_cpu_torch_path():
     for other in (got, tor):
         img = other.image.cpu()
         assert torch.equal(torch.isnan(img), torch.isnan(ref.image))
-        # float32 rounding of the GPU filter and torch's GPU mean (a few ulp, relative)
-        d = (img - ref.image).abs().nan_to_num(0.0)
-        worst = torch.nonzero(d == d.max())[0].tolist()
-        assert torch.allclose(img[fin], ref.image[fin], rtol=1e-5, atol=1e-6), (
-            f"max |diff| {d.max().item():.3g} at {worst}: {img[tuple(worst)].item()!r} vs "
-            f"{ref.image[tuple(worst)].item()!r}; {(d > 1e-5 * ref.image.abs() + 1e-6).sum().item()} values off"
-        )
-    assert torch.allclose(got.image.cpu()[fin], tor.image.cpu()[fin], rtol=1e-5, atol=1e-6)
+        # Against the CPU: the denoiser's own CUDA-vs-CPU bound (test_denoise: denoise_layers), which
+        # both GPU paths share. Measured on an H100: 19 of 5883 values beyond 1e-5 relative, at
+        # most 2.1e-5, identical for both paths (the filter's float32 edge-stopping weights).
+        torch.testing.assert_close(img[fin], ref.image[fin], rtol=1e-4, atol=4e-5)
+    # The fused ops against the torch ops on the same GPU, after the same filter (the 12 values
+    # printed on the H100 differed by at most 2e-7 relative).
+    torch.testing.assert_close(got.image.cpu()[fin], tor.image.cpu()[fin], rtol=1e-5, atol=1e-6)

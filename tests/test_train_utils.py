@@ -171,12 +171,20 @@ def test_separable_gaussian_filter_equals_the_2d_window():
     w = _ssim_window(11, 1.5, 15, torch.float32, "cpu")
     ref = F.conv2d(t, w[:6], padding=5, groups=6)  # the GPU path's single convolution
     torch.testing.assert_close(_gauss_filter(t, w, 5, 1.5), ref, rtol=1e-5, atol=1e-6)
+    assert torch.equal(_gauss_filter(t, w, 5, 1.5, mode="2d"), ref)
+    torch.testing.assert_close(_gauss_filter(t, w, 5, 1.5, mode="separable"), ref, rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="SSIM filter mode"):
+        _gauss_filter(t, w, 5, 1.5, mode="fft")
 
 
 @pytest.mark.cuda
-def test_ssim_cuda_matches_cpu():
+@pytest.mark.parametrize("mode", ["auto", "separable"])
+def test_ssim_cuda_matches_cpu(mode, monkeypatch):
     if not torch.cuda.is_available():
         pytest.skip("needs a CUDA GPU")
+    import irgspp.train.losses as losses
+
+    monkeypatch.setattr(losses, "SSIM_FILTER", mode)
     g = torch.Generator().manual_seed(8)
     x = torch.rand(2, 40, 33, 3, generator=g, requires_grad=True)
     y = torch.rand(40, 33, 3, generator=g)

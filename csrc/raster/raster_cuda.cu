@@ -1,4 +1,4 @@
-// CUDA 2DGS rasterizer: tile-based forward (one 16x16 block per tile, splats and their channel
+// CUDA 2DGS rasterizer: tile-based forward (one block per tile, RASTER_TILE^2 threads, splats and their channel
 // values staged in shared memory in batches) and backward (same tiles walked back to front; each
 // splat's gradients summed over the warp by a reduce-scatter, then one atomic per value). Per-splat and per-pixel math lives in irgspp/raster_math.h (shared with CPU).
 #include <cuda_runtime.h>
@@ -10,7 +10,7 @@ namespace irgspp {
 
 namespace {
 
-constexpr int kBlock = RASTER_TILE * RASTER_TILE;  // 256 threads, one per pixel of a tile
+constexpr int kBlock = RASTER_TILE * RASTER_TILE;  // one thread per pixel of a tile (64 at the default 8)
 constexpr unsigned kFull = 0xffffffffu;
 
 struct SharedSplat {
@@ -226,8 +226,12 @@ __device__ __forceinline__ void reduce_all(float* vals, int lane, const GradOut&
 
 // Up to 16 channels the backward is held to 64 registers (4 blocks of 256 per SM; H100, 800^2,
 // surface splats: 3-21% faster than the compiler's 72-87 registers at 3 blocks). With more
-// channels the reduction values alone exceed that budget.
-constexpr int bwd_min_blocks(int cmax) { return cmax <= 16 ? 4 : 1; }
+// channels the reduction values alone exceed that budget. Other tile sizes keep the same threads
+// per SM (1024, or 256).
+constexpr int bwd_min_blocks(int cmax) {
+  const int threads = cmax <= 16 ? 1024 : 256;
+  return threads / kBlock > 1 ? threads / kBlock : 1;
+}
 
 // GEOM: gradients of H, c2 and opacity wanted (else only the channels', e.g. materials over a
 // frozen geometry: the per-pair work is then the transmittance walk and the channel weights).

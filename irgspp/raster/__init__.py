@@ -2,12 +2,12 @@
 
 ``rasterize`` renders 2D Gaussian surfels seen by one or more cameras into image-space maps. The
 native path (CPU C++ or CUDA, following the inputs' device) is tile based: per (camera, splat) a
-preprocess computes the 2DGS homogeneous transform H, splats are binned into 16x16 tiles and
-depth-sorted per tile (native op raster_bin: (tile, depth) keys, radix-sorted on CUDA; its oracle
-is ``reference.bin_tiles``), and each pixel blends its tile's list front to back; the backward pass
-walks the lists back to front from the stored final transmittance and last-contributor position.
-``irgspp.raster.reference`` is the dense pure-torch oracle (float64 capable) computing the same
-function.
+preprocess computes the 2DGS homogeneous transform H, splats are binned into square tiles
+(TILE_SIZE pixels, 8 by default) and depth-sorted per tile (native op raster_bin: (tile, depth)
+keys, radix-sorted on CUDA; its oracle is ``reference.bin_tiles``), and each pixel blends its
+tile's list front to back; the backward pass walks the lists back to front from the stored
+final transmittance and last-contributor position. ``irgspp.raster.reference`` is the dense
+pure-torch oracle (float64 capable) computing the same function.
 
 Definitions (per pixel p; splats ordered by centre depth; T_i = Π_{j<i} (1 - α_i)):
 

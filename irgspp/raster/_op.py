@@ -7,7 +7,16 @@ from torch import Tensor
 
 from .._native import native_op
 
-TILE_SIZE = 16  # must equal RASTER_TILE in csrc/include/irgspp/raster_math.h (the op checks sizes)
+
+def _tile_size() -> int:
+    """The build's tile edge (RASTER_TILE, csrc/include/irgspp/raster_math.h): 8 unless the
+    extension was built with IRGSPP_RASTER_TILE=16 or 32; 8 without a build."""
+    from .._native import native_info
+
+    return int(native_info().get("raster_tile") or 8)
+
+
+TILE_SIZE = _tile_size()  # the native ops and the torch reference bin with this edge
 
 
 def bin_tiles(rect: Tensor, depth: Tensor, width: int, height: int) -> tuple[Tensor, Tensor]:

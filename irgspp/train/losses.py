@@ -7,6 +7,7 @@ scalar tensor, finite for finite input (including empty masks, which give 0).
 from __future__ import annotations
 
 import functools
+import os
 from collections.abc import Sequence
 
 import torch
@@ -18,6 +19,13 @@ DSSIM_WEIGHT = 0.2
 # SSIM constants for images in [0, 1] (Wang et al. 2004: K1 = 0.01, K2 = 0.03, L = 1).
 SSIM_C1 = 0.01**2
 SSIM_C2 = 0.03**2
+# How SSIM's Gaussian window is applied: "auto" (the separable pair of 1-D convolutions on CPU
+# cores, one 2-D depthwise convolution on CUDA), "2d" or "separable" everywhere. Same filter either
+# way (sums in another order). The environment variable IRGSPP_SSIM_FILTER sets it at import;
+# benchmarks/bench_ssim.py times both. On an H100 at 800² the 2-D convolutions of SSIM's forward
+# and backward take 1.8 ms of a training iteration (logs/h100_2026-12-14_s12_tile8_profile_800*).
+SSIM_FILTER = os.environ.get("IRGSPP_SSIM_FILTER", "auto")
+_SSIM_FILTERS = ("auto", "2d", "separable")
 
 
 def _bhwc(x: Tensor, name: str) -> Tensor:
@@ -53,13 +61,17 @@ def _ssim_window_1d(size: int, sigma: float, channels: int, dtype: torch.dtype, 
         )
 
 
-def _gauss_filter(t: Tensor, w: Tensor, pad: int, sigma: float) -> Tensor:
+def _gauss_filter(t: Tensor, w: Tensor, pad: int, sigma: float, mode: str | None = None) -> Tensor:
     """Depthwise zero-padded Gaussian filter of t [B, C, H, W] with the window w [C', 1, k, k]
-    (its first C channels). On the GPU one 2-D convolution (one kernel); on CPU cores the separable
-    pair of 1-D convolutions, 2k instead of k² taps (the same filter: the window is an outer
-    product and zero padding commutes with it; sums in another order): 5x less time at k = 11."""
+    (its first C channels). mode (default SSIM_FILTER): "2d", one 2-D convolution (one kernel, k²
+    taps); "separable", the pair of 1-D convolutions, 2k taps (the same filter: the window is an
+    outer product and zero padding commutes with it; sums in another order; on CPU cores 5x less
+    time at k = 11); "auto", separable except on CUDA."""
+    mode = SSIM_FILTER if mode is None else mode
+    if mode not in _SSIM_FILTERS:
+        raise ValueError(f"SSIM filter mode must be one of {_SSIM_FILTERS}, got {mode!r}")
     c = t.shape[1]
-    if t.device.type == "cuda":
+    if mode == "2d" or (mode == "auto" and t.device.type == "cuda"):
         return F.conv2d(t, w[:c], padding=pad, groups=c)
     wx, wy = _ssim_window_1d(w.shape[-1], sigma, c, t.dtype, str(t.device))
     return F.conv2d(F.conv2d(t, wx, padding=(0, pad), groups=c), wy, padding=(pad, 0), groups=c)

@@ -16,7 +16,19 @@
 
 namespace irgspp {
 
-constexpr int RASTER_TILE = 16;   // tile edge in pixels (irgspp.raster.TILE_SIZE)
+// Tile edge in pixels (irgspp.raster.TILE_SIZE, read from the build): 8 unless the build sets
+// IRGSPP_RASTER_TILE (setup.py passes the environment variable of that name) to 16 or 32. A CUDA
+// block is one tile, a thread per pixel, so the edge must give whole warps and at most 1024 threads.
+// 8 rather than gsplat's 16: a pixel walks the list of every splat touching its tile, and fewer
+// pixels per tile make those lists shorter. Measured on an H100 (150k splats at 200^2, 300k at
+// 800^2, training profiles): forward 3.04 -> 1.45 and 1.03 -> 0.65 ms, backward 6.89 -> 3.54 and
+// 2.22 -> 1.59 ms; binning 0.08 -> 0.09 ms (more pairs); on 2 CPU cores the demo trains in 36 s
+// instead of 49 (benchmarks/results/logs/h100_2026-12-14_s12_tile*).
+#ifndef IRGSPP_RASTER_TILE
+#define IRGSPP_RASTER_TILE 8
+#endif
+constexpr int RASTER_TILE = IRGSPP_RASTER_TILE;
+static_assert(RASTER_TILE == 8 || RASTER_TILE == 16 || RASTER_TILE == 32, "IRGSPP_RASTER_TILE must be 8, 16 or 32");
 constexpr int RASTER_AUX = 5;     // aux channels: 1 - T, Σwz, Σwm, Σwm², median depth
 constexpr int RASTER_H = 9;       // floats of H per splat (row-major 3x3, columns a, b, e)
 

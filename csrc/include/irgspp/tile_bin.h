@@ -1,6 +1,6 @@
 // Tile binning of splats, shared by the CPU and CUDA raster_bin kernels (twin of
-// irgspp.raster.reference.bin_tiles): which 16x16 tiles a splat's pixel rectangle touches, and the
-// 64-bit radix-sort key (global tile << 32 | depth bits) of one (tile, splat) pair on CUDA.
+// irgspp.raster.reference.bin_tiles): which tiles (RASTER_TILE pixels square) a splat's pixel
+// rectangle touches, and the 64-bit radix-sort key (global tile << 32 | depth bits) of one (tile, splat) pair on CUDA.
 #pragma once
 
 #include <cstring>
