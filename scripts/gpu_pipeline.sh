@@ -13,6 +13,11 @@
 #                                            which may be a fresh folder for every command)
 #   bash scripts/gpu_pipeline.sh wait [S]    follow that process for at most S s (default 560), then
 #                                            pack log, config, metrics and relit PNGs into $OUT/full.tar
+#   bash scripts/gpu_pipeline.sh scene800    the goal's scene size: a 100-view 800x800 copy of the demo
+#                                            scene (+ 8 test views with their relit images) rendered by
+#                                            make_scene_fast.py into $SCENE800 (default /tmp/demo800;
+#                                            SIZE / NTRAIN / NTEST change it); then
+#                                            SCENE=/tmp/demo800 bash scripts/gpu_pipeline.sh start
 #   DEVICE=cpu CONFIG=configs/demo_cpu.yaml SCENE=assets/scenes/tiny EXTRA="stage1.iterations=60 \
 #     stage2.iterations=20" bash scripts/gpu_pipeline.sh start     the same chain, small, on a CPU (~25 s)
 set -uo pipefail
@@ -82,5 +87,10 @@ case "${1:-short}" in
     tail -n 25 "$RUNDIR/full.log"
     (cd "$RUNDIR" && tar cf "$OUTDIR/full.tar" --exclude='*.pt' --exclude='*.exr' --exclude='*.ply' full.log full) \
       && ls -la "$OUTDIR/full.tar" ;;
-  *) echo "usage: $0 test|short|full|start|wait"; exit 2 ;;
+  scene800)
+    # In-model ground truth (irgspp's own renderer, not Mitsuba: make_scene_fast.py says so in gt.json).
+    $PY scripts/make_scene_fast.py --like assets/scenes/demo --out "${SCENE800:-/tmp/demo800}" \
+      --width "${SIZE:-800}" --height "${SIZE:-800}" --n-train "${NTRAIN:-100}" --n-test "${NTEST:-8}" \
+      --device "$DEVICE" --quiet --force ;;
+  *) echo "usage: $0 test|short|full|start|wait|scene800"; exit 2 ;;
 esac
