@@ -254,14 +254,55 @@ void write_node4(const Entry4* list, int size, int32_t* q) {
   }
 }
 
-// Compressed eight-wide node (bvh8q.h layout) of `size` entries at row q. Every bound is checked
-// with the traversal's own decode, so the decoded boxes contain the entries' boxes exactly.
-void write_node8q(const Entry4* list, int size, int32_t* q) {
+// Slots of a node's entries for the octant-ordered traversal (bvh8q.h): entry i goes to slot s
+// greedily by the largest dot(centre_i - node centre, u_s), u_s = (s & 4 ? +1 : -1, s & 2 ? +1 :
+// -1, s & 1 ? +1 : -1); ties to the lower entry, then the lower slot. slot_of[i] for i < size.
+void assign_slots8(const Entry4* list, int size, int* slot_of) {
+  double lo[3], hi[3];
+  for (int a = 0; a < 3; ++a) {
+    lo[a] = list[0].lo[a], hi[a] = list[0].hi[a];
+    for (int c = 1; c < size; ++c) lo[a] = std::min<double>(lo[a], list[c].lo[a]), hi[a] = std::max<double>(hi[a], list[c].hi[a]);
+  }
+  double score[8][8];
+  for (int i = 0; i < size; ++i) {
+    for (int sl = 0; sl < 8; ++sl) {
+      double v = 0.0;
+      for (int a = 0; a < 3; ++a) {
+        const double rel = 0.5 * (static_cast<double>(list[i].lo[a]) + list[i].hi[a]) - 0.5 * (lo[a] + hi[a]);
+        v += ((sl >> (2 - a)) & 1) ? rel : -rel;
+      }
+      score[i][sl] = v;
+    }
+  }
+  bool entry_done[8] = {}, slot_used[8] = {};
+  for (int k = 0; k < size; ++k) {
+    int bi = -1, bs = -1;
+    for (int i = 0; i < size; ++i) {
+      if (entry_done[i]) continue;
+      for (int sl = 0; sl < 8; ++sl) {
+        if (slot_used[sl]) continue;
+        if (bi < 0 || score[i][sl] > score[bi][bs]) bi = i, bs = sl;
+      }
+    }
+    entry_done[bi] = slot_used[bs] = true;
+    slot_of[bi] = bs;
+  }
+}
+
+// Compressed eight-wide node (bvh8q.h layout) at row q: entry i of `size` in slot slot_of[i], the
+// other slots empty. Every bound is checked with the traversal's own decode, so the decoded boxes
+// contain the entries' boxes exactly.
+void write_node8q(const Entry4* entries, int size, const int* slot_of, int32_t* q) {
   std::fill(q, q + MESHBVH8Q_NODE_WORDS, 0);
+  Entry4 list[8];
+  bool used[8] = {};
+  for (int i = 0; i < size; ++i) list[slot_of[i]] = entries[i], used[slot_of[i]] = true;
+  const int first = slot_of[0];
   uint32_t ebits = 0;
   for (int a = 0; a < 3; ++a) {
-    float lo = list[0].lo[a], hi = list[0].hi[a];
-    for (int c = 1; c < size; ++c) lo = std::min(lo, list[c].lo[a]), hi = std::max(hi, list[c].hi[a]);
+    float lo = list[first].lo[a], hi = list[first].hi[a];
+    for (int c = 0; c < 8; ++c)
+      if (used[c]) lo = std::min(lo, list[c].lo[a]), hi = std::max(hi, list[c].hi[a]);
     const double ext = static_cast<double>(hi) - static_cast<double>(lo);
     int e = ext > 0.0 ? static_cast<int>(std::ceil(std::log2(ext / 255.0))) : -126;
     e = std::min(std::max(e, -126), 127);
@@ -274,7 +315,8 @@ void write_node8q(const Entry4* list, int size, int32_t* q) {
     const float sc = bvh8q_scale(eb);
     ebits |= eb << (8 * a);
     q[a] = bvh_f2i(lo);
-    for (int c = 0; c < size; ++c) {
+    for (int c = 0; c < 8; ++c) {
+      if (!used[c]) continue;
       const double rl = (static_cast<double>(list[c].lo[a]) - lo) / sc;
       const double rh = (static_cast<double>(list[c].hi[a]) - lo) / sc;
       uint32_t ql = static_cast<uint32_t>(std::min(std::max(std::floor(rl), 0.0), 255.0));
@@ -290,7 +332,7 @@ void write_node8q(const Entry4* list, int size, int32_t* q) {
   }
   q[3] = static_cast<int32_t>(ebits);
   for (int c = 0; c < 8; ++c) {
-    if (c >= size) {
+    if (!used[c]) {
       q[16 + c] = MESHBVH8Q_EMPTY;
       continue;
     }
@@ -314,7 +356,9 @@ int32_t collapse_node(const float* nf, const int32_t* ni, int64_t b, std::vector
   if constexpr (W == 4) {
     write_node4(list, size, q);
   } else {
-    write_node8q(list, size, q);
+    int slot_of[8];
+    assign_slots8(list, size, slot_of);
+    write_node8q(list, size, slot_of, q);
   }
   return id;
 }

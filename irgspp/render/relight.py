@@ -208,8 +208,9 @@ class RelightMesh:
     256² on 2 CPU cores; the build costs ~0.4-1.3 s more, once per mesh. bvh_width: 2 (default),
     4 (the kernel traverses the four-wide collapse of that tree) or 8 (the compressed eight-wide
     tree, irgspp/bvh8q.h). Both are slower in this kernel on the H100: 7.46 and 17.5 ms (in
-    bench_mesh's closest-hit kernel the four-wide tree is 17% faster, the eight-wide one 25% slower).
-    Same hits either way.
+    bench_mesh's closest-hit kernel the four-wide tree is 17% faster, the eight-wide one 25% slower;
+    the eight-wide traversal measured there sorted children by distance, its octant-ordered
+    successor is not measured on a GPU yet). Same hits either way.
     """
 
     def __init__(

@@ -44,7 +44,10 @@ BUILDS = ("lbvh", "sah")
 # H100 run: closest hit 965 -> 1049 M rays/s, any hit 1.56 -> 1.36 G, primary closest 1.90 -> 2.29 G;
 # on CPU cores it is 10-15% slower than width 2. Width 8: the compressed eight-wide tree of
 # irgspp/bvh8q.h (96-byte nodes, 8-bit child boxes); same hits; slower on the H100 (SAH tree, 1M
-# triangles, commit 52d4eb6): closest hit 712 M rays/s vs 955 (width 2) and 1114 (width 4).
+# triangles, commit 52d4eb6): closest hit 712 M rays/s vs 955 (width 2) and 1114 (width 4), with
+# its children sorted by distance at every visit. Its traversal now orders them by the ray's
+# octant and pushes one stack entry per visit (irgspp/bvh_wide.h): not yet measured on a GPU
+# (2 CPU cores: the same speed as before, 437 vs 441 ms for 200k rays on 200k triangles).
 WIDTHS = (2, 4, 8)
 # Relative costs of one node visit (two slab tests) and one ray-triangle test in sah_cost().
 SAH_COST_NODE = 1.0

@@ -24,9 +24,15 @@
 //           a leaf of triangles [ref, ref + count) of the binary tree's triangle array (shared).
 //   ref < 2^27 (checked by the collapse).
 //
+// Child slots (collapse): the child most along u_s = (s & 4 ? +1 : -1, s & 2 ? +1 : -1,
+// s & 1 ? +1 : -1) from the node box's centre goes to slot s (greedy over child-slot pairs, largest
+// dot((child box centre - node centre), u_s) first; ties to the lower child, then the lower slot),
+// so the traversal (bvh_wide.h, bvh_wide8_octant_traverse) orders children by the ray's octant
+// instead of sorting their distances. Empty slots may lie anywhere.
+//
 // Stack bound: every eight-wide node on a path contains at least its own binary node, so no path
-// has more than 62 of them (bvh.h); a visit pushes at most 7 entries and the stack only holds
-// siblings of the current path: 7 * 62 entries suffice.
+// has more than 62 of them (bvh.h); the traversal keeps at most one entry per node of the current
+// path: 64 entries suffice.
 #pragma once
 
 #include <cstdint>
@@ -38,7 +44,7 @@ namespace irgspp {
 
 constexpr int MESHBVH8Q_NODE_WORDS = 24;
 constexpr int MESHBVH8Q_NODE_F4 = 6;
-constexpr int MESHBVH8Q_STACK_SIZE = 7 * 62;
+constexpr int MESHBVH8Q_STACK_SIZE = 64;
 constexpr int32_t MESHBVH8Q_EMPTY = -1;
 constexpr int32_t MESHBVH8Q_MAX_REF = (1 << 27) - 1;
 
@@ -92,10 +98,19 @@ struct MeshBvh8qLoader {
   }
 };
 
+// Node id of internal child `slot` of node `node` (word 16 + slot holds ref << 4 | 0).
+struct MeshBvh8qChildRef {
+  const BvhF4* nodes;
+  IRGS_HD int32_t operator()(int32_t node, int slot) const {
+    const BvhF4 c = bvh_ldg(nodes + MESHBVH8Q_NODE_F4 * static_cast<int64_t>(node) + 4 + (slot >> 2));
+    return bvh_f2i(bvh_f4_get(c, slot & 3)) >> 4;
+  }
+};
+
 template <bool kAnyHit>
 IRGS_HD bool meshbvh8q_traverse(const MeshBvh8qView& bvh, Vec3 o, Vec3 d, float tmin, float tmax, MeshHit* hit) {
-  return bvh_wide_traverse<kAnyHit, 8, MESHBVH8Q_STACK_SIZE>(bvh.tris, bvh.num_prims, MeshBvh8qLoader{bvh.nodes},
-                                                             o, d, tmin, tmax, hit);
+  return bvh_wide8_octant_traverse<kAnyHit, MESHBVH8Q_STACK_SIZE>(
+      bvh.tris, bvh.num_prims, MeshBvh8qLoader{bvh.nodes}, MeshBvh8qChildRef{bvh.nodes}, o, d, tmin, tmax, hit);
 }
 
 IRGS_HD bool closest_hit(const MeshBvh8qView& bvh, Vec3 o, Vec3 d, float tmin, float tmax, MeshHit* hit) {

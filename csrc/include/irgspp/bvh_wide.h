@@ -6,7 +6,9 @@
 // there lowers tbest, which can cull the internal children), then the internal children still in
 // reach are ordered nearest first by a sorting network on (distance, ref) keys (it stays in
 // registers on the GPU, where an insertion sort's run-time indices put its arrays in local
-// memory), the nearest is visited next and the others pushed.
+// memory), the nearest is visited next and the others pushed (bvh_wide_traverse, the four-wide
+// tree's). The eight-wide tree orders its children by the ray's octant instead and pushes one
+// entry per visit (bvh_wide8_octant_traverse, below).
 // Every box of a wide tree contains the binary tree's box of the same subtree, so a ray visits the
 // leaves the binary traversal needs (and maybe more): the closest hit has the same t (face ids may
 // differ only between triangles hit at exactly equal t).
@@ -121,6 +123,93 @@ IRGS_HD bool bvh_wide_traverse(const BvhF4* tris, int32_t num_prims, const Loade
     for (int j = W - 1; j >= 1; --j)
       if (k[j] != ~uint64_t(0) && sp < kStack) stack[sp++] = static_cast<int32_t>(static_cast<uint32_t>(k[j]));
     node = static_cast<int32_t>(static_cast<uint32_t>(k[0]));
+  }
+  return found;
+}
+
+// Ray octant: bit 2 set for a negative x direction, bit 1 for y, bit 0 for z.
+IRGS_HD int bvh_ray_octant(Vec3 d) { return (d.x < 0.0f ? 4 : 0) | (d.y < 0.0f ? 2 : 0) | (d.z < 0.0f ? 1 : 0); }
+
+// Index of the lowest set bit of a nonzero mask.
+IRGS_HD int bvh_lowest_bit(uint32_t m) {
+#if defined(__CUDA_ARCH__)
+  return __ffs(static_cast<int>(m)) - 1;
+#else
+  return __builtin_ctz(m);
+#endif
+}
+
+// Eight-wide traversal without sorting, after Ylitie, Karras and Laine 2017: the collapse puts the
+// child most along direction u_s = (s & 4 ? +1 : -1, s & 2 ? +1 : -1, s & 1 ? +1 : -1) from the
+// node's centre into slot s, so a ray of octant o (bvh_ray_octant) meets slot i ^ o roughly
+// before slot (i + 1) ^ o: it visits its internal children in that order, the first at once, and
+// keeps the rest as ONE stack entry (node << 8 | mask over i of the children still to visit), so a
+// visit pushes at most one entry and the stack holds at most one per node of the current path
+// (kStack >= the path bound). child_ref(node, slot) reads a child's node id from the tree when an
+// entry is popped. Leaves are tested first, as bvh_wide_traverse does. Same boxes and culling by
+// tbest, so the closest hit has the same t as bvh_wide_traverse's (the order differs only among
+// siblings; face ids may differ only between triangles hit at exactly equal t).
+template <bool kAnyHit, int kStack, class Loader, class ChildRef>
+IRGS_HD bool bvh_wide8_octant_traverse(const BvhF4* tris, int32_t num_prims, const Loader& load,
+                                       const ChildRef& child_ref, Vec3 o, Vec3 d, float tmin, float tmax,
+                                       MeshHit* hit) {
+  WatertightRay wr;
+  Vec3 inv;
+  if (!bvh_begin_ray(num_prims, o, d, tmin, tmax, hit, &wr, &inv)) return false;
+  const int oct = bvh_ray_octant(d);
+  uint64_t stack[kStack];
+  int sp = 0;
+  int32_t node = 0;
+  float tbest = tmax;
+  bool found = false;
+  while (true) {
+    WideChildren<8> ch;
+    load(node, o, inv, tmin, tbest, &ch);
+    auto leaf = [&](int c) -> bool {
+      if (ch.count[c] <= 0) return false;
+      if (bvh_leaf<kAnyHit>(tris, wr, ch.ref[c], ch.count[c], tmin, &tbest, hit)) {
+        found = true;
+        if (kAnyHit) return true;
+      }
+      return false;
+    };
+#if defined(__CUDA_ARCH__)
+#pragma unroll
+#endif
+    for (int c = 0; c < 8; ++c)
+      if (leaf(c)) return true;
+    uint32_t mask = 0;
+#if defined(__CUDA_ARCH__)
+#pragma unroll
+#endif
+    for (int c = 0; c < 8; ++c)
+      if (ch.count[c] == 0 && ch.tn[c] <= tbest) mask |= 1u << (c ^ oct);
+    if (mask != 0) {
+      const int first = bvh_lowest_bit(mask) ^ oct;
+      mask &= mask - 1;
+      int32_t next = 0;
+      // A select per slot, so that ch.ref keeps compile-time indices (registers) on the GPU.
+#if defined(__CUDA_ARCH__)
+#pragma unroll
+#endif
+      for (int c = 0; c < 8; ++c)
+        if (c == first) next = ch.ref[c];
+      if (mask != 0 && sp < kStack) stack[sp++] = (static_cast<uint64_t>(static_cast<uint32_t>(node)) << 8) | mask;
+      node = next;
+      continue;
+    }
+    if (sp == 0) break;
+    const uint64_t top = stack[sp - 1];
+    uint32_t m = static_cast<uint32_t>(top & 0xffu);
+    const int32_t parent = static_cast<int32_t>(top >> 8);
+    const int slot = bvh_lowest_bit(m) ^ oct;
+    m &= m - 1;
+    if (m != 0) {
+      stack[sp - 1] = (top & ~uint64_t(0xff)) | m;
+    } else {
+      --sp;
+    }
+    node = child_ref(parent, slot);
   }
   return found;
 }
