@@ -63,6 +63,25 @@ IRGS_HD void bvh_sort8(uint64_t k[8]) {
   bvh_cswap(k[1], k[2]), bvh_cswap(k[3], k[4]), bvh_cswap(k[5], k[6]);
 }
 
+// Tests the leaf slots of a loaded node (count >= 1, in reach), lowering *tbest; *found once a
+// triangle is hit. True when an any-hit query can stop. Unrolled, so that the slots' fields keep
+// fixed register indices on the GPU.
+template <bool kAnyHit, int W>
+IRGS_HD bool bvh_wide_leaves(const BvhF4* tris, const WatertightRay& wr, const WideChildren<W>& ch, float tmin,
+                             float* tbest, MeshHit* hit, bool* found) {
+#if defined(__CUDA_ARCH__)
+#pragma unroll
+#endif
+  for (int c = 0; c < W; ++c) {
+    if (ch.count[c] <= 0) continue;
+    if (bvh_leaf<kAnyHit>(tris, wr, ch.ref[c], ch.count[c], tmin, tbest, hit)) {
+      *found = true;
+      if (kAnyHit) return true;
+    }
+  }
+  return false;
+}
+
 // Closest hit (kAnyHit = false) or any hit (true) with t in [tmin, tmax]; as meshbvh_traverse.
 // load(node, o, inv, tmin, tbest, &children) tests node's child boxes against [tmin, tbest] and
 // marks missed or empty slots with count -1. kStack bounds the stack (the formats' headers say why
@@ -82,21 +101,7 @@ IRGS_HD bool bvh_wide_traverse(const BvhF4* tris, int32_t num_prims, const Loade
     WideChildren<W> ch;
     load(node, o, inv, tmin, tbest, &ch);
     // Leaves first: a hit there lowers tbest, which can cull the internal children below.
-    // leaf(c): tests slot c if it is a leaf in reach; true when an any-hit query can stop.
-    auto leaf = [&](int c) -> bool {
-      if (ch.count[c] <= 0) return false;
-      if (bvh_leaf<kAnyHit>(tris, wr, ch.ref[c], ch.count[c], tmin, &tbest, hit)) {
-        found = true;
-        if (kAnyHit) return true;
-      }
-      return false;
-    };
-    // Unrolled, so that the slots' fields keep fixed register indices on the GPU.
-#if defined(__CUDA_ARCH__)
-#pragma unroll
-#endif
-    for (int c = 0; c < W; ++c)
-      if (leaf(c)) return true;
+    if (bvh_wide_leaves<kAnyHit, W>(tris, wr, ch, tmin, &tbest, hit, &found)) return true;
     // Internal children still in reach, nearest first: a sorting network on (distance, ref)
     // keys, every index fixed at compile time.
     static_assert(W == 4 || W == 8, "bvh_wide_traverse: four- or eight-wide nodes");
@@ -165,19 +170,7 @@ IRGS_HD bool bvh_wide8_octant_traverse(const BvhF4* tris, int32_t num_prims, con
   while (true) {
     WideChildren<8> ch;
     load(node, o, inv, tmin, tbest, &ch);
-    auto leaf = [&](int c) -> bool {
-      if (ch.count[c] <= 0) return false;
-      if (bvh_leaf<kAnyHit>(tris, wr, ch.ref[c], ch.count[c], tmin, &tbest, hit)) {
-        found = true;
-        if (kAnyHit) return true;
-      }
-      return false;
-    };
-#if defined(__CUDA_ARCH__)
-#pragma unroll
-#endif
-    for (int c = 0; c < 8; ++c)
-      if (leaf(c)) return true;
+    if (bvh_wide_leaves<kAnyHit, 8>(tris, wr, ch, tmin, &tbest, hit, &found)) return true;
     uint32_t mask = 0;
 #if defined(__CUDA_ARCH__)
 #pragma unroll
