@@ -17,7 +17,8 @@
 # SAH tree + lbvh / bvh4 / bvh8q and minblocks8 rows), mesh (bench_mesh at 1M triangles: width
 # 2 / 4 / 8q rows), gstrace (bench_gstrace: local vs registers k-buffer rows), profile_noskip (stage
 # 2 tracing every direction); gsplat (benchmarks/gsplat_semantics.py --cuda, the rasterizer's
-# outputs against gsplat) only when STEPS names it.
+# outputs against gsplat) and pipeline (the full-schedule training run, started and followed for what
+# is left of the budget) only when STEPS names them.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUTDIR=${OUT:-$PWD/out/ab}
@@ -83,4 +84,10 @@ step profile_noskip 90 $PY scripts/profile_train.py --device cuda --config confi
 # Not in the default steps (#4 settled at 52d4eb6); STEPS="... gsplat" runs it.
 step gsplat 330 $PY benchmarks/gsplat_semantics.py --cuda --sizes 1000000 100000 300000 \
   --out "$OUTDIR/results/gsplat_check.json"
+# The full-schedule pipeline (scripts/gpu_pipeline.sh start: train.py on the demo scene, relight,
+# evaluate) in a detached process, followed here for the rest of the budget; follow it further
+# with `bash scripts/gpu_pipeline.sh wait S` in the next call (the machine is released after 30 s
+# idle). Last and not in the default steps: nothing else may run beside it while it is timed.
+step pipeline 9999 bash -c "bash scripts/gpu_pipeline.sh start && OUT='$OUTDIR' bash scripts/gpu_pipeline.sh wait \
+  \$(( $BUDGET - \$(date +%s) + $t_start - 15 ))"
 echo "done in $(( $(date +%s) - t_start )) s" | tee -a "$LOG"
