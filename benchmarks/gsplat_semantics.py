@@ -48,7 +48,7 @@ from irgspp.raster.scenes import orbit_cameras, sphere_scene  # noqa: E402
 from irgspp.sh import sh_to_radiance  # noqa: E402
 from irgspp.splat import quat_to_rotmat  # noqa: E402
 
-TILE = 16
+TILE = 16  # gsplat's tile edge (its per-tile culling is emulated here), not ours (irgspp.raster.TILE_SIZE)
 CUT = 1.0 / 255.0
 NEAR, FAR = 0.2, 100.0
 F32 = torch.float32
