@@ -477,3 +477,30 @@ def test_cuda_large_mesh_build_and_degenerate():
     one = MeshTracer(v[:3].cuda().contiguous(), torch.tensor([[0, 1, 2]], device="cuda"), backend="cuda")
     bad = torch.full((4, 3), math.nan, device="cuda")
     assert int(one.intersect(bad, bad).face.max()) == -1
+
+
+@needs_native
+def test_eight_wide_child_slots_follow_the_octants():
+    """bvh8q.h's slot rule: eight small triangles at the corners of a cube, one per leaf, make the
+    root's eight children; the child in slot s is the corner along u_s = (s & 4 ? +1 : -1,
+    s & 2 ? +1 : -1, s & 1 ? +1 : -1), which the octant-ordered traversal relies on."""
+    corners = torch.tensor(
+        [[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=torch.float32
+    )
+    tri = torch.tensor([[0.0, 0.0, 0.0], [0.05, 0.0, 0.0], [0.0, 0.05, 0.0]])
+    v = (corners[:, None, :] + tri[None]).reshape(-1, 3)
+    f = torch.arange(24).reshape(8, 3)
+    tr = MeshTracer(v, f, backend="cpu", build="sah", max_leaf=1, width=8)
+    nodes, tris = tr.query_arrays()
+    assert nodes.shape[0] == 1  # the root holds all eight leaves
+    face_of_tri = tris[:, 3]  # int bits of the face id (bvh.h: p0.xyz, face id)
+    for s in range(8):
+        e = int(nodes[0, 16 + s])
+        assert e != -1 and e & 15 == 1, (s, e)
+        face = int(face_of_tri[e >> 4])
+        want = torch.tensor([1 if s & 4 else -1, 1 if s & 2 else -1, 1 if s & 1 else -1], dtype=torch.float32)
+        assert torch.equal(corners[face], want), (s, face)
+    # and the traversal finds each corner's triangle from the centre (rays through their interiors)
+    o = torch.zeros(8, 3)
+    h = tr.intersect(o, corners + torch.tensor([0.01, 0.01, 0.0]))
+    assert torch.equal(h.face, torch.arange(8))
