@@ -5,14 +5,12 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .._native import native_op
+from .._native import native_info, native_op
 
 
 def _tile_size() -> int:
     """The build's tile edge (RASTER_TILE, csrc/include/irgspp/raster_math.h): 8 unless the
     extension was built with IRGSPP_RASTER_TILE=16 or 32; 8 without a build."""
-    from .._native import native_info
-
     return int(native_info().get("raster_tile") or 8)
 
 

@@ -1,6 +1,7 @@
-// Traversal of a wide mesh BVH (up to W children per node), written once for host and device and
-// for every wide node format: the four-wide tree of bvh4.h and the compressed eight-wide tree of
-// bvh8q.h differ only in how a node is loaded and its child boxes tested (the Loader below).
+// Traversal of a wide mesh BVH (up to W children per node), written once for host and device: the
+// four-wide tree of bvh4.h and the compressed eight-wide tree of bvh8q.h share the leaf tests and
+// differ in how a node is loaded and its child boxes tested (the Loaders) and in how children are
+// ordered (below).
 //
 // Per visited node: every child box in reach is tested; leaf children are tested first (a hit
 // there lowers tbest, which can cull the internal children), then the internal children still in
@@ -51,18 +52,6 @@ IRGS_HD void bvh_sort4(uint64_t k[4]) {
   bvh_cswap(k[1], k[2]);
 }
 
-// Batcher's odd-even merge sort of eight keys: 19 compare-exchanges at fixed positions, so on the
-// GPU the keys stay in registers (an insertion sort indexes its arrays at run time, which puts
-// them in local memory).
-IRGS_HD void bvh_sort8(uint64_t k[8]) {
-  bvh_cswap(k[0], k[1]), bvh_cswap(k[2], k[3]), bvh_cswap(k[4], k[5]), bvh_cswap(k[6], k[7]);
-  bvh_cswap(k[0], k[2]), bvh_cswap(k[1], k[3]), bvh_cswap(k[4], k[6]), bvh_cswap(k[5], k[7]);
-  bvh_cswap(k[1], k[2]), bvh_cswap(k[5], k[6]);
-  bvh_cswap(k[0], k[4]), bvh_cswap(k[1], k[5]), bvh_cswap(k[2], k[6]), bvh_cswap(k[3], k[7]);
-  bvh_cswap(k[2], k[4]), bvh_cswap(k[3], k[5]);
-  bvh_cswap(k[1], k[2]), bvh_cswap(k[3], k[4]), bvh_cswap(k[5], k[6]);
-}
-
 // Tests the leaf slots of a loaded node (count >= 1, in reach), lowering *tbest; *found once a
 // triangle is hit. True when an any-hit query can stop. Unrolled, so that the slots' fields keep
 // fixed register indices on the GPU.
@@ -104,18 +93,14 @@ IRGS_HD bool bvh_wide_traverse(const BvhF4* tris, int32_t num_prims, const Loade
     if (bvh_wide_leaves<kAnyHit, W>(tris, wr, ch, tmin, &tbest, hit, &found)) return true;
     // Internal children still in reach, nearest first: a sorting network on (distance, ref)
     // keys, every index fixed at compile time.
-    static_assert(W == 4 || W == 8, "bvh_wide_traverse: four- or eight-wide nodes");
+    static_assert(W == 4, "bvh_wide_traverse: four-wide nodes (eight-wide: bvh_wide8_octant_traverse)");
     uint64_t k[W];
 #if defined(__CUDA_ARCH__)
 #pragma unroll
 #endif
     for (int c = 0; c < W; ++c)
       k[c] = (ch.count[c] == 0 && ch.tn[c] <= tbest) ? bvh_wide_key(ch.tn[c], ch.ref[c]) : ~uint64_t(0);
-    if constexpr (W == 8) {
-      bvh_sort8(k);
-    } else {
-      bvh_sort4(k);
-    }
+    bvh_sort4(k);
     if (k[0] == ~uint64_t(0)) {
       if (sp == 0) break;
       node = stack[--sp];
