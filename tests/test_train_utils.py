@@ -60,7 +60,10 @@ def _ssim_formula(x, y, window=11, sigma=1.5):
     return (num / ((mx * mx + my * my + SSIM_C1) * (sxx + syy + SSIM_C2))).mean()
 
 
-def test_ssim_closed_form_backward():
+def test_ssim_closed_form_backward(monkeypatch):
+    import irgspp.train.losses as losses
+
+    monkeypatch.setattr(losses, "SSIM_BACKEND", "torch")  # the fused op: tests/test_ssim_fused.py
     g = torch.Generator().manual_seed(3)
     x = torch.rand(1, 9, 8, 2, generator=g, dtype=torch.float64, requires_grad=True)
     y = torch.rand(1, 9, 8, 2, generator=g, dtype=torch.float64, requires_grad=True)
@@ -185,6 +188,7 @@ def test_ssim_cuda_matches_cpu(mode, monkeypatch):
     import irgspp.train.losses as losses
 
     monkeypatch.setattr(losses, "SSIM_FILTER", mode)
+    monkeypatch.setattr(losses, "SSIM_BACKEND", "torch")  # the fused op: tests/test_ssim_fused.py
     g = torch.Generator().manual_seed(8)
     x = torch.rand(2, 40, 33, 3, generator=g, requires_grad=True)
     y = torch.rand(40, 33, 3, generator=g)

@@ -14,6 +14,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from irgspp._native import native_op
+
 # 3DGS reconstruction loss: (1 - λ) L1 + λ (1 - SSIM) with λ = 0.2.
 DSSIM_WEIGHT = 0.2
 # SSIM constants for images in [0, 1] (Wang et al. 2004: K1 = 0.01, K2 = 0.03, L = 1).
@@ -26,6 +28,14 @@ SSIM_C2 = 0.03**2
 # and backward take 1.8 ms of a training iteration (logs/h100_2026-12-14_s12_tile8_profile_800*).
 SSIM_FILTER = os.environ.get("IRGSPP_SSIM_FILTER", "auto")
 _SSIM_FILTERS = ("auto", "2d", "separable")
+# Which implementation ssim() runs: "fused" (the native op irgspp::ssim_fwd / ssim_bwd: one kernel
+# each way, the separable window in shared memory, float32 only, windows up to 15), "torch" (the
+# convolutions above, any float dtype) or "auto" (fused for float32 images with a window it holds,
+# torch otherwise, e.g. the float64 gradchecks). "auto" and "fused" need the compiled extension and
+# raise if it is missing. Environment variable IRGSPP_SSIM_BACKEND; bench_ssim.py times all three.
+SSIM_BACKEND = os.environ.get("IRGSPP_SSIM_BACKEND", "auto")
+_SSIM_BACKENDS = ("auto", "fused", "torch")
+_SSIM_FUSED_MAX_WINDOW = 15
 
 
 def _bhwc(x: Tensor, name: str) -> Tensor:
@@ -82,18 +92,55 @@ def ssim(x: Tensor, y: Tensor, window: int = 11, sigma: float = 1.5, per_image: 
 
     y may have batch 1 against x's B (one photo against several renders of it). per_image: the
     [B] means of each image instead of their overall mean. Differentiable w.r.t. x and y with a
-    closed-form backward (one convolution, ~25 ops instead of the ~45 autograd records through the
-    formula; fp64 gradcheck in tests/test_train_utils.py).
+    closed-form backward. SSIM_BACKEND picks the implementation: the fused native op (float32: one
+    kernel each way) or torch convolutions (one convolution each way, ~25 ops instead of the ~45
+    autograd records through the formula; any dtype, fp64 gradcheck in tests/test_train_utils.py).
     """
     x, y = _bhwc(x, "x"), _bhwc(y, "y")
     if y.shape[0] == 1 and x.shape[0] > 1 and y.shape[1:] == x.shape[1:]:
         y = y.expand_as(x)
     if x.shape != y.shape:
         raise ValueError(f"x and y must have the same shape, got {tuple(x.shape)} and {tuple(y.shape)}")
+    if SSIM_BACKEND not in _SSIM_BACKENDS:
+        raise ValueError(f"SSIM backend must be one of {_SSIM_BACKENDS}, got {SSIM_BACKEND!r}")
+    fits = window % 2 == 1 and window <= _SSIM_FUSED_MAX_WINDOW
+    if SSIM_BACKEND == "fused" or (SSIM_BACKEND == "auto" and fits and x.dtype == y.dtype == torch.float32):
+        if not (fits and x.dtype == y.dtype == torch.float32):
+            raise ValueError(
+                f"the fused SSIM takes float32 images and odd windows up to {_SSIM_FUSED_MAX_WINDOW}, got "
+                f"{x.dtype}/{y.dtype} and window {window} (SSIM_BACKEND='torch' takes any)"
+            )
+        s = _SsimFused.apply(x, y, int(window), float(sigma))
+        return s if per_image else s.mean()
     c = x.shape[-1]
     w = _ssim_window(window, float(sigma), 5 * c, x.dtype, str(x.device))
     s = _SsimMean.apply(x.permute(0, 3, 1, 2), y.permute(0, 3, 1, 2), w, window // 2, float(sigma))
     return s if per_image else s.mean()
+
+
+class _SsimFused(torch.autograd.Function):
+    """[B] per-image means of the SSIM map by the native op on [B,H,W,C] float32 (irgspp/ssim.h):
+    the forward keeps the per-pixel partials (3 maps, or 4 when y needs a gradient too), the
+    backward filters them once and combines them with x and y in one kernel."""
+
+    @staticmethod
+    def forward(ctx, x, y, window: int, sigma: float):
+        need_x, need_y = ctx.needs_input_grad[:2]
+        nparts = 4 if need_y else 3 if need_x else 0
+        smap, parts = native_op("ssim_fwd", x.device)(x, y, window, sigma, nparts)
+        ctx.window, ctx.sigma = window, sigma
+        ctx.save_for_backward(x, y, parts)
+        return smap.mean(dim=(1, 2, 3))
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g):
+        x, y, parts = ctx.saved_tensors
+        n = x[0].numel()
+        scale = (g.reshape(-1) / n).to(torch.float32).contiguous()
+        gx, gy = native_op("ssim_bwd", x.device)(x, y, parts, scale, ctx.window, ctx.sigma)
+        need_x, need_y = ctx.needs_input_grad[:2]
+        return (gx if need_x else None), (gy if need_y else None), None, None
 
 
 class _SsimMean(torch.autograd.Function):
