@@ -54,9 +54,9 @@ git log -1 --format='commit %h %s' 2>/dev/null | tee -a "$LOG"
 step build 240 env OUT="$OUTDIR/build" TESTS=none bash scripts/gpu_check.sh tests
 step tests 150 $PY -m pytest -q -m cuda tests/test_mesh_tracer.py tests/test_relight_cuda.py tests/test_gstrace.py \
   tests/test_envlookup_native.py tests/test_relight_finish.py tests/test_raster_bin.py tests/test_raster_bin_capacity.py \
-  tests/test_train_utils.py
-# SSIM's Gaussian window as one 2-D convolution (the CUDA default) vs the separable pair: if the
-# pair wins at 400-800², make it the CUDA default (irgspp.train.losses.SSIM_FILTER).
+  tests/test_train_utils.py tests/test_ssim_fused.py
+# The fused SSIM op (the float32 default) vs the torch convolutions, the window as one 2-D
+# convolution or the separable pair (irgspp.train.losses.SSIM_BACKEND / SSIM_FILTER).
 step ssim 60 $PY benchmarks/bench_ssim.py --out "$OUTDIR/results/bench_ssim.json"
 step profile 150 $PY scripts/profile_train.py --device cuda --config configs/full_gpu.yaml --scene assets/scenes/demo \
   --splats-from-gt 150000 --stage1-iters 0 --iters 10 --out "$OUTDIR/results/profile_150k"
@@ -69,6 +69,10 @@ step profile800 200 bash -c "$PY scripts/make_scene_fast.py --like assets/scenes
   --height 800 --n-train 8 --n-test 1 --device cuda --supersample 1 --spp 16 --quiet --force && $PY scripts/profile_train.py \
   --device cuda --config configs/full_gpu.yaml --scene /tmp/s800 --splats-from-gt 300000 --iters 10 \
   --out $OUTDIR/results/profile_800_300k"
+# The same profile with SSIM by the torch convolutions (the fused op's A/B in a training iteration).
+step profile800_torchssim 120 env IRGSPP_SSIM_BACKEND=torch $PY scripts/profile_train.py --device cuda \
+  --config configs/full_gpu.yaml --scene /tmp/s800 --splats-from-gt 300000 --iters 10 \
+  --out "$OUTDIR/results/profile_800_300k_torchssim"
 step profile800_capbin 120 $PY scripts/profile_train.py --device cuda --config configs/full_gpu.yaml --scene /tmp/s800 \
   --splats-from-gt 300000 --iters 10 --out "$OUTDIR/results/profile_800_300k_capbin" \
   stage1.sync_free_binning=true stage2.sync_free_binning=true
