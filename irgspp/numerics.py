@@ -80,8 +80,38 @@ def srgb_to_linear(x: Tensor) -> Tensor:
     return torch.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
 
 
-def linear_to_srgb(x: Tensor) -> Tensor:
-    """IEC 61966-2-1 sRGB encoding; input clamped to [0, 1] first (HDR values clip)."""
+_SRGB_CUT = 0.0031308
+
+
+def _srgb_encode(x: Tensor) -> Tensor:
     x = clamp01(x)
     # Clamp before the power so its gradient at 0 stays finite.
-    return torch.where(x <= 0.0031308, 12.92 * x, 1.055 * torch.clamp(x, min=0.0031308) ** (1 / 2.4) - 0.055)
+    return torch.where(x <= _SRGB_CUT, 12.92 * x, 1.055 * torch.clamp(x, min=_SRGB_CUT) ** (1 / 2.4) - 0.055)
+
+
+class _LinearToSrgb(torch.autograd.Function):
+    """The encoding with a closed-form backward (3 ops instead of the ~10 autograd records of the
+    clamp / where / pow chain): dy/dx = 12.92 below the cut, (y + 0.055) / (2.4 x) above it (the
+    power's derivative from the saved output), 0 outside [0, 1] as torch.clamp's (whose gradient
+    passes at the bounds themselves)."""
+
+    @staticmethod
+    def forward(ctx, x):
+        y = _srgb_encode(x)
+        ctx.save_for_backward(x, y)
+        return y
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g):
+        x, y = ctx.saved_tensors
+        slope = torch.where(x <= _SRGB_CUT, 12.92, (y + 0.055) / (2.4 * torch.clamp(x, min=_SRGB_CUT)))
+        return torch.where((x >= 0) & (x <= 1), g * slope, 0.0)
+
+
+def linear_to_srgb(x: Tensor) -> Tensor:
+    """IEC 61966-2-1 sRGB encoding; input clamped to [0, 1] first (HDR values clip).
+    Differentiable with a closed-form backward (the clamp's zero gradient outside [0, 1])."""
+    if torch.is_grad_enabled() and x.requires_grad:
+        return _LinearToSrgb.apply(x)
+    return _srgb_encode(x)

@@ -43,3 +43,24 @@ def test_srgb_round_trip_and_grad_at_zero():
     x = torch.linspace(0, 1, 1001, dtype=torch.float64)
     torch.testing.assert_close(srgb_to_linear(linear_to_srgb(x)), x, atol=1e-12, rtol=0)
     assert torch.isfinite(_grad(linear_to_srgb, torch.zeros(3))).all()
+
+
+def test_srgb_closed_form_backward_matches_autograd():
+    from irgspp.numerics import _srgb_encode
+
+    for dt in (torch.float64, torch.float32):
+        edges = torch.tensor([0.0, 0.0031308, 1.0, 1e-9, 0.9999999], dtype=dt)
+        x = torch.cat((torch.linspace(-0.5, 1.5, 4001, dtype=dt), edges))
+        a = x.clone().requires_grad_()
+        b = x.clone().requires_grad_()
+        ya, yb = linear_to_srgb(a), _srgb_encode(b)
+        assert torch.equal(ya.detach(), yb.detach())
+        g = torch.rand(x.shape, generator=torch.Generator().manual_seed(1), dtype=dt)
+        (ga,) = torch.autograd.grad(ya, a, g)
+        (gb,) = torch.autograd.grad(yb, b, g)
+        tol = 1e-12 if dt == torch.float64 else 2e-6
+        torch.testing.assert_close(ga, gb, rtol=tol, atol=tol)
+    xg = torch.rand(50, dtype=torch.float64, generator=torch.Generator().manual_seed(2)) * 0.9 + 0.05
+    assert torch.autograd.gradcheck(linear_to_srgb, (xg.requires_grad_(),))
+    with torch.no_grad():  # no autograd record without a gradient
+        assert linear_to_srgb(xg).grad_fn is None
