@@ -11,6 +11,9 @@
 #                                            (setsid: it outlives this command while the machine is held),
 #                                            in $RUNDIR (default /tmp/irgspp_pipeline: not under $OUT,
 #                                            which may be a fresh folder for every command)
+#   QUEUE="demo 800" bash scripts/gpu_pipeline.sh queue   several full runs one after another, detached
+#                                            ("demo": assets/scenes/demo, "800": the scene800 copy, made
+#                                            first; or scene folders), GPU memory sampled by nvidia-smi
 #   bash scripts/gpu_pipeline.sh wait [S]    follow that process for at most S s (default 560), then
 #                                            pack log, config, metrics and relit PNGs into $OUT/full.tar
 #   bash scripts/gpu_pipeline.sh scene800    the goal's scene size: a 100-view 800x800 copy of the demo
@@ -78,19 +81,48 @@ case "${1:-short}" in
     while [ ! -f "$RUNDIR/full.rc" ] && kill -0 "$pid" 2>/dev/null && [ "$(date +%s)" -lt "$end" ]; do
       sleep 5
       if [ $(( $(date +%s) - last )) -ge 60 ]; then
-        last=$(date +%s); tail -n 1 "$RUNDIR/full/log.jsonl" 2>/dev/null | cut -c1-200
+        last=$(date +%s)
+        newest=$(ls -t "$RUNDIR"/full/log.jsonl "$RUNDIR"/q_*/full/log.jsonl 2>/dev/null | head -n 1)
+        [ -n "$newest" ] && echo "$newest: $(tail -n 1 "$newest" | cut -c1-200)"
       fi
     done
     if [ -f "$RUNDIR/full.rc" ]; then echo "finished: exit $(cat "$RUNDIR/full.rc")"
     elif kill -0 "$pid" 2>/dev/null; then echo "still running"
     else echo "process gone without an exit status"; fi
     tail -n 25 "$RUNDIR/full.log"
-    (cd "$RUNDIR" && tar cf "$OUTDIR/full.tar" --exclude='*.pt' --exclude='*.exr' --exclude='*.ply' full.log full) \
-      && ls -la "$OUTDIR/full.tar" ;;
+    (cd "$RUNDIR" && tar cf "$OUTDIR/full.tar" --exclude='*.pt' --exclude='*.exr' --exclude='*.ply' \
+      $(ls -d full.log full q_* scene800.log smi.txt 2>/dev/null)) && ls -la "$OUTDIR/full.tar" ;;
+  queue)
+    # Several full-schedule runs one after another in one detached shell (QUEUE: scene folders, or
+    # "demo" and "800" for assets/scenes/demo and the scene800 copy made first), each in
+    # $RUNDIR/q_<name>/full with its log in $RUNDIR/q_<name>.log; GPU memory in use (nvidia-smi,
+    # every 10 s) in $RUNDIR/smi.txt. 'wait' follows it as it follows 'start'.
+    rm -rf "$RUNDIR"; mkdir -p "$RUNDIR"
+    setsid bash -c '
+      rundir=$1 script=$2; shift 2
+      (while true; do nvidia-smi --query-gpu=memory.used --format=csv,noheader >> "$rundir/smi.txt" 2>/dev/null; sleep 10; done) &
+      smi=$!
+      rc=0
+      for name in "$@"; do
+        case $name in
+          demo) sc=assets/scenes/demo ;;
+          800) sc=${SCENE800:-/tmp/demo800}; SCENE800=$sc bash "$script" scene800 > "$rundir/scene800.log" 2>&1 || { rc=$?; continue; } ;;
+          *) sc=$name ;;
+        esac
+        tag=q_$(basename "$sc")
+        echo "$(date -u +%FT%TZ) start $sc" >> "$rundir/full.log"
+        OUT="$rundir/$tag" SCENE="$sc" LIMIT=1000000 bash "$script" full > "$rundir/$tag.log" 2>&1 || rc=$?
+        echo "$(date -u +%FT%TZ) end $sc (exit $rc)" >> "$rundir/full.log"
+      done
+      kill $smi
+      echo $rc > "$rundir/full.rc"' _ "$RUNDIR" "$PWD/scripts/gpu_pipeline.sh" ${QUEUE:-demo 800} \
+      >>"$RUNDIR/full.log" 2>&1 </dev/null &
+    echo $! > "$RUNDIR/full.pid"
+    echo "queued ${QUEUE:-demo 800} as pid $(cat "$RUNDIR/full.pid"); log $RUNDIR/full.log" ;;
   scene800)
     # In-model ground truth (irgspp's own renderer, not Mitsuba: make_scene_fast.py says so in gt.json).
     $PY scripts/make_scene_fast.py --like assets/scenes/demo --out "${SCENE800:-/tmp/demo800}" \
       --width "${SIZE:-800}" --height "${SIZE:-800}" --n-train "${NTRAIN:-100}" --n-test "${NTEST:-8}" \
       --device "$DEVICE" --quiet --force ;;
-  *) echo "usage: $0 test|short|full|start|wait|scene800"; exit 2 ;;
+  *) echo "usage: $0 test|short|full|start|queue|wait|scene800"; exit 2 ;;
 esac
