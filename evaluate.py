@@ -6,7 +6,10 @@
     python evaluate.py --run out/x --device cuda relight.counts=[16,8,8]
 
 Metrics are defined in irgspp/train/evaluation.py. Overrides (``relight.*``, ``data.*``) change the
-run's stored config for this evaluation only.
+run's stored config for this evaluation only. Figures (matplotlib; ``--no-figures`` skips them):
+``figures/training.png`` beside the metrics JSON (loss terms, held-out PSNR and splats against iteration, from
+log.jsonl) and ``comparison.png`` (the first ``--figure-views`` test views: photo / render / error,
+albedo, normals and their angular error, each relit light against its ground truth).
 """
 
 from __future__ import annotations
@@ -36,6 +39,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--views", type=int, default=None, help="first N test views only")
     ap.add_argument("--no-relight", action="store_true", help="skip mesh extraction and relighting")
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--no-figures", action="store_true", help="skip training.png / comparison.png")
+    ap.add_argument("--figure-views", type=int, default=3, help="test views in comparison.png")
     ap.add_argument("overrides", nargs="*", help="key=value overrides of the run's config")
     a = ap.parse_args(argv)
     try:
@@ -45,7 +50,17 @@ def main(argv: list[str] | None = None) -> int:
         if a.overrides:
             cfg = from_dict(TrainConfig, merge(to_dict(cfg), parse_overrides(a.overrides)))
         data = load_train_data(cfg.data, dev)
-        res = evaluate_model(model, data, cfg.relight, views=a.views, relight=not a.no_relight, seed=cfg.seed)
+        panels: list | None = None if a.no_figures else []
+        res = evaluate_model(
+            model,
+            data,
+            cfg.relight,
+            views=a.views,
+            relight=not a.no_relight,
+            seed=cfg.seed,
+            panels=panels,
+            panel_views=a.figure_views,
+        )
     except (ConfigError, CheckpointError, FileNotFoundError) as e:
         print(f"evaluate.py: error: {e}", file=sys.stderr)
         return 2
@@ -60,7 +75,29 @@ def main(argv: list[str] | None = None) -> int:
         f.write(table + "\n")
     print(table)
     print(f"wrote {out}")
+    if panels is not None:
+        _figures(run_dir, os.path.join(os.path.dirname(os.path.abspath(out)), "figures"), panels, res)
     return 0
+
+
+def _figures(run_dir: str, fig_dir: str, panels: list, res: dict) -> None:
+    """training.png and comparison.png in fig_dir (beside the metrics JSON); a missing matplotlib
+    or log is reported, not fatal (the metrics are written already)."""
+    from irgspp.train.figures import FiguresUnavailable, comparison_grid, training_curves
+
+    try:
+        log = os.path.join(run_dir, "log.jsonl")
+        if os.path.isfile(log):
+            print(f"wrote {training_curves(log, os.path.join(fig_dir, 'training.png'))}")
+        else:
+            print(f"figures: no {log}, training.png skipped")
+        if panels:
+            title = f"{res.get('checkpoint', '')} ({res.get('stage', '')})"
+            print(f"wrote {comparison_grid(panels, os.path.join(fig_dir, 'comparison.png'), title)}")
+    except FiguresUnavailable as e:
+        print(f"figures skipped: {e}")
+    except ValueError as e:
+        print(f"figures skipped: {e}")
 
 
 if __name__ == "__main__":

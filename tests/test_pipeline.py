@@ -7,6 +7,7 @@ check wiring, shapes, files and error paths, not quality (that is scripts/demo.p
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import sys
@@ -112,6 +113,13 @@ def test_evaluate_and_relight(run_dir, tmp_path):
     # IRGS-convention albedo PSNR (linear, whole image on black) alongside the foreground sRGB one.
     assert torch.isfinite(torch.tensor(res["albedo"]["psnr_linear_image"]))
     assert os.path.isfile(str(tmp_path / "m.md"))
+    if importlib.util.find_spec("matplotlib") is not None:  # a [test] extra; figures are optional
+        import imageio.v3 as iio
+
+        train_png = iio.imread(tmp_path / "figures" / "training.png")
+        grid = iio.imread(tmp_path / "figures" / "comparison.png")
+        assert train_png.shape[0] > 300 and grid.shape[1] > 600
+        assert grid[..., :3].std() > 10  # images, not a blank canvas
     env = os.path.join(ROOT, "assets", "envmaps", "city.exr")
     out = str(tmp_path / "rel")
     assert (

@@ -39,9 +39,20 @@ def _srgb(x):
 
 @torch.no_grad()
 def evaluate_model(
-    model, data, relight_cfg, views: int | None = None, relight: bool = True, seed: int = 0
+    model,
+    data,
+    relight_cfg,
+    views: int | None = None,
+    relight: bool = True,
+    seed: int = 0,
+    panels: list | None = None,
+    panel_views: int = 3,
 ) -> dict:
-    """Metrics dict for TrainedModel ``model`` on TrainData ``data`` (see module docstring)."""
+    """Metrics dict for TrainedModel ``model`` on TrainData ``data`` (see module docstring).
+
+    panels: a list to which the images of the first ``panel_views`` test views are appended as
+    rows for ``figures.comparison_grid`` (photo / render / error, albedo, normals and their
+    angular error, every relit light), sRGB numpy arrays; None collects nothing."""
     scene = data.scene
     bg = data.background
     n = len(data.test_cams) if views is None else min(views, len(data.test_cams))
@@ -52,6 +63,16 @@ def evaluate_model(
     cams = data.test_cams[:n]
     gbs = [render_gbuffer(model.g, c, bg) for c in cams]
     gts = data.test_rgb[:n]
+    k = 0 if panels is None else min(panel_views, n)
+    rows_a = [
+        [
+            _panel("photo", _srgb(gts[i])),
+            _panel("render (SH)", _srgb(gbs[i].rgb)),
+            _err_panel(gbs[i].rgb, gts[i]),
+        ]
+        for i in range(k)
+    ]
+    rows_b: list[list[dict]] = [[] for _ in range(k)]
     res["nvs"] = {
         "psnr": _mean([M.psnr(_srgb(gb.rgb), _srgb(gt)) for gb, gt in zip(gbs, gts, strict=True)]),
         "ssim": _mean([M.ssim(_srgb(gb.rgb), _srgb(gt)) for gb, gt in zip(gbs, gts, strict=True)]),
@@ -72,6 +93,8 @@ def evaluate_model(
             "ssim": _mean([M.ssim(_srgb(a_img[i]), _srgb(g_img[i])) for i in range(n)]),
             "scale": [float(s) for s in scale],
         }
+        for i in range(k):
+            rows_a[i] += [_panel("albedo GT", _srgb(g_img[i])), _panel("albedo (aligned)", _srgb(a_img[i]))]
     else:
         res["skipped"]["albedo"] = "no GT albedo in the test split"
     if scene.has("normal"):
@@ -80,6 +103,13 @@ def evaluate_model(
             for i, gb in enumerate(gbs)
         ]
         res["normal"] = {"mae_deg": _mean(errs)}
+        for i in range(k):
+            gn, pn, m = scene.normal("test", i), gbs[i].normal, scene.mask("test", i)
+            rows_a[i] += [
+                _panel("normal GT", (0.5 + 0.5 * gn) * m[..., None]),
+                _panel("normal", (0.5 + 0.5 * pn) * m[..., None]),
+                _angle_panel(pn, gn, m & (gbs[i].alpha > 0)),
+            ]
     else:
         res["skipped"]["normal"] = "no GT normals"
     if scene.has("roughness"):
@@ -110,8 +140,15 @@ def evaluate_model(
         }
     else:
         res["skipped"]["env"] = "training light unknown or its map is missing"
+
+    def emit():  # every view's rows together: its maps, then its relit lights
+        if panels is not None:
+            for a, b in zip(rows_a, rows_b, strict=True):
+                panels.extend([a, b] if b else [a])
+
     if not relight:
         res["skipped"]["relight"] = "relighting switched off (--no-relight)"
+        emit()
         return res
     t0 = time.time()
     rel = Relighter(model.g, relight_cfg, model.extent, mesh_cameras=data.train_cams)
@@ -127,6 +164,7 @@ def evaluate_model(
     names = [nm for nm in scene.relight_names if nm in scene.lights and scene.lights[nm].path is not None]
     if not names:
         res["skipped"]["relight"] = "no relit GT with an available env map"
+        emit()
         return res
     res["relight"] = {}
     for nm in names:
@@ -139,11 +177,35 @@ def evaluate_model(
             gt = rgb * a[..., None] + (1 - a[..., None]) * bg
             ps.append(M.psnr(_srgb(o["rgb"]), _srgb(gt)))
             ss.append(M.ssim(_srgb(o["rgb"]), _srgb(gt)))
+            if i < k:
+                rows_b[i] += [
+                    _panel(f"{nm}: GT", _srgb(gt)),
+                    _panel(f"{nm}: relit ({ps[-1]:.1f} dB)", _srgb(o["rgb"])),
+                    _err_panel(o["rgb"], gt),
+                ]
         res["relight"][nm] = {"psnr": _mean(ps), "ssim": _mean(ss)}
         res["timing_s"][f"relight_{nm}"] = time.time() - t0
+    emit()
     vals = list(res["relight"].values())
     res["relight_mean"] = {"psnr": _mean([v["psnr"] for v in vals]), "ssim": _mean([v["ssim"] for v in vals])}
     return res
+
+
+def _panel(title: str, img) -> dict:
+    return {"title": title, "image": img.detach().clamp(0, 1).float().cpu().numpy()}
+
+
+def _err_panel(pred, gt, vmax: float = 0.25) -> dict:
+    """Mean absolute sRGB difference per pixel."""
+    e = (_srgb(pred) - _srgb(gt)).abs().mean(-1)
+    return {"title": "|error| (sRGB)", "image": e.float().cpu().numpy(), "cmap": "magma", "vmax": vmax}
+
+
+def _angle_panel(pred, gt, mask, vmax: float = 45.0) -> dict:
+    p = pred / pred.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    g = gt / gt.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    ang = torch.rad2deg(torch.acos((p * g).sum(-1).clamp(-1, 1))) * mask
+    return {"title": "normal error (deg)", "image": ang.float().cpu().numpy(), "cmap": "magma", "vmax": vmax}
 
 
 def _mean(xs) -> float:
