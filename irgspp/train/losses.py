@@ -30,12 +30,16 @@ SSIM_FILTER = os.environ.get("IRGSPP_SSIM_FILTER", "auto")
 _SSIM_FILTERS = ("auto", "2d", "separable")
 # Which implementation ssim() runs: "fused" (the native op irgspp::ssim_fwd / ssim_bwd: one kernel
 # each way, the separable window in shared memory, float32 only, windows up to 15), "torch" (the
-# convolutions above, any float dtype) or "auto" (fused for float32 images with a window it holds,
-# torch otherwise, e.g. the float64 gradchecks). "auto" and "fused" need the compiled extension and
-# raise if it is missing. Environment variable IRGSPP_SSIM_BACKEND; bench_ssim.py times all three.
+# convolutions above, any float dtype) or "auto" (fused for float32 images with a window it holds
+# on the devices of _SSIM_FUSED_AUTO_DEVICES, torch otherwise, e.g. the float64 gradchecks). The
+# CUDA kernel compiles but has not run on a GPU yet (tests/test_ssim_fused.py -m cuda), so "auto"
+# keeps the torch convolutions on CUDA until it has; "fused" runs it anywhere. "auto" and "fused"
+# need the compiled extension and raise if it is missing. Environment variable
+# IRGSPP_SSIM_BACKEND; bench_ssim.py times all three.
 SSIM_BACKEND = os.environ.get("IRGSPP_SSIM_BACKEND", "auto")
 _SSIM_BACKENDS = ("auto", "fused", "torch")
 _SSIM_FUSED_MAX_WINDOW = 15
+_SSIM_FUSED_AUTO_DEVICES = ("cpu",)
 
 
 def _bhwc(x: Tensor, name: str) -> Tensor:
@@ -104,7 +108,8 @@ def ssim(x: Tensor, y: Tensor, window: int = 11, sigma: float = 1.5, per_image: 
     if SSIM_BACKEND not in _SSIM_BACKENDS:
         raise ValueError(f"SSIM backend must be one of {_SSIM_BACKENDS}, got {SSIM_BACKEND!r}")
     fits = window % 2 == 1 and window <= _SSIM_FUSED_MAX_WINDOW
-    if SSIM_BACKEND == "fused" or (SSIM_BACKEND == "auto" and fits and x.dtype == y.dtype == torch.float32):
+    auto_fused = fits and x.dtype == y.dtype == torch.float32 and x.device.type in _SSIM_FUSED_AUTO_DEVICES
+    if SSIM_BACKEND == "fused" or (SSIM_BACKEND == "auto" and auto_fused):
         if not (fits and x.dtype == y.dtype == torch.float32):
             raise ValueError(
                 f"the fused SSIM takes float32 images and odd windows up to {_SSIM_FUSED_MAX_WINDOW}, got "
