@@ -69,10 +69,11 @@ step profile800 200 bash -c "$PY scripts/make_scene_fast.py --like assets/scenes
   --height 800 --n-train 8 --n-test 1 --device cuda --supersample 1 --spp 16 --quiet --force && $PY scripts/profile_train.py \
   --device cuda --config configs/full_gpu.yaml --scene /tmp/s800 --splats-from-gt 300000 --iters 10 \
   --out $OUTDIR/results/profile_800_300k"
-# The same profile with SSIM by the torch convolutions (the fused op's A/B in a training iteration).
-step profile800_torchssim 120 env IRGSPP_SSIM_BACKEND=torch $PY scripts/profile_train.py --device cuda \
+# The same profile with SSIM_AB (default fused) as the SSIM backend: the fused op's A/B in a
+# training iteration (the CUDA default is the torch convolutions until the op has been measured).
+step profile800_ssim 120 env IRGSPP_SSIM_BACKEND="${SSIM_AB:-fused}" $PY scripts/profile_train.py --device cuda \
   --config configs/full_gpu.yaml --scene /tmp/s800 --splats-from-gt 300000 --iters 10 \
-  --out "$OUTDIR/results/profile_800_300k_torchssim"
+  --out "$OUTDIR/results/profile_800_300k_ssim_${SSIM_AB:-fused}"
 step profile800_capbin 120 $PY scripts/profile_train.py --device cuda --config configs/full_gpu.yaml --scene /tmp/s800 \
   --splats-from-gt 300000 --iters 10 --out "$OUTDIR/results/profile_800_300k_capbin" \
   stage1.sync_free_binning=true stage2.sync_free_binning=true
