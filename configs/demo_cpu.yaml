@@ -28,6 +28,19 @@ stage1:
   # relight 21.55 / 0.883 -> 21.78 / 0.890, normal MAE 10.24 -> 9.88, NVS 28.72 -> 28.78. Sweep
   # (albedo / relight / NVS): 0.02: 14.71 / 21.67 / 28.59; 0.1: 15.34 / 21.76 / 28.50.
   lr_metallic: 0.05
+  # Roughness starts at 0.25 and moves at 0.01 (2x lr_materials). From the midpoint 0.5 the metal
+  # torus (GT roughness 0.24) never turns glossy: a blurred reflection under a still-smooth learned
+  # env gives no gradient towards a sharper one (0.58 after the demo; at rate 0.02 it climbs to
+  # 0.75). From 0.25 it stays at ~0.2, and the diffuse blob (GT 0.72) climbs to 0.53 within the 400
+  # PBR iterations (0.40 at 5e-3, 0.68 at 0.02). Whole demo, same seeds (relight / albedo / normal
+  # MAE / roughness MSE): 0.5, 5e-3: 26.03 / 15.25 / 9.83 / 0.049. 0.25, 0.01: 26.23 / 15.55 /
+  # 9.71 / 0.037. 0.25, 5e-3: 26.30 / 15.65 / 9.56 / 0.077. 0.25, 0.02: 26.05 / 15.39 / 9.53 /
+  # 0.034. 0.5, 0.02: 25.48 / 15.31 / 10.13 / 0.091. At 4x this schedule (2000 + 400 iterations,
+  # larger envs): 0.5, 5e-3: 26.92 / 15.50 / 8.16 / 0.026; 0.25, 5e-3: 27.38 / 16.55 / 8.54 /
+  # 0.018 (torus 0.244, blob 0.60); 0.25, 0.02: 27.10 / 15.96 / 8.13 / 0.038 (the torus drifts
+  # back up to 0.42).
+  init_roughness: 0.25
+  lr_roughness: 0.01
   # Normal consistency stays 0.05: 0.1 gives stage-1 MAE 8.73 (hull, 1e-2) / 8.19 (hull, 1e-3) at
   # 30.86 / 31.01 dB held-out PSNR vs 31.80; with random init the whole demo gave normal MAE 9.66
   # (NVS 28.57, relight 21.55/0.883) at 0.1 and 7.87 (NVS 28.24) at 0.2 -- each costs NVS PSNR

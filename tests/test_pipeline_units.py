@@ -74,6 +74,21 @@ def test_stage1_metallic_learning_rate(data):
         _s1(lr_metallic=-1.0)
 
 
+def test_stage1_initial_roughness_and_its_rate(data):
+    from irgspp.train.stage1 import Stage1Trainer
+
+    tr = Stage1Trainer(_s1(init_roughness=0.25, lr_roughness=0.02), data)
+    torch.testing.assert_close(tr.g.roughness, torch.full_like(tr.g.roughness, 0.25))
+    lrs = {g["name"]: g["lr"] for g in tr.opt.param_groups}
+    assert lrs["roughness_logits"] == 0.02 and lrs["albedo_logits"] == _s1().lr_materials
+    assert float(Stage1Trainer(_s1(), data).g.roughness.mean()) == pytest.approx(0.5)  # the default
+    for bad in (0.0, 1.0, float("nan")):
+        with pytest.raises(ValueError, match="init_roughness"):
+            _s1(init_roughness=bad)
+    with pytest.raises(ValueError, match="lr_roughness"):
+        _s1(lr_roughness=-1.0)
+
+
 def test_stage2_gradients_and_switches(data):
     from irgspp.train.common import LearnedEnv
     from irgspp.train.stage1 import Stage1Trainer

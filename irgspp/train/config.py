@@ -93,6 +93,8 @@ class Stage1Config:
     # ambiguity that the optimisation hardly moves along, so the start fixes the albedo's scale.
     env_init: float | None = None
     env_levels: int = 6
+    # Initial roughness of every splat (0.5: the sigmoid's midpoint, logit 0).
+    init_roughness: float = 0.5
     # Split-sum shading of the PBR term: "native" = the fused C++/CUDA op (one kernel forward, one
     # backward), "reference" = the torch ops of shading/splitsum.py (same values and gradients to
     # float32 rounding; ~900 more dispatched ops per iteration, which dominate a GPU iteration).
@@ -113,6 +115,8 @@ class Stage1Config:
     # Metallic logits' rate; None = lr_materials. Adam moves a logit by about lr per step at most,
     # and metallic starts at 0.01 (logit -4.6): reaching 0.9 (+2.2) takes >= 6.8 / lr steps.
     lr_metallic: float | None = None
+    # Roughness logits' rate; None = lr_materials (the same Adam bound as lr_metallic's).
+    lr_roughness: float | None = None
     lr_env: float = 1e-2
     # Densification (3DGS/2DGS): clone small / split large splats whose mean screen-space
     # gradient exceeds densify_grad (NDC units), prune transparent ones.
@@ -132,10 +136,14 @@ class Stage1Config:
             raise ValueError(f"stage1.iterations must be >= 0, got {self.iterations}")
         if not 0 <= self.sh_degree <= 3:
             raise ValueError(f"stage1.sh_degree must be 0..3, got {self.sh_degree}")
+        if not 0.0 < self.init_roughness < 1.0:
+            raise ValueError(f"stage1.init_roughness must be in (0, 1), got {self.init_roughness}")
         if self.init_shell < 0:
             raise ValueError(f"stage1.init_shell must be >= 0, got {self.init_shell}")
         if self.lr_metallic is not None and not self.lr_metallic >= 0:
             raise ValueError(f"stage1.lr_metallic must be >= 0 or null, got {self.lr_metallic}")
+        if self.lr_roughness is not None and not self.lr_roughness >= 0:
+            raise ValueError(f"stage1.lr_roughness must be >= 0 or null, got {self.lr_roughness}")
         if self.init_orient not in ("hull", "random"):
             raise ValueError(f"stage1.init_orient must be 'hull' or 'random', got {self.init_orient!r}")
         if self.splitsum_backend not in ("native", "reference"):

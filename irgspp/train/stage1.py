@@ -102,7 +102,7 @@ def _param_lrs(cfg: Stage1Config, extent: float) -> dict[str, float]:
         "opacity_logits": cfg.lr_opacity,
         "sh": cfg.lr_sh,
         "albedo_logits": cfg.lr_materials,
-        "roughness_logits": cfg.lr_materials,
+        "roughness_logits": cfg.lr_materials if cfg.lr_roughness is None else cfg.lr_roughness,
         "metallic_logits": (cfg.lr_materials if cfg.lr_metallic is None else cfg.lr_metallic)
         if cfg.use_metallic
         else 0.0,
@@ -145,6 +145,8 @@ class Stage1Trainer:
         env0 = cfg.env_init if cfg.env_init is not None else initial_env_radiance(data)
         # Consistent start: albedo x irradiance (= env0 for a constant map) reproduces the photo colour.
         g.albedo_logits = torch.logit((cols / env0).clamp(INIT_ALBEDO_MIN, INIT_ALBEDO_MAX))
+        r0 = cfg.init_roughness
+        g.roughness_logits = torch.full_like(g.roughness_logits, math.log(r0 / (1 - r0)))
         if not cfg.use_metallic:
             g.metallic_logits = torch.full_like(g.metallic_logits, METALLIC_OFF_LOGIT)
         self.g = g
