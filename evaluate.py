@@ -9,7 +9,8 @@ Metrics are defined in irgspp/train/evaluation.py. Overrides (``relight.*``, ``d
 run's stored config for this evaluation only. Figures (matplotlib; ``--no-figures`` skips them):
 ``figures/training.png`` beside the metrics JSON (loss terms, held-out PSNR and splats against iteration, from
 log.jsonl) and ``comparison.png`` (the first ``--figure-views`` test views: photo / render / error,
-albedo, normals and their angular error, each relit light against its ground truth).
+albedo, normals and their angular error, each relit light against its ground truth) and
+``envmap.png`` (the training light, the learned map after the scale alignment, their log2 ratio).
 """
 
 from __future__ import annotations
@@ -51,6 +52,7 @@ def main(argv: list[str] | None = None) -> int:
             cfg = from_dict(TrainConfig, merge(to_dict(cfg), parse_overrides(a.overrides)))
         data = load_train_data(cfg.data, dev)
         panels: list | None = None if a.no_figures else []
+        env_panels: list | None = None if a.no_figures else []
         res = evaluate_model(
             model,
             data,
@@ -60,6 +62,7 @@ def main(argv: list[str] | None = None) -> int:
             seed=cfg.seed,
             panels=panels,
             panel_views=a.figure_views,
+            env_panels=env_panels,
         )
     except (ConfigError, CheckpointError, FileNotFoundError) as e:
         print(f"evaluate.py: error: {e}", file=sys.stderr)
@@ -76,11 +79,12 @@ def main(argv: list[str] | None = None) -> int:
     print(table)
     print(f"wrote {out}")
     if panels is not None:
-        _figures(run_dir, os.path.join(os.path.dirname(os.path.abspath(out)), "figures"), panels, res)
+        fig_dir = os.path.join(os.path.dirname(os.path.abspath(out)), "figures")
+        _figures(run_dir, fig_dir, panels, env_panels or [], res)
     return 0
 
 
-def _figures(run_dir: str, fig_dir: str, panels: list, res: dict) -> None:
+def _figures(run_dir: str, fig_dir: str, panels: list, env_panels: list, res: dict) -> None:
     """training.png and comparison.png in fig_dir (beside the metrics JSON); a missing matplotlib
     or log is reported, not fatal (the metrics are written already)."""
     from irgspp.train.figures import FiguresUnavailable, comparison_grid, training_curves
@@ -94,6 +98,8 @@ def _figures(run_dir: str, fig_dir: str, panels: list, res: dict) -> None:
         if panels:
             title = f"{res.get('checkpoint', '')} ({res.get('stage', '')})"
             print(f"wrote {comparison_grid(panels, os.path.join(fig_dir, 'comparison.png'), title)}")
+        if env_panels:
+            print(f"wrote {comparison_grid(env_panels, os.path.join(fig_dir, 'envmap.png'))}")
     except FiguresUnavailable as e:
         print(f"figures skipped: {e}")
     except ValueError as e:

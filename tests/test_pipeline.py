@@ -118,6 +118,7 @@ def test_evaluate_and_relight(run_dir, tmp_path):
 
         train_png = iio.imread(tmp_path / "figures" / "training.png")
         grid = iio.imread(tmp_path / "figures" / "comparison.png")
+        assert iio.imread(tmp_path / "figures" / "envmap.png").shape[1] > 300
         assert train_png.shape[0] > 300 and grid.shape[1] > 600
         assert grid[..., :3].std() > 10  # images, not a blank canvas
     env = os.path.join(ROOT, "assets", "envmaps", "city.exr")

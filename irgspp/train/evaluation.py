@@ -47,12 +47,16 @@ def evaluate_model(
     seed: int = 0,
     panels: list | None = None,
     panel_views: int = 3,
+    env_panels: list | None = None,
 ) -> dict:
     """Metrics dict for TrainedModel ``model`` on TrainData ``data`` (see module docstring).
 
     panels: a list to which the images of the first ``panel_views`` test views are appended as
     rows for ``figures.comparison_grid`` (photo / render / error, albedo, normals and their
-    angular error, every relit light), sRGB numpy arrays; None collects nothing."""
+    angular error, every relit light), sRGB numpy arrays; None collects nothing. env_panels: a
+    list to which one row is appended (the training light and the learned map after the scale
+    alignment, sRGB-encoded at an exposure that puts the GT map's 99th percentile at 1, and the
+    log2 ratio learned / GT per texel)."""
     scene = data.scene
     bg = data.background
     n = len(data.test_cams) if views is None else min(views, len(data.test_cams))
@@ -133,6 +137,22 @@ def evaluate_model(
         from ..envmap import EnvMap
 
         pa = EnvMap(pe.data * s)
+        if env_panels is not None:
+            expo = 1.0 / float(torch.quantile(ge.data.reshape(-1), 0.99).clamp(min=1e-8))
+            ratio = torch.log2(pa.data.mean(-1).clamp(min=1e-8) / ge.data.mean(-1).clamp(min=1e-8))
+            env_panels.append(
+                [
+                    _panel(f"GT light ({tl})", _srgb(ge.data * expo)),
+                    _panel("learned light (aligned)", _srgb(pa.data * expo)),
+                    {
+                        "title": "log2(learned / GT)",
+                        "image": ratio.float().cpu().numpy(),
+                        "cmap": "coolwarm",
+                        "vmin": -3.0,
+                        "vmax": 3.0,
+                    },
+                ]
+            )
         res["env"] = {
             "psnr": float(M.envmap_psnr(pa, ge)),
             "ssim": float(M.envmap_ssim(pa, ge)),

@@ -117,8 +117,8 @@ def training_curves(log_path: str, out_png: str) -> str:
 
 def comparison_grid(rows: list[list[dict]], out_png: str, title: str | None = None) -> str:
     """Image grid: rows of panels, each {"title": str, "image": [H,W,3] or [H,W] array} with
-    optional "cmap" and "vmax" (for error maps, shown with a colour bar). RGB images are in [0, 1]
-    (already tonemapped / sRGB-encoded)."""
+    optional "cmap", "vmin" (default 0) and "vmax" (for error maps, shown with a colour bar).
+    RGB images are in [0, 1] (already tonemapped / sRGB-encoded)."""
     plt = _plt()
     if not rows or not any(rows):
         raise ValueError("comparison_grid: no panels")
@@ -137,9 +137,8 @@ def comparison_grid(rows: list[list[dict]], out_png: str, title: str | None = No
             p = row[j]
             img = np.asarray(p["image"], dtype=np.float32)
             if img.ndim == 2:
-                im = ax.imshow(
-                    img, cmap=p.get("cmap", "magma"), vmin=0, vmax=p.get("vmax", float(img.max()) or 1)
-                )
+                vmax = p.get("vmax", float(img.max()) or 1.0)
+                im = ax.imshow(img, cmap=p.get("cmap", "magma"), vmin=p.get("vmin", 0.0), vmax=vmax)
                 fig.colorbar(im, ax=ax, fraction=0.046, pad=0.02)
             else:
                 ax.imshow(np.clip(img, 0, 1))
