@@ -41,6 +41,14 @@ stage1:
   # back up to 0.42).
   init_roughness: 0.25
   lr_roughness: 0.01
+  # The learned env (log radiance) at 5x the default rate: at 1e-2 the 500 iterations leave it a
+  # low-contrast blur (4-8x too bright where the courtyard is dark, 2-4x too dark in the sky;
+  # figures/envmap.png), which the metal torus's F0 compensates (0.43 vs 0.85). Whole demo with the
+  # roughness start above (relight / albedo / normal MAE / env PSNR, SSIM): 1e-2: 26.17 / 15.50 /
+  # 9.56 / 13.71, 0.354. 0.025: 27.04 / 16.65 / 9.45 / 15.05, 0.417. 0.05: 27.63 / 16.98 / 9.11 /
+  # 15.69, 0.455 (torus F0 0.51). 0.1: 27.60 / 17.11 / 9.24 / 15.80, 0.449. 0.05 in stage 2 as
+  # well: 27.40 / 16.91 / 9.50 / 13.86. 0.05 with the 0.5 roughness start: 27.09 / 16.21 / 9.92.
+  lr_env: 0.05
   # Normal consistency stays 0.05: 0.1 gives stage-1 MAE 8.73 (hull, 1e-2) / 8.19 (hull, 1e-3) at
   # 30.86 / 31.01 dB held-out PSNR vs 31.80; with random init the whole demo gave normal MAE 9.66
   # (NVS 28.57, relight 21.55/0.883) at 0.1 and 7.87 (NVS 28.24) at 0.2 -- each costs NVS PSNR
