@@ -11,7 +11,8 @@
 #                                            (setsid: it outlives this command while the machine is held),
 #                                            in $RUNDIR (default /tmp/irgspp_pipeline: not under $OUT,
 #                                            which may be a fresh folder for every command)
-#   QUEUE="demo 800" bash scripts/gpu_pipeline.sh queue   several full runs one after another, detached
+#   QUEUE="demo demo:stage1.lr_env=0.05 800" bash scripts/gpu_pipeline.sh queue
+#                                            several full runs one after another, detached
 #                                            ("demo": assets/scenes/demo, "800": the scene800 copy, made
 #                                            first; or scene folders), GPU memory sampled by nvidia-smi
 #   bash scripts/gpu_pipeline.sh wait [S]    follow that process for at most S s (default 560), then
@@ -82,7 +83,7 @@ case "${1:-short}" in
       sleep 5
       if [ $(( $(date +%s) - last )) -ge 60 ]; then
         last=$(date +%s)
-        newest=$(ls -t "$RUNDIR"/full/log.jsonl "$RUNDIR"/q_*/full/log.jsonl 2>/dev/null | head -n 1)
+        newest=$(ls -t "$RUNDIR"/full/log.jsonl "$RUNDIR"/q[0-9]*/full/log.jsonl 2>/dev/null | head -n 1)
         [ -n "$newest" ] && echo "$newest: $(tail -n 1 "$newest" | cut -c1-200)"
       fi
     done
@@ -90,12 +91,22 @@ case "${1:-short}" in
     elif kill -0 "$pid" 2>/dev/null; then echo "still running"
     else echo "process gone without an exit status"; fi
     tail -n 25 "$RUNDIR/full.log"
+    # One tar per run (files from a device machine: at most 8, 16 MiB each), without checkpoints,
+    # EXRs, PLYs and relit material maps; the logs in full.tar.
     (cd "$RUNDIR" && tar cf "$OUTDIR/full.tar" --exclude='*.pt' --exclude='*.exr' --exclude='*.ply' \
-      $(ls -d full.log full q_* scene800.log smi.txt 2>/dev/null)) && ls -la "$OUTDIR/full.tar" ;;
+      $(ls -d full.log full q[0-9]*.log scene800.log smi.txt 2>/dev/null)) && ls -la "$OUTDIR/full.tar"
+    for d in "$RUNDIR"/q[0-9]*/; do
+      [ -d "$d" ] || continue
+      t=$(basename "$d")
+      (cd "$RUNDIR" && tar cf "$OUTDIR/$t.tar" --exclude='*.pt' --exclude='*.exr' --exclude='*.ply' \
+        --exclude='*_albedo.png' --exclude='*_normal.png' --exclude='*_roughness.png' --exclude='*_metallic.png' "$t") \
+        && ls -la "$OUTDIR/$t.tar"
+    done ;;
   queue)
     # Several full-schedule runs one after another in one detached shell (QUEUE: scene folders, or
-    # "demo" and "800" for assets/scenes/demo and the scene800 copy made first), each in
-    # $RUNDIR/q_<name>/full with its log in $RUNDIR/q_<name>.log; GPU memory in use (nvidia-smi,
+    # "demo" and "800" for assets/scenes/demo and the scene800 copy made first (once), each
+    # optionally followed by ":key=value,key=value" config overrides for that run), each in
+    # $RUNDIR/q<i>_<name>/full with its log in $RUNDIR/q<i>_<name>.log; GPU memory in use (nvidia-smi,
     # every 10 s) in $RUNDIR/smi.txt. 'wait' follows it as it follows 'start'.
     rm -rf "$RUNDIR"; mkdir -p "$RUNDIR"
     setsid bash -c '
@@ -103,16 +114,22 @@ case "${1:-short}" in
       (while true; do nvidia-smi --query-gpu=memory.used --format=csv,noheader >> "$rundir/smi.txt" 2>/dev/null; sleep 10; done) &
       smi=$!
       rc=0
-      for name in "$@"; do
+      i=0
+      for entry in "$@"; do
+        i=$((i + 1))
+        name=${entry%%:*}
+        extra=""
+        [ "$entry" != "$name" ] && extra=$(echo "${entry#*:}" | tr "," " ")
         case $name in
           demo) sc=assets/scenes/demo ;;
-          800) sc=${SCENE800:-/tmp/demo800}; SCENE800=$sc bash "$script" scene800 > "$rundir/scene800.log" 2>&1 || { rc=$?; continue; } ;;
+          800) sc=${SCENE800:-/tmp/demo800}
+               [ -d "$sc" ] || SCENE800=$sc bash "$script" scene800 > "$rundir/scene800.log" 2>&1 || { rc=$?; continue; } ;;
           *) sc=$name ;;
         esac
-        tag=q_$(basename "$sc")
-        echo "$(date -u +%FT%TZ) start $sc" >> "$rundir/full.log"
-        OUT="$rundir/$tag" SCENE="$sc" LIMIT=1000000 bash "$script" full > "$rundir/$tag.log" 2>&1 || rc=$?
-        echo "$(date -u +%FT%TZ) end $sc (exit $rc)" >> "$rundir/full.log"
+        tag=q${i}_$(basename "$sc")
+        echo "$(date -u +%FT%TZ) start $sc $extra" >> "$rundir/full.log"
+        OUT="$rundir/$tag" SCENE="$sc" LIMIT=1000000 EXTRA="${EXTRA:-} $extra" bash "$script" full > "$rundir/$tag.log" 2>&1 || rc=$?
+        echo "$(date -u +%FT%TZ) end $sc $extra (exit $rc)" >> "$rundir/full.log"
       done
       kill $smi
       echo $rc > "$rundir/full.rc"' _ "$RUNDIR" "$PWD/scripts/gpu_pipeline.sh" ${QUEUE:-demo 800} \
