@@ -58,3 +58,23 @@ def test_comparison_grid_png(tmp_path):
     assert img.shape[1] > img.shape[0] * 0.8 and img[..., :3].std() > 10
     with pytest.raises(ValueError, match="no panels"):
         comparison_grid([], str(tmp_path / "none.png"))
+
+
+def test_panels_are_box_downsampled():
+    import torch
+
+    from irgspp.train.evaluation import PANEL_MAX_SIDE, _panel, _shrink
+
+    img = torch.rand(
+        3 * PANEL_MAX_SIDE + 7, 2 * PANEL_MAX_SIDE, 3, generator=torch.Generator().manual_seed(0)
+    )
+    out = _shrink(img)
+    assert out.shape == (
+        (3 * PANEL_MAX_SIDE + 4) // 4,
+        2 * PANEL_MAX_SIDE // 4,
+        3,
+    )  # factor 4, 3 rows cropped
+    np.testing.assert_allclose(out[0, 0], img[:4, :4].reshape(-1, 3).mean(0).numpy(), rtol=1e-5)
+    small = torch.rand(50, 30)
+    np.testing.assert_array_equal(_shrink(small), small.numpy())  # no change below the limit
+    assert _panel("x", 2 * img)["image"].max() <= 1.0  # clamped before averaging

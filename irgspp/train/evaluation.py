@@ -211,21 +211,38 @@ def evaluate_model(
     return res
 
 
+# Figure panels are box-downsampled to at most this many pixels on their longer side (a figure
+# shows a few hundred per panel; full 800² float maps of 3 views x ~14 panels would hold ~300 MB).
+PANEL_MAX_SIDE = 400
+
+
+def _shrink(img):
+    """[H,W] or [H,W,C] -> box-averaged by the integer factor that brings the longer side to at
+    most PANEL_MAX_SIDE (sides cropped to a multiple of it), float32 numpy."""
+    img = img.detach().float()
+    f = -(-max(img.shape[0], img.shape[1]) // PANEL_MAX_SIDE)
+    if f > 1:
+        h, w = img.shape[0] // f * f, img.shape[1] // f * f
+        t = img[:h, :w].reshape(h // f, f, w // f, f, *img.shape[2:])
+        img = t.mean(dim=(1, 3))
+    return img.cpu().numpy()
+
+
 def _panel(title: str, img) -> dict:
-    return {"title": title, "image": img.detach().clamp(0, 1).float().cpu().numpy()}
+    return {"title": title, "image": _shrink(img.clamp(0, 1))}
 
 
 def _err_panel(pred, gt, vmax: float = 0.25) -> dict:
     """Mean absolute sRGB difference per pixel."""
     e = (_srgb(pred) - _srgb(gt)).abs().mean(-1)
-    return {"title": "|error| (sRGB)", "image": e.float().cpu().numpy(), "cmap": "magma", "vmax": vmax}
+    return {"title": "|error| (sRGB)", "image": _shrink(e), "cmap": "magma", "vmax": vmax}
 
 
 def _angle_panel(pred, gt, mask, vmax: float = 45.0) -> dict:
     p = pred / pred.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     g = gt / gt.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     ang = torch.rad2deg(torch.acos((p * g).sum(-1).clamp(-1, 1))) * mask
-    return {"title": "normal error (deg)", "image": ang.float().cpu().numpy(), "cmap": "magma", "vmax": vmax}
+    return {"title": "normal error (deg)", "image": _shrink(ang), "cmap": "magma", "vmax": vmax}
 
 
 def _mean(xs) -> float:
