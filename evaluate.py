@@ -40,7 +40,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--views", type=int, default=None, help="first N test views only")
     ap.add_argument("--no-relight", action="store_true", help="skip mesh extraction and relighting")
     ap.add_argument("--device", default="cpu")
-    ap.add_argument("--no-figures", action="store_true", help="skip training.png / comparison.png")
+    ap.add_argument(
+        "--no-figures", action="store_true", help="skip training.png / comparison.png / envmap.png"
+    )
     ap.add_argument("--figure-views", type=int, default=3, help="test views in comparison.png")
     ap.add_argument("overrides", nargs="*", help="key=value overrides of the run's config")
     a = ap.parse_args(argv)
@@ -85,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _figures(run_dir: str, fig_dir: str, panels: list, env_panels: list, res: dict) -> None:
-    """training.png and comparison.png in fig_dir (beside the metrics JSON); a missing matplotlib
+    """training.png, comparison.png and envmap.png in fig_dir (beside the metrics JSON); a missing matplotlib
     or log is reported, not fatal (the metrics are written already)."""
     from irgspp.train.figures import FiguresUnavailable, comparison_grid, training_curves
 
@@ -100,9 +102,7 @@ def _figures(run_dir: str, fig_dir: str, panels: list, env_panels: list, res: di
             print(f"wrote {comparison_grid(panels, os.path.join(fig_dir, 'comparison.png'), title)}")
         if env_panels:
             print(f"wrote {comparison_grid(env_panels, os.path.join(fig_dir, 'envmap.png'))}")
-    except FiguresUnavailable as e:
-        print(f"figures skipped: {e}")
-    except ValueError as e:
+    except (FiguresUnavailable, ValueError) as e:
         print(f"figures skipped: {e}")
 
 

@@ -211,20 +211,25 @@ def lpips(pred: Tensor, gt: Tensor, net: str = "alex") -> Tensor:
 # ------------------------------------------------------------------------------- normals
 
 
+def normal_angle_map(pred: Tensor, gt: Tensor) -> Tensor:
+    """Per-pixel angle in degrees [..., H, W] between normal maps [..., H, W, 3] (normalised
+    here; a zero/missing normal counts as 90°)."""
+    _check_pair(pred, gt)
+    if pred.shape[-1] != 3:
+        raise ValueError(f"normals must have shape [..., H, W, 3], got {list(pred.shape)}")
+    p = pred / pred.norm(dim=-1, keepdim=True).clamp_min(NORMAL_EPS)
+    g = gt / gt.norm(dim=-1, keepdim=True).clamp_min(NORMAL_EPS)
+    return torch.rad2deg(torch.acos((p * g).sum(-1).clamp(-1.0, 1.0)))
+
+
 def normal_angular_error(pred: Tensor, gt: Tensor, mask: Tensor | None = None) -> Tensor:
     """Mean angular error in degrees between normal maps [..., H, W, 3] (normalised here).
 
     mask [..., H, W]: average over the foreground (the usual TensoIR / IRGS number); None:
     over all pixels (the all-pixels variant; a zero/missing normal counts as 90°).
     """
-    _check_pair(pred, gt)
-    if pred.shape[-1] != 3:
-        raise ValueError(f"normals must have shape [..., H, W, 3], got {list(pred.shape)}")
+    ang = normal_angle_map(pred, gt)
     m = _check_mask(mask, pred)
-    p = pred / pred.norm(dim=-1, keepdim=True).clamp_min(NORMAL_EPS)
-    g = gt / gt.norm(dim=-1, keepdim=True).clamp_min(NORMAL_EPS)
-    cos = (p * g).sum(-1).clamp(-1.0, 1.0)
-    ang = torch.rad2deg(torch.acos(cos))
     return ang.mean() if m is None else ang[m].mean()
 
 

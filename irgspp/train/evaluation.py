@@ -239,9 +239,7 @@ def _err_panel(pred, gt, vmax: float = 0.25) -> dict:
 
 
 def _angle_panel(pred, gt, mask, vmax: float = 45.0) -> dict:
-    p = pred / pred.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    g = gt / gt.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    ang = torch.rad2deg(torch.acos((p * g).sum(-1).clamp(-1, 1))) * mask
+    ang = M.normal_angle_map(pred, gt) * mask
     return {"title": "normal error (deg)", "image": _shrink(ang), "cmap": "magma", "vmax": vmax}
 
 

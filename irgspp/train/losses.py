@@ -107,10 +107,11 @@ def ssim(x: Tensor, y: Tensor, window: int = 11, sigma: float = 1.5, per_image: 
         raise ValueError(f"x and y must have the same shape, got {tuple(x.shape)} and {tuple(y.shape)}")
     if SSIM_BACKEND not in _SSIM_BACKENDS:
         raise ValueError(f"SSIM backend must be one of {_SSIM_BACKENDS}, got {SSIM_BACKEND!r}")
-    fits = window % 2 == 1 and window <= _SSIM_FUSED_MAX_WINDOW
-    auto_fused = fits and x.dtype == y.dtype == torch.float32 and x.device.type in _SSIM_FUSED_AUTO_DEVICES
-    if SSIM_BACKEND == "fused" or (SSIM_BACKEND == "auto" and auto_fused):
-        if not (fits and x.dtype == y.dtype == torch.float32):
+    fits = window % 2 == 1 and window <= _SSIM_FUSED_MAX_WINDOW and x.dtype == y.dtype == torch.float32
+    if SSIM_BACKEND == "fused" or (
+        SSIM_BACKEND == "auto" and fits and x.device.type in _SSIM_FUSED_AUTO_DEVICES
+    ):
+        if not fits:
             raise ValueError(
                 f"the fused SSIM takes float32 images and odd windows up to {_SSIM_FUSED_MAX_WINDOW}, got "
                 f"{x.dtype}/{y.dtype} and window {window} (SSIM_BACKEND='torch' takes any)"
