@@ -52,9 +52,12 @@ step() {  # step NAME LIMIT_S COMMAND...: run COMMAND under a limit, log it, rep
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee -a "$LOG"
 git log -1 --format='commit %h %s' 2>/dev/null | tee -a "$LOG"
 step build 240 env OUT="$OUTDIR/build" TESTS=none bash scripts/gpu_check.sh tests
-step tests 150 $PY -m pytest -q -m cuda tests/test_mesh_tracer.py tests/test_relight_cuda.py tests/test_gstrace.py \
+# CUDA_TESTS narrows the tests step to some of its files (e.g. CUDA_TESTS=tests/test_ssim_fused.py).
+CUDA_TESTS=${CUDA_TESTS:-tests/test_mesh_tracer.py tests/test_relight_cuda.py tests/test_gstrace.py \
   tests/test_envlookup_native.py tests/test_relight_finish.py tests/test_raster_bin.py tests/test_raster_bin_capacity.py \
-  tests/test_train_utils.py tests/test_ssim_fused.py
+  tests/test_train_utils.py tests/test_ssim_fused.py}
+# shellcheck disable=SC2086
+step tests 150 $PY -m pytest -q -m cuda $CUDA_TESTS
 # The fused SSIM op (the float32 default) vs the torch convolutions, the window as one 2-D
 # convolution or the separable pair (irgspp.train.losses.SSIM_BACKEND / SSIM_FILTER).
 step ssim 60 $PY benchmarks/bench_ssim.py --out "$OUTDIR/results/bench_ssim.json"
