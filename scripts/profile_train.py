@@ -131,6 +131,8 @@ def _profile_stage(name: str, step, dev, warmup: int, iters: int, top: int) -> d
     import torch
     from torch.profiler import ProfilerActivity, profile
 
+    if dev.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(dev)
     for _ in range(warmup):
         step()
     _sync(dev)
@@ -187,6 +189,10 @@ def _profile_stage(name: str, step, dev, warmup: int, iters: int, top: int) -> d
     }
     if runtime_syncs is not None:
         res["cuda_runtime_syncs_per_iter"] = runtime_syncs / iters
+    if on_gpu:
+        # Over this stage's warm-up and timed iterations (what training at this state needs).
+        res["peak_allocated_mb"] = torch.cuda.max_memory_allocated(dev) / 2**20
+        res["peak_reserved_mb"] = torch.cuda.max_memory_reserved(dev) / 2**20
     print(
         f"\n== {name}: {wall_ms:.2f} ms/iteration wall, {total_us / 1e3 / iters:.2f} ms self "
         f"({'device' if on_gpu else 'CPU'}), {launches / iters:.0f} "
@@ -203,6 +209,11 @@ def _profile_stage(name: str, step, dev, warmup: int, iters: int, top: int) -> d
     for r in sync_sites:
         print(f"  {r['syncs']:6d}  {r['site']}")
     print(f"  {_NATIVE_SYNC_NOTE}")
+    if on_gpu:
+        print(
+            f"  peak GPU memory: {res['peak_allocated_mb']:.0f} MB allocated, "
+            f"{res['peak_reserved_mb']:.0f} MB reserved"
+        )
     return res
 
 
@@ -341,6 +352,11 @@ def main() -> int:
                 continue
             r = results[key]
             f.write(f"\n## {r['stage']}: {r['wall_ms_per_iter']:.2f} ms per iteration (wall)\n\n")
+            if "peak_allocated_mb" in r:
+                f.write(
+                    f"Peak GPU memory: {r['peak_allocated_mb']:.0f} MB allocated, "
+                    f"{r['peak_reserved_mb']:.0f} MB reserved.\n\n"
+                )
             f.write("| self ms / iteration | share | calls / iteration | operator |\n|---|---|---|---|\n")
             for row in r["top"]:
                 f.write(
