@@ -137,6 +137,23 @@ def test_evaluate_and_relight(run_dir, tmp_path):
     )
 
 
+@needs_native
+def test_relight_budget_matches_evaluate(run_dir, tmp_path):
+    sys.path.insert(0, os.path.join(ROOT, "scripts"))
+    import relight_budget
+
+    mj, bj = str(tmp_path / "m.json"), str(tmp_path / "b.json")
+    assert evaluate_script.main(["--run", run_dir, "--views", "1", "--out", mj, "--no-figures"]) == 0
+    assert relight_budget.main([run_dir, "--views", "1", "--out", bj]) == 0
+    ours = json.load(open(mj))["relight"]
+    rows = {r["variant"]: r for r in json.load(open(bj))["psnr_db"]}
+    assert len(rows) == len(relight_budget.VARIANTS)
+    for nm in ("city", "forest"):  # the unsubstituted row is evaluate.py's relighting
+        assert rows["ours"][nm] == pytest.approx(ours[nm]["psnr"], abs=1e-4)
+        assert rows["GT albedo"][nm] != pytest.approx(rows["ours"][nm], abs=1e-3)  # the swap took effect
+    assert relight_budget.main([str(tmp_path / "nowhere")]) == 2
+
+
 def test_bad_config_errors(tmp_path):
     with pytest.raises(ConfigError, match="unknown config key"):
         load_config(TrainConfig, CFG, ["stage1.iterationz=3"])

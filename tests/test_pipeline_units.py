@@ -89,6 +89,23 @@ def test_stage1_initial_roughness_and_its_rate(data):
         _s1(lr_roughness=-1.0)
 
 
+def test_stage1_light_prior(data):
+    from irgspp.train.losses import white_balance_light_loss
+    from irgspp.train.stage1 import Stage1Trainer
+
+    tr = Stage1Trainer(_s1(lambda_light=0.5), data, seed=0)
+    # A tinted start, so the prior has something to pull toward grey.
+    with torch.no_grad():
+        tr.env.raw[..., 0] += 1.0
+    wb = float(white_balance_light_loss(tr.env.envmap().data))
+    rec = tr.step()
+    assert float(rec["light"]) == pytest.approx(0.5 * wb, rel=1e-5)
+    assert "light" not in Stage1Trainer(_s1(), data, seed=0).step()  # 0 (default): no term
+    assert "light" not in Stage1Trainer(_s1(lambda_light=0.5, pbr_from=5), data, seed=0).step()  # no PBR yet
+    with pytest.raises(ValueError, match="lambda_light"):
+        _s1(lambda_light=-0.1)
+
+
 def test_stage2_gradients_and_switches(data):
     from irgspp.train.common import LearnedEnv
     from irgspp.train.stage1 import Stage1Trainer

@@ -85,6 +85,9 @@ class Stage1Config:
     lambda_dist: float = 0.0
     dist_from: int = 3000
     lambda_mask: float = 0.1
+    # White-balance prior on the learned env (losses.white_balance_light_loss, stage 2's L_light)
+    # while the PBR term is on; 0 (default): none, as in Ref-Gaussian.
+    lambda_light: float = 0.0
     # Learned environment (mip-mapped split-sum chain built from it each iteration).
     env_height: int = 32
     env_width: int = 64
@@ -140,6 +143,8 @@ class Stage1Config:
             raise ValueError(f"stage1.init_roughness must be in (0, 1), got {self.init_roughness}")
         if self.init_shell < 0:
             raise ValueError(f"stage1.init_shell must be >= 0, got {self.init_shell}")
+        if not self.lambda_light >= 0:
+            raise ValueError(f"stage1.lambda_light must be >= 0, got {self.lambda_light}")
         if self.lr_metallic is not None and not self.lr_metallic >= 0:
             raise ValueError(f"stage1.lr_metallic must be >= 0 or null, got {self.lr_metallic}")
         if self.lr_roughness is not None and not self.lr_roughness >= 0:

@@ -1,0 +1,137 @@
+#!/usr/bin/env python3
+"""Relighting error budget of a trained run: which estimated quantity costs how many dB.
+
+Relights every test view under each relit GT light as evaluate.py does (the run's TSDF mesh for
+secondary rays, albedo scale-aligned to GT, the relight config's spp and denoiser, the same seed),
+then again with ground-truth maps substituted into the primary G-buffer over the GT mask, one
+group at a time and cumulatively: roughness + metallic, albedo, albedo + roughness + metallic, and
+finally the normal as well. The mesh (and so visibility and the materials seen by secondary rays)
+stays the run's own in every variant, so the last row is what this run's geometry allows with
+perfect primary-surface materials and normals.
+
+    python scripts/relight_budget.py RUN_OR_CKPT [--views N] [--out budget.json]
+
+Needs a scene with GT albedo / roughness / metallic / normal maps of its test views and relit GT
+images (scripts/make_scene.py scenes).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+# Variants: which GT maps replace the run's (cumulative groups as named).
+VARIANTS = (
+    ("ours", ()),
+    ("GT roughness + metallic", ("roughness", "metallic")),
+    ("GT albedo", ("albedo",)),
+    ("GT albedo + roughness + metallic", ("albedo", "roughness", "metallic")),
+    ("GT albedo + roughness + metallic + normal", ("albedo", "roughness", "metallic", "normal")),
+)
+
+
+def substitute(gb, scene, i: int, which: tuple, albedo_scale):
+    """The G-buffer of test view i with GT maps in `which` inside the GT mask; the run's albedo is
+    scale-aligned as evaluate.py aligns it."""
+    import torch
+
+    m = scene.mask("test", i)
+    rep = {"albedo": (gb.albedo * albedo_scale).clamp(0, 1)}
+    if "albedo" in which:
+        rep["albedo"] = torch.where(m[..., None], scene.albedo("test", i), rep["albedo"])
+    if "roughness" in which:
+        rep["roughness"] = torch.where(m, scene.roughness("test", i), gb.roughness)
+    if "metallic" in which:
+        rep["metallic"] = torch.where(m, scene.metallic("test", i), gb.metallic)
+    if "normal" in which:
+        rep["normal"] = torch.where(m[..., None], scene.normal("test", i), gb.normal)
+    return dataclasses.replace(gb, **{k: v.contiguous() for k, v in rep.items()})
+
+
+def main(argv: list[str] | None = None) -> int:
+    import torch
+
+    from irgspp import metrics as M
+    from irgspp.numerics import linear_to_srgb
+    from irgspp.render import RelightEnv, gbuffer_from_gaussians, relight_gbuffer
+    from irgspp.train.checkpoint import CheckpointError
+    from irgspp.train.common import load_train_data
+    from irgspp.train.relighting import Relighter
+    from irgspp.train.run import load_trained
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("run", help="run folder or checkpoint file")
+    ap.add_argument("--views", type=int, default=None, help="first N test views only")
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--out", default=None, help="write the table as JSON here")
+    a = ap.parse_args(argv)
+    dev = torch.device(a.device)
+    try:
+        model = load_trained(a.run, dev)
+    except (CheckpointError, FileNotFoundError) as e:
+        print(f"relight_budget.py: error: {e}", file=sys.stderr)
+        return 2
+    cfg = model.config
+    data = load_train_data(cfg.data, dev)
+    scene, bg = data.scene, data.background
+    missing = [k for k in ("albedo", "roughness", "metallic", "normal") if not scene.has(k)]
+    names = [nm for nm in scene.relight_names if nm in scene.lights and scene.lights[nm].path is not None]
+    if missing or not names:
+        why = f"no GT {', '.join(missing)} maps" if missing else "no relit GT with an env map"
+        print(f"relight_budget.py: error: {cfg.data.path}: {why} in the test split", file=sys.stderr)
+        return 2
+    n = len(data.test_cams) if a.views is None else min(a.views, len(data.test_cams))
+    cams = data.test_cams[:n]
+    with torch.no_grad():
+        gbs = [gbuffer_from_gaussians(model.g, c) for c in cams]
+        pred = torch.stack([g.albedo for g in gbs])
+        gt = torch.stack([scene.albedo("test", i) for i in range(n)])
+        mask = torch.stack([scene.mask("test", i) for i in range(n)])
+        _, scale = M.align_albedo(pred, gt, mask)
+        rel = Relighter(model.g, cfg.relight, model.extent, mesh_cameras=data.train_cams)
+        mesh, off = rel._relight_mesh(scale), rel.ray_offset()
+        rows = []
+        for label, which in VARIANTS:
+            row = {"variant": label}
+            for nm in names:
+                renv = RelightEnv(scene.lights[nm].load(dev))
+                ps = []
+                for i in range(n):
+                    r = relight_gbuffer(
+                        substitute(gbs[i], scene, i, which, scale),
+                        mesh,
+                        renv,
+                        spp=tuple(cfg.relight.counts),
+                        denoise=cfg.relight.denoise,
+                        seed=cfg.seed,
+                        background=bg,
+                        ray_offset=off,
+                    )
+                    rgb, al = scene.relit("test", i, nm)
+                    ref = rgb * al[..., None] + (1 - al[..., None]) * bg
+                    ps.append(float(M.psnr(linear_to_srgb(r.image.clamp(min=0)), linear_to_srgb(ref))))
+                row[nm] = sum(ps) / len(ps)
+            row["mean"] = sum(row[nm] for nm in names) / len(names)
+            rows.append(row)
+            print(
+                f"{label:44s} "
+                + "  ".join(f"{nm} {row[nm]:6.2f}" for nm in names)
+                + f"  mean {row['mean']:6.2f}"
+            )
+    if a.out:
+        doc = {"run": a.run, "views": n, "albedo_scale": [float(s) for s in scale], "psnr_db": rows}
+        with open(a.out + ".tmp", "w") as f:
+            json.dump(doc, f, indent=1)
+        os.replace(a.out + ".tmp", a.out)
+        print(f"wrote {a.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
