@@ -59,7 +59,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from irgspp import metrics as M
     from irgspp.numerics import linear_to_srgb
-    from irgspp.render import RelightEnv, gbuffer_from_gaussians, relight_gbuffer
+    from irgspp.render import gbuffer_from_gaussians
     from irgspp.train.checkpoint import CheckpointError
     from irgspp.train.common import load_train_data
     from irgspp.train.relighting import Relighter
@@ -95,32 +95,22 @@ def main(argv: list[str] | None = None) -> int:
         mask = torch.stack([scene.mask("test", i) for i in range(n)])
         _, scale = M.align_albedo(pred, gt, mask)
         rel = Relighter(model.g, cfg.relight, model.extent, mesh_cameras=data.train_cams)
-        mesh, off = rel._relight_mesh(scale), rel.ray_offset()
-        rows = []
-        for label, which in VARIANTS:
-            row = {"variant": label}
-            for nm in names:
-                renv = RelightEnv(scene.lights[nm].load(dev))
+        rows = [{"variant": label} for label, _ in VARIANTS]
+        for nm in names:  # light by light: the relighter keeps one prepared light
+            env = scene.lights[nm].load(dev)
+            for row, (_, which) in zip(rows, VARIANTS, strict=True):
                 ps = []
                 for i in range(n):
-                    r = relight_gbuffer(
-                        substitute(gbs[i], scene, i, which, scale),
-                        mesh,
-                        renv,
-                        spp=tuple(cfg.relight.counts),
-                        denoise=cfg.relight.denoise,
-                        seed=cfg.seed,
-                        background=bg,
-                        ray_offset=off,
-                    )
+                    gb = substitute(gbs[i], scene, i, which, scale)
+                    out = rel.relight_gbuffer(gb, env, bg, scale, cfg.seed)
                     rgb, al = scene.relit("test", i, nm)
                     ref = rgb * al[..., None] + (1 - al[..., None]) * bg
-                    ps.append(float(M.psnr(linear_to_srgb(r.image.clamp(min=0)), linear_to_srgb(ref))))
+                    ps.append(float(M.psnr(linear_to_srgb(out["rgb"]), linear_to_srgb(ref))))
                 row[nm] = sum(ps) / len(ps)
+        for row in rows:
             row["mean"] = sum(row[nm] for nm in names) / len(names)
-            rows.append(row)
             print(
-                f"{label:44s} "
+                f"{row['variant']:44s} "
                 + "  ".join(f"{nm} {row[nm]:6.2f}" for nm in names)
                 + f"  mean {row['mean']:6.2f}"
             )

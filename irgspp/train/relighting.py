@@ -111,16 +111,24 @@ class Relighter:
     def _render_with_irgspp_render(self, cam, env, background, albedo_scale, seed):
         import dataclasses
 
-        from ..render import RelightEnv, gbuffer_from_gaussians, relight_gbuffer
+        from ..render import gbuffer_from_gaussians
+
+        gb = gbuffer_from_gaussians(self.g, cam)
+        if albedo_scale is not None:
+            gb = dataclasses.replace(gb, albedo=(gb.albedo * albedo_scale).clamp(0, 1).contiguous())
+        return self.relight_gbuffer(gb, env, background, albedo_scale, seed)
+
+    def relight_gbuffer(self, gb, env: EnvMap, background: float, albedo_scale: Tensor | None, seed: int):
+        """The mesh / "none" paths' relit image of a primary G-buffer whose albedo is final
+        (already scaled: albedo_scale only selects the mesh's baked materials). Same outputs as
+        render(); scripts/relight_budget.py passes G-buffers with GT maps swapped in."""
+        from ..render import RelightEnv, relight_gbuffer
 
         cfg = self.cfg
         key = id(env)
         if key not in self._envs:
             self._envs = {key: (env, RelightEnv(env))}  # keep one prepared light (and env alive)
         renv = self._envs[key][1]
-        gb = gbuffer_from_gaussians(self.g, cam)
-        if albedo_scale is not None:
-            gb = dataclasses.replace(gb, albedo=(gb.albedo * albedo_scale).clamp(0, 1).contiguous())
         mesh = self._relight_mesh(albedo_scale) if cfg.visibility == "mesh" else None
         off = self.ray_offset()
         r = relight_gbuffer(
