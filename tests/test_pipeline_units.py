@@ -132,6 +132,37 @@ def test_stage2_gradients_and_switches(data):
     assert float(off.g.metallic.max()) < 1e-6
 
 
+def test_stage2_light_and_albedo_init(data):
+    from irgspp.train.stage1 import Stage1Trainer
+    from irgspp.train.stage2 import Stage2Trainer
+
+    s1 = Stage1Trainer(_s1(), data)
+    s1.step()
+    with torch.no_grad():  # a coloured, non-constant stage-1 light and albedo
+        s1.env.raw += torch.linspace(-1, 1, 3)
+        s1.g.albedo_logits += torch.tensor([1.0, 0.0, -1.0])
+    a1 = s1.g.albedo.detach().clone()
+    e1 = s1.env.envmap().data.detach().clone()
+    cfg = Stage2Config(num_pixels=32, counts=(2, 1, 1), env_height=8, env_width=16)
+    kept = Stage2Trainer(cfg, data, s1.g, s1.env, s1.extent)
+    assert torch.allclose(kept.g.albedo, a1)
+    assert float(kept.env.envmap().data.std(-1).max()) > 0.1  # still coloured
+    tr = Stage2Trainer(
+        dataclasses.replace(cfg, env_init="mean", albedo_init="grey"), data, s1.g, s1.env, s1.extent
+    )
+    env = tr.env.envmap().data
+    assert env.shape == (8, 16, 3)
+    assert torch.allclose(env, torch.full_like(env, float(e1.mean())), rtol=1e-5)
+    a = tr.g.albedo
+    assert torch.allclose(a, a1.mean(-1, keepdim=True).expand(-1, 3), atol=1e-5)
+    tr.step()  # the reset logits are trained
+    assert tr.g.albedo_logits.grad is not None and float(tr.g.albedo_logits.grad.abs().sum()) > 0
+    with pytest.raises(ValueError, match="env_init"):
+        Stage2Config(env_init="black")
+    with pytest.raises(ValueError, match="albedo_init"):
+        Stage2Config(albedo_init="white")
+
+
 def test_gaussian_light_shadows():
     from irgspp.tracing.gaussian import GaussianTracer
     from irgspp.train.stage2 import gaussian_light

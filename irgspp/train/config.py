@@ -197,6 +197,12 @@ class Stage2Config:
     ray_offset: float = GAUSSIAN_RAY_OFFSET
     env_height: int = 64
     env_width: int = 128
+    # Where stage 2's light and albedo start. "stage1" (default): the stage-1 env map (resampled)
+    # and per-Gaussian albedo. env_init "mean": a constant, grey env at the stage-1 map's mean
+    # radiance; albedo_init "grey": each Gaussian's albedo set to the mean of its stage-1 channels.
+    # Both drop the colour that stage 1's split-sum shading traded between light and albedo.
+    env_init: Literal["stage1", "mean"] = "stage1"
+    albedo_init: Literal["stage1", "grey"] = "stage1"
     # Losses (Eq. 8). Not IRGS's numbers: its TensoIR scripts use lambda_light 0.1 (lego 0.5) on
     # the env radiance of the sampled directions, and smoothness 2 (lego roughness 0.1) on a Sobel
     # gradient averaged over the whole image; here L_light is over env texels and L_s over
@@ -231,6 +237,10 @@ class Stage2Config:
             raise ValueError(f"stage2.trace_k must be in [1, 64], got {self.trace_k}")
         if self.mis_backend not in ("native", "reference"):
             raise ValueError(f"stage2.mis_backend must be 'native' or 'reference', got {self.mis_backend!r}")
+        if self.env_init not in ("stage1", "mean"):
+            raise ValueError(f"stage2.env_init must be 'stage1' or 'mean', got {self.env_init!r}")
+        if self.albedo_init not in ("stage1", "grey"):
+            raise ValueError(f"stage2.albedo_init must be 'stage1' or 'grey', got {self.albedo_init!r}")
 
 
 @dataclass(frozen=True)

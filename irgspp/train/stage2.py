@@ -122,8 +122,16 @@ class Stage2Trainer:
         self.g = g.to(self.dev)
         if not cfg.use_metallic:
             self.g.metallic_logits = torch.full_like(self.g.metallic_logits, METALLIC_OFF_LOGIT)
+        if cfg.albedo_init == "grey":
+            a = self.g.albedo.detach().mean(-1, keepdim=True).clamp(1e-4, 1 - 1e-4)
+            self.g.albedo_logits = torch.logit(a).expand(-1, 3).contiguous()
         env_map = env.envmap()
-        self.env = LearnedEnv.from_envmap(EnvMap(env_map.data.detach()), cfg.env_height, cfg.env_width)
+        if cfg.env_init == "mean":
+            self.env = LearnedEnv.constant(
+                float(env_map.data.detach().mean()), cfg.env_height, cfg.env_width, self.dev
+            )
+        else:
+            self.env = LearnedEnv.from_envmap(EnvMap(env_map.data.detach()), cfg.env_height, cfg.env_width)
         self._make_optimizer()
         self._make_tracer()
 
