@@ -9,6 +9,12 @@ finally the normal as well. The mesh (and so visibility and the materials seen b
 stays the run's own in every variant, so the last row is what this run's geometry allows with
 perfect primary-surface materials and normals.
 
+Where the scene names its training light and that light's env map, the table has one more column,
+``<light> (train)``: the same renders under the training light against the test photos. It is not
+part of the mean (evaluate.py's relighting). Its last rows say how well this renderer, the run's
+geometry and the true light reproduce the photos with GT materials: when that is below the
+run's own PBR NVS PSNR (evaluate.py), stage 2 can fit the photos better with wrong materials.
+
     python scripts/relight_budget.py RUN_OR_CKPT [--views N] [--out budget.json]
 
 Needs a scene with GT albedo / roughness / metallic / normal maps of its test views and relit GT
@@ -96,26 +102,37 @@ def main(argv: list[str] | None = None) -> int:
         _, scale = M.align_albedo(pred, gt, mask)
         rel = Relighter(model.g, cfg.relight, model.extent, mesh_cameras=data.train_cams)
         rows = [{"variant": label} for label, _ in VARIANTS]
-        for nm in names:  # light by light: the relighter keeps one prepared light
+        tl = scene.train_light
+        train_col = None
+        if tl is not None and tl in scene.lights and scene.lights[tl].path is not None:
+            train_col = f"{tl} (train)"
+        cols = [(nm, nm) for nm in names] + ([(tl, train_col)] if train_col else [])
+        for nm, col in cols:  # light by light: the relighter keeps one prepared light
             env = scene.lights[nm].load(dev)
             for row, (_, which) in zip(rows, VARIANTS, strict=True):
                 ps = []
                 for i in range(n):
                     gb = substitute(gbs[i], scene, i, which, scale)
                     out = rel.relight_gbuffer(gb, env, bg, scale, cfg.seed)
-                    rgb, al = scene.relit("test", i, nm)
+                    if col == train_col:  # the test photos were taken under the training light
+                        rgb, al = scene.rgb("test", i), scene.alpha("test", i)
+                    else:
+                        rgb, al = scene.relit("test", i, nm)
                     ref = rgb * al[..., None] + (1 - al[..., None]) * bg
                     ps.append(float(M.psnr(linear_to_srgb(out["rgb"]), linear_to_srgb(ref))))
-                row[nm] = sum(ps) / len(ps)
+                row[col] = sum(ps) / len(ps)
         for row in rows:
             row["mean"] = sum(row[nm] for nm in names) / len(names)
             print(
                 f"{row['variant']:44s} "
                 + "  ".join(f"{nm} {row[nm]:6.2f}" for nm in names)
                 + f"  mean {row['mean']:6.2f}"
+                + (f"  | {train_col} {row[train_col]:6.2f}" if train_col else "")
             )
     if a.out:
         doc = {"run": a.run, "views": n, "albedo_scale": [float(s) for s in scale], "psnr_db": rows}
+        if train_col:
+            doc["train_light_column"] = train_col
         with open(a.out + ".tmp", "w") as f:
             json.dump(doc, f, indent=1)
         os.replace(a.out + ".tmp", a.out)

@@ -151,6 +151,9 @@ def test_relight_budget_matches_evaluate(run_dir, tmp_path):
     for nm in ("city", "forest"):  # the unsubstituted row is evaluate.py's relighting
         assert rows["ours"][nm] == pytest.approx(ours[nm]["psnr"], abs=1e-4)
         assert rows["GT albedo"][nm] != pytest.approx(rows["ours"][nm], abs=1e-3)  # the swap took effect
+    col = json.load(open(bj))["train_light_column"]  # the tiny scene names courtyard, with its map
+    assert col == "courtyard (train)" and all(col in r for r in rows.values())
+    assert rows["ours"]["mean"] == pytest.approx((rows["ours"]["city"] + rows["ours"]["forest"]) / 2)
     assert relight_budget.main([str(tmp_path / "nowhere")]) == 2
 
 

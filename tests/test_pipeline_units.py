@@ -163,6 +163,36 @@ def test_stage2_light_and_albedo_init(data):
         Stage2Config(albedo_init="white")
 
 
+def test_stage2_unbiased_pbr_loss(data):
+    from irgspp.train.stage1 import Stage1Trainer
+    from irgspp.train.stage2 import Stage2Trainer
+
+    s1 = Stage1Trainer(_s1(), data)
+    s1.step()
+    cfg = Stage2Config(num_pixels=64, counts=(2, 2, 2), env_height=8, env_width=16, pbr_loss="l2_unbiased")
+    tr = Stage2Trainer(cfg, data, s1.g, s1.env, s1.extent)
+    terms = tr.step()
+    assert torch.isfinite(terms["pbr"]) and float(terms["pbr"]) != 0.0
+    assert float(tr.env.raw.grad.abs().sum()) > 0 and float(tr.g.albedo_logits.grad.abs().sum()) > 0
+    # The same pixels and samples as the L1 run: the halves average to its estimate.
+    l1 = Stage2Trainer(dataclasses.replace(cfg, pbr_loss="l1"), data, s1.g, s1.env, s1.extent)
+    from irgspp.shading.mis import mis_halves
+    from irgspp.train.common import render_gbuffer
+
+    cam = data.train_cams[0]
+    gb = render_gbuffer(l1.g, cam, data.background, detach_geometry=True, with_wo=False)
+    pix, _ = l1.sample_pixels(data.train_mask[0] & (gb.alpha > 0.5))
+    env = l1.env.envmap()
+    with torch.no_grad():
+        full = l1.render_pixels(gb, cam, pix, env, seed=3)
+        a, b = mis_halves(l1.render_pixels(gb, cam, pix, env, seed=3, samples=True), l1.counts)
+    torch.testing.assert_close((a + b) / 2, full, rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="l2_unbiased"):
+        Stage2Config(counts=(4, 1, 2), pbr_loss="l2_unbiased")
+    with pytest.raises(ValueError, match="pbr_loss"):
+        Stage2Config(pbr_loss="l3")
+
+
 def test_gaussian_light_shadows():
     from irgspp.tracing.gaussian import GaussianTracer
     from irgspp.train.stage2 import gaussian_light

@@ -47,7 +47,15 @@ from .sampling import (
     unit_z_like,
 )
 
-__all__ = ["LightFn", "env_light", "mis_samples", "mis_estimate", "stratified_estimate", "check_counts"]
+__all__ = [
+    "LightFn",
+    "env_light",
+    "mis_samples",
+    "mis_estimate",
+    "mis_halves",
+    "stratified_estimate",
+    "check_counts",
+]
 
 LightFn = Callable[[Tensor], tuple[Tensor, Tensor]]
 
@@ -328,6 +336,38 @@ def mis_estimate(
         normal, wo, albedo, roughness, metallic, light, counts, seed, light_sampler, pixel, lobes, backend
     )
     return out["contrib"].sum(dim=-2)
+
+
+def mis_halves(contrib: Tensor, counts: Sequence[int]) -> tuple[Tensor, Tensor]:
+    """Two independent, unbiased estimates from the samples of one MIS estimate.
+
+    contrib [..., S, 3] as ``mis_samples`` returns it (S = sum(counts), the techniques' samples
+    one block after another); each technique with n_t > 0 samples needs n_t >= 2. Half A takes
+    the even-numbered samples of each block, half B the odd ones, each scaled by n_t / (its share):
+    the balance-heuristic weights 1 / sum_k n_k p_k partition the integrand whatever number of
+    samples each technique actually spends, so both halves estimate the same integral as the full
+    sum, from disjoint, independently drawn samples. With every n_t even, (A + B) / 2 is the full
+    estimate. Returns (A, B), each [..., 3].
+    """
+    nc, ng, nl = check_counts(counts)
+    if contrib.shape[-2] != nc + ng + nl:
+        raise ValueError(
+            f"contrib has {contrib.shape[-2]} samples, counts {tuple(counts)} sum to {nc + ng + nl}"
+        )
+    if any(n == 1 for n in (nc, ng, nl)):
+        raise ValueError(f"mis_halves needs 0 or >= 2 samples per technique, got counts {tuple(counts)}")
+    halves = []
+    for parity in (0, 1):
+        total = None
+        start = 0
+        for n in (nc, ng, nl):
+            if n:
+                part = contrib[..., start + parity : start + n : 2, :]
+                term = part.sum(-2) * (n / part.shape[-2])
+                total = term if total is None else total + term
+            start += n
+        halves.append(total)
+    return halves[0], halves[1]
 
 
 def stratified_estimate(

@@ -235,6 +235,38 @@ def masked_l1(pred: Tensor, gt: Tensor, mask: Tensor | None = None) -> Tensor:
     return (err * m).sum() / m.sum().clamp(min=1.0)
 
 
+def unbiased_l2(
+    pred_a: Tensor, pred_b: Tensor, gt: Tensor, weight: Tensor, mask: Tensor | None = None
+) -> Tensor:
+    """Mean of weight · (pred_a - gt)(pred_b - gt) over masked elements, pred_* [..., C].
+
+    pred_a and pred_b: two independent Monte Carlo estimates of the same pixels (``mis_halves``).
+    The product's expectation is weight · (E pred - gt)^2, the squared error of the mean render,
+    and its gradient is unbiased for that of the squared error, where an L1 or L2 loss on one noisy
+    estimate also grows with the estimate's variance (E|X - y| >= |E X - y|) and so rewards
+    materials and light that render with less noise. Single pixels can be negative.
+    weight: [..., C] or broadcastable, not differentiated (e.g. the squared slope of the sRGB
+    encoding at the target, so the loss approximates an L2 on sRGB values).
+    """
+    if pred_a.shape != gt.shape or pred_b.shape != gt.shape:
+        raise ValueError(
+            f"pred_a, pred_b and gt must match, got {tuple(pred_a.shape)}, {tuple(pred_b.shape)}, "
+            f"{tuple(gt.shape)}"
+        )
+    err = weight.detach() * (pred_a - gt) * (pred_b - gt)
+    if mask is None:
+        return err.mean()
+    m = mask.to(err.dtype).unsqueeze(-1).expand_as(err)
+    return (err * m).sum() / m.sum().clamp(min=1.0)
+
+
+def srgb_slope_sq(linear: Tensor, floor: float = 0.02) -> Tensor:
+    """(d sRGB / d linear)^2 at max(linear, floor): the weight that makes a linear-space squared
+    error approximate the squared error of sRGB values (the floor bounds it in the dark)."""
+    x = linear.detach().clamp(min=floor, max=1.0)
+    return (1.055 / 2.4 * x ** (1 / 2.4 - 1)) ** 2
+
+
 def white_balance_light_loss(env_data: Tensor) -> Tensor:
     """L_light: pulls the environment light toward neutral white balance.
 

@@ -38,11 +38,18 @@ from ..envmap import EnvMap
 from ..gaussians import Gaussians2D
 from ..numerics import linear_to_srgb
 from ..raster import BinCapacity
-from ..shading.mis import mis_estimate
+from ..shading.mis import mis_halves, mis_samples
 from ..tracing.gaussian import GaussianTracer
 from .common import METALLIC_OFF_LOGIT, LearnedEnv, TrainData, render_gbuffer
 from .config import Stage2Config
-from .losses import edge_aware_smoothness_terms, masked_l1, reconstruction_loss, white_balance_light_loss
+from .losses import (
+    edge_aware_smoothness_terms,
+    masked_l1,
+    reconstruction_loss,
+    srgb_slope_sq,
+    unbiased_l2,
+    white_balance_light_loss,
+)
 
 __all__ = ["Stage2Trainer", "gaussian_light"]
 
@@ -190,16 +197,26 @@ class Stage2Trainer:
         guide = linear_to_srgb(gt)  # the sRGB photo: L_c, the smoothness guide, the PBR target
         terms: dict[str, Tensor] = {}
         pix, valid = self.sample_pixels(mask & (gb.alpha > 0.5))
-        pbr = self.render_pixels(gb, cam, pix, env, seed=self.seed + _SEED_STRIDE * self.iteration)
+        seed = self.seed + _SEED_STRIDE * self.iteration
         # Geometry is frozen: alpha and normals carry no gradient. Gathers by index_select, whose
         # backward is an index_add (an indexed read's backward is a sorting index_put).
         a = gb.alpha.detach().reshape(-1).index_select(0, pix)[:, None]
-        pbr = pbr * a + (1 - a) * self.data.background
-        if cfg.pbr_loss_srgb:
-            pbr, target = linear_to_srgb(pbr), guide.reshape(-1, 3)[pix]
+        bg = self.data.background
+        if cfg.pbr_loss == "l2_unbiased":
+            half_a, half_b = mis_halves(
+                self.render_pixels(gb, cam, pix, env, seed, samples=True), self.counts
+            )
+            half_a, half_b = half_a * a + (1 - a) * bg, half_b * a + (1 - a) * bg
+            target = gt.reshape(-1, 3).index_select(0, pix)
+            terms["pbr"] = cfg.lambda_pbr * unbiased_l2(half_a, half_b, target, srgb_slope_sq(target), valid)
         else:
-            target = gt.reshape(-1, 3)[pix]
-        terms["pbr"] = cfg.lambda_pbr * masked_l1(pbr, target, valid)
+            pbr = self.render_pixels(gb, cam, pix, env, seed)
+            pbr = pbr * a + (1 - a) * bg
+            if cfg.pbr_loss_srgb:
+                pbr, target = linear_to_srgb(pbr), guide.reshape(-1, 3)[pix]
+            else:
+                target = gt.reshape(-1, 3)[pix]
+            terms["pbr"] = cfg.lambda_pbr * masked_l1(pbr, target, valid)
         if cfg.train_sh and cfg.lambda_rgb > 0:
             terms["rgb"] = cfg.lambda_rgb * reconstruction_loss(linear_to_srgb(gb.rgb), guide)
         if cfg.lambda_light > 0:
@@ -244,8 +261,10 @@ class Stage2Trainer:
         valid = key < n
         return torch.where(valid, pix, pix[:1]), valid
 
-    def render_pixels(self, gb, cam, pix: Tensor, env: EnvMap, seed: int) -> Tensor:
-        """Outgoing radiance [P,3] (linear, not composited) at flat pixel indices pix [P]."""
+    def render_pixels(self, gb, cam, pix: Tensor, env: EnvMap, seed: int, samples: bool = False) -> Tensor:
+        """Outgoing radiance [P,3] (linear, not composited) at flat pixel indices pix [P]; with
+        ``samples`` the estimate's samples instead, [P,S,3] (``mis_samples``' contrib: their sum is
+        the estimate)."""
         cfg = self.cfg
         n = gb.normal.detach().reshape(-1, 3).index_select(0, pix)  # frozen geometry
         mat = gb.materials.reshape(-1, gb.materials.shape[-1]).index_select(0, pix)
@@ -270,7 +289,7 @@ class Stage2Trainer:
             env_backend=cfg.mis_backend,
             skip_below_horizon=cfg.skip_below_horizon,
         )
-        return mis_estimate(
+        contrib = mis_samples(
             n.detach(),
             wo.detach(),
             mat[:, :3],
@@ -282,7 +301,8 @@ class Stage2Trainer:
             light_sampler=sampler,
             pixel=pix,
             backend=cfg.mis_backend,
-        )
+        )["contrib"]
+        return contrib if samples else contrib.sum(dim=-2)
 
     # ---- state -------------------------------------------------------------------------------
 
