@@ -222,7 +222,7 @@ def test_train_and_evaluate_accept_the_scene(tmp_path):
     run = str(tmp_path / "run")
     over = [f"data.path={scene}", "data.resolution=1", "stage1.iterations=4", "stage1.init_points=300"]
     over += ["stage1.pbr_from=2", "stage1.normal_from=2", "stage1.densify_from=2", "stage1.densify_every=2"]
-    over += ["stage1.densify_until=4", "stage2.iterations=2", "stage2.num_pixels=64", "stage2.counts=[2,1,1]"]
+    over += ["stage1.densify_until=4", "stage2.iterations=2", "stage2.num_pixels=64", "stage2.counts=[2,2,2]"]
     over += ["relight.counts=[2,1,1]", "eval_every=4", "eval_views=1", "checkpoint_every=2"]
     cfg = str(ROOT / "configs" / "demo_cpu.yaml")
     assert train_script.main(["--config", cfg, "--out", run, "--quiet", *over]) == 0

@@ -41,7 +41,7 @@ FAST = [
     "stage1.densify_until=4",
     "stage2.iterations=2",
     "stage2.num_pixels=64",
-    "stage2.counts=[2,1,1]",
+    "stage2.counts=[2,2,2]",
     "relight.counts=[2,1,1]",
     "eval_every=4",
     "eval_views=1",
@@ -75,7 +75,7 @@ def test_train_writes_outputs(run_dir):
     assert done[1]["bin_overflows"] >= 0 and done[2]["bin_overflows"] == 0, done
     # The resolved config round-trips through the loader.
     cfg = load_config(TrainConfig, os.path.join(run_dir, "config.yaml"))
-    assert cfg.stage2.counts == (2, 1, 1)
+    assert cfg.stage2.counts == (2, 2, 2)
 
 
 @needs_native

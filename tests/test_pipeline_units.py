@@ -113,7 +113,7 @@ def test_stage2_gradients_and_switches(data):
 
     s1 = Stage1Trainer(_s1(), data)
     s1.step()
-    cfg = Stage2Config(num_pixels=32, counts=(2, 1, 1), env_height=8, env_width=16)
+    cfg = Stage2Config(num_pixels=32, counts=(2, 2, 2), env_height=8, env_width=16)
     tr = Stage2Trainer(cfg, data, s1.g, s1.env, s1.extent)
     means0 = tr.g.means.clone()
     tr.step()
@@ -127,7 +127,7 @@ def test_stage2_gradients_and_switches(data):
         LearnedEnv(s1.env.raw),
         1.0,
     )
-    assert off.counts == (2, 1, 0)
+    assert off.counts == (2, 2, 0)
     off.step()
     assert float(off.g.metallic.max()) < 1e-6
 
@@ -143,7 +143,7 @@ def test_stage2_light_and_albedo_init(data):
         s1.g.albedo_logits += torch.tensor([1.0, 0.0, -1.0])
     a1 = s1.g.albedo.detach().clone()
     e1 = s1.env.envmap().data.detach().clone()
-    cfg = Stage2Config(num_pixels=32, counts=(2, 1, 1), env_height=8, env_width=16)
+    cfg = Stage2Config(num_pixels=32, counts=(2, 2, 2), env_height=8, env_width=16)
     kept = Stage2Trainer(cfg, data, s1.g, s1.env, s1.extent)
     assert torch.allclose(kept.g.albedo, a1)
     assert float(kept.env.envmap().data.std(-1).max()) > 0.1  # still coloured
@@ -169,7 +169,8 @@ def test_stage2_unbiased_pbr_loss(data):
 
     s1 = Stage1Trainer(_s1(), data)
     s1.step()
-    cfg = Stage2Config(num_pixels=64, counts=(2, 2, 2), env_height=8, env_width=16, pbr_loss="l2_unbiased")
+    cfg = Stage2Config(num_pixels=64, counts=(2, 2, 2), env_height=8, env_width=16)
+    assert cfg.pbr_loss == "l2_unbiased"  # the default
     tr = Stage2Trainer(cfg, data, s1.g, s1.env, s1.extent)
     terms = tr.step()
     assert torch.isfinite(terms["pbr"]) and float(terms["pbr"]) != 0.0
@@ -191,6 +192,8 @@ def test_stage2_unbiased_pbr_loss(data):
         Stage2Config(counts=(4, 1, 2), pbr_loss="l2_unbiased")
     with pytest.raises(ValueError, match="pbr_loss"):
         Stage2Config(pbr_loss="l3")
+    sq = Stage2Trainer(dataclasses.replace(cfg, pbr_loss="l2"), data, s1.g, s1.env, s1.extent).step()
+    assert float(sq["pbr"]) > 0  # a squared error on one estimate
 
 
 def test_gaussian_light_shadows():
@@ -329,7 +332,7 @@ def stage2(data):
 
     s1 = Stage1Trainer(_s1(), data)
     s1.step()
-    cfg = Stage2Config(num_pixels=32, counts=(2, 1, 1), env_height=8, env_width=16)
+    cfg = Stage2Config(num_pixels=32, counts=(2, 2, 2), env_height=8, env_width=16)
     return Stage2Trainer(cfg, data, s1.g, s1.env, s1.extent)
 
 

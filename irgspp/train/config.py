@@ -215,14 +215,16 @@ class Stage2Config:
     lambda_smooth_metallic: float = 0.002
     # The PBR L1 is taken on sRGB-encoded values (IRGS), else on linear radiance.
     pbr_loss_srgb: bool = True
-    # L_pbr's form. "l1" (Eq. 8): L1 on one MIS estimate per pixel; its expectation grows with the
-    # estimate's variance, so at few samples it rewards light and materials that render with less
-    # noise (a flatter light, the shading painted into the albedo). "l2_unbiased": the samples split
-    # into two independent halves A, B (shading.mis.mis_halves), loss = mean of
-    # w (A - y)(B - y), w = the sRGB encoding's squared slope at the target (srgb_slope_sq): an
-    # unbiased squared sRGB-like error of the mean render, at the same sample count. Needs 0 or
-    # >= 2 samples per technique in counts.
-    pbr_loss: Literal["l1", "l2_unbiased"] = "l1"
+    # L_pbr's form. "l2_unbiased" (default): the samples split into two independent halves A, B
+    # (shading.mis.mis_halves), loss = mean of w (A - y)(B - y), w = the sRGB encoding's squared
+    # slope at the target (srgb_slope_sq): an unbiased squared sRGB-like error of the mean render
+    # at the same sample count. Needs 0 or >= 2 samples per technique in counts. "l1" (the paper's
+    # Eq. 8): L1 on one MIS estimate per pixel; its expectation grows with the estimate's variance,
+    # so at few samples it rewards a light and materials that render with less noise (a flatter
+    # light, the shading painted into the albedo). "l2": the weighted squared error on the one full
+    # estimate (the variance penalty kept: the control that isolates the split). Measured in
+    # docs/pipeline.md, "Stage 2's PBR loss".
+    pbr_loss: Literal["l1", "l2", "l2_unbiased"] = "l2_unbiased"
     train_sh: bool = True
     lr_albedo: float = 5e-3
     lr_roughness: float = 5e-3
@@ -245,12 +247,13 @@ class Stage2Config:
             raise ValueError(f"stage2.trace_k must be in [1, 64], got {self.trace_k}")
         if self.mis_backend not in ("native", "reference"):
             raise ValueError(f"stage2.mis_backend must be 'native' or 'reference', got {self.mis_backend!r}")
-        if self.pbr_loss not in ("l1", "l2_unbiased"):
-            raise ValueError(f"stage2.pbr_loss must be 'l1' or 'l2_unbiased', got {self.pbr_loss!r}")
+        if self.pbr_loss not in ("l1", "l2", "l2_unbiased"):
+            raise ValueError(f"stage2.pbr_loss must be 'l1', 'l2' or 'l2_unbiased', got {self.pbr_loss!r}")
         if self.pbr_loss == "l2_unbiased" and any(c == 1 for c in self.counts):
             raise ValueError(
-                f"stage2.pbr_loss=l2_unbiased splits each technique's samples in two: counts need 0 or >= 2 "
-                f"per technique, got {tuple(self.counts)}"
+                f"stage2.pbr_loss=l2_unbiased (the default) splits each technique's samples in two: "
+                f"stage2.counts need 0 or >= 2 per technique, got {tuple(self.counts)} "
+                f"(or set stage2.pbr_loss=l1)"
             )
         if self.env_init not in ("stage1", "mean"):
             raise ValueError(f"stage2.env_init must be 'stage1' or 'mean', got {self.env_init!r}")

@@ -209,6 +209,10 @@ class Stage2Trainer:
             half_a, half_b = half_a * a + (1 - a) * bg, half_b * a + (1 - a) * bg
             target = gt.reshape(-1, 3).index_select(0, pix)
             terms["pbr"] = cfg.lambda_pbr * unbiased_l2(half_a, half_b, target, srgb_slope_sq(target), valid)
+        elif cfg.pbr_loss == "l2":
+            pbr = self.render_pixels(gb, cam, pix, env, seed) * a + (1 - a) * bg
+            target = gt.reshape(-1, 3).index_select(0, pix)
+            terms["pbr"] = cfg.lambda_pbr * unbiased_l2(pbr, pbr, target, srgb_slope_sq(target), valid)
         else:
             pbr = self.render_pixels(gb, cam, pix, env, seed)
             pbr = pbr * a + (1 - a) * bg
