@@ -213,7 +213,8 @@ class Stage2Config:
     lambda_smooth_albedo: float = 0.002
     lambda_smooth_roughness: float = 0.002
     lambda_smooth_metallic: float = 0.002
-    # The PBR L1 is taken on sRGB-encoded values (IRGS), else on linear radiance.
+    # The PBR L1 (pbr_loss l1) is taken on sRGB-encoded values (IRGS), else on linear radiance;
+    # the squared losses below weight linear errors by the sRGB slope instead.
     pbr_loss_srgb: bool = True
     # L_pbr's form. "l2_unbiased" (default): the samples split into two independent halves A, B
     # (shading.mis.mis_halves), loss = mean of w (A - y)(B - y), w = the sRGB encoding's squared
