@@ -202,25 +202,21 @@ class Stage2Trainer:
         # backward is an index_add (an indexed read's backward is a sorting index_put).
         a = gb.alpha.detach().reshape(-1).index_select(0, pix)[:, None]
         bg = self.data.background
-        if cfg.pbr_loss == "l2_unbiased":
-            half_a, half_b = mis_halves(
-                self.render_pixels(gb, cam, pix, env, seed, samples=True), self.counts
-            )
-            half_a, half_b = half_a * a + (1 - a) * bg, half_b * a + (1 - a) * bg
-            target = gt.reshape(-1, 3).index_select(0, pix)
-            terms["pbr"] = cfg.lambda_pbr * unbiased_l2(half_a, half_b, target, srgb_slope_sq(target), valid)
-        elif cfg.pbr_loss == "l2":
+        if cfg.pbr_loss == "l1":
             pbr = self.render_pixels(gb, cam, pix, env, seed) * a + (1 - a) * bg
-            target = gt.reshape(-1, 3).index_select(0, pix)
-            terms["pbr"] = cfg.lambda_pbr * unbiased_l2(pbr, pbr, target, srgb_slope_sq(target), valid)
-        else:
-            pbr = self.render_pixels(gb, cam, pix, env, seed)
-            pbr = pbr * a + (1 - a) * bg
             if cfg.pbr_loss_srgb:
                 pbr, target = linear_to_srgb(pbr), guide.reshape(-1, 3)[pix]
             else:
                 target = gt.reshape(-1, 3)[pix]
             terms["pbr"] = cfg.lambda_pbr * masked_l1(pbr, target, valid)
+        else:  # weighted squared error on two independent halves, or ("l2") twice on one estimate
+            if cfg.pbr_loss == "l2_unbiased":
+                samples = self.render_pixels(gb, cam, pix, env, seed, samples=True)
+                est_a, est_b = (h * a + (1 - a) * bg for h in mis_halves(samples, self.counts))
+            else:
+                est_a = est_b = self.render_pixels(gb, cam, pix, env, seed) * a + (1 - a) * bg
+            target = gt.reshape(-1, 3).index_select(0, pix)
+            terms["pbr"] = cfg.lambda_pbr * unbiased_l2(est_a, est_b, target, srgb_slope_sq(target), valid)
         if cfg.train_sh and cfg.lambda_rgb > 0:
             terms["rgb"] = cfg.lambda_rgb * reconstruction_loss(linear_to_srgb(gb.rgb), guide)
         if cfg.lambda_light > 0:
