@@ -35,6 +35,7 @@ __all__ = [
     "normal_angular_error",
     "albedo_scale",
     "align_albedo",
+    "normal_sh2_explained",
     "envmap_psnr",
     "envmap_ssim",
     "SSIM_WINDOW",
@@ -256,6 +257,44 @@ def align_albedo(pred: Tensor, gt: Tensor, mask: Tensor, per_channel: bool = Tru
     """(pred · s clamped to [0, 1], s) with s from ``albedo_scale``."""
     s = albedo_scale(pred, gt, mask, per_channel)
     return (pred * s).clamp(0.0, 1.0), s
+
+
+def normal_sh2_explained(values: Tensor, normal: Tensor, mask: Tensor | None = None) -> Tensor:
+    """Per-channel fraction (R²) of values' variance that an order-2 spherical harmonic of the
+    normal explains: the least-squares fit of values [..., C] on the 9 real SH basis functions of
+    normal [..., 3] (normalised here) over the mask [...] (None: all entries).
+
+    The irradiance of any distant light on a convex diffuse surface is, to within a few percent,
+    such a function (Ramamoorthi & Hanrahan 2001). Applied to log(aligned albedo / GT albedo) it
+    says how much of an albedo error is a wrong light's irradiance painted into the albedo (the
+    albedo-light ambiguity); applied to log(GT albedo) it says how much of the true texture lies in
+    that same span, where diffuse shading cannot separate it from the light. Returns [C] in
+    [0, 1] (0 for a channel without variance). Computed in float64.
+    """
+    if normal.shape[-1] != 3 or values.shape[:-1] != normal.shape[:-1]:
+        raise ValueError(
+            f"values [..., C] and normal [..., 3] must share leading dims: {tuple(values.shape)}, "
+            f"{tuple(normal.shape)}"
+        )
+    v = values.reshape(-1, values.shape[-1]).double()
+    n = normal.reshape(-1, 3).double()
+    if mask is not None:
+        if mask.shape != values.shape[:-1]:
+            raise ValueError(
+                f"mask {tuple(mask.shape)} must match values' leading dims {tuple(values.shape[:-1])}"
+            )
+        m = mask.reshape(-1).bool()
+        v, n = v[m], n[m]
+    n = n / n.norm(dim=-1, keepdim=True).clamp_min(NORMAL_EPS)
+    if v.shape[0] < 10:
+        raise ValueError(f"need at least 10 samples to fit 9 SH coefficients, got {v.shape[0]}")
+    x, y, z = n.unbind(-1)
+    basis = torch.stack([torch.ones_like(x), x, y, z, x * y, y * z, x * z, x * x - y * y, 3 * z * z - 1], -1)
+    coef = torch.linalg.lstsq(basis, v).solution
+    res = v - basis @ coef
+    var = v.var(dim=0, unbiased=False)
+    r2 = 1.0 - res.var(dim=0, unbiased=False) / var.clamp_min(1e-300)
+    return torch.where(var > 0, r2.clamp(0.0, 1.0), torch.zeros_like(r2)).to(values.dtype)
 
 
 # ------------------------------------------------------------------------------- env maps

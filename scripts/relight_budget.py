@@ -17,6 +17,12 @@ run's own PBR NVS PSNR (evaluate.py), stage 2 can fit the photos better with wro
 
     python scripts/relight_budget.py RUN_OR_CKPT [--views N] [--out budget.json]
 
+It also prints two fractions (R², per channel; in the JSON as ``albedo_error_sh2_r2`` and
+``gt_albedo_sh2_r2``): how much of log(aligned albedo / GT albedo) an order-2 spherical harmonic
+of the GT normal explains (the part of the albedo error that is a wrong light's irradiance painted
+into the albedo), and how much of log(GT albedo) it explains (the part of the true texture that
+diffuse shading cannot tell from the light's irradiance).
+
 Needs a scene with GT albedo / roughness / metallic / normal maps of its test views and relit GT
 images (scripts/make_scene.py scenes).
 """
@@ -99,7 +105,15 @@ def main(argv: list[str] | None = None) -> int:
         pred = torch.stack([g.albedo for g in gbs])
         gt = torch.stack([scene.albedo("test", i) for i in range(n)])
         mask = torch.stack([scene.mask("test", i) for i in range(n)])
-        _, scale = M.align_albedo(pred, gt, mask)
+        aligned, scale = M.align_albedo(pred, gt, mask)
+        # How much of the albedo error is a wrong irradiance (a function of the normal), and how
+        # much of the true texture lies in that same span (where shading cannot separate it).
+        normals = torch.stack([scene.normal("test", i) for i in range(n)])
+        floor = 1e-3
+        err_r2 = M.normal_sh2_explained(
+            torch.log(aligned.clamp_min(floor) / gt.clamp_min(floor)), normals, mask
+        )
+        gt_r2 = M.normal_sh2_explained(torch.log(gt.clamp_min(floor)), normals, mask)
         rel = Relighter(model.g, cfg.relight, model.extent, mesh_cameras=data.train_cams)
         rows = [{"variant": label} for label, _ in VARIANTS]
         tl = scene.train_light
@@ -129,8 +143,18 @@ def main(argv: list[str] | None = None) -> int:
                 + f"  mean {row['mean']:6.2f}"
                 + (f"  | {train_col} {row[train_col]:6.2f}" if train_col else "")
             )
+    for label, r2 in (("albedo error log(aligned / GT)", err_r2), ("GT log albedo", gt_r2)):
+        vals = " / ".join(f"{float(r):.2f}" for r in r2)
+        print(f"{label} explained by an order-2 SH of the normal (R², RGB): {vals}")
     if a.out:
-        doc = {"run": a.run, "views": n, "albedo_scale": [float(s) for s in scale], "psnr_db": rows}
+        doc = {
+            "run": a.run,
+            "views": n,
+            "albedo_scale": [float(s) for s in scale],
+            "psnr_db": rows,
+            "albedo_error_sh2_r2": [float(r) for r in err_r2],
+            "gt_albedo_sh2_r2": [float(r) for r in gt_r2],
+        }
         if train_col:
             doc["train_light_column"] = train_col
         with open(a.out + ".tmp", "w") as f:

@@ -127,6 +127,39 @@ def test_albedo_alignment():
     assert torch.allclose(M.albedo_scale(pred2, gt, mask), s, rtol=1e-5)
 
 
+def test_normal_sh2_explained():
+    """An irradiance-like (order-2 SH) function of the normal is explained fully, noise not at all,
+    a mix by its share of the variance; a view-independent axis and a mask are respected."""
+    g = torch.Generator().manual_seed(3)
+    n = torch.nn.functional.normalize(torch.randn(4000, 3, generator=g, dtype=torch.float64), dim=-1)
+    x, y, z = n.unbind(-1)
+    shading = 0.4 + 0.3 * z + 0.2 * x * y - 0.1 * (x * x - y * y)  # in the span
+    noise = torch.randn(4000, generator=g, dtype=torch.float64)
+    cubic = x**3 - 0.6 * x  # order 3: orthogonal to the span on the sphere (up to sampling)
+    v = torch.stack([shading, noise * shading.std(), shading + noise * shading.std(), cubic], -1)
+    r2 = M.normal_sh2_explained(v, n * 2.5)  # normals are normalised
+    assert r2.dtype == torch.float64 and r2.shape == (4,)
+    assert float(r2[0]) == pytest.approx(1.0, abs=1e-9)
+    assert float(r2[1]) < 0.01
+    assert float(r2[2]) == pytest.approx(0.5, abs=0.03)
+    assert float(r2[3]) < 0.02
+    # mask: entries outside never enter the fit (garbage there changes nothing)
+    mask = torch.rand(4000, generator=g) > 0.3
+    v2 = v.clone()
+    v2[~mask] = 1e6
+    assert torch.allclose(M.normal_sh2_explained(v2, n, mask), M.normal_sh2_explained(v[mask], n[mask]))
+    # constant channel: 0, not NaN; image-shaped input and float32 out
+    img = torch.ones(20, 30, 2)
+    img[..., 1] = torch.rand(20, 30, generator=g)
+    nimg = torch.nn.functional.normalize(torch.randn(20, 30, 3, generator=g), dim=-1)
+    out = M.normal_sh2_explained(img, nimg)
+    assert out.dtype == torch.float32 and float(out[0]) == 0.0 and 0.0 <= float(out[1]) < 0.2
+    with pytest.raises(ValueError, match="leading dims"):
+        M.normal_sh2_explained(torch.ones(5, 2), torch.ones(6, 3))
+    with pytest.raises(ValueError, match="at least 10"):
+        M.normal_sh2_explained(torch.ones(5, 1), torch.ones(5, 3))
+
+
 def test_envmap_metrics():
     g = torch.Generator().manual_seed(2)
     gt = torch.rand(32, 64, 3, generator=g) * 2
