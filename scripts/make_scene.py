@@ -32,6 +32,7 @@ Conventions (DESIGN.md, checked by tests/test_mitsuba_conventions.py):
 Usage:
   python scripts/make_scene.py --preset tiny --out assets/scenes/tiny
   python scripts/make_scene.py --preset demo --out assets/scenes/demo
+  python scripts/make_scene.py --preset lowgloss --out assets/scenes/lowgloss
 """
 
 from __future__ import annotations
@@ -98,7 +99,39 @@ PRESETS = {
         tex=(128, 256),
         mesh=(64, 128),
     ),
+    # Low gloss, two dielectric objects: the torus shadows the blob and both inter-reflect, and the
+    # textures are piecewise-constant patches of a palette (no colour ramp across the object, so
+    # shading is not in the texture's own span as on tiny's blob; docs/pipeline.md).
+    "lowgloss": dict(
+        width=128,
+        height=128,
+        n_train=32,
+        n_test=8,
+        spp=256,
+        aov_spp=16,
+        objects=("blob", "torus"),
+        materials={"blob": "patches", "torus": "patches"},
+        train_light="courtyard",
+        relight=("city", "forest"),
+        fov_deg=40.0,
+        radius=5.0,
+        tex=(64, 128),
+        mesh=(48, 96),
+    ),
 }
+
+# Palette of the "patches" textures (linear albedo): distinct hues and one grey, none near 0 or 1.
+PATCH_PALETTE = np.array(
+    [
+        [0.62, 0.18, 0.14],
+        [0.20, 0.48, 0.20],
+        [0.14, 0.24, 0.58],
+        [0.68, 0.58, 0.20],
+        [0.45, 0.45, 0.45],
+        [0.52, 0.22, 0.48],
+        [0.18, 0.50, 0.52],
+    ]
+)
 
 
 # ------------------------------------------------------------------------------- geometry
@@ -233,8 +266,15 @@ def make_textures(kind: str, h: int, w: int, seed: int) -> dict[str, np.ndarray]
         albedo = albedo * (1 - band[..., None]) + np.array([0.1, 0.25, 0.6]) * band[..., None]
         rough = 0.12 + 0.18 * (0.5 + 0.5 * noise) + 0.25 * band
         metal = 1.0 - band
+    elif kind == "patches":  # low gloss, dielectric, piecewise constant: 8 x 6 cells over (u, v)
+        cu, cv = np.floor(u * 8).astype(int), np.floor(v * 6).astype(int)
+        cell_colour = rng.integers(0, len(PATCH_PALETTE), size=(6, 8))
+        cell_rough = rng.uniform(0.45, 0.8, size=(6, 8))
+        albedo = PATCH_PALETTE[cell_colour[cv, cu]]
+        rough = cell_rough[cv, cu]
+        metal = np.zeros((h, w))
     else:
-        raise ValueError(f"unknown object kind {kind!r}")
+        raise ValueError(f"unknown texture kind {kind!r}")
     return {"albedo": _q8(albedo), "roughness": _q8(rough), "metallic": _q8(metal)}
 
 
@@ -575,7 +615,7 @@ def generate(args) -> None:
         v, f, uv, n = placements[kind]["make"]()
         ply = tmp / "meshes" / f"{kind}.ply"
         write_ply(ply, v, f, uv, n)
-        tex = make_textures(kind, th, tw, seed=args.seed + 17 * k)
+        tex = make_textures(cfg.get("materials", {}).get(kind, kind), th, tw, seed=args.seed + 17 * k)
         for key, arr in tex.items():
             dio.write_png(tmp / "textures" / f"{kind}_{key}.png", arr)
         objects[kind] = {"ply": ply, "tex": tex, "n_vertices": len(v), "n_faces": len(f)}

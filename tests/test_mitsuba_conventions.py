@@ -245,3 +245,25 @@ def test_generator_end_to_end(tmp_path):
     assert len(s.frames["train"]) == 3 and len(s.frames["test"]) == 2
     assert len(n) == 5 and s.relight_names == ("city", "forest")
     assert not (tmp_path / "scene.partial").exists()
+
+
+def test_patch_textures_are_piecewise_constant():
+    """The lowgloss preset's "patches" textures: 8 x 6 constant cells of the palette, dielectric,
+    rough; the two objects' seeds give different layouts; an unknown kind is an error."""
+    t = ms.make_textures("patches", 64, 128, 0)
+    a, r, m = (t[k].astype(np.float64) for k in ("albedo", "roughness", "metallic"))
+    assert a.shape == (64, 128, 3) and r.shape == (64, 128) and not m.any()
+    v_cell = np.floor((np.arange(64) + 0.5) / 64 * 6).astype(int)
+    u_cell = np.floor((np.arange(128) + 0.5) / 128 * 8).astype(int)
+    for cv in range(6):
+        for cu in range(8):
+            block = a[v_cell == cv][:, u_cell == cu]
+            assert np.ptp(block.reshape(-1, 3), axis=0).max() == 0.0
+            assert np.ptp(r[v_cell == cv][:, u_cell == cu]) == 0.0
+    colours = np.unique(a.reshape(-1, 3), axis=0)
+    assert 3 <= len(colours) <= len(ms.PATCH_PALETTE)
+    assert np.abs(colours[:, None] - ms.PATCH_PALETTE[None]).max(-1).min(1).max() < 1 / 255 + 1e-9
+    assert 0.45 - 1 / 255 <= r.min() and r.max() <= 0.8 + 1 / 255
+    assert not np.array_equal(ms.make_textures("patches", 64, 128, 17)["albedo"], t["albedo"])
+    with pytest.raises(ValueError, match="unknown texture kind"):
+        ms.make_textures("marble", 8, 8, 0)
