@@ -106,6 +106,38 @@ def test_stage1_light_prior(data):
         _s1(lambda_light=-0.1)
 
 
+def test_stage1_albedo_smoothness(data):
+    """stage1.lambda_smooth_albedo: the edge-aware L_s of the rendered albedo against the sRGB
+    photo (the step's own view, mask and albedo render), only while the PBR term is on, off by
+    default; a negative weight is a config error."""
+    from irgspp.numerics import linear_to_srgb
+    from irgspp.train.common import render_gbuffer
+    from irgspp.train.losses import edge_aware_smoothness
+    from irgspp.train.stage1 import Stage1Trainer
+
+    tr = Stage1Trainer(_s1(lambda_smooth_albedo=0.3), data, seed=0)
+    with torch.no_grad():  # a speckled albedo, so the term is well above zero
+        tr.g.albedo_logits.copy_(
+            torch.randn(tr.g.albedo_logits.shape, generator=torch.Generator().manual_seed(1)) * 2.0
+        )
+    gen = torch.Generator()
+    gen.set_state(tr.gen.get_state())
+    i = int(torch.randint(len(data.train_cams), (1,), generator=gen))  # the view step() draws
+    cam = data.train_cams[i]
+    with torch.no_grad():
+        gb = render_gbuffer(tr.g, cam, data.background, sh_degree=tr.active_sh_degree())
+        want = 0.3 * edge_aware_smoothness(gb.albedo, linear_to_srgb(data.train_rgb[i]), data.train_mask[i])
+    rec = tr.step()
+    assert float(want) > 1e-3
+    assert float(rec["smooth_albedo"]) == pytest.approx(float(want), rel=1e-4)
+    assert "smooth_albedo" not in Stage1Trainer(_s1(), data, seed=0).step()  # 0 (default): no term
+    assert (
+        "smooth_albedo" not in Stage1Trainer(_s1(lambda_smooth_albedo=0.3, pbr_from=5), data, seed=0).step()
+    )
+    with pytest.raises(ValueError, match="lambda_smooth_albedo"):
+        _s1(lambda_smooth_albedo=-1.0)
+
+
 def test_stage2_gradients_and_switches(data):
     from irgspp.train.common import LearnedEnv
     from irgspp.train.stage1 import Stage1Trainer

@@ -88,6 +88,11 @@ class Stage1Config:
     # White-balance prior on the learned env (losses.white_balance_light_loss, stage 2's L_light)
     # while the PBR term is on; 0 (default): none, as in Ref-Gaussian.
     lambda_light: float = 0.0
+    # Edge-aware albedo smoothness (losses.edge_aware_smoothness, stage 2's L_s on the albedo,
+    # guided by the sRGB photo) while the PBR term is on; 0 (default): none, as in Ref-Gaussian.
+    # Stage 1 is where the albedo takes the light's wrongly coloured shading (docs/pipeline.md,
+    # "The lowgloss scene").
+    lambda_smooth_albedo: float = 0.0
     # Learned environment (mip-mapped split-sum chain built from it each iteration).
     env_height: int = 32
     env_width: int = 64
@@ -145,6 +150,8 @@ class Stage1Config:
             raise ValueError(f"stage1.init_shell must be >= 0, got {self.init_shell}")
         if not self.lambda_light >= 0:
             raise ValueError(f"stage1.lambda_light must be >= 0, got {self.lambda_light}")
+        if not self.lambda_smooth_albedo >= 0:
+            raise ValueError(f"stage1.lambda_smooth_albedo must be >= 0, got {self.lambda_smooth_albedo}")
         if self.lr_metallic is not None and not self.lr_metallic >= 0:
             raise ValueError(f"stage1.lr_metallic must be >= 0 or null, got {self.lr_metallic}")
         if self.lr_roughness is not None and not self.lr_roughness >= 0:

@@ -51,7 +51,7 @@ from .common import (
     visual_hull_points,
 )
 from .config import Stage1Config
-from .losses import mask_loss, reconstruction_loss, white_balance_light_loss
+from .losses import edge_aware_smoothness, mask_loss, reconstruction_loss, white_balance_light_loss
 
 __all__ = ["Stage1Trainer"]
 
@@ -286,6 +286,8 @@ class Stage1Trainer:
             terms["normal"] = cfg.lambda_normal * (nc * m).sum() / m.sum().clamp(min=1.0)
         if cfg.lambda_light > 0 and use_pbr:
             terms["light"] = cfg.lambda_light * white_balance_light_loss(self.env.envmap().data)
+        if cfg.lambda_smooth_albedo > 0 and use_pbr:
+            terms["smooth_albedo"] = cfg.lambda_smooth_albedo * edge_aware_smoothness(gb.albedo, gt_s, mask)
         if cfg.lambda_dist > 0 and it >= cfg.dist_from:
             terms["dist"] = cfg.lambda_dist * gb.out.distortion.mean()
         vals = torch.stack(list(terms.values()))
