@@ -1,9 +1,9 @@
 #!/usr/bin/env python3
 """Stage-1 geometry against the scene's GT: signed depth error and normal MAE variants.
 
-    python scripts/geometry_check.py out/demo/stage1_000500.pt                 # demo scene, res 2
+    python scripts/geometry_check.py out/demo/stage1_000500.pt     # the run's own scene and resolution
     python scripts/geometry_check.py RUN_OR_CKPT --scene assets/scenes/tiny --resolution 2
-    python scripts/geometry_check.py - --mesh     # GT only: GT depth / normal vs the GT meshes
+    python scripts/geometry_check.py - --mesh     # GT only (demo unless --scene) vs the GT meshes
 
 Per test view (means over views are printed as JSON), over the GT foreground where the model has
 coverage ("inner" = GT foreground minus a one-pixel band at the silhouette):
@@ -50,18 +50,25 @@ def main(argv=None) -> int:
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("model", help="run folder or checkpoint, or - for GT checks only")
-    ap.add_argument("--scene", default=os.path.join(ROOT, "assets", "scenes", "demo"))
-    ap.add_argument("--resolution", type=int, default=2)
+    ap.add_argument("--scene", default=None, help="default: the run's data.path (-: demo)")
+    ap.add_argument("--resolution", type=int, default=None, help="default: the run's (-: 2)")
     ap.add_argument("--views", type=int, default=12)
     ap.add_argument("--mesh", action="store_true", help="also check GT depth/normal against the GT meshes")
     a = ap.parse_args(argv)
 
-    sc = load_scene(a.scene, resolution=a.resolution)
     model = None
     if a.model != "-":
         from irgspp.train.run import load_trained
 
         model = load_trained(a.model, torch.device("cpu"))
+    # The run's own scene and resolution unless given: another scene's cameras would silently
+    # compare against the wrong views.
+    if a.scene is None:
+        demo = os.path.join(ROOT, "assets", "scenes", "demo")
+        a.scene = model.config.data.path if model is not None else demo
+    if a.resolution is None:
+        a.resolution = model.config.data.resolution if model is not None else 2
+    sc = load_scene(a.scene, resolution=a.resolution)
     mesh = None
     if a.mesh:
         import trimesh
