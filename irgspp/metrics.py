@@ -24,6 +24,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from .sh import sh_basis
+
 __all__ = [
     "psnr",
     "psnr_per_channel",
@@ -288,8 +290,9 @@ def normal_sh2_explained(values: Tensor, normal: Tensor, mask: Tensor | None = N
     n = n / n.norm(dim=-1, keepdim=True).clamp_min(NORMAL_EPS)
     if v.shape[0] < 10:
         raise ValueError(f"need at least 10 samples to fit 9 SH coefficients, got {v.shape[0]}")
-    x, y, z = n.unbind(-1)
-    basis = torch.stack([torch.ones_like(x), x, y, z, x * y, y * z, x * z, x * x - y * y, 3 * z * z - 1], -1)
+    if not (torch.isfinite(v).all() and torch.isfinite(n).all()):
+        raise ValueError("values and normal must be finite (NaN or inf inside the mask)")
+    basis = sh_basis(n, 2)
     coef = torch.linalg.lstsq(basis, v).solution
     res = v - basis @ coef
     var = v.var(dim=0, unbiased=False)

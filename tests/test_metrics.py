@@ -156,6 +156,10 @@ def test_normal_sh2_explained():
     assert out.dtype == torch.float32 and float(out[0]) == 0.0 and 0.0 <= float(out[1]) < 0.2
     with pytest.raises(ValueError, match="leading dims"):
         M.normal_sh2_explained(torch.ones(5, 2), torch.ones(6, 3))
+    bad = v.clone()
+    bad[5, 0] = float("nan")
+    with pytest.raises(ValueError, match="finite"):
+        M.normal_sh2_explained(bad, n)
     with pytest.raises(ValueError, match="at least 10"):
         M.normal_sh2_explained(torch.ones(5, 1), torch.ones(5, 3))
 
