@@ -54,12 +54,17 @@ def _loss_weights(shape_hw, device, seed=0):
     }
 
 
+# gsplat's rasterization_2dgs is 2DGS's max(G, G_lowpass): compare and time that definition (the
+# default "area" weight only adds a 3x3 determinant where the low-pass term would win).
+LOWPASS = "max"
+
+
 def ours_fn(scene, cams, weights, backward: bool):
     def run():
         s = scene
         if backward:
             s = {k: v.detach().requires_grad_(True) for k, v in scene.items()}
-        out = rasterize(**s, cameras=cams, near_plane=NEAR, far_plane=FAR)
+        out = rasterize(**s, cameras=cams, near_plane=NEAR, far_plane=FAR, lowpass=LOWPASS)
         dn = depth_to_normal(out.depth, cams)
         if backward:
             loss = (

@@ -613,7 +613,9 @@ def analyse(n, width, height, seed=0, probe=True, small_reference=False):
         from irgspp.raster import rasterize
 
         s64 = {k2: v.double() for k2, v in scene.items()}
-        ref = rasterize(**s64, cameras=cams, near_plane=NEAR, far_plane=FAR, backend="reference")
+        ref = rasterize(
+            **s64, cameras=cams, near_plane=NEAR, far_plane=FAR, backend="reference", lowpass="max"
+        )
         Rf = (ref.rgb[0].double(), ref.alpha[0, ..., 0].double())
         res["reference64"] = {
             "ref|native": _stats(pixdiff(Rf, R["native"]), inner),

@@ -111,19 +111,22 @@ def test_backward_cpu_matches_reference(cpu_grads):
         )
 
 
-def test_gradcheck_reference_fp64():
-    scene = random_scene(4, seed=11, sh_degree=1, num_features=2, extent=0.2, scale_range=(0.2, 0.4))
-    cams = orbit_cameras(1, 11, 9, seed=2, fov_x=0.5)
+def gradcheck_reference(scene, cams, **kw) -> bool:
+    """fp64 gradcheck of every output map of the reference rasterizer w.r.t. every parameter."""
     s = _as(scene, torch.float64)
     names = list(PARAMS)
 
     def f(*xs):
-        kw = dict(zip(names, xs, strict=True))
-        out = rasterize(**kw, cameras=cams, backend="reference")
+        out = rasterize(**dict(zip(names, xs, strict=True)), cameras=cams, backend="reference", **kw)
         return tuple(getattr(out, m) for m in MAPS)
 
     inputs = tuple(s[k].clone().requires_grad_(True) for k in names)
-    assert torch.autograd.gradcheck(f, inputs, eps=1e-7, atol=1e-5, rtol=1e-4, fast_mode=True)
+    return torch.autograd.gradcheck(f, inputs, eps=1e-7, atol=1e-5, rtol=1e-4, fast_mode=True)
+
+
+def test_gradcheck_reference_fp64():
+    scene = random_scene(4, seed=11, sh_degree=1, num_features=2, extent=0.2, scale_range=(0.2, 0.4))
+    assert gradcheck_reference(scene, orbit_cameras(1, 11, 9, seed=2, fov_x=0.5))
 
 
 def test_needs_input_grad_honoured(cpu_case):

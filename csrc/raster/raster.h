@@ -25,6 +25,7 @@ struct RenderDims {
   int D;  // blended channels per splat
   int width, height, tiles_x, tiles_y;
   float near, far;
+  int lowpass;  // RASTER_LOWPASS_MAX or RASTER_LOWPASS_AREA (constants.h)
 };
 
 void raster_preprocess_cpu(const RasterDims& d, const float* means, const float* quats, const float* scales,

@@ -66,7 +66,7 @@ void raster_render_cpu(const RenderDims& d, const int* tile_start, const int* id
           const int64_t g = ids[pos];
           const int64_t o_i = g % d.N;
           const float w = pixel_forward_step(H + RASTER_H * g, c2[2 * g], c2[2 * g + 1], opac[o_i], rect + 4 * g, x,
-                                             y, d.near, d.far, pos, s);
+                                             y, d.near, d.far, d.lowpass, pos, s);
           if (w == 0.0f) continue;
           const float* v = ch + g * d.D;
           for (int k = 0; k < d.D; ++k) a[k] += w * v[k];
@@ -113,7 +113,7 @@ void raster_render_bwd_cpu(const RenderDims& d, const int* tile_start, const int
           for (int k = 0; k < d.D; ++k) gdot += ga[k] * v[k];
           float lgH[RASTER_H] = {0.f, 0.f, 0.f, 0.f, 0.f, 0.f, 0.f, 0.f, 0.f}, lgc2[2] = {0.f, 0.f}, lgo = 0.f;
           const float w = pixel_backward_step(H + RASTER_H * g, c2[2 * g], c2[2 * g + 1], opac[o_i], rect + 4 * g,
-                                              x, y, d.near, d.far, pos == med, gdot, gx, T, acc_b, lgH, lgc2, &lgo);
+                                              x, y, d.near, d.far, d.lowpass, pos == med, gdot, gx, T, acc_b, lgH, lgc2, &lgo);
           if (w == 0.0f) continue;
           if (gH)
             for (int k = 0; k < RASTER_H; ++k) atomic_add(gH + RASTER_H * g + k, lgH[k]);

@@ -132,7 +132,7 @@ __global__ void __launch_bounds__(kBlock)
     const int nb = min(kBlock, end - b0);
     for (int j = 0; j < nb && !s.done; ++j) {
       const SharedSplat& sp = batch[j];
-      const float w = pixel_forward_step(sp.H, sp.c2x, sp.c2y, sp.o, sp.rect, x, y, d.near, d.far, b0 + j, s);
+      const float w = pixel_forward_step(sp.H, sp.c2x, sp.c2y, sp.o, sp.rect, x, y, d.near, d.far, d.lowpass, b0 + j, s);
       if (w == 0.0f) continue;
 #pragma unroll
       for (int k = 0; k < CMAX; ++k)
@@ -294,10 +294,10 @@ __global__ void __launch_bounds__(kBlock, bwd_min_blocks(CMAX))
 #pragma unroll
           for (int k = 0; k < CMAX; ++k)
             if (k < d.D) gdot += ga[k] * bch.get(j, sp.id, k);
-          w = pixel_backward_step(sp.H, sp.c2x, sp.c2y, sp.o, sp.rect, x, y, d.near, d.far, pos == med, gdot, gx,
+          w = pixel_backward_step(sp.H, sp.c2x, sp.c2y, sp.o, sp.rect, x, y, d.near, d.far, d.lowpass, pos == med, gdot, gx,
                                   T, acc_b, vals, vals + RASTER_H, vals + RASTER_H + 2);
         } else {
-          w = pixel_backward_weight(sp.H, sp.c2x, sp.c2y, sp.o, sp.rect, x, y, T);
+          w = pixel_backward_weight(sp.H, sp.c2x, sp.c2y, sp.o, sp.rect, x, y, d.lowpass, T);
         }
       }
       if (!__any_sync(kFull, w != 0.0f)) continue;

@@ -154,7 +154,8 @@ struct Ren {
 };
 
 Ren prepare_render(const Tensor& tile_start, const Tensor& ids, const Tensor& H, const Tensor& c2, const Tensor& opac,
-                   const Tensor& rect, const Tensor& ch, int64_t width, int64_t height, double near, double far) {
+                   const Tensor& rect, const Tensor& ch, int64_t width, int64_t height, double near, double far,
+                   int64_t lowpass) {
   const int64_t C = H.size(0), N = H.size(1), D = ch.size(2);
   const int64_t tx = (width + RASTER_TILE - 1) / RASTER_TILE, ty = (height + RASTER_TILE - 1) / RASTER_TILE;
   check(H, "H", at::kFloat, {C, N, RASTER_H}, H);
@@ -165,10 +166,13 @@ Ren prepare_render(const Tensor& tile_start, const Tensor& ids, const Tensor& H,
   check(tile_start, "tile_start", at::kInt, {C * tx * ty + 1}, H);
   check(ids, "ids", at::kInt, {-1}, H);
   TORCH_CHECK(D >= 1 && D <= 64, "raster: 1..64 blended channels supported, got ", D);
+  TORCH_CHECK(lowpass == RASTER_LOWPASS_MAX || lowpass == RASTER_LOWPASS_AREA,
+              "raster: lowpass must be 0 (max, 2DGS) or 1 (area), got ", lowpass);
   TORCH_CHECK(C * N < (int64_t(1) << 31) && ids.size(0) < (int64_t(1) << 31), "raster: too many splats");
   Ren r;
   r.d = RenderDims{C, N, static_cast<int>(D), static_cast<int>(width), static_cast<int>(height),
-                   static_cast<int>(tx), static_cast<int>(ty), static_cast<float>(near), static_cast<float>(far)};
+                   static_cast<int>(tx), static_cast<int>(ty), static_cast<float>(near), static_cast<float>(far),
+                   static_cast<int>(lowpass)};
   r.tile_start = tile_start.contiguous(), r.ids = ids.contiguous(), r.H = H.contiguous(), r.c2 = c2.contiguous();
   r.opac = opac.contiguous(), r.rect = rect.contiguous(), r.ch = ch.contiguous();
   return r;
@@ -177,8 +181,8 @@ Ren prepare_render(const Tensor& tile_start, const Tensor& ids, const Tensor& H,
 template <bool kCuda>
 Tensor5 render_impl(const Tensor& tile_start, const Tensor& ids, const Tensor& H, const Tensor& c2,
                     const Tensor& opac, const Tensor& rect, const Tensor& ch, int64_t width, int64_t height,
-                    double near, double far) {
-  Ren r = prepare_render(tile_start, ids, H, c2, opac, rect, ch, width, height, near, far);
+                    double near, double far, int64_t lowpass) {
+  Ren r = prepare_render(tile_start, ids, H, c2, opac, rect, ch, width, height, near, far, lowpass);
   const auto fo = H.options();
   const int64_t C = r.d.C;
   Tensor acc = at::empty({C, height, width, r.d.D}, fo), aux = at::empty({C, height, width, RASTER_AUX}, fo);
@@ -208,8 +212,8 @@ Tensor4 render_bwd_impl(const Tensor& tile_start, const Tensor& ids, const Tenso
                         const Tensor& opac, const Tensor& rect, const Tensor& ch, int64_t width, int64_t height,
                         double near, double far, const Tensor& t_final_in, const Tensor& last_in,
                         const Tensor& median_in, const Tensor& g_acc_in, const Tensor& g_aux_in, bool need_geom,
-                        bool need_opac, bool need_ch) {
-  Ren r = prepare_render(tile_start, ids, H, c2, opac, rect, ch, width, height, near, far);
+                        bool need_opac, bool need_ch, int64_t lowpass) {
+  Ren r = prepare_render(tile_start, ids, H, c2, opac, rect, ch, width, height, near, far, lowpass);
   const int64_t C = r.d.C;
   check(t_final_in, "t_final", at::kFloat, {C, height, width}, H);
   check(last_in, "last", at::kInt, {C, height, width}, H);
@@ -277,11 +281,12 @@ TORCH_LIBRARY_FRAGMENT(irgspp, m) {
       "Tensor? grad_H, Tensor? grad_c2, Tensor? grad_rgb, Tensor? grad_normal) -> (Tensor, Tensor, Tensor, Tensor)");
   m.def(
       "raster_render(Tensor tile_start, Tensor ids, Tensor H, Tensor c2, Tensor opacities, Tensor rect, "
-      "Tensor channels, int width, int height, float near, float far) -> (Tensor, Tensor, Tensor, Tensor, Tensor)");
+      "Tensor channels, int width, int height, float near, float far, int lowpass=0) "
+      "-> (Tensor, Tensor, Tensor, Tensor, Tensor)");
   m.def(
       "raster_render_bwd(Tensor tile_start, Tensor ids, Tensor H, Tensor c2, Tensor opacities, Tensor rect, "
       "Tensor channels, int width, int height, float near, float far, Tensor t_final, Tensor last, Tensor median, "
-      "Tensor grad_acc, Tensor grad_aux, bool need_geom, bool need_opacity, bool need_channels) "
+      "Tensor grad_acc, Tensor grad_aux, bool need_geom, bool need_opacity, bool need_channels, int lowpass=0) "
       "-> (Tensor, Tensor, Tensor, Tensor)");
   m.def("raster_sh_basis_grad(Tensor dirs, int degree) -> Tensor");
 }

@@ -14,9 +14,15 @@ Definitions (per pixel p; splats ordered by centre depth; T_i = Π_{j<i} (1 - α
 - Splat i has centre μ, tangents t_u = s_u R[:,0], t_v = s_v R[:,1], normal R[:,2]. H = [K R_c t_u |
   K R_c t_v | K (R_c μ + t_c)] maps splat coordinates (u, v, 1) to homogeneous pixels. The hit
   (u, v) at pixel centre p = (x, y) intersects the planes x·h_z = h_x and y·h_z = h_y (2DGS).
-- G = max(exp(-(u²+v²)/2), exp(-SPLAT_LOWPASS_INV_SQ·|p - c|²/2)) with c the centre of the image of
-  the splat's 1-sigma circle (2DGS/gsplat: the exponent is min(ρ_3d, ρ_2d)). The hit depth z is the
-  camera z of the hit, or the centre depth where the low-pass term wins (as 2DGS).
+- G = max(exp(-(u²+v²)/2), k·exp(-SPLAT_LOWPASS_INV_SQ·|p - c|²/2)) with c the centre of the image
+  of the splat's 1-sigma circle. ``lowpass="max"`` is 2DGS/gsplat (k = 1: the exponent is
+  min(ρ_3d, ρ_2d)); ``lowpass="area"`` (the default) weights the low-pass term by
+  k = min(1, LP·|det H| / z³), the splat's 1-sigma ellipse area on screen (|det| of d(pixel)/d(u,v)
+  at its centre) over the low-pass Gaussian's (1 / LP), so it never carries more opacity than the
+  splat covers. With k = 1 every sub-pixel or edge-on splat is seen at full opacity over about a
+  pixel: a dense surface of small splats renders 1-1.6 px wider than its silhouette, and training
+  pulls the surface inward to compensate (docs/pipeline.md, "Low-pass dilation"). The hit depth z
+  is the camera z of the hit, or the centre depth where the low-pass term wins (as 2DGS).
 - α_i = min(SPLAT_MAX_ALPHA, o_i·G); hits with α < SPLAT_MIN_ALPHA are skipped; blending stops at
   the first splat that would bring T below SPLAT_T_MIN (that splat does not contribute, as
   3DGS/2DGS/gsplat). Weights w_i = T_i α_i.
@@ -67,7 +73,36 @@ from . import reference
 from ._op import TILE_SIZE, native_raster
 from .binning import BinCapacity
 
-__all__ = ["BinCapacity", "RasterOutput", "rasterize", "depth_to_normal", "normal_consistency", "TILE_SIZE"]
+__all__ = [
+    "BinCapacity",
+    "RasterOutput",
+    "rasterize",
+    "depth_to_normal",
+    "normal_consistency",
+    "TILE_SIZE",
+    "LOWPASS_MODES",
+    "get_lowpass",
+    "set_lowpass",
+]
+
+# Low-pass modes (module docstring) and their native codes (RASTER_LOWPASS_*, constants.h).
+LOWPASS_MODES = {"max": 0, "area": 1}
+_lowpass_default = "area"
+
+
+def get_lowpass() -> str:
+    """The low-pass mode ``rasterize`` uses when its ``lowpass`` argument is None."""
+    return _lowpass_default
+
+
+def set_lowpass(mode: str) -> str:
+    """Set the default low-pass mode ("area" or "max") of ``rasterize``; returns the previous one.
+    A trained model's mode is part of its checkpoint (``irgspp.train.run.load_trained`` sets it)."""
+    global _lowpass_default
+    if mode not in LOWPASS_MODES:
+        raise ValueError(f"lowpass: expected one of {sorted(LOWPASS_MODES)}, got {mode!r}")
+    prev, _lowpass_default = _lowpass_default, mode
+    return prev
 
 
 @dataclass
@@ -119,6 +154,7 @@ def rasterize(
     far_plane: float = SPLAT_FAR_PLANE,
     backend: str = "native",
     binning: BinCapacity | None = None,
+    lowpass: str | None = None,
 ) -> RasterOutput:
     """Rasterize 2D Gaussian splats into image-space maps for each camera.
 
@@ -132,11 +168,16 @@ def rasterize(
     (dense pure torch, small scenes only, float64 capable). Tensors must be float32 for "native"
     (float32 or float64 for "reference") and on one device. binning: an
     ``irgspp.raster.binning.BinCapacity`` kept across renders ("native" only): tile lists sized
-    without a host sync; check ``RasterOutput.bin_complete``.
+    without a host sync; check ``RasterOutput.bin_complete``. lowpass: "area" or "max" (module
+    docstring; None: ``get_lowpass()``, "area" unless set).
     Returns a RasterOutput (every map [C,H,W,·] float; see the module docstring).
     """
     if backend not in ("native", "reference"):
         raise ValueError(f"backend: expected 'native' or 'reference', got {backend!r}")
+    if lowpass is None:
+        lowpass = _lowpass_default
+    if lowpass not in LOWPASS_MODES:
+        raise ValueError(f"lowpass: expected one of {sorted(LOWPASS_MODES)}, got {lowpass!r}")
     if binning is not None:
         if not isinstance(binning, BinCapacity):
             raise TypeError(f"binning: expected a BinCapacity or None, got {type(binning).__name__}")
@@ -193,6 +234,7 @@ def rasterize(
             float(near_plane),
             float(far_plane),
             binning,
+            LOWPASS_MODES[lowpass],
         )
     else:
         pre = reference.preprocess(
@@ -227,7 +269,7 @@ def rasterize(
         if features is not None:
             parts.append(features.unsqueeze(0).expand(len(cams), -1, -1))
         acc, aux = reference.composite(
-            pre, opacities, torch.cat(parts, -1), width, height, float(near_plane), float(far_plane)
+            pre, opacities, torch.cat(parts, -1), width, height, float(near_plane), float(far_plane), lowpass
         )
         meta = {"means2d": means2d, "visible": pre["visible"]}
     return _finish(acc, aux, meta, features is not None)

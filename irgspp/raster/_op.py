@@ -107,24 +107,26 @@ class _Render(torch.autograd.Function):
     (its values are not used)."""
 
     @staticmethod
-    def forward(ctx, H, c2, opacities, channels, rect, tile_start, ids, means2d, width, height, near, far):
+    def forward(
+        ctx, H, c2, opacities, channels, rect, tile_start, ids, means2d, width, height, near, far, lowpass
+    ):
         op = native_op("raster_render", H.device)
         acc, aux, t_final, last, median = op(
-            tile_start, ids, H, c2, opacities, rect, channels, width, height, near, far
+            tile_start, ids, H, c2, opacities, rect, channels, width, height, near, far, lowpass
         )
         ctx.save_for_backward(H, c2, opacities, channels, rect, tile_start, ids, t_final, last, median)
-        ctx.args = (width, height, near, far)
+        ctx.args = (width, height, near, far, lowpass)
         return acc, aux
 
     @staticmethod
     def backward(ctx, g_acc, g_aux):
         H, c2, opacities, channels, rect, tile_start, ids, t_final, last, median = ctx.saved_tensors
-        width, height, near, far = ctx.args
+        width, height, near, far, lowpass = ctx.args
         need = ctx.needs_input_grad
         need_shift = need[7]
         need_geom, need_opac, need_ch = need[0] or need[1] or need_shift, need[2], need[3]
         if not (need_geom or need_opac or need_ch):
-            return (None,) * 12
+            return (None,) * 13
         if g_acc is None:
             g_acc = torch.zeros(*t_final.shape, channels.shape[-1], dtype=H.dtype, device=H.device)
         if g_aux is None:
@@ -150,12 +152,13 @@ class _Render(torch.autograd.Function):
             need_geom,
             need_opac,
             need_ch,
+            lowpass,
         )
         g_shift = None
         if need_shift:
             Hm, g = H.view(*H.shape[:2], 3, 3), gH.view(*H.shape[:2], 3, 3)
             g_shift = (g[..., :2, :] * Hm[..., 2:3, :]).sum(-1) + gc2
-        # rect, tile_start, ids: integer bookkeeping; width..far: not tensors.
+        # rect, tile_start, ids: integer bookkeeping; width..lowpass: not tensors.
         return (
             gH if need[0] else None,
             gc2 if need[1] else None,
@@ -165,7 +168,7 @@ class _Render(torch.autograd.Function):
             None,
             None,
             g_shift,
-        ) + (None,) * 4
+        ) + (None,) * 5
 
 
 def native_raster(
@@ -184,9 +187,11 @@ def native_raster(
     near,
     far,
     binning=None,
+    lowpass=0,
 ):
     """Native pipeline: preprocess -> bin -> render. Returns (acc [C,H,W,D], aux [C,H,W,5], pre dict).
 
+    lowpass: 0 (RASTER_LOWPASS_MAX, 2DGS) or 1 (RASTER_LOWPASS_AREA), see ``irgspp.raster``.
     binning: None (exact lists, one host sync) or a ``binning.BinCapacity`` (no sync on most
     renders; the dict's "complete" is then its 0-d bool tensor, or None for an exact binning)."""
     H, c2, depth, rect, rgb, normal, means2d, visible = _Preprocess.apply(
@@ -209,6 +214,6 @@ def native_raster(
     else:
         tile_start, ids, complete = binning.bin(rect, depth, width, height)
     acc, aux = _Render.apply(
-        H, c2, opacities, channels, rect, tile_start, ids, means2d, width, height, near, far
+        H, c2, opacities, channels, rect, tile_start, ids, means2d, width, height, near, far, lowpass
     )
     return acc, aux, {"means2d": means2d, "visible": visible, "depth": depth, "complete": complete}

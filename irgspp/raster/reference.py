@@ -155,13 +155,17 @@ def composite(
     height: int,
     near: float,
     far: float,
+    lowpass: str = "max",
 ) -> tuple[Tensor, Tensor]:
     """Front-to-back blending of every splat at every pixel centre.
 
-    channels [C,N,D] per-splat values blended with weights w_i = T_i α_i.
+    channels [C,N,D] per-splat values blended with weights w_i = T_i α_i. lowpass: "max" (2DGS,
+    G = max(G_hit, G_lp)) or "area" (G = max(G_hit, k·G_lp), k = min(1, LP·|det H| / z³)).
     Returns acc [C,H,W,D] = Σ w_i v_i and aux [C,H,W,5] = (1 - T_final, Σ w_i z_i, Σ w_i m_i,
     Σ w_i m_i², median depth), z_i the per-pixel depth of the hit, m_i its near/far mapping.
     """
+    if lowpass not in ("max", "area"):
+        raise ValueError(f"lowpass: expected 'max' or 'area', got {lowpass!r}")
     C, N = pre["depth"].shape
     dt = channels.dtype
     dev = channels.device
@@ -193,17 +197,24 @@ def composite(
         dx = px - c2[None, :, 0]
         dy = py - c2[None, :, 1]
         rho2d = SPLAT_LOWPASS_INV_SQ * (dx * dx + dy * dy)
+        g2d = torch.exp(-0.5 * rho2d)
+        if lowpass == "area":
+            # The splat's 1-sigma screen area |det H| / z³ over the low-pass Gaussian's 1 / LP
+            # (raster_math.h, lowpass_weight).
+            kw = torch.clamp(SPLAT_LOWPASS_INV_SQ * torch.linalg.det(H).abs() / h2[:, 2] ** 3, max=1.0)
+            g2d = kw[None] * g2d
         with torch.no_grad():
             s2d = s[..., 2]
             ok = s2d != 0
             sd = torch.where(ok, s2d, torch.ones_like(s2d))
             rho3d_d = (s[..., 0] / sd) ** 2 + (s[..., 1] / sd) ** 2
             use3d = ok & (rho3d_d <= rho2d)
+            if lowpass == "area":
+                use3d = use3d | (ok & torch.isfinite(rho3d_d) & (torch.exp(-0.5 * rho3d_d) >= g2d))
         s2 = torch.where(use3d, s[..., 2], torch.ones_like(s[..., 2]))
         u = torch.where(use3d, s[..., 0], torch.zeros_like(s2)) / s2
         vv = torch.where(use3d, s[..., 1], torch.zeros_like(s2)) / s2
-        rho = torch.where(use3d, u * u + vv * vv, rho2d)
-        G = torch.exp(-0.5 * rho)
+        G = torch.where(use3d, torch.exp(-0.5 * (u * u + vv * vv)), g2d)
         z = torch.where(use3d, h2[None, :, 0] * u + h2[None, :, 1] * vv + h2[None, :, 2], h2[None, :, 2])
         inrect = (
             (px >= rect[None, :, 0])

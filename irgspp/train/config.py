@@ -307,3 +307,11 @@ class TrainConfig:
     eval_views: int = 4
     checkpoint_every: int = 2000
     log_every: int = 10
+    # Rasterizer low-pass (irgspp.raster): "area" weights 2DGS's screen-space low-pass term by the
+    # splat's screen area (no silhouette dilation), "max" is 2DGS's own max(G, G_lowpass).
+    # Checkpoints written before this key existed were trained with "max" and load as such.
+    lowpass: str = "area"
+
+    def __post_init__(self) -> None:
+        if self.lowpass not in ("area", "max"):
+            raise ValueError(f"lowpass must be 'area' or 'max', got {self.lowpass!r}")

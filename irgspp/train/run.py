@@ -23,13 +23,14 @@ from ..config import to_dict
 from ..gaussians import Gaussians2D
 from ..metrics import psnr
 from ..numerics import linear_to_srgb
+from ..raster import set_lowpass
 from .checkpoint import CheckpointError, checkpoint_path, latest_checkpoint, load_checkpoint, save_checkpoint
 from .common import LearnedEnv, TrainData, load_train_data
 from .config import TrainConfig
 from .stage1 import Stage1Trainer
 from .stage2 import Stage2Trainer
 
-__all__ = ["train", "load_trained", "TrainedModel", "COMPAT_KEYS"]
+__all__ = ["train", "load_trained", "TrainedModel", "COMPAT_KEYS", "checkpoint_lowpass"]
 
 # Config fields a resumed stage must share with its checkpoint (they fix tensor shapes).
 COMPAT_KEYS = {
@@ -142,7 +143,32 @@ def train(
     resume: continue from the latest checkpoint of each stage in ``out`` (a finished stage is
     skipped). Without resume an existing checkpoint of a stage to run is an error (no silent
     overwrite). Returns {"stage1_s": seconds, "stage2_s": seconds, "checkpoint": last path}.
+    Every render uses the rasterizer low-pass ``cfg.lowpass`` (the previous default is restored).
     """
+    prev = set_lowpass(cfg.lowpass)
+    try:
+        return _train(cfg, out, device, stages, resume, quiet)
+    finally:
+        set_lowpass(prev)
+
+
+def _check_lowpass(ckpt: dict, cfg: TrainConfig, path: str) -> None:
+    """A checkpoint's geometry was fitted under its rasterizer low-pass: continuing it under
+    another changes what the splats render."""
+    old = checkpoint_lowpass(ckpt)
+    if old != cfg.lowpass:
+        raise CheckpointError(
+            f"{path}: trained with lowpass={old!r}, config has lowpass={cfg.lowpass!r}; pass "
+            f"lowpass={old} or start a fresh output folder"
+        )
+
+
+def checkpoint_lowpass(ckpt: dict) -> str:
+    """The rasterizer low-pass a checkpoint was trained with ("max" before the key existed)."""
+    return (ckpt.get("config") or {}).get("lowpass", "max")
+
+
+def _train(cfg: TrainConfig, out: str, device: torch.device, stages: str, resume: bool, quiet: bool) -> dict:
     from ..config import save_config
 
     if stages not in ("all", "1", "2"):
@@ -167,6 +193,7 @@ def train(
         if prev:
             ck = load_checkpoint(prev, stage="stage1")
             _check_compat(ck, cfg, "stage1", prev)
+            _check_lowpass(ck, cfg, prev)
         tr = Stage1Trainer(c1, data, seed=cfg.seed, checkpoint=ck)
         _peak_mb(device, reset=True)
         t0 = time.time()
@@ -227,6 +254,7 @@ def train(
                 f"stage 2 needs a stage-1 checkpoint in {out} (stage1_*.pt); run stage 1 first"
             )
         ck1 = load_checkpoint(s1, stage="stage1")
+        _check_lowpass(ck1, cfg, s1)
         g = Gaussians2D(**{k[2:]: v.to(device) for k, v in ck1["state"].items() if k.startswith("g.")})
         env1 = LearnedEnv(ck1["state"]["env.raw"].to(device))
         prev = latest_checkpoint(out, "stage2")
@@ -310,7 +338,9 @@ class TrainedModel:
 
 
 def load_trained(path: str, device: torch.device) -> TrainedModel:
-    """Load a run folder (its latest stage-2, else stage-1 checkpoint) or a checkpoint file."""
+    """Load a run folder (its latest stage-2, else stage-1 checkpoint) or a checkpoint file.
+
+    Sets the rasterizer's default low-pass (``irgspp.raster.set_lowpass``) to the model's."""
     from ..config import from_dict
 
     if os.path.isdir(path):
@@ -330,5 +360,7 @@ def load_trained(path: str, device: torch.device) -> TrainedModel:
         )
     g = Gaussians2D(**{k[2:]: v.to(device) for k, v in st.items() if k.startswith("g.")})
     env = LearnedEnv(st["env.raw"].to(device)).envmap()
-    cfg = from_dict(TrainConfig, ck["config"])
+    cfg = from_dict(TrainConfig, {**ck["config"], "lowpass": checkpoint_lowpass(ck)})
+    # The splats render as they were trained: the rasterizer's default low-pass follows the model.
+    set_lowpass(cfg.lowpass)
     return TrainedModel(g, env, float(ck["extent"]), ck["stage"], cfg, path)

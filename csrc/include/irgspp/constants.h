@@ -20,6 +20,10 @@ constexpr float SPLAT_MIN_ALPHA = 1.0f / 255.0f;
 constexpr float SPLAT_MAX_ALPHA = 0.99f;
 constexpr float SPLAT_T_MIN = 1e-4f;
 constexpr float SPLAT_LOWPASS_INV_SQ = 2.0f;
+// Low-pass modes of the rasterizer (a per-call argument): 2DGS's max(G, G_lowpass), or the
+// low-pass term weighted by the splat's screen area over its own (raster_math.h, lowpass_weight).
+constexpr int RASTER_LOWPASS_MAX = 0;
+constexpr int RASTER_LOWPASS_AREA = 1;
 
 // raster
 constexpr float SPLAT_NEAR_PLANE = 0.2f;

@@ -276,13 +276,28 @@ struct PixelHit {
   float l1[3], l2[3], inv_s2;
   float dx, dy;
   bool use3d;
+  bool weighted;  // the low-pass term carries an area weight k < 1 (RASTER_LOWPASS_AREA)
 };
+
+// Area weight of the low-pass term: k = min(1, LP·|det H| / z³), the splat's 1-sigma ellipse area
+// on screen (|det J| at its centre, J = d(pixel)/d(u,v) = det H / w³ for a homography) over the
+// low-pass Gaussian's (1 / LP): the low-pass term then carries no more opacity mass than the
+// splat itself, so sub-pixel and edge-on splats no longer widen silhouettes (with k = 1, as 2DGS,
+// a dense surface of small splats renders 1-1.6 px larger than its mask). Returns k and det H.
+IRGS_HD float lowpass_weight(const float* H, float& det) {
+  det = H[0] * (H[4] * H[8] - H[5] * H[7]) - H[1] * (H[3] * H[8] - H[5] * H[6]) +
+        H[2] * (H[3] * H[7] - H[4] * H[6]);
+  const float z = H[8];
+  const float k = SPLAT_LOWPASS_INV_SQ * fabsf(det) / (z * z * z);
+  return k < 1.0f ? k : 1.0f;  // NaN (z = 0) -> 1: the 2DGS term
+}
 
 // Evaluate one splat (H[9], low-pass centre c2) at pixel centre (px, py). 2DGS: the hit (u, v) is
 // the intersection of the planes {x·h_z = h_x} and {y·h_z = h_y} in splat coordinates; the
-// Gaussian is max(exp(-(u²+v²)/2), exp(-LP·|p - c2|²/2)) (2DGS takes the smaller exponent), and
-// the depth is the hit's camera z, or the centre depth when the low-pass term wins (2DGS).
-IRGS_HD void pixel_eval(const float* H, float c2x, float c2y, float px, float py, PixelHit& h) {
+// Gaussian is max(exp(-(u²+v²)/2), k·exp(-LP·|p - c2|²/2)) with k = 1 (RASTER_LOWPASS_MAX, 2DGS:
+// the smaller exponent) or k = lowpass_weight(H) (RASTER_LOWPASS_AREA), and the depth is the
+// hit's camera z, or the centre depth when the low-pass term wins (2DGS).
+IRGS_HD void pixel_eval(const float* H, float c2x, float c2y, float px, float py, int lowpass, PixelHit& h) {
   for (int j = 0; j < 3; ++j) {
     h.l1[j] = H[j] - px * H[6 + j];
     h.l2[j] = H[3 + j] - py * H[6 + j];
@@ -294,7 +309,10 @@ IRGS_HD void pixel_eval(const float* H, float c2x, float c2y, float px, float py
   h.dy = py - c2y;
   const float rho2d = SPLAT_LOWPASS_INV_SQ * (h.dx * h.dx + h.dy * h.dy);
   h.use3d = false;
+  h.weighted = false;
   h.u = h.v = 0.0f;
+  float k = 1.0f;
+  bool have_k = false;
   if (s2 != 0.0f) {
     // One reciprocal for u, v and the backward (an IEEE division costs several times a multiply
     // on the GPU). |s2| below ~1e-38 gives inv = inf and u, v = inf or NaN: rho3d <= rho2d is
@@ -302,7 +320,16 @@ IRGS_HD void pixel_eval(const float* H, float c2x, float c2y, float px, float py
     const float inv = 1.0f / s2;
     const float u = s0 * inv, v = s1 * inv;
     const float rho3d = u * u + v * v;
-    if (rho3d <= rho2d) {
+    bool use3d = rho3d <= rho2d;
+    // With the area weight k <= 1 the ray-splat term also wins where rho3d <= rho2d - 2 ln k
+    // (only computed where the unweighted low-pass would win, and for a finite rho3d).
+    if (lowpass == RASTER_LOWPASS_AREA && !use3d && rho3d - rho3d == 0.0f) {
+      float det;
+      k = lowpass_weight(H, det);
+      have_k = true;
+      use3d = expf(-0.5f * rho3d) >= k * expf(-0.5f * rho2d);
+    }
+    if (use3d) {
       h.use3d = true;
       h.u = u, h.v = v, h.inv_s2 = inv;
       h.G = expf(-0.5f * rho3d);
@@ -310,7 +337,14 @@ IRGS_HD void pixel_eval(const float* H, float c2x, float c2y, float px, float py
       return;
     }
   }
-  h.G = expf(-0.5f * rho2d);
+  if (lowpass == RASTER_LOWPASS_AREA) {
+    if (!have_k) {
+      float det;
+      k = lowpass_weight(H, det);
+    }
+    h.weighted = k < 1.0f;
+  }
+  h.G = k * expf(-0.5f * rho2d);
   h.z = H[8];
 }
 
@@ -338,6 +372,21 @@ IRGS_HD void pixel_eval_backward(const float* H, float px, float py, const Pixel
     gc2[0] += k * h.dx;
     gc2[1] += k * h.dy;
     gH[8] += gz;
+    if (h.weighted) {
+      // G = k·g with k = LP·|det H|/z³ (z = H[8]): dG/dH = G·(cof(H)/det H - 3 e_8 / z).
+      float det;
+      lowpass_weight(H, det);
+      const float c = gG * h.G / det;
+      gH[0] += c * (H[4] * H[8] - H[5] * H[7]);
+      gH[1] -= c * (H[3] * H[8] - H[5] * H[6]);
+      gH[2] += c * (H[3] * H[7] - H[4] * H[6]);
+      gH[3] -= c * (H[1] * H[8] - H[2] * H[7]);
+      gH[4] += c * (H[0] * H[8] - H[2] * H[6]);
+      gH[5] -= c * (H[0] * H[7] - H[1] * H[6]);
+      gH[6] += c * (H[1] * H[5] - H[2] * H[4]);
+      gH[7] -= c * (H[0] * H[5] - H[2] * H[3]);
+      gH[8] += c * (H[0] * H[4] - H[1] * H[3]) - 3.0f * gG * h.G / H[8];
+    }
   }
 }
 
@@ -354,11 +403,11 @@ IRGS_HD float hit_alpha(float opacity, float G, bool& clamped) {
 
 // alpha of the splat at pixel (x, y) (its hit in h), or 0 when the pixel is outside the splat's
 // rectangle or alpha < SPLAT_MIN_ALPHA (skipped).
-IRGS_HD float pixel_alpha(const float* H, float c2x, float c2y, float o, const int* rect, int x, int y, PixelHit& h,
-                          bool& clamped) {
+IRGS_HD float pixel_alpha(const float* H, float c2x, float c2y, float o, const int* rect, int x, int y, int lowpass,
+                          PixelHit& h, bool& clamped) {
   clamped = false;
   if (!rect_contains(rect, x, y)) return 0.0f;
-  pixel_eval(H, c2x, c2y, x + 0.5f, y + 0.5f, h);
+  pixel_eval(H, c2x, c2y, x + 0.5f, y + 0.5f, lowpass, h);
   const float alpha = hit_alpha(o, h.G, clamped);
   return alpha < SPLAT_MIN_ALPHA ? 0.0f : alpha;
 }
@@ -381,10 +430,10 @@ IRGS_HD void pixel_state_init(PixelState& s, int start) {
 // w = T·alpha (0 when skipped; sets s.done when T would drop below SPLAT_T_MIN, in which case the
 // splat does not contribute, as in 3DGS/2DGS/gsplat). The caller adds w·v to its channels.
 IRGS_HD float pixel_forward_step(const float* H, float c2x, float c2y, float o, const int* rect, int x, int y,
-                                 float near, float far, int pos, PixelState& s) {
+                                 float near, float far, int lowpass, int pos, PixelState& s) {
   PixelHit h;
   bool clamped;
-  const float alpha = pixel_alpha(H, c2x, c2y, o, rect, x, y, h, clamped);
+  const float alpha = pixel_alpha(H, c2x, c2y, o, rect, x, y, lowpass, h, clamped);
   if (alpha == 0.0f) return 0.0f;
   const float test_t = s.T * (1.0f - alpha);
   if (test_t < SPLAT_T_MIN) {
@@ -412,11 +461,11 @@ IRGS_HD float pixel_forward_step(const float* H, float c2x, float c2y, float o, 
 // g_aux: upstream of (1-T, Σwz, Σwm, Σwm², median). Returns w (0 when the splat is skipped) and
 // adds to gH[9], gc2[2], *go.
 IRGS_HD float pixel_backward_step(const float* H, float c2x, float c2y, float o, const int* rect, int x, int y,
-                                  float near, float far, bool is_median, float gdot, const float* g_aux,
-                                  float& T, float& acc_b, float* gH, float* gc2, float* go) {
+                                  float near, float far, int lowpass, bool is_median, float gdot,
+                                  const float* g_aux, float& T, float& acc_b, float* gH, float* gc2, float* go) {
   PixelHit h;
   bool clamped;
-  const float alpha = pixel_alpha(H, c2x, c2y, o, rect, x, y, h, clamped);
+  const float alpha = pixel_alpha(H, c2x, c2y, o, rect, x, y, lowpass, h, clamped);
   if (alpha == 0.0f) return 0.0f;
   const float px = x + 0.5f, py = y + 0.5f;
   T = T / (1.0f - alpha);
@@ -441,10 +490,10 @@ IRGS_HD float pixel_backward_step(const float* H, float c2x, float c2y, float o,
 // pixel_backward_step (T after this splat on entry, before it on exit) returning w = alpha·T, or 0
 // when the splat is skipped.
 IRGS_HD float pixel_backward_weight(const float* H, float c2x, float c2y, float o, const int* rect, int x, int y,
-                                    float& T) {
+                                    int lowpass, float& T) {
   PixelHit h;
   bool clamped;
-  const float alpha = pixel_alpha(H, c2x, c2y, o, rect, x, y, h, clamped);
+  const float alpha = pixel_alpha(H, c2x, c2y, o, rect, x, y, lowpass, h, clamped);
   if (alpha == 0.0f) return 0.0f;
   T = T / (1.0f - alpha);
   return alpha * T;
