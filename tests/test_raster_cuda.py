@@ -53,12 +53,18 @@ def _compare_grads(a_g, b_g, label, grad_tol):
         )
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_cuda_matches_cpu(seed):
-    scene = random_scene(3000, seed=seed, sh_degree=3, num_features=5)
+@pytest.mark.parametrize(
+    "seed,lowpass,scales",
+    [(0, "area", (0.02, 0.2)), (1, "area", (0.02, 0.2)), (0, "max", (0.02, 0.2)), (2, "area", (0.003, 0.03))],
+)
+def test_cuda_matches_cpu(seed, lowpass, scales):
+    # The last case: 0.05-0.5 px splats, where the area weight k < 1 decides most low-pass hits.
+    scene = random_scene(3000, seed=seed, sh_degree=3, num_features=5, scale_range=scales)
     cams = orbit_cameras(3, 150, 101, seed=seed)
-    out_c, g_c = _run(scene, cams, "native", torch.float32, seed=seed)
-    out_g, g_g = _run(_to(scene, DEV), [c.to(DEV) for c in cams], "native", torch.float32, seed=seed)
+    out_c, g_c = _run(scene, cams, "native", torch.float32, seed=seed, lowpass=lowpass)
+    out_g, g_g = _run(
+        _to(scene, DEV), [c.to(DEV) for c in cams], "native", torch.float32, seed=seed, lowpass=lowpass
+    )
     assert out_g.rgb.is_cuda and out_g.means2d.grad.is_cuda
     # Same float32 code; differences come from FMA contraction and atomic summation order, and
     # rarely flip a threshold decision (handled by the small outlier fraction).
