@@ -311,7 +311,7 @@ IRGS_HD void pixel_eval(const float* H, float c2x, float c2y, float px, float py
   h.use3d = false;
   h.weighted = false;
   h.u = h.v = 0.0f;
-  float k = 1.0f;
+  float k = 1.0f, g2 = -1.0f;  // g2: exp(-rho2d/2) once computed
   bool have_k = false;
   if (s2 != 0.0f) {
     // One reciprocal for u, v and the backward (an IEEE division costs several times a multiply
@@ -327,7 +327,8 @@ IRGS_HD void pixel_eval(const float* H, float c2x, float c2y, float px, float py
       float det;
       k = lowpass_weight(H, det);
       have_k = true;
-      use3d = expf(-0.5f * rho3d) >= k * expf(-0.5f * rho2d);
+      g2 = expf(-0.5f * rho2d);
+      use3d = expf(-0.5f * rho3d) >= k * g2;
     }
     if (use3d) {
       h.use3d = true;
@@ -344,7 +345,7 @@ IRGS_HD void pixel_eval(const float* H, float c2x, float c2y, float px, float py
     }
     h.weighted = k < 1.0f;
   }
-  h.G = k * expf(-0.5f * rho2d);
+  h.G = k * (g2 >= 0.0f ? g2 : expf(-0.5f * rho2d));
   h.z = H[8];
 }
 
