@@ -100,6 +100,26 @@ def from_dict(cls: type[T], data: dict, _prefix: str = "") -> T:
         raise ConfigError(f"{_prefix or cls.__name__}: {e}") from e
 
 
+def drop_unknown(cls: type, data: dict, _prefix: str = "") -> tuple[dict, list[str]]:
+    """``data`` without the keys (at any depth) that dataclass ``cls`` does not declare, and their
+    dotted names. For configs stored in old checkpoints, whose options may since have been
+    removed; files and overrides stay strict (``from_dict``)."""
+    if not isinstance(data, dict):
+        return data, []
+    types_ = _field_types(cls)
+    out, dropped = {}, []
+    for k, v in data.items():
+        if k not in types_:
+            dropped.append(_prefix + k)
+            continue
+        tp = types_[k]
+        if dataclasses.is_dataclass(tp) and isinstance(v, dict):
+            v, sub = drop_unknown(tp, v, _prefix + k + ".")
+            dropped += sub
+        out[k] = v
+    return out, dropped
+
+
 def to_dict(cfg: Any) -> dict:
     """Nested plain-dict form (tuples become lists) for YAML/JSON."""
 

@@ -74,3 +74,46 @@ def test_missing_and_bad_files(tmp_path):
 
 def test_parse_overrides_nesting():
     assert parse_overrides(["a.b.c=1", "a.d=x"]) == {"a": {"b": {"c": 1}, "d": "x"}}
+
+
+def test_drop_unknown_keeps_known_keys_and_names_the_rest():
+    from irgspp.config import drop_unknown, from_dict
+
+    data = {"name": "x", "gone": 1, "inner": {"lr": 0.5, "removed_opt": True}}
+    kept, dropped = drop_unknown(Outer, data)
+    assert dropped == ["gone", "inner.removed_opt"]
+    assert kept == {"name": "x", "inner": {"lr": 0.5}}
+    assert from_dict(Outer, kept).inner.lr == 0.5
+    with pytest.raises(ConfigError, match="gone"):  # files and overrides stay strict
+        from_dict(Outer, data)
+
+
+def test_load_trained_ignores_removed_config_keys_with_a_warning(tmp_path):
+    import torch
+
+    from irgspp.config import to_dict
+    from irgspp.train.checkpoint import save_checkpoint
+    from irgspp.train.config import TrainConfig
+    from irgspp.train.run import load_trained
+
+    n = 4
+    state = {
+        "g.means": torch.zeros(n, 3),
+        "g.quats": torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1),
+        "g.log_scales": torch.zeros(n, 2),
+        "g.opacity_logits": torch.zeros(n),
+        "g.sh": torch.zeros(n, 1, 3),
+        "g.albedo_logits": torch.zeros(n, 3),
+        "g.roughness_logits": torch.zeros(n),
+        "g.metallic_logits": torch.zeros(n),
+        "env.raw": torch.zeros(4, 8, 3),
+    }
+    cfg = to_dict(TrainConfig())
+    cfg["stage1"]["an_option_removed_since"] = 0.5
+    p = save_checkpoint(
+        str(tmp_path / "stage1_000010.pt"), stage="stage1", iteration=10, config=cfg, state=state, extent=1.0
+    )
+    with pytest.warns(UserWarning, match="stage1.an_option_removed_since"):
+        m = load_trained(p, torch.device("cpu"))
+    assert m.g.means.shape == (n, 3) and m.stage == "stage1"
+    assert m.config.lowpass == "area"

@@ -16,6 +16,7 @@ import json
 import math
 import os
 import time
+import warnings
 
 import torch
 
@@ -341,7 +342,7 @@ def load_trained(path: str, device: torch.device) -> TrainedModel:
     """Load a run folder (its latest stage-2, else stage-1 checkpoint) or a checkpoint file.
 
     Sets the rasterizer's default low-pass (``irgspp.raster.set_lowpass``) to the model's."""
-    from ..config import from_dict
+    from ..config import drop_unknown, from_dict
 
     if os.path.isdir(path):
         p = latest_checkpoint(path, "stage2") or latest_checkpoint(path, "stage1")
@@ -360,7 +361,11 @@ def load_trained(path: str, device: torch.device) -> TrainedModel:
         )
     g = Gaussians2D(**{k[2:]: v.to(device) for k, v in st.items() if k.startswith("g.")})
     env = LearnedEnv(st["env.raw"].to(device)).envmap()
-    cfg = from_dict(TrainConfig, {**ck["config"], "lowpass": checkpoint_lowpass(ck)})
+    stored, dropped = drop_unknown(TrainConfig, ck["config"])
+    if dropped:
+        # Options removed since the run: they no longer change anything this model is used for.
+        warnings.warn(f"{path}: ignoring config key(s) this version does not know: {dropped}", stacklevel=2)
+    cfg = from_dict(TrainConfig, {**stored, "lowpass": checkpoint_lowpass(ck)})
     # The splats render as they were trained: the rasterizer's default low-pass follows the model.
     set_lowpass(cfg.lowpass)
     return TrainedModel(g, env, float(ck["extent"]), ck["stage"], cfg, path)
