@@ -65,6 +65,9 @@ case "${1:-short}" in
     $PY relight.py --run "$OUTDIR/full" --device "$DEVICE" --views 4 --materials \
       $(for f in assets/envmaps/city.exr assets/envmaps/night.exr; do echo --env $f; done)
     $PY evaluate.py --run "$OUTDIR/full" --device "$DEVICE"
+    # Stage 1 alone as well (its own light and materials): what stage 2 adds or loses.
+    s1=$(ls "$OUTDIR"/full/stage1_*.pt 2>/dev/null | sort | tail -n 1)
+    [ -n "$s1" ] && $PY evaluate.py --run "$s1" --device "$DEVICE" --out "$OUTDIR/full/metrics_stage1.json" --no-figures
     grep '"done"' "$OUTDIR/full/log.jsonl" ;;
   start)
     # The 'full' mode without its time limit, in a detached shell; its pid and exit status land

@@ -412,3 +412,60 @@ def test_stage2_step_returns_device_tensors_and_resumes_pixel_stream(stage2, dat
     again = Stage2Trainer(stage2.cfg, data, stage2.g, stage2.env, stage2.extent, seed=5)
     again.load_state_dict(ck)
     assert torch.equal(stage2.sample_pixels(fg)[0], again.sample_pixels(fg)[0])
+
+
+def test_stage2_learning_rates_decay_to_the_final_factor(data):
+    from irgspp.train.stage1 import Stage1Trainer
+    from irgspp.train.stage2 import Stage2Trainer
+
+    s1 = Stage1Trainer(_s1(), data)
+    s1.step()
+    base = Stage2Config(num_pixels=32, counts=(2, 2, 2), env_height=8, env_width=16, iterations=3)
+    const = Stage2Trainer(base, data, s1.g, s1.env, s1.extent)
+    dec = Stage2Trainer(dataclasses.replace(base, lr_final_factor=0.01), data, s1.g, s1.env, s1.extent)
+    seen = []
+    for _ in range(3):
+        const.step()
+        dec.step()
+        seen.append({g["name"]: g["lr"] for g in dec.opt.param_groups})
+    assert {g["name"]: g["lr"] for g in const.opt.param_groups}["env"] == base.lr_env
+    # first step at the full rate, the last at 1 %, geometric in between
+    assert seen[0]["env"] == pytest.approx(base.lr_env)
+    assert seen[1]["albedo_logits"] == pytest.approx(base.lr_albedo * 0.1)
+    assert seen[2]["env"] == pytest.approx(base.lr_env * 0.01)
+    # a resumed trainer continues the schedule from its iteration, not from the full rate
+    ck = {**dec.state_dict(), "iteration": 2}
+    again = Stage2Trainer(dec.cfg, data, dec.g, dec.env, dec.extent)
+    again.load_state_dict(ck)
+    again.step()
+    assert {g["name"]: g["lr"] for g in again.opt.param_groups}["env"] == pytest.approx(base.lr_env * 0.01)
+    for bad in (0.0, 1.5, -0.1):
+        with pytest.raises(ValueError, match="lr_final_factor"):
+            Stage2Config(lr_final_factor=bad)
+
+
+def test_stage2_light_prior_modes(data):
+    import math
+
+    from irgspp.train.losses import white_balance_light_loss
+    from irgspp.train.stage1 import Stage1Trainer
+    from irgspp.train.stage2 import Stage2Trainer
+
+    s1 = Stage1Trainer(_s1(), data)
+    s1.step()
+    cfg = Stage2Config(num_pixels=32, counts=(2, 2, 2), env_height=8, env_width=16, lambda_light=0.5)
+    assert cfg.light_prior == "mean"
+    with torch.no_grad():  # blue above, warm below: coloured by direction, grey on average
+        s1.env.raw.zero_()
+        h = s1.env.raw.shape[0]
+        s1.env.raw[: h // 2] += torch.tensor([math.log(0.5), math.log(0.75), 0.0])
+        s1.env.raw[h // 2 :] += torch.tensor([0.0, math.log(0.75), math.log(0.5)])
+    rec = {}
+    for mode in ("mean", "texel"):
+        tr = Stage2Trainer(dataclasses.replace(cfg, light_prior=mode), data, s1.g, s1.env, s1.extent)
+        want = 0.5 * float(white_balance_light_loss(tr.env.envmap().data, mode))
+        rec[mode] = float(tr.step()["light"])
+        assert rec[mode] == pytest.approx(want, rel=1e-5, abs=1e-7)
+    assert rec["mean"] < 1e-3 * rec["texel"]
+    with pytest.raises(ValueError, match="light_prior"):
+        Stage2Config(light_prior="median")

@@ -199,3 +199,32 @@ def test_ssim_cuda_matches_cpu(mode, monkeypatch):
     (gb,) = torch.autograd.grad(b.sum(), xc)
     torch.testing.assert_close(b.cpu(), a.detach(), rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(gb.cpu(), ga, rtol=1e-4, atol=1e-6)
+
+
+def test_mean_light_prior_leaves_directional_colour_free():
+    import math
+
+    h, w = 16, 32
+    # a blue sky over a warm floor whose solid-angle-weighted mean colour is grey
+    sky = torch.tensor([0.5, 0.75, 1.0])
+    floor = torch.tensor([1.0, 0.75, 0.5])
+    env = torch.empty(h, w, 3)
+    env[: h // 2] = sky
+    env[h // 2 :] = floor
+    assert white_balance_light_loss(env, "texel").item() > 0.1  # the per-texel prior greys it out
+    assert white_balance_light_loss(env, "mean").item() < 1e-6
+    # a global cast is penalised, weighted by solid angle: the same tint on the polar rows
+    # counts less than on the equator rows
+    tint = torch.tensor([0.2, 0.0, -0.2])
+    theta = (torch.arange(h) + 0.5) * math.pi / h
+    polar, equator = env.clone(), env.clone()
+    polar[0] += tint
+    equator[h // 2] += tint
+    lp, le = white_balance_light_loss(polar, "mean").item(), white_balance_light_loss(equator, "mean").item()
+    assert 0 < lp < le
+    assert lp / le == pytest.approx(math.sin(theta[0]) / math.sin(theta[h // 2]), rel=1e-4)
+    env.requires_grad_(True)
+    white_balance_light_loss(env + tint, "mean").backward()
+    assert torch.isfinite(env.grad).all() and float(env.grad.abs().sum()) > 0
+    with pytest.raises(ValueError, match="mode"):
+        white_balance_light_loss(env, "median")

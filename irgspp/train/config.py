@@ -217,6 +217,13 @@ class Stage2Config:
     lambda_pbr: float = 1.0
     lambda_rgb: float = 1.0
     lambda_light: float = 0.01
+    # What L_light penalises (losses.white_balance_light_loss): "mean" (default) only the map's
+    # solid-angle-weighted mean colour, the one cast albedo and light can trade; "texel" (IRGS)
+    # each texel's colour, which greys out a light whose colour varies with direction and moves
+    # that colour into the albedo the longer stage 2 runs (lowgloss, CPU, relighting 31.05 dB at
+    # 400 iterations -> 28.13 at 4000; "mean": 31.43 at 2000; docs/pipeline.md, "Stage 2's light
+    # prior").
+    light_prior: Literal["texel", "mean"] = "mean"
     lambda_smooth_albedo: float = 0.002
     lambda_smooth_roughness: float = 0.002
     lambda_smooth_metallic: float = 0.002
@@ -239,10 +246,17 @@ class Stage2Config:
     lr_metallic: float = 5e-3
     lr_sh: float = 1e-3
     lr_env: float = 1e-2
+    # Every stage-2 rate decays exponentially to this fraction of itself at the last iteration
+    # (1 = constant rates).
+    lr_final_factor: float = 1.0
 
     def __post_init__(self) -> None:
         if self.iterations < 0:
             raise ValueError(f"stage2.iterations must be >= 0, got {self.iterations}")
+        if self.light_prior not in ("texel", "mean"):
+            raise ValueError(f"stage2.light_prior must be 'texel' or 'mean', got {self.light_prior!r}")
+        if not 0 < self.lr_final_factor <= 1:
+            raise ValueError(f"stage2.lr_final_factor must be in (0, 1], got {self.lr_final_factor}")
         if self.num_pixels < 1:
             raise ValueError(f"stage2.num_pixels must be >= 1, got {self.num_pixels}")
         if any(c < 0 for c in self.counts) or sum(self.counts) == 0:

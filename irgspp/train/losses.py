@@ -7,6 +7,7 @@ scalar tensor, finite for finite input (including empty masks, which give 0).
 from __future__ import annotations
 
 import functools
+import math
 import os
 from collections.abc import Sequence
 
@@ -267,15 +268,29 @@ def srgb_slope_sq(linear: Tensor, floor: float = 0.02) -> Tensor:
     return (1.055 / 2.4 * x ** (1 / 2.4 - 1)) ** 2
 
 
-def white_balance_light_loss(env_data: Tensor) -> Tensor:
+def white_balance_light_loss(env_data: Tensor, mode: str = "texel") -> Tensor:
     """L_light: pulls the environment light toward neutral white balance.
 
-    env_data [H, W, 3] linear radiance. Penalises each texel's deviation of its channels from their
-    mean (IRGS's prior), so colour casts are explained by albedo, not by a tinted light.
+    env_data [H, W, 3] linear radiance (lat-long). mode "texel" (IRGS's prior): each texel's
+    deviation of its channels from their mean, so colour casts are explained by albedo, not by a
+    tinted light -- it also greys out a light whose colour varies with direction (a blue sky over
+    a warm floor), and the albedo then takes that colour as a function of the normal. "mean": the
+    same deviation for the map's solid-angle-weighted mean colour only: it pins the one global
+    colour cast that albedo and light can trade, and leaves the light's directional colour free.
     """
     if env_data.shape[-1] != 3:
         raise ValueError(f"env_data: expected [..., 3], got {tuple(env_data.shape)}")
-    return (env_data - env_data.mean(-1, keepdim=True)).abs().mean()
+    if mode == "texel":
+        return (env_data - env_data.mean(-1, keepdim=True)).abs().mean()
+    if mode != "mean":
+        raise ValueError(f"mode: expected 'texel' or 'mean', got {mode!r}")
+    if env_data.dim() != 3:
+        raise ValueError(f"env_data: mode 'mean' takes a lat-long map [H, W, 3], got {tuple(env_data.shape)}")
+    h = env_data.shape[0]
+    theta = (torch.arange(h, device=env_data.device, dtype=env_data.dtype) + 0.5) * (math.pi / h)
+    w = torch.sin(theta)[:, None, None]
+    m = (env_data * w).sum((0, 1)) / (w.sum() * env_data.shape[1])
+    return (m - m.mean()).abs().mean()
 
 
 def edge_aware_smoothness(

@@ -176,6 +176,16 @@ class Stage2Trainer:
         params.append({"params": [self.env.raw], "lr": cfg.lr_env, "name": "env"})
         # Fused: one kernel per parameter group, and the step counts live on the device.
         self.opt = torch.optim.Adam(params, eps=1e-15, fused=True)
+        self._base_lr = {group["name"]: group["lr"] for group in self.opt.param_groups}
+
+    def _update_lr(self) -> None:
+        """Exponential decay of every rate to ``lr_final_factor`` of it at the last iteration."""
+        f = self.cfg.lr_final_factor
+        if f == 1.0:
+            return
+        t = min(self.iteration / max(self.cfg.iterations - 1, 1), 1.0)
+        for group in self.opt.param_groups:
+            group["lr"] = self._base_lr[group["name"]] * f**t
 
     @property
     def counts(self) -> tuple[int, int, int]:
@@ -220,7 +230,7 @@ class Stage2Trainer:
         if cfg.train_sh and cfg.lambda_rgb > 0:
             terms["rgb"] = cfg.lambda_rgb * reconstruction_loss(linear_to_srgb(gb.rgb), guide)
         if cfg.lambda_light > 0:
-            terms["light"] = cfg.lambda_light * white_balance_light_loss(env.data)
+            terms["light"] = cfg.lambda_light * white_balance_light_loss(env.data, cfg.light_prior)
         lams = (
             cfg.lambda_smooth_albedo,
             cfg.lambda_smooth_roughness,
@@ -238,6 +248,7 @@ class Stage2Trainer:
         obj = loss if gb.out.bin_complete is None else loss * gb.out.bin_complete
         self.opt.zero_grad(set_to_none=True)
         obj.backward()
+        self._update_lr()
         self.opt.step()
         self.iteration += 1
         out = dict(zip(terms, vals.detach().unbind(), strict=True))
