@@ -117,3 +117,21 @@ def test_load_trained_ignores_removed_config_keys_with_a_warning(tmp_path):
         m = load_trained(p, torch.device("cpu"))
     assert m.g.means.shape == (n, 3) and m.stage == "stage1"
     assert m.config.lowpass == "area"
+
+
+def test_resume_keeps_the_light_prior_a_checkpoint_trained_with():
+    from irgspp.config import load_config, to_dict
+    from irgspp.train.checkpoint import CheckpointError
+    from irgspp.train.config import TrainConfig
+    from irgspp.train.run import _check_compat
+
+    new = load_config(TrainConfig, None, [])
+    assert new.stage2.light_prior == "mean"
+    legacy = to_dict(new)
+    del legacy["stage2"]["light_prior"]  # written before the option existed: IRGS's texel prior
+    with pytest.raises(CheckpointError, match="light_prior"):
+        _check_compat({"config": legacy}, new, "stage2", "stage2_000100.pt")
+    texel = load_config(TrainConfig, None, ["stage2.light_prior=texel"])
+    _check_compat({"config": legacy}, texel, "stage2", "x")
+    _check_compat({"config": to_dict(new)}, new, "stage2", "x")
+    _check_compat({"config": legacy}, new, "stage1", "x")  # stage 1 has no such key

@@ -38,6 +38,9 @@ COMPAT_KEYS = {
     "stage1": ("sh_degree", "env_height", "env_width", "use_metallic"),
     "stage2": ("env_height", "env_width", "use_metallic"),
 }
+# Fields whose default changed: a resumed stage keeps what its checkpoint trained with (the value
+# here for checkpoints written before the field existed) unless the config sets the same.
+_RESUME_KEYS = {"stage1": {}, "stage2": {"light_prior": "texel"}}
 
 
 class _Log:
@@ -93,6 +96,7 @@ def _check_compat(ckpt: dict, cfg: TrainConfig, stage: str, path: str) -> None:
     old = (ckpt.get("config") or {}).get(stage, {})
     new = to_dict(cfg)[stage]
     bad = [(k, old.get(k), new[k]) for k in COMPAT_KEYS[stage] if k in old and old[k] != new[k]]
+    bad += [(k, old.get(k, v), new[k]) for k, v in _RESUME_KEYS[stage].items() if old.get(k, v) != new[k]]
     if bad:
         desc = ", ".join(f"{stage}.{k}: checkpoint {a!r} vs config {b!r}" for k, a, b in bad)
         raise CheckpointError(
