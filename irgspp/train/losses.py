@@ -7,7 +7,6 @@ scalar tensor, finite for finite input (including empty masks, which give 0).
 from __future__ import annotations
 
 import functools
-import math
 import os
 from collections.abc import Sequence
 
@@ -16,6 +15,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from irgspp._native import native_op
+from irgspp.envmap import EnvMap
 
 # 3DGS reconstruction loss: (1 - λ) L1 + λ (1 - SSIM) with λ = 0.2.
 DSSIM_WEIGHT = 0.2
@@ -286,10 +286,8 @@ def white_balance_light_loss(env_data: Tensor, mode: str = "texel") -> Tensor:
         raise ValueError(f"mode: expected 'texel' or 'mean', got {mode!r}")
     if env_data.dim() != 3:
         raise ValueError(f"env_data: mode 'mean' takes a lat-long map [H, W, 3], got {tuple(env_data.shape)}")
-    h = env_data.shape[0]
-    theta = (torch.arange(h, device=env_data.device, dtype=env_data.dtype) + 0.5) * (math.pi / h)
-    w = torch.sin(theta)[:, None, None]
-    m = (env_data * w).sum((0, 1)) / (w.sum() * env_data.shape[1])
+    env = EnvMap(env_data)
+    m = env.total_power() / (env.texel_solid_angle().sum() * env.W)  # solid-angle-weighted mean
     return (m - m.mean()).abs().mean()
 
 
