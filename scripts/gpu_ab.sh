@@ -17,8 +17,10 @@
 # SAH tree + lbvh / bvh4 / bvh8q and minblocks8 rows), mesh (bench_mesh at 1M triangles: width
 # 2 / 4 / 8q rows), gstrace (bench_gstrace: local vs registers k-buffer rows), profile_noskip (stage
 # 2 tracing every direction); gsplat (benchmarks/gsplat_semantics.py --cuda, the rasterizer's
-# outputs against gsplat) and pipeline (the full-schedule training run, started and followed for what
-# is left of the budget) only when STEPS names them.
+# outputs against gsplat), stage2cost (a quarter stage 1 on the demo scene, then
+# benchmarks/stage2_trace_cost.py on it: stage 2's tracing on trained vs GT-surface splats, k and
+# stopping-threshold variants) and pipeline (the full-schedule training run, started and followed
+# for what is left of the budget) only when STEPS names them.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUTDIR=${OUT:-$PWD/out/ab}
@@ -80,6 +82,15 @@ step profile800_ssim 120 env IRGSPP_SSIM_BACKEND="${SSIM_AB:-fused}" $PY scripts
 step profile800_capbin 120 $PY scripts/profile_train.py --device cuda --config configs/full_gpu.yaml --scene /tmp/s800 \
   --splats-from-gt 300000 --iters 10 --out "$OUTDIR/results/profile_800_300k_capbin" \
   stage1.sync_free_binning=true stage2.sync_free_binning=true
+# Stage 2's tracing on a trained model vs splats on the GT surface (the 800² run traced ~3.4x slower
+# per iteration than the GT-splat profile): a quarter stage-1 run on the demo scene, then
+# benchmarks/stage2_trace_cost.py on its checkpoint (hits, traversal rounds, warp maxima, trace ms
+# for k / T_min / opacity-floor variants, whole stage-2 steps for k 16/32/64 x T_min 1e-4/1e-2).
+step stage2cost 420 bash -c "$PY train.py --config configs/full_gpu.yaml --out /tmp/s2cost --device cuda --quiet --stage 1 \
+  data.path=assets/scenes/demo stage1.iterations=7500 stage1.pbr_from=750 stage1.normal_from=1750 \
+  stage1.densify_until=3750 stage1.opacity_reset_every=750 stage1.sh_increase_every=250 eval_every=2500 && \
+  $PY benchmarks/stage2_trace_cost.py --run /tmp/s2cost --device cuda --iters 5 --repeat 10 --gt-splats --walk-rays 200 \
+  --step-iters 20 --out $OUTDIR/results/stage2_trace_cost_cuda.json"
 step relight 150 $PY benchmarks/bench_relight.py --out "$OUTDIR/results/bench_relight.json"
 step mesh 150 $PY benchmarks/bench_mesh.py --sizes 1000000 --out "$OUTDIR/results/bench_mesh_1m.json"
 step gstrace 120 $PY benchmarks/bench_gstrace.py --out "$OUTDIR/results/bench_gstrace.json"

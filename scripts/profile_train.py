@@ -222,27 +222,13 @@ def _gt_surface_state(tr1, cfg, n: int, at_iteration: int | None) -> None:
     import torch
 
     from irgspp.data.gt_mesh import load_gt_mesh
-    from irgspp.gaussians import Gaussians2D
 
     mesh = load_gt_mesh(cfg.data.path)
-    smp = mesh.sample_surface(n, torch.Generator().manual_seed(cfg.seed))
-    scale = 0.5 * (smp["area"] / n) ** 0.5
-    dev = tr1.dev
-    g = Gaussians2D.from_points(
-        smp["points"],
-        smp["normals"],
-        colors=smp["albedo"],
-        scale=scale,
-        opacity=0.9,
-        sh_degree=cfg.stage1.sh_degree,
+    met = None if cfg.stage1.use_metallic else tr1.g.metallic_logits.flatten()[0].item()
+    g = mesh.surface_splats(
+        n, cfg.stage1.sh_degree, generator=torch.Generator().manual_seed(cfg.seed), metallic_logit=met
     )
-    eps = 1e-3
-    g.albedo_logits = torch.logit(smp["albedo"].clamp(eps, 1 - eps))
-    g.roughness_logits = torch.logit(smp["roughness"].clamp(eps, 1 - eps))
-    if cfg.stage1.use_metallic:
-        g.metallic_logits = torch.logit(smp["metallic"].clamp(eps, 1 - eps))
-    else:
-        g.metallic_logits = torch.full_like(g.metallic_logits, tr1.g.metallic_logits.flatten()[0].item())
+    dev = tr1.dev
     tr1.g = g.to(dev)
     tr1._make_optimizer()
     tr1._reset_stats()

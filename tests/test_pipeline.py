@@ -157,6 +157,38 @@ def test_relight_budget_matches_evaluate(run_dir, tmp_path):
     assert relight_budget.main([str(tmp_path / "nowhere")]) == 2
 
 
+@needs_native
+def test_stage2_trace_cost_on_a_trained_run(run_dir, tmp_path):
+    """benchmarks/stage2_trace_cost.py replays stage 2's rays: k changes only the speed (same
+    visibility to the bit), a stopping threshold changes a ray's visibility by less than itself,
+    and the GT-surface model has as many splats as the checkpoint."""
+    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    import stage2_trace_cost
+
+    out = str(tmp_path / "cost.json")
+    argv = ["--run", run_dir, "--device", "cpu", "--iters", "2", "--repeat", "1", "--walk-rays", "4"]
+    argv += ["--t-trans", "0.05", "--k", "1", "4", "--min-opacity", "0.5", "--gt-splats", "--out", out]
+    argv += ["--step-iters", "1", "--step-combos", "16:1e-4", "4:0.05"]
+    assert stage2_trace_cost.main(argv) == 0
+    doc = json.load(open(out))
+    rows = {(r["model"], r["variant"]): r for r in doc["results"]}
+    assert {m for m, _ in rows} == {"trained", "gt_surface"}
+    assert [r["trace_k"] for r in doc["step_times"]["trained"]] == [16, 4]
+    assert all(r["step_ms"] > 0 for r in doc["step_times"]["gt_surface"])
+    stats = doc["splat_stats"]
+    assert stats["trained"]["splats"] == stats["gt_surface"]["splats"] > 0
+    for model in ("trained", "gt_surface"):
+        ref = rows[(model, "default")]
+        assert ref["traced_rays_per_iteration"] > 0 and ref["rounds_mean"] >= 1.0
+        assert ref["warp_rounds_mean"] >= 1.0 and ref["leaf_boxes_mean"] >= 0.0
+        for k in (1, 4):
+            row = rows[(model, f"k {k}")]
+            assert row["vis_err_max"] == 0.0 and row["hits_mean"] == ref["hits_mean"]
+        assert rows[(model, "k 1")]["rounds_mean"] >= rows[(model, "k 4")]["rounds_mean"]
+        assert rows[(model, "T_min 0.05")]["vis_err_max"] < 0.05
+        assert rows[(model, "opacity >= 0.5")]["splats"] <= ref["splats"]
+
+
 def test_bad_config_errors(tmp_path):
     with pytest.raises(ConfigError, match="unknown config key"):
         load_config(TrainConfig, CFG, ["stage1.iterationz=3"])

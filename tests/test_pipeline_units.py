@@ -5,6 +5,7 @@ densification keeps the optimizer consistent, stage-2 gradients reach materials 
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 
 import pytest
@@ -250,6 +251,36 @@ def test_gaussian_light_shadows():
     # Up: blocked (1 - 0.99 of the env) plus the splat's SH radiance max(0 + 0.5, 0) * 0.99.
     torch.testing.assert_close(rad[0, 0], torch.full((3,), 0.01 * 2.0 + 0.99 * 0.5), atol=1e-4, rtol=1e-4)
     torch.testing.assert_close(rad[0, 1], torch.full((3,), 2.0))
+
+
+def test_gaussian_light_stopping_transmittance():
+    """stage2.trace_t_min reaches the tracer: ten stacked splats of alpha 0.5 above the point
+    leave 2^-10 of the env by default (1e-4 < 2^-10: the ray is not stopped); with 0.1 the ray stops
+    after four (T = 1/16) and reports alpha 1, so nothing of the env is left."""
+    from irgspp.tracing.gaussian import GaussianTracer
+    from irgspp.train.stage2 import gaussian_light
+
+    m = 10
+    means = torch.zeros(m, 3)
+    means[:, 2] = torch.linspace(1.0, 2.0, m)
+    tracer = GaussianTracer(
+        means,
+        torch.tensor([[1.0, 0.0, 0.0, 0.0]]).expand(m, 4).contiguous(),
+        torch.full((m, 2), 5.0),
+        torch.full((m,), 0.5),
+        # DC c with C0·c + 0.5 = 0 (C0 = 1 / (2 sqrt(pi))): no SH radiance, only the env term is left.
+        sh=torch.full((m, 1, 3), -math.sqrt(math.pi)),
+    )
+    env = EnvMap.constant(1.0, 8, 16)
+    pts, nrm = torch.zeros(1, 3), torch.tensor([[0.0, 0.0, 1.0]])
+    up = torch.tensor([[[0.0, 0.0, 1.0]]])
+    rad_default, _ = gaussian_light(tracer, env, pts, nrm, offset=1e-3, k=4, indirect=True)(up)
+    torch.testing.assert_close(rad_default[0, 0], torch.full((3,), 2.0**-10), atol=1e-6, rtol=1e-3)
+    light = gaussian_light(tracer, env, pts, nrm, offset=1e-3, k=4, indirect=True, t_transmittance=0.1)
+    rad_stopped, _ = light(up)
+    torch.testing.assert_close(rad_stopped[0, 0], torch.zeros(3), atol=1e-7, rtol=0)
+    with pytest.raises(ValueError, match="trace_t_min"):
+        Stage2Config(trace_t_min=1.0)
 
 
 @pytest.mark.parametrize("backend", ["reference", "native"])

@@ -217,6 +217,39 @@ class GTMesh:
             "area": 0.5 * float(area.sum()),
         }
 
+    def surface_splats(
+        self,
+        n: int,
+        sh_degree: int = 3,
+        opacity: float = 0.9,
+        generator: torch.Generator | None = None,
+        metallic_logit: float | None = None,
+    ):
+        """``n`` splats on the surface (``sample_surface``), tangent to it, isotropic scale
+        sqrt(area / n) / 2, opacity ``opacity``, SH DC and albedo / roughness / metallic from the
+        textures (``metallic_logit``: one logit for all instead, e.g. a config's metallic-off
+        value): an untrained, ideal surface shell of a realistic size (timing and representation
+        floors; it lacks the semi-transparent layers of a trained state)."""
+        from ..gaussians import Gaussians2D
+
+        smp = self.sample_surface(n, generator)
+        g = Gaussians2D.from_points(
+            smp["points"],
+            smp["normals"],
+            colors=smp["albedo"],
+            scale=0.5 * (smp["area"] / n) ** 0.5,
+            opacity=opacity,
+            sh_degree=sh_degree,
+        )
+        eps = 1e-3
+        g.albedo_logits = torch.logit(smp["albedo"].clamp(eps, 1 - eps))
+        g.roughness_logits = torch.logit(smp["roughness"].clamp(eps, 1 - eps))
+        if metallic_logit is None:
+            g.metallic_logits = torch.logit(smp["metallic"].clamp(eps, 1 - eps))
+        else:
+            g.metallic_logits = torch.full_like(g.metallic_logits, float(metallic_logit))
+        return g
+
     def relight_mesh(self):
         """RelightMesh with the textures sampled at the vertices and the PLY vertex normals."""
         if self._relight_mesh is None:

@@ -11,6 +11,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
+from ..constants import SPLAT_T_MIN
+
 __all__ = [
     "DataConfig",
     "Stage1Config",
@@ -188,7 +190,12 @@ class Stage2Config:
     use_metallic: bool = True
     # Indirect term from traced SH radiance (2DGRT); off: visibility only.
     indirect: bool = True
+    # 2DGRT k-buffer size and stopping transmittance of stage 2's secondary rays (a ray stops once
+    # its transmittance falls below trace_t_min and reports alpha 1: visibility changes by less
+    # than trace_t_min per ray). k changes only the speed, never the result: rays with more than k
+    # hits traverse the tree again (benchmarks/stage2_trace_cost.py measures both on a model).
     trace_k: int = 16
+    trace_t_min: float = SPLAT_T_MIN
     # Do not trace MIS directions below the shading horizon (zero BRDF: same estimate and
     # gradients, stage2.gaussian_light); false traces every direction (for A/B timing only).
     skip_below_horizon: bool = True
@@ -267,6 +274,8 @@ class Stage2Config:
             )
         if not 1 <= self.trace_k <= 64:
             raise ValueError(f"stage2.trace_k must be in [1, 64], got {self.trace_k}")
+        if not 0.0 <= self.trace_t_min < 1.0:
+            raise ValueError(f"stage2.trace_t_min must be in [0, 1), got {self.trace_t_min}")
         if self.mis_backend not in ("native", "reference"):
             raise ValueError(f"stage2.mis_backend must be 'native' or 'reference', got {self.mis_backend!r}")
         if self.pbr_loss not in ("l1", "l2", "l2_unbiased"):

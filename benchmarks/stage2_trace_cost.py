@@ -1,0 +1,334 @@
+"""Stage 2's 2DGRT cost on a trained model: the rays a stage-2 iteration traces, how many splats
+they blend before they stop, and what the stopping threshold and k change.
+
+Stage 2 of the first full run at 800² (H200, 210k trained splats) took ~57 ms per iteration, 3.4x
+the profile on 300k splats placed on the GT surface (``profile_train.py --splats-from-gt``).
+This script replays stage 2 from a checkpoint for a few iterations (``Stage2Trainer.step``, its
+tracer's calls recorded), then traces the recorded rays again on their own: hits per traced ray
+(mean, percentiles, share above k: those rays traverse the tree again), rays that stopped on
+the transmittance threshold, trace time on this device, and for other thresholds
+(``t_transmittance``), k, and splat subsets (opacity floor) the change of the traced visibility
+1 − α and radiance against the default. ``--gt-splats`` repeats it with as many splats on the
+scene's GT surface (``GTMesh.surface_splats``: an untrained shell) for comparison.
+
+    python benchmarks/stage2_trace_cost.py --run out/demo --gt-splats \
+        --out benchmarks/results/stage2_trace_cost_cpu.json
+    python benchmarks/stage2_trace_cost.py --run out/run800 --device cuda --iters 5
+
+Time on CPU is the native CPU tracer's (the same traversal, threads over rays); what carries to
+the GPU is the work per ray, not the milliseconds.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import sys
+
+import numpy as np
+import torch
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+from common import parser, time_fn, write_results  # noqa: E402
+from gstrace_work import walk  # noqa: E402
+
+from irgspp.config import drop_unknown, from_dict, merge, parse_overrides  # noqa: E402
+from irgspp.constants import SPLAT_T_MIN  # noqa: E402
+from irgspp.gaussians import Gaussians2D  # noqa: E402
+from irgspp.tracing.gaussian import GaussianTracer  # noqa: E402
+from irgspp.train.checkpoint import latest_checkpoint, load_checkpoint  # noqa: E402
+from irgspp.train.common import LearnedEnv, load_train_data  # noqa: E402
+from irgspp.train.config import TrainConfig  # noqa: E402
+from irgspp.train.stage2 import Stage2Trainer  # noqa: E402
+
+
+def _checkpoint(path: str) -> dict:
+    if os.path.isdir(path):
+        p = latest_checkpoint(path, "stage1") or latest_checkpoint(path, "stage2")
+        if p is None:
+            raise SystemExit(f"{path}: no stage1_*.pt / stage2_*.pt checkpoint")
+        path = p
+    ck = load_checkpoint(path)
+    ck["path"] = path
+    return ck
+
+
+def record_rays(trainer: Stage2Trainer, iters: int) -> list[dict]:
+    """The rays of ``iters`` stage-2 iterations: one dict (o, d, t_max, k) per tracer call."""
+    calls: list[dict] = []
+    trace = trainer.tracer.trace
+
+    def recording(o, d, t_min=0.0, t_max=math.inf, k=16, **kw):
+        tm = t_max.detach().clone() if isinstance(t_max, torch.Tensor) else t_max
+        calls.append({"o": o.detach().clone(), "d": d.detach().clone(), "t_max": tm, "k": k})
+        return trace(o, d, t_min=t_min, t_max=t_max, k=k, **kw)
+
+    trainer.tracer.trace = recording
+    try:
+        for _ in range(iters):
+            trainer.step()
+    finally:
+        trainer.tracer.trace = trace
+    return calls
+
+
+def _traced(call: dict) -> torch.Tensor:
+    """Mask of the rays the tree is walked for (below-horizon rays get t_max < 0)."""
+    tm = call["t_max"]
+    n = call["o"].shape[0]
+    if isinstance(tm, torch.Tensor):
+        return tm > 0
+    return torch.full((n,), tm > 0, dtype=torch.bool, device=call["o"].device)
+
+
+def _pct(x: torch.Tensor, q: float) -> float:
+    return float(torch.quantile(x.double(), q)) if x.numel() else float("nan")
+
+
+def trace_rounds(num_hits: torch.Tensor, stopped: torch.Tensor, traced: torch.Tensor, k: int, warp: int = 32):
+    """Traversals per ray [R] and the largest of them per group of ``warp`` consecutive rays.
+
+    The k-buffer is refilled from the last processed hit until a round ends with fewer than k hits
+    or the ray stops (transmittance threshold, alpha reported 1): hits // k + 1 rounds, or
+    ceil(hits / k) for stopped rays; untraced (below-horizon) rays none. A GPU warp runs as long as
+    its slowest ray, and stage 2 lays out a pixel's samples consecutively."""
+    h = num_hits.long()
+    r = torch.where(stopped, (h + k - 1) // k, h // k + 1) * traced.long()
+    pad = (-r.numel()) % warp
+    return r, torch.cat([r, r.new_zeros(pad)]).reshape(-1, warp).amax(1)
+
+
+def walk_stats(tr: GaussianTracer, calls: list[dict], n: int) -> dict:
+    """BVH nodes visited and splat boxes entered per traced ray (gstrace_work.walk: every box the
+    ray crosses, no k-buffer culling), over the first n traced rays of the first call."""
+    if n <= 0 or not calls:
+        return {}
+    c = calls[0]
+    m = _traced(c)
+    o = c["o"][m][:n].double().cpu().numpy()
+    d = c["d"][m][:n].double().cpu().numpy()
+    nodes = tr._tree.nodes.cpu().numpy()
+    w = np.array([walk(nodes, o[i], d[i], 0.0) for i in range(o.shape[0])], dtype=np.float64)
+    if w.size == 0:
+        return {}
+    return {"nodes_mean": float(w[:, 0].mean()), "leaf_boxes_mean": float(w[:, 1].mean())}
+
+
+def measure(
+    tracer: GaussianTracer, calls: list[dict], device, variants, repeat: int, walk_rays: int
+) -> list[dict]:
+    """One row per variant (name, tracer, k, t_transmittance): time of all calls, hits, errors."""
+    ref = None
+    rows = []
+    for name, tr, k, tt in variants:
+        outs = [tr.trace(c["o"], c["d"], t_max=c["t_max"], k=k, t_transmittance=tt) for c in calls]
+        masks = [_traced(c) for c in calls]
+        hits = torch.cat([o["num_hits"][m] for o, m in zip(outs, masks, strict=True)]).float()
+        alpha = torch.cat([o["alpha"][m] for o, m in zip(outs, masks, strict=True)])
+        rgb = torch.cat([o["rgb"][m] for o, m in zip(outs, masks, strict=True)])
+
+        rnd, warp = [], []
+        for o, m in zip(outs, masks, strict=True):
+            r, w = trace_rounds(o["num_hits"], o["alpha"] >= 1.0, m, k)
+            rnd.append(r[m].float())
+            warp.append(w.float())
+        rnd_all, warp_all = torch.cat(rnd), torch.cat(warp)
+
+        def run(tr=tr, k=k, tt=tt):
+            for c in calls:
+                tr.trace(c["o"], c["d"], t_max=c["t_max"], k=k, t_transmittance=tt)
+
+        t = time_fn(run, device, warmup=1, repeat=repeat)
+        row = {
+            "variant": name,
+            "splats": tr.num_splats,
+            "k": k,
+            "t_transmittance": tt,
+            "ms_per_iteration": t["median_ms"] / max(len(calls), 1),
+            "traced_rays_per_iteration": int(sum(int(m.sum()) for m in masks)) / max(len(calls), 1),
+            "hits_mean": float(hits.mean()),
+            "hits_p50": _pct(hits, 0.5),
+            "hits_p90": _pct(hits, 0.9),
+            "hits_p99": _pct(hits, 0.99),
+            "hits_max": float(hits.max()) if hits.numel() else float("nan"),
+            "share_hits_above_k": float((hits > k).float().mean()),
+            "share_stopped": float((alpha >= 1.0).float().mean()),
+            "rounds_mean": float(rnd_all.mean()),
+            "warp_rounds_mean": float(warp_all.mean()),
+            "visibility_mean": float((1 - alpha).mean()),
+            **walk_stats(tr, calls, walk_rays),
+        }
+        if ref is None:
+            ref = (alpha, rgb)
+        else:
+            dv = (alpha - ref[0]).abs()
+            dr = (rgb - ref[1]).abs()
+            row.update(
+                vis_err_mean=float(dv.mean()),
+                vis_err_max=float(dv.max()),
+                rgb_err_mean=float(dr.mean()),
+                rgb_err_max=float(dr.max()),
+            )
+        rows.append(row)
+        print(
+            f"  {name:>18}: {row['ms_per_iteration']:8.1f} ms/it, hits {row['hits_mean']:.1f} "
+            f"(p90 {row['hits_p90']:.0f}, > k {100 * row['share_hits_above_k']:.1f} %), "
+            f"stopped {100 * row['share_stopped']:.1f} %, rounds {row['rounds_mean']:.2f} "
+            f"(warp max {row['warp_rounds_mean']:.2f}), nodes {row.get('nodes_mean', float('nan')):.0f}, "
+            f"leaf boxes {row.get('leaf_boxes_mean', float('nan')):.0f}, "
+            f"vis err {row.get('vis_err_mean', 0):.2e}",
+            flush=True,
+        )
+    return rows
+
+
+def variants_for(trainer: Stage2Trainer, t_trans: list[float], ks: list[int], min_opacity: list[float]):
+    base = trainer.tracer
+    k0 = trainer.cfg.trace_k
+    out = [("default", base, k0, SPLAT_T_MIN)]
+    out += [(f"T_min {tt:g}", base, k0, tt) for tt in t_trans if tt != SPLAT_T_MIN]
+    out += [(f"k {k}", base, k, SPLAT_T_MIN) for k in ks if k != k0]
+    g = trainer.g
+    for floor in min_opacity:
+        keep = g.opacities.detach() >= floor
+        sub = GaussianTracer(
+            g.means.detach()[keep].contiguous(),
+            g.quats.detach()[keep].contiguous(),
+            g.scales.detach()[keep].contiguous(),
+            g.opacities.detach()[keep].contiguous(),
+            sh=g.sh.detach()[keep].contiguous(),
+            build=base.build,
+        )
+        out.append((f"opacity >= {floor:g}", sub, k0, SPLAT_T_MIN))
+    return out
+
+
+def step_times(trainer: Stage2Trainer, device, combos, iters: int) -> list[dict]:
+    """Wall ms of whole stage-2 iterations (Stage2Trainer.step, synchronised) with the tracer's
+    k and stopping transmittance set per combo (k, t_min); 3 warm-up steps each."""
+    base = trainer.cfg
+    rows = []
+    try:
+        for k, tt in combos:
+            trainer.cfg = dataclasses.replace(base, trace_k=k, trace_t_min=tt)
+
+            def run():
+                for _ in range(iters):
+                    trainer.step()
+
+            for _ in range(3):
+                trainer.step()
+            t = time_fn(run, device, warmup=0, repeat=1)
+            rows.append({"trace_k": k, "trace_t_min": tt, "step_ms": t["median_ms"] / iters, "iters": iters})
+            print(f"  step, k {k}, T_min {tt:g}: {rows[-1]['step_ms']:.1f} ms per iteration", flush=True)
+    finally:
+        trainer.cfg = base
+    return rows
+
+
+def splat_stats(g: Gaussians2D) -> dict:
+    o = g.opacities.detach().float()
+    s = g.scales.detach().float()
+    return {
+        "splats": int(o.numel()),
+        "opacity_p10": _pct(o, 0.1),
+        "opacity_p50": _pct(o, 0.5),
+        "share_opacity_below_0.1": float((o < 0.1).float().mean()),
+        "share_opacity_below_0.5": float((o < 0.5).float().mean()),
+        "scale_max_p50": _pct(s.max(-1).values, 0.5),
+        "scale_max_p99": _pct(s.max(-1).values, 0.99),
+        "aspect_p50": _pct(s.max(-1).values / s.min(-1).values.clamp_min(1e-12), 0.5),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = parser(__doc__.split("\n\n")[0])
+    ap.add_argument("--run", required=True, help="run folder (its latest stage-1 checkpoint) or a checkpoint")
+    ap.add_argument("--scene", default=None, help="scene folder (default: the run's data.path)")
+    ap.add_argument("--iters", type=int, default=3, help="stage-2 iterations whose rays are recorded")
+    ap.add_argument("--t-trans", type=float, nargs="*", default=[1e-3, 1e-2, 3e-2])
+    ap.add_argument("--k", type=int, nargs="*", default=[8, 32, 64])
+    ap.add_argument("--min-opacity", type=float, nargs="*", default=[0.05, 0.2])
+    ap.add_argument("--gt-splats", action="store_true", help="also splats on the GT surface, same count")
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument(
+        "--walk-rays", type=int, default=300, help="rays re-walked in numpy for node counts (0: none)"
+    )
+    ap.add_argument(
+        "--step-iters",
+        type=int,
+        default=0,
+        help="also time N whole stage-2 iterations per (k, T_min) in --step-combos (0: not)",
+    )
+    ap.add_argument(
+        "--step-combos",
+        nargs="*",
+        default=["16:1e-4", "32:1e-4", "64:1e-4", "16:1e-2", "64:1e-2"],
+        help="k:T_min pairs for --step-iters",
+    )
+    ap.add_argument("overrides", nargs="*", help="key=value config overrides (stage2.*)")
+    a = ap.parse_args(argv)
+    dev = torch.device(a.device)
+    ck = _checkpoint(a.run)
+    stored, _ = drop_unknown(TrainConfig, ck["config"])
+    overrides = list(a.overrides) + ([f"data.path={a.scene}"] if a.scene else [])
+    cfg = from_dict(TrainConfig, merge(stored, parse_overrides(overrides)))
+    data = load_train_data(cfg.data, dev)
+    st = ck["state"]
+    g = Gaussians2D(**{k[2:]: v.to(dev) for k, v in st.items() if k.startswith("g.")})
+    env = LearnedEnv(st["env.raw"].to(dev))
+    models = [("trained", g)]
+    if a.gt_splats:
+        from irgspp.data.gt_mesh import load_gt_mesh
+
+        mesh = load_gt_mesh(cfg.data.path).to(dev)
+        met = None if cfg.stage1.use_metallic else float(g.metallic_logits.flatten()[0])
+        gg = mesh.surface_splats(
+            g.means.shape[0],
+            cfg.stage1.sh_degree,
+            generator=torch.Generator().manual_seed(0),
+            metallic_logit=met,
+        )
+        models.append(("gt_surface", gg.to(dev)))
+    results = []
+    for label, model in models:
+        torch.manual_seed(0)
+        trainer = Stage2Trainer(cfg.stage2, data, model, env, float(ck["extent"]), seed=cfg.seed)
+        calls = record_rays(trainer, a.iters)
+        stats = splat_stats(trainer.g)
+        n_rays = sum(c["o"].shape[0] for c in calls) / max(len(calls), 1)
+        print(f"{label}: {stats['splats']} splats, {n_rays:.0f} rays per iteration ({len(calls)} calls)")
+        variants = variants_for(trainer, a.t_trans, a.k, a.min_opacity)
+        rows = measure(trainer.tracer, calls, dev, variants, a.repeat, a.walk_rays)
+        for r in rows:
+            r["model"] = label
+            r["rays_per_iteration"] = n_rays
+        steps = []
+        if a.step_iters > 0:
+            combos = [(int(c.split(":")[0]), float(c.split(":")[1])) for c in a.step_combos]
+            steps = step_times(trainer, dev, combos, a.step_iters)
+        results.append({"model": label, "splat_stats": stats, "rows": rows, "steps": steps})
+    rows = [
+        {"model": r["model"], **{k: v for k, v in r.items() if k != "model"}}
+        for x in results
+        for r in x["rows"]
+    ]
+    write_results(
+        a.out,
+        "stage2_trace_cost",
+        dev,
+        rows,
+        checkpoint=ck["path"],
+        scene=cfg.data.path,
+        iters=a.iters,
+        splat_stats={x["model"]: x["splat_stats"] for x in results},
+        step_times={x["model"]: x["steps"] for x in results},
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
