@@ -118,6 +118,26 @@ PRESETS = {
         tex=(64, 128),
         mesh=(48, 96),
     ),
+    # The same objects, materials and lights at a size closer to the benchmarks' (100 views at 256²;
+    # 197 s on 2 threads (llvm_ad_rgb), 13 MB): more views than lowgloss's 32 against the full schedule's
+    # overfitting, more pixels against the representation's normal floor. Not committed; made when
+    # needed (README, "Synthetic scenes").
+    "lowgloss256": dict(
+        width=256,
+        height=256,
+        n_train=100,
+        n_test=8,
+        spp=256,
+        aov_spp=16,
+        objects=("blob", "torus"),
+        materials={"blob": "patches", "torus": "patches"},
+        train_light="courtyard",
+        relight=("city", "forest"),
+        fov_deg=40.0,
+        radius=5.0,
+        tex=(64, 128),
+        mesh=(48, 96),
+    ),
 }
 
 # Palette of the "patches" textures (linear albedo): distinct hues and one grey, none near 0 or 1.
