@@ -235,7 +235,7 @@ def _gt_surface_state(tr1, cfg, n: int, at_iteration: int | None) -> None:
     tr1.iteration = cfg.stage1.densify_until if at_iteration is None else at_iteration
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", default=os.path.join(ROOT, "configs", "demo_cpu.yaml"))
     ap.add_argument("--device", default="cpu")
@@ -260,6 +260,14 @@ def main() -> int:
         "stage-2 tracing cost is a lower bound)",
     )
     ap.add_argument("--at-iteration", type=int, default=None, help="stage-1 iteration of --splats-from-gt")
+    ap.add_argument(
+        "--checkpoint",
+        default=None,
+        help="instead of a short stage-1 run: a trained stage-1 state (a stage1_*.pt file, or a run "
+        "folder's latest one) with its splats, optimizer and schedule iteration; --config and "
+        "--scene should be the run's (stage 2's tracing cost depends on the trained splats: "
+        "benchmarks/stage2_trace_cost.py)",
+    )
     ap.add_argument("--stages", default="12", choices=["1", "2", "12"], help="which stages to profile")
     ap.add_argument(
         "--warmup",
@@ -272,7 +280,7 @@ def main() -> int:
     ap.add_argument("--top", type=int, default=25)
     ap.add_argument("--out", default=os.path.join(ROOT, "out", "profile"))
     ap.add_argument("overrides", nargs="*", help="key=value config overrides")
-    a = ap.parse_args()
+    a = ap.parse_args(argv)
     os.makedirs(a.out, exist_ok=True)  # before the profiling, so a bad --out fails at once
 
     import torch
@@ -288,6 +296,8 @@ def main() -> int:
         raise SystemExit(
             "--warmup >= 0, --iters >= 1, --stage1-iters >= 0 and --splats-from-gt >= 0 are required"
         )
+    if a.checkpoint and a.splats_from_gt > 0:
+        raise SystemExit("--checkpoint and --splats-from-gt are exclusive")
     dev = torch.device(a.device)
     overrides = list(a.overrides) + ([f"data.path={a.scene}"] if a.scene else [])
     cfg = load_config(TrainConfig, a.config, overrides)
@@ -296,6 +306,17 @@ def main() -> int:
     if a.warmup is None:
         a.warmup = min(300, 3 * len(data.train_cams))
     tr1 = Stage1Trainer(cfg.stage1, data, seed=cfg.seed)
+    if a.checkpoint:
+        from irgspp.train.checkpoint import latest_checkpoint, load_checkpoint
+
+        path = latest_checkpoint(a.checkpoint, "stage1") if os.path.isdir(a.checkpoint) else a.checkpoint
+        if path is None:
+            raise SystemExit(f"{a.checkpoint}: no stage1_*.pt checkpoint in this folder")
+        ck = load_checkpoint(path)
+        if ck.get("stage") != "stage1":
+            raise SystemExit(f"{path}: a stage-1 checkpoint is needed, got {ck.get('stage')!r}")
+        tr1.load_state_dict(ck)
+        print(f"stage 1: {tr1.g.num} splats from {path}, schedule at iteration {tr1.iteration}")
     if a.splats_from_gt > 0:
         _gt_surface_state(tr1, cfg, a.splats_from_gt, a.at_iteration)
         print(f"stage 1: {tr1.g.num} splats on the GT surface, schedule at iteration {tr1.iteration}")
@@ -311,6 +332,7 @@ def main() -> int:
         "splats": tr1.g.num,
         "stage1_iterations_before": a.stage1_iters,
         "splats_from_gt": a.splats_from_gt,
+        "checkpoint": a.checkpoint,
         "stage1_iteration_profiled": tr1.iteration,
     }
     if dev.type == "cuda":

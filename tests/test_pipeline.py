@@ -189,6 +189,25 @@ def test_stage2_trace_cost_on_a_trained_run(run_dir, tmp_path):
         assert rows[(model, "opacity >= 0.5")]["splats"] <= ref["splats"]
 
 
+@needs_native
+def test_profile_train_from_a_trained_checkpoint(run_dir, tmp_path):
+    """scripts/profile_train.py --checkpoint profiles both stages on a run's trained stage-1 state
+    (its splat count and schedule iteration), and refuses a stage-2 checkpoint."""
+    sys.path.insert(0, os.path.join(ROOT, "scripts"))
+    import profile_train
+
+    ck = load_checkpoint(latest_checkpoint(run_dir, "stage1"))
+    out = str(tmp_path / "prof")
+    argv = ["--config", CFG, "--checkpoint", run_dir, "--stage1-iters", "0", "--iters", "1", "--warmup", "0"]
+    assert profile_train.main([*argv, "--out", out, *FAST]) == 0
+    res = json.load(open(os.path.join(out, "profile_train.json")))
+    assert res["splats"] == ck["state"]["g.means"].shape[0]
+    assert res["stage1_iteration_profiled"] == ck["iteration"]
+    assert res["stage1"]["wall_ms_per_iter"] > 0 and res["stage2"]["wall_ms_per_iter"] > 0
+    with pytest.raises(SystemExit, match="stage-1 checkpoint is needed"):
+        profile_train.main(["--checkpoint", latest_checkpoint(run_dir, "stage2"), "--out", out])
+
+
 def test_bad_config_errors(tmp_path):
     with pytest.raises(ConfigError, match="unknown config key"):
         load_config(TrainConfig, CFG, ["stage1.iterationz=3"])
