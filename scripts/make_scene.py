@@ -138,7 +138,29 @@ PRESETS = {
         tex=(64, 128),
         mesh=(48, 96),
     ),
+    # Glossy (GlossySynthetic-like): both objects in "glossy_patches" (dielectric cells of roughness
+    # 0.08-0.3 and metal cells of gold / silver / copper at 0.06-0.25), same objects and lights as
+    # lowgloss256; for the glossy relighting goal (configs/glossy.yaml). Not committed.
+    "glossy256": dict(
+        width=256,
+        height=256,
+        n_train=100,
+        n_test=8,
+        spp=256,
+        aov_spp=16,
+        objects=("blob", "torus"),
+        materials={"blob": "glossy_patches", "torus": "glossy_patches"},
+        train_light="courtyard",
+        relight=("city", "forest"),
+        fov_deg=40.0,
+        radius=5.0,
+        tex=(64, 128),
+        mesh=(48, 96),
+    ),
 }
+
+# Base colours of the "glossy_patches" metal cells (linear): gold, silver, copper.
+METAL_PALETTE = np.array([[0.95, 0.75, 0.35], [0.9, 0.9, 0.92], [0.93, 0.6, 0.5]])
 
 # Palette of the "patches" textures (linear albedo): distinct hues and one grey, none near 0 or 1.
 PATCH_PALETTE = np.array(
@@ -293,6 +315,20 @@ def make_textures(kind: str, h: int, w: int, seed: int) -> dict[str, np.ndarray]
         albedo = PATCH_PALETTE[cell_colour[cv, cu]]
         rough = cell_rough[cv, cu]
         metal = np.zeros((h, w))
+    elif kind == "glossy_patches":  # glossy: 8 x 6 cells, a third metal, all smooth
+        cu, cv = np.floor(u * 8).astype(int), np.floor(v * 6).astype(int)
+        cell_colour = rng.integers(0, len(PATCH_PALETTE), size=(6, 8))
+        cell_metal = rng.uniform(size=(6, 8)) < 1 / 3
+        cell_metal_colour = rng.integers(0, len(METAL_PALETTE), size=(6, 8))
+        cell_rough = np.where(
+            cell_metal, rng.uniform(0.06, 0.25, size=(6, 8)), rng.uniform(0.08, 0.3, size=(6, 8))
+        )
+        metal_cell = cell_metal[cv, cu]
+        albedo = np.where(
+            metal_cell[..., None], METAL_PALETTE[cell_metal_colour[cv, cu]], PATCH_PALETTE[cell_colour[cv, cu]]
+        )
+        rough = cell_rough[cv, cu]
+        metal = metal_cell.astype(np.float64)
     else:
         raise ValueError(f"unknown texture kind {kind!r}")
     return {"albedo": _q8(albedo), "roughness": _q8(rough), "metallic": _q8(metal)}

@@ -267,3 +267,24 @@ def test_patch_textures_are_piecewise_constant():
     assert not np.array_equal(ms.make_textures("patches", 64, 128, 17)["albedo"], t["albedo"])
     with pytest.raises(ValueError, match="unknown texture kind"):
         ms.make_textures("marble", 8, 8, 0)
+
+def test_glossy_patch_textures():
+    """The glossy preset's "glossy_patches": 8 x 6 constant cells, metal cells (metallic 1, a metal
+    palette colour, roughness 0.06-0.25) and dielectric ones (palette, 0.08-0.3), none rough."""
+    t = ms.make_textures("glossy_patches", 64, 128, 3)
+    a, r, m = (t[k].astype(np.float64) for k in ("albedo", "roughness", "metallic"))
+    v_cell = np.floor((np.arange(64) + 0.5) / 64 * 6).astype(int)
+    u_cell = np.floor((np.arange(128) + 0.5) / 128 * 8).astype(int)
+    metal_cells = 0
+    for cv in range(6):
+        for cu in range(8):
+            sel = (v_cell == cv)[:, None] & (u_cell == cu)[None, :]
+            assert np.ptp(a[sel], axis=0).max() == 0.0 and np.ptp(r[sel]) == 0.0 and np.ptp(m[sel]) == 0.0
+            colour, rough, metal = a[sel][0], r[sel][0], m[sel][0]
+            palette = ms.METAL_PALETTE if metal == 1.0 else ms.PATCH_PALETTE
+            assert metal in (0.0, 1.0)
+            assert np.abs(palette - colour).max(-1).min() < 1 / 255 + 1e-9
+            lo, hi = (0.06, 0.25) if metal == 1.0 else (0.08, 0.3)
+            assert lo - 1 / 255 <= rough <= hi + 1 / 255
+            metal_cells += int(metal == 1.0)
+    assert 4 <= metal_cells <= 32  # about a third of the 48 cells
