@@ -324,9 +324,8 @@ def make_textures(kind: str, h: int, w: int, seed: int) -> dict[str, np.ndarray]
             cell_metal, rng.uniform(0.06, 0.25, size=(6, 8)), rng.uniform(0.08, 0.3, size=(6, 8))
         )
         metal_cell = cell_metal[cv, cu]
-        albedo = np.where(
-            metal_cell[..., None], METAL_PALETTE[cell_metal_colour[cv, cu]], PATCH_PALETTE[cell_colour[cv, cu]]
-        )
+        metal_colour = METAL_PALETTE[cell_metal_colour[cv, cu]]
+        albedo = np.where(metal_cell[..., None], metal_colour, PATCH_PALETTE[cell_colour[cv, cu]])
         rough = cell_rough[cv, cu]
         metal = metal_cell.astype(np.float64)
     else:
