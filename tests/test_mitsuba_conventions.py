@@ -268,6 +268,7 @@ def test_patch_textures_are_piecewise_constant():
     with pytest.raises(ValueError, match="unknown texture kind"):
         ms.make_textures("marble", 8, 8, 0)
 
+
 def test_glossy_patch_textures():
     """The glossy preset's "glossy_patches": 8 x 6 constant cells, metal cells (metallic 1, a metal
     palette colour, roughness 0.06-0.25) and dielectric ones (palette, 0.08-0.3), none rough."""
