@@ -109,7 +109,9 @@ case "${1:-short}" in
     # Several full-schedule runs one after another in one detached shell (QUEUE: scene folders, or
     # "demo" and "800" for assets/scenes/demo and the scene800 copy made first (once), each
     # optionally followed by ":key=value,key=value" config overrides for that run), each in
-    # $RUNDIR/q<i>_<name>/full with its log in $RUNDIR/q<i>_<name>.log; GPU memory in use (nvidia-smi,
+    # $RUNDIR/q<i>_<name>/full with its log in $RUNDIR/q<i>_<name>.log ("config=FILE" among an entry's
+    # overrides runs it with that config instead of $CONFIG; values cannot contain commas, so list
+    # values such as counts=[8,4,4] belong in a config file); GPU memory in use (nvidia-smi,
     # every 10 s) in $RUNDIR/smi.txt. 'wait' follows it as it follows 'start'.
     rm -rf "$RUNDIR"; mkdir -p "$RUNDIR"
     setsid bash -c '
@@ -123,6 +125,10 @@ case "${1:-short}" in
         name=${entry%%:*}
         extra=""
         [ "$entry" != "$name" ] && extra=$(echo "${entry#*:}" | tr "," " ")
+        # "config=FILE" among the overrides picks that run'"'"'s config (default $CONFIG).
+        cfg=${CONFIG:-configs/full_gpu.yaml}
+        for kv in $extra; do case $kv in config=*) cfg=${kv#config=} ;; esac; done
+        extra=$(for kv in $extra; do case $kv in config=*) ;; *) printf "%s " "$kv" ;; esac; done)
         case $name in
           demo) sc=assets/scenes/demo ;;
           800) sc=${SCENE800:-/tmp/demo800}
@@ -131,7 +137,7 @@ case "${1:-short}" in
         esac
         tag=q${i}_$(basename "$sc")
         echo "$(date -u +%FT%TZ) start $sc $extra" >> "$rundir/full.log"
-        OUT="$rundir/$tag" SCENE="$sc" LIMIT=1000000 EXTRA="${EXTRA:-} $extra" bash "$script" full > "$rundir/$tag.log" 2>&1 || rc=$?
+        OUT="$rundir/$tag" SCENE="$sc" CONFIG="$cfg" LIMIT=1000000 EXTRA="${EXTRA:-} $extra" bash "$script" full > "$rundir/$tag.log" 2>&1 || rc=$?
         echo "$(date -u +%FT%TZ) end $sc $extra (exit $rc)" >> "$rundir/full.log"
       done
       kill $smi

@@ -135,3 +135,24 @@ def test_resume_keeps_the_light_prior_a_checkpoint_trained_with():
     _check_compat({"config": legacy}, texel, "stage2", "x")
     _check_compat({"config": to_dict(new)}, new, "stage2", "x")
     _check_compat({"config": legacy}, new, "stage1", "x")  # stage 1 has no such key
+
+
+def test_every_shipped_config_loads():
+    """configs/*.yaml resolve through their base chains into valid TrainConfigs; the GPU configs
+    keep the paper's schedule and their scene type's MIS counts and env sizes."""
+    import glob
+    import os
+
+    from irgspp.train.config import TrainConfig
+
+    root = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs")
+    paths = sorted(glob.glob(os.path.join(root, "*.yaml")))
+    assert len(paths) >= 6
+    cfgs = {os.path.basename(p)[:-5]: load_config(TrainConfig, p) for p in paths}
+    for name in ("full_gpu", "full_gpu_glossy"):
+        c = cfgs[name]
+        assert (c.stage1.iterations, c.stage2.iterations, c.stage2.num_pixels) == (30000, 10000, 16384)
+    assert tuple(cfgs["full_gpu"].stage2.counts) == (16, 8, 8) and cfgs["full_gpu"].stage2.env_width == 128
+    glossy = cfgs["full_gpu_glossy"]
+    assert tuple(glossy.stage2.counts) == (8, 4, 4) and tuple(glossy.relight.counts) == (8, 4, 4)
+    assert (glossy.stage2.env_height, glossy.stage2.env_width) == (128, 256)

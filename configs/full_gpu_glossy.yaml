@@ -1,0 +1,7 @@
+# Full settings on one GPU for glossy scenes (paper schedule: 30k + 10k iterations, MIS 8/4/4, 128x256
+# env in stage 2: configs/glossy.yaml). Run with --device cuda.
+base: glossy.yaml
+stage2:
+  num_pixels: 16384
+relight:
+  chunk: 65536
