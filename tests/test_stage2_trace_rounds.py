@@ -50,3 +50,37 @@ def test_surface_splats_rejects_an_empty_count():
     mesh = load_gt_mesh(os.path.join(ROOT, "assets", "scenes", "tiny"))
     with pytest.raises(ValueError, match="n must be >= 1"):
         mesh.surface_splats(0)
+
+
+def test_split_piece_boxes_cover_the_ellipse_box_and_count_hits():
+    """benchmarks/gstrace_split_bounds.py: the pieces' boxes lie inside the splat's tight ellipse
+    box and together reach its extremes; a ray through the centre crosses the splat once, and a
+    ray through the corner of the tight box (outside the ellipse) crosses that box but none of a
+    4 x 4 split's pieces."""
+    import math
+
+    import numpy as np
+    from gstrace_split_bounds import crossed, hit_count, piece_boxes, splat_frames
+
+    from irgspp.gaussians import Gaussians2D
+
+    g = Gaussians2D.from_points(
+        torch.tensor([[0.0, 0.0, 0.0]]), torch.tensor([[0.0, 0.0, 1.0]]), scale=0.1, opacity=0.9, sh_degree=0
+    )
+    f = splat_frames(g)
+    ext = np.sqrt(f["a0"] ** 2 + f["a1"] ** 2)
+    tight = np.stack([f["mu"] - ext, f["mu"] + ext], axis=1)
+    boxes, owner = piece_boxes(f, 4)
+    assert boxes.shape == (1, 16, 2, 3) and (owner == 0).all()
+    finite = np.isfinite(boxes[0, :, 0, 0])
+    assert (boxes[0, finite, 0] >= tight[0, 0] - 1e-9).all() and (
+        boxes[0, finite, 1] <= tight[0, 1] + 1e-9
+    ).all()
+    np.testing.assert_allclose(boxes[0, finite, 0].min(0)[:2], tight[0, 0][:2], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(boxes[0, finite, 1].max(0)[:2], tight[0, 1][:2], rtol=0, atol=1e-9)
+    down = np.array([0.0, 0.0, -1.0])
+    assert hit_count(f, np.array([0.0, 0.0, 1.0]), down, math.inf) == 1
+    corner = np.array([0.97 * ext[0, 0], 0.97 * ext[0, 1], 1.0])
+    assert crossed(tight, corner, down, math.inf).all()
+    assert hit_count(f, corner, down, math.inf) == 0
+    assert not crossed(boxes.reshape(-1, 2, 3), corner, down, math.inf).any()
