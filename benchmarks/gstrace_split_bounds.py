@@ -32,14 +32,11 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 from common import parser, write_results  # noqa: E402
-from stage2_trace_cost import _checkpoint, _traced, record_rays  # noqa: E402
+from stage2_trace_cost import _checkpoint, _traced, load_models, record_rays  # noqa: E402
 
-from irgspp.config import drop_unknown, from_dict  # noqa: E402
 from irgspp.constants import SPLAT_MIN_ALPHA  # noqa: E402
 from irgspp.gaussians import Gaussians2D  # noqa: E402
 from irgspp.splat import quat_to_rotmat  # noqa: E402
-from irgspp.train.common import LearnedEnv, load_train_data  # noqa: E402
-from irgspp.train.config import TrainConfig  # noqa: E402
 from irgspp.train.stage2 import Stage2Trainer  # noqa: E402
 
 
@@ -129,24 +126,7 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     dev = torch.device("cpu")
     ck = _checkpoint(a.run)
-    stored, _ = drop_unknown(TrainConfig, ck["config"])
-    cfg = from_dict(TrainConfig, stored)
-    data = load_train_data(cfg.data, dev)
-    st = ck["state"]
-    g = Gaussians2D(**{k[2:]: v.to(dev) for k, v in st.items() if k.startswith("g.")})
-    env = LearnedEnv(st["env.raw"].to(dev))
-    models = [("trained", g)]
-    if a.gt_splats:
-        from irgspp.data.gt_mesh import load_gt_mesh
-
-        met = None if cfg.stage1.use_metallic else float(g.metallic_logits.flatten()[0])
-        gg = load_gt_mesh(cfg.data.path).surface_splats(
-            g.means.shape[0],
-            cfg.stage1.sh_degree,
-            generator=torch.Generator().manual_seed(0),
-            metallic_logit=met,
-        )
-        models.append(("gt_surface", gg))
+    cfg, data, env, models = load_models(ck, [], dev, a.gt_splats)
     rows = []
     for label, model in models:
         torch.manual_seed(0)

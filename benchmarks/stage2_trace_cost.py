@@ -244,6 +244,31 @@ def splat_stats(g: Gaussians2D) -> dict:
     }
 
 
+def load_models(ck: dict, overrides: list[str], device, gt_splats: bool):
+    """(config, train data, stage-1 env, [("trained", splats)] + [("gt_surface", as many splats on
+    the scene's GT surface)] if gt_splats) from a checkpoint."""
+    stored, _ = drop_unknown(TrainConfig, ck["config"])
+    cfg = from_dict(TrainConfig, merge(stored, parse_overrides(overrides)))
+    data = load_train_data(cfg.data, device)
+    st = ck["state"]
+    g = Gaussians2D(**{k[2:]: v.to(device) for k, v in st.items() if k.startswith("g.")})
+    env = LearnedEnv(st["env.raw"].to(device))
+    models = [("trained", g)]
+    if gt_splats:
+        from irgspp.data.gt_mesh import load_gt_mesh
+
+        mesh = load_gt_mesh(cfg.data.path).to(device)
+        met = None if cfg.stage1.use_metallic else float(g.metallic_logits.flatten()[0])
+        gg = mesh.surface_splats(
+            g.means.shape[0],
+            cfg.stage1.sh_degree,
+            generator=torch.Generator().manual_seed(0),
+            metallic_logit=met,
+        )
+        models.append(("gt_surface", gg.to(device)))
+    return cfg, data, env, models
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = parser(__doc__.split("\n\n")[0])
     ap.add_argument("--run", required=True, help="run folder (its latest stage-1 checkpoint) or a checkpoint")
@@ -273,26 +298,8 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     dev = torch.device(a.device)
     ck = _checkpoint(a.run)
-    stored, _ = drop_unknown(TrainConfig, ck["config"])
     overrides = list(a.overrides) + ([f"data.path={a.scene}"] if a.scene else [])
-    cfg = from_dict(TrainConfig, merge(stored, parse_overrides(overrides)))
-    data = load_train_data(cfg.data, dev)
-    st = ck["state"]
-    g = Gaussians2D(**{k[2:]: v.to(dev) for k, v in st.items() if k.startswith("g.")})
-    env = LearnedEnv(st["env.raw"].to(dev))
-    models = [("trained", g)]
-    if a.gt_splats:
-        from irgspp.data.gt_mesh import load_gt_mesh
-
-        mesh = load_gt_mesh(cfg.data.path).to(dev)
-        met = None if cfg.stage1.use_metallic else float(g.metallic_logits.flatten()[0])
-        gg = mesh.surface_splats(
-            g.means.shape[0],
-            cfg.stage1.sh_degree,
-            generator=torch.Generator().manual_seed(0),
-            metallic_logit=met,
-        )
-        models.append(("gt_surface", gg.to(dev)))
+    cfg, data, env, models = load_models(ck, overrides, dev, a.gt_splats)
     results = []
     for label, model in models:
         torch.manual_seed(0)
