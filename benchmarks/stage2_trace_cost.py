@@ -185,7 +185,9 @@ def measure(
     return rows
 
 
-def variants_for(trainer: Stage2Trainer, t_trans: list[float], ks: list[int], min_opacity: list[float]):
+def variants_for(
+    trainer: Stage2Trainer, t_trans: list[float], ks: list[int], min_opacity: list[float], splits: list[int]
+):
     base = trainer.tracer
     k0 = trainer.cfg.trace_k
     out = [("default", base, k0, SPLAT_T_MIN)]
@@ -203,17 +205,29 @@ def variants_for(trainer: Stage2Trainer, t_trans: list[float], ks: list[int], mi
             build=base.build,
         )
         out.append((f"opacity >= {floor:g}", sub, k0, SPLAT_T_MIN))
+    for g_split in splits:
+        tr = GaussianTracer(
+            g.means.detach(),
+            g.quats.detach(),
+            g.scales.detach(),
+            g.opacities.detach(),
+            sh=g.sh.detach(),
+            build="sah_split",
+            split=g_split,
+        )
+        out.append((f"split {g_split}", tr, k0, SPLAT_T_MIN))
     return out
 
 
 def step_times(trainer: Stage2Trainer, device, combos, iters: int) -> list[dict]:
     """Wall ms of whole stage-2 iterations (Stage2Trainer.step, synchronised) with the tracer's
-    k and stopping transmittance set per combo (k, t_min); 3 warm-up steps each."""
+    k, stopping transmittance and tree set per combo (k, t_min, build); 3 warm-up steps each."""
     base = trainer.cfg
     rows = []
     try:
-        for k, tt in combos:
-            trainer.cfg = dataclasses.replace(base, trace_k=k, trace_t_min=tt)
+        for k, tt, build in combos:
+            trainer.cfg = dataclasses.replace(base, trace_k=k, trace_t_min=tt, trace_build=build)
+            trainer._make_tracer()
 
             def run():
                 for _ in range(iters):
@@ -222,10 +236,12 @@ def step_times(trainer: Stage2Trainer, device, combos, iters: int) -> list[dict]
             for _ in range(3):
                 trainer.step()
             t = time_fn(run, device, warmup=0, repeat=1)
-            rows.append({"trace_k": k, "trace_t_min": tt, "step_ms": t["median_ms"] / iters, "iters": iters})
-            print(f"  step, k {k}, T_min {tt:g}: {rows[-1]['step_ms']:.1f} ms per iteration", flush=True)
+            row = {"trace_k": k, "trace_t_min": tt, "trace_build": build, "step_ms": t["median_ms"] / iters}
+            rows.append({**row, "iters": iters})
+            print(f"  step, k {k}, T_min {tt:g}, {build}: {row['step_ms']:.1f} ms per iteration", flush=True)
     finally:
         trainer.cfg = base
+        trainer._make_tracer()
     return rows
 
 
@@ -278,6 +294,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--k", type=int, nargs="*", default=[8, 32, 64])
     ap.add_argument("--min-opacity", type=float, nargs="*", default=[0.05, 0.2])
     ap.add_argument("--gt-splats", action="store_true", help="also splats on the GT surface, same count")
+    ap.add_argument(
+        "--splits",
+        type=int,
+        nargs="*",
+        default=[2, 3],
+        help='"sah_split" trees with these grids (same results)',
+    )
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument(
         "--walk-rays", type=int, default=300, help="rays re-walked in numpy for node counts (0: none)"
@@ -291,8 +314,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--step-combos",
         nargs="*",
-        default=["16:1e-4", "32:1e-4", "64:1e-4", "16:1e-2", "64:1e-2"],
-        help="k:T_min pairs for --step-iters",
+        default=[
+            "16:1e-4",
+            "32:1e-4",
+            "64:1e-4",
+            "16:1e-2",
+            "64:1e-2",
+            "16:1e-4:sah_split",
+            "64:1e-2:sah_split",
+        ],
+        help="k:T_min[:build] for --step-iters (build: the stage-2 tree, default sah)",
     )
     ap.add_argument("overrides", nargs="*", help="key=value config overrides (stage2.*)")
     a = ap.parse_args(argv)
@@ -308,14 +339,17 @@ def main(argv: list[str] | None = None) -> int:
         stats = splat_stats(trainer.g)
         n_rays = sum(c["o"].shape[0] for c in calls) / max(len(calls), 1)
         print(f"{label}: {stats['splats']} splats, {n_rays:.0f} rays per iteration ({len(calls)} calls)")
-        variants = variants_for(trainer, a.t_trans, a.k, a.min_opacity)
+        variants = variants_for(trainer, a.t_trans, a.k, a.min_opacity, a.splits)
         rows = measure(trainer.tracer, calls, dev, variants, a.repeat, a.walk_rays)
         for r in rows:
             r["model"] = label
             r["rays_per_iteration"] = n_rays
         steps = []
         if a.step_iters > 0:
-            combos = [(int(c.split(":")[0]), float(c.split(":")[1])) for c in a.step_combos]
+            combos = [
+                (int(c.split(":")[0]), float(c.split(":")[1]), (c.split(":") + ["sah"])[2])
+                for c in a.step_combos
+            ]
             steps = step_times(trainer, dev, combos, a.step_iters)
         results.append({"model": label, "splat_stats": stats, "rows": rows, "steps": steps})
     rows = [

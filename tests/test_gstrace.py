@@ -244,6 +244,71 @@ def test_sah_build_traces_identically_cpu(n):
         GaussianTracer(*scene.tensors(), build="kd")
 
 
+@pytest.mark.parametrize("split", [1, 2, 3, 5])
+def test_split_reference_build_traces_identically_cpu(split):
+    """ "sah_split" (each ellipse cut into split x split boxed pieces): the same hits, each blended
+    once though reached through several pieces, so every output is bit-identical to the SAH
+    tree's and gradients agree; rays start on surfaces (through their own splat's pieces), graze,
+    cross more than k splats (k = 2), and include never-hit splats (scale 0, opacity 0); refit
+    rebuilds it after the splats move."""
+    scene = random_scene(600, 60 + split)
+    with torch.no_grad():
+        scene.scales[:5] = 0.0
+        scene.opacity[5:10] = 0.0
+    o1, d1 = surface_rays(scene, 600, 61)
+    o2, d2 = random_rays(400, 62)
+    # Grazing: directions nearly in the plane of the splat each ray starts from.
+    from irgspp.splat import quat_to_rotmat
+
+    idx = torch.randint(10, 600, (300,), generator=torch.Generator().manual_seed(63))
+    rot = quat_to_rotmat(torch.nn.functional.normalize(scene.quats[idx], dim=-1))
+    o3 = scene.means[idx] - 0.5 * rot[..., 0] * scene.scales[idx, :1]
+    d3 = torch.nn.functional.normalize(rot[..., 0] + 1e-3 * rot[..., 2], dim=-1)
+    o, d = torch.cat([o1, o2, o3]), torch.cat([d1, d2, d3])
+    outs = []
+    for build in ("sah", "sah_split"):
+        params = [t.clone().requires_grad_(True) for t in scene.tensors()]
+        tr = GaussianTracer(*params, build=build, split=split)
+        out = tr.trace(o, d, t_min=1e-4, k=2)
+        _loss(out, 5).backward()
+        outs.append((out, [p.grad for p in params], tr))
+    (a, ga, _), (b, gb, trs) = outs
+    assert trs.num_leaves >= 590 * (1 if split == 1 else 4) and trs.splats_in_tree == 600
+    assert a["num_hits"].float().mean() > 2 and (a["num_hits"] > 2).any()
+    for key in (*KEYS, "num_hits"):
+        if key in a:
+            assert torch.equal(a[key], b[key]), key
+    for x, y in zip(ga, gb, strict=True):
+        assert (x is None and y is None) or torch.allclose(x, y, rtol=1e-5, atol=1e-6 * y.abs().max())
+    c = trs.trace(o, d, t_min=1e-4, k=2, kbuffer="registers")  # the other k-buffer layout's dedup
+    assert torch.equal(c["alpha"], a["alpha"]) and torch.equal(c["num_hits"], a["num_hits"])
+    tr = GaussianTracer(*scene.tensors(), build="sah_split", split=split)
+    with torch.no_grad():
+        scene.means.add_(0.03 * torch.randn_like(scene.means))
+    tr.refit()
+    c = GaussianTracer(*scene.tensors()).trace(o, d, t_min=1e-3)
+    assert torch.equal(tr.trace(o, d, t_min=1e-3)["depth"], c["depth"])
+    for bad in (0, 9, 2.0, True):
+        with pytest.raises(ValueError, match="split"):
+            GaussianTracer(*scene.tensors(), build="sah_split", split=bad)
+
+
+def test_split_reference_build_of_tiny_scenes_cpu():
+    """No splat that can be hit: an empty tree; one: a one-leaf tree; both trace like the SAH tree."""
+    o, d = random_rays(50, 70)
+    for n_good in (0, 1):
+        scene = random_scene(3, 71)
+        with torch.no_grad():
+            scene.opacity[n_good:] = 0.0
+        a = GaussianTracer(*scene.tensors(), build="sah").trace(o, d)
+        tr = GaussianTracer(*scene.tensors(), build="sah_split", split=1)
+        assert tr.num_leaves == n_good
+        b = tr.trace(o, d)
+        for key in (*KEYS, "num_hits"):
+            if key in a:
+                assert torch.equal(a[key], b[key]), key
+
+
 def test_validation():
     scene = random_scene(10, 19)
     with pytest.raises(ValueError, match="quats"):
@@ -378,6 +443,27 @@ def test_sah_build_cuda_matches_cpu():
     for key in (*KEYS, "num_hits"):
         if key in a:
             assert torch.equal(a[key], b[key]), key
+
+
+@pytest.mark.cuda
+def test_split_reference_build_cuda_matches_cpu():
+    scene = random_scene(5000, 52)
+    o, d = surface_rays(scene, 4000, 53)
+    cpu = GaussianTracer(*scene.tensors(), build="sah_split")
+    gpu = GaussianTracer(*scene.to("cuda").tensors(), build="sah_split")
+    assert torch.equal(cpu._tree.leaf_prim, gpu._tree.leaf_prim.cpu())
+    assert torch.equal(cpu._tree.nodes, gpu._tree.nodes.cpu())
+    a = gpu.trace(o.cuda(), d.cuda(), t_min=1e-3, k=4)
+    b = GaussianTracer(*scene.to("cuda").tensors(), build="sah").trace(o.cuda(), d.cuda(), t_min=1e-3, k=4)
+    for key in (*KEYS, "num_hits"):
+        if key in a:
+            assert torch.equal(a[key], b[key]), key
+    for kbuf in ("local", "registers"):
+        c = gpu.trace(o.cuda(), d.cuda(), t_min=1e-3, k=8, kbuffer=kbuf)
+        e = GaussianTracer(*scene.to("cuda").tensors(), build="sah").trace(
+            o.cuda(), d.cuda(), t_min=1e-3, k=8
+        )
+        assert torch.equal(c["alpha"], e["alpha"]) and torch.equal(c["num_hits"], e["num_hits"])
 
 
 def test_pinhole_camera_image_cpu():

@@ -281,6 +281,8 @@ def test_gaussian_light_stopping_transmittance():
     torch.testing.assert_close(rad_stopped[0, 0], torch.zeros(3), atol=1e-7, rtol=0)
     with pytest.raises(ValueError, match="trace_t_min"):
         Stage2Config(trace_t_min=1.0)
+    with pytest.raises(ValueError, match="trace_split"):
+        Stage2Config(trace_split=0)
 
 
 @pytest.mark.parametrize("backend", ["reference", "native"])

@@ -13,6 +13,7 @@
 
 #include "gstrace.h"
 #include "irgspp/gsbvh.h"
+#include "irgspp/raysplat.h"
 #include "irgspp/sah_build.h"
 
 namespace irgspp {
@@ -157,6 +158,92 @@ std::tuple<Tensor, Tensor, Tensor, Tensor> gstrace_build_sah(const Tensor& means
   Tensor leaf_prim = perm.to(means.device());
   refit_into(nodes, parents, leaf_prim, boxes, n);
   return {nodes, parents, leaf_prim, splats};
+}
+
+// gstrace_build_sah over split references: each splat's α ≥ α_min ellipse cut into a
+// `grid` × `grid` grid of pieces in its own plane (raysplat_piece_box; pieces outside the ellipse
+// dropped, splats that are never hit have no reference), every piece a leaf of its own box that
+// names the splat. Large tilted discs have boxes that are mostly empty; their pieces' boxes are
+// much tighter, so a ray enters fewer boxes of splats it does not hit. The march blends a splat
+// reached through several pieces once (the k-buffer keeps one copy of a key). Built on the host
+// (topology and node boxes), then copied to the splats' device. -> (nodes [R-1,16], parents
+// [2R-1], leaf_prim [R] (the splat of each leaf, in tree order), splats [N,16]); a refit needs a
+// rebuild (the Python tracer does it).
+std::tuple<Tensor, Tensor, Tensor, Tensor> gstrace_build_sah_split(const Tensor& means, const Tensor& quats,
+                                                                   const Tensor& scales, const Tensor& opacity,
+                                                                   int64_t grid) {
+  TORCH_CHECK(means.dim() == 2, "gstrace_build_sah_split: means must be [N,3], got ", means.sizes());
+  TORCH_CHECK(grid >= 1 && grid <= 8, "gstrace_build_sah_split: grid must be in [1, 8], got ", grid);
+  GS_GUARD(means);
+  const int64_t n = means.size(0);
+  auto [splats, boxes_dev] = prepare(means, quats, scales, opacity);
+  const Tensor hm = means.detach().cpu().contiguous(), hq = quats.detach().cpu().contiguous();
+  const Tensor hs = scales.detach().cpu().contiguous(), ho = opacity.detach().cpu().contiguous();
+  const float *pm = hm.data_ptr<float>(), *pq = hq.data_ptr<float>(), *ps = hs.data_ptr<float>(),
+              *po = ho.data_ptr<float>();
+  std::vector<float> rbox;
+  std::vector<int32_t> rprim;
+  rbox.reserve(static_cast<size_t>(n) * 6 * grid);
+  rprim.reserve(static_cast<size_t>(n) * grid);
+  for (int64_t p = 0; p < n; ++p) {
+    for (int i = 0; i < grid; ++i) {
+      for (int j = 0; j < grid; ++j) {
+        float b[6];
+        if (!raysplat_piece_box(pm + 3 * p, pq + 4 * p, ps + 2 * p, po[p], static_cast<int>(grid), i, j, b)) continue;
+        rbox.insert(rbox.end(), b, b + 6);
+        rprim.push_back(static_cast<int32_t>(p));
+      }
+    }
+  }
+  const int64_t r = static_cast<int64_t>(rprim.size());
+  TORCH_CHECK(r < (int64_t(1) << 31) - 1, "gstrace_build_sah_split: too many references (", r, ")");
+  const auto fopt = at::TensorOptions().dtype(at::kFloat);
+  const auto iopt = at::TensorOptions().dtype(at::kInt);
+  const auto dev = means.device();
+  if (r == 0)
+    return {at::zeros({0, 16}, means.options()), at::zeros({0}, means.options().dtype(at::kInt)),
+            at::zeros({0}, means.options().dtype(at::kInt)), splats};
+  if (r == 1) {
+    Tensor nodes = at::zeros({1, 16}, fopt);
+    float* np = nodes.data_ptr<float>();
+    for (int a = 0; a < 6; ++a) np[a] = rbox[a];
+    np[12] = bvh_i2f(~rprim[0]);
+    np[13] = bvh_i2f(GSBVH_EMPTY);
+    Tensor parents = at::full({1}, -1, iopt), leaf_prim = at::full({1}, rprim[0], iopt);
+    return {nodes.to(dev), parents.to(dev), leaf_prim.to(dev), splats};
+  }
+  std::vector<float> centres(static_cast<size_t>(r) * 3);
+  for (int64_t k = 0; k < r; ++k)
+    for (int a = 0; a < 3; ++a) centres[3 * k + a] = 0.5f * (rbox[6 * k + a] + rbox[6 * k + 3 + a]);
+  const int64_t m = r - 1;
+  Tensor perm = at::empty({r}, iopt), children = at::empty({m, 4}, iopt), parents = at::empty({2 * r - 1}, iopt);
+  int32_t* pp = parents.data_ptr<int32_t>();
+  sah_build_topology(SahInput{rbox.data(), centres.data(), r},
+                     SahOutput{perm.data_ptr<int32_t>(), children.data_ptr<int32_t>(), pp + m, pp});
+  // Node boxes bottom-up on the host: in the preorder numbering both children of node i have larger
+  // ids, so descending ids see every child before its parent.
+  Tensor nodes = at::zeros({m, 16}, fopt);
+  float* np = nodes.data_ptr<float>();
+  const int32_t* cp = children.data_ptr<int32_t>();
+  const int32_t* prm = perm.data_ptr<int32_t>();
+  std::vector<float> nbox(static_cast<size_t>(m) * 6);
+  for (int64_t i = m - 1; i >= 0; --i) {
+    float* nd = np + GSBVH_NODE_STRIDE * i;
+    for (int c = 0; c < 2; ++c) {
+      const int32_t ref = cp[4 * i + c];
+      const float* b = ref >= 0 ? nbox.data() + 6 * static_cast<int64_t>(ref) : rbox.data() + 6 * static_cast<int64_t>(prm[~ref]);
+      for (int a = 0; a < 6; ++a) nd[6 * c + a] = b[a];
+      nd[12 + c] = bvh_i2f(ref >= 0 ? ref : ~rprim[prm[~ref]]);
+    }
+    for (int a = 0; a < 3; ++a) {
+      nbox[6 * i + a] = fminf(nd[a], nd[6 + a]);
+      nbox[6 * i + 3 + a] = fmaxf(nd[3 + a], nd[9 + a]);
+    }
+  }
+  Tensor leaf_prim = at::empty({r}, iopt);
+  int32_t* lp = leaf_prim.data_ptr<int32_t>();
+  for (int64_t k = 0; k < r; ++k) lp[k] = rprim[prm[k]];
+  return {nodes.to(dev), parents.to(dev), leaf_prim.to(dev), splats};
 }
 
 // -> (nodes [M,16] refitted copy, splats [N,16]) for moved splats of an unchanged count.
@@ -359,6 +446,9 @@ TORCH_LIBRARY_FRAGMENT(irgspp, m) {
       "gstrace_build_sah(Tensor means, Tensor quats, Tensor scales, Tensor opacity) -> "
       "(Tensor, Tensor, Tensor, Tensor)");
   m.def(
+      "gstrace_build_sah_split(Tensor means, Tensor quats, Tensor scales, Tensor opacity, int grid) -> "
+      "(Tensor, Tensor, Tensor, Tensor)");
+  m.def(
       "gstrace_refit(Tensor nodes, Tensor parents, Tensor leaf_prim, Tensor means, Tensor quats, Tensor scales, "
       "Tensor opacity) -> (Tensor, Tensor)");
   m.def(
@@ -374,6 +464,7 @@ TORCH_LIBRARY_FRAGMENT(irgspp, m) {
 TORCH_LIBRARY_IMPL(irgspp, CPU, m) {
   m.impl("gstrace_build", &gstrace_build);
   m.impl("gstrace_build_sah", &gstrace_build_sah);
+  m.impl("gstrace_build_sah_split", &gstrace_build_sah_split);
   m.impl("gstrace_refit", &gstrace_refit);
   m.impl("gstrace_forward", &gstrace_forward);
   m.impl("gstrace_backward", &gstrace_backward);
@@ -382,6 +473,7 @@ TORCH_LIBRARY_IMPL(irgspp, CPU, m) {
 TORCH_LIBRARY_IMPL(irgspp, CUDA, m) {
   m.impl("gstrace_build", &gstrace_build);
   m.impl("gstrace_build_sah", &gstrace_build_sah);
+  m.impl("gstrace_build_sah_split", &gstrace_build_sah_split);
   m.impl("gstrace_refit", &gstrace_refit);
   m.impl("gstrace_forward", &gstrace_forward);
   m.impl("gstrace_backward", &gstrace_backward);

@@ -58,9 +58,16 @@ struct GsKBufLocal {
   IRGS_HD void clear() { cnt = 0, head = 0; }
   IRGS_HD int count() const { return cnt; }
   // Offers a hit to a buffer of capacity k; once full, *t_hi is the k-th key's t (culls farther boxes).
+  // A key already held is not offered twice (a split-reference tree reaches one splat through
+  // several boxes; its hit is the same key each time).
   IRGS_HD void offer(float t, float al, int32_t prim, int k, float* t_hi) {
     if (cnt == k && !gs_key_less(t, prim, kt[k - 1], ki[k - 1])) return;
     int pos = cnt < k ? cnt : k - 1;
+    {
+      int q = cnt;
+      while (q > 0 && gs_key_less(t, prim, kt[q - 1], ki[q - 1])) --q;
+      if (q > 0 && kt[q - 1] == t && ki[q - 1] == prim) return;
+    }
     while (pos > 0 && gs_key_less(t, prim, kt[pos - 1], ki[pos - 1])) {
       kt[pos] = kt[pos - 1];
       ka[pos] = ka[pos - 1];
@@ -97,6 +104,12 @@ struct GsKBufRegs {
   IRGS_HD int count() const { return cnt; }
   IRGS_HD void offer(float t, float al, int32_t prim, int k, float* t_hi) {
     if (cnt == k && !gs_key_less(t, prim, tk, ik)) return;
+    bool held = false;  // a key already held is not offered twice (see GsKBufLocal::offer)
+#if defined(__CUDA_ARCH__)
+#pragma unroll
+#endif
+    for (int j = 0; j < KCAP; ++j) held = held || (j < cnt && kt[j] == t && ki[j] == prim);
+    if (held) return;
     float ct = t, ca = al;
     int32_t ci = prim;
     // Slots >= k stay empty; the key pushed past slot k-1 (the old k-th) is dropped.

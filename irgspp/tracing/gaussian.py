@@ -43,7 +43,7 @@ __all__ = ["GaussianTracer", "GSTRACE_MAX_K", "GSTRACE_MAX_FEATURES"]
 GSTRACE_MAX_K = 64
 GSTRACE_MAX_FEATURES = 16
 # Tree builds (GaussianTracer docstring).
-GS_BUILDS = ("lbvh", "sah")
+GS_BUILDS = ("lbvh", "sah", "sah_split")
 # k-buffer layouts of the native kernels (GaussianTracer.trace(kbuffer=...)), csrc/gstrace/gstrace_ray.h.
 KBUFFERS = ("local", "registers")
 
@@ -52,7 +52,7 @@ KBUFFERS = ("local", "registers")
 class _Tree:
     nodes: Tensor  # [max(N-1,1),16] float32
     parents: Tensor  # [2N-1] int32
-    leaf_prim: Tensor  # [N] int32
+    leaf_prim: Tensor  # [N] int32 (the splat of each leaf; [R] pieces for "sah_split")
     splats: Tensor  # [N,16] float32 prepared splats
 
 
@@ -80,6 +80,11 @@ class GaussianTracer:
     build: "lbvh" (Morton-code tree built on the splats' device, ~1 ms at 300k splats) or "sah"
     (binned surface-area heuristic on the CPU threads, boxes refitted on the device: fewer boxes
     per ray, for splats that stay put over many traces). refit() keeps the topology either way.
+    "sah_split": the SAH tree over split references, each splat's α ≥ 1/255 ellipse cut into a
+    ``split`` × ``split`` grid of pieces with a box each (default 3; pieces outside the ellipse
+    dropped), so that a ray enters fewer boxes of large tilted splats it does not hit; same hits
+    and results as the other trees (a splat reached through several pieces is blended once); built
+    on the CPU threads, refit() rebuilds it (benchmarks/gstrace_split_bounds.py measures the boxes).
 
     The tracer keeps references to the parameter tensors. After they change (optimizer step,
     in place or not), call ``refit()`` (same N) or ``rebuild()`` (any N); ``trace`` raises when an
@@ -96,10 +101,14 @@ class GaussianTracer:
         features: Tensor | None = None,
         sh_degree: int | None = None,
         build: str = "lbvh",
+        split: int = 3,
     ) -> None:
         if build not in GS_BUILDS:
             raise ValueError(f"build must be one of {GS_BUILDS}, got {build!r}")
+        if isinstance(split, bool) or not isinstance(split, int) or not 1 <= split <= 8:
+            raise ValueError(f"split: expected an int in [1, 8], got {split!r}")
         self.build = build
+        self.split = split
         self._set(means, quats, scales, opacity, sh, features, sh_degree)
         self.rebuild()
 
@@ -165,14 +174,37 @@ class GaussianTracer:
     def device(self) -> torch.device:
         return self.means.device
 
+    @property
+    def splats_in_tree(self) -> int:
+        """Number of splats the tree was built for (its prepared splats)."""
+        return self._tree.splats.shape[0]
+
+    @property
+    def num_leaves(self) -> int:
+        """Leaves of the tree: one per splat, or one per piece for "sah_split"."""
+        return self._tree.leaf_prim.shape[0]
+
     def rebuild(self) -> None:
         """Build the tree from scratch (use after the number of splats changed)."""
-        op = native_op("gstrace_build_sah" if self.build == "sah" else "gstrace_build", self.device)
-        self._tree = _Tree(*op(*self._geom()))
+        if self.build == "sah_split":
+            op = native_op("gstrace_build_sah_split", self.device)
+            self._tree = _Tree(*op(*self._geom(), self.split))
+        else:
+            op = native_op("gstrace_build_sah" if self.build == "sah" else "gstrace_build", self.device)
+            self._tree = _Tree(*op(*self._geom()))
         self._version = self._stamp()
 
     def refit(self) -> None:
-        """Recompute the bounds of an unchanged topology after splats moved (same N)."""
+        """Recompute the bounds of an unchanged topology after splats moved (same N); a
+        split-reference tree ("sah_split") is rebuilt instead (its pieces follow the splats)."""
+        if self.build == "sah_split":
+            if self.means.shape[0] != self.splats_in_tree:
+                raise ValueError(
+                    f"refit: the tree has {self.splats_in_tree} splats but there are "
+                    f"{self.means.shape[0]} now; call update(...) / rebuild() instead"
+                )
+            self.rebuild()
+            return
         if self.means.shape[0] != self._tree.leaf_prim.shape[0]:
             raise ValueError(
                 f"refit: the tree has {self._tree.leaf_prim.shape[0]} splats but there are "

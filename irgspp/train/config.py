@@ -196,6 +196,11 @@ class Stage2Config:
     # hits traverse the tree again (benchmarks/stage2_trace_cost.py measures both on a model).
     trace_k: int = 16
     trace_t_min: float = SPLAT_T_MIN
+    # Stage 2's 2DGRT tree (GaussianTracer build): "sah" (default), "sah_split" (each splat's ellipse
+    # cut into trace_split x trace_split boxed pieces: same results, fewer boxes entered per ray on
+    # trained splats; benchmarks/stage2_trace_cost.py) or "lbvh".
+    trace_build: Literal["lbvh", "sah", "sah_split"] = "sah"
+    trace_split: int = 3
     # Do not trace MIS directions below the shading horizon (zero BRDF: same estimate and
     # gradients, stage2.gaussian_light); false traces every direction (for A/B timing only).
     skip_below_horizon: bool = True
@@ -274,6 +279,8 @@ class Stage2Config:
             )
         if not 1 <= self.trace_k <= 64:
             raise ValueError(f"stage2.trace_k must be in [1, 64], got {self.trace_k}")
+        if not 1 <= self.trace_split <= 8:
+            raise ValueError(f"stage2.trace_split must be in [1, 8], got {self.trace_split}")
         if not 0.0 <= self.trace_t_min < 1.0:
             raise ValueError(f"stage2.trace_t_min must be in [0, 1), got {self.trace_t_min}")
         if self.mis_backend not in ("native", "reference"):

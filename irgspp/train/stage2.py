@@ -156,7 +156,8 @@ class Stage2Trainer:
             g.scales.detach(),
             g.opacities.detach(),
             sh=g.sh.detach(),
-            build="sah",
+            build=self.cfg.trace_build,
+            split=self.cfg.trace_split,
         )
 
     def _make_optimizer(self) -> None:

@@ -58,6 +58,65 @@ IRGS_HD void raysplat_prepare(const float* mean, const float* quat, const float*
   }
 }
 
+// Bound of one piece of a splat's α ≥ α_min ellipse for split-reference trees: the ellipse, in
+// its own plane with coordinates normalised to the unit disc, cut by a g × g grid over [-1, 1]²;
+// piece (i, j) = cell [u_i, u_i+1] × [v_j, v_j+1] ∩ disc, mapped by p = mean + u·a + v·b
+// (a = cut·s0·R[:,0], b = cut·s1·R[:,1]). The region is convex, so each coordinate's extremes lie
+// at a cell corner inside the disc, a crossing of a cell edge with the circle, or the circle's
+// tangent point of that coordinate when it lies in the cell: the box of those candidates is the
+// exact box of the piece, padded as raysplat_prepare pads (so the slab test never rejects a hit
+// the hit test accepts, on either side of a cut). Returns false for a cell outside the disc and
+// for a splat that is never hit (raysplat_prepare's `good`); g = 1 gives the ellipse's box.
+// Host only (the split build runs on the CPU).
+inline bool raysplat_piece_box(const float* mean, const float* quat, const float* scale, float opacity, int g, int i,
+                               int j, float* box) {
+  const float s0 = scale[0], s1 = scale[1];
+  if (!(s0 > 0.0f && s1 > 0.0f && opacity > 0.0f)) return false;
+  const Mat3 r = quat_to_rotmat(quat[0], quat[1], quat[2], quat[3]);
+  const float cut = splat_cutoff_radius(opacity);
+  if (!(cut > 0.0f)) return false;
+  const float u0 = -1.0f + 2.0f * i / g, u1 = -1.0f + 2.0f * (i + 1) / g;
+  const float v0 = -1.0f + 2.0f * j / g, v1 = -1.0f + 2.0f * (j + 1) / g;
+  // At most 4 corners + 8 edge crossings + 6 tangent points.
+  float cu[18], cv[18];
+  int nc = 0;
+  auto add = [&](float u, float v) {
+    if (u >= u0 && u <= u1 && v >= v0 && v <= v1 && u * u + v * v <= 1.0f + 1e-6f) cu[nc] = u, cv[nc] = v, ++nc;
+  };
+  add(u0, v0), add(u0, v1), add(u1, v0), add(u1, v1);
+  for (int e = 0; e < 2; ++e) {
+    const float u = e == 0 ? u0 : u1, v = e == 0 ? v0 : v1;
+    if (fabsf(u) <= 1.0f) {
+      const float w = sqrtf(fmaxf(1.0f - u * u, 0.0f));
+      add(u, w), add(u, -w);
+    }
+    if (fabsf(v) <= 1.0f) {
+      const float w = sqrtf(fmaxf(1.0f - v * v, 0.0f));
+      add(w, v), add(-w, v);
+    }
+  }
+  float a[3], b[3];
+  for (int c = 0; c < 3; ++c) a[c] = cut * s0 * r.m[c][0], b[c] = cut * s1 * r.m[c][1];
+  for (int c = 0; c < 3; ++c) {
+    const float len = sqrtf(a[c] * a[c] + b[c] * b[c]);
+    if (len > 0.0f) add(a[c] / len, b[c] / len), add(-a[c] / len, -b[c] / len);
+  }
+  if (nc == 0) return false;
+  const float pad_r = RAYSPLAT_BOX_PAD_REL * cut * fmaxf(s0, s1);
+  const float mag = fmaxf(fabsf(mean[0]), fmaxf(fabsf(mean[1]), fabsf(mean[2])));
+  const float pad = pad_r + RAYSPLAT_BOX_PAD_ABS * mag;
+  for (int c = 0; c < 3; ++c) {
+    float lo = INFINITY, hi = -INFINITY;
+    for (int k = 0; k < nc; ++k) {
+      const float x = mean[c] + cu[k] * a[c] + cv[k] * b[c];
+      lo = fminf(lo, x), hi = fmaxf(hi, x);
+    }
+    box[c] = lo - pad;
+    box[3 + c] = hi + pad;
+  }
+  return true;
+}
+
 // Exact ray-plane hit of prepared splat `sp` for ray o + t d (|d| = dlen): returns false when
 // the ray is parallel to the plane (|d·n| < MIN_COS |d|), t is outside (t_min, t_max) or the
 // alpha is below SPLAT_MIN_ALPHA (NaN rejects too).
