@@ -60,19 +60,25 @@ struct GsKBufLocal {
   // Offers a hit to a buffer of capacity k; once full, *t_hi is the k-th key's t (culls farther boxes).
   // A key already held is not offered twice (a split-reference tree reaches one splat through
   // several boxes; its hit is the same key each time).
+  // The check costs O(1): keys are unique and sorted, so a held copy sits right below the
+  // insertion point; the shift is then undone (and a full buffer's dropped k-th key restored).
   IRGS_HD void offer(float t, float al, int32_t prim, int k, float* t_hi) {
     if (cnt == k && !gs_key_less(t, prim, kt[k - 1], ki[k - 1])) return;
-    int pos = cnt < k ? cnt : k - 1;
-    {
-      int q = cnt;
-      while (q > 0 && gs_key_less(t, prim, kt[q - 1], ki[q - 1])) --q;
-      if (q > 0 && kt[q - 1] == t && ki[q - 1] == prim) return;
-    }
+    const bool full = cnt == k;
+    const int end = full ? k - 1 : cnt;  // the shift moves slots [pos, end) up by one
+    const float dt = kt[end], da = ka[end];
+    const int32_t di = ki[end];
+    int pos = end;
     while (pos > 0 && gs_key_less(t, prim, kt[pos - 1], ki[pos - 1])) {
       kt[pos] = kt[pos - 1];
       ka[pos] = ka[pos - 1];
       ki[pos] = ki[pos - 1];
       --pos;
+    }
+    if (pos > 0 && kt[pos - 1] == t && ki[pos - 1] == prim) {
+      for (int q = pos; q < end; ++q) kt[q] = kt[q + 1], ka[q] = ka[q + 1], ki[q] = ki[q + 1];
+      kt[end] = dt, ka[end] = da, ki[end] = di;
+      return;
     }
     kt[pos] = t;
     ka[pos] = al;
