@@ -447,23 +447,30 @@ def test_sah_build_cuda_matches_cpu():
 
 @pytest.mark.cuda
 def test_split_reference_build_cuda_matches_cpu():
+    """The split tree built for CUDA is the CPU's (host build), and on CUDA it traces like the SAH
+    tree: outputs bit for bit in both k-buffer layouts, gradients to float summation order."""
     scene = random_scene(5000, 52)
     o, d = surface_rays(scene, 4000, 53)
     cpu = GaussianTracer(*scene.tensors(), build="sah_split")
-    gpu = GaussianTracer(*scene.to("cuda").tensors(), build="sah_split")
+    gpu_scene = scene.to("cuda")
+    gpu = GaussianTracer(*gpu_scene.tensors(), build="sah_split")
     assert torch.equal(cpu._tree.leaf_prim, gpu._tree.leaf_prim.cpu())
     assert torch.equal(cpu._tree.nodes, gpu._tree.nodes.cpu())
-    a = gpu.trace(o.cuda(), d.cuda(), t_min=1e-3, k=4)
-    b = GaussianTracer(*scene.to("cuda").tensors(), build="sah").trace(o.cuda(), d.cuda(), t_min=1e-3, k=4)
-    for key in (*KEYS, "num_hits"):
-        if key in a:
-            assert torch.equal(a[key], b[key]), key
-    for kbuf in ("local", "registers"):
-        c = gpu.trace(o.cuda(), d.cuda(), t_min=1e-3, k=8, kbuffer=kbuf)
-        e = GaussianTracer(*scene.to("cuda").tensors(), build="sah").trace(
-            o.cuda(), d.cuda(), t_min=1e-3, k=8
-        )
-        assert torch.equal(c["alpha"], e["alpha"]) and torch.equal(c["num_hits"], e["num_hits"])
+    for kbuf, k in (("local", 4), ("registers", 8)):
+        outs = []
+        for build in ("sah", "sah_split"):
+            params = [t.clone().requires_grad_(True) for t in gpu_scene.tensors()]
+            out = GaussianTracer(*params, build=build).trace(
+                o.cuda(), d.cuda(), t_min=1e-3, k=k, kbuffer=kbuf
+            )
+            _loss(out, 9).backward()
+            outs.append((out, [p.grad for p in params]))
+        (a, ga), (b, gb) = outs
+        for key in (*KEYS, "num_hits"):
+            if key in a:
+                assert torch.equal(a[key], b[key]), (kbuf, key)
+        for x, y in zip(ga, gb, strict=True):
+            assert (x is None and y is None) or torch.allclose(x, y, rtol=1e-5, atol=1e-6 * y.abs().max())
 
 
 def test_pinhole_camera_image_cpu():
