@@ -123,6 +123,7 @@ def measure(
     """One row per variant (name, tracer, k, t_transmittance): time of all calls, hits, errors."""
     ref = None
     rows = []
+    walks: dict[int, dict] = {}  # per tree: the k and T_min variants share theirs
     for name, tr, k, tt in variants:
         outs = [tr.trace(c["o"], c["d"], t_max=c["t_max"], k=k, t_transmittance=tt) for c in calls]
         masks = [_traced(c) for c in calls]
@@ -142,6 +143,8 @@ def measure(
                 tr.trace(c["o"], c["d"], t_max=c["t_max"], k=k, t_transmittance=tt)
 
         t = time_fn(run, device, warmup=1, repeat=repeat)
+        if id(tr) not in walks:
+            walks[id(tr)] = walk_stats(tr, calls, walk_rays)
         row = {
             "variant": name,
             "splats": tr.num_splats,
@@ -159,7 +162,7 @@ def measure(
             "rounds_mean": float(rnd_all.mean()),
             "warp_rounds_mean": float(warp_all.mean()),
             "visibility_mean": float((1 - alpha).mean()),
-            **walk_stats(tr, calls, walk_rays),
+            **walks[id(tr)],
         }
         if ref is None:
             ref = (alpha, rgb)

@@ -166,7 +166,7 @@ std::tuple<Tensor, Tensor, Tensor, Tensor> gstrace_build_sah(const Tensor& means
 // names the splat. Large tilted discs have boxes that are mostly empty; their pieces' boxes are
 // much tighter, so a ray enters fewer boxes of splats it does not hit. The march blends a splat
 // reached through several pieces once (the k-buffer keeps one copy of a key). Built on the host
-// (topology and node boxes), then copied to the splats' device. -> (nodes [R-1,16], parents
+// (topology), boxes filled on the splats' device. -> (nodes [R-1,16], parents
 // [2R-1], leaf_prim [R] (the splat of each leaf, in tree order), splats [N,16]); a refit needs a
 // rebuild (the Python tracer does it).
 std::tuple<Tensor, Tensor, Tensor, Tensor> gstrace_build_sah_split(const Tensor& means, const Tensor& quats,
@@ -220,30 +220,28 @@ std::tuple<Tensor, Tensor, Tensor, Tensor> gstrace_build_sah_split(const Tensor&
   int32_t* pp = parents.data_ptr<int32_t>();
   sah_build_topology(SahInput{rbox.data(), centres.data(), r},
                      SahOutput{perm.data_ptr<int32_t>(), children.data_ptr<int32_t>(), pp + m, pp});
-  // Node boxes bottom-up on the host: in the preorder numbering both children of node i have larger
-  // ids, so descending ids see every child before its parent.
+  // Leaves name their reference for the bottom-up box fill (refit_into, as for the other trees;
+  // a splat's pieces may be siblings, so its id alone would not tell their slots apart), then
+  // their splat for the traversal.
   Tensor nodes = at::zeros({m, 16}, fopt);
   float* np = nodes.data_ptr<float>();
   const int32_t* cp = children.data_ptr<int32_t>();
   const int32_t* prm = perm.data_ptr<int32_t>();
-  std::vector<float> nbox(static_cast<size_t>(m) * 6);
-  for (int64_t i = m - 1; i >= 0; --i) {
-    float* nd = np + GSBVH_NODE_STRIDE * i;
+  for (int64_t i = 0; i < m; ++i)
     for (int c = 0; c < 2; ++c) {
       const int32_t ref = cp[4 * i + c];
-      const float* b = ref >= 0 ? nbox.data() + 6 * static_cast<int64_t>(ref) : rbox.data() + 6 * static_cast<int64_t>(prm[~ref]);
-      for (int a = 0; a < 6; ++a) nd[6 * c + a] = b[a];
-      nd[12 + c] = bvh_i2f(ref >= 0 ? ref : ~rprim[prm[~ref]]);
+      np[GSBVH_NODE_STRIDE * i + 12 + c] = bvh_i2f(ref >= 0 ? ref : ~prm[~ref]);
     }
-    for (int a = 0; a < 3; ++a) {
-      nbox[6 * i + a] = fminf(nd[a], nd[6 + a]);
-      nbox[6 * i + 3 + a] = fmaxf(nd[3 + a], nd[9 + a]);
-    }
-  }
-  Tensor leaf_prim = at::empty({r}, iopt);
-  int32_t* lp = leaf_prim.data_ptr<int32_t>();
-  for (int64_t k = 0; k < r; ++k) lp[k] = rprim[prm[k]];
-  return {nodes.to(dev), parents.to(dev), leaf_prim.to(dev), splats};
+  nodes = nodes.to(dev);
+  parents = parents.to(dev);
+  const Tensor ref_prim = at::from_blob(rprim.data(), {r}, iopt).to(dev);
+  refit_into(nodes, parents, perm.to(dev), at::from_blob(rbox.data(), {r, 6}, fopt).to(dev), r);
+  Tensor ids = nodes.narrow(1, 12, 2).contiguous().view(at::kInt);
+  const Tensor leaf = ids < 0;
+  const Tensor prim_ids = -1 - ref_prim.index_select(0, (-1 - ids.clamp_max(-1)).flatten().to(at::kLong)).view(ids.sizes());
+  nodes.narrow(1, 12, 2).copy_(at::where(leaf, prim_ids, ids).view(at::kFloat));
+  Tensor leaf_prim = ref_prim.index_select(0, perm.to(dev).to(at::kLong));
+  return {nodes, parents, leaf_prim, splats};
 }
 
 // -> (nodes [M,16] refitted copy, splats [N,16]) for moved splats of an unchanged count.
