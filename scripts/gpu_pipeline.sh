@@ -112,7 +112,8 @@ case "${1:-short}" in
     # $RUNDIR/q<i>_<name>/full with its log in $RUNDIR/q<i>_<name>.log ("config=FILE" among an entry's
     # overrides runs it with that config instead of $CONFIG; values cannot contain commas, so list
     # values such as counts=[8,4,4] belong in a config file); GPU memory in use (nvidia-smi,
-    # every 10 s) in $RUNDIR/smi.txt. 'wait' follows it as it follows 'start'.
+    # every 10 s) in $RUNDIR/smi.txt. 'wait' follows it as it follows 'start'. PARALLEL=1 starts
+    # all entries at once (their times are then shared-GPU times, not a single run's).
     rm -rf "$RUNDIR"; mkdir -p "$RUNDIR"
     setsid bash -c '
       rundir=$1 script=$2; shift 2
@@ -137,9 +138,22 @@ case "${1:-short}" in
         esac
         tag=q${i}_$(basename "$sc")
         echo "$(date -u +%FT%TZ) start $sc $extra" >> "$rundir/full.log"
+        if [ "${PARALLEL:-0}" = 1 ]; then
+          # All entries at once on the one GPU (small scenes leave most of it idle); each run'"'"'s
+          # exit status in $rundir/$tag.rc.
+          ( OUT="$rundir/$tag" SCENE="$sc" CONFIG="$cfg" LIMIT=1000000 EXTRA="${EXTRA:-} $extra" bash "$script" full > "$rundir/$tag.log" 2>&1
+            r=$?; echo $r > "$rundir/$tag.rc"
+            echo "$(date -u +%FT%TZ) end $sc $extra (exit $r)" >> "$rundir/full.log" ) &
+          pids="${pids:-} $!"
+          continue
+        fi
         OUT="$rundir/$tag" SCENE="$sc" CONFIG="$cfg" LIMIT=1000000 EXTRA="${EXTRA:-} $extra" bash "$script" full > "$rundir/$tag.log" 2>&1 || rc=$?
         echo "$(date -u +%FT%TZ) end $sc $extra (exit $rc)" >> "$rundir/full.log"
       done
+      if [ "${PARALLEL:-0}" = 1 ]; then
+        for p in ${pids:-}; do wait "$p"; done
+        for f in "$rundir"/q*.rc; do [ "$(cat "$f")" = 0 ] || rc=$(cat "$f"); done
+      fi
       kill $smi
       echo $rc > "$rundir/full.rc"' _ "$RUNDIR" "$PWD/scripts/gpu_pipeline.sh" ${QUEUE:-demo 800} \
       >>"$RUNDIR/full.log" 2>&1 </dev/null &
