@@ -39,18 +39,17 @@ from irgspp.config import drop_unknown, from_dict, merge, parse_overrides  # noq
 from irgspp.constants import SPLAT_T_MIN  # noqa: E402
 from irgspp.gaussians import Gaussians2D  # noqa: E402
 from irgspp.tracing.gaussian import GaussianTracer  # noqa: E402
-from irgspp.train.checkpoint import latest_checkpoint, load_checkpoint  # noqa: E402
+from irgspp.train.checkpoint import load_checkpoint, resolve_checkpoint  # noqa: E402
 from irgspp.train.common import LearnedEnv, load_train_data  # noqa: E402
 from irgspp.train.config import TrainConfig  # noqa: E402
 from irgspp.train.stage2 import Stage2Trainer  # noqa: E402
 
 
 def _checkpoint(path: str) -> dict:
-    if os.path.isdir(path):
-        p = latest_checkpoint(path, "stage1") or latest_checkpoint(path, "stage2")
-        if p is None:
-            raise SystemExit(f"{path}: no stage1_*.pt / stage2_*.pt checkpoint")
-        path = p
+    try:
+        path = resolve_checkpoint(path, ("stage1", "stage2"))
+    except FileNotFoundError as e:
+        raise SystemExit(str(e)) from None
     ck = load_checkpoint(path)
     ck["path"] = path
     return ck

@@ -86,11 +86,17 @@ step profile800_capbin 120 $PY scripts/profile_train.py --device cuda --config c
 # per iteration than the GT-splat profile): a quarter stage-1 run on the demo scene, then
 # benchmarks/stage2_trace_cost.py on its checkpoint (hits, traversal rounds, warp maxima, trace ms
 # for k / T_min / opacity-floor variants, whole stage-2 steps for k 16/32/64 x T_min 1e-4/1e-2).
-step stage2cost 420 bash -c "$PY train.py --config configs/full_gpu.yaml --out /tmp/s2cost --device cuda --quiet --stage 1 \
-  data.path=assets/scenes/demo stage1.iterations=7500 stage1.pbr_from=750 stage1.normal_from=1750 \
-  stage1.densify_until=3750 stage1.opacity_reset_every=750 stage1.sh_increase_every=250 eval_every=2500 && \
-  $PY benchmarks/stage2_trace_cost.py --run /tmp/s2cost --device cuda --iters 5 --repeat 10 --gt-splats --walk-rays 200 \
-  --step-iters 20 --out $OUTDIR/results/stage2_trace_cost_cuda.json"
+# S2COST_RUN=<run folder> measures that run's stage-1 checkpoint instead of training the quarter one.
+if [ -n "${S2COST_RUN:-}" ]; then
+  step stage2cost 420 $PY benchmarks/stage2_trace_cost.py --run "$S2COST_RUN" --device cuda --iters 5 --repeat 10 \
+    --gt-splats --walk-rays 200 --step-iters 20 --out "$OUTDIR/results/stage2_trace_cost_cuda.json"
+else
+  step stage2cost 420 bash -c "$PY train.py --config configs/full_gpu.yaml --out /tmp/s2cost --device cuda --quiet --stage 1 \
+    data.path=assets/scenes/demo stage1.iterations=7500 stage1.pbr_from=750 stage1.normal_from=1750 \
+    stage1.densify_until=3750 stage1.opacity_reset_every=750 stage1.sh_increase_every=250 eval_every=2500 && \
+    $PY benchmarks/stage2_trace_cost.py --run /tmp/s2cost --device cuda --iters 5 --repeat 10 --gt-splats --walk-rays 200 \
+    --step-iters 20 --out $OUTDIR/results/stage2_trace_cost_cuda.json"
+fi
 step relight 150 $PY benchmarks/bench_relight.py --out "$OUTDIR/results/bench_relight.json"
 step mesh 150 $PY benchmarks/bench_mesh.py --sizes 1000000 --out "$OUTDIR/results/bench_mesh_1m.json"
 step gstrace 120 $PY benchmarks/bench_gstrace.py --out "$OUTDIR/results/bench_gstrace.json"

@@ -307,11 +307,12 @@ def main(argv: list[str] | None = None) -> int:
         a.warmup = min(300, 3 * len(data.train_cams))
     tr1 = Stage1Trainer(cfg.stage1, data, seed=cfg.seed)
     if a.checkpoint:
-        from irgspp.train.checkpoint import latest_checkpoint, load_checkpoint
+        from irgspp.train.checkpoint import load_checkpoint, resolve_checkpoint
 
-        path = latest_checkpoint(a.checkpoint, "stage1") if os.path.isdir(a.checkpoint) else a.checkpoint
-        if path is None:
-            raise SystemExit(f"{a.checkpoint}: no stage1_*.pt checkpoint in this folder")
+        try:
+            path = resolve_checkpoint(a.checkpoint, ("stage1",))
+        except FileNotFoundError as e:
+            raise SystemExit(str(e)) from None
         ck = load_checkpoint(path)
         if ck.get("stage") != "stage1":
             raise SystemExit(f"{path}: a stage-1 checkpoint is needed, got {ck.get('stage')!r}")

@@ -10,6 +10,7 @@ from irgspp.train.checkpoint import (
     checkpoint_path,
     latest_checkpoint,
     load_checkpoint,
+    resolve_checkpoint,
     save_checkpoint,
 )
 from irgspp.train.losses import (
@@ -142,6 +143,16 @@ def test_checkpoint_round_trip_and_errors(tmp_path):
         checkpoint_path(str(tmp_path), "stage1", 1500), stage="stage1", iteration=1500, config={}, state={}
     )
     assert latest_checkpoint(str(tmp_path), "stage1").endswith("stage1_001500.pt")
+    # A folder resolves to the latest checkpoint of the first stage that has one; a file as given.
+    assert resolve_checkpoint(str(tmp_path)).endswith("stage1_001500.pt")
+    assert resolve_checkpoint(p) == p
+    save_checkpoint(
+        checkpoint_path(str(tmp_path), "stage2", 20), stage="stage2", iteration=20, config={}, state={}
+    )
+    assert resolve_checkpoint(str(tmp_path)).endswith("stage2_000020.pt")
+    assert resolve_checkpoint(str(tmp_path), ("stage1", "stage2")).endswith("stage1_001500.pt")
+    with pytest.raises(FileNotFoundError, match="no stage3_"):
+        resolve_checkpoint(str(tmp_path), ("stage3",))
     ck = load_checkpoint(p, stage="stage1")
     assert ck["iteration"] == 500 and ck["state"]["means"].shape == (4, 3)
     assert not [f for f in os.listdir(tmp_path) if f.startswith(".ckpt-")]  # no temp files left

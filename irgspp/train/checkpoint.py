@@ -87,5 +87,18 @@ def latest_checkpoint(folder: str, stage: str) -> str | None:
     return best
 
 
+def resolve_checkpoint(path: str, stages: tuple[str, ...] = ("stage2", "stage1")) -> str:
+    """A checkpoint file as given, or a run folder's latest checkpoint of the first of ``stages``
+    that has one (FileNotFoundError if none has)."""
+    if not os.path.isdir(path):
+        return path
+    for stage in stages:
+        p = latest_checkpoint(path, stage)
+        if p is not None:
+            return p
+    names = " / ".join(f"{s}_*.pt" for s in stages)
+    raise FileNotFoundError(f"{path}: no {names} checkpoint in this folder")
+
+
 def checkpoint_path(folder: str, stage: str, iteration: int) -> str:
     return os.path.join(folder, f"{stage}_{iteration:06d}.pt")

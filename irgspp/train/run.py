@@ -25,7 +25,14 @@ from ..gaussians import Gaussians2D
 from ..metrics import psnr
 from ..numerics import linear_to_srgb
 from ..raster import set_lowpass
-from .checkpoint import CheckpointError, checkpoint_path, latest_checkpoint, load_checkpoint, save_checkpoint
+from .checkpoint import (
+    CheckpointError,
+    checkpoint_path,
+    latest_checkpoint,
+    load_checkpoint,
+    resolve_checkpoint,
+    save_checkpoint,
+)
 from .common import LearnedEnv, TrainData, load_train_data
 from .config import TrainConfig
 from .stage1 import Stage1Trainer
@@ -348,11 +355,7 @@ def load_trained(path: str, device: torch.device) -> TrainedModel:
     Sets the rasterizer's default low-pass (``irgspp.raster.set_lowpass``) to the model's."""
     from ..config import drop_unknown, from_dict
 
-    if os.path.isdir(path):
-        p = latest_checkpoint(path, "stage2") or latest_checkpoint(path, "stage1")
-        if p is None:
-            raise FileNotFoundError(f"{path}: no stage1_*.pt / stage2_*.pt checkpoint in this folder")
-        path = p
+    path = resolve_checkpoint(path)
     ck = load_checkpoint(path)
     if ck.get("stage") not in ("stage1", "stage2"):
         raise CheckpointError(f"{path}: unknown stage {ck.get('stage')!r}")
