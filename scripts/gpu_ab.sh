@@ -19,7 +19,8 @@
 # 2 tracing every direction); gsplat (benchmarks/gsplat_semantics.py --cuda, the rasterizer's
 # outputs against gsplat), stage2cost (a quarter stage 1 on the demo scene, then
 # benchmarks/stage2_trace_cost.py on it: stage 2's tracing on trained vs GT-surface splats, k and
-# stopping-threshold variants) and pipeline (the full-schedule training run, started and followed
+# stopping-threshold variants), profile_s2trained (profile_train's stage 2 on that checkpoint, SAH and
+# split-reference trees) and pipeline (the full-schedule training run, started and followed
 # for what is left of the budget) only when STEPS names them.
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -97,6 +98,13 @@ else
     $PY benchmarks/stage2_trace_cost.py --run /tmp/s2cost --device cuda --iters 5 --repeat 10 --gt-splats --walk-rays 200 \
     --step-iters 20 --out $OUTDIR/results/stage2_trace_cost_cuda.json"
 fi
+# Stage 2's operator profile on the splats just measured (trained, not a GT shell), default tree
+# and the split-reference one.
+S2RUN=${S2COST_RUN:-/tmp/s2cost}
+step profile_s2trained 100 bash -c "$PY scripts/profile_train.py --device cuda --config configs/full_gpu.yaml \
+  --checkpoint $S2RUN --stage1-iters 0 --stages 2 --iters 10 --out $OUTDIR/results/profile_s2trained && \
+  $PY scripts/profile_train.py --device cuda --config configs/full_gpu.yaml --checkpoint $S2RUN --stage1-iters 0 \
+  --stages 2 --iters 10 --out $OUTDIR/results/profile_s2trained_split stage2.trace_build=sah_split"
 step relight 150 $PY benchmarks/bench_relight.py --out "$OUTDIR/results/bench_relight.json"
 step mesh 150 $PY benchmarks/bench_mesh.py --sizes 1000000 --out "$OUTDIR/results/bench_mesh_1m.json"
 step gstrace 120 $PY benchmarks/bench_gstrace.py --out "$OUTDIR/results/bench_gstrace.json"
