@@ -1,7 +1,8 @@
 """2DGRT benchmark: BVH build / refit, rays/s for primary and incoherent secondary rays, backward.
 
 Secondary rays are also traced through the binned-SAH tree (rows ``*_sah``, build ``build_sah``);
-rows ``*_kregs`` repeat a measurement with the registers k-buffer layout (``kbuffer="registers"``).
+rows ``*_kregs`` repeat a measurement with the registers k-buffer layout (``kbuffer="registers"``),
+rows ``*_dedup`` with the k-buffer's repeated-key check (``dedup=True``, which "sah_split" trees use).
 
 Scenes: N splats tangent to a bumpy unit sphere (tests/gstrace_scenes.py), SH degree 1, features
 F = 5 only in the forward+backward row. Primary rays: an 800x800 pinhole camera at distance 3.
@@ -92,11 +93,18 @@ def main() -> None:
             if name == "primary":
                 continue
 
-            # Both k-buffer layouts (trace(kbuffer=...)): rows *_sah and *_sah_kregs.
-            for kb, tag in (("local", "_sah"), ("registers", "_sah_kregs")):
+            # Both k-buffer layouts (trace(kbuffer=...)): rows *_sah and *_sah_kregs; and the
+            # repeated-key check the split tree needs, forced on (rows *_dedup): its cost.
+            variants = (
+                ("local", False, "_sah"),
+                ("registers", False, "_sah_kregs"),
+                ("local", True, "_sah_dedup"),
+                ("registers", True, "_sah_kregs_dedup"),
+            )
+            for kb, dd, tag in variants:
 
-                def run_sah(o=o, d=d, tmin=tmin, ts=ts, kb=kb):
-                    return ts.trace(o, d, t_min=tmin, k=16, kbuffer=kb)
+                def run_sah(o=o, d=d, tmin=tmin, ts=ts, kb=kb, dd=dd):
+                    return ts.trace(o, d, t_min=tmin, k=16, kbuffer=kb, dedup=dd)
 
                 t = time_fn(run_sah, dev, warmup=2, repeat=5 if not quick else 3)["median_ms"]
                 hits = run_sah()["num_hits"].float().mean().item()

@@ -218,6 +218,9 @@ def variants_for(
             split=g_split,
         )
         out.append((f"split {g_split}", tr, k0, SPLAT_T_MIN))
+        tt = trainer.cfg.trace_t_min  # and with the stage-2 config's stopping threshold
+        if tt != SPLAT_T_MIN:
+            out.append((f"split {g_split} T_min {tt:g}", tr, k0, tt))
     return out
 
 
@@ -318,12 +321,12 @@ def main(argv: list[str] | None = None) -> int:
         nargs="*",
         default=[
             "16:1e-4",
-            "32:1e-4",
-            "64:1e-4",
             "16:1e-2",
-            "64:1e-2",
+            "32:1e-2",
+            "16:3e-2",
             "16:1e-4:sah_split",
-            "64:1e-2:sah_split",
+            "16:1e-2:sah_split",
+            "32:1e-2:sah_split",
         ],
         help="k:T_min[:build] for --step-iters (build: the stage-2 tree, default sah)",
     )

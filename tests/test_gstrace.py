@@ -293,6 +293,34 @@ def test_split_reference_build_traces_identically_cpu(split):
             GaussianTracer(*scene.tensors(), build="sah_split", split=bad)
 
 
+def test_dedup_changes_nothing_on_unique_key_trees_cpu():
+    """The k-buffer's repeated-key check (on by default only for "sah_split") forced on for the SAH
+    tree, whose leaves hold each splat once: bit-identical outputs, the same gradients, both layouts;
+    the split tree refuses to trace without it (each piece would blend its splat again)."""
+    scene = random_scene(500, 80)
+    o, d = surface_rays(scene, 800, 81)
+    for kbuf in ("local", "registers"):
+        outs = []
+        for dedup in (False, True):
+            params = [t.clone().requires_grad_(True) for t in scene.tensors()]
+            out = GaussianTracer(*params, build="sah").trace(o, d, t_min=1e-4, k=2, kbuffer=kbuf, dedup=dedup)
+            _loss(out, 7).backward()
+            outs.append((out, [p.grad for p in params]))
+        (a, ga), (b, gb) = outs
+        assert a["num_hits"].float().mean() > 1
+        for key in (*KEYS, "num_hits"):
+            if key in a:
+                assert torch.equal(a[key], b[key]), (kbuf, key)
+        for x, y in zip(ga, gb, strict=True):  # atomics: equal up to the summation order
+            assert (x is None and y is None) or torch.allclose(x, y, rtol=1e-5, atol=1e-6 * y.abs().max())
+    with pytest.raises(ValueError, match="dedup"):
+        GaussianTracer(*scene.tensors(), build="sah_split", split=2).trace(o, d, dedup=False)
+    one = GaussianTracer(*scene.tensors(), build="sah_split", split=1).trace(o, d, t_min=1e-4, dedup=False)
+    assert torch.equal(one["alpha"], GaussianTracer(*scene.tensors()).trace(o, d, t_min=1e-4)["alpha"])
+    with pytest.raises(TypeError, match="dedup"):
+        GaussianTracer(*scene.tensors()).trace(o, d, dedup=1)
+
+
 def test_split_reference_build_of_tiny_scenes_cpu():
     """No splat that can be hit: an empty tree; one: a one-leaf tree; both trace like the SAH tree."""
     o, d = random_rays(50, 70)
@@ -455,7 +483,8 @@ def test_split_reference_build_cuda_matches_cpu():
     gpu_scene = scene.to("cuda")
     gpu = GaussianTracer(*gpu_scene.tensors(), build="sah_split")
     assert torch.equal(cpu._tree.leaf_prim, gpu._tree.leaf_prim.cpu())
-    assert torch.equal(cpu._tree.nodes, gpu._tree.nodes.cpu())
+    # Bit for bit: columns 12-13 hold child ids as int bits, some of which read as NaN floats.
+    assert torch.equal(cpu._tree.nodes.view(torch.int32), gpu._tree.nodes.cpu().view(torch.int32))
     for kbuf, k in (("local", 4), ("registers", 8)):
         outs = []
         for build in ("sah", "sah_split"):

@@ -14,6 +14,9 @@ constexpr int GSTRACE_MAX_FEATURES = 16;
 constexpr int GSTRACE_MAX_K = 64;
 // Largest k the registers k-buffer layout is compiled for (3 x KCAP live values per ray).
 constexpr int GSTRACE_MAX_K_REGS = 16;
+// Bits of the ops' kbuf argument: the registers layout, and de-duplication of repeated keys.
+constexpr int GSTRACE_KBUF_REGS = 1;
+constexpr int GSTRACE_KBUF_DEDUP = 2;
 
 struct GsScene {
   const float* nodes;
@@ -30,7 +33,7 @@ struct GsTraceFwdArgs {
   const float *origins, *dirs, *tmin, *tmax;  // [R,3], [R,3], [R], [R]
   int64_t r;
   int k;
-  int kbuf;  // k-buffer layout: 0 local arrays, 1 registers (k <= GSTRACE_MAX_K_REGS; else 0)
+  int kbuf;  // k-buffer: bit 0 registers layout (k <= GSTRACE_MAX_K_REGS; else local arrays), bit 1 dedup
   float t_trans;
   // outputs: rgb [R,3] (nullptr without SH), feat_out [R,F], normal [R,3], depth, alpha, trans [R],
   // nhits [R] int32
@@ -53,26 +56,35 @@ struct GsTraceBwdArgs {
   float *g_means, *g_quats, *g_scales, *g_opacity, *g_sh, *g_feat_in, *g_origins, *g_dirs;
 };
 
-// Calls f.template operator()<KCAP, kRegs>() for the k-buffer a launch of (k, kbuf) uses: KCAP the
-// smallest of 8, 16, 32, GSTRACE_MAX_K holding k; the registers layout only for k <= GSTRACE_MAX_K_REGS.
-template <class F>
-void gstrace_dispatch_k(int k, int kbuf, F&& f) {
-  const bool regs = kbuf == 1 && k <= GSTRACE_MAX_K_REGS;
+// Calls f.template operator()<KCAP, kRegs, kDedup>() for the k-buffer a launch of (k, kbuf) uses:
+// KCAP the smallest of 8, 16, 32, GSTRACE_MAX_K holding k; the registers layout (kbuf bit 0) only for
+// k <= GSTRACE_MAX_K_REGS; kDedup (kbuf bit 1, GSTRACE_KBUF_DEDUP) drops repeated keys, which only
+// split-reference trees produce.
+template <bool kDedup, class F>
+void gstrace_dispatch_kcap(int k, bool regs, F&& f) {
   if (k <= 8) {
     if (regs)
-      f.template operator()<8, true>();
+      f.template operator()<8, true, kDedup>();
     else
-      f.template operator()<8, false>();
+      f.template operator()<8, false, kDedup>();
   } else if (k <= 16) {
     if (regs)
-      f.template operator()<16, true>();
+      f.template operator()<16, true, kDedup>();
     else
-      f.template operator()<16, false>();
+      f.template operator()<16, false, kDedup>();
   } else if (k <= 32) {
-    f.template operator()<32, false>();
+    f.template operator()<32, false, kDedup>();
   } else {
-    f.template operator()<GSTRACE_MAX_K, false>();
+    f.template operator()<GSTRACE_MAX_K, false, kDedup>();
   }
+}
+template <class F>
+void gstrace_dispatch_k(int k, int kbuf, F&& f) {
+  const bool regs = (kbuf & GSTRACE_KBUF_REGS) != 0 && k <= GSTRACE_MAX_K_REGS;
+  if (kbuf & GSTRACE_KBUF_DEDUP)
+    gstrace_dispatch_kcap<true>(k, regs, f);
+  else
+    gstrace_dispatch_kcap<false>(k, regs, f);
 }
 
 void gstrace_prepare_cpu(const float* means, const float* quats, const float* scales, const float* opacity,

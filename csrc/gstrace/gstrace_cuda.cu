@@ -54,18 +54,18 @@ __global__ void refit_kernel(float* nodes, const int32_t* __restrict__ parents, 
   gsbvh_refit_leaf(nodes, parents, leaf_prim, boxes, counters, n, j);
 }
 
-template <int KCAP, bool kRegs>
+template <int KCAP, bool kRegs, bool kDedup>
 __global__ void __launch_bounds__(kTraceBlock) forward_kernel(const GsTraceFwdArgs a) {
   const int64_t i = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;
   if (i >= a.r) return;
-  gstrace_forward_ray<KCAP, kRegs>(a.scene, a, i);
+  gstrace_forward_ray<KCAP, kRegs, kDedup>(a.scene, a, i);
 }
 
-template <int KCAP, bool kRegs>
+template <int KCAP, bool kRegs, bool kDedup>
 __global__ void __launch_bounds__(kTraceBlock) backward_kernel(const GsTraceBwdArgs a) {
   const int64_t i = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;
   if (i >= a.r) return;
-  gstrace_backward_ray<KCAP, kRegs>(a.scene, a, i);
+  gstrace_backward_ray<KCAP, kRegs, kDedup>(a.scene, a, i);
 }
 
 // Host-side functors for gstrace_dispatch_k (nvcc host code: no templated lambdas needed).
@@ -73,18 +73,18 @@ struct ForwardLaunch {
   const GsTraceFwdArgs& a;
   unsigned g;
   cudaStream_t s;
-  template <int KCAP, bool kRegs>
+  template <int KCAP, bool kRegs, bool kDedup>
   void operator()() const {
-    forward_kernel<KCAP, kRegs><<<g, kTraceBlock, 0, s>>>(a);
+    forward_kernel<KCAP, kRegs, kDedup><<<g, kTraceBlock, 0, s>>>(a);
   }
 };
 struct BackwardLaunch {
   const GsTraceBwdArgs& a;
   unsigned g;
   cudaStream_t s;
-  template <int KCAP, bool kRegs>
+  template <int KCAP, bool kRegs, bool kDedup>
   void operator()() const {
-    backward_kernel<KCAP, kRegs><<<g, kTraceBlock, 0, s>>>(a);
+    backward_kernel<KCAP, kRegs, kDedup><<<g, kTraceBlock, 0, s>>>(a);
   }
 };
 

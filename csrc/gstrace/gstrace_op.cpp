@@ -329,7 +329,8 @@ std::vector<Tensor> gstrace_forward(const Tensor& nodes, const Tensor& splats, c
   a.tmax = tmax.data_ptr<float>();
   a.r = r;
   a.k = static_cast<int>(k);
-  TORCH_CHECK(kbuf == 0 || kbuf == 1, "gstrace: kbuf must be 0 (local arrays) or 1 (registers), got ", kbuf);
+  TORCH_CHECK(kbuf >= 0 && kbuf <= 3,
+              "gstrace: kbuf must be in [0, 3] (bit 0: registers layout, bit 1: drop repeated keys), got ", kbuf);
   a.kbuf = static_cast<int>(kbuf);
   a.t_trans = static_cast<float>(t_trans);
   a.rgb = sh.has_value() ? rgb.data_ptr<float>() : nullptr;
@@ -401,7 +402,8 @@ std::vector<Tensor> gstrace_backward(const Tensor& nodes, const Tensor& splats, 
   a.tmax = tmax.data_ptr<float>();
   a.r = r;
   a.k = static_cast<int>(k);
-  TORCH_CHECK(kbuf == 0 || kbuf == 1, "gstrace: kbuf must be 0 (local arrays) or 1 (registers), got ", kbuf);
+  TORCH_CHECK(kbuf >= 0 && kbuf <= 3,
+              "gstrace: kbuf must be in [0, 3] (bit 0: registers layout, bit 1: drop repeated keys), got ", kbuf);
   a.kbuf = static_cast<int>(kbuf);
   a.t_trans = static_cast<float>(t_trans);
   a.means = m.data_ptr<float>();

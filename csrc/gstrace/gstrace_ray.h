@@ -50,7 +50,7 @@ IRGS_HD bool gs_key_less(float ta, int32_t ia, float tb, int32_t ib) { return ta
 // - GsKBufLocal: arrays filled by insertion at a run-time position (local memory on a GPU);
 // - GsKBufRegs: every slot addressed at compile time (insertion = one compare-and-swap pass over
 //   the KCAP slots, pop = a shift), so the buffer can live in registers (kbuf = 1 of the ops).
-template <int KCAP>
+template <int KCAP, bool kDedup>
 struct GsKBufLocal {
   float kt[KCAP], ka[KCAP];
   int32_t ki[KCAP];
@@ -58,16 +58,17 @@ struct GsKBufLocal {
   IRGS_HD void clear() { cnt = 0, head = 0; }
   IRGS_HD int count() const { return cnt; }
   // Offers a hit to a buffer of capacity k; once full, *t_hi is the k-th key's t (culls farther boxes).
-  // A key already held is not offered twice (a split-reference tree reaches one splat through
-  // several boxes; its hit is the same key each time).
-  // The check costs O(1): keys are unique and sorted, so a held copy sits right below the
-  // insertion point; the shift is then undone (and a full buffer's dropped k-th key restored).
+  // kDedup (split-reference trees, which reach one splat through several boxes, its hit the same key
+  // each time): a key already held is not offered twice. The check costs O(1): keys are unique and
+  // sorted, so a held copy sits right below the insertion point; the shift is then undone (and a
+  // full buffer's dropped k-th key restored). Other trees offer each key once and skip it.
   IRGS_HD void offer(float t, float al, int32_t prim, int k, float* t_hi) {
     if (cnt == k && !gs_key_less(t, prim, kt[k - 1], ki[k - 1])) return;
     const bool full = cnt == k;
     const int end = full ? k - 1 : cnt;  // the shift moves slots [pos, end) up by one
-    const float dt = kt[end], da = ka[end];
-    const int32_t di = ki[end];
+    float dt = 0.0f, da = 0.0f;
+    int32_t di = 0;
+    if constexpr (kDedup) dt = kt[end], da = ka[end], di = ki[end];
     int pos = end;
     while (pos > 0 && gs_key_less(t, prim, kt[pos - 1], ki[pos - 1])) {
       kt[pos] = kt[pos - 1];
@@ -75,10 +76,12 @@ struct GsKBufLocal {
       ki[pos] = ki[pos - 1];
       --pos;
     }
-    if (pos > 0 && kt[pos - 1] == t && ki[pos - 1] == prim) {
-      for (int q = pos; q < end; ++q) kt[q] = kt[q + 1], ka[q] = ka[q + 1], ki[q] = ki[q + 1];
-      kt[end] = dt, ka[end] = da, ki[end] = di;
-      return;
+    if constexpr (kDedup) {
+      if (pos > 0 && kt[pos - 1] == t && ki[pos - 1] == prim) {
+        for (int q = pos; q < end; ++q) kt[q] = kt[q + 1], ka[q] = ka[q + 1], ki[q] = ki[q + 1];
+        kt[end] = dt, ka[end] = da, ki[end] = di;
+        return;
+      }
     }
     kt[pos] = t;
     ka[pos] = al;
@@ -93,7 +96,7 @@ struct GsKBufLocal {
   }
 };
 
-template <int KCAP>
+template <int KCAP, bool kDedup>
 struct GsKBufRegs {
   float kt[KCAP], ka[KCAP];
   int32_t ki[KCAP];
@@ -110,12 +113,14 @@ struct GsKBufRegs {
   IRGS_HD int count() const { return cnt; }
   IRGS_HD void offer(float t, float al, int32_t prim, int k, float* t_hi) {
     if (cnt == k && !gs_key_less(t, prim, tk, ik)) return;
-    bool held = false;  // a key already held is not offered twice (see GsKBufLocal::offer)
+    if constexpr (kDedup) {  // a key already held is not offered twice (see GsKBufLocal::offer)
+      bool held = false;
 #if defined(__CUDA_ARCH__)
 #pragma unroll
 #endif
-    for (int j = 0; j < KCAP; ++j) held = held || (j < cnt && kt[j] == t && ki[j] == prim);
-    if (held) return;
+      for (int j = 0; j < KCAP; ++j) held = held || (j < cnt && kt[j] == t && ki[j] == prim);
+      if (held) return;
+    }
     float ct = t, ca = al;
     int32_t ci = prim;
     // Slots >= k stay empty; the key pushed past slot k-1 (the old k-th) is dropped.
@@ -195,9 +200,9 @@ IRGS_HD float gstrace_march(const GsScene& sc, const GsRay& ray, int k, float t_
   return T;
 }
 
-// KBuf for KCAP slots: registers layout when kRegs.
-template <int KCAP, bool kRegs>
-using GsKBuf = typename std::conditional<kRegs, GsKBufRegs<KCAP>, GsKBufLocal<KCAP>>::type;
+// KBuf for KCAP slots: registers layout when kRegs; duplicate keys dropped when kDedup.
+template <int KCAP, bool kRegs, bool kDedup>
+using GsKBuf = typename std::conditional<kRegs, GsKBufRegs<KCAP, kDedup>, GsKBufLocal<KCAP, kDedup>>::type;
 
 // SH basis of the ray's unit direction (nb = (degree+1)^2 values), zero terms when no SH.
 IRGS_HD int gstrace_basis(const GsScene& sc, Vec3 dh, float* basis) {
@@ -206,7 +211,7 @@ IRGS_HD int gstrace_basis(const GsScene& sc, Vec3 dh, float* basis) {
   return (sc.sh_degree + 1) * (sc.sh_degree + 1);
 }
 
-template <int KCAP, bool kRegs>
+template <int KCAP, bool kRegs, bool kDedup>
 IRGS_HD void gstrace_forward_ray(const GsScene& sc, const GsTraceFwdArgs& a, int64_t i) {
   const GsRay ray = gstrace_load_ray(a.origins, a.dirs, a.tmin, a.tmax, i);
   const Vec3 dh = ray.dlen > 0.0f ? ray.d / ray.dlen : make_vec3(0.0f, 0.0f, 1.0f);
@@ -217,7 +222,7 @@ IRGS_HD void gstrace_forward_ray(const GsScene& sc, const GsTraceFwdArgs& a, int
   for (int f = 0; f < sc.nfeat; ++f) feat[f] = 0.0f;
   bool term;
   int32_t nh;
-  const float T = gstrace_march<GsKBuf<KCAP, kRegs>>(sc, ray, a.k, a.t_trans, &term, &nh, [&](int32_t prim, float t,
+  const float T = gstrace_march<GsKBuf<KCAP, kRegs, kDedup>>(sc, ray, a.k, a.t_trans, &term, &nh, [&](int32_t prim, float t,
                                                                                              float al, float Tb) {
     const float w = al * Tb;
     const float* sp = sc.splats + static_cast<int64_t>(prim) * RAYSPLAT_STRIDE;
@@ -251,7 +256,7 @@ IRGS_HD void gstrace_forward_ray(const GsScene& sc, const GsTraceFwdArgs& a, int
 // Backward of one ray: re-traverse; for each blended hit i with weight w_i = α_i T_i,
 // dC/dα_i = c_i T_i − (Σ_{j>i} w_j c_j)/(1 − α_i) (the tail sum is C − C_upto_i, C from the
 // forward pass), then through α = o·exp(−(u²+v²)/2), the plane hit t and the rotation.
-template <int KCAP, bool kRegs>
+template <int KCAP, bool kRegs, bool kDedup>
 IRGS_HD void gstrace_backward_ray(const GsScene& sc, const GsTraceBwdArgs& a, int64_t i) {
   const GsRay ray = gstrace_load_ray(a.origins, a.dirs, a.tmin, a.tmax, i);
   if (!(ray.dlen > 0.0f)) return;
@@ -295,7 +300,7 @@ IRGS_HD void gstrace_backward_ray(const GsScene& sc, const GsTraceBwdArgs& a, in
   Vec3 g_o = make_vec3(0.0f, 0.0f, 0.0f), g_d = make_vec3(0.0f, 0.0f, 0.0f);
   bool term2;
   int32_t nh;
-  gstrace_march<GsKBuf<KCAP, kRegs>>(sc, ray, a.k, a.t_trans, &term2, &nh, [&](int32_t prim, float t, float al,
+  gstrace_march<GsKBuf<KCAP, kRegs, kDedup>>(sc, ray, a.k, a.t_trans, &term2, &nh, [&](int32_t prim, float t, float al,
                                                                                float Tb) {
     const int64_t p = prim;
     const float w = al * Tb;

@@ -46,6 +46,8 @@ GSTRACE_MAX_FEATURES = 16
 GS_BUILDS = ("lbvh", "sah", "sah_split")
 # k-buffer layouts of the native kernels (GaussianTracer.trace(kbuffer=...)), csrc/gstrace/gstrace_ray.h.
 KBUFFERS = ("local", "registers")
+# Bit of the ops' kbuf argument (csrc/gstrace/gstrace.h GSTRACE_KBUF_DEDUP): drop repeated keys.
+_KBUF_DEDUP = 2
 
 
 @dataclass
@@ -235,6 +237,7 @@ class GaussianTracer:
         k: int = 16,
         t_transmittance: float = SPLAT_T_MIN,
         kbuffer: str = "local",
+        dedup: bool | None = None,
     ) -> dict[str, Tensor]:
         """Trace R rays o + t·d, t in (t_min, t_max), through the splats.
 
@@ -244,7 +247,10 @@ class GaussianTracer:
         kbuffer the native kernels' k-buffer layout (KBUFFERS: "local" arrays, or "registers" for
         k <= 16, every slot at a compile-time index: more registers per ray, no local memory;
         identical results; on an H100 "registers" runs at about half the speed of "local", e.g.
-        36.6 vs 75.6 M incoherent rays/s at 300k splats, so "local" is the default; k > 16 uses "local").
+        36.6 vs 75.6 M incoherent rays/s at 300k splats, so "local" is the default; k > 16 uses "local");
+        dedup whether the k-buffer drops a hit whose key it already holds (None: only for the
+        "sah_split" tree, which reaches a splat through several pieces; the other trees offer each
+        key once, so True changes nothing there but the time).
         Returns a dict (float32): ``rgb`` [R,3] (SH radiance max(SH(d)+0.5, 0) blended; only with
         sh), ``features`` [R,F] (only with features), ``normal`` [R,3] (splat normals turned to
         face the ray origin, blended, not renormalised), ``depth`` [R] (blended t), ``alpha`` [R]
@@ -270,6 +276,12 @@ class GaussianTracer:
             raise ValueError(f"kbuffer: expected one of {KBUFFERS}, got {kbuffer!r}")
         if not (0.0 <= float(t_transmittance) < 1.0):
             raise ValueError(f"t_transmittance: expected a float in [0, 1), got {t_transmittance}")
+        if dedup is None:
+            dedup = self.build == "sah_split"
+        elif not isinstance(dedup, bool):
+            raise TypeError(f"dedup: expected None or a bool, got {dedup!r}")
+        if not dedup and self.build == "sah_split" and self.split > 1:
+            raise ValueError("dedup=False with the split-reference tree would blend a splat once per piece")
         tmin = _per_ray(t_min, r, dev, "t_min")
         tmax = _per_ray(t_max, r, dev, "t_max")
         sh = self.sh.contiguous() if self.sh is not None else None
@@ -277,7 +289,7 @@ class GaussianTracer:
         outs = _TraceFn.apply(
             self._tree,
             int(k),
-            KBUFFERS.index(kbuffer),
+            KBUFFERS.index(kbuffer) | (_KBUF_DEDUP if dedup else 0),
             float(t_transmittance),
             self.sh_degree,
             sh is not None,

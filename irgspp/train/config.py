@@ -11,8 +11,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
-from ..constants import SPLAT_T_MIN
-
 __all__ = [
     "DataConfig",
     "Stage1Config",
@@ -194,8 +192,11 @@ class Stage2Config:
     # its transmittance falls below trace_t_min and reports alpha 1: visibility changes by less
     # than trace_t_min per ray). k changes only the speed, never the result: rays with more than k
     # hits traverse the tree again (benchmarks/stage2_trace_cost.py measures both on a model).
+    # trace_t_min 0.01 rather than the tracer's 1e-4: on a trained quarter-schedule demo model
+    # (H200) a whole stage-2 iteration takes 40.6 instead of 56.5 ms and the traced visibility
+    # changes by 2.7e-6 on average (benchmarks/results/stage2_trace_cost_cuda.json).
     trace_k: int = 16
-    trace_t_min: float = SPLAT_T_MIN
+    trace_t_min: float = 0.01
     # Stage 2's 2DGRT tree (GaussianTracer build): "sah" (default), "sah_split" (each splat's ellipse
     # cut into trace_split x trace_split boxed pieces: same results, fewer boxes entered per ray on
     # trained splats; benchmarks/stage2_trace_cost.py) or "lbvh".
