@@ -192,10 +192,20 @@ def variants_for(
 ):
     base = trainer.tracer
     k0 = trainer.cfg.trace_k
-    out = [("default", base, k0, SPLAT_T_MIN)]
+    out = [("default", base, k0, SPLAT_T_MIN)]  # the stage-2 config's tree at the tracer's T_min
+    g = trainer.g
+    if base.build != "sah":  # the plain SAH tree beside it
+        sah = GaussianTracer(
+            g.means.detach(),
+            g.quats.detach(),
+            g.scales.detach(),
+            g.opacities.detach(),
+            sh=g.sh.detach(),
+            build="sah",
+        )
+        out.append(("sah", sah, k0, SPLAT_T_MIN))
     out += [(f"T_min {tt:g}", base, k0, tt) for tt in t_trans if tt != SPLAT_T_MIN]
     out += [(f"k {k}", base, k, SPLAT_T_MIN) for k in ks if k != k0]
-    g = trainer.g
     for floor in min_opacity:
         keep = g.opacities.detach() >= floor
         sub = GaussianTracer(

@@ -24,6 +24,11 @@
 # for what is left of the budget) only when STEPS names them.
 set -uo pipefail
 cd "$(dirname "$0")/.."
+source_hash() {  # sha1 over csrc/, irgspp/ (py), benchmarks/, scripts/ and setup.py, by path
+  find csrc irgspp benchmarks scripts setup.py -type f \( -name '*.py' -o -name '*.h' -o -name '*.cpp' -o -name '*.cu' \
+    -o -name '*.sh' \) -not -path '*/__pycache__/*' | LC_ALL=C sort | xargs sha1sum | sha1sum | cut -c1-12
+}
+if [ "${1:-}" = "--source-hash" ]; then source_hash; exit 0; fi
 OUTDIR=${OUT:-$PWD/out/ab}
 mkdir -p "$OUTDIR" "$OUTDIR/results"
 LOG="$OUTDIR/ab.log"
@@ -53,7 +58,10 @@ step() {  # step NAME LIMIT_S COMMAND...: run COMMAND under a limit, log it, rep
 }
 
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee -a "$LOG"
-git log -1 --format='commit %h %s' 2>/dev/null | tee -a "$LOG"
+# The machine's copy of .git may lag the files sent with it, so also a hash of the sources themselves
+# (bash scripts/gpu_ab.sh --source-hash prints the same here, for a checkout to compare).
+git log -1 --format='commit %h %s (the .git copy; the sources may be newer)' 2>/dev/null | tee -a "$LOG"
+echo "sources $(source_hash)" | tee -a "$LOG"
 step build 240 env OUT="$OUTDIR/build" TESTS=none bash scripts/gpu_check.sh tests
 # CUDA_TESTS narrows the tests step to some of its files (e.g. CUDA_TESTS=tests/test_ssim_fused.py).
 CUDA_TESTS=${CUDA_TESTS:-tests/test_mesh_tracer.py tests/test_relight_cuda.py tests/test_gstrace.py \

@@ -197,10 +197,13 @@ class Stage2Config:
     # changes by 2.7e-6 on average (benchmarks/results/stage2_trace_cost_cuda.json).
     trace_k: int = 16
     trace_t_min: float = 0.01
-    # Stage 2's 2DGRT tree (GaussianTracer build): "sah" (default), "sah_split" (each splat's ellipse
-    # cut into trace_split x trace_split boxed pieces: same results, fewer boxes entered per ray on
-    # trained splats; benchmarks/stage2_trace_cost.py) or "lbvh".
-    trace_build: Literal["lbvh", "sah", "sah_split"] = "sah"
+    # Stage 2's 2DGRT tree (GaussianTracer build): "sah_split" (default: each splat's ellipse cut
+    # into trace_split x trace_split boxed pieces; the same results bit for bit, 5 instead of 35
+    # splat boxes entered per ray on trained splats, a whole stage-2 iteration 36.4 instead of
+    # 41.4 ms on an H200, benchmarks/results/stage2_trace_cost_cuda.json; on splats placed on a GT
+    # surface it is ~10% slower), "sah" or "lbvh". Built once (geometry is frozen), on the CPU
+    # threads: ~2 s for 200k splats on 2 cores.
+    trace_build: Literal["lbvh", "sah", "sah_split"] = "sah_split"
     trace_split: int = 3
     # Do not trace MIS directions below the shading horizon (zero BRDF: same estimate and
     # gradients, stage2.gaussian_light); false traces every direction (for A/B timing only).

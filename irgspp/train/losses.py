@@ -32,15 +32,16 @@ _SSIM_FILTERS = ("auto", "2d", "separable")
 # Which implementation ssim() runs: "fused" (the native op irgspp::ssim_fwd / ssim_bwd: one kernel
 # each way, the separable window in shared memory, float32 only, windows up to 15), "torch" (the
 # convolutions above, any float dtype) or "auto" (fused for float32 images with a window it holds
-# on the devices of _SSIM_FUSED_AUTO_DEVICES, torch otherwise, e.g. the float64 gradchecks). The
-# CUDA kernel compiles but has not run on a GPU yet (tests/test_ssim_fused.py -m cuda), so "auto"
-# keeps the torch convolutions on CUDA until it has; "fused" runs it anywhere. "auto" and "fused"
-# need the compiled extension and raise if it is missing. Environment variable
-# IRGSPP_SSIM_BACKEND; bench_ssim.py times all three.
+# on the devices of _SSIM_FUSED_AUTO_DEVICES, torch otherwise, e.g. the float64 gradchecks). On an
+# H200 (bench_ssim.py, 3-channel float32, forward + backward) the fused op takes 0.90 ms at 800²
+# against 2.55 ms for the 2-D convolution (0.73 vs 1.73 at 400²), the same SSIM to 1e-7, and its
+# CUDA tests pass (tests/test_ssim_fused.py -m cuda), so "auto" uses it on CUDA as on the CPU.
+# "auto" and "fused" need the compiled extension and raise if it is missing. Environment
+# variable IRGSPP_SSIM_BACKEND; bench_ssim.py times all three.
 SSIM_BACKEND = os.environ.get("IRGSPP_SSIM_BACKEND", "auto")
 _SSIM_BACKENDS = ("auto", "fused", "torch")
 _SSIM_FUSED_MAX_WINDOW = 15
-_SSIM_FUSED_AUTO_DEVICES = ("cpu",)
+_SSIM_FUSED_AUTO_DEVICES = ("cpu", "cuda")
 
 
 def _bhwc(x: Tensor, name: str) -> Tensor:

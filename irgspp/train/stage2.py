@@ -146,9 +146,10 @@ class Stage2Trainer:
         self._make_tracer()
 
     def _make_tracer(self) -> None:
-        # Geometry is frozen in stage 2: the tree is built once, so the SAH build pays (same hits
+        # Geometry is frozen in stage 2: the tree is built once, so the SAH builds pay (same hits
         # as the LBVH tree, bit for bit; 2DGRT incoherent rays at 300k splats 70.1 -> 75.8 M/s on
-        # an H100, benchmarks/results/logs/h100_2026-12-14_sah_gstrace_relight.log).
+        # an H100, benchmarks/results/logs/h100_2026-12-14_sah_gstrace_relight.log; the split-
+        # reference tree of stage2.trace_build's default is faster again on trained splats).
         g = self.g
         self.tracer = GaussianTracer(
             g.means.detach(),
