@@ -187,6 +187,13 @@ def measure(
     return rows
 
 
+def _tracer(g, keep=None, **kw) -> GaussianTracer:
+    """A tracer over the model's splats (those where ``keep``, if given)."""
+    ts = [g.means, g.quats, g.scales, g.opacities, g.sh]
+    ts = [t.detach() if keep is None else t.detach()[keep].contiguous() for t in ts]
+    return GaussianTracer(*ts[:4], sh=ts[4], **kw)
+
+
 def variants_for(
     trainer: Stage2Trainer, t_trans: list[float], ks: list[int], min_opacity: list[float], splits: list[int]
 ):
@@ -195,38 +202,14 @@ def variants_for(
     out = [("default", base, k0, SPLAT_T_MIN)]  # the stage-2 config's tree at the tracer's T_min
     g = trainer.g
     if base.build != "sah":  # the plain SAH tree beside it
-        sah = GaussianTracer(
-            g.means.detach(),
-            g.quats.detach(),
-            g.scales.detach(),
-            g.opacities.detach(),
-            sh=g.sh.detach(),
-            build="sah",
-        )
-        out.append(("sah", sah, k0, SPLAT_T_MIN))
+        out.append(("sah", _tracer(g, build="sah"), k0, SPLAT_T_MIN))
     out += [(f"T_min {tt:g}", base, k0, tt) for tt in t_trans if tt != SPLAT_T_MIN]
     out += [(f"k {k}", base, k, SPLAT_T_MIN) for k in ks if k != k0]
     for floor in min_opacity:
-        keep = g.opacities.detach() >= floor
-        sub = GaussianTracer(
-            g.means.detach()[keep].contiguous(),
-            g.quats.detach()[keep].contiguous(),
-            g.scales.detach()[keep].contiguous(),
-            g.opacities.detach()[keep].contiguous(),
-            sh=g.sh.detach()[keep].contiguous(),
-            build=base.build,
-        )
+        sub = _tracer(g, g.opacities.detach() >= floor, build=base.build, split=base.split)
         out.append((f"opacity >= {floor:g}", sub, k0, SPLAT_T_MIN))
     for g_split in splits:
-        tr = GaussianTracer(
-            g.means.detach(),
-            g.quats.detach(),
-            g.scales.detach(),
-            g.opacities.detach(),
-            sh=g.sh.detach(),
-            build="sah_split",
-            split=g_split,
-        )
+        tr = _tracer(g, build="sah_split", split=g_split)
         out.append((f"split {g_split}", tr, k0, SPLAT_T_MIN))
         tt = trainer.cfg.trace_t_min  # and with the stage-2 config's stopping threshold
         if tt != SPLAT_T_MIN:
