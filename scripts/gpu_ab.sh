@@ -13,7 +13,8 @@
 # profile (profile_train, 150k splats on the demo scene's GT surface, exact tile binning),
 # profile_capbin (the same with the sync-free capacity binning), profile800 / profile800_capbin (the
 # goal's image size: an 8-view 800x800 copy of the demo scene rendered by make_scene_fast.py, then
-# profile_train with 300k splats on its GT surface, both binnings), relight (bench_relight: default
+# profile_train with 300k splats on its GT surface, both binnings; hostbound: the same at 200², which
+# needs profile800's scene), relight (bench_relight: default
 # SAH tree + lbvh / bvh4 / bvh8q and minblocks8 rows), mesh (bench_mesh at 1M triangles: width
 # 2 / 4 / 8q rows), gstrace (bench_gstrace: local vs registers k-buffer rows), profile_noskip (stage
 # 2 tracing every direction); gsplat (benchmarks/gsplat_semantics.py --cuda, the rasterizer's
@@ -88,6 +89,10 @@ step profile800 200 bash -c "$PY scripts/make_scene_fast.py --like assets/scenes
 step profile800_ssim 120 env IRGSPP_SSIM_BACKEND="${SSIM_AB:-fused}" $PY scripts/profile_train.py --device cuda \
   --config configs/full_gpu.yaml --scene /tmp/s800 --splats-from-gt 300000 --iters 10 \
   --out "$OUTDIR/results/profile_800_300k_ssim_${SSIM_AB:-fused}"
+# Is a training iteration bound by the host (Python + kernel launches) or by the GPU? The same
+# 300k splats profiled at 800² and at 200² (data.resolution=4): equal wall times mean the host.
+step hostbound 120 $PY scripts/profile_train.py --device cuda --config configs/full_gpu.yaml --scene /tmp/s800 \
+  --splats-from-gt 300000 --iters 10 --out "$OUTDIR/results/profile_200_300k" data.resolution=4
 step profile800_capbin 120 $PY scripts/profile_train.py --device cuda --config configs/full_gpu.yaml --scene /tmp/s800 \
   --splats-from-gt 300000 --iters 10 --out "$OUTDIR/results/profile_800_300k_capbin" \
   stage1.sync_free_binning=true stage2.sync_free_binning=true
