@@ -502,3 +502,15 @@ def test_stage2_light_prior_modes(data):
     assert rec["mean"] < 1e-3 * rec["texel"]
     with pytest.raises(ValueError, match="light_prior"):
         Stage2Config(light_prior="median")
+
+
+def test_train_srgb_is_the_encoded_photo_cached_per_view(data):
+    """TrainData.train_srgb(i): linear_to_srgb of training photo i, computed once; a copy of the
+    data with other photos (dataclasses.replace) gets its own cache."""
+    from irgspp.numerics import linear_to_srgb
+
+    a = data.train_srgb(1)
+    assert torch.equal(a, linear_to_srgb(data.train_rgb[1])) and data.train_srgb(1) is a
+    darker = dataclasses.replace(data, train_rgb=[0.5 * r for r in data.train_rgb])
+    assert torch.equal(darker.train_srgb(1), linear_to_srgb(0.5 * data.train_rgb[1]))
+    assert data.train_srgb(1) is a

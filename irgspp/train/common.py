@@ -12,7 +12,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 from torch import Tensor
@@ -20,7 +20,7 @@ from torch import Tensor
 from ..camera import Camera
 from ..envmap import EnvMap
 from ..gaussians import Gaussians2D
-from ..numerics import safe_normalize
+from ..numerics import linear_to_srgb, safe_normalize
 from ..raster import RasterOutput, rasterize
 from ..shading.sampling import unit_z_like
 
@@ -73,10 +73,21 @@ class TrainData:
     test_cams: list[Camera]
     test_rgb: list[Tensor]
     test_mask: list[Tensor]
+    _srgb: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     @property
     def device(self) -> torch.device:
         return self.train_rgb[0].device
+
+    def train_srgb(self, i: int) -> Tensor:
+        """Training photo ``i`` sRGB-encoded (linear_to_srgb of train_rgb[i]), computed once per view:
+        both stages compare renders with it every iteration (the encode is ~14 ops). The cache
+        holds one more copy of the training photos."""
+        t = self._srgb.get(i)
+        if t is None:
+            with torch.no_grad():
+                t = self._srgb[i] = linear_to_srgb(self.train_rgb[i])
+        return t
 
 
 def load_train_data(data_cfg, device: torch.device) -> TrainData:

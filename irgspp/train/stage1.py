@@ -261,12 +261,11 @@ class Stage1Trainer:
         cfg, it = self.cfg, self.iteration
         i = int(torch.randint(len(self.data.train_cams), (1,), generator=self.gen))
         cam = self.data.train_cams[i]
-        gt = self.data.train_rgb[i]
         mask = self.data.train_mask[i]
         use_pbr = it >= cfg.pbr_from
         r = self.render(cam, self.active_sh_degree(), pbr=use_pbr, binning=self.binner)
         gb = r["gb"]
-        gt_s = linear_to_srgb(gt)
+        gt_s = self.data.train_srgb(i)
         terms: dict[str, Tensor] = {}
         if use_pbr:
             # Both renders of the view against the photo in one pass (one sRGB encode, one SSIM).

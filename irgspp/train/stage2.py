@@ -209,7 +209,7 @@ class Stage2Trainer:
             self.g, cam, self.data.background, detach_geometry=True, with_wo=False, binning=self.binner
         )
         env = self.env.envmap()
-        guide = linear_to_srgb(gt)  # the sRGB photo: L_c, the smoothness guide, the PBR target
+        guide = self.data.train_srgb(i)  # the sRGB photo: L_c, the smoothness guide, the PBR target
         terms: dict[str, Tensor] = {}
         pix, valid = self.sample_pixels(mask & (gb.alpha > 0.5))
         seed = self.seed + _SEED_STRIDE * self.iteration
