@@ -149,10 +149,14 @@ def test_every_shipped_config_loads():
     paths = sorted(glob.glob(os.path.join(root, "*.yaml")))
     assert len(paths) >= 6
     cfgs = {os.path.basename(p)[:-5]: load_config(TrainConfig, p) for p in paths}
-    for name in ("full_gpu", "full_gpu_glossy"):
+    for name in ("full_gpu", "full_gpu_glossy", "full_gpu_lowgloss"):
         c = cfgs[name]
         assert (c.stage1.iterations, c.stage2.iterations, c.stage2.num_pixels) == (30000, 10000, 16384)
     assert tuple(cfgs["full_gpu"].stage2.counts) == (16, 8, 8) and cfgs["full_gpu"].stage2.env_width == 128
+    low = cfgs["full_gpu_lowgloss"]
+    assert not low.stage1.use_metallic and not low.stage2.use_metallic
+    assert low.stage1.lambda_smooth_albedo == 0.25
+    assert tuple(low.stage2.counts) == (16, 8, 8)
     glossy = cfgs["full_gpu_glossy"]
     assert tuple(glossy.stage2.counts) == (8, 4, 4) and tuple(glossy.relight.counts) == (8, 4, 4)
     assert (glossy.stage2.env_height, glossy.stage2.env_width) == (128, 256)
