@@ -2,7 +2,8 @@
 
 Secondary rays are also traced through the binned-SAH tree (rows ``*_sah``, build ``build_sah``);
 rows ``*_kregs`` repeat a measurement with the registers k-buffer layout (``kbuffer="registers"``),
-rows ``*_dedup`` with the k-buffer's repeated-key check (``dedup=True``, which "sah_split" trees use).
+rows ``*_dedup`` with the k-buffer's repeated-key check (``dedup=True``, which "sah_split" trees use),
+rows ``*_persist`` with persistent CUDA threads taking rays from a counter (``schedule="persistent"``).
 
 Scenes: N splats tangent to a bumpy unit sphere (tests/gstrace_scenes.py), SH degree 1, features
 F = 5 only in the forward+backward row. Primary rays: an 800x800 pinhole camera at distance 3.
@@ -95,16 +96,18 @@ def main() -> None:
 
             # Both k-buffer layouts (trace(kbuffer=...)): rows *_sah and *_sah_kregs; and the
             # repeated-key check the split tree needs, forced on (rows *_dedup): its cost.
+            # The persistent launch (threads take rays from a counter): rows *_persist.
             variants = (
-                ("local", False, "_sah"),
-                ("registers", False, "_sah_kregs"),
-                ("local", True, "_sah_dedup"),
-                ("registers", True, "_sah_kregs_dedup"),
+                ("local", False, "grid", "_sah"),
+                ("registers", False, "grid", "_sah_kregs"),
+                ("local", True, "grid", "_sah_dedup"),
+                ("registers", True, "grid", "_sah_kregs_dedup"),
+                ("local", False, "persistent", "_sah_persist"),
             )
-            for kb, dd, tag in variants:
+            for kb, dd, sched, tag in variants:
 
-                def run_sah(o=o, d=d, tmin=tmin, ts=ts, kb=kb, dd=dd):
-                    return ts.trace(o, d, t_min=tmin, k=16, kbuffer=kb, dedup=dd)
+                def run_sah(o=o, d=d, tmin=tmin, ts=ts, kb=kb, dd=dd, sched=sched):
+                    return ts.trace(o, d, t_min=tmin, k=16, kbuffer=kb, dedup=dd, schedule=sched)
 
                 t = time_fn(run_sah, dev, warmup=2, repeat=5 if not quick else 3)["median_ms"]
                 hits = run_sah()["num_hits"].float().mean().item()
@@ -119,19 +122,23 @@ def main() -> None:
     tr = GaussianTracer(*params)
     o, d = secondary_rays(scene, *layout, seed=3, device=dev)
 
-    def fwd(kb="local"):
+    def fwd(kb="local", sched="grid"):
         with torch.no_grad():
-            return tr.trace(o, d, t_min=1e-3, k=16, kbuffer=kb)
+            return tr.trace(o, d, t_min=1e-3, k=16, kbuffer=kb, schedule=sched)
 
-    def fwd_bwd(kb="local"):
-        out = tr.trace(o, d, t_min=1e-3, k=16, kbuffer=kb)
+    def fwd_bwd(kb="local", sched="grid"):
+        out = tr.trace(o, d, t_min=1e-3, k=16, kbuffer=kb, schedule=sched)
         loss = out["rgb"].sum() + out["features"].sum() + out["alpha"].sum() + out["depth"].sum()
         loss.backward()
 
     r = o.shape[0]
-    for kb, tag in (("local", ""), ("registers", "_kregs")):
-        t_f = time_fn(lambda kb=kb: fwd(kb), dev, warmup=2, repeat=5)["median_ms"]
-        t_fb = time_fn(lambda kb=kb: fwd_bwd(kb), dev, warmup=2, repeat=5)["median_ms"]
+    for kb, sched, tag in (
+        ("local", "grid", ""),
+        ("registers", "grid", "_kregs"),
+        ("local", "persistent", "_persist"),
+    ):
+        t_f = time_fn(lambda kb=kb, sched=sched: fwd(kb, sched), dev, warmup=2, repeat=5)["median_ms"]
+        t_fb = time_fn(lambda kb=kb, sched=sched: fwd_bwd(kb, sched), dev, warmup=2, repeat=5)["median_ms"]
         rows.append(dict(n=n, rays="fwd_F5" + tag, k=16, r=r, ms=t_f, mrays_s=r / t_f * 1e-3, hits=0.0))
         rows.append(dict(n=n, rays="fwd+bwd_F5" + tag, k=16, r=r, ms=t_fb, mrays_s=r / t_fb * 1e-3, hits=0.0))
     mem = peak_memory_mb(fwd_bwd, dev)

@@ -124,7 +124,10 @@ def measure(
     rows = []
     walks: dict[int, dict] = {}  # per tree: the k and T_min variants share theirs
     for name, tr, k, tt in variants:
-        outs = [tr.trace(c["o"], c["d"], t_max=c["t_max"], k=k, t_transmittance=tt) for c in calls]
+        sched = "persistent" if name.endswith("persistent") else "grid"
+        outs = [
+            tr.trace(c["o"], c["d"], t_max=c["t_max"], k=k, t_transmittance=tt, schedule=sched) for c in calls
+        ]
         masks = [_traced(c) for c in calls]
         hits = torch.cat([o["num_hits"][m] for o, m in zip(outs, masks, strict=True)]).float()
         alpha = torch.cat([o["alpha"][m] for o, m in zip(outs, masks, strict=True)])
@@ -137,9 +140,9 @@ def measure(
             warp.append(w.float())
         rnd_all, warp_all = torch.cat(rnd), torch.cat(warp)
 
-        def run(tr=tr, k=k, tt=tt):
+        def run(tr=tr, k=k, tt=tt, sched=sched):
             for c in calls:
-                tr.trace(c["o"], c["d"], t_max=c["t_max"], k=k, t_transmittance=tt)
+                tr.trace(c["o"], c["d"], t_max=c["t_max"], k=k, t_transmittance=tt, schedule=sched)
 
         t = time_fn(run, device, warmup=1, repeat=repeat)
         if id(tr) not in walks:
@@ -205,6 +208,10 @@ def variants_for(
         out.append(("sah", _tracer(g, build="sah"), k0, SPLAT_T_MIN))
     out += [(f"T_min {tt:g}", base, k0, tt) for tt in t_trans if tt != SPLAT_T_MIN]
     out += [(f"k {k}", base, k, SPLAT_T_MIN) for k in ks if k != k0]
+    # The persistent CUDA launch (a name ending in "persistent" selects it), at both thresholds.
+    out.append(("persistent", base, k0, SPLAT_T_MIN))
+    if trainer.cfg.trace_t_min != SPLAT_T_MIN:
+        out.append((f"T_min {trainer.cfg.trace_t_min:g} persistent", base, k0, trainer.cfg.trace_t_min))
     for floor in min_opacity:
         sub = _tracer(g, g.opacities.detach() >= floor, build=base.build, split=base.split)
         out.append((f"opacity >= {floor:g}", sub, k0, SPLAT_T_MIN))
@@ -219,12 +226,15 @@ def variants_for(
 
 def step_times(trainer: Stage2Trainer, device, combos, iters: int) -> list[dict]:
     """Wall ms of whole stage-2 iterations (Stage2Trainer.step, synchronised) with the tracer's
-    k, stopping transmittance and tree set per combo (k, t_min, build); 3 warm-up steps each."""
+    k, stopping transmittance, tree and launch schedule set per combo (k, t_min, build, schedule);
+    3 warm-up steps each."""
     base = trainer.cfg
     rows = []
     try:
-        for k, tt, build in combos:
-            trainer.cfg = dataclasses.replace(base, trace_k=k, trace_t_min=tt, trace_build=build)
+        for k, tt, build, sched in combos:
+            trainer.cfg = dataclasses.replace(
+                base, trace_k=k, trace_t_min=tt, trace_build=build, trace_schedule=sched
+            )
             trainer._make_tracer()
 
             def run():
@@ -234,9 +244,13 @@ def step_times(trainer: Stage2Trainer, device, combos, iters: int) -> list[dict]
             for _ in range(3):
                 trainer.step()
             t = time_fn(run, device, warmup=0, repeat=1)
-            row = {"trace_k": k, "trace_t_min": tt, "trace_build": build, "step_ms": t["median_ms"] / iters}
+            row = {"trace_k": k, "trace_t_min": tt, "trace_build": build, "trace_schedule": sched}
+            row["step_ms"] = t["median_ms"] / iters
             rows.append({**row, "iters": iters})
-            print(f"  step, k {k}, T_min {tt:g}, {build}: {row['step_ms']:.1f} ms per iteration", flush=True)
+            print(
+                f"  step, k {k}, T_min {tt:g}, {build}, {sched}: {row['step_ms']:.1f} ms per iteration",
+                flush=True,
+            )
     finally:
         trainer.cfg = base
         trainer._make_tracer()
@@ -315,13 +329,14 @@ def main(argv: list[str] | None = None) -> int:
         default=[
             "16:1e-4",
             "16:1e-2",
-            "32:1e-2",
-            "16:3e-2",
+            "16:1e-2:sah:persistent",
             "16:1e-4:sah_split",
             "16:1e-2:sah_split",
-            "32:1e-2:sah_split",
+            "16:1e-2:sah_split:persistent",
+            "32:1e-2:sah_split:persistent",
         ],
-        help="k:T_min[:build] for --step-iters (build: the stage-2 tree, default sah)",
+        help="k:T_min[:build[:schedule]] for --step-iters (build: the stage-2 tree, default sah; "
+        "schedule: the CUDA launch, default grid)",
     )
     ap.add_argument("overrides", nargs="*", help="key=value config overrides (stage2.*)")
     a = ap.parse_args(argv)
@@ -344,10 +359,10 @@ def main(argv: list[str] | None = None) -> int:
             r["rays_per_iteration"] = n_rays
         steps = []
         if a.step_iters > 0:
-            combos = [
-                (int(c.split(":")[0]), float(c.split(":")[1]), (c.split(":") + ["sah"])[2])
-                for c in a.step_combos
-            ]
+            combos = []
+            for c in a.step_combos:
+                f = c.split(":") + ["sah", "grid"][len(c.split(":")) - 2 :]
+                combos.append((int(f[0]), float(f[1]), f[2], f[3]))
             steps = step_times(trainer, dev, combos, a.step_iters)
         results.append({"model": label, "splat_stats": stats, "rows": rows, "steps": steps})
     rows = [

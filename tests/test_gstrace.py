@@ -319,6 +319,12 @@ def test_dedup_changes_nothing_on_unique_key_trees_cpu():
     assert torch.equal(one["alpha"], GaussianTracer(*scene.tensors()).trace(o, d, t_min=1e-4)["alpha"])
     with pytest.raises(TypeError, match="dedup"):
         GaussianTracer(*scene.tensors()).trace(o, d, dedup=1)
+    # The launch schedule is a CUDA choice; the CPU gives the same result with either.
+    tr = GaussianTracer(*scene.tensors())
+    p = tr.trace(o, d, t_min=1e-4, schedule="persistent")
+    assert torch.equal(p["alpha"], tr.trace(o, d, t_min=1e-4)["alpha"])
+    with pytest.raises(ValueError, match="schedule"):
+        tr.trace(o, d, schedule="warp")
 
 
 def test_split_reference_build_of_tiny_scenes_cpu():
@@ -402,6 +408,31 @@ def test_registers_kbuffer_matches_local_cuda(k):
     scene = random_scene(3000, 6)
     o, d = random_rays(4000, 7)
     _same_for_both_kbuffers(scene, o, d, "cuda", k)
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("nrays", [37, 4000, 200_000])
+def test_persistent_schedule_matches_grid_cuda(nrays):
+    """schedule="persistent" (resident threads taking rays from a counter) gives the grid launch's
+    outputs bit for bit and its gradients to summation order, in both k-buffer layouts and with the
+    split tree's de-duplication; fewer rays than one block, and more than the resident threads."""
+    scene = random_scene(3000, 90).to("cuda")
+    o, d = (t.cuda() for t in random_rays(nrays, 91))
+    for kbuf, build in (("local", "sah"), ("registers", "sah"), ("local", "sah_split")):
+        outs = []
+        for schedule in ("grid", "persistent"):
+            params = [t.clone().requires_grad_(True) for t in scene.tensors()]
+            out = GaussianTracer(*params, build=build).trace(
+                o, d, t_min=1e-3, k=8, kbuffer=kbuf, schedule=schedule
+            )
+            _loss(out, 11).backward()
+            outs.append((out, [p.grad for p in params]))
+        (a, ga), (b, gb) = outs
+        for key in (*KEYS, "num_hits"):
+            if key in a:
+                assert torch.equal(a[key], b[key]), (kbuf, build, key)
+        for x, y in zip(ga, gb, strict=True):
+            assert (x is None and y is None) or torch.allclose(x, y, rtol=1e-5, atol=1e-6 * y.abs().max())
 
 
 @pytest.mark.cuda

@@ -168,13 +168,14 @@ def test_stage2_trace_cost_on_a_trained_run(run_dir, tmp_path):
     out = str(tmp_path / "cost.json")
     argv = ["--run", run_dir, "--device", "cpu", "--iters", "2", "--repeat", "1", "--walk-rays", "4"]
     argv += ["--t-trans", "0.05", "--k", "1", "4", "--min-opacity", "0.5", "--gt-splats", "--out", out]
-    argv += ["--step-iters", "1", "--step-combos", "16:1e-4", "4:0.05:sah_split", "--splits", "2"]
+    argv += ["--step-iters", "1", "--step-combos", "16:1e-4", "4:0.05:sah_split:persistent", "--splits", "2"]
     assert stage2_trace_cost.main(argv) == 0
     doc = json.load(open(out))
     rows = {(r["model"], r["variant"]): r for r in doc["results"]}
     assert {m for m, _ in rows} == {"trained", "gt_surface"}
     assert [r["trace_k"] for r in doc["step_times"]["trained"]] == [16, 4]
     assert [r["trace_build"] for r in doc["step_times"]["trained"]] == ["sah", "sah_split"]
+    assert [r["trace_schedule"] for r in doc["step_times"]["trained"]] == ["grid", "persistent"]
     assert all(r["step_ms"] > 0 for r in doc["step_times"]["gt_surface"])
     stats = doc["splat_stats"]
     assert stats["trained"]["splats"] == stats["gt_surface"]["splats"] > 0
@@ -188,6 +189,8 @@ def test_stage2_trace_cost_on_a_trained_run(run_dir, tmp_path):
         assert rows[(model, "k 1")]["rounds_mean"] >= rows[(model, "k 4")]["rounds_mean"]
         assert rows[(model, "T_min 0.05")]["vis_err_max"] < 0.05
         assert rows[(model, "opacity >= 0.5")]["splats"] <= ref["splats"]
+        persistent = rows[(model, "persistent")]  # another CUDA launch (the CPU ignores it): same result
+        assert persistent["vis_err_max"] == 0.0 and persistent["hits_mean"] == ref["hits_mean"]
         split = rows[(model, "split 2")]  # another tree, the same result
         assert (
             split["vis_err_max"] == 0.0

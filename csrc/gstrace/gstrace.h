@@ -17,6 +17,11 @@ constexpr int GSTRACE_MAX_K_REGS = 16;
 // Bits of the ops' kbuf argument: the registers layout, and de-duplication of repeated keys.
 constexpr int GSTRACE_KBUF_REGS = 1;
 constexpr int GSTRACE_KBUF_DEDUP = 2;
+// Bit 2: the CUDA launch's schedule. Set: persistent threads, each taking the next untraced ray
+// from a global counter when its ray is done (a warp no longer waits for its slowest ray before
+// the lanes of its finished rays get new ones); clear: one thread per ray. The CPU loops take rays
+// dynamically either way. Results are the same (each ray's work does not depend on its thread).
+constexpr int GSTRACE_KBUF_PERSISTENT = 4;
 
 struct GsScene {
   const float* nodes;
@@ -39,6 +44,7 @@ struct GsTraceFwdArgs {
   // nhits [R] int32
   float *rgb, *feat_out, *normal, *depth, *alpha, *trans;
   int32_t* nhits;
+  unsigned long long* next_ray;  // persistent schedule: the zeroed ray counter (device), else nullptr
 };
 
 struct GsTraceBwdArgs {
@@ -54,6 +60,7 @@ struct GsTraceBwdArgs {
   const float *g_rgb, *g_feat, *g_normal, *g_depth, *g_alpha;
   // accumulated gradients (zero-initialised; nullptr = not wanted): g_means..g_opacity together
   float *g_means, *g_quats, *g_scales, *g_opacity, *g_sh, *g_feat_in, *g_origins, *g_dirs;
+  unsigned long long* next_ray;  // as GsTraceFwdArgs::next_ray
 };
 
 // Calls f.template operator()<KCAP, kRegs, kDedup>() for the k-buffer a launch of (k, kbuf) uses:

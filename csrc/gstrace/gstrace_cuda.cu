@@ -1,5 +1,6 @@
 // CUDA 2DGRT: LBVH build (per-item header functions in parallel; the sort happens in the glue via
-// torch) and one thread per ray for the forward and backward passes of gstrace_ray.h.
+// torch) and the forward and backward passes of gstrace_ray.h, one thread per ray or persistent
+// threads that take rays from a counter (GSTRACE_KBUF_PERSISTENT).
 #include <cuda_runtime.h>
 
 #include "gstrace.h"
@@ -68,23 +69,64 @@ __global__ void __launch_bounds__(kTraceBlock) backward_kernel(const GsTraceBwdA
   gstrace_backward_ray<KCAP, kRegs, kDedup>(a.scene, a, i);
 }
 
+// Persistent schedule (GSTRACE_KBUF_PERSISTENT): as many blocks as stay resident, each thread
+// taking the next ray from a.next_ray until none is left.
+template <int KCAP, bool kRegs, bool kDedup>
+__global__ void __launch_bounds__(kTraceBlock) forward_persistent_kernel(const GsTraceFwdArgs a) {
+  while (true) {
+    const int64_t i = static_cast<int64_t>(atomicAdd(a.next_ray, 1ull));
+    if (i >= a.r) return;
+    gstrace_forward_ray<KCAP, kRegs, kDedup>(a.scene, a, i);
+  }
+}
+
+template <int KCAP, bool kRegs, bool kDedup>
+__global__ void __launch_bounds__(kTraceBlock) backward_persistent_kernel(const GsTraceBwdArgs a) {
+  while (true) {
+    const int64_t i = static_cast<int64_t>(atomicAdd(a.next_ray, 1ull));
+    if (i >= a.r) return;
+    gstrace_backward_ray<KCAP, kRegs, kDedup>(a.scene, a, i);
+  }
+}
+
+// Blocks of a persistent launch: the resident blocks of the kernel on every SM (at most the blocks
+// one thread per ray would need).
+template <class Kernel>
+unsigned persistent_grid(Kernel kernel, int64_t r) {
+  int dev = 0, sms = 1, per_sm = 1;
+  cudaGetDevice(&dev);
+  cudaDeviceGetAttribute(&sms, cudaDevAttrMultiProcessorCount, dev);
+  cudaOccupancyMaxActiveBlocksPerMultiprocessor(&per_sm, kernel, kTraceBlock, 0);
+  const int64_t g = static_cast<int64_t>(sms) * (per_sm > 0 ? per_sm : 1);
+  const int64_t need = static_cast<int64_t>(grid_for(r, kTraceBlock));
+  return static_cast<unsigned>(g < need ? g : need);
+}
+
 // Host-side functors for gstrace_dispatch_k (nvcc host code: no templated lambdas needed).
 struct ForwardLaunch {
   const GsTraceFwdArgs& a;
-  unsigned g;
   cudaStream_t s;
   template <int KCAP, bool kRegs, bool kDedup>
   void operator()() const {
-    forward_kernel<KCAP, kRegs, kDedup><<<g, kTraceBlock, 0, s>>>(a);
+    if (a.next_ray != nullptr) {
+      auto kern = forward_persistent_kernel<KCAP, kRegs, kDedup>;
+      kern<<<persistent_grid(kern, a.r), kTraceBlock, 0, s>>>(a);
+    } else {
+      forward_kernel<KCAP, kRegs, kDedup><<<grid_for(a.r, kTraceBlock), kTraceBlock, 0, s>>>(a);
+    }
   }
 };
 struct BackwardLaunch {
   const GsTraceBwdArgs& a;
-  unsigned g;
   cudaStream_t s;
   template <int KCAP, bool kRegs, bool kDedup>
   void operator()() const {
-    backward_kernel<KCAP, kRegs, kDedup><<<g, kTraceBlock, 0, s>>>(a);
+    if (a.next_ray != nullptr) {
+      auto kern = backward_persistent_kernel<KCAP, kRegs, kDedup>;
+      kern<<<persistent_grid(kern, a.r), kTraceBlock, 0, s>>>(a);
+    } else {
+      backward_kernel<KCAP, kRegs, kDedup><<<grid_for(a.r, kTraceBlock), kTraceBlock, 0, s>>>(a);
+    }
   }
 };
 
@@ -119,12 +161,12 @@ void gstrace_refit_cuda(float* nodes, const int32_t* parents, const int32_t* lea
 
 void gstrace_forward_cuda(const GsTraceFwdArgs& a, void* stream) {
   if (a.r == 0) return;
-  gstrace_dispatch_k(a.k, a.kbuf, ForwardLaunch{a, grid_for(a.r, kTraceBlock), static_cast<cudaStream_t>(stream)});
+  gstrace_dispatch_k(a.k, a.kbuf, ForwardLaunch{a, static_cast<cudaStream_t>(stream)});
 }
 
 void gstrace_backward_cuda(const GsTraceBwdArgs& a, void* stream) {
   if (a.r == 0) return;
-  gstrace_dispatch_k(a.k, a.kbuf, BackwardLaunch{a, grid_for(a.r, kTraceBlock), static_cast<cudaStream_t>(stream)});
+  gstrace_dispatch_k(a.k, a.kbuf, BackwardLaunch{a, static_cast<cudaStream_t>(stream)});
 }
 
 }  // namespace irgspp

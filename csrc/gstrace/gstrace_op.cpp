@@ -307,6 +307,18 @@ void check_rays(const Tensor& origins, const Tensor& dirs, const Tensor& tmin, c
   TORCH_CHECK(k >= 1 && k <= GSTRACE_MAX_K, "gstrace: k must be in [1, ", GSTRACE_MAX_K, "], got ", k);
 }
 
+void check_kbuf(int64_t kbuf) {
+  TORCH_CHECK(kbuf >= 0 && kbuf <= 7,
+              "gstrace: kbuf must be in [0, 7] (bit 0: registers layout, bit 1: drop repeated keys, bit 2: persistent "
+              "CUDA threads), got ",
+              kbuf);
+}
+
+Tensor ray_counter(int64_t kbuf, const Tensor& like) {
+  if (!(kbuf & GSTRACE_KBUF_PERSISTENT) || !on_cuda(like)) return Tensor();
+  return at::zeros({1}, like.options().dtype(at::kLong));
+}
+
 // -> (rgb [R,3] (zeros [R,0] without SH), features [R,F], normal [R,3], depth [R], alpha [R],
 //     transmittance T_final [R], num_hits [R] int32)
 std::vector<Tensor> gstrace_forward(const Tensor& nodes, const Tensor& splats, const std::optional<Tensor>& sh,
@@ -329,9 +341,11 @@ std::vector<Tensor> gstrace_forward(const Tensor& nodes, const Tensor& splats, c
   a.tmax = tmax.data_ptr<float>();
   a.r = r;
   a.k = static_cast<int>(k);
-  TORCH_CHECK(kbuf >= 0 && kbuf <= 3,
-              "gstrace: kbuf must be in [0, 3] (bit 0: registers layout, bit 1: drop repeated keys), got ", kbuf);
+  check_kbuf(kbuf);
   a.kbuf = static_cast<int>(kbuf);
+  // The persistent schedule's ray counter (CUDA only; the CPU loops schedule rays themselves).
+  const Tensor next_ray = ray_counter(kbuf, splats);
+  a.next_ray = next_ray.defined() ? reinterpret_cast<unsigned long long*>(next_ray.data_ptr<int64_t>()) : nullptr;
   a.t_trans = static_cast<float>(t_trans);
   a.rgb = sh.has_value() ? rgb.data_ptr<float>() : nullptr;
   a.feat_out = feat.data_ptr<float>();
@@ -402,9 +416,11 @@ std::vector<Tensor> gstrace_backward(const Tensor& nodes, const Tensor& splats, 
   a.tmax = tmax.data_ptr<float>();
   a.r = r;
   a.k = static_cast<int>(k);
-  TORCH_CHECK(kbuf >= 0 && kbuf <= 3,
-              "gstrace: kbuf must be in [0, 3] (bit 0: registers layout, bit 1: drop repeated keys), got ", kbuf);
+  check_kbuf(kbuf);
   a.kbuf = static_cast<int>(kbuf);
+  // The persistent schedule's ray counter (CUDA only; the CPU loops schedule rays themselves).
+  const Tensor next_ray = ray_counter(kbuf, splats);
+  a.next_ray = next_ray.defined() ? reinterpret_cast<unsigned long long*>(next_ray.data_ptr<int64_t>()) : nullptr;
   a.t_trans = static_cast<float>(t_trans);
   a.means = m.data_ptr<float>();
   a.quats = q.data_ptr<float>();

@@ -46,8 +46,12 @@ GSTRACE_MAX_FEATURES = 16
 GS_BUILDS = ("lbvh", "sah", "sah_split")
 # k-buffer layouts of the native kernels (GaussianTracer.trace(kbuffer=...)), csrc/gstrace/gstrace_ray.h.
 KBUFFERS = ("local", "registers")
-# Bit of the ops' kbuf argument (csrc/gstrace/gstrace.h GSTRACE_KBUF_DEDUP): drop repeated keys.
+# Bits of the ops' kbuf argument (csrc/gstrace/gstrace.h): drop repeated keys; persistent CUDA threads.
 _KBUF_DEDUP = 2
+_KBUF_PERSISTENT = 4
+# CUDA launch schedules of trace(schedule=...): one thread per ray, or persistent threads that take
+# the next ray from a counter when theirs is done.
+SCHEDULES = ("grid", "persistent")
 
 
 @dataclass
@@ -238,6 +242,7 @@ class GaussianTracer:
         t_transmittance: float = SPLAT_T_MIN,
         kbuffer: str = "local",
         dedup: bool | None = None,
+        schedule: str = "grid",
     ) -> dict[str, Tensor]:
         """Trace R rays o + t·d, t in (t_min, t_max), through the splats.
 
@@ -250,7 +255,11 @@ class GaussianTracer:
         36.6 vs 75.6 M incoherent rays/s at 300k splats, so "local" is the default; k > 16 uses "local");
         dedup whether the k-buffer drops a hit whose key it already holds (None: only for the
         "sah_split" tree, which reaches a splat through several pieces; the other trees offer each
-        key once, so True changes nothing there but the time).
+        key once, so True changes nothing there but the time); schedule the CUDA kernels' launch
+        (SCHEDULES: "grid", one thread per ray, or "persistent", resident threads that take the
+        next ray from a counter when theirs is done, so the lanes of a warp whose rays end early
+        do not idle while one ray is still blending; the same results; the CPU ignores it, its
+        threads take rays dynamically anyway; applies to the backward pass too).
         Returns a dict (float32): ``rgb`` [R,3] (SH radiance max(SH(d)+0.5, 0) blended; only with
         sh), ``features`` [R,F] (only with features), ``normal`` [R,3] (splat normals turned to
         face the ray origin, blended, not renormalised), ``depth`` [R] (blended t), ``alpha`` [R]
@@ -280,6 +289,8 @@ class GaussianTracer:
             dedup = self.build == "sah_split"
         elif not isinstance(dedup, bool):
             raise TypeError(f"dedup: expected None or a bool, got {dedup!r}")
+        if schedule not in SCHEDULES:
+            raise ValueError(f"schedule: expected one of {SCHEDULES}, got {schedule!r}")
         if not dedup and self.build == "sah_split" and self.split > 1:
             raise ValueError("dedup=False with the split-reference tree would blend a splat once per piece")
         tmin = _per_ray(t_min, r, dev, "t_min")
@@ -289,7 +300,9 @@ class GaussianTracer:
         outs = _TraceFn.apply(
             self._tree,
             int(k),
-            KBUFFERS.index(kbuffer) | (_KBUF_DEDUP if dedup else 0),
+            KBUFFERS.index(kbuffer)
+            | (_KBUF_DEDUP if dedup else 0)
+            | (_KBUF_PERSISTENT if schedule == "persistent" else 0),
             float(t_transmittance),
             self.sh_degree,
             sh is not None,

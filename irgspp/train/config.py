@@ -205,6 +205,10 @@ class Stage2Config:
     # threads: ~2 s for 200k splats on 2 cores.
     trace_build: Literal["lbvh", "sah", "sah_split"] = "sah_split"
     trace_split: int = 3
+    # CUDA launch of stage 2's traces (GaussianTracer.trace schedule): "grid" (one thread per ray)
+    # or "persistent" (resident threads taking rays from a counter; the same results). Not yet
+    # timed on a GPU, so the default stays "grid" (benchmarks/stage2_trace_cost.py compares them).
+    trace_schedule: Literal["grid", "persistent"] = "grid"
     # Do not trace MIS directions below the shading horizon (zero BRDF: same estimate and
     # gradients, stage2.gaussian_light); false traces every direction (for A/B timing only).
     skip_below_horizon: bool = True
@@ -283,6 +287,10 @@ class Stage2Config:
             )
         if not 1 <= self.trace_k <= 64:
             raise ValueError(f"stage2.trace_k must be in [1, 64], got {self.trace_k}")
+        if self.trace_schedule not in ("grid", "persistent"):
+            raise ValueError(
+                f"stage2.trace_schedule must be 'grid' or 'persistent', got {self.trace_schedule!r}"
+            )
         if not 1 <= self.trace_split <= 8:
             raise ValueError(f"stage2.trace_split must be in [1, 8], got {self.trace_split}")
         if not 0.0 <= self.trace_t_min < 1.0:

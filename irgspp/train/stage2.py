@@ -75,6 +75,7 @@ def gaussian_light(
     env_backend: str = "reference",
     skip_below_horizon: bool = True,
     t_transmittance: float = SPLAT_T_MIN,
+    schedule: str = "grid",
 ):
     """LightFn for mis_estimate: incident radiance from env + 2DGRT at surface points.
 
@@ -86,7 +87,8 @@ def gaussian_light(
     the shading frame, whose z is this normal up to rounding far below HORIZON_SKIP_COS), so the
     estimate and its gradients are unchanged; about half of the light samples and some GGX
     samples are such directions.
-    t_transmittance: the tracer's stopping transmittance (stage2.trace_t_min).
+    t_transmittance: the tracer's stopping transmittance (stage2.trace_t_min); schedule its CUDA
+    launch (stage2.trace_schedule).
     """
 
     def light(dirs: Tensor) -> tuple[Tensor, Tensor]:
@@ -99,7 +101,9 @@ def gaussian_light(
                 cos = (dirs.detach() * normal.detach().unsqueeze(1)).sum(-1).reshape(-1)
                 # t_max < t_min = 0: the root box test fails, nothing is traversed.
                 t_max = torch.where(cos >= -HORIZON_SKIP_COS, float("inf"), -1.0)
-            tr = tracer.trace(o, d.detach(), t_max=t_max, k=k, t_transmittance=t_transmittance)
+            tr = tracer.trace(
+                o, d.detach(), t_max=t_max, k=k, t_transmittance=t_transmittance, schedule=schedule
+            )
         vis = (1.0 - tr["alpha"]).reshape(p, s, 1)
         rad = vis * env.lookup(dirs.detach() if env_backend == "native" else dirs, backend=env_backend)
         if indirect and "rgb" in tr:
@@ -305,6 +309,7 @@ class Stage2Trainer:
             env_backend=cfg.mis_backend,
             skip_below_horizon=cfg.skip_below_horizon,
             t_transmittance=cfg.trace_t_min,
+            schedule=cfg.trace_schedule,
         )
         contrib = mis_samples(
             n.detach(),
