@@ -13,8 +13,8 @@
 # profile (profile_train, 150k splats on the demo scene's GT surface, exact tile binning),
 # profile_capbin (the same with the sync-free capacity binning), profile800 / profile800_capbin (the
 # goal's image size: an 8-view 800x800 copy of the demo scene rendered by make_scene_fast.py, then
-# profile_train with 300k splats on its GT surface, both binnings; hostbound: the same at 200², which
-# needs profile800's scene), relight (bench_relight: default
+# profile_train with 300k splats on its GT surface, both binnings; hostbound: the same at 200², and
+# profile800_graph: stage 1 with its loss head as CUDA graphs, both needing profile800's scene), relight (bench_relight: default
 # SAH tree + lbvh / bvh4 / bvh8q and minblocks8 rows), mesh (bench_mesh at 1M triangles: width
 # 2 / 4 / 8q rows), gstrace (bench_gstrace: local vs registers k-buffer rows), profile_noskip (stage
 # 2 tracing every direction); gsplat (benchmarks/gsplat_semantics.py --cuda, the rasterizer's
@@ -65,7 +65,7 @@ git log -1 --format='commit %h %s (the .git copy; the sources may be newer)' 2>/
 echo "sources $(source_hash)" | tee -a "$LOG"
 step build 240 env OUT="$OUTDIR/build" TESTS=none bash scripts/gpu_check.sh tests
 # CUDA_TESTS narrows the tests step to some of its files (e.g. CUDA_TESTS=tests/test_ssim_fused.py).
-CUDA_TESTS=${CUDA_TESTS:-tests/test_mesh_tracer.py tests/test_relight_cuda.py tests/test_gstrace.py \
+CUDA_TESTS=${CUDA_TESTS:-tests/test_mesh_tracer.py tests/test_relight_cuda.py tests/test_gstrace.py tests/test_stage1_loss_head.py \
   tests/test_envlookup_native.py tests/test_relight_finish.py tests/test_raster_bin.py tests/test_raster_bin_capacity.py \
   tests/test_train_utils.py tests/test_ssim_fused.py}
 # shellcheck disable=SC2086
@@ -93,6 +93,9 @@ step profile800_ssim 120 env IRGSPP_SSIM_BACKEND="${SSIM_AB:-fused}" $PY scripts
 # 300k splats profiled at 800² and at 200² (data.resolution=4): equal wall times mean the host.
 step hostbound 120 $PY scripts/profile_train.py --device cuda --config configs/full_gpu.yaml --scene /tmp/s800 \
   --splats-from-gt 300000 --iters 10 --out "$OUTDIR/results/profile_200_300k" data.resolution=4
+# The 800² profile with stage 1's loss head captured as CUDA graphs (stage1.graph_loss): its A/B.
+step profile800_graph 120 $PY scripts/profile_train.py --device cuda --config configs/full_gpu.yaml --scene /tmp/s800 \
+  --splats-from-gt 300000 --iters 10 --stages 1 --out "$OUTDIR/results/profile_800_300k_graph" stage1.graph_loss=true
 step profile800_capbin 120 $PY scripts/profile_train.py --device cuda --config configs/full_gpu.yaml --scene /tmp/s800 \
   --splats-from-gt 300000 --iters 10 --out "$OUTDIR/results/profile_800_300k_capbin" \
   stage1.sync_free_binning=true stage2.sync_free_binning=true

@@ -79,6 +79,13 @@ class TrainData:
     def device(self) -> torch.device:
         return self.train_rgb[0].device
 
+    def train_mask_float(self, i: int) -> Tensor:
+        """Mask of training view ``i`` as float32 0/1 [H,W], computed once per view."""
+        t = self._srgb.get(("mask", i))
+        if t is None:
+            t = self._srgb[("mask", i)] = self.train_mask[i].to(torch.float32)
+        return t
+
     def train_srgb(self, i: int) -> Tensor:
         """Training photo ``i`` sRGB-encoded (linear_to_srgb of train_rgb[i]), computed once per view:
         both stages compare renders with it every iteration (the encode is ~14 ops). The cache

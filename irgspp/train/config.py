@@ -107,6 +107,11 @@ class Stage1Config:
     # backward), "reference" = the torch ops of shading/splitsum.py (same values and gradients to
     # float32 rounding; ~900 more dispatched ops per iteration, which dominate a GPU iteration).
     splitsum_backend: Literal["native", "reference"] = "native"
+    # Capture the loss head of an iteration (PBR shading, sRGB, L_c, mask / normal / light /
+    # smoothness / distortion terms and their backward: ~200 small ops after the rasterizer) as
+    # CUDA graphs, one per set of active terms (stage1.loss_head; torch.cuda.make_graphed_callables).
+    # CUDA only (ignored on a CPU); opt-in until timed and tested on a GPU.
+    graph_loss: bool = False
     # Tile lists sized from earlier iterations' pair counts (irgspp.raster.binning.BinCapacity): no
     # host sync per iteration, one per densification step; an iteration whose lists overflow their
     # capacity adds no gradient (counted as bin_overflows in the log). false (default): exact

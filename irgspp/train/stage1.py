@@ -32,10 +32,12 @@ from __future__ import annotations
 
 import math
 import warnings
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
+from ..envmap import EnvMap
 from ..gaussians import Gaussians2D
 from ..numerics import linear_to_srgb
 from ..raster import BinCapacity, depth_to_normal, normal_consistency
@@ -110,6 +112,113 @@ def _param_lrs(cfg: Stage1Config, extent: float) -> dict[str, float]:
     }
 
 
+def pbr_image(
+    cfg: Stage1Config, background: float, env: EnvMap, alpha, normal, wo, albedo, roughness, metallic
+):
+    """Split-sum PBR render [H,W,3] of G-buffer maps under ``env``, composited on the background."""
+    pre = PrefilteredEnv(env, levels=cfg.env_levels)
+    rad = shade_splitsum(normal, wo, albedo, roughness, metallic, pre, backend=cfg.splitsum_backend)
+    # Every pixel is shaded and the uncovered ones are zeroed: selecting the covered ones
+    # (nonzero) would make the host wait for the rasterizer in the middle of the step.
+    rad = torch.where((alpha > 0)[..., None], rad, 0.0)
+    return rad * alpha[..., None] + (1.0 - alpha[..., None]) * background
+
+
+@dataclass(frozen=True)
+class LossFlags:
+    """Which stage-1 loss terms an iteration has (they switch on at schedule iterations)."""
+
+    pbr: bool
+    mask: bool
+    normal: bool
+    light: bool
+    smooth_albedo: bool
+    dist: bool
+
+    def terms(self) -> list[str]:
+        """Names of the terms, in loss_head's order."""
+        names = ["rgb", "pbr"] if self.pbr else ["rgb"]
+        for name in ("mask", "normal", "light", "smooth_albedo", "dist"):
+            if getattr(self, name):
+                names.append(name)
+        return names
+
+
+def loss_head_inputs(
+    flags: LossFlags, gb, dn: Tensor | None, env_raw: Tensor, data: TrainData, i: int
+) -> tuple:
+    """loss_head's tensor arguments for view i (None where a term is off)."""
+    pbr = flags.pbr
+    return (
+        gb.rgb,
+        gb.alpha,
+        gb.normal if pbr else None,
+        gb.wo if pbr else None,
+        gb.albedo if pbr or flags.smooth_albedo else None,
+        gb.roughness if pbr else None,
+        gb.metallic if pbr else None,
+        env_raw if pbr or flags.light else None,
+        data.train_srgb(i),
+        data.train_mask_float(i) if flags.normal or flags.smooth_albedo else None,
+        data.train_alpha[i] if flags.mask else None,
+        gb.out.normal if flags.normal else None,
+        dn,
+        gb.out.alpha if flags.normal else None,
+        gb.out.distortion if flags.dist else None,
+    )
+
+
+def loss_head(
+    cfg: Stage1Config,
+    background: float,
+    flags: LossFlags,
+    rgb: Tensor,
+    alpha: Tensor,
+    normal: Tensor | None,
+    wo: Tensor | None,
+    albedo: Tensor | None,
+    roughness: Tensor | None,
+    metallic: Tensor | None,
+    env_raw: Tensor | None,
+    gt_s: Tensor,
+    mask_f: Tensor | None,
+    alpha_gt: Tensor | None,
+    out_normal: Tensor | None,
+    dn: Tensor | None,
+    out_alpha: Tensor | None,
+    distortion: Tensor | None,
+) -> Tensor:
+    """The weighted loss terms of one stage-1 view ([T] in LossFlags.terms order) from its G-buffer
+    maps: the split-sum PBR render under exp(env_raw), L_c of the SH and PBR renders against the
+    sRGB photo gt_s, mask, normal consistency (rendered vs depth normal dn), light prior, albedo
+    smoothness, distortion. A function of tensors alone (no host reads), so it can be captured as
+    a CUDA graph (stage1.graph_loss)."""
+    terms = []
+    env = EnvMap(torch.exp(env_raw)) if env_raw is not None else None
+    if flags.pbr:
+        pbr = pbr_image(cfg, background, env, alpha, normal, wo, albedo, roughness, metallic)
+        # Both renders of the view against the photo in one pass (one sRGB encode, one SSIM).
+        both = linear_to_srgb(torch.stack((rgb, pbr)))
+        lc = reconstruction_loss(both, gt_s, cfg.dssim, per_image=True)
+        l_rgb, l_pbr = lc.unbind()
+        terms += [cfg.lambda_rgb * l_rgb, cfg.lambda_pbr * l_pbr]
+    else:
+        terms.append(cfg.lambda_rgb * reconstruction_loss(linear_to_srgb(rgb), gt_s, cfg.dssim))
+    if flags.mask:
+        terms.append(cfg.lambda_mask * mask_loss(alpha, alpha_gt.clamp(0, 1)))
+    if flags.normal:
+        nc = normal_consistency(out_normal, dn, out_alpha).squeeze(0).squeeze(-1)
+        # Mean over the mask (0 for an empty one) without reading the mask on the host.
+        terms.append(cfg.lambda_normal * (nc * mask_f).sum() / mask_f.sum().clamp(min=1.0))
+    if flags.light:
+        terms.append(cfg.lambda_light * white_balance_light_loss(env.data))
+    if flags.smooth_albedo:
+        terms.append(cfg.lambda_smooth_albedo * edge_aware_smoothness(albedo, gt_s, mask_f))
+    if flags.dist:
+        terms.append(cfg.lambda_dist * distortion.mean())
+    return torch.stack(terms)
+
+
 class Stage1Trainer:
     """Stage-1 optimisation state: splats, learned env, Adam, densification statistics."""
 
@@ -122,6 +231,7 @@ class Stage1Trainer:
         gen = torch.Generator().manual_seed(seed)
         self.gen = gen
         self.binner = BinCapacity() if cfg.sync_free_binning else None
+        self._graphs: dict = {}  # captured loss heads (stage1.graph_loss), per active terms and shapes
         if checkpoint is not None:
             self.load_state_dict(checkpoint)
             return
@@ -245,14 +355,17 @@ class Stage1Trainer:
         gb = render_gbuffer(self.g, cam, self.data.background, sh_degree=sh_degree, binning=binning)
         res = {"gb": gb, "rgb": gb.rgb}
         if pbr:
-            pre = PrefilteredEnv(self.env.envmap(), levels=self.cfg.env_levels)
-            # Every pixel is shaded and the uncovered ones are zeroed: selecting the covered ones
-            # (nonzero) would make the host wait for the rasterizer in the middle of the step.
-            rad = shade_splitsum(
-                gb.normal, gb.wo, gb.albedo, gb.roughness, gb.metallic, pre, backend=self.cfg.splitsum_backend
+            res["pbr"] = pbr_image(
+                self.cfg,
+                self.data.background,
+                self.env.envmap(),
+                gb.alpha,
+                gb.normal,
+                gb.wo,
+                gb.albedo,
+                gb.roughness,
+                gb.metallic,
             )
-            rad = torch.where((gb.alpha > 0)[..., None], rad, 0.0)
-            res["pbr"] = rad * gb.alpha[..., None] + (1.0 - gb.alpha[..., None]) * self.data.background
         return res
 
     def step(self) -> dict[str, Tensor | int]:
@@ -261,35 +374,26 @@ class Stage1Trainer:
         cfg, it = self.cfg, self.iteration
         i = int(torch.randint(len(self.data.train_cams), (1,), generator=self.gen))
         cam = self.data.train_cams[i]
-        mask = self.data.train_mask[i]
-        use_pbr = it >= cfg.pbr_from
-        r = self.render(cam, self.active_sh_degree(), pbr=use_pbr, binning=self.binner)
-        gb = r["gb"]
-        gt_s = self.data.train_srgb(i)
-        terms: dict[str, Tensor] = {}
-        if use_pbr:
-            # Both renders of the view against the photo in one pass (one sRGB encode, one SSIM).
-            both = linear_to_srgb(torch.stack((r["rgb"], r["pbr"])))
-            lc = reconstruction_loss(both, gt_s, cfg.dssim, per_image=True)
-            l_rgb, l_pbr = lc.unbind()
-            terms["rgb"], terms["pbr"] = cfg.lambda_rgb * l_rgb, cfg.lambda_pbr * l_pbr
-        else:
-            terms["rgb"] = cfg.lambda_rgb * reconstruction_loss(linear_to_srgb(r["rgb"]), gt_s, cfg.dssim)
-        if cfg.lambda_mask > 0:
-            terms["mask"] = cfg.lambda_mask * mask_loss(gb.alpha, self.data.train_alpha[i].clamp(0, 1))
-        if cfg.lambda_normal > 0 and it >= cfg.normal_from:
-            dn = depth_to_normal(gb.out.depth, cam)
-            nc = normal_consistency(gb.out.normal, dn, gb.out.alpha).squeeze(0).squeeze(-1)
-            # Mean over the mask (0 for an empty one) without reading the mask on the host.
-            m = mask.to(nc.dtype)
-            terms["normal"] = cfg.lambda_normal * (nc * m).sum() / m.sum().clamp(min=1.0)
-        if cfg.lambda_light > 0 and use_pbr:
-            terms["light"] = cfg.lambda_light * white_balance_light_loss(self.env.envmap().data)
-        if cfg.lambda_smooth_albedo > 0 and use_pbr:
-            terms["smooth_albedo"] = cfg.lambda_smooth_albedo * edge_aware_smoothness(gb.albedo, gt_s, mask)
-        if cfg.lambda_dist > 0 and it >= cfg.dist_from:
-            terms["dist"] = cfg.lambda_dist * gb.out.distortion.mean()
-        vals = torch.stack(list(terms.values()))
+        flags = LossFlags(
+            pbr=it >= cfg.pbr_from,
+            mask=cfg.lambda_mask > 0,
+            normal=cfg.lambda_normal > 0 and it >= cfg.normal_from,
+            light=cfg.lambda_light > 0 and it >= cfg.pbr_from,
+            smooth_albedo=cfg.lambda_smooth_albedo > 0 and it >= cfg.pbr_from,
+            dist=cfg.lambda_dist > 0 and it >= cfg.dist_from,
+        )
+        gb = render_gbuffer(
+            self.g, cam, self.data.background, sh_degree=self.active_sh_degree(), binning=self.binner
+        )
+        dn = depth_to_normal(gb.out.depth, cam) if flags.normal else None
+        inputs = loss_head_inputs(flags, gb, dn, self.env.raw, self.data, i)
+        head = self._graphed_head(flags, inputs) if self._use_graphs() else None
+        # A graph's output is its static buffer, rewritten by the next replay: the step keeps a copy.
+        vals = (
+            head(*inputs).clone()
+            if head is not None
+            else loss_head(cfg, self.data.background, flags, *inputs)
+        )
         loss = vals.sum()
         # Overflowed tile lists (the render misses splats): no gradient from this view.
         obj = loss if gb.out.bin_complete is None else loss * gb.out.bin_complete
@@ -300,10 +404,46 @@ class Stage1Trainer:
         self.opt.step()
         self.iteration += 1
         self._densify()
-        out: dict[str, Tensor | int] = dict(zip(terms, vals.detach().unbind(), strict=True))
+        out: dict[str, Tensor | int] = dict(zip(flags.terms(), vals.detach().unbind(), strict=True))
         out["loss"] = loss.detach()
         out["splats"] = self.g.num
         return out
+
+    def _use_graphs(self) -> bool:
+        return self.cfg.graph_loss and self.dev.type == "cuda"
+
+    def _graphed_head(self, flags: LossFlags, inputs: tuple):
+        """The loss head captured as CUDA graphs (forward and backward), one per set of active
+        terms and input shapes (torch.cuda.make_graphed_callables: each call copies the inputs into
+        the graph's buffers and replays it; a handful of launches instead of ~200 ops)."""
+        key = (flags, tuple(None if t is None else (tuple(t.shape), t.requires_grad) for t in inputs))
+        head = self._graphs.get(key)
+        if head is None:
+            cfg, bg = self.cfg, self.data.background
+
+            def fn(*args):
+                return loss_head(cfg, bg, flags, *args)
+
+            present = [j for j, t in enumerate(inputs) if t is not None]
+            sample = tuple(
+                inputs[j].detach().clone().requires_grad_(inputs[j].requires_grad) for j in present
+            )
+
+            n_in = len(inputs)
+
+            def sparse(*args, _present=present, _n=n_in):
+                full = [None] * _n
+                for j, a in zip(_present, args, strict=True):
+                    full[j] = a
+                return fn(*full)
+
+            graphed = torch.cuda.make_graphed_callables(sparse, sample, allow_unused_input=True)
+
+            def head(*args, _g=graphed, _present=present):
+                return _g(*(args[j] for j in _present))
+
+            self._graphs[key] = head
+        return head
 
     def _accumulate(self, out, width: int) -> None:
         if out.means2d.grad is None:
