@@ -17,14 +17,9 @@ from irgspp.train.stage1 import LossFlags, Stage1Trainer, loss_head, loss_head_i
 pytestmark = pytest.mark.skipif(not native_info()["built"], reason="irgspp._C not built")
 
 TINY = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "assets", "scenes", "tiny")
-ALL_ON = dict(
-    pbr_from=0,
-    normal_from=0,
-    dist_from=0,
-    lambda_light=0.01,
-    lambda_smooth_albedo=0.25,
-    lambda_dist=0.1,
-)
+# Every term on from the first iteration.
+ALL_ON = {"pbr_from": 0, "normal_from": 0, "dist_from": 0, "lambda_light": 0.01}
+ALL_ON |= {"lambda_smooth_albedo": 0.25, "lambda_dist": 0.1}
 
 
 def _cfg(**kw):
