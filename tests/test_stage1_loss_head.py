@@ -95,3 +95,35 @@ def test_graphed_loss_head_matches_eager_cuda():
         losses[graph] = [float(t.step()["loss"]) for _ in range(30)]
     a, b = torch.tensor(losses[True]), torch.tensor(losses[False])
     assert torch.allclose(a[:5], b[:5], rtol=1e-4) and torch.allclose(a, b, rtol=5e-2)
+
+
+def test_graph_plumbing_with_a_stand_in_capture_cpu(monkeypatch):
+    """The graph path's plumbing on a CPU: make_graphed_callables replaced by a stand-in that
+    records the sample arguments and returns the callable itself. One capture per set of active
+    terms (not per view or splat count), only the present inputs passed, with their requires_grad,
+    and the same terms and gradients as the eager step."""
+    data = load_train_data(DataConfig(path=TINY, resolution=4), torch.device("cpu"))
+    captured = []
+
+    def stand_in(fn, sample, allow_unused_input=False):
+        captured.append([(tuple(t.shape), t.requires_grad) for t in sample])
+        return fn
+
+    monkeypatch.setattr(torch.cuda, "make_graphed_callables", stand_in)
+    runs = {}
+    for graph in (False, True):
+        torch.manual_seed(0)
+        tr = Stage1Trainer(_cfg(graph_loss=graph, pbr_from=3, densify_from=2, densify_every=2), data, seed=0)
+        if graph:
+            monkeypatch.setattr(tr, "_use_graphs", lambda: True)
+        runs[graph] = [tr.step() for _ in range(6)]
+        if graph:
+            assert len(tr._graphs) == 2 == len(captured)  # before and after pbr_from
+            assert tr.g.num != 300  # densified meanwhile, no new capture
+    assert captured[0][0] == (tuple(data.train_rgb[0].shape), True)  # rgb first, needing grad
+    assert len(captured[1]) > len(captured[0])  # the PBR inputs join
+    for a, b in zip(runs[False], runs[True], strict=True):
+        assert list(a) == list(b)
+        for k in a:
+            if k != "splats":
+                torch.testing.assert_close(a[k], b[k], rtol=1e-5, atol=1e-7)
