@@ -139,6 +139,9 @@ def measure(
             rnd.append(r[m].float())
             warp.append(w.float())
         rnd_all, warp_all = torch.cat(rnd), torch.cat(warp)
+        # Warp-rounds paid (each warp its slowest ray's) over the rays' own rounds packed 32 to a
+        # warp: what a launch that refills finished lanes (schedule="persistent") could save at most.
+        idle = float(warp_all.sum() / (rnd_all.sum() / 32)) if rnd_all.numel() else float("nan")
 
         def run(tr=tr, k=k, tt=tt, sched=sched):
             for c in calls:
@@ -163,6 +166,7 @@ def measure(
             "share_stopped": float((alpha >= 1.0).float().mean()),
             "rounds_mean": float(rnd_all.mean()),
             "warp_rounds_mean": float(warp_all.mean()),
+            "warp_idle_factor": idle,
             "visibility_mean": float((1 - alpha).mean()),
             **walks[id(tr)],
         }
@@ -182,7 +186,8 @@ def measure(
             f"  {name:>18}: {row['ms_per_iteration']:8.1f} ms/it, hits {row['hits_mean']:.1f} "
             f"(p90 {row['hits_p90']:.0f}, > k {100 * row['share_hits_above_k']:.1f} %), "
             f"stopped {100 * row['share_stopped']:.1f} %, rounds {row['rounds_mean']:.2f} "
-            f"(warp max {row['warp_rounds_mean']:.2f}), nodes {row.get('nodes_mean', float('nan')):.0f}, "
+            f"(warp max {row['warp_rounds_mean']:.2f}, idle x{row['warp_idle_factor']:.2f}), "
+            f"nodes {row.get('nodes_mean', float('nan')):.0f}, "
             f"leaf boxes {row.get('leaf_boxes_mean', float('nan')):.0f}, "
             f"vis err {row.get('vis_err_mean', 0):.2e}",
             flush=True,
