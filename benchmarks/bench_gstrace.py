@@ -3,7 +3,8 @@
 Secondary rays are also traced through the binned-SAH tree (rows ``*_sah``, build ``build_sah``);
 rows ``*_kregs`` repeat a measurement with the registers k-buffer layout (``kbuffer="registers"``),
 rows ``*_dedup`` with the k-buffer's repeated-key check (``dedup=True``, which "sah_split" trees use),
-rows ``*_persist`` with persistent CUDA threads taking rays from a counter (``schedule="persistent"``).
+rows ``*_persist`` with persistent CUDA threads taking rays from a counter (``schedule="persistent"``),
+rows ``*_popcull`` with popped BVH nodes beyond the k-buffer's bound skipped (``pop_cull=True``).
 
 Scenes: N splats tangent to a bumpy unit sphere (tests/gstrace_scenes.py), SH degree 1, features
 F = 5 only in the forward+backward row. Primary rays: an 800x800 pinhole camera at distance 3.
@@ -97,17 +98,22 @@ def main() -> None:
             # Both k-buffer layouts (trace(kbuffer=...)): rows *_sah and *_sah_kregs; and the
             # repeated-key check the split tree needs, forced on (rows *_dedup): its cost.
             # The persistent launch (threads take rays from a counter): rows *_persist.
+            # Popped nodes beyond the k-buffer's bound skipped (pop_cull=True): rows *_popcull.
             variants = (
-                ("local", False, "grid", "_sah"),
-                ("registers", False, "grid", "_sah_kregs"),
-                ("local", True, "grid", "_sah_dedup"),
-                ("registers", True, "grid", "_sah_kregs_dedup"),
-                ("local", False, "persistent", "_sah_persist"),
+                ("local", False, "grid", False, "_sah"),
+                ("registers", False, "grid", False, "_sah_kregs"),
+                ("local", True, "grid", False, "_sah_dedup"),
+                ("registers", True, "grid", False, "_sah_kregs_dedup"),
+                ("local", False, "persistent", False, "_sah_persist"),
+                ("local", False, "grid", True, "_sah_popcull"),
+                ("local", False, "persistent", True, "_sah_persist_popcull"),
             )
-            for kb, dd, sched, tag in variants:
+            for kb, dd, sched, cull, tag in variants:
 
-                def run_sah(o=o, d=d, tmin=tmin, ts=ts, kb=kb, dd=dd, sched=sched):
-                    return ts.trace(o, d, t_min=tmin, k=16, kbuffer=kb, dedup=dd, schedule=sched)
+                def run_sah(o=o, d=d, tmin=tmin, ts=ts, kb=kb, dd=dd, sched=sched, cull=cull):
+                    return ts.trace(
+                        o, d, t_min=tmin, k=16, kbuffer=kb, dedup=dd, schedule=sched, pop_cull=cull
+                    )
 
                 t = time_fn(run_sah, dev, warmup=2, repeat=5 if not quick else 3)["median_ms"]
                 hits = run_sah()["num_hits"].float().mean().item()

@@ -124,9 +124,11 @@ def measure(
     rows = []
     walks: dict[int, dict] = {}  # per tree: the k and T_min variants share theirs
     for name, tr, k, tt in variants:
-        sched = "persistent" if name.endswith("persistent") else "grid"
+        sched = "persistent" if "persistent" in name else "grid"
+        cull = "pop_cull" in name
         outs = [
-            tr.trace(c["o"], c["d"], t_max=c["t_max"], k=k, t_transmittance=tt, schedule=sched) for c in calls
+            tr.trace(c["o"], c["d"], t_max=c["t_max"], k=k, t_transmittance=tt, schedule=sched, pop_cull=cull)
+            for c in calls
         ]
         masks = [_traced(c) for c in calls]
         hits = torch.cat([o["num_hits"][m] for o, m in zip(outs, masks, strict=True)]).float()
@@ -143,9 +145,11 @@ def measure(
         # warp: what a launch that refills finished lanes (schedule="persistent") could save at most.
         idle = float(warp_all.sum() / (rnd_all.sum() / 32)) if rnd_all.numel() else float("nan")
 
-        def run(tr=tr, k=k, tt=tt, sched=sched):
+        def run(tr=tr, k=k, tt=tt, sched=sched, cull=cull):
             for c in calls:
-                tr.trace(c["o"], c["d"], t_max=c["t_max"], k=k, t_transmittance=tt, schedule=sched)
+                tr.trace(
+                    c["o"], c["d"], t_max=c["t_max"], k=k, t_transmittance=tt, schedule=sched, pop_cull=cull
+                )
 
         t = time_fn(run, device, warmup=1, repeat=repeat)
         if id(tr) not in walks:
@@ -213,10 +217,15 @@ def variants_for(
         out.append(("sah", _tracer(g, build="sah"), k0, SPLAT_T_MIN))
     out += [(f"T_min {tt:g}", base, k0, tt) for tt in t_trans if tt != SPLAT_T_MIN]
     out += [(f"k {k}", base, k, SPLAT_T_MIN) for k in ks if k != k0]
-    # The persistent CUDA launch (a name ending in "persistent" selects it), at both thresholds.
+    # The persistent CUDA launch and the popped-node cull (a name containing "persistent" /
+    # "pop_cull" selects them), at both thresholds.
     out.append(("persistent", base, k0, SPLAT_T_MIN))
-    if trainer.cfg.trace_t_min != SPLAT_T_MIN:
-        out.append((f"T_min {trainer.cfg.trace_t_min:g} persistent", base, k0, trainer.cfg.trace_t_min))
+    out.append(("pop_cull", base, k0, SPLAT_T_MIN))
+    tt = trainer.cfg.trace_t_min
+    if tt != SPLAT_T_MIN:
+        out += [
+            (f"T_min {tt:g} {v}", base, k0, tt) for v in ("persistent", "pop_cull", "persistent pop_cull")
+        ]
     for floor in min_opacity:
         sub = _tracer(g, g.opacities.detach() >= floor, build=base.build, split=base.split)
         out.append((f"opacity >= {floor:g}", sub, k0, SPLAT_T_MIN))

@@ -319,6 +319,25 @@ def test_dedup_changes_nothing_on_unique_key_trees_cpu():
     assert torch.equal(one["alpha"], GaussianTracer(*scene.tensors()).trace(o, d, t_min=1e-4)["alpha"])
     with pytest.raises(TypeError, match="dedup"):
         GaussianTracer(*scene.tensors()).trace(o, d, dedup=1)
+    # Culling popped nodes beyond the k-buffer's bound visits the same hits (k = 2 fills the
+    # buffer often), in both layouts and on the split tree; gradients to summation order.
+    for build, kbuf in (("sah", "local"), ("lbvh", "registers"), ("sah_split", "local")):
+        res = []
+        for cull in (False, True):
+            params = [t.clone().requires_grad_(True) for t in scene.tensors()]
+            out = GaussianTracer(*params, build=build).trace(
+                o, d, t_min=1e-4, k=2, kbuffer=kbuf, pop_cull=cull
+            )
+            _loss(out, 8).backward()
+            res.append((out, [p.grad for p in params]))
+        (a, ga), (b, gb) = res
+        for key in (*KEYS, "num_hits"):
+            if key in a:
+                assert torch.equal(a[key], b[key]), (build, key)
+        for x, y in zip(ga, gb, strict=True):
+            assert (x is None and y is None) or torch.allclose(x, y, rtol=1e-5, atol=1e-6 * y.abs().max())
+    with pytest.raises(TypeError, match="pop_cull"):
+        GaussianTracer(*scene.tensors()).trace(o, d, pop_cull="yes")
     # The launch schedule is a CUDA choice; the CPU gives the same result with either.
     tr = GaussianTracer(*scene.tensors())
     p = tr.trace(o, d, t_min=1e-4, schedule="persistent")
@@ -413,26 +432,28 @@ def test_registers_kbuffer_matches_local_cuda(k):
 @pytest.mark.cuda
 @pytest.mark.parametrize("nrays", [37, 4000, 200_000])
 def test_persistent_schedule_matches_grid_cuda(nrays):
-    """schedule="persistent" (resident threads taking rays from a counter) gives the grid launch's
-    outputs bit for bit and its gradients to summation order, in both k-buffer layouts and with the
-    split tree's de-duplication; fewer rays than one block, and more than the resident threads."""
+    """schedule="persistent" (resident threads taking rays from a counter) and pop_cull (popped
+    nodes beyond the k-buffer's bound skipped) give the grid launch's outputs bit for bit and its
+    gradients to summation order, in both k-buffer layouts and with the split tree's
+    de-duplication; fewer rays than one block, and more than the resident threads."""
     scene = random_scene(3000, 90).to("cuda")
     o, d = (t.cuda() for t in random_rays(nrays, 91))
     for kbuf, build in (("local", "sah"), ("registers", "sah"), ("local", "sah_split")):
         outs = []
-        for schedule in ("grid", "persistent"):
+        for schedule, cull in (("grid", False), ("persistent", False), ("grid", True)):
             params = [t.clone().requires_grad_(True) for t in scene.tensors()]
             out = GaussianTracer(*params, build=build).trace(
-                o, d, t_min=1e-3, k=8, kbuffer=kbuf, schedule=schedule
+                o, d, t_min=1e-3, k=8, kbuffer=kbuf, schedule=schedule, pop_cull=cull
             )
             _loss(out, 11).backward()
             outs.append((out, [p.grad for p in params]))
-        (a, ga), (b, gb) = outs
-        for key in (*KEYS, "num_hits"):
-            if key in a:
-                assert torch.equal(a[key], b[key]), (kbuf, build, key)
-        for x, y in zip(ga, gb, strict=True):
-            assert (x is None and y is None) or torch.allclose(x, y, rtol=1e-5, atol=1e-6 * y.abs().max())
+        (a, ga) = outs[0]
+        for b, gb in outs[1:]:
+            for key in (*KEYS, "num_hits"):
+                if key in a:
+                    assert torch.equal(a[key], b[key]), (kbuf, build, key)
+            for x, y in zip(ga, gb, strict=True):
+                assert (x is None and y is None) or torch.allclose(x, y, rtol=1e-5, atol=1e-6 * y.abs().max())
 
 
 @pytest.mark.cuda

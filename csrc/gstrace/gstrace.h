@@ -22,6 +22,9 @@ constexpr int GSTRACE_KBUF_DEDUP = 2;
 // the lanes of its finished rays get new ones); clear: one thread per ray. The CPU loops take rays
 // dynamically either way. Results are the same (each ray's work does not depend on its thread).
 constexpr int GSTRACE_KBUF_PERSISTENT = 4;
+// Bit 3: skip a popped BVH node the ray enters beyond the k-buffer's current bound (gsbvh_traverse
+// pop_cull; the same hits, fewer node loads once the buffer is full).
+constexpr int GSTRACE_KBUF_POP_CULL = 8;
 
 struct GsScene {
   const float* nodes;
@@ -31,6 +34,7 @@ struct GsScene {
   int sh_k, sh_degree;
   const float* feat;  // [N,nfeat] (may be nullptr when nfeat == 0)
   int nfeat;
+  bool pop_cull;  // gsbvh_traverse's pop_cull (GSTRACE_KBUF_POP_CULL)
 };
 
 struct GsTraceFwdArgs {

@@ -269,6 +269,7 @@ GsScene make_scene(const Tensor& nodes, const Tensor& splats, const std::optiona
   sc.nodes = nodes.data_ptr<float>();
   sc.num_nodes = n == 0 ? 0 : nodes.size(0);
   sc.splats = splats.data_ptr<float>();
+  sc.pop_cull = false;  // set from kbuf by the callers
   sc.sh = nullptr;
   sc.sh_k = 0;
   sc.sh_degree = 0;
@@ -308,9 +309,9 @@ void check_rays(const Tensor& origins, const Tensor& dirs, const Tensor& tmin, c
 }
 
 void check_kbuf(int64_t kbuf) {
-  TORCH_CHECK(kbuf >= 0 && kbuf <= 7,
-              "gstrace: kbuf must be in [0, 7] (bit 0: registers layout, bit 1: drop repeated keys, bit 2: persistent "
-              "CUDA threads), got ",
+  TORCH_CHECK(kbuf >= 0 && kbuf <= 15,
+              "gstrace: kbuf must be in [0, 15] (bit 0: registers layout, bit 1: drop repeated keys, bit 2: persistent "
+              "CUDA threads, bit 3: cull popped nodes), got ",
               kbuf);
 }
 
@@ -343,6 +344,7 @@ std::vector<Tensor> gstrace_forward(const Tensor& nodes, const Tensor& splats, c
   a.k = static_cast<int>(k);
   check_kbuf(kbuf);
   a.kbuf = static_cast<int>(kbuf);
+  a.scene.pop_cull = (kbuf & GSTRACE_KBUF_POP_CULL) != 0;
   // The persistent schedule's ray counter (CUDA only; the CPU loops schedule rays themselves).
   const Tensor next_ray = ray_counter(kbuf, splats);
   a.next_ray = next_ray.defined() ? reinterpret_cast<unsigned long long*>(next_ray.data_ptr<int64_t>()) : nullptr;
@@ -418,6 +420,7 @@ std::vector<Tensor> gstrace_backward(const Tensor& nodes, const Tensor& splats, 
   a.k = static_cast<int>(k);
   check_kbuf(kbuf);
   a.kbuf = static_cast<int>(kbuf);
+  a.scene.pop_cull = (kbuf & GSTRACE_KBUF_POP_CULL) != 0;
   // The persistent schedule's ray counter (CUDA only; the CPU loops schedule rays themselves).
   const Tensor next_ray = ray_counter(kbuf, splats);
   a.next_ray = next_ray.defined() ? reinterpret_cast<unsigned long long*>(next_ray.data_ptr<int64_t>()) : nullptr;

@@ -177,7 +177,7 @@ IRGS_HD float gstrace_march(const GsScene& sc, const GsRay& ray, int k, float t_
         return;
       if (!gs_key_less(t_last, i_last, h.t, prim)) return;  // already processed
       buf.offer(h.t, h.alpha, prim, k, &t_hi);
-    });
+    }, sc.pop_cull);
     const int cnt = buf.count();
     float t = 0.0f, al = 0.0f;
     int32_t prim = 0;

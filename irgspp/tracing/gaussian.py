@@ -49,6 +49,7 @@ KBUFFERS = ("local", "registers")
 # Bits of the ops' kbuf argument (csrc/gstrace/gstrace.h): drop repeated keys; persistent CUDA threads.
 _KBUF_DEDUP = 2
 _KBUF_PERSISTENT = 4
+_KBUF_POP_CULL = 8
 # CUDA launch schedules of trace(schedule=...): one thread per ray, or persistent threads that take
 # the next ray from a counter when theirs is done.
 SCHEDULES = ("grid", "persistent")
@@ -243,6 +244,7 @@ class GaussianTracer:
         kbuffer: str = "local",
         dedup: bool | None = None,
         schedule: str = "grid",
+        pop_cull: bool = False,
     ) -> dict[str, Tensor]:
         """Trace R rays o + t·d, t in (t_min, t_max), through the splats.
 
@@ -259,7 +261,10 @@ class GaussianTracer:
         (SCHEDULES: "grid", one thread per ray, or "persistent", resident threads that take the
         next ray from a counter when theirs is done, so the lanes of a warp whose rays end early
         do not idle while one ray is still blending; the same results; the CPU ignores it, its
-        threads take rays dynamically anyway; applies to the backward pass too).
+        threads take rays dynamically anyway; applies to the backward pass too); pop_cull whether
+        the traversal skips a deferred BVH node the ray enters beyond the full k-buffer's bound
+        without loading it (the same hits; on the CPU an interleaved A/B on a trained model's
+        stage-2 rays shows no change beyond noise, -0.1 to +4.7 %; off until timed on a GPU).
         Returns a dict (float32): ``rgb`` [R,3] (SH radiance max(SH(d)+0.5, 0) blended; only with
         sh), ``features`` [R,F] (only with features), ``normal`` [R,3] (splat normals turned to
         face the ray origin, blended, not renormalised), ``depth`` [R] (blended t), ``alpha`` [R]
@@ -289,6 +294,8 @@ class GaussianTracer:
             dedup = self.build == "sah_split"
         elif not isinstance(dedup, bool):
             raise TypeError(f"dedup: expected None or a bool, got {dedup!r}")
+        if not isinstance(pop_cull, bool):
+            raise TypeError(f"pop_cull: expected a bool, got {pop_cull!r}")
         if schedule not in SCHEDULES:
             raise ValueError(f"schedule: expected one of {SCHEDULES}, got {schedule!r}")
         if not dedup and self.build == "sah_split" and self.split > 1:
@@ -302,7 +309,8 @@ class GaussianTracer:
             int(k),
             KBUFFERS.index(kbuffer)
             | (_KBUF_DEDUP if dedup else 0)
-            | (_KBUF_PERSISTENT if schedule == "persistent" else 0),
+            | (_KBUF_PERSISTENT if schedule == "persistent" else 0)
+            | (_KBUF_POP_CULL if pop_cull else 0),
             float(t_transmittance),
             self.sh_degree,
             sh is not None,

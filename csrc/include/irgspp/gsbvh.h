@@ -133,12 +133,16 @@ IRGS_HD bool gsbvh_slab(const float* b, Vec3 o, Vec3 inv_d, float t_lo, float t_
 
 // Visit every primitive whose box the ray crosses within [t_lo, t_hi]; leaf(prim) may lower
 // t_hi (passed by reference) to cull farther boxes. num_nodes == 0: empty tree, nothing visited.
+// pop_cull: a deferred child whose box the ray enters beyond the current t_hi is skipped when
+// popped, without loading it (the same primitives are visited: its boxes lie inside that box).
 template <class Leaf>
 IRGS_HD void gsbvh_traverse(const float* nodes, int64_t num_nodes, Vec3 o, Vec3 d, float t_lo, float& t_hi,
-                            Leaf&& leaf) {
+                            Leaf&& leaf, bool pop_cull = false) {
   if (num_nodes <= 0) return;
   const Vec3 inv_d = make_vec3(1.0f / d.x, 1.0f / d.y, 1.0f / d.z);
+  // Deferred children and (pop_cull) the distance at which the ray enters their box.
   int32_t stack[GSBVH_STACK];
+  float stack_t[GSBVH_STACK];
   int sp = 0;
   int32_t node = 0;
   while (true) {
@@ -151,6 +155,7 @@ IRGS_HD void gsbvh_traverse(const float* nodes, int64_t num_nodes, Vec3 o, Vec3 
     const bool hl = gsbvh_slab(bl, o, inv_d, t_lo, t_hi, &tl);
     const bool hr = cr != GSBVH_EMPTY && gsbvh_slab(br, o, inv_d, t_lo, t_hi, &trt);
     int32_t next = -1, other = -1;
+    float t_other = 0.0f;
     if (hl) {
       if (cl < 0)
         leaf(~cl);
@@ -163,16 +168,22 @@ IRGS_HD void gsbvh_traverse(const float* nodes, int64_t num_nodes, Vec3 o, Vec3 
       } else if (next < 0) {
         next = cr;
       } else if (trt < tl) {  // nearer child first: a full k-buffer then culls more
-        other = next;
+        other = next, t_other = tl;
         next = cr;
       } else {
-        other = cr;
+        other = cr, t_other = trt;
       }
     }
-    if (other >= 0 && sp < GSBVH_STACK) stack[sp++] = other;
+    if (other >= 0 && sp < GSBVH_STACK) {
+      stack[sp] = other;
+      if (pop_cull) stack_t[sp] = t_other;
+      ++sp;
+    }
     if (next >= 0) {
       node = next;
     } else {
+      if (pop_cull)
+        while (sp > 0 && stack_t[sp - 1] > t_hi) --sp;
       if (sp == 0) break;
       node = stack[--sp];
     }
