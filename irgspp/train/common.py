@@ -73,7 +73,7 @@ class TrainData:
     test_cams: list[Camera]
     test_rgb: list[Tensor]
     test_mask: list[Tensor]
-    _srgb: dict = field(default_factory=dict, init=False, repr=False, compare=False)
+    _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)  # per-view derived maps
 
     @property
     def device(self) -> torch.device:
@@ -81,19 +81,19 @@ class TrainData:
 
     def train_mask_float(self, i: int) -> Tensor:
         """Mask of training view ``i`` as float32 0/1 [H,W], computed once per view."""
-        t = self._srgb.get(("mask", i))
+        t = self._cache.get(("mask", i))
         if t is None:
-            t = self._srgb[("mask", i)] = self.train_mask[i].to(torch.float32)
+            t = self._cache[("mask", i)] = self.train_mask[i].to(torch.float32)
         return t
 
     def train_srgb(self, i: int) -> Tensor:
         """Training photo ``i`` sRGB-encoded (linear_to_srgb of train_rgb[i]), computed once per view:
         both stages compare renders with it every iteration (the encode is ~14 ops). The cache
         holds one more copy of the training photos."""
-        t = self._srgb.get(i)
+        t = self._cache.get(("srgb", i))
         if t is None:
             with torch.no_grad():
-                t = self._srgb[i] = linear_to_srgb(self.train_rgb[i])
+                t = self._cache[("srgb", i)] = linear_to_srgb(self.train_rgb[i])
         return t
 
 

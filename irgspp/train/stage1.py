@@ -419,28 +419,22 @@ class Stage1Trainer:
         key = (flags, tuple(None if t is None else (tuple(t.shape), t.requires_grad) for t in inputs))
         head = self._graphs.get(key)
         if head is None:
-            cfg, bg = self.cfg, self.data.background
-
-            def fn(*args):
-                return loss_head(cfg, bg, flags, *args)
-
+            cfg, bg, n_in = self.cfg, self.data.background, len(inputs)
             present = [j for j, t in enumerate(inputs) if t is not None]
             sample = tuple(
                 inputs[j].detach().clone().requires_grad_(inputs[j].requires_grad) for j in present
             )
 
-            n_in = len(inputs)
-
-            def sparse(*args, _present=present, _n=n_in):
-                full = [None] * _n
-                for j, a in zip(_present, args, strict=True):
+            def present_only(*args):  # loss_head of the present inputs, the absent ones None
+                full = [None] * n_in
+                for j, a in zip(present, args, strict=True):
                     full[j] = a
-                return fn(*full)
+                return loss_head(cfg, bg, flags, *full)
 
-            graphed = torch.cuda.make_graphed_callables(sparse, sample, allow_unused_input=True)
+            graphed = torch.cuda.make_graphed_callables(present_only, sample, allow_unused_input=True)
 
-            def head(*args, _g=graphed, _present=present):
-                return _g(*(args[j] for j in _present))
+            def head(*args):
+                return graphed(*(args[j] for j in present))
 
             self._graphs[key] = head
         return head
