@@ -119,17 +119,14 @@ def walk_stats(tr: GaussianTracer, calls: list[dict], n: int) -> dict:
 def measure(
     tracer: GaussianTracer, calls: list[dict], device, variants, repeat: int, walk_rays: int
 ) -> list[dict]:
-    """One row per variant (name, tracer, k, t_transmittance): time of all calls, hits, errors."""
+    """One row per variant (name, tracer, k, t_transmittance[, trace options]): time of all calls,
+    hits, errors."""
     ref = None
     rows = []
     walks: dict[int, dict] = {}  # per tree: the k and T_min variants share theirs
-    for name, tr, k, tt in variants:
-        sched = "persistent" if "persistent" in name else "grid"
-        cull = "pop_cull" in name
-        outs = [
-            tr.trace(c["o"], c["d"], t_max=c["t_max"], k=k, t_transmittance=tt, schedule=sched, pop_cull=cull)
-            for c in calls
-        ]
+    for name, tr, k, tt, *more in variants:
+        opts = more[0] if more else {}
+        outs = [tr.trace(c["o"], c["d"], t_max=c["t_max"], k=k, t_transmittance=tt, **opts) for c in calls]
         masks = [_traced(c) for c in calls]
         hits = torch.cat([o["num_hits"][m] for o, m in zip(outs, masks, strict=True)]).float()
         alpha = torch.cat([o["alpha"][m] for o, m in zip(outs, masks, strict=True)])
@@ -145,11 +142,9 @@ def measure(
         # warp: what a launch that refills finished lanes (schedule="persistent") could save at most.
         idle = float(warp_all.sum() / (rnd_all.sum() / 32)) if rnd_all.numel() else float("nan")
 
-        def run(tr=tr, k=k, tt=tt, sched=sched, cull=cull):
+        def run(tr=tr, k=k, tt=tt, opts=opts):
             for c in calls:
-                tr.trace(
-                    c["o"], c["d"], t_max=c["t_max"], k=k, t_transmittance=tt, schedule=sched, pop_cull=cull
-                )
+                tr.trace(c["o"], c["d"], t_max=c["t_max"], k=k, t_transmittance=tt, **opts)
 
         t = time_fn(run, device, warmup=1, repeat=repeat)
         if id(tr) not in walks:
@@ -217,15 +212,16 @@ def variants_for(
         out.append(("sah", _tracer(g, build="sah"), k0, SPLAT_T_MIN))
     out += [(f"T_min {tt:g}", base, k0, tt) for tt in t_trans if tt != SPLAT_T_MIN]
     out += [(f"k {k}", base, k, SPLAT_T_MIN) for k in ks if k != k0]
-    # The persistent CUDA launch and the popped-node cull (a name containing "persistent" /
-    # "pop_cull" selects them), at both thresholds.
-    out.append(("persistent", base, k0, SPLAT_T_MIN))
-    out.append(("pop_cull", base, k0, SPLAT_T_MIN))
+    # The persistent CUDA launch and the popped-node cull, at both thresholds.
+    launch = {
+        "persistent": {"schedule": "persistent"},
+        "pop_cull": {"pop_cull": True},
+        "persistent pop_cull": {"schedule": "persistent", "pop_cull": True},
+    }
+    out += [(v, base, k0, SPLAT_T_MIN, o) for v, o in launch.items() if v != "persistent pop_cull"]
     tt = trainer.cfg.trace_t_min
     if tt != SPLAT_T_MIN:
-        out += [
-            (f"T_min {tt:g} {v}", base, k0, tt) for v in ("persistent", "pop_cull", "persistent pop_cull")
-        ]
+        out += [(f"T_min {tt:g} {v}", base, k0, tt, o) for v, o in launch.items()]
     for floor in min_opacity:
         sub = _tracer(g, g.opacities.detach() >= floor, build=base.build, split=base.split)
         out.append((f"opacity >= {floor:g}", sub, k0, SPLAT_T_MIN))
