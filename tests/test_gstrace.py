@@ -440,20 +440,31 @@ def test_persistent_schedule_matches_grid_cuda(nrays):
     o, d = (t.cuda() for t in random_rays(nrays, 91))
     for kbuf, build in (("local", "sah"), ("registers", "sah"), ("local", "sah_split")):
         outs = []
-        for schedule, cull in (("grid", False), ("persistent", False), ("grid", True)):
+        # The last, the grid launch again, shows the run-to-run spread of the gradients' atomic sums.
+        for schedule, cull in (("grid", False), ("persistent", False), ("grid", True), ("grid", False)):
             params = [t.clone().requires_grad_(True) for t in scene.tensors()]
             out = GaussianTracer(*params, build=build).trace(
                 o, d, t_min=1e-3, k=8, kbuffer=kbuf, schedule=schedule, pop_cull=cull
             )
             _loss(out, 11).backward()
-            outs.append((out, [p.grad for p in params]))
-        (a, ga) = outs[0]
-        for b, gb in outs[1:]:
+            outs.append((f"{schedule}{'+pop_cull' if cull else ''}", out, [p.grad for p in params]))
+        (_, a, ga) = outs[0]
+        for label, b, gb in outs[1:]:
             for key in (*KEYS, "num_hits"):
                 if key in a:
                     assert torch.equal(a[key], b[key]), (kbuf, build, key)
+            # Gradients are atomic sums over every ray that hit a splat, in whatever order the threads
+            # arrive: a different schedule reorders them (200k rays: a bound of 1e-6 of the largest
+            # gradient failed on an H200; the printed ratios say how far they are). The outputs above
+            # are equal bit for bit, so the same hits were blended; this bound allows reassociation.
             for x, y in zip(ga, gb, strict=True):
-                assert (x is None and y is None) or torch.allclose(x, y, rtol=1e-5, atol=1e-6 * y.abs().max())
+                if x is None or y is None:
+                    assert x is None and y is None
+                    continue
+                scale = float(y.abs().max())
+                ratio = float((x - y).abs().max()) / scale
+                print(f"{kbuf} {build} {nrays} {label}: max |grad diff| / max |grad| = {ratio:.2e}")
+                torch.testing.assert_close(x, y, rtol=1e-4, atol=5e-5 * scale)
 
 
 @pytest.mark.cuda

@@ -110,8 +110,9 @@ class Stage1Config:
     # Capture the loss head of an iteration (PBR shading, sRGB, L_c, mask / normal / light /
     # smoothness / distortion terms and their backward: ~200 small ops after the rasterizer) as
     # CUDA graphs, one per set of active terms (stage1.loss_head; torch.cuda.make_graphed_callables).
-    # CUDA only (ignored on a CPU); opt-in until timed and tested on a GPU.
-    graph_loss: bool = False
+    # CUDA only (ignored on a CPU). On by default since its CUDA test passed and it timed stage 1
+    # of the 800² profile at 7.48 vs 10.85 ms per iteration (300k splats, H200; docs/pipeline.md).
+    graph_loss: bool = True
     # Tile lists sized from earlier iterations' pair counts (irgspp.raster.binning.BinCapacity): no
     # host sync per iteration, one per densification step; an iteration whose lists overflow their
     # capacity adds no gradient (counted as bin_overflows in the log). false (default): exact
