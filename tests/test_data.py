@@ -363,3 +363,22 @@ def test_demo_scene_loads():
     assert all(lt.path is not None for lt in s.lights.values())
     m = s.metallic("test", 0)[s.mask("test", 0)]
     assert float(m.max()) > 0.9 and float(m.min()) < 0.1, "demo has a metallic and a dielectric object"
+
+
+def test_preload_decodes_the_same_tensors_in_threads():
+    """Scene.preload fills the cache from a thread pool with exactly what the accessors load one
+    by one; a missing channel raises the accessors' KeyError; without the cache it does nothing."""
+    one = load_scene(TINY)
+    many = load_scene(TINY)
+    many.preload("train", ("image",), workers=3)
+    n = len(one.frames["train"])
+    assert len(many._cache) == n
+    for i in range(n):
+        assert torch.equal(one.rgb("train", i), many.rgb("train", i))
+        assert torch.equal(one.alpha("train", i), many.alpha("train", i))
+    assert len(many._cache) == n  # served from the preloaded cache
+    with pytest.raises(KeyError, match="no 'nothing'"):
+        many.preload("test", ("image", "nothing"))
+    off = load_scene(TINY, cache=False)
+    off.preload("train")
+    assert not off._cache

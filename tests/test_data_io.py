@@ -54,3 +54,33 @@ def test_read_errors(tmp_path):
         dio.write_png(tmp_path / "x.png", np.zeros((2, 2, 3)), bits=16)
     with pytest.raises(ValueError, match="NaN or Inf"):
         dio.write_png(tmp_path / "x.png", np.full((2, 2), np.nan))
+
+
+@pytest.mark.parametrize("mode", ["RGBA", "RGB", "LA", "L", "RGB16"])
+def test_srgb_table_lookup_equals_decoding_every_pixel(tmp_path, mode):
+    """read_rgba decodes integer codes through a table: the same floats, bit for bit, as
+    srgb_to_linear over the whole image (every 8-bit code present; 16-bit grey too)."""
+    import imageio.v3 as iio
+
+    rng = np.random.default_rng(1)
+    if mode == "RGB16":
+        raw = rng.integers(0, 65536, (64, 40), dtype=np.uint16)
+        raw.flat[: 65536 // 64] = np.arange(0, 65536, 64, dtype=np.uint16)
+        chans = 1
+    else:
+        chans = {"RGBA": 4, "RGB": 3, "LA": 2, "L": 1}[mode]
+        raw = rng.integers(0, 256, (32, 24, chans), dtype=np.uint8)
+        raw.reshape(-1, chans)[:256, 0] = np.arange(256, dtype=np.uint8)
+        if chans == 1:
+            raw = raw[..., 0]
+    iio.imwrite(tmp_path / "x.png", raw, extension=".png")
+    rgb, alpha = dio.read_rgba(tmp_path / "x.png")
+    f = dio.read_png(tmp_path / "x.png")
+    f = f[..., None] if f.ndim == 2 else f
+    colour = f[..., :1] if f.shape[2] in (1, 2) else f[..., :3]
+    want = np.repeat(dio.srgb_to_linear(colour), 3 // colour.shape[2], axis=2)
+    assert rgb.dtype == np.float32 and np.array_equal(rgb, want)
+    want_a = f[..., -1] if f.shape[2] in (2, 4) else np.ones(f.shape[:2], np.float32)
+    assert np.array_equal(alpha, want_a)
+    lin, _ = dio.read_rgba(tmp_path / "x.png", srgb=False)
+    assert np.array_equal(lin, np.repeat(colour, 3 // colour.shape[2], axis=2))

@@ -165,3 +165,37 @@ def test_hull_normals_unconstrained_points_and_bad_input():
         visual_hull_normals(cams, full[:2], torch.zeros(5, 3))
     with pytest.raises(ValueError, match="init_orient"):
         Stage1Config(init_orient="sphere")
+
+
+def test_signed_mask_distance_matches_the_convolution_and_skips_trivial_masks():
+    """The hull-normal distance maps (exact transforms in a thread pool, a separable blur as
+    summed shifted slices) against scipy's transforms blurred by conv2d; a mask that is all
+    foreground or all background gives None; more masks than one chunk keep their order."""
+    from scipy.ndimage import distance_transform_edt
+
+    from irgspp.train import common
+
+    masks = []
+    for j in range(common._EDT_CHUNK + 3):
+        m = torch.zeros(40, 56, dtype=torch.bool)
+        m[5 + j % 7 : 33, 9 : 50 - j % 5] = True
+        m[15:18, 12 + j % 9 : 40] = False
+        masks.append(m)
+    masks[3] = torch.ones(40, 56, dtype=torch.bool)
+    masks[-1] = torch.zeros(40, 56, dtype=torch.bool)
+    blur = 1.0
+    out = common._signed_mask_distance(masks, blur)
+    r = 3
+    x = torch.arange(-r, r + 1, dtype=torch.float32)
+    k = torch.exp(-0.5 * (x / blur) ** 2)
+    k = k / k.sum()
+    for m, got in zip(masks, out, strict=True):
+        if m.all() or not m.any():
+            assert got is None
+            continue
+        e_in = torch.from_numpy(distance_transform_edt(m.numpy())).float().sub(0.5).clamp(min=0)
+        e_out = torch.from_numpy(distance_transform_edt((~m).numpy())).float().sub(0.5).clamp(min=0)
+        img = torch.nn.functional.pad((e_in - e_out)[None, None], (r, r, r, r), mode="replicate")
+        img = torch.nn.functional.conv2d(img, k.view(1, 1, 1, -1))
+        want = torch.nn.functional.conv2d(img, k.view(1, 1, -1, 1))[0, 0]
+        torch.testing.assert_close(got, want, rtol=0, atol=2e-6 * float(want.abs().max()))

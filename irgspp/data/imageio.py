@@ -67,6 +67,24 @@ def read_png(path) -> np.ndarray:
 
     Raises FileNotFoundError (missing) or ValueError (not a decodable PNG) naming the path.
     """
+    img, scale = _read_png_stored(path)
+    return np.ascontiguousarray(img.astype(np.float32) / scale)
+
+
+# sRGB decoding tables of the stored integer codes, built on first use: table[v] is
+# srgb_to_linear(v / scale) computed as for a whole image, so a lookup gives the same floats.
+_SRGB_TABLES: dict[int, np.ndarray] = {}
+
+
+def _srgb_table(scale: float) -> np.ndarray:
+    n = int(scale) + 1
+    if n not in _SRGB_TABLES:
+        _SRGB_TABLES[n] = srgb_to_linear(np.arange(n, dtype=np.float32) / scale)
+    return _SRGB_TABLES[n]
+
+
+def _read_png_stored(path) -> tuple[np.ndarray, float]:
+    """A PNG's stored codes (uint8 / uint16 / bool array) and the scale that maps them to [0, 1]."""
     import imageio.v3 as iio
 
     p = _path(path)
@@ -86,7 +104,7 @@ def read_png(path) -> np.ndarray:
         raise ValueError(f"{p}: expected an 8- or 16-bit PNG, got pixel dtype {img.dtype}")
     if img.ndim not in (2, 3):
         raise ValueError(f"{p}: expected a 2D image, got array of shape {img.shape}")
-    return np.ascontiguousarray(img.astype(np.float32) / scale)
+    return img, scale
 
 
 def _atomic_write(p: Path, arr: np.ndarray) -> None:
@@ -134,17 +152,21 @@ def read_rgba(path, srgb: bool = True) -> tuple[np.ndarray, np.ndarray]:
     srgb: decode the colour channels from sRGB (photographs) or keep them as stored (linear data).
     A PNG without alpha gets alpha = 1; a grey PNG is broadcast to three channels.
     """
-    img = read_png(path)
-    if img.ndim == 2:
-        img = img[..., None]
-    c = img.shape[2]
-    if c in (1, 2):
-        rgb = np.repeat(img[..., :1], 3, axis=2)
+    raw, scale = _read_png_stored(path)
+    if raw.ndim == 2:
+        raw = raw[..., None]
+    c = raw.shape[2]
+    colour = raw[..., :1] if c in (1, 2) else raw[..., :3]
+    if srgb and raw.dtype != np.bool_:
+        # Integer codes: a table lookup, the same floats as decoding every pixel (and ~10x faster).
+        rgb = _srgb_table(scale)[colour]
     else:
-        rgb = img[..., :3]
-    alpha = img[..., -1] if c in (2, 4) else np.ones(img.shape[:2], np.float32)
-    if srgb:
-        rgb = srgb_to_linear(rgb)
+        rgb = colour.astype(np.float32) / scale
+        if srgb:
+            rgb = srgb_to_linear(rgb)
+    if rgb.shape[2] == 1:
+        rgb = np.repeat(rgb, 3, axis=2)
+    alpha = raw[..., -1].astype(np.float32) / scale if c in (2, 4) else np.ones(raw.shape[:2], np.float32)
     return np.ascontiguousarray(rgb, dtype=np.float32), np.ascontiguousarray(alpha, dtype=np.float32)
 
 

@@ -22,6 +22,7 @@ pixels only. Cameras are ``Camera.scaled(1 / r)``, which matches area downsampli
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -256,7 +257,33 @@ class Scene:
 
     # ---- decoding ---------------------------------------------------------------------------
 
-    def _load(self, split: str, i: int, key: str) -> dict[str, Tensor]:
+    def preload(self, split: str, keys: tuple[str, ...] = ("image",), workers: int | None = None) -> None:
+        """Decode channels ``keys`` of every view of ``split`` into the cache, the files read and
+        decoded by ``workers`` threads (default: the CPU count, at most 16; PNG inflation, the sRGB
+        table lookup and the copies release the GIL). The same tensors as loading them one by one;
+        only with the cache on (else a no-op). A view without one of the keys raises as the
+        accessors do."""
+        if not self.cache or split not in self.frames:
+            return
+        todo = [
+            (i, k) for i in range(len(self.frames[split])) for k in keys if (split, i, k) not in self._cache
+        ]
+        for i, k in todo:  # the accessors' error for a missing channel, before any work
+            if k not in self.frames[split][i].sources:
+                self._load(split, i, k)
+        if not todo:
+            return
+        from concurrent.futures import ThreadPoolExecutor
+
+        n = workers or min(16, os.cpu_count() or 1)
+        with ThreadPoolExecutor(max_workers=max(1, n)) as ex:
+            arrays = list(ex.map(lambda ik: self.frames[split][ik[0]].sources[ik[1]].read(), todo))
+        for (i, k), a in zip(todo, arrays, strict=True):
+            self._load(split, i, k, arrays=a)
+
+    def _load(
+        self, split: str, i: int, key: str, arrays: dict[str, np.ndarray] | None = None
+    ) -> dict[str, Tensor]:
         frame = self._frame(split, i)
         i = i % len(self.frames[split])
         ck = (split, i, key)
@@ -266,7 +293,8 @@ class Scene:
             have = sorted(frame.sources)
             raise KeyError(f"{split} view {frame.name!r} has no {key!r}; it has {have} (check scene.has)")
         src = frame.sources[key]
-        arrays = src.read()
+        if arrays is None:
+            arrays = src.read()
         native_w, native_h = self._native_size[split][i]
         out = {}
         for name, a in arrays.items():

@@ -12,6 +12,7 @@
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, field
 
 import torch
@@ -42,6 +43,8 @@ METALLIC_OFF_LOGIT = -20.0
 # Visual-hull sampling: candidate batches drawn before giving up on reaching init_points.
 _HULL_MAX_ROUNDS = 50
 _HULL_BATCH = 50_000
+# visual_hull_points drops the candidates rejected so far after every this many views.
+_HULL_COMPACT_EVERY = 4
 # Hull normals: the signed silhouette distance of each mask is blurred by a Gaussian of this sigma
 # (pixels) so that its gradient turns smoothly along the pixel staircase of a low-res silhouette;
 # the soft-min temperature over views is in units of the point's mean pixel footprint: near
@@ -54,6 +57,8 @@ _HULL_NORMAL_BLUR_PX = 1.0
 _HULL_NORMAL_SOFTMIN_PX = 0.3
 # Points per chunk in visual_hull_normals: it holds C x chunk distances and gradients (C views).
 _HULL_NORMAL_CHUNK = 16_384
+# Masks whose distance transforms are held at a time (two float32 maps each, then blurred).
+_EDT_CHUNK = 32
 
 
 @dataclass
@@ -115,6 +120,8 @@ def load_train_data(data_cfg, device: torch.device) -> TrainData:
     if not scene.frames.get("train"):
         raise ValueError(f"{data_cfg.path}: the scene has no training views")
     bg = float(data_cfg.background)
+    for name in ("train", "test"):
+        scene.preload(name)  # the photos decoded by a thread pool (100 views at 800²: seconds)
 
     def split(name):
         cams = list(scene.cameras.get(name, []))
@@ -174,6 +181,11 @@ def visual_hull_points(
         seen = torch.zeros(cand.shape[0], device=dev)
         near = torch.full((cand.shape[0],), math.inf, device=dev)
         for i, (cam, m) in enumerate(zip(cameras, masks, strict=True)):
+            if i and i % _HULL_COMPACT_EVERY == 0:
+                # Drop the candidates a view has already rejected (most of the box, after the first
+                # few views): the survivors' sums and minima are unchanged, element by element.
+                idx = keep.nonzero()[:, 0]
+                cand, keep, n_in, col, seen, near = (t[idx] for t in (cand, keep, n_in, col, seen, near))
             pix, z = cam.project(cand)
             iu, iv = torch.floor(pix[:, 0]).long(), torch.floor(pix[:, 1]).long()
             inside = (z > 0) & (iu >= 0) & (iu < cam.width) & (iv >= 0) & (iv < cam.height)
@@ -326,32 +338,59 @@ def _signed_mask_distance(masks: list[Tensor], blur_px: float) -> list[Tensor | 
     x = torch.arange(-r, r + 1, dtype=torch.float32)
     k = torch.exp(-0.5 * (x / blur_px) ** 2)
     k = k / k.sum()
+    cpu = [m.detach().cpu() for m in masks]
+    use = [bool(c.any()) and not bool(c.all()) for c in cpu]
+    # Boundary halfway between pixel centres: inside +(edt - 1/2), outside -(edt - 1/2); every
+    # transform of every mask in one thread pool, the blur on the masks' device.
     out: list[Tensor | None] = []
-    for m in masks:
-        mn = m.detach().cpu().numpy()
-        if mn.all() or not mn.any():
-            out.append(None)
-            continue
-        # Boundary halfway between pixel centres: inside +(edt - 1/2), outside -(edt - 1/2).
-        inside, outside = _mask_edt([m.detach().cpu(), ~m.detach().cpu()])
-        d = inside - outside
-        img = torch.nn.functional.pad(d[None, None], (r, r, r, r), mode="replicate")
-        img = torch.nn.functional.conv2d(img, k.view(1, 1, 1, -1))
-        img = torch.nn.functional.conv2d(img, k.view(1, 1, -1, 1))
-        out.append(img[0, 0].contiguous().to(m.device))
+    for s in range(0, len(masks), _EDT_CHUNK):  # a chunk's transforms at a time (host memory)
+        both = [
+            x
+            for c, u in zip(cpu[s : s + _EDT_CHUNK], use[s : s + _EDT_CHUNK], strict=True)
+            if u
+            for x in (c, ~c)
+        ]
+        edts = iter(_mask_edt(both))
+        for m, u in zip(masks[s : s + _EDT_CHUNK], use[s : s + _EDT_CHUNK], strict=True):
+            if not u:
+                out.append(None)
+                continue
+            out.append(_blurred_difference(next(edts), next(edts), k, r, m.device))
     return out
 
 
-def _mask_edt(masks: list[Tensor]) -> list[Tensor]:
+def _blurred_difference(inside: Tensor, outside: Tensor, k: Tensor, r: int, device) -> Tensor:
+    """(inside - outside) on ``device``, blurred by the separable kernel k of radius r."""
+    d = (inside - outside).to(device)
+    h, w = d.shape
+    img = torch.nn.functional.pad(d[None, None], (r, r, r, r), mode="replicate")[0, 0]
+    # Shifted slices, weighted and summed in tap order (one pass per axis): the same sums on every
+    # device, and on a CPU ~10x faster than conv2d with a 1 x (2r+1) kernel.
+    taps = [float(x) for x in k]
+    rows = sum(t * img[:, j : j + w] for j, t in enumerate(taps))
+    return sum(t * rows[j : j + h, :] for j, t in enumerate(taps)).contiguous()
+
+
+def _mask_edt(masks: list[Tensor], workers: int | None = None) -> list[Tensor]:
     """Per mask [H,W] bool: float32 [H,W] Euclidean distance (pixels) of each pixel centre to the
-    nearest background pixel centre, minus half a pixel (0 on background and at the boundary)."""
+    nearest background pixel centre, minus half a pixel (0 on background and at the boundary).
+    The exact transforms (scipy) run in ``workers`` threads (default: the CPU count, at most 16;
+    scipy releases the GIL in them)."""
+    from concurrent.futures import ThreadPoolExecutor
+
     from scipy.ndimage import distance_transform_edt
 
-    out = []
-    for m in masks:
+    if not masks:
+        return []
+    n = workers or min(16, os.cpu_count() or 1)
+
+    def one(m: Tensor) -> Tensor:
         d = distance_transform_edt(m.detach().cpu().numpy())
-        out.append(torch.from_numpy(d).float().sub_(0.5).clamp_(min=0).to(m.device))
-    return out
+        return torch.from_numpy(d).float().sub_(0.5).clamp_(min=0)
+
+    with ThreadPoolExecutor(max_workers=max(1, min(n, len(masks)))) as ex:
+        dists = list(ex.map(one, masks))
+    return [d.to(m.device) for d, m in zip(dists, masks, strict=True)]
 
 
 def scene_extent(points: Tensor) -> float:
