@@ -21,7 +21,9 @@
 # outputs against gsplat), stage2cost (a quarter stage 1 on the demo scene, then
 # benchmarks/stage2_trace_cost.py on it: stage 2's tracing on trained vs GT-surface splats, k and
 # stopping-threshold variants), profile_s2trained (profile_train's stage 2 on that checkpoint, SAH and
-# split-reference trees) and pipeline (the full-schedule training run, started and followed
+# split-reference trees, then grid vs persistent tracing launches), profile_s1trained (stage 1 on it,
+# eager vs its loss head as CUDA graphs: trained splats are larger than GT-surface ones, so the
+# rasterizer's share, and whether the host still shows, differ) and pipeline (the full-schedule training run, started and followed
 # for what is left of the budget) only when STEPS names them.
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -114,13 +116,20 @@ else
     $PY benchmarks/stage2_trace_cost.py --run /tmp/s2cost --device cuda --iters 5 --repeat 10 --gt-splats --walk-rays 200 \
     --step-iters 20 --out $OUTDIR/results/stage2_trace_cost_cuda.json"
 fi
-# Stage 2's operator profile on the splats just measured (trained, not a GT shell), default tree
-# and the split-reference one.
+# Stage 2's operator profile on the splats just measured (trained, not a GT shell): the SAH tree,
+# the split-reference one (the default) and the default with the persistent tracing launch.
 S2RUN=${S2COST_RUN:-/tmp/s2cost}
 step profile_s2trained 100 bash -c "$PY scripts/profile_train.py --device cuda --config configs/full_gpu.yaml \
-  --checkpoint $S2RUN --stage1-iters 0 --stages 2 --iters 10 --out $OUTDIR/results/profile_s2trained && \
+  --checkpoint $S2RUN --stage1-iters 0 --stages 2 --iters 10 --out $OUTDIR/results/profile_s2trained stage2.trace_build=sah && \
   $PY scripts/profile_train.py --device cuda --config configs/full_gpu.yaml --checkpoint $S2RUN --stage1-iters 0 \
-  --stages 2 --iters 10 --out $OUTDIR/results/profile_s2trained_split stage2.trace_build=sah_split"
+  --stages 2 --iters 10 --out $OUTDIR/results/profile_s2trained_split stage2.trace_build=sah_split && \
+  $PY scripts/profile_train.py --device cuda --config configs/full_gpu.yaml --checkpoint $S2RUN --stage1-iters 0 \
+  --stages 2 --iters 10 --out $OUTDIR/results/profile_s2trained_persist stage2.trace_schedule=persistent"
+step profile_s1trained 100 bash -c "$PY scripts/profile_train.py --device cuda --config configs/full_gpu.yaml \
+  --checkpoint $S2RUN --stage1-iters 0 --stages 1 --iters 10 --out $OUTDIR/results/profile_s1trained \
+  stage1.graph_loss=false && $PY scripts/profile_train.py --device cuda --config configs/full_gpu.yaml \
+  --checkpoint $S2RUN --stage1-iters 0 --stages 1 --iters 10 --out $OUTDIR/results/profile_s1trained_graph \
+  stage1.graph_loss=true"
 step relight 150 $PY benchmarks/bench_relight.py --out "$OUTDIR/results/bench_relight.json"
 step mesh 150 $PY benchmarks/bench_mesh.py --sizes 1000000 --out "$OUTDIR/results/bench_mesh_1m.json"
 step gstrace 120 $PY benchmarks/bench_gstrace.py --out "$OUTDIR/results/bench_gstrace.json"

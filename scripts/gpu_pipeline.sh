@@ -54,7 +54,7 @@ case "${1:-short}" in
       data.path="$SCENE" stage1.iterations=2000 stage1.densify_until=1500 stage2.iterations=500 \
       eval_every=500 checkpoint_every=500
     $PY evaluate.py --run "$OUTDIR/short" --device cuda
-    grep '"done"' "$OUTDIR/short/log.jsonl" ;;
+    grep -E '"done"|"setup"|total_seconds' "$OUTDIR/short/log.jsonl" ;;
   full)
     # Each call trains for at most LIMIT seconds, then evaluates once training has finished.
     timeout "$LIMIT" $PY train.py --config "$CONFIG" --out "$OUTDIR/full" --device "$DEVICE" --quiet \
@@ -68,7 +68,7 @@ case "${1:-short}" in
     # Stage 1 alone as well (its own light and materials): what stage 2 adds or loses.
     s1=$(ls "$OUTDIR"/full/stage1_*.pt 2>/dev/null | sort | tail -n 1)
     [ -n "$s1" ] && $PY evaluate.py --run "$s1" --device "$DEVICE" --out "$OUTDIR/full/metrics_stage1.json" --no-figures
-    grep '"done"' "$OUTDIR/full/log.jsonl" ;;
+    grep -E '"done"|"setup"|total_seconds' "$OUTDIR/full/log.jsonl" ;;
   start)
     # The 'full' mode without its time limit, in a detached shell; its pid and exit status land
     # beside the run folder.

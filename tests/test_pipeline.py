@@ -73,6 +73,11 @@ def test_train_writes_outputs(run_dir):
     done = {r["stage"]: r for r in recs if r.get("done")}
     assert done[1]["bin_exact"] >= 1 and done[2]["bin_exact"] == 1, done
     assert done[1]["bin_overflows"] >= 0 and done[2]["bin_overflows"] == 0, done
+    # Set-up time is logged beside the stages' loops, and the whole call's time last.
+    setup = {r["setup"]: r["seconds"] for r in recs if "setup" in r}
+    assert set(setup) == {"data", "stage1", "stage2"} and all(v >= 0 for v in setup.values())
+    total = recs[-1]["total_seconds"]
+    assert total >= sum(setup.values()) + done[1]["seconds"] + done[2]["seconds"] - 1e-3
     # The resolved config round-trips through the loader.
     cfg = load_config(TrainConfig, os.path.join(run_dir, "config.yaml"))
     assert cfg.stage2.counts == (2, 2, 2)

@@ -4,6 +4,8 @@ Outputs in ``out``:
 - ``config.yaml``: the resolved TrainConfig of the run;
 - ``log.jsonl``: one JSON object per logged iteration (stage, iteration, loss terms, splats,
   elapsed seconds) and per evaluation (``psnr_test`` on held-out views, sRGB, on the background);
+  ``setup`` records (data loading, each stage's set-up, in seconds), a ``done`` record per stage
+  (its loop's seconds, peak memory) and a last ``total_seconds`` record (the whole call);
 - ``stage1_XXXXXX.pt`` / ``stage2_XXXXXX.pt``: checkpoints every ``checkpoint_every`` iterations
   and at the end of each stage (atomic writes: an interrupted run loses at most one interval);
 - ``point_cloud.ply``: the splats after stage 1 (2DGS viewer layout + material fields) and
@@ -84,6 +86,12 @@ def _host_record(rec: dict, stage: int, iteration: int) -> dict:
             "the last checkpoint with lower learning rates, or check the data"
         )
     return out
+
+
+def _sync(device: torch.device) -> None:
+    """Wait for the device's queued work (so that a set-up's time includes its kernels)."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
 
 
 def _peak_mb(device: torch.device, reset: bool = False) -> float | None:
@@ -190,8 +198,12 @@ def _train(cfg: TrainConfig, out: str, device: torch.device, stages: str, resume
     torch.manual_seed(cfg.seed)
     save_config(cfg, os.path.join(out, "config.yaml"))
     log = _Log(os.path.join(out, "log.jsonl"))
+    t_start = time.time()
     data = load_train_data(cfg.data, device)
-    result: dict = {}
+    # Time outside the stages' loops is reported too: data loading, each trainer's set-up (stage 1:
+    # the visual-hull init; stage 2: G-buffer caches, the tracer's first BVH) and the total.
+    result: dict = {"data_s": time.time() - t_start}
+    log.write({"setup": "data", "seconds": result["data_s"], "views": len(data.train_cams)})
     cfgd = to_dict(cfg)
 
     if stages in ("all", "1"):
@@ -206,7 +218,11 @@ def _train(cfg: TrainConfig, out: str, device: torch.device, stages: str, resume
             ck = load_checkpoint(prev, stage="stage1")
             _check_compat(ck, cfg, "stage1", prev)
             _check_lowpass(ck, cfg, prev)
+        t_init = time.time()
         tr = Stage1Trainer(c1, data, seed=cfg.seed, checkpoint=ck)
+        _sync(device)
+        result["stage1_init_s"] = time.time() - t_init
+        log.write({"setup": "stage1", "seconds": result["stage1_init_s"], "splats": tr.g.num})
         _peak_mb(device, reset=True)
         t0 = time.time()
         bar = _progress(c1.iterations, tr.iteration, "stage 1", quiet)
@@ -265,6 +281,7 @@ def _train(cfg: TrainConfig, out: str, device: torch.device, stages: str, resume
             raise FileNotFoundError(
                 f"stage 2 needs a stage-1 checkpoint in {out} (stage1_*.pt); run stage 1 first"
             )
+        t_init = time.time()
         ck1 = load_checkpoint(s1, stage="stage1")
         _check_lowpass(ck1, cfg, s1)
         g = Gaussians2D(**{k[2:]: v.to(device) for k, v in ck1["state"].items() if k.startswith("g.")})
@@ -281,6 +298,9 @@ def _train(cfg: TrainConfig, out: str, device: torch.device, stages: str, resume
         tr2 = Stage2Trainer(c2, data, g, env1, ck1["extent"], seed=cfg.seed)
         if ck is not None:
             tr2.load_state_dict(ck)
+        _sync(device)
+        result["stage2_init_s"] = time.time() - t_init
+        log.write({"setup": "stage2", "seconds": result["stage2_init_s"]})
         _peak_mb(device, reset=True)
         t0 = time.time()
         bar = _progress(c2.iterations, tr2.iteration, "stage 2", quiet)
@@ -331,6 +351,8 @@ def _train(cfg: TrainConfig, out: str, device: torch.device, stages: str, resume
                 **_bin_stats(tr2),
             }
         )
+    result["total_s"] = time.time() - t_start
+    log.write({"total_seconds": result["total_s"]})
     return result
 
 
