@@ -4,7 +4,8 @@ Secondary rays are also traced through the binned-SAH tree (rows ``*_sah``, buil
 rows ``*_kregs`` repeat a measurement with the registers k-buffer layout (``kbuffer="registers"``),
 rows ``*_dedup`` with the k-buffer's repeated-key check (``dedup=True``, which "sah_split" trees use),
 rows ``*_persist`` with persistent CUDA threads taking rays from a counter (``schedule="persistent"``),
-rows ``*_popcull`` with popped BVH nodes beyond the k-buffer's bound skipped (``pop_cull=True``).
+rows ``*_popcull`` with popped BVH nodes beyond the k-buffer's bound skipped (``pop_cull=True``),
+rows ``*_sorted`` with the rays traced in ``irgspp.tracing.rayorder.coherent_order`` (sort included).
 
 Scenes: N splats tangent to a bumpy unit sphere (tests/gstrace_scenes.py), SH degree 1, features
 F = 5 only in the forward+backward row. Primary rays: an 800x800 pinhole camera at distance 3.
@@ -31,6 +32,7 @@ from gstrace_scenes import bumpy_sphere_scene  # noqa: E402
 from irgspp.camera import Camera  # noqa: E402
 from irgspp.splat import quat_to_rotmat  # noqa: E402
 from irgspp.tracing.gaussian import GaussianTracer  # noqa: E402
+from irgspp.tracing.rayorder import coherent_order  # noqa: E402
 
 
 def secondary_rays(scene, points: int, dirs_per_point: int, seed: int, device):
@@ -117,6 +119,20 @@ def main() -> None:
 
                 t = time_fn(run_sah, dev, warmup=2, repeat=5 if not quick else 3)["median_ms"]
                 hits = run_sah()["num_hits"].float().mean().item()
+                r = o.shape[0]
+                rows.append(dict(n=n, rays=name + tag, k=16, r=r, ms=t, mrays_s=r / t * 1e-3, hits=hits))
+            # The rays traced in irgspp.tracing.rayorder.coherent_order (direction octant, then the
+            # origin's Morton code) and the results put back: rows *_sorted, the sort, the gathers
+            # and the scatter included in the time (what stage2.trace_order=coherent costs).
+            for sched, tag in (("grid", "_sah_sorted"), ("persistent", "_sah_persist_sorted")):
+
+                def run_sorted(o=o, d=d, tmin=tmin, ts=ts, sched=sched):
+                    perm = coherent_order(o, d)
+                    res = ts.trace(o[perm], d[perm], t_min=tmin, k=16, schedule=sched)
+                    return {key: torch.empty_like(v).index_copy_(0, perm, v) for key, v in res.items()}
+
+                t = time_fn(run_sorted, dev, warmup=2, repeat=5 if not quick else 3)["median_ms"]
+                hits = run_sorted()["num_hits"].float().mean().item()
                 r = o.shape[0]
                 rows.append(dict(n=n, rays=name + tag, k=16, r=r, ms=t, mrays_s=r / t * 1e-3, hits=hits))
         del ts

@@ -236,14 +236,14 @@ def variants_for(
 
 def step_times(trainer: Stage2Trainer, device, combos, iters: int) -> list[dict]:
     """Wall ms of whole stage-2 iterations (Stage2Trainer.step, synchronised) with the tracer's
-    k, stopping transmittance, tree and launch schedule set per combo (k, t_min, build, schedule);
-    3 warm-up steps each."""
+    k, stopping transmittance, tree, launch schedule and ray order set per combo (k, t_min, build,
+    schedule, order); 3 warm-up steps each."""
     base = trainer.cfg
     rows = []
     try:
-        for k, tt, build, sched in combos:
+        for k, tt, build, sched, order in combos:
             trainer.cfg = dataclasses.replace(
-                base, trace_k=k, trace_t_min=tt, trace_build=build, trace_schedule=sched
+                base, trace_k=k, trace_t_min=tt, trace_build=build, trace_schedule=sched, trace_order=order
             )
             trainer._make_tracer()
 
@@ -255,10 +255,11 @@ def step_times(trainer: Stage2Trainer, device, combos, iters: int) -> list[dict]
                 trainer.step()
             t = time_fn(run, device, warmup=0, repeat=1)
             row = {"trace_k": k, "trace_t_min": tt, "trace_build": build, "trace_schedule": sched}
+            row["trace_order"] = order
             row["step_ms"] = t["median_ms"] / iters
             rows.append({**row, "iters": iters})
             print(
-                f"  step, k {k}, T_min {tt:g}, {build}, {sched}: {row['step_ms']:.1f} ms per iteration",
+                f"  step, k {k}, T_min {tt:g}, {build}, {sched}, {order}: {row['step_ms']:.1f} ms per it",
                 flush=True,
             )
     finally:
@@ -344,9 +345,11 @@ def main(argv: list[str] | None = None) -> int:
             "16:1e-2:sah_split",
             "16:1e-2:sah_split:persistent",
             "32:1e-2:sah_split:persistent",
+            "16:1e-2:sah_split:grid:coherent",
+            "16:1e-2:sah_split:persistent:coherent",
         ],
-        help="k:T_min[:build[:schedule]] for --step-iters (build: the stage-2 tree, default sah; "
-        "schedule: the CUDA launch, default grid)",
+        help="k:T_min[:build[:schedule[:order]]] for --step-iters (build: the stage-2 tree, default sah; "
+        "schedule: the CUDA launch, default grid; order: stage2.trace_order, default pixels)",
     )
     ap.add_argument("overrides", nargs="*", help="key=value config overrides (stage2.*)")
     a = ap.parse_args(argv)
@@ -371,8 +374,8 @@ def main(argv: list[str] | None = None) -> int:
         if a.step_iters > 0:
             combos = []
             for c in a.step_combos:
-                f = c.split(":") + ["sah", "grid"][len(c.split(":")) - 2 :]
-                combos.append((int(f[0]), float(f[1]), f[2], f[3]))
+                f = c.split(":") + ["sah", "grid", "pixels"][len(c.split(":")) - 2 :]
+                combos.append((int(f[0]), float(f[1]), f[2], f[3], f[4]))
             steps = step_times(trainer, dev, combos, a.step_iters)
         results.append({"model": label, "splat_stats": stats, "rows": rows, "steps": steps})
     rows = [

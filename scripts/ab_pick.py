@@ -8,7 +8,9 @@ Prints the winning config overrides joined by commas (a ``gpu_pipeline.sh`` QUEU
 - ``stage2.trace_schedule=persistent`` when a whole stage-2 step on the trained model with the
   persistent launch beats the grid launch by ``--margin`` (``stage2_trace_cost_cuda.json``, step
   combos ``16:1e-2:sah_split[:persistent]``), else, without that file, when the 300k incoherent
-  secondary-ray rows of ``bench_gstrace.json`` do (``sec_incoherent_sah`` vs ``..._persist``).
+  secondary-ray rows of ``bench_gstrace.json`` do (``sec_incoherent_sah`` vs ``..._persist``);
+- ``stage2.trace_order=coherent`` when, under the launch picked, whole stage-2 steps with the rays
+  sorted (combos ``16:1e-2:sah_split:<schedule>:coherent``) beat the pixels' order by ``--margin``.
 
 Nothing is picked when the log beside the folder (``../ab.log``) shows a failed tests step: the
 options change results only to float summation order, which only their CUDA tests establish.
@@ -61,6 +63,7 @@ def pick_schedule(results: str, margin: float) -> tuple[str | None, str]:
         rows = {
             (r["trace_k"], r["trace_t_min"], r["trace_build"], r.get("trace_schedule", "grid")): r["step_ms"]
             for r in cost["step_times"]["trained"]
+            if r.get("trace_order", "pixels") == "pixels"
         }
         grid, pers = (
             rows.get((16, 0.01, "sah_split", "grid")),
@@ -80,6 +83,22 @@ def pick_schedule(results: str, margin: float) -> tuple[str | None, str]:
             why = f"stage2.trace_schedule: 300k rays {grid:.1f} vs {pers:.1f} M/s (grid, persistent)"
             return ("stage2.trace_schedule=persistent" if pers > grid / (1.0 - margin) else None), why
     return None, "stage2.trace_schedule: no stage2cost step combos or bench_gstrace rows"
+
+
+def pick_order(results: str, margin: float, schedule: str) -> tuple[str | None, str]:
+    """stage2.trace_order=coherent when whole stage-2 steps on the trained model with the rays
+    sorted beat the pixels' order by the margin, under the launch schedule picked."""
+    cost = _load(os.path.join(results, "stage2_trace_cost_cuda.json"))
+    rows = {}
+    for r in (cost or {}).get("step_times", {}).get("trained", []):
+        if (r["trace_k"], r["trace_t_min"], r["trace_build"]) == (16, 0.01, "sah_split"):
+            rows[(r.get("trace_schedule", "grid"), r.get("trace_order", "pixels"))] = r["step_ms"]
+    pix, coh = rows.get((schedule, "pixels")), rows.get((schedule, "coherent"))
+    if pix is None or coh is None:
+        return None, f"stage2.trace_order: no stage2cost step combos for the {schedule} launch"
+    why = f"stage2.trace_order: stage-2 step {pix:.1f} ms (pixels) vs {coh:.1f} ms (coherent)"
+    why += f", {schedule} launch"
+    return ("stage2.trace_order=coherent" if coh < (1.0 - margin) * pix else None), why
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -103,6 +122,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{why}: {'picked' if choice else 'not picked'}", file=sys.stderr)
         if choice:
             picks.append(choice)
+    schedule = "persistent" if "stage2.trace_schedule=persistent" in picks else "grid"
+    choice, why = pick_order(a.results, a.margin, schedule)
+    print(f"{why}: {'picked' if choice else 'not picked'}", file=sys.stderr)
+    if choice:
+        picks.append(choice)
     print(",".join(picks))
     return 0
 

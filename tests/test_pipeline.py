@@ -173,7 +173,15 @@ def test_stage2_trace_cost_on_a_trained_run(run_dir, tmp_path):
     out = str(tmp_path / "cost.json")
     argv = ["--run", run_dir, "--device", "cpu", "--iters", "2", "--repeat", "1", "--walk-rays", "4"]
     argv += ["--t-trans", "0.05", "--k", "1", "4", "--min-opacity", "0.5", "--gt-splats", "--out", out]
-    argv += ["--step-iters", "1", "--step-combos", "16:1e-4", "4:0.05:sah_split:persistent", "--splits", "2"]
+    argv += [
+        "--step-iters",
+        "1",
+        "--step-combos",
+        "16:1e-4",
+        "4:0.05:sah_split:persistent:coherent",
+        "--splits",
+        "2",
+    ]
     assert stage2_trace_cost.main(argv) == 0
     doc = json.load(open(out))
     rows = {(r["model"], r["variant"]): r for r in doc["results"]}
@@ -181,6 +189,7 @@ def test_stage2_trace_cost_on_a_trained_run(run_dir, tmp_path):
     assert [r["trace_k"] for r in doc["step_times"]["trained"]] == [16, 4]
     assert [r["trace_build"] for r in doc["step_times"]["trained"]] == ["sah", "sah_split"]
     assert [r["trace_schedule"] for r in doc["step_times"]["trained"]] == ["grid", "persistent"]
+    assert [r["trace_order"] for r in doc["step_times"]["trained"]] == ["pixels", "coherent"]
     assert all(r["step_ms"] > 0 for r in doc["step_times"]["gt_surface"])
     stats = doc["splat_stats"]
     assert stats["trained"]["splats"] == stats["gt_surface"]["splats"] > 0

@@ -212,9 +212,15 @@ class Stage2Config:
     trace_build: Literal["lbvh", "sah", "sah_split"] = "sah_split"
     trace_split: int = 3
     # CUDA launch of stage 2's traces (GaussianTracer.trace schedule): "grid" (one thread per ray)
-    # or "persistent" (resident threads taking rays from a counter; the same results). Not yet
-    # timed on a GPU, so the default stays "grid" (benchmarks/stage2_trace_cost.py compares them).
+    # or "persistent" (resident threads taking rays from a counter; the same results). On an H200
+    # bench_gstrace's incoherent rays trace 6-11 % faster persistent; not yet timed on a trained
+    # model, so the default stays "grid" (benchmarks/stage2_trace_cost.py compares them).
     trace_schedule: Literal["grid", "persistent"] = "grid"
+    # Order of stage 2's traced rays: "pixels" (each pixel's samples side by side, as drawn) or
+    # "coherent" (sorted by direction octant, then the origin's Morton code, untraced directions
+    # last: irgspp.tracing.rayorder; the same results, only warps of similar rays). Not yet timed
+    # on a GPU (bench_gstrace rows *_sorted, stage2_trace_cost variant "coherent").
+    trace_order: Literal["pixels", "coherent"] = "pixels"
     # Do not trace MIS directions below the shading horizon (zero BRDF: same estimate and
     # gradients, stage2.gaussian_light); false traces every direction (for A/B timing only).
     skip_below_horizon: bool = True
@@ -293,6 +299,8 @@ class Stage2Config:
             )
         if not 1 <= self.trace_k <= 64:
             raise ValueError(f"stage2.trace_k must be in [1, 64], got {self.trace_k}")
+        if self.trace_order not in ("pixels", "coherent"):
+            raise ValueError(f"stage2.trace_order must be 'pixels' or 'coherent', got {self.trace_order!r}")
         if self.trace_schedule not in ("grid", "persistent"):
             raise ValueError(
                 f"stage2.trace_schedule must be 'grid' or 'persistent', got {self.trace_schedule!r}"

@@ -41,6 +41,7 @@ from ..numerics import linear_to_srgb
 from ..raster import BinCapacity
 from ..shading.mis import mis_halves, mis_samples
 from ..tracing.gaussian import GaussianTracer
+from ..tracing.rayorder import coherent_order
 from .common import METALLIC_OFF_LOGIT, LearnedEnv, TrainData, render_gbuffer
 from .config import Stage2Config
 from .losses import (
@@ -76,6 +77,7 @@ def gaussian_light(
     skip_below_horizon: bool = True,
     t_transmittance: float = SPLAT_T_MIN,
     schedule: str = "grid",
+    order: str = "pixels",
 ):
     """LightFn for mis_estimate: incident radiance from env + 2DGRT at surface points.
 
@@ -88,8 +90,12 @@ def gaussian_light(
     estimate and its gradients are unchanged; about half of the light samples and some GGX
     samples are such directions.
     t_transmittance: the tracer's stopping transmittance (stage2.trace_t_min); schedule its CUDA
-    launch (stage2.trace_schedule).
+    launch (stage2.trace_schedule); order "pixels" traces the rays as laid out (pixel by pixel),
+    "coherent" in irgspp.tracing.rayorder.coherent_order and scatters the results back (the same
+    values; stage2.trace_order).
     """
+    if order not in ("pixels", "coherent"):
+        raise ValueError(f"order must be 'pixels' or 'coherent', got {order!r}")
 
     def light(dirs: Tensor) -> tuple[Tensor, Tensor]:
         p, s = dirs.shape[0], dirs.shape[1]
@@ -101,9 +107,22 @@ def gaussian_light(
                 cos = (dirs.detach() * normal.detach().unsqueeze(1)).sum(-1).reshape(-1)
                 # t_max < t_min = 0: the root box test fails, nothing is traversed.
                 t_max = torch.where(cos >= -HORIZON_SKIP_COS, float("inf"), -1.0)
+            perm = None
+            if order == "coherent":
+                active = t_max >= 0 if isinstance(t_max, Tensor) else None
+                perm = coherent_order(o, d, active)
+                o, d = o[perm], d[perm]
+                if isinstance(t_max, Tensor):
+                    t_max = t_max[perm]
             tr = tracer.trace(
                 o, d.detach(), t_max=t_max, k=k, t_transmittance=t_transmittance, schedule=schedule
             )
+            if perm is not None:  # results back to the pixels' layout
+                tr = {
+                    key: torch.empty_like(v).index_copy_(0, perm, v)
+                    for key, v in tr.items()
+                    if key in ("alpha", "rgb")
+                }
         vis = (1.0 - tr["alpha"]).reshape(p, s, 1)
         rad = vis * env.lookup(dirs.detach() if env_backend == "native" else dirs, backend=env_backend)
         if indirect and "rgb" in tr:
@@ -310,6 +329,7 @@ class Stage2Trainer:
             skip_below_horizon=cfg.skip_below_horizon,
             t_transmittance=cfg.trace_t_min,
             schedule=cfg.trace_schedule,
+            order=cfg.trace_order,
         )
         contrib = mis_samples(
             n.detach(),
