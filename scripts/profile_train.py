@@ -155,9 +155,14 @@ def _profile_stage(name: str, step, dev, warmup: int, iters: int, top: int) -> d
     rows = sorted((e for e in events if self_us(e) > 0), key=self_us, reverse=True)
     total_us = sum(self_us(e) for e in rows)
     runtime_syncs = None
+    kernel_us = None
     if on_gpu:
-        # Device-side events are the kernels and copies: count them per iteration.
-        launches = sum(e.count for e in events if e.device_type == torch.autograd.DeviceType.CUDA)
+        # Device-side events are the kernels and copies: count them per iteration. Their own time
+        # is the device's busy time; total_us counts it twice (once in the kernel's event, once in
+        # the self device time of the operator that launched it).
+        dev_events = [e for e in events if e.device_type == torch.autograd.DeviceType.CUDA]
+        launches = sum(e.count for e in dev_events)
+        kernel_us = sum(e.self_device_time_total for e in dev_events)
         # Host waits as the CUDA runtime saw them (a blocking copy synchronises the stream too).
         runtime_syncs = sum(
             e.count
@@ -189,13 +194,19 @@ def _profile_stage(name: str, step, dev, warmup: int, iters: int, top: int) -> d
     }
     if runtime_syncs is not None:
         res["cuda_runtime_syncs_per_iter"] = runtime_syncs / iters
+    if kernel_us is not None:
+        res["kernel_ms_per_iter"] = kernel_us / 1e3 / iters
     if on_gpu:
         # Over this stage's warm-up and timed iterations (what training at this state needs).
         res["peak_allocated_mb"] = torch.cuda.max_memory_allocated(dev) / 2**20
         res["peak_reserved_mb"] = torch.cuda.max_memory_reserved(dev) / 2**20
+    busy = (
+        f"{kernel_us / 1e3 / iters:.2f} ms of kernels"
+        if kernel_us is not None
+        else f"{total_us / 1e3 / iters:.2f} ms self (CPU)"
+    )
     print(
-        f"\n== {name}: {wall_ms:.2f} ms/iteration wall, {total_us / 1e3 / iters:.2f} ms self "
-        f"({'device' if on_gpu else 'CPU'}), {launches / iters:.0f} "
+        f"\n== {name}: {wall_ms:.2f} ms/iteration wall, {busy}, {launches / iters:.0f} "
         f"{'kernels' if on_gpu else 'aten ops'} per iteration"
     )
     for r in table:
@@ -365,6 +376,12 @@ def main(argv: list[str] | None = None) -> int:
                 f.write(
                     f"Peak GPU memory: {r['peak_allocated_mb']:.0f} MB allocated, "
                     f"{r['peak_reserved_mb']:.0f} MB reserved.\n\n"
+                )
+            if "kernel_ms_per_iter" in r:
+                f.write(
+                    f"Kernels: {r['kernel_ms_per_iter']:.2f} ms of device time per iteration "
+                    f"({r['launches_per_iter']:.0f} launches). In the table an operator's row repeats its "
+                    "kernels' time; shares are of the rows' sum.\n\n"
                 )
             f.write("| self ms / iteration | share | calls / iteration | operator |\n|---|---|---|---|\n")
             for row in r["top"]:
