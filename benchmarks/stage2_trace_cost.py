@@ -39,6 +39,7 @@ from irgspp.config import drop_unknown, from_dict, merge, parse_overrides  # noq
 from irgspp.constants import SPLAT_T_MIN  # noqa: E402
 from irgspp.gaussians import Gaussians2D  # noqa: E402
 from irgspp.tracing.gaussian import GaussianTracer  # noqa: E402
+from irgspp.tracing.rayorder import coherent_order  # noqa: E402
 from irgspp.train.checkpoint import load_checkpoint, resolve_checkpoint  # noqa: E402
 from irgspp.train.common import LearnedEnv, load_train_data  # noqa: E402
 from irgspp.train.config import TrainConfig  # noqa: E402
@@ -56,9 +57,13 @@ def _checkpoint(path: str) -> dict:
 
 
 def record_rays(trainer: Stage2Trainer, iters: int) -> list[dict]:
-    """The rays of ``iters`` stage-2 iterations: one dict (o, d, t_max, k) per tracer call."""
+    """The rays of ``iters`` stage-2 iterations: one dict (o, d, t_max, k) per tracer call, in
+    the pixels' layout (stage2.trace_order=pixels while recording: the warp statistics below group
+    consecutive rays, and reorder them themselves for the coherent order)."""
     calls: list[dict] = []
     trace = trainer.tracer.trace
+    cfg = trainer.cfg
+    trainer.cfg = dataclasses.replace(cfg, trace_order="pixels")
 
     def recording(o, d, t_min=0.0, t_max=math.inf, k=16, **kw):
         tm = t_max.detach().clone() if isinstance(t_max, torch.Tensor) else t_max
@@ -71,6 +76,7 @@ def record_rays(trainer: Stage2Trainer, iters: int) -> list[dict]:
             trainer.step()
     finally:
         trainer.tracer.trace = trace
+        trainer.cfg = cfg
     return calls
 
 
@@ -132,15 +138,24 @@ def measure(
         alpha = torch.cat([o["alpha"][m] for o, m in zip(outs, masks, strict=True)])
         rgb = torch.cat([o["rgb"][m] for o, m in zip(outs, masks, strict=True)])
 
-        rnd, warp = [], []
-        for o, m in zip(outs, masks, strict=True):
+        rnd, warp, warp_coh = [], [], []
+        for c, o, m in zip(calls, outs, masks, strict=True):
             r, w = trace_rounds(o["num_hits"], o["alpha"] >= 1.0, m, k)
             rnd.append(r[m].float())
             warp.append(w.float())
-        rnd_all, warp_all = torch.cat(rnd), torch.cat(warp)
+            # The same rays in stage2.trace_order=coherent's order (rayorder.coherent_order).
+            perm = coherent_order(c["o"], c["d"], m)
+            rp = r[perm]
+            pad = (-rp.numel()) % 32
+            warp_coh.append(torch.cat([rp, rp.new_zeros(pad)]).reshape(-1, 32).amax(1).float())
+        rnd_all, warp_all, warp_coh_all = torch.cat(rnd), torch.cat(warp), torch.cat(warp_coh)
         # Warp-rounds paid (each warp its slowest ray's) over the rays' own rounds packed 32 to a
-        # warp: what a launch that refills finished lanes (schedule="persistent") could save at most.
-        idle = float(warp_all.sum() / (rnd_all.sum() / 32)) if rnd_all.numel() else float("nan")
+        # warp: what a launch that refills finished lanes (schedule="persistent") could save at most;
+        # and the same in the coherent order (its warps group a region's rays, so fewer of them
+        # hold one of the few many-hit rays). Rounds only: a proxy, not a GPU time.
+        ideal = rnd_all.sum() / 32
+        idle = float(warp_all.sum() / ideal) if rnd_all.numel() else float("nan")
+        idle_coh = float(warp_coh_all.sum() / ideal) if rnd_all.numel() else float("nan")
 
         def run(tr=tr, k=k, tt=tt, opts=opts):
             for c in calls:
@@ -166,6 +181,7 @@ def measure(
             "rounds_mean": float(rnd_all.mean()),
             "warp_rounds_mean": float(warp_all.mean()),
             "warp_idle_factor": idle,
+            "warp_idle_factor_coherent": idle_coh,
             "visibility_mean": float((1 - alpha).mean()),
             **walks[id(tr)],
         }
@@ -185,7 +201,8 @@ def measure(
             f"  {name:>18}: {row['ms_per_iteration']:8.1f} ms/it, hits {row['hits_mean']:.1f} "
             f"(p90 {row['hits_p90']:.0f}, > k {100 * row['share_hits_above_k']:.1f} %), "
             f"stopped {100 * row['share_stopped']:.1f} %, rounds {row['rounds_mean']:.2f} "
-            f"(warp max {row['warp_rounds_mean']:.2f}, idle x{row['warp_idle_factor']:.2f}), "
+            f"(warp max {row['warp_rounds_mean']:.2f}, idle x{row['warp_idle_factor']:.2f}, "
+            f"coherent x{row['warp_idle_factor_coherent']:.2f}), "
             f"nodes {row.get('nodes_mean', float('nan')):.0f}, "
             f"leaf boxes {row.get('leaf_boxes_mean', float('nan')):.0f}, "
             f"vis err {row.get('vis_err_mean', 0):.2e}",

@@ -197,6 +197,7 @@ def test_stage2_trace_cost_on_a_trained_run(run_dir, tmp_path):
         ref = rows[(model, "default")]
         assert ref["traced_rays_per_iteration"] > 0 and ref["rounds_mean"] >= 1.0
         assert ref["warp_rounds_mean"] >= 1.0 and ref["leaf_boxes_mean"] >= 0.0
+        assert ref["warp_idle_factor"] >= 1.0 and ref["warp_idle_factor_coherent"] >= 1.0
         for k in (1, 4):
             row = rows[(model, f"k {k}")]
             assert row["vis_err_max"] == 0.0 and row["hits_mean"] == ref["hits_mean"]

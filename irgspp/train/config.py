@@ -216,11 +216,15 @@ class Stage2Config:
     # bench_gstrace's incoherent rays trace 6-11 % faster persistent; not yet timed on a trained
     # model, so the default stays "grid" (benchmarks/stage2_trace_cost.py compares them).
     trace_schedule: Literal["grid", "persistent"] = "grid"
-    # Order of stage 2's traced rays: "pixels" (each pixel's samples side by side, as drawn) or
-    # "coherent" (sorted by direction octant, then the origin's Morton code, untraced directions
-    # last: irgspp.tracing.rayorder; the same results, only warps of similar rays). Not yet timed
-    # on a GPU (bench_gstrace rows *_sorted, stage2_trace_cost variant "coherent").
-    trace_order: Literal["pixels", "coherent"] = "pixels"
+    # Order of stage 2's traced rays: "coherent" (default: sorted by direction octant, then the
+    # origin's Morton code, untraced directions last, results scattered back; irgspp.tracing.rayorder;
+    # the same results bit for bit) or "pixels" (each pixel's samples side by side, as drawn). On
+    # 2 CPU cores whole stage-2 steps of the trained demo model take 46.9 / 46.2 ms instead of
+    # 51.1 / 50.2 (interleaved pairs; benchmarks/results/stage2_trace_cost_cpu_order.json), and
+    # the warps' rounds, each warp paying its slowest ray's, fall from 2.05x to 1.45x the rays'
+    # own (the many-hit rays come from few pixels). Not yet timed on a GPU (bench_gstrace rows
+    # *_sorted, stage2_trace_cost combos ...:coherent).
+    trace_order: Literal["pixels", "coherent"] = "coherent"
     # Do not trace MIS directions below the shading horizon (zero BRDF: same estimate and
     # gradients, stage2.gaussian_light); false traces every direction (for A/B timing only).
     skip_below_horizon: bool = True
