@@ -163,6 +163,28 @@ def test_relight_budget_matches_evaluate(run_dir, tmp_path):
 
 
 @needs_native
+def test_stage2_heavy_rays_on_a_trained_run(run_dir, tmp_path):
+    """benchmarks/stage2_heavy_rays.py: shares by angle sum to one, each order's warps pay at
+    least the rays' own rounds, and the pixel share is a share."""
+    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    import stage2_heavy_rays
+
+    out = str(tmp_path / "heavy.json")
+    assert (
+        stage2_heavy_rays.main(
+            ["--run", run_dir, "--device", "cpu", "--iters", "1", "--k", "1", "--out", out]
+        )
+        == 0
+    )
+    doc = json.load(open(out))
+    assert abs(sum(r["share_of_rays"] for r in doc["results"]) - 1.0) < 1e-6
+    w = doc["warps"]
+    assert {"pixels", "octant, then origin (coherent)"} <= set(w)
+    assert all(v["warp_rounds_over_ideal"] >= 1.0 - 1e-6 for v in w.values())
+    assert 0.0 <= doc["pixels"]["share_pixels_with_heavy_ray"] <= 1.0
+
+
+@needs_native
 def test_stage2_trace_cost_on_a_trained_run(run_dir, tmp_path):
     """benchmarks/stage2_trace_cost.py replays stage 2's rays: k changes only the speed (same
     visibility to the bit), a stopping threshold changes a ray's visibility by less than itself,
