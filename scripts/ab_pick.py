@@ -9,8 +9,9 @@ Prints the winning config overrides joined by commas (a ``gpu_pipeline.sh`` QUEU
   persistent launch beats the grid launch by ``--margin`` (``stage2_trace_cost_cuda.json``, step
   combos ``16:1e-2:sah_split[:persistent]``), else, without that file, when the 300k incoherent
   secondary-ray rows of ``bench_gstrace.json`` do (``sec_incoherent_sah`` vs ``..._persist``);
-- ``stage2.trace_order=coherent`` when, under the launch picked, whole stage-2 steps with the rays
-  sorted (combos ``16:1e-2:sah_split:<schedule>:coherent``) beat the pixels' order by ``--margin``.
+- ``stage2.trace_order=pixels`` when, under the launch picked, whole stage-2 steps in the pixels'
+  order beat the rays sorted (combos ``16:1e-2:sah_split:<schedule>:coherent``, the default order)
+  by ``--margin``.
 
 Nothing is picked when the log beside the folder (``../ab.log``) shows a failed tests step: the
 options change results only to float summation order, which only their CUDA tests establish.
@@ -86,8 +87,9 @@ def pick_schedule(results: str, margin: float) -> tuple[str | None, str]:
 
 
 def pick_order(results: str, margin: float, schedule: str) -> tuple[str | None, str]:
-    """stage2.trace_order=coherent when whole stage-2 steps on the trained model with the rays
-    sorted beat the pixels' order by the margin, under the launch schedule picked."""
+    """The stage-2 ray order that won under the launch schedule picked: coherent is the default,
+    so stage2.trace_order=pixels is printed when whole stage-2 steps on the trained model in the
+    pixels' order beat the sorted ones by the margin (and nothing otherwise)."""
     cost = _load(os.path.join(results, "stage2_trace_cost_cuda.json"))
     rows = {}
     for r in (cost or {}).get("step_times", {}).get("trained", []):
@@ -98,7 +100,7 @@ def pick_order(results: str, margin: float, schedule: str) -> tuple[str | None, 
         return None, f"stage2.trace_order: no stage2cost step combos for the {schedule} launch"
     why = f"stage2.trace_order: stage-2 step {pix:.1f} ms (pixels) vs {coh:.1f} ms (coherent)"
     why += f", {schedule} launch"
-    return ("stage2.trace_order=coherent" if coh < (1.0 - margin) * pix else None), why
+    return ("stage2.trace_order=pixels" if pix < (1.0 - margin) * coh else None), why
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -74,22 +74,22 @@ def test_bench_rows_stand_in_for_a_missing_stage2cost(tmp_path, capsys):
     assert out.out.strip() == "stage2.trace_schedule=persistent" and "no profile800" in out.err
 
 
-def test_coherent_order_is_picked_under_the_schedule_that_won(tmp_path, capsys):
+def test_pixels_order_is_picked_only_where_it_beats_the_default_coherent(tmp_path, capsys):
     res = _results(tmp_path, 12.0, 36.0, 30.0)
     doc = json.load(open(os.path.join(res, "stage2_trace_cost_cuda.json")))
     base = {"trace_k": 16, "trace_t_min": 0.01, "trace_build": "sah_split"}
     doc["step_times"]["trained"] += [
-        {**base, "trace_schedule": "grid", "trace_order": "coherent", "step_ms": 20.0},
-        {**base, "trace_schedule": "persistent", "trace_order": "coherent", "step_ms": 29.5},
+        {**base, "trace_schedule": "grid", "trace_order": "coherent", "step_ms": 40.0},
+        {**base, "trace_schedule": "persistent", "trace_order": "coherent", "step_ms": 30.5},
     ]
     _write(os.path.join(res, "stage2_trace_cost_cuda.json"), doc)
     assert ab_pick.main([res]) == 0
     out = capsys.readouterr()
-    # The persistent launch won against the grid in the pixels' order (30 vs 36 ms); under it the
-    # coherent order is within the margin (29.5 vs 30), so not picked, whatever the grid's 20 ms.
+    # The persistent launch won in the pixels' order (30 vs 36 ms); under it the pixels' order is
+    # within the margin of the coherent one (30 vs 30.5): the default stays, whatever the grid's.
     assert out.out.strip() == "stage2.trace_schedule=persistent"
-    assert "30.0 ms (pixels) vs 29.5 ms (coherent), persistent launch" in out.err
-    doc["step_times"]["trained"][-1]["step_ms"] = 25.0
+    assert "30.0 ms (pixels) vs 30.5 ms (coherent), persistent launch" in out.err
+    doc["step_times"]["trained"][-1]["step_ms"] = 35.0
     _write(os.path.join(res, "stage2_trace_cost_cuda.json"), doc)
     assert ab_pick.main([res]) == 0
-    assert capsys.readouterr().out.strip() == "stage2.trace_schedule=persistent,stage2.trace_order=coherent"
+    assert capsys.readouterr().out.strip() == "stage2.trace_schedule=persistent,stage2.trace_order=pixels"
