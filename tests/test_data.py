@@ -365,13 +365,16 @@ def test_demo_scene_loads():
     assert float(m.max()) > 0.9 and float(m.min()) < 0.1, "demo has a metallic and a dielectric object"
 
 
-def test_preload_decodes_the_same_tensors_in_threads():
-    """Scene.preload fills the cache from a thread pool with exactly what the accessors load one
-    by one; a missing channel raises the accessors' KeyError; without the cache it does nothing."""
+@pytest.mark.parametrize("workers", [1, 3])
+def test_preload_decodes_the_same_tensors_in_threads(workers):
+    """Scene.preload fills the cache from a thread pool, a chunk of 2 x workers views at a time,
+    with exactly what the accessors load one by one; a missing channel raises the accessors'
+    KeyError; without the cache it does nothing."""
     one = load_scene(TINY)
     many = load_scene(TINY)
-    many.preload("train", ("image",), workers=3)
+    many.preload("train", ("image",), workers=workers)
     n = len(one.frames["train"])
+    assert n > 2 * workers  # several chunks
     assert len(many._cache) == n
     for i in range(n):
         assert torch.equal(one.rgb("train", i), many.rgb("train", i))

@@ -275,11 +275,14 @@ class Scene:
             return
         from concurrent.futures import ThreadPoolExecutor
 
-        n = workers or min(16, os.cpu_count() or 1)
-        with ThreadPoolExecutor(max_workers=max(1, n)) as ex:
-            arrays = list(ex.map(lambda ik: self.frames[split][ik[0]].sources[ik[1]].read(), todo))
-        for (i, k), a in zip(todo, arrays, strict=True):
-            self._load(split, i, k, arrays=a)
+        n = max(1, workers or min(16, os.cpu_count() or 1))
+        chunk = 2 * n  # decoded host arrays held at once: a few per thread, not the whole split
+        with ThreadPoolExecutor(max_workers=n) as ex:
+            for s in range(0, len(todo), chunk):
+                part = todo[s : s + chunk]
+                arrays = list(ex.map(lambda ik: self.frames[split][ik[0]].sources[ik[1]].read(), part))
+                for (i, k), a in zip(part, arrays, strict=True):
+                    self._load(split, i, k, arrays=a)
 
     def _load(
         self, split: str, i: int, key: str, arrays: dict[str, np.ndarray] | None = None
