@@ -30,6 +30,7 @@ carry everything needed to resume bit-for-bit apart from RNG streams of torch op
 
 from __future__ import annotations
 
+import contextlib
 import math
 import warnings
 from dataclasses import dataclass
@@ -431,10 +432,18 @@ class Stage1Trainer:
                     full[j] = a
                 return loss_head(cfg, bg, flags, *full)
 
-            graphed = torch.cuda.make_graphed_callables(present_only, sample, allow_unused_input=True)
+            # Captured and replayed on the trainer's device (not the current one: cuda:1 training).
+            dev = self.dev
+
+            def on_dev():
+                return torch.cuda.device(dev) if dev.type == "cuda" else contextlib.nullcontext()
+
+            with on_dev():
+                graphed = torch.cuda.make_graphed_callables(present_only, sample, allow_unused_input=True)
 
             def head(*args):
-                return graphed(*(args[j] for j in present))
+                with on_dev():
+                    return graphed(*(args[j] for j in present))
 
             self._graphs[key] = head
         return head
