@@ -55,20 +55,17 @@ def capture(trainer: Stage2Trainer, iters: int) -> list[tuple]:
 
 def warp_stats(heavy: torch.Tensor, rounds: torch.Tensor, active: torch.Tensor, order: torch.Tensor) -> dict:
     """Share of warps (consecutive 32 rays in ``order``) that hold a heavy ray, among the warps
-    with a traced ray, and their rounds (each warp its slowest ray's) over the rays' own."""
-    h, r, a = heavy[order], rounds[order] * active[order], active[order]
-    pad = (-h.numel()) % WARP
-
-    def grid(x):
-        return torch.cat([x, x.new_zeros(pad)]).reshape(-1, WARP)
-
-    hw, rw, aw = grid(h.float()), grid(r.float()), grid(a.float())
-    busy = aw.amax(1) > 0
+    with a traced ray, and their rounds (each warp its slowest ray's) over the rays' own
+    (``rounds``: stage2_trace_cost.trace_rounds', zero for untraced rays)."""
+    h, r, a = heavy[order].float(), rounds[order].float(), active[order].float()
+    busy = stc.warp_max(a, WARP) > 0
     ideal = float(r.sum()) / WARP
     return {
         "warps_with_work": int(busy.sum()),
-        "share_warps_with_heavy_ray": float(hw.amax(1)[busy].mean()) if busy.any() else float("nan"),
-        "warp_rounds_over_ideal": float(rw.amax(1).sum()) / ideal if ideal > 0 else float("nan"),
+        "share_warps_with_heavy_ray": float(stc.warp_max(h, WARP)[busy].mean())
+        if busy.any()
+        else float("nan"),
+        "warp_rounds_over_ideal": float(stc.warp_max(r, WARP).sum()) / ideal if ideal > 0 else float("nan"),
     }
 
 
@@ -103,8 +100,7 @@ def main(argv: list[str] | None = None) -> int:
         t_max = torch.where(active, float("inf"), -1.0)
         out = trainer.tracer.trace(o, d, t_max=t_max, k=k, t_transmittance=tt)
         hits = out["num_hits"].long()
-        stopped = out["alpha"] >= 1.0
-        rounds = torch.where(stopped, (hits + k - 1) // k, hits // k + 1)
+        rounds, _ = stc.trace_rounds(hits, out["alpha"] >= 1.0, active, k, WARP)
         heavy = (hits > k) & active
         cos_all.append(cos[active])
         hits_all.append(hits[active].float())

@@ -102,8 +102,13 @@ def trace_rounds(num_hits: torch.Tensor, stopped: torch.Tensor, traced: torch.Te
     its slowest ray, and stage 2 lays out a pixel's samples consecutively."""
     h = num_hits.long()
     r = torch.where(stopped, (h + k - 1) // k, h // k + 1) * traced.long()
-    pad = (-r.numel()) % warp
-    return r, torch.cat([r, r.new_zeros(pad)]).reshape(-1, warp).amax(1)
+    return r, warp_max(r, warp)
+
+
+def warp_max(x: torch.Tensor, warp: int = 32) -> torch.Tensor:
+    """Largest value of each group of ``warp`` consecutive entries of x [R] (zero-padded)."""
+    pad = (-x.numel()) % warp
+    return torch.cat([x, x.new_zeros(pad)]).reshape(-1, warp).amax(1)
 
 
 def walk_stats(tr: GaussianTracer, calls: list[dict], n: int) -> dict:
@@ -144,10 +149,7 @@ def measure(
             rnd.append(r[m].float())
             warp.append(w.float())
             # The same rays in stage2.trace_order=coherent's order (rayorder.coherent_order).
-            perm = coherent_order(c["o"], c["d"], m)
-            rp = r[perm]
-            pad = (-rp.numel()) % 32
-            warp_coh.append(torch.cat([rp, rp.new_zeros(pad)]).reshape(-1, 32).amax(1).float())
+            warp_coh.append(warp_max(r[coherent_order(c["o"], c["d"], m)]).float())
         rnd_all, warp_all, warp_coh_all = torch.cat(rnd), torch.cat(warp), torch.cat(warp_coh)
         # Warp-rounds paid (each warp its slowest ray's) over the rays' own rounds packed 32 to a
         # warp: what a launch that refills finished lanes (schedule="persistent") could save at most;

@@ -340,8 +340,8 @@ def _signed_mask_distance(masks: list[Tensor], blur_px: float) -> list[Tensor | 
     k = k / k.sum()
     cpu = [m.detach().cpu() for m in masks]
     use = [bool(c.any()) and not bool(c.all()) for c in cpu]
-    # Boundary halfway between pixel centres: inside +(edt - 1/2), outside -(edt - 1/2); every
-    # transform of every mask in one thread pool, the blur on the masks' device.
+    # Boundary halfway between pixel centres: inside +(edt - 1/2), outside -(edt - 1/2); a chunk's
+    # transforms in one thread pool, the blur on the masks' device.
     out: list[Tensor | None] = []
     for s in range(0, len(masks), _EDT_CHUNK):  # a chunk's transforms at a time (host memory)
         both = [
