@@ -86,3 +86,27 @@ def test_light_traced_in_coherent_order_equals_the_pixels_order():
         assert (ra != env.lookup(dirs0)).any()  # the tracer did occlude and add radiance
     with pytest.raises(ValueError, match="order"):
         gaussian_light(tracer, env, pts, nrm, 1e-3, 8, True, order="morton")
+
+
+@pytest.mark.cuda
+def test_light_traced_in_coherent_order_equals_the_pixels_order_cuda():
+    """The same on the GPU, at stage 2's size (tens of thousands of rays, thousands of splats): the
+    sort, gather and scatter run on the device, each ray is traced by one thread whatever its place,
+    so radiance and visibility are equal bit for bit; the direction gradients are per ray too."""
+    sc = random_scene(4000, 5, sh_degree=1).to("cuda")
+    tracer = GaussianTracer(sc.means, sc.quats, sc.scales, sc.opacity, sc.sh)
+    g = torch.Generator().manual_seed(6)
+    env = EnvMap((torch.rand(32, 64, 3, generator=g) + 0.1).cuda())
+    pts = ((torch.rand(6000, 3, generator=g) * 2 - 1) * 0.8).cuda()
+    nrm = torch.nn.functional.normalize(torch.randn(6000, 3, generator=g), dim=-1).cuda()
+    dirs0 = torch.nn.functional.normalize(torch.randn(6000, 16, 3, generator=g), dim=-1).cuda()
+    res = []
+    for order in ("pixels", "coherent"):
+        dirs = dirs0.clone().requires_grad_(True)
+        rad, vis = gaussian_light(tracer, env, pts, nrm, 1e-3, 16, True, order=order)(dirs)
+        rad.sum().backward()
+        res.append((rad.detach(), vis, dirs.grad))
+    (ra, va, ga), (rb, vb, gb) = res
+    assert torch.equal(ra, rb) and torch.equal(va, vb)
+    torch.testing.assert_close(ga, gb, rtol=0, atol=0)
+    assert (ra != env.lookup(dirs0)).any()
