@@ -222,7 +222,10 @@ def _train(cfg: TrainConfig, out: str, device: torch.device, stages: str, resume
         tr = Stage1Trainer(c1, data, seed=cfg.seed, checkpoint=ck)
         _sync(device)
         result["stage1_init_s"] = time.time() - t_init
-        log.write({"setup": "stage1", "seconds": result["stage1_init_s"], "splats": tr.g.num})
+        srec = {"setup": "stage1", "seconds": result["stage1_init_s"], "splats": tr.g.num}
+        if tr.init_times:  # a fresh start: its parts (visual hull, shell, orientation, the rest)
+            srec["parts"] = {k: round(v, 3) for k, v in tr.init_times.items()}
+        log.write(srec)
         _peak_mb(device, reset=True)
         t0 = time.time()
         bar = _progress(c1.iterations, tr.iteration, "stage 1", quiet)

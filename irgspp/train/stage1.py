@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import time
 import warnings
 from dataclasses import dataclass
 
@@ -220,6 +221,25 @@ def loss_head(
     return torch.stack(terms)
 
 
+class _Laps:
+    """Split a span of work into named laps: each call records the seconds since the previous one
+    (the device's queued work waited for first, so a lap holds its own kernels)."""
+
+    def __init__(self, device: torch.device, into: dict[str, float]):
+        self.device, self.into = device, into
+        self.t = self._now()
+
+    def _now(self) -> float:
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        return time.perf_counter()
+
+    def __call__(self, name: str) -> None:
+        t = self._now()
+        self.into[name] = self.into.get(name, 0.0) + t - self.t
+        self.t = t
+
+
 class Stage1Trainer:
     """Stage-1 optimisation state: splats, learned env, Adam, densification statistics."""
 
@@ -233,11 +253,15 @@ class Stage1Trainer:
         self.gen = gen
         self.binner = BinCapacity() if cfg.sync_free_binning else None
         self._graphs: dict = {}  # captured loss heads (stage1.graph_loss), per active terms and shapes
+        # Seconds of each part of a fresh start (device work included), for train.py's set-up record.
+        self.init_times: dict[str, float] = {}
         if checkpoint is not None:
             self.load_state_dict(checkpoint)
             return
+        lap = _Laps(self.dev, self.init_times)
         pts, cols = visual_hull_points(data.train_cams, data.train_mask, cfg.init_points, gen, data.train_rgb)
         self.extent = scene_extent(pts)
+        lap("hull_points")
         if cfg.init_shell > 0:
             # The extent stays the hull's (it scales learning rates and densification thresholds).
             pts, cols = visual_hull_points(
@@ -249,10 +273,12 @@ class Stage1Trainer:
                 shell=cfg.init_shell * self.extent,
             )
         scale = INIT_SCALE_FACTOR * self.extent / max(pts.shape[0], 1) ** (1.0 / 3.0)
+        lap("shell_points")
         g = Gaussians2D.from_points(
             pts, colors=cols, scale=scale, opacity=cfg.init_opacity, sh_degree=cfg.sh_degree
         )
         g.quats = self._initial_quats(pts, gen)
+        lap("orient")
         env0 = cfg.env_init if cfg.env_init is not None else initial_env_radiance(data)
         # Consistent start: albedo x irradiance (= env0 for a constant map) reproduces the photo colour.
         g.albedo_logits = torch.logit((cols / env0).clamp(INIT_ALBEDO_MIN, INIT_ALBEDO_MAX))
@@ -264,6 +290,7 @@ class Stage1Trainer:
         self.env = LearnedEnv.constant(env0, cfg.env_height, cfg.env_width, self.dev)
         self._make_optimizer()
         self._reset_stats()
+        lap("rest")
 
     def _initial_quats(self, pts: Tensor, gen: torch.Generator) -> Tensor:
         """[N,4] initial rotations: random, or (init_orient "hull") normal along the visual hull's
