@@ -308,6 +308,45 @@ def test_incompatible_and_corrupt_checkpoint(run_dir, tmp_path, capsys):
     assert evaluate_script.main(["--run", out, "--no-relight"]) == 2
 
 
+@needs_native
+def test_checkpoint_of_another_scene_is_refused(run_dir, tmp_path, capsys):
+    """Stage 2 (or a resumed run) on a checkpoint fitted to other views (another data.path or
+    data.resolution) is refused with both scenes named; the same scene loaded again matches."""
+    import shutil
+
+    from irgspp.train.common import load_train_data
+    from irgspp.train.run import scene_signature
+
+    ck = load_checkpoint(latest_checkpoint(run_dir, "stage1"), stage="stage1")
+    cfg = load_config(TrainConfig, os.path.join(run_dir, "config.yaml"))
+    sig = scene_signature(load_train_data(cfg.data, torch.device("cpu")))
+    assert ck["scene"] == sig and sig["train_views"] == 16 and sig["size"] == [32, 24], sig
+    for stage, extra in (("2", []), ("all", ["stage1.iterations=6"])):
+        out = str(tmp_path / f"r{stage}")
+        shutil.copytree(run_dir, out)
+        for f in os.listdir(out):
+            if stage == "2" and f.startswith("stage2_"):
+                os.remove(os.path.join(out, f))
+        rc = train_script.main(
+            [
+                "--config",
+                CFG,
+                "--out",
+                out,
+                "--quiet",
+                "--resume",
+                "--stage",
+                stage,
+                *FAST,
+                "data.resolution=2",
+                *extra,
+            ]
+        )
+        err = capsys.readouterr().err
+        assert rc == 2 and "another scene" in err and "64x48" in err and "32x24" in err, err
+        assert not os.path.exists(os.path.join(out, "stage2_000003.pt"))
+
+
 @pytest.mark.cuda
 def test_end_to_end_on_gpu(tmp_path):
     """The same chain with --device cuda (tiny scene, a few iterations): checkpoints, finite metrics

@@ -14,6 +14,7 @@ Outputs in ``out``:
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -120,6 +121,37 @@ def _check_compat(ckpt: dict, cfg: TrainConfig, stage: str, path: str) -> None:
         )
 
 
+def scene_signature(data: TrainData) -> dict:
+    """What a checkpoint's splats were fitted to: the training views' count, image size and a hash
+    of their poses and intrinsics (rounded to 1e-4, so a reload of the same scene matches; a moved
+    scene folder too). Stored in every checkpoint and checked on --resume and before stage 2."""
+    cams = data.train_cams
+    h = hashlib.sha1()
+    for c in cams:
+        m = torch.cat([c.world_to_cam.reshape(-1), c.K.reshape(-1)]).detach().double().cpu()
+        h.update(torch.round(m * 1e4).to(torch.int64).numpy().tobytes())
+        h.update(f"{c.width}x{c.height};".encode())
+    size = [cams[0].width, cams[0].height] if cams else None
+    return {"train_views": len(cams), "size": size, "cameras_sha1": h.hexdigest()[:16]}
+
+
+def _check_scene(ckpt: dict, sig: dict, cfg: TrainConfig, path: str) -> None:
+    """The checkpoint was trained on this config's scene (older checkpoints without a signature
+    pass): stage 2 or a resumed run on another scene's splats would run and give nonsense."""
+    old = ckpt.get("scene")
+    if not old or old == sig:
+        return
+    was = (ckpt.get("config") or {}).get("data", {})
+    raise CheckpointError(
+        f"{path}: trained on another scene ({old['train_views']} training views at "
+        f"{old['size'][0]}x{old['size'][1]}, data.path {was.get('path')!r}, data.resolution "
+        f"{was.get('resolution')!r}) than this config loads ({sig['train_views']} views at "
+        f"{sig['size'][0]}x{sig['size'][1]} from data.path {cfg.data.path!r}, data.resolution "
+        f"{cfg.data.resolution!r}; camera hash {old['cameras_sha1']} vs {sig['cameras_sha1']}); pass the "
+        "run's data.path / data.resolution (its config.yaml) or use a fresh output folder"
+    )
+
+
 @torch.no_grad()
 def held_out_psnr(render, data: TrainData, n: int) -> float | None:
     """Mean sRGB PSNR of ``render(cam) -> [H,W,3]`` on the first n test views (None if no test)."""
@@ -203,6 +235,7 @@ def _train(cfg: TrainConfig, out: str, device: torch.device, stages: str, resume
     # Time outside the stages' loops is reported too: data loading, each trainer's set-up (stage 1:
     # the visual-hull init; stage 2: G-buffer caches, the tracer's first BVH) and the total.
     result: dict = {"data_s": time.time() - t_start}
+    scene = scene_signature(data)
     log.write({"setup": "data", "seconds": result["data_s"], "views": len(data.train_cams)})
     cfgd = to_dict(cfg)
 
@@ -216,6 +249,7 @@ def _train(cfg: TrainConfig, out: str, device: torch.device, stages: str, resume
         ck = None
         if prev:
             ck = load_checkpoint(prev, stage="stage1")
+            _check_scene(ck, scene, cfg, prev)
             _check_compat(ck, cfg, "stage1", prev)
             _check_lowpass(ck, cfg, prev)
         t_init = time.time()
@@ -251,6 +285,7 @@ def _train(cfg: TrainConfig, out: str, device: torch.device, stages: str, resume
                     stage="stage1",
                     iteration=it,
                     config=cfgd,
+                    scene=scene,
                     **tr.state_dict(),
                 )
         bar.close()
@@ -260,6 +295,7 @@ def _train(cfg: TrainConfig, out: str, device: torch.device, stages: str, resume
                 stage="stage1",
                 iteration=tr.iteration,
                 config=cfgd,
+                scene=scene,
                 **tr.state_dict(),
             )
         tr.g.save_ply(os.path.join(out, "point_cloud.ply"))
@@ -286,6 +322,7 @@ def _train(cfg: TrainConfig, out: str, device: torch.device, stages: str, resume
             )
         t_init = time.time()
         ck1 = load_checkpoint(s1, stage="stage1")
+        _check_scene(ck1, scene, cfg, s1)
         _check_lowpass(ck1, cfg, s1)
         g = Gaussians2D(**{k[2:]: v.to(device) for k, v in ck1["state"].items() if k.startswith("g.")})
         env1 = LearnedEnv(ck1["state"]["env.raw"].to(device))
@@ -297,6 +334,7 @@ def _train(cfg: TrainConfig, out: str, device: torch.device, stages: str, resume
         ck = None
         if prev:
             ck = load_checkpoint(prev, stage="stage2")
+            _check_scene(ck, scene, cfg, prev)
             _check_compat(ck, cfg, "stage2", prev)
         tr2 = Stage2Trainer(c2, data, g, env1, ck1["extent"], seed=cfg.seed)
         if ck is not None:
@@ -329,6 +367,7 @@ def _train(cfg: TrainConfig, out: str, device: torch.device, stages: str, resume
                     stage="stage2",
                     iteration=it,
                     config=cfgd,
+                    scene=scene,
                     **tr2.state_dict(),
                 )
         bar.close()
@@ -338,6 +377,7 @@ def _train(cfg: TrainConfig, out: str, device: torch.device, stages: str, resume
                 stage="stage2",
                 iteration=tr2.iteration,
                 config=cfgd,
+                scene=scene,
                 **tr2.state_dict(),
             )
         result.setdefault("checkpoint", checkpoint_path(out, "stage2", tr2.iteration))
