@@ -151,7 +151,9 @@ def test_every_shipped_config_loads():
     cfgs = {os.path.basename(p)[:-5]: load_config(TrainConfig, p) for p in paths}
     for name in ("full_gpu", "full_gpu_glossy", "full_gpu_lowgloss"):
         c = cfgs[name]
-        assert (c.stage1.iterations, c.stage2.iterations, c.stage2.num_pixels) == (30000, 10000, 16384)
+        assert (c.stage1.iterations, c.stage2.iterations) == (30000, 10000)
+        # IRGS's stage-2 budget: 2^18 traced rays per iteration (pixels x MIS rays per pixel).
+        assert c.stage2.num_pixels * sum(c.stage2.counts) == 2**18, name
     assert tuple(cfgs["full_gpu"].stage2.counts) == (16, 8, 8) and cfgs["full_gpu"].stage2.env_width == 128
     low = cfgs["full_gpu_lowgloss"]
     assert not low.stage1.use_metallic and not low.stage2.use_metallic
