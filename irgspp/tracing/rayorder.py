@@ -21,13 +21,21 @@ _BITS = 10  # per axis: a 30-bit Morton code
 
 
 def _spread3(v: Tensor) -> Tensor:
-    """int64 values < 2^10 -> their bits spread to every third position (bit i -> bit 3i)."""
+    """int64 values < 2^10 -> their bits spread to every third position (bit i -> bit 3i).
+    Elementwise: all three axes of an [N,3] tensor in one pass (13 ops, not 3 x 13)."""
     v = v & 0x3FF
     v = (v | (v << 16)) & 0x030000FF
     v = (v | (v << 8)) & 0x0300F00F
     v = (v | (v << 4)) & 0x030C30C3
     v = (v | (v << 2)) & 0x09249249
     return v
+
+
+def _interleave(bits: Tensor) -> Tensor:
+    """[N,3] int64 with disjoint bit patterns -> x | y << 1 | z << 2 (as a sum: the bits do not
+    overlap), [N]."""
+    shifts = torch.arange(3, device=bits.device, dtype=torch.int64)
+    return (bits << shifts).sum(1)
 
 
 def morton3(points: Tensor, lo: Tensor | None = None, hi: Tensor | None = None) -> Tensor:
@@ -43,7 +51,7 @@ def morton3(points: Tensor, lo: Tensor | None = None, hi: Tensor | None = None) 
     hi = p.amax(0) if hi is None else hi.to(p)
     ext = (hi - lo).clamp(min=torch.finfo(torch.float32).tiny)
     cells = ((p - lo) / ext * (1 << _BITS)).clamp(0, (1 << _BITS) - 1).to(torch.int64)
-    return _spread3(cells[:, 0]) | (_spread3(cells[:, 1]) << 1) | (_spread3(cells[:, 2]) << 2)
+    return _interleave(_spread3(cells))
 
 
 def coherent_order(origins: Tensor, dirs: Tensor, active: Tensor | None = None) -> Tensor:
@@ -59,11 +67,7 @@ def coherent_order(origins: Tensor, dirs: Tensor, active: Tensor | None = None) 
             f"origins, dirs: expected equal [R,3] shapes, got {list(origins.shape)}, {list(dirs.shape)}"
         )
     d = dirs.detach()
-    octant = (
-        (d[:, 0] < 0).to(torch.int64)
-        | ((d[:, 1] < 0).to(torch.int64) << 1)
-        | ((d[:, 2] < 0).to(torch.int64) << 2)
-    )
+    octant = _interleave((d < 0).to(torch.int64))
     key = (octant << (3 * _BITS)) | morton3(origins)
     if active is not None:
         if active.shape != (origins.shape[0],):
