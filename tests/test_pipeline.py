@@ -310,8 +310,10 @@ def test_incompatible_and_corrupt_checkpoint(run_dir, tmp_path, capsys):
 
 @needs_native
 def test_checkpoint_of_another_scene_is_refused(run_dir, tmp_path, capsys):
-    """Stage 2 (or a resumed run) on a checkpoint fitted to other views (another data.path or
-    data.resolution) is refused with both scenes named; the same scene loaded again matches."""
+    """Stage 2 (or a resumed run) on a checkpoint fitted to other views (another data.path) is
+    refused with both scenes named; the same scene loaded again matches, also at another
+    data.resolution (same poses)."""
+    import dataclasses
     import shutil
 
     from irgspp.train.common import load_train_data
@@ -321,29 +323,20 @@ def test_checkpoint_of_another_scene_is_refused(run_dir, tmp_path, capsys):
     cfg = load_config(TrainConfig, os.path.join(run_dir, "config.yaml"))
     sig = scene_signature(load_train_data(cfg.data, torch.device("cpu")))
     assert ck["scene"] == sig and sig["train_views"] == 16 and sig["size"] == [32, 24], sig
+    half = dataclasses.replace(cfg.data, resolution=2)
+    sig2 = scene_signature(load_train_data(half, torch.device("cpu")))
+    assert sig2["poses_sha1"] == sig["poses_sha1"] and sig2["size"] == [64, 48]
+    demo = os.path.join(ROOT, "assets", "scenes", "demo")
     for stage, extra in (("2", []), ("all", ["stage1.iterations=6"])):
         out = str(tmp_path / f"r{stage}")
         shutil.copytree(run_dir, out)
         for f in os.listdir(out):
             if stage == "2" and f.startswith("stage2_"):
                 os.remove(os.path.join(out, f))
-        rc = train_script.main(
-            [
-                "--config",
-                CFG,
-                "--out",
-                out,
-                "--quiet",
-                "--resume",
-                "--stage",
-                stage,
-                *FAST,
-                "data.resolution=2",
-                *extra,
-            ]
-        )
+        args = ["--config", CFG, "--out", out, "--quiet", "--resume", "--stage", stage, *FAST]
+        rc = train_script.main([*args, f"data.path={demo}", "data.resolution=8", *extra])
         err = capsys.readouterr().err
-        assert rc == 2 and "another scene" in err and "64x48" in err and "32x24" in err, err
+        assert rc == 2 and "another scene" in err and "16 training views" in err and "48 views" in err, err
         assert not os.path.exists(os.path.join(out, "stage2_000003.pt"))
 
 

@@ -122,33 +122,33 @@ def _check_compat(ckpt: dict, cfg: TrainConfig, stage: str, path: str) -> None:
 
 
 def scene_signature(data: TrainData) -> dict:
-    """What a checkpoint's splats were fitted to: the training views' count, image size and a hash
-    of their poses and intrinsics (rounded to 1e-4, so a reload of the same scene matches; a moved
-    scene folder too). Stored in every checkpoint and checked on --resume and before stage 2."""
+    """What a checkpoint's splats were fitted to: the training views' count and a hash of their
+    poses (rounded to 1e-4, so a reload of the same scene matches, from a moved folder too), plus
+    the image size for the message. Stored in every checkpoint and checked on --resume and before
+    stage 2; the size is not compared (the same views at another data.resolution are allowed)."""
     cams = data.train_cams
     h = hashlib.sha1()
     for c in cams:
-        m = torch.cat([c.world_to_cam.reshape(-1), c.K.reshape(-1)]).detach().double().cpu()
+        m = c.world_to_cam.reshape(-1).detach().double().cpu()
         h.update(torch.round(m * 1e4).to(torch.int64).numpy().tobytes())
-        h.update(f"{c.width}x{c.height};".encode())
     size = [cams[0].width, cams[0].height] if cams else None
-    return {"train_views": len(cams), "size": size, "cameras_sha1": h.hexdigest()[:16]}
+    return {"train_views": len(cams), "size": size, "poses_sha1": h.hexdigest()[:16]}
 
 
 def _check_scene(ckpt: dict, sig: dict, cfg: TrainConfig, path: str) -> None:
-    """The checkpoint was trained on this config's scene (older checkpoints without a signature
-    pass): stage 2 or a resumed run on another scene's splats would run and give nonsense."""
+    """The checkpoint was trained on this config's scene, i.e. the same training views and poses
+    (older checkpoints without a signature pass): stage 2 or a resumed run on another scene's
+    splats would run and give nonsense."""
     old = ckpt.get("scene")
-    if not old or old == sig:
+    if not old or (old["train_views"], old["poses_sha1"]) == (sig["train_views"], sig["poses_sha1"]):
         return
     was = (ckpt.get("config") or {}).get("data", {})
     raise CheckpointError(
         f"{path}: trained on another scene ({old['train_views']} training views at "
-        f"{old['size'][0]}x{old['size'][1]}, data.path {was.get('path')!r}, data.resolution "
-        f"{was.get('resolution')!r}) than this config loads ({sig['train_views']} views at "
-        f"{sig['size'][0]}x{sig['size'][1]} from data.path {cfg.data.path!r}, data.resolution "
-        f"{cfg.data.resolution!r}; camera hash {old['cameras_sha1']} vs {sig['cameras_sha1']}); pass the "
-        "run's data.path / data.resolution (its config.yaml) or use a fresh output folder"
+        f"{old['size'][0]}x{old['size'][1]} from data.path {was.get('path')!r}) than this config loads "
+        f"({sig['train_views']} views at {sig['size'][0]}x{sig['size'][1]} from data.path "
+        f"{cfg.data.path!r}; pose hash {old['poses_sha1']} vs {sig['poses_sha1']}); pass the run's "
+        "data.path (its config.yaml) or use a fresh output folder"
     )
 
 
