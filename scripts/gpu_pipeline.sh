@@ -97,7 +97,7 @@ case "${1:-short}" in
     # One tar per run (files from a device machine: at most 8, 16 MiB each), without checkpoints,
     # EXRs, PLYs and relit material maps; the logs in full.tar.
     (cd "$RUNDIR" && tar cf "$OUTDIR/full.tar" --exclude='*.pt' --exclude='*.exr' --exclude='*.ply' \
-      $(ls -d full.log full q[0-9]*.log scene800.log smi.txt 2>/dev/null)) && ls -la "$OUTDIR/full.tar"
+      $(ls -d full.log full q[0-9]*.log scene800.log smi.txt after.log after 2>/dev/null)) && ls -la "$OUTDIR/full.tar"
     for d in "$RUNDIR"/q[0-9]*/; do
       [ -d "$d" ] || continue
       t=$(basename "$d")
@@ -111,7 +111,10 @@ case "${1:-short}" in
     # optionally followed by ":key=value,key=value" config overrides for that run), each in
     # $RUNDIR/q<i>_<name>/full with its log in $RUNDIR/q<i>_<name>.log ("config=FILE" among an entry's
     # overrides runs it with that config instead of $CONFIG; values cannot contain commas, so list
-    # values such as counts=[8,4,4] belong in a config file); GPU memory in use (nvidia-smi,
+    # values such as counts=[8,4,4] belong in a config file); AFTER="command" runs once the queue
+    # is done, in the same process, with OUT=$RUNDIR/after (packed into full.tar by 'wait'), e.g.
+    # AFTER='STEPS="stage2cost profile_s2trained" S2COST_RUN=/tmp/pf/q1_demo800/full bash scripts/gpu_ab.sh';
+    # GPU memory in use (nvidia-smi,
     # every 10 s) in $RUNDIR/smi.txt. 'wait' follows it as it follows 'start'. PARALLEL=1 starts
     # all entries at once (their times are then shared-GPU times, not a single run's).
     rm -rf "$RUNDIR"; mkdir -p "$RUNDIR"
@@ -155,6 +158,14 @@ case "${1:-short}" in
         for f in "$rundir"/q*.rc; do [ "$(cat "$f")" = 0 ] || rc=$(cat "$f"); done
       fi
       kill $smi
+      # AFTER: a command run once the queue is done, in the same detached shell (so the machine
+      # stays busy between calls), with OUT=$rundir/after; e.g. benchmarks on the run just trained.
+      if [ -n "${AFTER:-}" ]; then
+        echo "$(date -u +%FT%TZ) after: $AFTER" >> "$rundir/full.log"
+        mkdir -p "$rundir/after"
+        OUT="$rundir/after" bash -c "$AFTER" > "$rundir/after.log" 2>&1
+        echo "$(date -u +%FT%TZ) after: exit $?" >> "$rundir/full.log"
+      fi
       echo $rc > "$rundir/full.rc"' _ "$RUNDIR" "$PWD/scripts/gpu_pipeline.sh" ${QUEUE:-demo 800} \
       >>"$RUNDIR/full.log" 2>&1 </dev/null &
     echo $! > "$RUNDIR/full.pid"
