@@ -9,6 +9,9 @@ Prints the winning config overrides joined by commas (a ``gpu_pipeline.sh`` QUEU
   persistent launch beats the grid launch by ``--margin`` (``stage2_trace_cost_cuda.json``, step
   combos ``16:1e-2:sah_split[:persistent]``), else, without that file, when the 300k incoherent
   secondary-ray rows of ``bench_gstrace.json`` do (``sec_incoherent_sah`` vs ``..._persist``);
+- ``stage2.sync_free_binning=true`` when stage 2 of ``profile_s2trained_capbin`` (the trained
+  model, sync-free capacity binning) is at least ``--margin`` faster per iteration than
+  ``profile_s2trained_split`` (the same model and defaults, exact binning; step profile_s2trained);
 - ``stage2.trace_order=pixels`` when, under the launch picked, whole stage-2 steps in the pixels'
   order beat the rays sorted (combos ``16:1e-2:sah_split:<schedule>:coherent``, the default order)
   by ``--margin``.
@@ -103,6 +106,16 @@ def pick_order(results: str, margin: float, schedule: str) -> tuple[str | None, 
     return ("stage2.trace_order=pixels" if pix < (1.0 - margin) * coh else None), why
 
 
+def pick_capbin(results: str, margin: float) -> tuple[str | None, str]:
+    base = _load(os.path.join(results, "profile_s2trained_split", "profile_train.json"))
+    cap = _load(os.path.join(results, "profile_s2trained_capbin", "profile_train.json"))
+    if not base or not cap or "stage2" not in base or "stage2" not in cap:
+        return None, "stage2.sync_free_binning: no profile_s2trained split / capbin pair"
+    a, b = base["stage2"]["wall_ms_per_iter"], cap["stage2"]["wall_ms_per_iter"]
+    why = f"stage2.sync_free_binning: stage 2 {a:.2f} ms (exact lists) vs {b:.2f} ms (capacity) per iteration"
+    return ("stage2.sync_free_binning=true" if b < (1.0 - margin) * a else None), why
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("results", help="a gpu_ab.sh results folder ($OUT/results)")
@@ -119,7 +132,7 @@ def main(argv: list[str] | None = None) -> int:
         print("")
         return 0
     picks = []
-    for fn in (pick_graph, pick_schedule):
+    for fn in (pick_graph, pick_schedule, pick_capbin):
         choice, why = fn(a.results, a.margin)
         print(f"{why}: {'picked' if choice else 'not picked'}", file=sys.stderr)
         if choice:

@@ -93,3 +93,26 @@ def test_pixels_order_is_picked_only_where_it_beats_the_default_coherent(tmp_pat
     _write(os.path.join(res, "stage2_trace_cost_cuda.json"), doc)
     assert ab_pick.main([res]) == 0
     assert capsys.readouterr().out.strip() == "stage2.trace_schedule=persistent,stage2.trace_order=pixels"
+
+
+def test_sync_free_binning_is_picked_from_the_trained_model_profiles(tmp_path, capsys):
+    res = tmp_path / "results"
+    _write(
+        str(res / "profile_s2trained_split" / "profile_train.json"), {"stage2": {"wall_ms_per_iter": 50.1}}
+    )
+    _write(
+        str(res / "profile_s2trained_capbin" / "profile_train.json"), {"stage2": {"wall_ms_per_iter": 46.0}}
+    )
+    assert ab_pick.main([str(res)]) == 0
+    out = capsys.readouterr()
+    assert out.out.strip() == "stage2.sync_free_binning=true"
+    assert "50.10 ms (exact lists) vs 46.00 ms (capacity)" in out.err
+    # Within the margin: not picked; without the pair: said so.
+    _write(
+        str(res / "profile_s2trained_capbin" / "profile_train.json"), {"stage2": {"wall_ms_per_iter": 49.5}}
+    )
+    assert ab_pick.main([str(res)]) == 0
+    assert capsys.readouterr().out.strip() == ""
+    os.remove(str(res / "profile_s2trained_split" / "profile_train.json"))
+    assert ab_pick.main([str(res)]) == 0
+    assert "no profile_s2trained split / capbin pair" in capsys.readouterr().err

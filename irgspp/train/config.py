@@ -116,7 +116,8 @@ class Stage1Config:
     # Tile lists sized from earlier iterations' pair counts (irgspp.raster.binning.BinCapacity): no
     # host sync per iteration, one per densification step; an iteration whose lists overflow their
     # capacity adds no gradient (counted as bin_overflows in the log). false (default): exact
-    # lists, one sync per iteration. Opt-in until its CUDA path has run on a GPU (CPU-tested only).
+    # lists, one sync per iteration. Its CUDA test passed (H100 and H200, 2026-12-14); opt-in because
+    # the profiles showed no gain (800², GT-surface splats: within noise or slower).
     sync_free_binning: bool = False
     # Adam learning rates (3DGS / Ref-Gaussian values; means scaled by the scene extent).
     lr_means: float = 1.6e-4
