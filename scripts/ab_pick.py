@@ -51,14 +51,28 @@ def _tests_ok(results: str) -> bool | None:
     return False if "== tests: exit" in text else None
 
 
+def _profile_pick(results, margin, pair, stage, option, labels, missing):
+    """``option`` when ``stage`` of the profile folder pair[1] is at least ``margin`` faster per
+    iteration (wall) than pair[0]'s; labels name the two in the reason."""
+    base, new = (_load(os.path.join(results, d, "profile_train.json")) for d in pair)
+    key, name = f"stage{stage}", option.split("=")[0]
+    if not base or not new or key not in base or key not in new:
+        return None, f"{name}: no {missing} pair"
+    a, b = base[key]["wall_ms_per_iter"], new[key]["wall_ms_per_iter"]
+    why = f"{name}: stage {stage} {a:.2f} ms ({labels[0]}) vs {b:.2f} ms ({labels[1]}) per iteration"
+    return (option if b < (1.0 - margin) * a else None), why
+
+
 def pick_graph(results: str, margin: float) -> tuple[str | None, str]:
-    base = _load(os.path.join(results, "profile_800_300k", "profile_train.json"))
-    graph = _load(os.path.join(results, "profile_800_300k_graph", "profile_train.json"))
-    if not base or not graph or "stage1" not in base or "stage1" not in graph:
-        return None, "stage1.graph_loss: no profile800 / profile800_graph pair"
-    a, b = base["stage1"]["wall_ms_per_iter"], graph["stage1"]["wall_ms_per_iter"]
-    why = f"stage1.graph_loss: stage 1 {a:.2f} ms (eager) vs {b:.2f} ms (graphs) per iteration"
-    return ("stage1.graph_loss=true" if b < (1.0 - margin) * a else None), why
+    return _profile_pick(
+        results,
+        margin,
+        ("profile_800_300k", "profile_800_300k_graph"),
+        1,
+        "stage1.graph_loss=true",
+        ("eager", "graphs"),
+        "profile800 / profile800_graph",
+    )
 
 
 def pick_schedule(results: str, margin: float) -> tuple[str | None, str]:
@@ -107,13 +121,15 @@ def pick_order(results: str, margin: float, schedule: str) -> tuple[str | None, 
 
 
 def pick_capbin(results: str, margin: float) -> tuple[str | None, str]:
-    base = _load(os.path.join(results, "profile_s2trained_split", "profile_train.json"))
-    cap = _load(os.path.join(results, "profile_s2trained_capbin", "profile_train.json"))
-    if not base or not cap or "stage2" not in base or "stage2" not in cap:
-        return None, "stage2.sync_free_binning: no profile_s2trained split / capbin pair"
-    a, b = base["stage2"]["wall_ms_per_iter"], cap["stage2"]["wall_ms_per_iter"]
-    why = f"stage2.sync_free_binning: stage 2 {a:.2f} ms (exact lists) vs {b:.2f} ms (capacity) per iteration"
-    return ("stage2.sync_free_binning=true" if b < (1.0 - margin) * a else None), why
+    return _profile_pick(
+        results,
+        margin,
+        ("profile_s2trained_split", "profile_s2trained_capbin"),
+        2,
+        "stage2.sync_free_binning=true",
+        ("exact lists", "capacity"),
+        "profile_s2trained split / capbin",
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
