@@ -214,8 +214,9 @@ class Stage2Config:
     trace_split: int = 3
     # CUDA launch of stage 2's traces (GaussianTracer.trace schedule): "grid" (one thread per ray)
     # or "persistent" (resident threads taking rays from a counter; the same results). On an H200
-    # bench_gstrace's incoherent rays trace 6-11 % faster persistent; not yet timed on a trained
-    # model, so the default stays "grid" (benchmarks/stage2_trace_cost.py compares them).
+    # bench_gstrace's incoherent rays trace 6-11 % faster persistent, but stage 2 of the trained 800²
+    # model only 2 % (49.3 vs 50.1 ms per iteration, one profile), so the default stays "grid"
+    # (benchmarks/stage2_trace_cost.py compares them).
     trace_schedule: Literal["grid", "persistent"] = "grid"
     # Order of stage 2's traced rays: "coherent" (default: sorted by direction octant, then the
     # origin's Morton code, untraced directions last, results scattered back; irgspp.tracing.rayorder;

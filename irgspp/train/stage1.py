@@ -236,7 +236,7 @@ class _Laps:
 
     def __call__(self, name: str) -> None:
         t = self._now()
-        self.into[name] = self.into.get(name, 0.0) + t - self.t
+        self.into[name] = t - self.t
         self.t = t
 
 
