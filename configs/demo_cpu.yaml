@@ -75,6 +75,9 @@ stage2:
   counts: [4, 2, 2]
   env_height: 32
   env_width: 64
+  # Rays sorted by direction and origin: faster on CPU threads (slower on a GPU; the
+  # stage2.trace_order comment in irgspp/train/config.py has both timings).
+  trace_order: coherent
   # Default learning rates: 4x larger ones (0.02, env 0.05) only add noise in 100 iterations of
   # 512 pixels x 8 samples (measured on the demo scene from one stage-1 checkpoint: albedo PSNR
   # 14.24 after stage 1 -> 13.69 with them, 14.11 without; relighting 21.39 vs 21.47). Metallic is

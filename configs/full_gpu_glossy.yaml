@@ -3,5 +3,7 @@
 base: glossy.yaml
 stage2:
   num_pixels: 16384
+  # As configs/full_gpu.yaml (measured there).
+  sync_free_binning: true
 relight:
   chunk: 65536

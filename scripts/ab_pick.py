@@ -1,20 +1,21 @@
-"""Pick the opt-in speed options that won their A/B in a ``scripts/gpu_ab.sh`` results folder.
+"""Pick the speed options that won their A/B in a ``scripts/gpu_ab.sh`` results folder.
 
-Prints the winning config overrides joined by commas (a ``gpu_pipeline.sh`` QUEUE entry's
-``:key=value,...`` part; empty when none won) and, on stderr, why for each option:
+Prints, joined by commas, the config overrides whose winning value differs from the config's
+(``--config``, default ``configs/full_gpu.yaml``; a ``gpu_pipeline.sh`` QUEUE entry's
+``:key=value,...`` part; empty when every winner is already the config's value or no side won
+by ``--margin``) and, on stderr, why for each option:
 
-- ``stage1.graph_loss=true`` when stage 1 of ``profile_800_300k_graph`` is at least ``--margin``
-  faster per iteration than ``profile_800_300k`` (steps profile800, profile800_graph);
-- ``stage2.trace_schedule=persistent`` when a whole stage-2 step on the trained model with the
-  persistent launch beats the grid launch by ``--margin`` (``stage2_trace_cost_cuda.json``, step
-  combos ``16:1e-2:sah_split[:persistent]``), else, without that file, when the 300k incoherent
-  secondary-ray rows of ``bench_gstrace.json`` do (``sec_incoherent_sah`` vs ``..._persist``);
-- ``stage2.sync_free_binning=true`` when stage 2 of ``profile_s2trained_capbin`` (the trained
-  model, sync-free capacity binning) is at least ``--margin`` faster per iteration than
-  ``profile_s2trained_split`` (the same model and defaults, exact binning; step profile_s2trained);
-- ``stage2.trace_order=pixels`` when, under the launch picked, whole stage-2 steps in the pixels'
-  order beat the rays sorted (combos ``16:1e-2:sah_split:<schedule>:coherent``, the default order)
-  by ``--margin``.
+- ``stage1.graph_loss``: stage 1 on the trained model, ``profile_s1trained`` (eager) vs
+  ``profile_s1trained_graph`` (loss head as CUDA graphs; step profile_s1trained, which sets the
+  option both ways: profile800 runs at the config's value, so it is no A/B of it);
+- ``stage2.trace_schedule``: whole stage-2 steps on the trained model, grid vs persistent launch
+  (``stage2_trace_cost_cuda.json``, step combos ``16:1e-2:sah_split[:persistent]``), else, without
+  that file, the 300k incoherent secondary-ray rows of ``bench_gstrace.json``
+  (``sec_incoherent_sah`` vs ``..._persist``);
+- ``stage2.sync_free_binning``: stage 2 of ``profile_s2trained_split`` (the trained model, exact
+  tile lists) vs ``profile_s2trained_capbin`` (sync-free capacity binning; step profile_s2trained);
+- ``stage2.trace_order``: under the launch in effect after the pick above, whole stage-2 steps in
+  the pixels' order vs the rays sorted (combos ``16:1e-2:sah_split:<schedule>[:coherent]``).
 
 Nothing is picked when the log beside the folder (``../ab.log``) shows a failed tests step: the
 options change results only to float summation order, which only their CUDA tests establish.
@@ -29,6 +30,10 @@ import argparse
 import json
 import os
 import sys
+
+_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+if _ROOT not in sys.path:
+    sys.path.insert(0, _ROOT)
 
 
 def _load(path: str):
@@ -51,84 +56,111 @@ def _tests_ok(results: str) -> bool | None:
     return False if "== tests: exit" in text else None
 
 
-def _profile_pick(results, margin, pair, stage, option, labels, missing):
-    """``option`` when ``stage`` of the profile folder pair[1] is at least ``margin`` faster per
-    iteration (wall) than pair[0]'s; labels name the two in the reason."""
-    base, new = (_load(os.path.join(results, d, "profile_train.json")) for d in pair)
-    key, name = f"stage{stage}", option.split("=")[0]
-    if not base or not new or key not in base or key not in new:
-        return None, f"{name}: no {missing} pair"
-    a, b = base[key]["wall_ms_per_iter"], new[key]["wall_ms_per_iter"]
-    why = f"{name}: stage {stage} {a:.2f} ms ({labels[0]}) vs {b:.2f} ms ({labels[1]}) per iteration"
-    return (option if b < (1.0 - margin) * a else None), why
+def _defaults(config: str) -> dict[str, object]:
+    """The config's values of the options picked here."""
+    from irgspp.config import load_config
+    from irgspp.train.config import TrainConfig
+
+    c = load_config(TrainConfig, config)
+    return {
+        "stage1.graph_loss": c.stage1.graph_loss,
+        "stage2.trace_schedule": c.stage2.trace_schedule,
+        "stage2.sync_free_binning": c.stage2.sync_free_binning,
+        "stage2.trace_order": c.stage2.trace_order,
+    }
 
 
-def pick_graph(results: str, margin: float) -> tuple[str | None, str]:
+def _fmt(v) -> str:
+    return str(v).lower() if isinstance(v, bool) else str(v)
+
+
+def _winner(name, values, times, margin, default, unit="ms", fmt="{:.2f}"):
+    """(override or None, reason): values[i] timed times[i] (lower is better); a side wins when
+    it is at least ``margin`` faster than the other; an override only when it is not ``default``."""
+    (va, vb), (ta, tb) = values, times
+    win = va if ta < (1.0 - margin) * tb else vb if tb < (1.0 - margin) * ta else None
+    sides = (f"{fmt.format(t)} {unit} ({_fmt(v)})" for v, t in zip(values, times, strict=True))
+    why = f"{name}: " + " vs ".join(sides)
+    if win is None:
+        return None, why + f": within {margin:.0%}, stays {_fmt(default)}"
+    if win == default:
+        return None, why + f": {_fmt(win)} won, already the config's"
+    return f"{name}={_fmt(win)}", why + f": {_fmt(win)} won"
+
+
+def _profile_ms(results, folder, stage):
+    doc = _load(os.path.join(results, folder, "profile_train.json"))
+    key = f"stage{stage}"
+    return doc[key]["wall_ms_per_iter"] if doc and key in doc else None
+
+
+def _profile_pick(results, margin, default, pairs, stage, name, values):
+    """``name`` from the first folder pair in ``pairs`` that both exist: stage ``stage``'s wall time
+    per iteration of pair[0] (run with values[0]) vs pair[1] (values[1])."""
+    for pair in pairs:
+        a, b = (_profile_ms(results, d, stage) for d in pair)
+        if a is not None and b is not None:
+            return _winner(name, values, (a, b), margin, default)
+    return None, f"{name}: no " + " or ".join(f"{p[0]} / {p[1]}" for p in pairs) + " pair"
+
+
+def pick_graph(results: str, margin: float, default: bool = False) -> tuple[str | None, str]:
     return _profile_pick(
         results,
         margin,
-        ("profile_800_300k", "profile_800_300k_graph"),
+        default,
+        [("profile_s1trained", "profile_s1trained_graph")],
         1,
-        "stage1.graph_loss=true",
-        ("eager", "graphs"),
-        "profile800 / profile800_graph",
+        "stage1.graph_loss",
+        (False, True),
     )
 
 
-def pick_schedule(results: str, margin: float) -> tuple[str | None, str]:
-    cost = _load(os.path.join(results, "stage2_trace_cost_cuda.json"))
-    if cost and cost.get("step_times", {}).get("trained"):
-        rows = {
-            (r["trace_k"], r["trace_t_min"], r["trace_build"], r.get("trace_schedule", "grid")): r["step_ms"]
-            for r in cost["step_times"]["trained"]
-            if r.get("trace_order", "pixels") == "pixels"
-        }
-        grid, pers = (
-            rows.get((16, 0.01, "sah_split", "grid")),
-            rows.get((16, 0.01, "sah_split", "persistent")),
-        )
-        if grid is not None and pers is not None:
-            why = f"stage2.trace_schedule: stage-2 step {grid:.1f} ms (grid) vs {pers:.1f} ms (persistent)"
-            return ("stage2.trace_schedule=persistent" if pers < (1.0 - margin) * grid else None), why
-    bench = _load(os.path.join(results, "bench_gstrace.json"))
-    if bench:
-        rate = {(r["n"], r["rays"]): r["mrays_s"] for r in bench.get("results", [])}
-        grid, pers = (
-            rate.get((300000, "sec_incoherent_sah")),
-            rate.get((300000, "sec_incoherent_sah_persist")),
-        )
-        if grid and pers:
-            why = f"stage2.trace_schedule: 300k rays {grid:.1f} vs {pers:.1f} M/s (grid, persistent)"
-            return ("stage2.trace_schedule=persistent" if pers > grid / (1.0 - margin) else None), why
-    return None, "stage2.trace_schedule: no stage2cost step combos or bench_gstrace rows"
-
-
-def pick_order(results: str, margin: float, schedule: str) -> tuple[str | None, str]:
-    """The stage-2 ray order that won under the launch schedule picked: coherent is the default,
-    so stage2.trace_order=pixels is printed when whole stage-2 steps on the trained model in the
-    pixels' order beat the sorted ones by the margin (and nothing otherwise)."""
+def _step_rows(results: str) -> dict:
     cost = _load(os.path.join(results, "stage2_trace_cost_cuda.json"))
     rows = {}
     for r in (cost or {}).get("step_times", {}).get("trained", []):
         if (r["trace_k"], r["trace_t_min"], r["trace_build"]) == (16, 0.01, "sah_split"):
             rows[(r.get("trace_schedule", "grid"), r.get("trace_order", "pixels"))] = r["step_ms"]
+    return rows
+
+
+def pick_schedule(results: str, margin: float, default: str = "grid") -> tuple[str | None, str]:
+    rows = _step_rows(results)
+    grid, pers = rows.get(("grid", "pixels")), rows.get(("persistent", "pixels"))
+    name = "stage2.trace_schedule"
+    if grid is not None and pers is not None:
+        return _winner(name, ("grid", "persistent"), (grid, pers), margin, default, fmt="{:.1f}")
+    bench = _load(os.path.join(results, "bench_gstrace.json"))
+    if bench:
+        rate = {(r["n"], r["rays"]): r["mrays_s"] for r in bench.get("results", [])}
+        g, p = rate.get((300000, "sec_incoherent_sah")), rate.get((300000, "sec_incoherent_sah_persist"))
+        if g and p:
+            # Rates: the time per ray is their inverse (shown as ns per ray).
+            return _winner(name, ("grid", "persistent"), (1e3 / g, 1e3 / p), margin, default, "ns/ray")
+    return None, f"{name}: no stage2cost step combos or bench_gstrace rows"
+
+
+def pick_order(results: str, margin: float, schedule: str, default: str = "pixels") -> tuple[str | None, str]:
+    """The stage-2 ray order that won under the launch schedule in effect."""
+    rows = _step_rows(results)
     pix, coh = rows.get((schedule, "pixels")), rows.get((schedule, "coherent"))
+    name = "stage2.trace_order"
     if pix is None or coh is None:
-        return None, f"stage2.trace_order: no stage2cost step combos for the {schedule} launch"
-    why = f"stage2.trace_order: stage-2 step {pix:.1f} ms (pixels) vs {coh:.1f} ms (coherent)"
-    why += f", {schedule} launch"
-    return ("stage2.trace_order=pixels" if pix < (1.0 - margin) * coh else None), why
+        return None, f"{name}: no stage2cost step combos for the {schedule} launch"
+    choice, why = _winner(name, ("pixels", "coherent"), (pix, coh), margin, default, fmt="{:.1f}")
+    return choice, why + f" ({schedule} launch)"
 
 
-def pick_capbin(results: str, margin: float) -> tuple[str | None, str]:
+def pick_capbin(results: str, margin: float, default: bool = False) -> tuple[str | None, str]:
     return _profile_pick(
         results,
         margin,
-        ("profile_s2trained_split", "profile_s2trained_capbin"),
+        default,
+        [("profile_s2trained_split", "profile_s2trained_capbin")],
         2,
-        "stage2.sync_free_binning=true",
-        ("exact lists", "capacity"),
-        "profile_s2trained split / capbin",
+        "stage2.sync_free_binning",
+        (False, True),
     )
 
 
@@ -137,6 +169,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("results", help="a gpu_ab.sh results folder ($OUT/results)")
     ap.add_argument(
         "--margin", type=float, default=0.03, help="smallest relative gain that counts (default 3 %%)"
+    )
+    ap.add_argument(
+        "--config",
+        default=os.path.join(_ROOT, "configs", "full_gpu.yaml"),
+        help="the config the overrides apply to (default configs/full_gpu.yaml)",
     )
     a = ap.parse_args(argv)
     if not os.path.isdir(a.results):
@@ -147,15 +184,23 @@ def main(argv: list[str] | None = None) -> int:
         print("the tests step failed: no option picked", file=sys.stderr)
         print("")
         return 0
+    d = _defaults(a.config)
     picks = []
-    for fn in (pick_graph, pick_schedule, pick_capbin):
-        choice, why = fn(a.results, a.margin)
-        print(f"{why}: {'picked' if choice else 'not picked'}", file=sys.stderr)
+    for fn, key in (
+        (pick_graph, "stage1.graph_loss"),
+        (pick_schedule, "stage2.trace_schedule"),
+        (pick_capbin, "stage2.sync_free_binning"),
+    ):
+        choice, why = fn(a.results, a.margin, d[key])
+        print(why, file=sys.stderr)
         if choice:
             picks.append(choice)
-    schedule = "persistent" if "stage2.trace_schedule=persistent" in picks else "grid"
-    choice, why = pick_order(a.results, a.margin, schedule)
-    print(f"{why}: {'picked' if choice else 'not picked'}", file=sys.stderr)
+    schedule = str(d["stage2.trace_schedule"])
+    for p in picks:
+        if p.startswith("stage2.trace_schedule="):
+            schedule = p.split("=", 1)[1]
+    choice, why = pick_order(a.results, a.margin, schedule, d["stage2.trace_order"])
+    print(why, file=sys.stderr)
     if choice:
         picks.append(choice)
     print(",".join(picks))

@@ -119,12 +119,14 @@ fi
 # Stage 2's operator profile on the splats just measured (trained, not a GT shell): the SAH tree,
 # the split-reference one (the default) and the default with the persistent tracing launch.
 S2RUN=${S2COST_RUN:-/tmp/s2cost}
-# The last row: stage 2 with the sync-free capacity binning (no host wait per render; the host can
-# then run ahead of the GPU across iterations), whose earlier A/B was on GT-surface splats only.
+# The split row with exact tile lists, the last with the sync-free capacity binning (no host wait
+# per render; the host can then run ahead of the GPU across iterations; configs/full_gpu.yaml's
+# choice since the H100 A/B of 2026-12-24): scripts/ab_pick.py compares those two.
 step profile_s2trained 150 bash -c "$PY scripts/profile_train.py --device cuda --config configs/full_gpu.yaml \
   --checkpoint $S2RUN --stage1-iters 0 --stages 2 --iters 10 --out $OUTDIR/results/profile_s2trained stage2.trace_build=sah && \
   $PY scripts/profile_train.py --device cuda --config configs/full_gpu.yaml --checkpoint $S2RUN --stage1-iters 0 \
-  --stages 2 --iters 10 --out $OUTDIR/results/profile_s2trained_split stage2.trace_build=sah_split && \
+  --stages 2 --iters 10 --out $OUTDIR/results/profile_s2trained_split stage2.trace_build=sah_split \
+  stage2.sync_free_binning=false && \
   $PY scripts/profile_train.py --device cuda --config configs/full_gpu.yaml --checkpoint $S2RUN --stage1-iters 0 \
   --stages 2 --iters 10 --out $OUTDIR/results/profile_s2trained_persist stage2.trace_schedule=persistent && \
   $PY scripts/profile_train.py --device cuda --config configs/full_gpu.yaml --checkpoint $S2RUN --stage1-iters 0 \

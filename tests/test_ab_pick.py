@@ -1,4 +1,5 @@
-"""scripts/ab_pick.py: which opt-in speed options won their GPU A/B (synthetic result files)."""
+"""scripts/ab_pick.py: which speed options won their GPU A/B (synthetic result files), printed
+only where the winner is not the config's value already."""
 
 from __future__ import annotations
 
@@ -17,47 +18,66 @@ def _write(path, doc):
         json.dump(doc, f)
 
 
+def _config(tmp_path, graph="false", schedule="grid", capbin="false", order="coherent"):
+    """A config whose values of the four options are given (the rest: the built-in defaults)."""
+    p = tmp_path / "cfg.yaml"
+    p.write_text(
+        f"stage1:\n  graph_loss: {graph}\nstage2:\n  trace_schedule: {schedule}\n"
+        f"  sync_free_binning: {capbin}\n  trace_order: {order}\n"
+    )
+    return ["--config", str(p)]
+
+
+def _step(schedule, ms, order="pixels"):
+    return {
+        "trace_k": 16,
+        "trace_t_min": 0.01,
+        "trace_build": "sah_split",
+        "trace_schedule": schedule,
+        "trace_order": order,
+        "step_ms": ms,
+    }
+
+
 def _results(tmp_path, graph_ms, grid_ms, pers_ms, tests="0"):
     res = tmp_path / "results"
-    _write(str(res / "profile_800_300k" / "profile_train.json"), {"stage1": {"wall_ms_per_iter": 12.0}})
-    _write(
-        str(res / "profile_800_300k_graph" / "profile_train.json"), {"stage1": {"wall_ms_per_iter": graph_ms}}
-    )
-    steps = [
-        {
-            "trace_k": 16,
-            "trace_t_min": 0.01,
-            "trace_build": "sah_split",
-            "trace_schedule": "grid",
-            "step_ms": grid_ms,
-        },
-        {
-            "trace_k": 16,
-            "trace_t_min": 0.01,
-            "trace_build": "sah_split",
-            "trace_schedule": "persistent",
-            "step_ms": pers_ms,
-        },
-    ]
+    _write(str(res / "profile_s1trained" / "profile_train.json"), {"stage1": {"wall_ms_per_iter": 12.0}})
+    graph = {"stage1": {"wall_ms_per_iter": graph_ms}}
+    _write(str(res / "profile_s1trained_graph" / "profile_train.json"), graph)
+    steps = [_step("grid", grid_ms), _step("persistent", pers_ms)]
     _write(str(res / "stage2_trace_cost_cuda.json"), {"step_times": {"trained": steps}})
     (tmp_path / "ab.log").write_text(f"== tests (limit 150 s)\n== tests: exit {tests}\n")
     return str(res)
 
 
 def test_picks_the_options_that_won(tmp_path, capsys):
-    assert ab_pick.main([_results(tmp_path, 8.0, 36.0, 30.0)]) == 0
+    assert ab_pick.main([_results(tmp_path, 8.0, 36.0, 30.0), *_config(tmp_path)]) == 0
     out = capsys.readouterr()
     assert out.out.strip() == "stage1.graph_loss=true,stage2.trace_schedule=persistent"
-    assert "12.00 ms (eager) vs 8.00 ms (graphs)" in out.err
+    assert "12.00 ms (false) vs 8.00 ms (true): true won" in out.err
+
+
+def test_a_winner_that_is_the_config_value_is_not_printed(tmp_path, capsys):
+    res = _results(tmp_path, 8.0, 36.0, 30.0)
+    assert ab_pick.main([res, *_config(tmp_path, graph="true", schedule="persistent")]) == 0
+    out = capsys.readouterr()
+    assert out.out.strip() == ""
+    assert "true won, already the config's" in out.err
+    # The other way round: the config says persistent, grid wins: grid is printed.
+    res = _results(tmp_path, 8.0, 30.0, 36.0)
+    assert ab_pick.main([res, *_config(tmp_path, graph="true", schedule="persistent")]) == 0
+    assert capsys.readouterr().out.strip() == "stage2.trace_schedule=grid"
 
 
 def test_within_the_margin_or_slower_is_not_picked(tmp_path, capsys):
-    assert ab_pick.main([_results(tmp_path, 11.8, 36.0, 36.5)]) == 0
-    assert capsys.readouterr().out.strip() == ""
+    assert ab_pick.main([_results(tmp_path, 11.8, 36.0, 36.5), *_config(tmp_path)]) == 0
+    out = capsys.readouterr()
+    assert out.out.strip() == ""
+    assert "within 3%, stays grid" in out.err
 
 
 def test_failed_tests_pick_nothing(tmp_path, capsys):
-    assert ab_pick.main([_results(tmp_path, 8.0, 36.0, 30.0, tests="1")]) == 0
+    assert ab_pick.main([_results(tmp_path, 8.0, 36.0, 30.0, tests="1"), *_config(tmp_path)]) == 0
     out = capsys.readouterr()
     assert out.out.strip() == "" and "tests step failed" in out.err
 
@@ -69,30 +89,33 @@ def test_bench_rows_stand_in_for_a_missing_stage2cost(tmp_path, capsys):
         {"n": 300000, "rays": "sec_incoherent_sah_persist", "mrays_s": 95.0},
     ]
     _write(str(res / "bench_gstrace.json"), {"results": rows})
-    assert ab_pick.main([str(res)]) == 0
+    assert ab_pick.main([str(res), *_config(tmp_path)]) == 0
     out = capsys.readouterr()
-    assert out.out.strip() == "stage2.trace_schedule=persistent" and "no profile800" in out.err
+    assert out.out.strip() == "stage2.trace_schedule=persistent"
+    assert "no profile_s1trained / profile_s1trained_graph pair" in out.err
 
 
-def test_pixels_order_is_picked_only_where_it_beats_the_default_coherent(tmp_path, capsys):
+def test_ray_order_is_judged_under_the_launch_in_effect(tmp_path, capsys):
     res = _results(tmp_path, 12.0, 36.0, 30.0)
     doc = json.load(open(os.path.join(res, "stage2_trace_cost_cuda.json")))
-    base = {"trace_k": 16, "trace_t_min": 0.01, "trace_build": "sah_split"}
-    doc["step_times"]["trained"] += [
-        {**base, "trace_schedule": "grid", "trace_order": "coherent", "step_ms": 40.0},
-        {**base, "trace_schedule": "persistent", "trace_order": "coherent", "step_ms": 30.5},
-    ]
+    doc["step_times"]["trained"] += [_step("grid", 40.0, "coherent"), _step("persistent", 30.5, "coherent")]
     _write(os.path.join(res, "stage2_trace_cost_cuda.json"), doc)
-    assert ab_pick.main([res]) == 0
+    cfg = _config(tmp_path, order="coherent")
+    assert ab_pick.main([res, *cfg]) == 0
     out = capsys.readouterr()
-    # The persistent launch won in the pixels' order (30 vs 36 ms); under it the pixels' order is
-    # within the margin of the coherent one (30 vs 30.5): the default stays, whatever the grid's.
+    # The persistent launch won (30 vs 36 ms); under it the pixels' order is within the margin of
+    # the coherent one (30 vs 30.5): the config's coherent stays, whatever the grid rows say.
     assert out.out.strip() == "stage2.trace_schedule=persistent"
-    assert "30.0 ms (pixels) vs 30.5 ms (coherent), persistent launch" in out.err
+    assert "30.0 ms (pixels) vs 30.5 ms (coherent): within 3%, stays coherent (persistent launch)" in out.err
     doc["step_times"]["trained"][-1]["step_ms"] = 35.0
     _write(os.path.join(res, "stage2_trace_cost_cuda.json"), doc)
-    assert ab_pick.main([res]) == 0
+    assert ab_pick.main([res, *cfg]) == 0
     assert capsys.readouterr().out.strip() == "stage2.trace_schedule=persistent,stage2.trace_order=pixels"
+    # With pixels as the config's order and coherent faster, coherent is printed.
+    doc["step_times"]["trained"][-1]["step_ms"] = 25.0
+    _write(os.path.join(res, "stage2_trace_cost_cuda.json"), doc)
+    assert ab_pick.main([res, *_config(tmp_path, order="pixels")]) == 0
+    assert capsys.readouterr().out.strip() == "stage2.trace_schedule=persistent,stage2.trace_order=coherent"
 
 
 def test_sync_free_binning_is_picked_from_the_trained_model_profiles(tmp_path, capsys):
@@ -103,16 +126,30 @@ def test_sync_free_binning_is_picked_from_the_trained_model_profiles(tmp_path, c
     _write(
         str(res / "profile_s2trained_capbin" / "profile_train.json"), {"stage2": {"wall_ms_per_iter": 46.0}}
     )
-    assert ab_pick.main([str(res)]) == 0
+    assert ab_pick.main([str(res), *_config(tmp_path)]) == 0
     out = capsys.readouterr()
     assert out.out.strip() == "stage2.sync_free_binning=true"
-    assert "50.10 ms (exact lists) vs 46.00 ms (capacity)" in out.err
+    assert "50.10 ms (false) vs 46.00 ms (true)" in out.err
     # Within the margin: not picked; without the pair: said so.
     _write(
         str(res / "profile_s2trained_capbin" / "profile_train.json"), {"stage2": {"wall_ms_per_iter": 49.5}}
     )
-    assert ab_pick.main([str(res)]) == 0
+    assert ab_pick.main([str(res), *_config(tmp_path)]) == 0
     assert capsys.readouterr().out.strip() == ""
     os.remove(str(res / "profile_s2trained_split" / "profile_train.json"))
+    assert ab_pick.main([str(res), *_config(tmp_path)]) == 0
+    assert "no profile_s2trained_split / profile_s2trained_capbin pair" in capsys.readouterr().err
+
+
+def test_the_repository_config_is_the_default(tmp_path, capsys):
+    # configs/full_gpu.yaml switches sync-free binning on: a capacity win is no override there.
+    res = tmp_path / "results"
+    _write(
+        str(res / "profile_s2trained_split" / "profile_train.json"), {"stage2": {"wall_ms_per_iter": 34.0}}
+    )
+    _write(
+        str(res / "profile_s2trained_capbin" / "profile_train.json"), {"stage2": {"wall_ms_per_iter": 31.2}}
+    )
     assert ab_pick.main([str(res)]) == 0
-    assert "no profile_s2trained split / capbin pair" in capsys.readouterr().err
+    out = capsys.readouterr()
+    assert out.out.strip() == "" and "already the config's" in out.err

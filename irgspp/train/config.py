@@ -218,15 +218,17 @@ class Stage2Config:
     # model only 2 % (49.3 vs 50.1 ms per iteration, one profile), so the default stays "grid"
     # (benchmarks/stage2_trace_cost.py compares them).
     trace_schedule: Literal["grid", "persistent"] = "grid"
-    # Order of stage 2's traced rays: "coherent" (default: sorted by direction octant, then the
-    # origin's Morton code, untraced directions last, results scattered back; irgspp.tracing.rayorder;
-    # the same results bit for bit) or "pixels" (each pixel's samples side by side, as drawn). On
-    # 2 CPU cores whole stage-2 steps of the trained demo model take 46.9 / 46.2 ms instead of
-    # 51.1 / 50.2 (interleaved pairs; benchmarks/results/stage2_trace_cost_cpu_order.json), and
-    # the warps' rounds, each warp paying its slowest ray's, fall from 2.05x to 1.45x the rays'
-    # own (the many-hit rays come from few pixels). Not yet timed on a GPU (bench_gstrace rows
-    # *_sorted, stage2_trace_cost combos ...:coherent).
-    trace_order: Literal["pixels", "coherent"] = "coherent"
+    # Order of stage 2's traced rays: "pixels" (default: each pixel's samples side by side, as
+    # drawn, so a warp's rays share an origin and the tree nodes around it) or "coherent" (sorted
+    # by direction octant, then the origin's Morton code, untraced directions last, results
+    # scattered back; irgspp.tracing.rayorder; the same results bit for bit). On an H100 a whole
+    # stage-2 step of the trained 800² model (98.7k splats) takes 27.0 ms in the pixels' order and
+    # 33.5 ms coherent (persistent launch: 26.6 / 32.8; benchmarks/results/logs/
+    # h100_2026-12-24_s23_stage2_trace_cost.json), although the warps' rounds fall from 2.2x to
+    # 1.5x the rays' own. On 2 CPU cores coherent is faster (46.9 / 46.2 vs 51.1 / 50.2 ms per step
+    # of the trained demo model: the threads take rays one by one, so it is cache locality), so
+    # configs/demo_cpu.yaml sets it.
+    trace_order: Literal["pixels", "coherent"] = "pixels"
     # Do not trace MIS directions below the shading horizon (zero BRDF: same estimate and
     # gradients, stage2.gaussian_light); false traces every direction (for A/B timing only).
     skip_below_horizon: bool = True
@@ -235,7 +237,8 @@ class Stage2Config:
     # "reference" = the torch ops of shading/mis.py and EnvMap.lookup (same RNG stream and
     # formulas, equal to float32 rounding; ~750 more dispatched ops per iteration).
     mis_backend: Literal["native", "reference"] = "native"
-    # Tile lists without a host sync per iteration, as stage1.sync_free_binning (opt-in).
+    # Tile lists without a host sync per iteration, as stage1.sync_free_binning (opt-in here;
+    # configs/full_gpu*.yaml switch it on: 31.2 instead of 34.0 ms per stage-2 iteration on an H100).
     sync_free_binning: bool = False
     # Secondary rays start this far along the normal (x scene extent) to clear the splat layer the
     # shading point lies in (see GAUSSIAN_RAY_OFFSET).
