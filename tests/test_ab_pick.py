@@ -118,22 +118,20 @@ def test_ray_order_is_judged_under_the_launch_in_effect(tmp_path, capsys):
     assert capsys.readouterr().out.strip() == "stage2.trace_schedule=persistent,stage2.trace_order=coherent"
 
 
+def _stage2_profile(res, folder, ms):
+    _write(str(res / folder / "profile_train.json"), {"stage2": {"wall_ms_per_iter": ms}})
+
+
 def test_sync_free_binning_is_picked_from_the_trained_model_profiles(tmp_path, capsys):
     res = tmp_path / "results"
-    _write(
-        str(res / "profile_s2trained_split" / "profile_train.json"), {"stage2": {"wall_ms_per_iter": 50.1}}
-    )
-    _write(
-        str(res / "profile_s2trained_capbin" / "profile_train.json"), {"stage2": {"wall_ms_per_iter": 46.0}}
-    )
+    _stage2_profile(res, "profile_s2trained_split", 50.1)
+    _stage2_profile(res, "profile_s2trained_capbin", 46.0)
     assert ab_pick.main([str(res), *_config(tmp_path)]) == 0
     out = capsys.readouterr()
     assert out.out.strip() == "stage2.sync_free_binning=true"
     assert "50.10 ms (false) vs 46.00 ms (true)" in out.err
     # Within the margin: not picked; without the pair: said so.
-    _write(
-        str(res / "profile_s2trained_capbin" / "profile_train.json"), {"stage2": {"wall_ms_per_iter": 49.5}}
-    )
+    _stage2_profile(res, "profile_s2trained_capbin", 49.5)
     assert ab_pick.main([str(res), *_config(tmp_path)]) == 0
     assert capsys.readouterr().out.strip() == ""
     os.remove(str(res / "profile_s2trained_split" / "profile_train.json"))
@@ -144,12 +142,8 @@ def test_sync_free_binning_is_picked_from_the_trained_model_profiles(tmp_path, c
 def test_the_repository_config_is_the_default(tmp_path, capsys):
     # configs/full_gpu.yaml switches sync-free binning on: a capacity win is no override there.
     res = tmp_path / "results"
-    _write(
-        str(res / "profile_s2trained_split" / "profile_train.json"), {"stage2": {"wall_ms_per_iter": 34.0}}
-    )
-    _write(
-        str(res / "profile_s2trained_capbin" / "profile_train.json"), {"stage2": {"wall_ms_per_iter": 31.2}}
-    )
+    _stage2_profile(res, "profile_s2trained_split", 34.0)
+    _stage2_profile(res, "profile_s2trained_capbin", 31.2)
     assert ab_pick.main([str(res)]) == 0
     out = capsys.readouterr()
     assert out.out.strip() == "" and "already the config's" in out.err
