@@ -37,13 +37,15 @@ EXTRA=${EXTRA:-}
 RUNDIR=${RUNDIR:-/tmp/irgspp_pipeline}
 export PYTHONUNBUFFERED=1
 # Carried wheels (OpenEXR, plyfile, trimesh, ...), as gpu_check.sh installs them: that script's
-# PYTHONPATH does not reach this one, and train.py needs OpenEXR for its env maps.
-if ls .whl/*.whl >/dev/null 2>&1 && ! ls /tmp/site/OpenEXR* >/dev/null 2>&1; then
-  $PY -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site .whl/*.whl
+# PYTHONPATH does not reach this one, and train.py needs OpenEXR for its env maps. WHL names
+# another folder of them (e.g. one without embreex's 15 MB, to leave room for carried scenes).
+WHL=${WHL:-.whl}
+if ls "$WHL"/*.whl >/dev/null 2>&1 && ! ls /tmp/site/OpenEXR* >/dev/null 2>&1; then
+  $PY -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site "$WHL"/*.whl
 fi
 [ -d /tmp/site ] && export PYTHONPATH=/tmp/site:${PYTHONPATH:-}
 export PYTHONPATH=$PWD:${PYTHONPATH:-}
-$PY -c "import OpenEXR" || { echo "OpenEXR is not importable: carry .whl (bash ../shared/tools/device_wheels.sh)"; exit 2; }
+$PY -c "import OpenEXR" || { echo "OpenEXR is not importable: carry $WHL (bash ../shared/tools/device_wheels.sh)"; exit 2; }
 mkdir -p "$OUTDIR"
 case "${1:-short}" in
   test)
