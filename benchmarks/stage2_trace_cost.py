@@ -340,8 +340,8 @@ def main(argv: list[str] | None = None) -> int:
         "--splits",
         type=int,
         nargs="*",
-        default=[2, 3],
-        help='"sah_split" trees with these grids (same results)',
+        default=[2, 3, 4, 5],
+        help='"sah_split" trees with these grids (same results; stage 2 builds 3)',
     )
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument(
