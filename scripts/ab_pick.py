@@ -8,6 +8,8 @@ by ``--margin``) and, on stderr, why for each option:
 - ``stage1.graph_loss``: stage 1 on the trained model, ``profile_s1trained`` (eager) vs
   ``profile_s1trained_graph`` (loss head as CUDA graphs; step profile_s1trained, which sets the
   option both ways: profile800 runs at the config's value, so it is no A/B of it);
+- ``stage1.sync_free_binning``: stage 1 on the trained model with the loss head as graphs,
+  ``profile_s1trained_graph`` (exact tile lists) vs ``profile_s1trained_capbin`` (capacity binning);
 - ``stage2.trace_schedule``: whole stage-2 steps on the trained model, grid vs persistent launch
   (``stage2_trace_cost_cuda.json``, step combos ``16:1e-2:sah_split[:persistent]``), else, without
   that file, the 300k incoherent secondary-ray rows of ``bench_gstrace.json``
@@ -64,6 +66,7 @@ def _defaults(config: str) -> dict[str, object]:
     c = load_config(TrainConfig, config)
     return {
         "stage1.graph_loss": c.stage1.graph_loss,
+        "stage1.sync_free_binning": c.stage1.sync_free_binning,
         "stage2.trace_schedule": c.stage2.trace_schedule,
         "stage2.sync_free_binning": c.stage2.sync_free_binning,
         "stage2.trace_order": c.stage2.trace_order,
@@ -152,6 +155,18 @@ def pick_order(results: str, margin: float, schedule: str, default: str = "pixel
     return choice, why + f" ({schedule} launch)"
 
 
+def pick_capbin1(results: str, margin: float, default: bool = False) -> tuple[str | None, str]:
+    return _profile_pick(
+        results,
+        margin,
+        default,
+        [("profile_s1trained_graph", "profile_s1trained_capbin")],
+        1,
+        "stage1.sync_free_binning",
+        (False, True),
+    )
+
+
 def pick_capbin(results: str, margin: float, default: bool = False) -> tuple[str | None, str]:
     return _profile_pick(
         results,
@@ -188,6 +203,7 @@ def main(argv: list[str] | None = None) -> int:
     picks = []
     for fn, key in (
         (pick_graph, "stage1.graph_loss"),
+        (pick_capbin1, "stage1.sync_free_binning"),
         (pick_schedule, "stage2.trace_schedule"),
         (pick_capbin, "stage2.sync_free_binning"),
     ):

@@ -22,8 +22,8 @@
 # benchmarks/stage2_trace_cost.py on it: stage 2's tracing on trained vs GT-surface splats, k and
 # stopping-threshold variants), profile_s2trained (profile_train's stage 2 on that checkpoint, SAH and
 # split-reference trees, then grid vs persistent tracing launches), profile_s1trained (stage 1 on it,
-# eager vs its loss head as CUDA graphs: trained splats are larger than GT-surface ones, so the
-# rasterizer's share, and whether the host still shows, differ) and pipeline (the full-schedule training run, started and followed
+# eager vs its loss head as CUDA graphs, then graphs with sync-free tile lists: trained splats are
+# larger than GT-surface ones, so the rasterizer's share, and whether the host still shows, differ) and pipeline (the full-schedule training run, started and followed
 # for what is left of the budget) only when STEPS names them.
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -132,11 +132,13 @@ step profile_s2trained 150 bash -c "$PY scripts/profile_train.py --device cuda -
   --stages 2 --iters 10 --out $OUTDIR/results/profile_s2trained_persist stage2.trace_schedule=persistent && \
   $PY scripts/profile_train.py --device cuda --config configs/full_gpu.yaml --checkpoint $S2RUN --stage1-iters 0 \
   --stages 2 --iters 10 --out $OUTDIR/results/profile_s2trained_capbin stage2.sync_free_binning=true"
-step profile_s1trained 100 bash -c "$PY scripts/profile_train.py --device cuda --config configs/full_gpu.yaml \
+step profile_s1trained 150 bash -c "$PY scripts/profile_train.py --device cuda --config configs/full_gpu.yaml \
   --checkpoint $S2RUN --stage1-iters 0 --stages 1 --iters 10 --out $OUTDIR/results/profile_s1trained \
   stage1.graph_loss=false && $PY scripts/profile_train.py --device cuda --config configs/full_gpu.yaml \
   --checkpoint $S2RUN --stage1-iters 0 --stages 1 --iters 10 --out $OUTDIR/results/profile_s1trained_graph \
-  stage1.graph_loss=true"
+  stage1.graph_loss=true stage1.sync_free_binning=false && $PY scripts/profile_train.py --device cuda \
+  --config configs/full_gpu.yaml --checkpoint $S2RUN --stage1-iters 0 --stages 1 --iters 10 \
+  --out $OUTDIR/results/profile_s1trained_capbin stage1.graph_loss=true stage1.sync_free_binning=true"
 step relight 150 $PY benchmarks/bench_relight.py --out "$OUTDIR/results/bench_relight.json"
 step mesh 150 $PY benchmarks/bench_mesh.py --sizes 1000000 --out "$OUTDIR/results/bench_mesh_1m.json"
 step gstrace 120 $PY benchmarks/bench_gstrace.py --out "$OUTDIR/results/bench_gstrace.json"

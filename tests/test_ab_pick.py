@@ -147,3 +147,13 @@ def test_the_repository_config_is_the_default(tmp_path, capsys):
     assert ab_pick.main([str(res)]) == 0
     out = capsys.readouterr()
     assert out.out.strip() == "" and "already the config's" in out.err
+
+
+def test_stage1_sync_free_binning_is_judged_with_the_graphed_loss_head(tmp_path, capsys):
+    res = tmp_path / "results"
+    for folder, ms in (("profile_s1trained_graph", 9.9), ("profile_s1trained_capbin", 8.9)):
+        _write(str(res / folder / "profile_train.json"), {"stage1": {"wall_ms_per_iter": ms}})
+    assert ab_pick.main([str(res), *_config(tmp_path, graph="true")]) == 0
+    out = capsys.readouterr()
+    assert out.out.strip() == "stage1.sync_free_binning=true"
+    assert "stage1.sync_free_binning: 9.90 ms (false) vs 8.90 ms (true): true won" in out.err
