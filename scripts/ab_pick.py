@@ -107,16 +107,17 @@ def _profile_pick(results, margin, default, pairs, stage, name, values):
     return None, f"{name}: no " + " or ".join(f"{p[0]} / {p[1]}" for p in pairs) + " pair"
 
 
-def pick_graph(results: str, margin: float, default: bool = False) -> tuple[str | None, str]:
-    return _profile_pick(
-        results,
-        margin,
-        default,
-        [("profile_s1trained", "profile_s1trained_graph")],
-        1,
-        "stage1.graph_loss",
-        (False, True),
-    )
+# On/off options timed by profile_train.py folder pairs (off, on): the stage and the pairs tried.
+PROFILE_PAIRS = {
+    "stage1.graph_loss": (1, [("profile_s1trained", "profile_s1trained_graph")]),
+    "stage1.sync_free_binning": (1, [("profile_s1trained_graph", "profile_s1trained_capbin")]),
+    "stage2.sync_free_binning": (2, [("profile_s2trained_split", "profile_s2trained_capbin")]),
+}
+
+
+def pick_profiled(results: str, margin: float, name: str, default: bool = False) -> tuple[str | None, str]:
+    stage, pairs = PROFILE_PAIRS[name]
+    return _profile_pick(results, margin, default, pairs, stage, name, (False, True))
 
 
 def _step_rows(results: str) -> dict:
@@ -155,30 +156,6 @@ def pick_order(results: str, margin: float, schedule: str, default: str = "pixel
     return choice, why + f" ({schedule} launch)"
 
 
-def pick_capbin1(results: str, margin: float, default: bool = False) -> tuple[str | None, str]:
-    return _profile_pick(
-        results,
-        margin,
-        default,
-        [("profile_s1trained_graph", "profile_s1trained_capbin")],
-        1,
-        "stage1.sync_free_binning",
-        (False, True),
-    )
-
-
-def pick_capbin(results: str, margin: float, default: bool = False) -> tuple[str | None, str]:
-    return _profile_pick(
-        results,
-        margin,
-        default,
-        [("profile_s2trained_split", "profile_s2trained_capbin")],
-        2,
-        "stage2.sync_free_binning",
-        (False, True),
-    )
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("results", help="a gpu_ab.sh results folder ($OUT/results)")
@@ -201,13 +178,11 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     d = _defaults(a.config)
     picks = []
-    for fn, key in (
-        (pick_graph, "stage1.graph_loss"),
-        (pick_capbin1, "stage1.sync_free_binning"),
-        (pick_schedule, "stage2.trace_schedule"),
-        (pick_capbin, "stage2.sync_free_binning"),
-    ):
-        choice, why = fn(a.results, a.margin, d[key])
+    for key in (*list(PROFILE_PAIRS)[:2], "stage2.trace_schedule", "stage2.sync_free_binning"):
+        if key in PROFILE_PAIRS:
+            choice, why = pick_profiled(a.results, a.margin, key, d[key])
+        else:
+            choice, why = pick_schedule(a.results, a.margin, d[key])
         print(why, file=sys.stderr)
         if choice:
             picks.append(choice)
