@@ -38,8 +38,11 @@ from irgspp.tracing.gaussian import GaussianTracer  # noqa: E402
 _EMPTY = 0x7FFFFFFF
 
 
-def walk(nodes: np.ndarray, o: np.ndarray, d: np.ndarray, t_min: float) -> tuple[int, int]:
-    """(internal nodes visited, leaf boxes entered) of one ray over a gsbvh node array."""
+def walk(
+    nodes: np.ndarray, o: np.ndarray, d: np.ndarray, t_min: float, seen: set | None = None
+) -> tuple[int, int]:
+    """(internal nodes visited, leaf boxes entered) of one ray over a gsbvh node array; ``seen``
+    (if given) collects the ids of the nodes visited."""
     boxes = nodes[:, :12].reshape(-1, 2, 2, 3)  # node, child, lo/hi, xyz
     kids = nodes[:, 12:14].view(np.int32)
     with np.errstate(divide="ignore"):
@@ -48,6 +51,8 @@ def walk(nodes: np.ndarray, o: np.ndarray, d: np.ndarray, t_min: float) -> tuple
     while stack:
         nd = stack.pop()
         visited += 1
+        if seen is not None:
+            seen.add(nd)
         t0 = (boxes[nd, :, 0] - o) * inv
         t1 = (boxes[nd, :, 1] - o) * inv
         with np.errstate(invalid="ignore"):

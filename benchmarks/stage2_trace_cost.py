@@ -113,18 +113,36 @@ def warp_max(x: torch.Tensor, warp: int = 32) -> torch.Tensor:
 
 def walk_stats(tr: GaussianTracer, calls: list[dict], n: int) -> dict:
     """BVH nodes visited and splat boxes entered per traced ray (gstrace_work.walk: every box the
-    ray crosses, no k-buffer culling), over the first n traced rays of the first call."""
+    ray crosses, no k-buffer culling), over the first n traced rays of the first call; and the
+    nodes a 32-ray warp visits together (the union of its rays' nodes: the node loads it cannot
+    share), in the pixels' order (consecutive traced rays) and in the coherent order, over
+    ceil(n / 32) warps spread evenly over each order."""
     if n <= 0 or not calls:
         return {}
     c = calls[0]
     m = _traced(c)
-    o = c["o"][m][:n].double().cpu().numpy()
-    d = c["d"][m][:n].double().cpu().numpy()
+    o_all, d_all = c["o"][m].double().cpu().numpy(), c["d"][m].double().cpu().numpy()
+    o, d = o_all[:n], d_all[:n]
     nodes = tr._tree.nodes.cpu().numpy()
     w = np.array([walk(nodes, o[i], d[i], 0.0) for i in range(o.shape[0])], dtype=np.float64)
     if w.size == 0:
         return {}
-    return {"nodes_mean": float(w[:, 0].mean()), "leaf_boxes_mean": float(w[:, 1].mean())}
+    out = {"nodes_mean": float(w[:, 0].mean()), "leaf_boxes_mean": float(w[:, 1].mean())}
+    # The coherent order of the traced rays alone (coherent_order puts untraced ones last).
+    perm = coherent_order(c["o"][m], c["d"][m]).cpu().numpy()
+    n_warps = max(1, math.ceil(n / 32))
+    for name, order in (("pixels", np.arange(o_all.shape[0])), ("coherent", perm)):
+        starts = np.linspace(0, max(order.shape[0] - 32, 0), n_warps).astype(np.int64) // 32 * 32
+        union, total = [], []
+        for s0 in starts:
+            seen: set = set()
+            per_ray = [walk(nodes, o_all[i], d_all[i], 0.0, seen)[0] for i in order[s0 : s0 + 32]]
+            union.append(len(seen))
+            total.append(sum(per_ray))
+        out[f"warp_nodes_{name}"] = float(np.mean(union))
+        # Visits per distinct node: how often a warp's rays revisit the same nodes.
+        out[f"warp_node_reuse_{name}"] = float(np.sum(total) / max(np.sum(union), 1))
+    return out
 
 
 def measure(

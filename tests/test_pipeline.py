@@ -224,6 +224,9 @@ def test_stage2_trace_cost_on_a_trained_run(run_dir, tmp_path):
         assert ref["traced_rays_per_iteration"] > 0 and ref["rounds_mean"] >= 1.0
         assert ref["warp_rounds_mean"] >= 1.0 and ref["leaf_boxes_mean"] >= 0.0
         assert ref["warp_idle_factor"] >= 1.0 and ref["warp_idle_factor_coherent"] >= 1.0
+        for order in ("pixels", "coherent"):
+            # A warp visits at least one node, and each distinct node at least once.
+            assert ref[f"warp_nodes_{order}"] >= 1.0 and ref[f"warp_node_reuse_{order}"] >= 1.0
         for k in (1, 4):
             row = rows[(model, f"k {k}")]
             assert row["vis_err_max"] == 0.0 and row["hits_mean"] == ref["hits_mean"]

@@ -225,9 +225,11 @@ class Stage2Config:
     # stage-2 step of the trained 800² model (98.7k splats) takes 27.0 ms in the pixels' order and
     # 33.5 ms coherent (persistent launch: 26.6 / 32.8; benchmarks/results/logs/
     # h100_2026-12-24_s23_stage2_trace_cost.json), although the warps' rounds fall from 2.2x to
-    # 1.5x the rays' own. On 2 CPU cores coherent is faster (46.9 / 46.2 vs 51.1 / 50.2 ms per step
-    # of the trained demo model: the threads take rays one by one, so it is cache locality), so
-    # configs/demo_cpu.yaml sets it.
+    # 1.5x the rays' own: with 32 rays per pixel a warp is one pixel's rays, whose walks share
+    # most nodes (trained demo model: 268 distinct nodes per warp vs 753 sorted; benchmarks/results/
+    # stage2_trace_cost_cpu_warp_nodes_32spp.json). On 2 CPU cores coherent is faster (46.9 /
+    # 46.2 vs 51.1 / 50.2 ms per step of the trained demo model: the threads take rays one by one,
+    # so it is cache locality), so configs/demo_cpu.yaml sets it.
     trace_order: Literal["pixels", "coherent"] = "pixels"
     # Do not trace MIS directions below the shading horizon (zero BRDF: same estimate and
     # gradients, stage2.gaussian_light); false traces every direction (for A/B timing only).
