@@ -273,14 +273,21 @@ def variants_for(
 
 def step_times(trainer: Stage2Trainer, device, combos, iters: int) -> list[dict]:
     """Wall ms of whole stage-2 iterations (Stage2Trainer.step, synchronised) with the tracer's
-    k, stopping transmittance, tree, launch schedule and ray order set per combo (k, t_min, build,
-    schedule, order); 3 warm-up steps each."""
+    k, stopping transmittance, tree, launch schedule, ray order and split grid set per combo (k,
+    t_min, build, schedule, order, split; split None: the config's); 3 warm-up steps each."""
     base = trainer.cfg
     rows = []
     try:
-        for k, tt, build, sched, order in combos:
+        for k, tt, build, sched, order, split in combos:
+            split = base.trace_split if split is None else split
             trainer.cfg = dataclasses.replace(
-                base, trace_k=k, trace_t_min=tt, trace_build=build, trace_schedule=sched, trace_order=order
+                base,
+                trace_k=k,
+                trace_t_min=tt,
+                trace_build=build,
+                trace_schedule=sched,
+                trace_order=order,
+                trace_split=split,
             )
             trainer._make_tracer()
 
@@ -293,10 +300,13 @@ def step_times(trainer: Stage2Trainer, device, combos, iters: int) -> list[dict]
             t = time_fn(run, device, warmup=0, repeat=1)
             row = {"trace_k": k, "trace_t_min": tt, "trace_build": build, "trace_schedule": sched}
             row["trace_order"] = order
+            if build == "sah_split":
+                row["trace_split"] = split
             row["step_ms"] = t["median_ms"] / iters
             rows.append({**row, "iters": iters})
             print(
-                f"  step, k {k}, T_min {tt:g}, {build}, {sched}, {order}: {row['step_ms']:.1f} ms per it",
+                f"  step, k {k}, T_min {tt:g}, {build} (split {split}), {sched}, {order}: "
+                f"{row['step_ms']:.1f} ms per it",
                 flush=True,
             )
     finally:
@@ -384,9 +394,12 @@ def main(argv: list[str] | None = None) -> int:
             "32:1e-2:sah_split:persistent",
             "16:1e-2:sah_split:grid:coherent",
             "16:1e-2:sah_split:persistent:coherent",
+            "16:1e-2:sah_split:grid:pixels:4",
+            "16:1e-2:sah_split:grid:pixels:5",
         ],
-        help="k:T_min[:build[:schedule[:order]]] for --step-iters (build: the stage-2 tree, default sah; "
-        "schedule: the CUDA launch, default grid; order: stage2.trace_order, default pixels)",
+        help="k:T_min[:build[:schedule[:order[:split]]]] for --step-iters (build: the stage-2 tree, default "
+        "sah; schedule: the CUDA launch, default grid; order: stage2.trace_order, default pixels; split: "
+        "stage2.trace_split of a sah_split tree, default the config's)",
     )
     ap.add_argument("overrides", nargs="*", help="key=value config overrides (stage2.*)")
     a = ap.parse_args(argv)
@@ -411,8 +424,9 @@ def main(argv: list[str] | None = None) -> int:
         if a.step_iters > 0:
             combos = []
             for c in a.step_combos:
-                f = c.split(":") + ["sah", "grid", "pixels"][len(c.split(":")) - 2 :]
-                combos.append((int(f[0]), float(f[1]), f[2], f[3], f[4]))
+                f = c.split(":") + ["sah", "grid", "pixels", ""][len(c.split(":")) - 2 :]
+                split = int(f[5]) if f[5] else None
+                combos.append((int(f[0]), float(f[1]), f[2], f[3], f[4], split))
             steps = step_times(trainer, dev, combos, a.step_iters)
         results.append({"model": label, "splat_stats": stats, "rows": rows, "steps": steps})
     rows = [

@@ -17,7 +17,9 @@ by ``--margin``) and, on stderr, why for each option:
 - ``stage2.sync_free_binning``: stage 2 of ``profile_s2trained_split`` (the trained model, exact
   tile lists) vs ``profile_s2trained_capbin`` (sync-free capacity binning; step profile_s2trained);
 - ``stage2.trace_order``: under the launch in effect after the pick above, whole stage-2 steps in
-  the pixels' order vs the rays sorted (combos ``16:1e-2:sah_split:<schedule>[:coherent]``).
+  the pixels' order vs the rays sorted (combos ``16:1e-2:sah_split:<schedule>[:coherent]``);
+- ``stage2.trace_split``: under the launch and order in effect, the fastest split grid of the
+  step combos (``16:1e-2:sah_split:<schedule>:<order>:<split>``) against the config's grid.
 
 Nothing is picked when the log beside the folder (``../ab.log``) shows a failed tests step: the
 options change results only to float summation order, which only their CUDA tests establish.
@@ -70,6 +72,7 @@ def _defaults(config: str) -> dict[str, object]:
         "stage2.trace_schedule": c.stage2.trace_schedule,
         "stage2.sync_free_binning": c.stage2.sync_free_binning,
         "stage2.trace_order": c.stage2.trace_order,
+        "stage2.trace_split": c.stage2.trace_split,
     }
 
 
@@ -120,18 +123,23 @@ def pick_profiled(results: str, margin: float, name: str, default: bool = False)
     return _profile_pick(results, margin, default, pairs, stage, name, (False, True))
 
 
-def _step_rows(results: str) -> dict:
+def _step_rows(results: str, split: int | None = None) -> dict:
+    """{(schedule, order, split): step ms} of the split-tree step combos at k 16, T_min 0.01; a row
+    without trace_split (older files) counts as the config's grid ``split``."""
     cost = _load(os.path.join(results, "stage2_trace_cost_cuda.json"))
     rows = {}
     for r in (cost or {}).get("step_times", {}).get("trained", []):
         if (r["trace_k"], r["trace_t_min"], r["trace_build"]) == (16, 0.01, "sah_split"):
-            rows[(r.get("trace_schedule", "grid"), r.get("trace_order", "pixels"))] = r["step_ms"]
+            sched, order = r.get("trace_schedule", "grid"), r.get("trace_order", "pixels")
+            rows[(sched, order, r.get("trace_split", split))] = r["step_ms"]
     return rows
 
 
-def pick_schedule(results: str, margin: float, default: str = "grid") -> tuple[str | None, str]:
-    rows = _step_rows(results)
-    grid, pers = rows.get(("grid", "pixels")), rows.get(("persistent", "pixels"))
+def pick_schedule(
+    results: str, margin: float, default: str = "grid", split: int | None = None
+) -> tuple[str | None, str]:
+    rows = _step_rows(results, split)
+    grid, pers = rows.get(("grid", "pixels", split)), rows.get(("persistent", "pixels", split))
     name = "stage2.trace_schedule"
     if grid is not None and pers is not None:
         return _winner(name, ("grid", "persistent"), (grid, pers), margin, default, fmt="{:.1f}")
@@ -145,15 +153,34 @@ def pick_schedule(results: str, margin: float, default: str = "grid") -> tuple[s
     return None, f"{name}: no stage2cost step combos or bench_gstrace rows"
 
 
-def pick_order(results: str, margin: float, schedule: str, default: str = "pixels") -> tuple[str | None, str]:
+def pick_order(
+    results: str, margin: float, schedule: str, default: str = "pixels", split: int | None = None
+) -> tuple[str | None, str]:
     """The stage-2 ray order that won under the launch schedule in effect."""
-    rows = _step_rows(results)
-    pix, coh = rows.get((schedule, "pixels")), rows.get((schedule, "coherent"))
+    rows = _step_rows(results, split)
+    pix, coh = rows.get((schedule, "pixels", split)), rows.get((schedule, "coherent", split))
     name = "stage2.trace_order"
     if pix is None or coh is None:
         return None, f"{name}: no stage2cost step combos for the {schedule} launch"
     choice, why = _winner(name, ("pixels", "coherent"), (pix, coh), margin, default, fmt="{:.1f}")
     return choice, why + f" ({schedule} launch)"
+
+
+def pick_split(
+    results: str, margin: float, schedule: str, order: str, default: int
+) -> tuple[str | None, str]:
+    """stage2.trace_split: the fastest split grid of the step combos under the launch and order in
+    effect, printed when it beats the config's grid by the margin."""
+    steps = _step_rows(results, default)
+    rows = {sp: ms for (sc, o, sp), ms in steps.items() if (sc, o) == (schedule, order)}
+    name = "stage2.trace_split"
+    if default not in rows or len(rows) < 2:
+        return None, f"{name}: no step combos of other grids for the {schedule} launch, {order} order"
+    best = min(rows, key=rows.get)
+    why = f"{name}: " + ", ".join(f"{sp}: {rows[sp]:.1f} ms" for sp in sorted(rows))
+    if best != default and rows[best] < (1.0 - margin) * rows[default]:
+        return f"{name}={best}", why + f": {best} won"
+    return None, why + f": stays {default}"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -182,7 +209,7 @@ def main(argv: list[str] | None = None) -> int:
         if key in PROFILE_PAIRS:
             choice, why = pick_profiled(a.results, a.margin, key, d[key])
         else:
-            choice, why = pick_schedule(a.results, a.margin, d[key])
+            choice, why = pick_schedule(a.results, a.margin, d[key], d["stage2.trace_split"])
         print(why, file=sys.stderr)
         if choice:
             picks.append(choice)
@@ -190,7 +217,13 @@ def main(argv: list[str] | None = None) -> int:
     for p in picks:
         if p.startswith("stage2.trace_schedule="):
             schedule = p.split("=", 1)[1]
-    choice, why = pick_order(a.results, a.margin, schedule, d["stage2.trace_order"])
+    split = int(d["stage2.trace_split"])
+    choice, why = pick_order(a.results, a.margin, schedule, d["stage2.trace_order"], split)
+    print(why, file=sys.stderr)
+    if choice:
+        picks.append(choice)
+    order = choice.split("=", 1)[1] if choice else str(d["stage2.trace_order"])
+    choice, why = pick_split(a.results, a.margin, schedule, order, split)
     print(why, file=sys.stderr)
     if choice:
         picks.append(choice)

@@ -157,3 +157,23 @@ def test_stage1_sync_free_binning_is_judged_with_the_graphed_loss_head(tmp_path,
     out = capsys.readouterr()
     assert out.out.strip() == "stage1.sync_free_binning=true"
     assert "stage1.sync_free_binning: 9.90 ms (false) vs 8.90 ms (true): true won" in out.err
+
+
+def test_split_grid_is_picked_from_the_step_combos(tmp_path, capsys):
+    res = _results(tmp_path, 12.0, 27.0, 26.9)
+    doc = json.load(open(os.path.join(res, "stage2_trace_cost_cuda.json")))
+    doc["step_times"]["trained"] += [
+        {**_step("grid", 24.0), "trace_split": 4},
+        {**_step("grid", 23.8), "trace_split": 5},
+    ]
+    _write(os.path.join(res, "stage2_trace_cost_cuda.json"), doc)
+    cfg = _config(tmp_path, order="pixels")
+    assert ab_pick.main([res, *cfg]) == 0
+    out = capsys.readouterr()
+    # The rows without trace_split are the config's grid (3); 5 is the fastest, by > 3 %.
+    assert out.out.strip() == "stage2.trace_split=5"
+    assert "stage2.trace_split: 3: 27.0 ms, 4: 24.0 ms, 5: 23.8 ms: 5 won" in out.err
+    doc["step_times"]["trained"][-1]["step_ms"] = doc["step_times"]["trained"][-2]["step_ms"] = 26.5
+    _write(os.path.join(res, "stage2_trace_cost_cuda.json"), doc)
+    assert ab_pick.main([res, *cfg]) == 0
+    assert capsys.readouterr().out.strip() == ""

@@ -205,6 +205,7 @@ def test_stage2_trace_cost_on_a_trained_run(run_dir, tmp_path):
         "--step-combos",
         "16:1e-4",
         "4:0.05:sah_split:persistent:coherent",
+        "4:0.05:sah_split:grid:pixels:2",
         "--splits",
         "2",
     ]
@@ -212,10 +213,13 @@ def test_stage2_trace_cost_on_a_trained_run(run_dir, tmp_path):
     doc = json.load(open(out))
     rows = {(r["model"], r["variant"]): r for r in doc["results"]}
     assert {m for m, _ in rows} == {"trained", "gt_surface"}
-    assert [r["trace_k"] for r in doc["step_times"]["trained"]] == [16, 4]
-    assert [r["trace_build"] for r in doc["step_times"]["trained"]] == ["sah", "sah_split"]
-    assert [r["trace_schedule"] for r in doc["step_times"]["trained"]] == ["grid", "persistent"]
-    assert [r["trace_order"] for r in doc["step_times"]["trained"]] == ["pixels", "coherent"]
+    steps = doc["step_times"]["trained"]
+    assert [r["trace_k"] for r in steps] == [16, 4, 4]
+    assert [r["trace_build"] for r in steps] == ["sah", "sah_split", "sah_split"]
+    assert [r["trace_schedule"] for r in steps] == ["grid", "persistent", "grid"]
+    assert [r["trace_order"] for r in steps] == ["pixels", "coherent", "pixels"]
+    # The split grid: the config's unless the combo names one (the SAH tree has none).
+    assert [r.get("trace_split") for r in steps] == [None, 3, 2]
     assert all(r["step_ms"] > 0 for r in doc["step_times"]["gt_surface"])
     stats = doc["splat_stats"]
     assert stats["trained"]["splats"] == stats["gt_surface"]["splats"] > 0
