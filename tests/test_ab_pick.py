@@ -50,6 +50,14 @@ def _results(tmp_path, graph_ms, grid_ms, pers_ms, tests="0"):
     return str(res)
 
 
+def _cost(res):
+    return json.load(open(os.path.join(res, "stage2_trace_cost_cuda.json")))
+
+
+def _save_cost(res, doc):
+    _write(os.path.join(res, "stage2_trace_cost_cuda.json"), doc)
+
+
 def test_picks_the_options_that_won(tmp_path, capsys):
     assert ab_pick.main([_results(tmp_path, 8.0, 36.0, 30.0), *_config(tmp_path)]) == 0
     out = capsys.readouterr()
@@ -97,9 +105,9 @@ def test_bench_rows_stand_in_for_a_missing_stage2cost(tmp_path, capsys):
 
 def test_ray_order_is_judged_under_the_launch_in_effect(tmp_path, capsys):
     res = _results(tmp_path, 12.0, 36.0, 30.0)
-    doc = json.load(open(os.path.join(res, "stage2_trace_cost_cuda.json")))
+    doc = _cost(res)
     doc["step_times"]["trained"] += [_step("grid", 40.0, "coherent"), _step("persistent", 30.5, "coherent")]
-    _write(os.path.join(res, "stage2_trace_cost_cuda.json"), doc)
+    _save_cost(res, doc)
     cfg = _config(tmp_path, order="coherent")
     assert ab_pick.main([res, *cfg]) == 0
     out = capsys.readouterr()
@@ -108,12 +116,12 @@ def test_ray_order_is_judged_under_the_launch_in_effect(tmp_path, capsys):
     assert out.out.strip() == "stage2.trace_schedule=persistent"
     assert "30.0 ms (pixels) vs 30.5 ms (coherent): within 3%, stays coherent (persistent launch)" in out.err
     doc["step_times"]["trained"][-1]["step_ms"] = 35.0
-    _write(os.path.join(res, "stage2_trace_cost_cuda.json"), doc)
+    _save_cost(res, doc)
     assert ab_pick.main([res, *cfg]) == 0
     assert capsys.readouterr().out.strip() == "stage2.trace_schedule=persistent,stage2.trace_order=pixels"
     # With pixels as the config's order and coherent faster, coherent is printed.
     doc["step_times"]["trained"][-1]["step_ms"] = 25.0
-    _write(os.path.join(res, "stage2_trace_cost_cuda.json"), doc)
+    _save_cost(res, doc)
     assert ab_pick.main([res, *_config(tmp_path, order="pixels")]) == 0
     assert capsys.readouterr().out.strip() == "stage2.trace_schedule=persistent,stage2.trace_order=coherent"
 
@@ -161,12 +169,12 @@ def test_stage1_sync_free_binning_is_judged_with_the_graphed_loss_head(tmp_path,
 
 def test_split_grid_is_picked_from_the_step_combos(tmp_path, capsys):
     res = _results(tmp_path, 12.0, 27.0, 26.9)
-    doc = json.load(open(os.path.join(res, "stage2_trace_cost_cuda.json")))
+    doc = _cost(res)
     doc["step_times"]["trained"] += [
         {**_step("grid", 24.0), "trace_split": 4},
         {**_step("grid", 23.8), "trace_split": 5},
     ]
-    _write(os.path.join(res, "stage2_trace_cost_cuda.json"), doc)
+    _save_cost(res, doc)
     cfg = _config(tmp_path, order="pixels")
     assert ab_pick.main([res, *cfg]) == 0
     out = capsys.readouterr()
@@ -174,6 +182,6 @@ def test_split_grid_is_picked_from_the_step_combos(tmp_path, capsys):
     assert out.out.strip() == "stage2.trace_split=5"
     assert "stage2.trace_split: 3: 27.0 ms, 4: 24.0 ms, 5: 23.8 ms: 5 won" in out.err
     doc["step_times"]["trained"][-1]["step_ms"] = doc["step_times"]["trained"][-2]["step_ms"] = 26.5
-    _write(os.path.join(res, "stage2_trace_cost_cuda.json"), doc)
+    _save_cost(res, doc)
     assert ab_pick.main([res, *cfg]) == 0
     assert capsys.readouterr().out.strip() == ""
