@@ -78,7 +78,7 @@ def test_train_writes_outputs(run_dir):
     assert set(setup) == {"data", "stage1", "stage2"} and all(v >= 0 for v in setup.values())
     # A fresh stage 1's set-up is split into its parts, which add up to no more than the whole.
     parts = next(r["parts"] for r in recs if r.get("setup") == "stage1")
-    assert set(parts) == {"hull_points", "shell_points", "orient", "rest"}, parts
+    assert set(parts) == {"hull_points", "shell_points", "orient", "env_init", "rest"}, parts
     assert all(v >= 0 for v in parts.values()) and sum(parts.values()) <= setup["stage1"] + 1e-2
     total = recs[-1]["total_seconds"]
     assert total >= sum(setup.values()) + done[1]["seconds"] + done[2]["seconds"] - 1e-3

@@ -257,7 +257,7 @@ def _train(cfg: TrainConfig, out: str, device: torch.device, stages: str, resume
         _sync(device)
         result["stage1_init_s"] = time.time() - t_init
         srec = {"setup": "stage1", "seconds": result["stage1_init_s"], "splats": tr.g.num}
-        if tr.init_times:  # a fresh start: its parts (visual hull, shell, orientation, the rest)
+        if tr.init_times:  # a fresh start: its parts (visual hull, shell, orientation, env start, the rest)
             srec["parts"] = {k: round(v, 3) for k, v in tr.init_times.items()}
         log.write(srec)
         _peak_mb(device, reset=True)

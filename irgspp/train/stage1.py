@@ -280,6 +280,7 @@ class Stage1Trainer:
         g.quats = self._initial_quats(pts, gen)
         lap("orient")
         env0 = cfg.env_init if cfg.env_init is not None else initial_env_radiance(data)
+        lap("env_init")
         # Consistent start: albedo x irradiance (= env0 for a constant map) reproduces the photo colour.
         g.albedo_logits = torch.logit((cols / env0).clamp(INIT_ALBEDO_MIN, INIT_ALBEDO_MAX))
         r0 = cfg.init_roughness
