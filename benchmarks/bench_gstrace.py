@@ -4,6 +4,8 @@ Secondary rays are also traced through the binned-SAH tree (rows ``*_sah``, buil
 rows ``*_kregs`` repeat a measurement with the registers k-buffer layout (``kbuffer="registers"``),
 rows ``*_dedup`` with the k-buffer's repeated-key check (``dedup=True``, which "sah_split" trees use),
 rows ``*_persist`` with persistent CUDA threads taking rays from a counter (``schedule="persistent"``),
+rows ``*_sah_w4`` on the SAH tree collapsed to four-wide nodes (``width=4``; its build row
+``build_sah_w4`` includes the host collapse),
 rows ``*_popcull`` with popped BVH nodes beyond the k-buffer's bound skipped (``pop_cull=True``),
 rows ``*_sorted`` with the rays traced in ``irgspp.tracing.rayorder.coherent_order`` (sort included).
 
@@ -93,6 +95,9 @@ def main() -> None:
         ts = GaussianTracer(sc.means, sc.quats, sc.scales, sc.opacity, sc.sh, build="sah")
         t_sah = time_fn(ts.rebuild, dev, warmup=1, repeat=3)["median_ms"]
         rows.append(dict(n=n, rays="build_sah", k=0, r=0, ms=t_sah, mrays_s=0.0, hits=0.0))
+        tw = GaussianTracer(sc.means, sc.quats, sc.scales, sc.opacity, sc.sh, build="sah", width=4)
+        t_w4 = time_fn(tw.rebuild, dev, warmup=1, repeat=3)["median_ms"]
+        rows.append(dict(n=n, rays="build_sah_w4", k=0, r=0, ms=t_w4, mrays_s=0.0, hits=0.0))
         for name, (o, d, tmin) in batches.items():
             if name == "primary":
                 continue
@@ -135,7 +140,18 @@ def main() -> None:
                 hits = run_sorted()["num_hits"].float().mean().item()
                 r = o.shape[0]
                 rows.append(dict(n=n, rays=name + tag, k=16, r=r, ms=t, mrays_s=r / t * 1e-3, hits=hits))
-        del ts
+            # The same SAH tree collapsed to four-wide nodes (GaussianTracer(width=4), same hits):
+            # rows *_sah_w4, grid and persistent launches.
+            for sched, tag in (("grid", "_sah_w4"), ("persistent", "_sah_w4_persist")):
+
+                def run_w4(o=o, d=d, tmin=tmin, tw=tw, sched=sched):
+                    return tw.trace(o, d, t_min=tmin, k=16, schedule=sched)
+
+                t = time_fn(run_w4, dev, warmup=2, repeat=5 if not quick else 3)["median_ms"]
+                hits = run_w4()["num_hits"].float().mean().item()
+                r = o.shape[0]
+                rows.append(dict(n=n, rays=name + tag, k=16, r=r, ms=t, mrays_s=r / t * 1e-3, hits=hits))
+        del ts, tw
     # forward + backward (re-traversal) at the middle size, IRGS layout, SH degree 1 + 5 features
     n = sizes[1] if len(sizes) > 1 else sizes[0]
     scene = bumpy_sphere_scene(n, seed=n, nfeat=5)

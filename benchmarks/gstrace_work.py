@@ -38,13 +38,23 @@ from irgspp.tracing.gaussian import GaussianTracer  # noqa: E402
 _EMPTY = 0x7FFFFFFF
 
 
-def walk(
-    nodes: np.ndarray, o: np.ndarray, d: np.ndarray, t_min: float, seen: set | None = None
+def tree_arrays(nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(lo [M,W,3], hi [M,W,3], refs [M,W] int32) of a gsbvh node array: binary ([M,16], W = 2,
+    views) or four-wide ([M,32], GaussianTracer(width=4)._traced.nodes, W = 4, copies: build once)."""
+    if nodes.shape[1] == 16:
+        boxes = nodes[:, :12].reshape(-1, 2, 2, 3)  # node, child, lo/hi, xyz
+        return boxes[:, :, 0], boxes[:, :, 1], nodes[:, 12:14].view(np.int32)
+    lo = np.stack([nodes[:, 0:4], nodes[:, 8:12], nodes[:, 16:20]], axis=-1)  # node, slot, xyz
+    hi = np.stack([nodes[:, 4:8], nodes[:, 12:16], nodes[:, 20:24]], axis=-1)
+    return lo, hi, np.ascontiguousarray(nodes[:, 24:28]).view(np.int32)
+
+
+def walk_arrays(
+    arrays, o: np.ndarray, d: np.ndarray, t_min: float, seen: set | None = None
 ) -> tuple[int, int]:
-    """(internal nodes visited, leaf boxes entered) of one ray over a gsbvh node array; ``seen``
-    (if given) collects the ids of the nodes visited."""
-    boxes = nodes[:, :12].reshape(-1, 2, 2, 3)  # node, child, lo/hi, xyz
-    kids = nodes[:, 12:14].view(np.int32)
+    """(nodes visited, leaf boxes entered) of one ray over tree_arrays(...); ``seen`` (if given)
+    collects the ids of the nodes visited."""
+    lo, hi, refs = arrays
     with np.errstate(divide="ignore"):
         inv = 1.0 / d
     stack, visited, leaves = [0], 0, 0
@@ -53,13 +63,13 @@ def walk(
         visited += 1
         if seen is not None:
             seen.add(nd)
-        t0 = (boxes[nd, :, 0] - o) * inv
-        t1 = (boxes[nd, :, 1] - o) * inv
         with np.errstate(invalid="ignore"):
+            t0 = (lo[nd] - o) * inv
+            t1 = (hi[nd] - o) * inv
             tn = np.maximum(np.minimum(t0, t1).max(axis=1), t_min)
             tf = np.maximum(t0, t1).min(axis=1)
-        for c in range(2):
-            cid = int(kids[nd, c])
+        for c in range(refs.shape[1]):
+            cid = int(refs[nd, c])
             if cid == _EMPTY or not tn[c] <= tf[c]:
                 continue
             if cid < 0:
@@ -67,6 +77,13 @@ def walk(
             else:
                 stack.append(cid)
     return visited, leaves
+
+
+def walk(
+    nodes: np.ndarray, o: np.ndarray, d: np.ndarray, t_min: float, seen: set | None = None
+) -> tuple[int, int]:
+    """(internal nodes visited, leaf boxes entered) of one ray over a binary gsbvh node array."""
+    return walk_arrays(tree_arrays(nodes), o, d, t_min, seen)
 
 
 def main() -> None:

@@ -33,7 +33,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 from common import parser, time_fn, write_results  # noqa: E402
-from gstrace_work import walk  # noqa: E402
+from gstrace_work import tree_arrays, walk, walk_arrays  # noqa: E402
 
 from irgspp.config import drop_unknown, from_dict, merge, parse_overrides  # noqa: E402
 from irgspp.constants import SPLAT_T_MIN  # noqa: E402
@@ -128,6 +128,10 @@ def walk_stats(tr: GaussianTracer, calls: list[dict], n: int) -> dict:
     if w.size == 0:
         return {}
     out = {"nodes_mean": float(w[:, 0].mean()), "leaf_boxes_mean": float(w[:, 1].mean())}
+    if getattr(tr, "width", 2) == 4:  # the four-wide nodes the traversal walks instead
+        wide = tree_arrays(tr._traced.nodes.cpu().numpy())
+        visits = [walk_arrays(wide, o[i], d[i], 0.0)[0] for i in range(o.shape[0])]
+        out["nodes4_mean"] = float(np.mean(visits))
     # The coherent order of the traced rays alone (coherent_order puts untraced ones last).
     perm = coherent_order(c["o"][m], c["d"][m]).cpu().numpy()
     n_warps = max(1, math.ceil(n / 32))
@@ -262,6 +266,11 @@ def variants_for(
     for floor in min_opacity:
         sub = _tracer(g, g.opacities.detach() >= floor, build=base.build, split=base.split)
         out.append((f"opacity >= {floor:g}", sub, k0, SPLAT_T_MIN))
+    # The config's tree collapsed to four-wide nodes (same hits).
+    wide = _tracer(g, build=base.build, split=base.split, width=4)
+    out.append(("width 4", wide, k0, SPLAT_T_MIN))
+    if trainer.cfg.trace_t_min != SPLAT_T_MIN:
+        out.append((f"width 4 T_min {trainer.cfg.trace_t_min:g}", wide, k0, trainer.cfg.trace_t_min))
     for g_split in splits:
         tr = _tracer(g, build="sah_split", split=g_split)
         out.append((f"split {g_split}", tr, k0, SPLAT_T_MIN))
@@ -273,13 +282,14 @@ def variants_for(
 
 def step_times(trainer: Stage2Trainer, device, combos, iters: int) -> list[dict]:
     """Wall ms of whole stage-2 iterations (Stage2Trainer.step, synchronised) with the tracer's
-    k, stopping transmittance, tree, launch schedule, ray order and split grid set per combo (k,
-    t_min, build, schedule, order, split; split None: the config's); 3 warm-up steps each."""
+    k, stopping transmittance, tree, launch schedule, ray order, split grid and node width set per
+    combo (k, t_min, build, schedule, order, split, width; None: the config's); 3 warm-up steps each."""
     base = trainer.cfg
     rows = []
     try:
-        for k, tt, build, sched, order, split in combos:
+        for k, tt, build, sched, order, split, width in combos:
             split = base.trace_split if split is None else split
+            width = base.trace_width if width is None else width
             trainer.cfg = dataclasses.replace(
                 base,
                 trace_k=k,
@@ -288,6 +298,7 @@ def step_times(trainer: Stage2Trainer, device, combos, iters: int) -> list[dict]
                 trace_schedule=sched,
                 trace_order=order,
                 trace_split=split,
+                trace_width=width,
             )
             trainer._make_tracer()
 
@@ -302,10 +313,11 @@ def step_times(trainer: Stage2Trainer, device, combos, iters: int) -> list[dict]
             row["trace_order"] = order
             if build == "sah_split":
                 row["trace_split"] = split
+            row["trace_width"] = width
             row["step_ms"] = t["median_ms"] / iters
             rows.append({**row, "iters": iters})
             print(
-                f"  step, k {k}, T_min {tt:g}, {build} (split {split}), {sched}, {order}: "
+                f"  step, k {k}, T_min {tt:g}, {build} (split {split}, width {width}), {sched}, {order}: "
                 f"{row['step_ms']:.1f} ms per it",
                 flush=True,
             )
@@ -396,10 +408,12 @@ def main(argv: list[str] | None = None) -> int:
             "16:1e-2:sah_split:persistent:coherent",
             "16:1e-2:sah_split:grid:pixels:4",
             "16:1e-2:sah_split:grid:pixels:5",
+            "16:1e-2:sah_split:grid:pixels::4",
         ],
-        help="k:T_min[:build[:schedule[:order[:split]]]] for --step-iters (build: the stage-2 tree, default "
-        "sah; schedule: the CUDA launch, default grid; order: stage2.trace_order, default pixels; split: "
-        "stage2.trace_split of a sah_split tree, default the config's)",
+        help="k:T_min[:build[:schedule[:order[:split[:width]]]]] for --step-iters (build: the stage-2 tree, "
+        "default sah; schedule: the CUDA launch, default grid; order: stage2.trace_order, default pixels; "
+        "split: stage2.trace_split of a sah_split tree, width: stage2.trace_width; empty or left out: the "
+        "config's)",
     )
     ap.add_argument("overrides", nargs="*", help="key=value config overrides (stage2.*)")
     a = ap.parse_args(argv)
@@ -424,9 +438,9 @@ def main(argv: list[str] | None = None) -> int:
         if a.step_iters > 0:
             combos = []
             for c in a.step_combos:
-                f = c.split(":") + ["sah", "grid", "pixels", ""][len(c.split(":")) - 2 :]
-                split = int(f[5]) if f[5] else None
-                combos.append((int(f[0]), float(f[1]), f[2], f[3], f[4], split))
+                f = c.split(":") + ["sah", "grid", "pixels", "", ""][len(c.split(":")) - 2 :]
+                split, width = (int(x) if x else None for x in f[5:7])
+                combos.append((int(f[0]), float(f[1]), f[2], f[3], f[4], split, width))
             steps = step_times(trainer, dev, combos, a.step_iters)
         results.append({"model": label, "splat_stats": stats, "rows": rows, "steps": steps})
     rows = [

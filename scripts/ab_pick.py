@@ -18,8 +18,9 @@ by ``--margin``) and, on stderr, why for each option:
   tile lists) vs ``profile_s2trained_capbin`` (sync-free capacity binning; step profile_s2trained);
 - ``stage2.trace_order``: under the launch in effect after the pick above, whole stage-2 steps in
   the pixels' order vs the rays sorted (combos ``16:1e-2:sah_split:<schedule>[:coherent]``);
-- ``stage2.trace_split``: under the launch and order in effect, the fastest split grid of the
-  step combos (``16:1e-2:sah_split:<schedule>:<order>:<split>``) against the config's grid.
+- ``stage2.trace_split`` / ``stage2.trace_width``: under the launch and order in effect, the
+  fastest split grid / node width of the step combos (``16:1e-2:sah_split:<schedule>:<order>:
+  <split>[:<width>]``, the other at the config's value) against the config's value.
 
 Nothing is picked when the log beside the folder (``../ab.log``) shows a failed tests step: the
 options change results only to float summation order, which only their CUDA tests establish.
@@ -73,6 +74,7 @@ def _defaults(config: str) -> dict[str, object]:
         "stage2.sync_free_binning": c.stage2.sync_free_binning,
         "stage2.trace_order": c.stage2.trace_order,
         "stage2.trace_split": c.stage2.trace_split,
+        "stage2.trace_width": c.stage2.trace_width,
     }
 
 
@@ -123,23 +125,25 @@ def pick_profiled(results: str, margin: float, name: str, default: bool = False)
     return _profile_pick(results, margin, default, pairs, stage, name, (False, True))
 
 
-def _step_rows(results: str, split: int | None = None) -> dict:
-    """{(schedule, order, split): step ms} of the split-tree step combos at k 16, T_min 0.01; a row
-    without trace_split (older files) counts as the config's grid ``split``."""
+def _step_rows(results: str, split: int | None = None, width: int = 2) -> dict:
+    """{(schedule, order, split, width): step ms} of the split-tree step combos at k 16, T_min
+    0.01; a row without trace_split / trace_width (older files) counts as the config's ``split``
+    and ``width``."""
     cost = _load(os.path.join(results, "stage2_trace_cost_cuda.json"))
     rows = {}
     for r in (cost or {}).get("step_times", {}).get("trained", []):
         if (r["trace_k"], r["trace_t_min"], r["trace_build"]) == (16, 0.01, "sah_split"):
             sched, order = r.get("trace_schedule", "grid"), r.get("trace_order", "pixels")
-            rows[(sched, order, r.get("trace_split", split))] = r["step_ms"]
+            rows[(sched, order, r.get("trace_split", split), r.get("trace_width", width))] = r["step_ms"]
     return rows
 
 
 def pick_schedule(
-    results: str, margin: float, default: str = "grid", split: int | None = None
+    results: str, margin: float, default: str = "grid", split: int | None = None, width: int = 2
 ) -> tuple[str | None, str]:
-    rows = _step_rows(results, split)
-    grid, pers = rows.get(("grid", "pixels", split)), rows.get(("persistent", "pixels", split))
+    rows = _step_rows(results, split, width)
+    grid = rows.get(("grid", "pixels", split, width))
+    pers = rows.get(("persistent", "pixels", split, width))
     name = "stage2.trace_schedule"
     if grid is not None and pers is not None:
         return _winner(name, ("grid", "persistent"), (grid, pers), margin, default, fmt="{:.1f}")
@@ -154,11 +158,17 @@ def pick_schedule(
 
 
 def pick_order(
-    results: str, margin: float, schedule: str, default: str = "pixels", split: int | None = None
+    results: str,
+    margin: float,
+    schedule: str,
+    default: str = "pixels",
+    split: int | None = None,
+    width: int = 2,
 ) -> tuple[str | None, str]:
     """The stage-2 ray order that won under the launch schedule in effect."""
-    rows = _step_rows(results, split)
-    pix, coh = rows.get((schedule, "pixels", split)), rows.get((schedule, "coherent", split))
+    rows = _step_rows(results, split, width)
+    pix = rows.get((schedule, "pixels", split, width))
+    coh = rows.get((schedule, "coherent", split, width))
     name = "stage2.trace_order"
     if pix is None or coh is None:
         return None, f"{name}: no stage2cost step combos for the {schedule} launch"
@@ -166,18 +176,23 @@ def pick_order(
     return choice, why + f" ({schedule} launch)"
 
 
-def pick_split(
-    results: str, margin: float, schedule: str, order: str, default: int
+def pick_tree(
+    results: str, margin: float, schedule: str, order: str, split: int, width: int, name: str
 ) -> tuple[str | None, str]:
-    """stage2.trace_split: the fastest split grid of the step combos under the launch and order in
-    effect, printed when it beats the config's grid by the margin."""
-    steps = _step_rows(results, default)
-    rows = {sp: ms for (sc, o, sp), ms in steps.items() if (sc, o) == (schedule, order)}
-    name = "stage2.trace_split"
+    """stage2.trace_split or stage2.trace_width (``name``): the fastest value of the step combos
+    that vary it (the other at the config's), under the launch and order in effect, printed when
+    it beats the config's value by the margin."""
+    steps = _step_rows(results, split, width)
+    pos, default = (2, split) if name == "stage2.trace_split" else (3, width)
+    rows = {}
+    for key, ms in steps.items():
+        fixed = (schedule, order, split, width)
+        if all(key[i] == fixed[i] for i in range(4) if i != pos):
+            rows[key[pos]] = ms
     if default not in rows or len(rows) < 2:
-        return None, f"{name}: no step combos of other grids for the {schedule} launch, {order} order"
+        return None, f"{name}: no step combos of other values for the {schedule} launch, {order} order"
     best = min(rows, key=rows.get)
-    why = f"{name}: " + ", ".join(f"{sp}: {rows[sp]:.1f} ms" for sp in sorted(rows))
+    why = f"{name}: " + ", ".join(f"{v}: {rows[v]:.1f} ms" for v in sorted(rows))
     if best != default and rows[best] < (1.0 - margin) * rows[default]:
         return f"{name}={best}", why + f": {best} won"
     return None, why + f": stays {default}"
@@ -204,12 +219,13 @@ def main(argv: list[str] | None = None) -> int:
         print("")
         return 0
     d = _defaults(a.config)
+    split, width = int(d["stage2.trace_split"]), int(d["stage2.trace_width"])
     picks = []
     for key in (*list(PROFILE_PAIRS)[:2], "stage2.trace_schedule", "stage2.sync_free_binning"):
         if key in PROFILE_PAIRS:
             choice, why = pick_profiled(a.results, a.margin, key, d[key])
         else:
-            choice, why = pick_schedule(a.results, a.margin, d[key], d["stage2.trace_split"])
+            choice, why = pick_schedule(a.results, a.margin, d[key], split, width)
         print(why, file=sys.stderr)
         if choice:
             picks.append(choice)
@@ -217,16 +233,16 @@ def main(argv: list[str] | None = None) -> int:
     for p in picks:
         if p.startswith("stage2.trace_schedule="):
             schedule = p.split("=", 1)[1]
-    split = int(d["stage2.trace_split"])
-    choice, why = pick_order(a.results, a.margin, schedule, d["stage2.trace_order"], split)
+    choice, why = pick_order(a.results, a.margin, schedule, d["stage2.trace_order"], split, width)
     print(why, file=sys.stderr)
     if choice:
         picks.append(choice)
     order = choice.split("=", 1)[1] if choice else str(d["stage2.trace_order"])
-    choice, why = pick_split(a.results, a.margin, schedule, order, split)
-    print(why, file=sys.stderr)
-    if choice:
-        picks.append(choice)
+    for name in ("stage2.trace_split", "stage2.trace_width"):
+        choice, why = pick_tree(a.results, a.margin, schedule, order, split, width, name)
+        print(why, file=sys.stderr)
+        if choice:
+            picks.append(choice)
     print(",".join(picks))
     return 0
 

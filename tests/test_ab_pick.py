@@ -185,3 +185,20 @@ def test_split_grid_is_picked_from_the_step_combos(tmp_path, capsys):
     _save_cost(res, doc)
     assert ab_pick.main([res, *cfg]) == 0
     assert capsys.readouterr().out.strip() == ""
+
+
+def test_node_width_is_picked_apart_from_the_split_rows(tmp_path, capsys):
+    # A width-4 row of the config's grid must not stand in for the binary one (same launch,
+    # order, grid), and wins only against it.
+    res = _results(tmp_path, 12.0, 27.0, 26.9)
+    doc = _cost(res)
+    doc["step_times"]["trained"] += [
+        {**_step("grid", 24.0), "trace_split": 4},
+        {**_step("grid", 22.0), "trace_width": 4},
+    ]
+    _save_cost(res, doc)
+    assert ab_pick.main([res, *_config(tmp_path, order="pixels")]) == 0
+    out = capsys.readouterr()
+    assert out.out.strip() == "stage2.trace_split=4,stage2.trace_width=4"
+    assert "stage2.trace_schedule: 27.0 ms (grid) vs 26.9 ms (persistent)" in out.err
+    assert "stage2.trace_width: 2: 27.0 ms, 4: 22.0 ms: 4 won" in out.err

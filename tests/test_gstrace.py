@@ -293,6 +293,77 @@ def test_split_reference_build_traces_identically_cpu(split):
             GaussianTracer(*scene.tensors(), build="sah_split", split=bad)
 
 
+def _wide_vs_binary(scene, o, d, device, build, k, t_min=1e-3, **kw):
+    """Trace with width 2 and 4 on one device: every output bit for bit, gradients to summation
+    order (per-splat sums over rays are atomics; the rays' own gradients are per ray)."""
+    outs = []
+    for width in (2, 4):
+        params = [t.clone().requires_grad_(True) for t in scene.tensors()]
+        tr = GaussianTracer(*params, build=build, width=width)
+        out = tr.trace(o, d, t_min=t_min, k=k, **kw)
+        _loss(out, 7).backward()
+        outs.append((out, [p.grad for p in params], tr))
+    (a, ga, _), (b, gb, tw) = outs
+    for key in (*KEYS, "num_hits"):
+        if key in a:
+            assert torch.equal(a[key], b[key]), (build, key)
+    for x, y in zip(ga, gb, strict=True):
+        assert (x is None and y is None) or torch.allclose(x, y, rtol=1e-5, atol=1e-6 * y.abs().max())
+    return a, tw
+
+
+@pytest.mark.parametrize("build", ["lbvh", "sah", "sah_split"])
+@pytest.mark.parametrize("n", [1, 2, 5, 600])
+def test_four_wide_tree_traces_identically_cpu(build, n):
+    """width=4 (the binary tree collapsed to four-wide nodes, csrc/include/irgspp/gsbvh4.h) offers
+    the k-buffer the same primitives in another order: bit-identical outputs for every tree, with
+    more hits than k (several rounds), surface and random rays, and never-hit splats; its nodes
+    hold every leaf of the binary tree exactly once and about half as many nodes."""
+    scene = random_scene(n, 70 + n)
+    if n > 100:
+        with torch.no_grad():
+            scene.scales[:5] = 0.0
+            scene.opacity[5:10] = 0.0
+        o1, d1 = surface_rays(scene, 500, 71)
+        o2, d2 = random_rays(300, 72)
+        o, d = torch.cat([o1, o2]), torch.cat([d1, d2])
+    else:
+        o, d = random_rays(300, 72)
+    for k in (2, 16):
+        a, tw = _wide_vs_binary(scene, o, d, "cpu", build, k)
+    if n > 100:
+        assert a["num_hits"].float().mean() > 2 and (a["num_hits"] > 2).any()
+    wide = tw._traced.nodes
+    assert wide.shape[1] == 32 and tw._tree.nodes.shape[1] == 16
+    refs = wide[:, 24:28].contiguous().view(torch.int32).flatten()
+    leaves = refs[(refs < 0)]
+    internal = refs[(refs >= 0) & (refs != 0x7FFFFFFF)]
+    assert sorted((~leaves).tolist()) == sorted(tw._tree.leaf_prim.tolist())
+    # Every wide node but the root is the child of exactly one node.
+    assert sorted(internal.tolist()) == list(range(1, wide.shape[0]))
+    if n > 100:
+        assert wide.shape[0] <= 0.6 * tw._tree.nodes.shape[0]
+
+
+def test_four_wide_tree_follows_refit_and_rebuild_cpu():
+    scene = random_scene(400, 75)
+    o, d = surface_rays(scene, 300, 76)
+    tr = GaussianTracer(*scene.tensors(), build="sah", width=4)
+    with torch.no_grad():
+        scene.means.add_(0.03 * torch.randn_like(scene.means))
+    tr.refit()
+    ref = GaussianTracer(*scene.tensors(), build="sah").trace(o, d, t_min=1e-3)
+    out = tr.trace(o, d, t_min=1e-3)
+    assert torch.equal(out["depth"], ref["depth"]) and torch.equal(out["num_hits"], ref["num_hits"])
+    more = random_scene(450, 77)
+    tr.update(*more.tensors())
+    ref = GaussianTracer(*more.tensors(), build="sah").trace(o, d, t_min=1e-3)
+    assert torch.equal(tr.trace(o, d, t_min=1e-3)["alpha"], ref["alpha"])
+    for bad in (3, 8, True, 2.0):
+        with pytest.raises(ValueError, match="width"):
+            GaussianTracer(*scene.tensors(), width=bad)
+
+
 def test_dedup_changes_nothing_on_unique_key_trees_cpu():
     """The k-buffer's repeated-key check (on by default only for "sah_split") forced on for the SAH
     tree, whose leaves hold each splat once: bit-identical outputs, the same gradients, both layouts;
@@ -465,6 +536,21 @@ def test_persistent_schedule_matches_grid_cuda(nrays):
                 ratio = float((x - y).abs().max()) / scale
                 print(f"{kbuf} {build} {nrays} {label}: max |grad diff| / max |grad| = {ratio:.2e}")
                 torch.testing.assert_close(x, y, rtol=1e-4, atol=5e-5 * scale)
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("build", ["sah", "sah_split"])
+def test_four_wide_tree_traces_identically_cuda(build):
+    """width=4 on the GPU: the binary tree's outputs bit for bit (grid and persistent launches,
+    pop_cull), and the CPU's four-wide outputs to the kernels' float rounding."""
+    scene = random_scene(3000, 95).to("cuda")
+    o, d = (t.cuda() for t in random_rays(20000, 96))
+    for kw in ({}, {"schedule": "persistent"}, {"pop_cull": True}):
+        a, tw = _wide_vs_binary(scene, o, d, "cuda", build, 8, **kw)
+    assert torch.equal(
+        tw._traced.nodes.cpu(), GaussianTracer(*scene.to("cpu").tensors(), build=build, width=4)._traced.nodes
+    )
+    assert a["num_hits"].float().mean() > 1
 
 
 @pytest.mark.cuda

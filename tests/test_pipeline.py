@@ -205,7 +205,7 @@ def test_stage2_trace_cost_on_a_trained_run(run_dir, tmp_path):
         "--step-combos",
         "16:1e-4",
         "4:0.05:sah_split:persistent:coherent",
-        "4:0.05:sah_split:grid:pixels:2",
+        "4:0.05:sah_split:grid:pixels:2:4",
         "--splits",
         "2",
     ]
@@ -220,6 +220,7 @@ def test_stage2_trace_cost_on_a_trained_run(run_dir, tmp_path):
     assert [r["trace_order"] for r in steps] == ["pixels", "coherent", "pixels"]
     # The split grid: the config's unless the combo names one (the SAH tree has none).
     assert [r.get("trace_split") for r in steps] == [None, 3, 2]
+    assert [r["trace_width"] for r in steps] == [2, 2, 4]
     assert all(r["step_ms"] > 0 for r in doc["step_times"]["gt_surface"])
     stats = doc["splat_stats"]
     assert stats["trained"]["splats"] == stats["gt_surface"]["splats"] > 0
@@ -235,6 +236,10 @@ def test_stage2_trace_cost_on_a_trained_run(run_dir, tmp_path):
             row = rows[(model, f"k {k}")]
             assert row["vis_err_max"] == 0.0 and row["hits_mean"] == ref["hits_mean"]
         assert rows[(model, "k 1")]["rounds_mean"] >= rows[(model, "k 4")]["rounds_mean"]
+        # The four-wide tree: the same hits bit for bit, fewer nodes walked than the binary one.
+        w4 = rows[(model, "width 4")]
+        assert w4["vis_err_max"] == 0.0 and w4["rgb_err_max"] == 0.0 and w4["hits_mean"] == ref["hits_mean"]
+        assert 0 < w4["nodes4_mean"] <= w4["nodes_mean"]
         assert rows[(model, "T_min 0.05")]["vis_err_max"] < 0.05
         assert rows[(model, "opacity >= 0.5")]["splats"] <= ref["splats"]
         persistent = rows[(model, "persistent")]  # another CUDA launch (the CPU ignores it): same result

@@ -29,6 +29,7 @@ constexpr int GSTRACE_KBUF_POP_CULL = 8;
 struct GsScene {
   const float* nodes;
   int64_t num_nodes;  // 0: empty scene
+  int width;          // 2: binary nodes (gsbvh.h, 16 floats), 4: four-wide nodes (gsbvh4.h, 32 floats)
   const float* splats;
   const float* sh;  // [N,sh_k,3] or nullptr
   int sh_k, sh_degree;

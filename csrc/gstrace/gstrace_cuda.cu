@@ -55,37 +55,37 @@ __global__ void refit_kernel(float* nodes, const int32_t* __restrict__ parents, 
   gsbvh_refit_leaf(nodes, parents, leaf_prim, boxes, counters, n, j);
 }
 
-template <int KCAP, bool kRegs, bool kDedup>
+template <int KCAP, bool kRegs, bool kDedup, bool kWide>
 __global__ void __launch_bounds__(kTraceBlock) forward_kernel(const GsTraceFwdArgs a) {
   const int64_t i = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;
   if (i >= a.r) return;
-  gstrace_forward_ray<KCAP, kRegs, kDedup>(a.scene, a, i);
+  gstrace_forward_ray<KCAP, kRegs, kDedup, kWide>(a.scene, a, i);
 }
 
-template <int KCAP, bool kRegs, bool kDedup>
+template <int KCAP, bool kRegs, bool kDedup, bool kWide>
 __global__ void __launch_bounds__(kTraceBlock) backward_kernel(const GsTraceBwdArgs a) {
   const int64_t i = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;
   if (i >= a.r) return;
-  gstrace_backward_ray<KCAP, kRegs, kDedup>(a.scene, a, i);
+  gstrace_backward_ray<KCAP, kRegs, kDedup, kWide>(a.scene, a, i);
 }
 
 // Persistent schedule (GSTRACE_KBUF_PERSISTENT): as many blocks as stay resident, each thread
 // taking the next ray from a.next_ray until none is left.
-template <int KCAP, bool kRegs, bool kDedup>
+template <int KCAP, bool kRegs, bool kDedup, bool kWide>
 __global__ void __launch_bounds__(kTraceBlock) forward_persistent_kernel(const GsTraceFwdArgs a) {
   while (true) {
     const int64_t i = static_cast<int64_t>(atomicAdd(a.next_ray, 1ull));
     if (i >= a.r) return;
-    gstrace_forward_ray<KCAP, kRegs, kDedup>(a.scene, a, i);
+    gstrace_forward_ray<KCAP, kRegs, kDedup, kWide>(a.scene, a, i);
   }
 }
 
-template <int KCAP, bool kRegs, bool kDedup>
+template <int KCAP, bool kRegs, bool kDedup, bool kWide>
 __global__ void __launch_bounds__(kTraceBlock) backward_persistent_kernel(const GsTraceBwdArgs a) {
   while (true) {
     const int64_t i = static_cast<int64_t>(atomicAdd(a.next_ray, 1ull));
     if (i >= a.r) return;
-    gstrace_backward_ray<KCAP, kRegs, kDedup>(a.scene, a, i);
+    gstrace_backward_ray<KCAP, kRegs, kDedup, kWide>(a.scene, a, i);
   }
 }
 
@@ -103,29 +103,43 @@ unsigned persistent_grid(Kernel kernel, int64_t r) {
 }
 
 // Host-side functors for gstrace_dispatch_k (nvcc host code: no templated lambdas needed).
+// WidthSplit picks the kernel of the scene's tree width; a four-wide tree is traced with the local
+// k-buffer layout (the same results).
+template <class Launch>
+struct WidthSplit {
+  const Launch& l;
+  int width;
+  template <int KCAP, bool kRegs, bool kDedup>
+  void operator()() const {
+    if (width == 4)
+      l.template launch<KCAP, false, kDedup, true>();
+    else
+      l.template launch<KCAP, kRegs, kDedup, false>();
+  }
+};
 struct ForwardLaunch {
   const GsTraceFwdArgs& a;
   cudaStream_t s;
-  template <int KCAP, bool kRegs, bool kDedup>
-  void operator()() const {
+  template <int KCAP, bool kRegs, bool kDedup, bool kWide>
+  void launch() const {
     if (a.next_ray != nullptr) {
-      auto kern = forward_persistent_kernel<KCAP, kRegs, kDedup>;
+      auto kern = forward_persistent_kernel<KCAP, kRegs, kDedup, kWide>;
       kern<<<persistent_grid(kern, a.r), kTraceBlock, 0, s>>>(a);
     } else {
-      forward_kernel<KCAP, kRegs, kDedup><<<grid_for(a.r, kTraceBlock), kTraceBlock, 0, s>>>(a);
+      forward_kernel<KCAP, kRegs, kDedup, kWide><<<grid_for(a.r, kTraceBlock), kTraceBlock, 0, s>>>(a);
     }
   }
 };
 struct BackwardLaunch {
   const GsTraceBwdArgs& a;
   cudaStream_t s;
-  template <int KCAP, bool kRegs, bool kDedup>
-  void operator()() const {
+  template <int KCAP, bool kRegs, bool kDedup, bool kWide>
+  void launch() const {
     if (a.next_ray != nullptr) {
-      auto kern = backward_persistent_kernel<KCAP, kRegs, kDedup>;
+      auto kern = backward_persistent_kernel<KCAP, kRegs, kDedup, kWide>;
       kern<<<persistent_grid(kern, a.r), kTraceBlock, 0, s>>>(a);
     } else {
-      backward_kernel<KCAP, kRegs, kDedup><<<grid_for(a.r, kTraceBlock), kTraceBlock, 0, s>>>(a);
+      backward_kernel<KCAP, kRegs, kDedup, kWide><<<grid_for(a.r, kTraceBlock), kTraceBlock, 0, s>>>(a);
     }
   }
 };
@@ -161,12 +175,14 @@ void gstrace_refit_cuda(float* nodes, const int32_t* parents, const int32_t* lea
 
 void gstrace_forward_cuda(const GsTraceFwdArgs& a, void* stream) {
   if (a.r == 0) return;
-  gstrace_dispatch_k(a.k, a.kbuf, ForwardLaunch{a, static_cast<cudaStream_t>(stream)});
+  const ForwardLaunch launch{a, static_cast<cudaStream_t>(stream)};
+  gstrace_dispatch_k(a.k, a.kbuf, WidthSplit<ForwardLaunch>{launch, a.scene.width});
 }
 
 void gstrace_backward_cuda(const GsTraceBwdArgs& a, void* stream) {
   if (a.r == 0) return;
-  gstrace_dispatch_k(a.k, a.kbuf, BackwardLaunch{a, static_cast<cudaStream_t>(stream)});
+  const BackwardLaunch launch{a, static_cast<cudaStream_t>(stream)};
+  gstrace_dispatch_k(a.k, a.kbuf, WidthSplit<BackwardLaunch>{launch, a.scene.width});
 }
 
 }  // namespace irgspp

@@ -7,12 +7,14 @@
 #include <c10/cuda/CUDAStream.h>
 #endif
 
+#include <cstring>
 #include <optional>
 #include <tuple>
 #include <vector>
 
 #include "gstrace.h"
 #include "irgspp/gsbvh.h"
+#include "irgspp/gsbvh4.h"
 #include "irgspp/raysplat.h"
 #include "irgspp/sah_build.h"
 
@@ -259,13 +261,32 @@ std::tuple<Tensor, Tensor> gstrace_refit(const Tensor& nodes_in, const Tensor& p
   return {nodes, splats};
 }
 
+// -> four-wide nodes [M4,32] (gsbvh4.h) of a binary tree [M,16], on its device (collapsed on the host).
+Tensor gstrace_collapse4(const Tensor& nodes) {
+  TORCH_CHECK(nodes.dim() == 2 && nodes.size(1) == GSBVH_NODE_STRIDE && nodes.scalar_type() == at::kFloat,
+              "gstrace_collapse4: nodes must be float32 [M,16], got ", nodes.sizes());
+  const Tensor host = nodes.to(at::kCPU).contiguous();
+  int need = 0;
+  const std::vector<float> wide = gsbvh4_collapse(host.data_ptr<float>(), host.size(0), &need);
+  TORCH_CHECK(need <= GSBVH4_STACK, "gstrace_collapse4: this tree needs ", need,
+              " traversal stack entries in four-wide form, more than the ", GSBVH4_STACK,
+              " the kernels hold; trace it with width=2");
+  const int64_t m4 = static_cast<int64_t>(wide.size()) / GSBVH4_NODE_STRIDE;
+  Tensor out = at::empty({m4, GSBVH4_NODE_STRIDE}, host.options());
+  if (m4 > 0) std::memcpy(out.data_ptr<float>(), wide.data(), wide.size() * sizeof(float));
+  return out.to(nodes.device());
+}
+
 GsScene make_scene(const Tensor& nodes, const Tensor& splats, const std::optional<Tensor>& sh,
                    const std::optional<Tensor>& features, int64_t sh_degree) {
   GsScene sc;
   const int64_t n = splats.size(0);
   check_f32(splats, "splats", {n, 16}, splats);
-  check_f32(nodes, "nodes", {-1, 16}, splats);
+  TORCH_CHECK(nodes.dim() == 2 && (nodes.size(1) == GSBVH_NODE_STRIDE || nodes.size(1) == GSBVH4_NODE_STRIDE),
+              "gstrace: nodes must be [M,16] (binary) or [M,32] (four-wide), got ", nodes.sizes());
+  check_f32(nodes, "nodes", {-1, nodes.size(1)}, splats);
   TORCH_CHECK(nodes.is_contiguous() && splats.is_contiguous(), "gstrace: tree tensors must be contiguous");
+  sc.width = nodes.size(1) == GSBVH4_NODE_STRIDE ? 4 : 2;
   sc.nodes = nodes.data_ptr<float>();
   sc.num_nodes = n == 0 ? 0 : nodes.size(0);
   sc.splats = splats.data_ptr<float>();
@@ -467,6 +488,7 @@ TORCH_LIBRARY_FRAGMENT(irgspp, m) {
   m.def(
       "gstrace_build_sah_split(Tensor means, Tensor quats, Tensor scales, Tensor opacity, int grid) -> "
       "(Tensor, Tensor, Tensor, Tensor)");
+  m.def("gstrace_collapse4(Tensor nodes) -> Tensor");
   m.def(
       "gstrace_refit(Tensor nodes, Tensor parents, Tensor leaf_prim, Tensor means, Tensor quats, Tensor scales, "
       "Tensor opacity) -> (Tensor, Tensor)");
@@ -481,6 +503,7 @@ TORCH_LIBRARY_FRAGMENT(irgspp, m) {
       "bool need_sh, bool need_feat, bool need_rays, int kbuf=0) -> Tensor[]");
 }
 TORCH_LIBRARY_IMPL(irgspp, CPU, m) {
+  m.impl("gstrace_collapse4", &gstrace_collapse4);
   m.impl("gstrace_build", &gstrace_build);
   m.impl("gstrace_build_sah", &gstrace_build_sah);
   m.impl("gstrace_build_sah_split", &gstrace_build_sah_split);
@@ -490,6 +513,7 @@ TORCH_LIBRARY_IMPL(irgspp, CPU, m) {
 }
 #ifdef IRGSPP_WITH_CUDA
 TORCH_LIBRARY_IMPL(irgspp, CUDA, m) {
+  m.impl("gstrace_collapse4", &gstrace_collapse4);
   m.impl("gstrace_build", &gstrace_build);
   m.impl("gstrace_build_sah", &gstrace_build_sah);
   m.impl("gstrace_build_sah_split", &gstrace_build_sah_split);

@@ -11,6 +11,7 @@
 #include "irgspp/common.h"
 #include "irgspp/constants.h"
 #include "irgspp/gsbvh.h"
+#include "irgspp/gsbvh4.h"
 #include "irgspp/raysplat.h"
 #include "irgspp/sh.h"
 #include "irgspp/vec.h"
@@ -154,7 +155,10 @@ struct GsKBufRegs {
 // KBuf; once full, its worst t culls farther boxes), blends them in order and stops when
 // T < t_trans (right after the hit that crossed it); a round that found fewer than k hits is the
 // last. on_hit(prim, t, alpha, T_before) is called for every blended hit.
-template <class KBuf, class OnHit>
+// kWide: the scene's tree is four-wide (GsScene::width 4, gsbvh4.h), else binary; a template
+// parameter so that each kernel holds one traversal (both inlined in one kernel cost the binary
+// path 16-24 registers and a spill on sm_90).
+template <class KBuf, bool kWide, class OnHit>
 IRGS_HD float gstrace_march(const GsScene& sc, const GsRay& ray, int k, float t_trans, bool* terminated,
                             int32_t* nhits, OnHit&& on_hit) {
   float T = 1.0f;
@@ -170,14 +174,19 @@ IRGS_HD float gstrace_march(const GsScene& sc, const GsRay& ray, int k, float t_
   while (true) {
     buf.clear();
     float t_hi = ray.t_max;
-    gsbvh_traverse(sc.nodes, sc.num_nodes, ray.o, ray.d, t_last, t_hi, [&](int32_t prim) {
+    auto leaf = [&](int32_t prim) {
       SplatHit h;
       if (!raysplat_hit(sc.splats + static_cast<int64_t>(prim) * RAYSPLAT_STRIDE, ray.o, ray.d, ray.dlen, ray.t_min,
                         ray.t_max, &h))
         return;
       if (!gs_key_less(t_last, i_last, h.t, prim)) return;  // already processed
       buf.offer(h.t, h.alpha, prim, k, &t_hi);
-    }, sc.pop_cull);
+    };
+    // Either tree offers the same primitives (gsbvh4.h): the k-buffer keeps the same k keys.
+    if constexpr (kWide)
+      gsbvh4_traverse(sc.nodes, sc.num_nodes, ray.o, ray.d, t_last, t_hi, leaf, sc.pop_cull);
+    else
+      gsbvh_traverse(sc.nodes, sc.num_nodes, ray.o, ray.d, t_last, t_hi, leaf, sc.pop_cull);
     const int cnt = buf.count();
     float t = 0.0f, al = 0.0f;
     int32_t prim = 0;
@@ -211,7 +220,7 @@ IRGS_HD int gstrace_basis(const GsScene& sc, Vec3 dh, float* basis) {
   return (sc.sh_degree + 1) * (sc.sh_degree + 1);
 }
 
-template <int KCAP, bool kRegs, bool kDedup>
+template <int KCAP, bool kRegs, bool kDedup, bool kWide>
 IRGS_HD void gstrace_forward_ray(const GsScene& sc, const GsTraceFwdArgs& a, int64_t i) {
   const GsRay ray = gstrace_load_ray(a.origins, a.dirs, a.tmin, a.tmax, i);
   const Vec3 dh = ray.dlen > 0.0f ? ray.d / ray.dlen : make_vec3(0.0f, 0.0f, 1.0f);
@@ -222,7 +231,7 @@ IRGS_HD void gstrace_forward_ray(const GsScene& sc, const GsTraceFwdArgs& a, int
   for (int f = 0; f < sc.nfeat; ++f) feat[f] = 0.0f;
   bool term;
   int32_t nh;
-  const float T = gstrace_march<GsKBuf<KCAP, kRegs, kDedup>>(sc, ray, a.k, a.t_trans, &term, &nh, [&](int32_t prim, float t,
+  const float T = gstrace_march<GsKBuf<KCAP, kRegs, kDedup>, kWide>(sc, ray, a.k, a.t_trans, &term, &nh, [&](int32_t prim, float t,
                                                                                              float al, float Tb) {
     const float w = al * Tb;
     const float* sp = sc.splats + static_cast<int64_t>(prim) * RAYSPLAT_STRIDE;
@@ -256,7 +265,7 @@ IRGS_HD void gstrace_forward_ray(const GsScene& sc, const GsTraceFwdArgs& a, int
 // Backward of one ray: re-traverse; for each blended hit i with weight w_i = α_i T_i,
 // dC/dα_i = c_i T_i − (Σ_{j>i} w_j c_j)/(1 − α_i) (the tail sum is C − C_upto_i, C from the
 // forward pass), then through α = o·exp(−(u²+v²)/2), the plane hit t and the rotation.
-template <int KCAP, bool kRegs, bool kDedup>
+template <int KCAP, bool kRegs, bool kDedup, bool kWide>
 IRGS_HD void gstrace_backward_ray(const GsScene& sc, const GsTraceBwdArgs& a, int64_t i) {
   const GsRay ray = gstrace_load_ray(a.origins, a.dirs, a.tmin, a.tmax, i);
   if (!(ray.dlen > 0.0f)) return;
@@ -300,7 +309,7 @@ IRGS_HD void gstrace_backward_ray(const GsScene& sc, const GsTraceBwdArgs& a, in
   Vec3 g_o = make_vec3(0.0f, 0.0f, 0.0f), g_d = make_vec3(0.0f, 0.0f, 0.0f);
   bool term2;
   int32_t nh;
-  gstrace_march<GsKBuf<KCAP, kRegs, kDedup>>(sc, ray, a.k, a.t_trans, &term2, &nh, [&](int32_t prim, float t, float al,
+  gstrace_march<GsKBuf<KCAP, kRegs, kDedup>, kWide>(sc, ray, a.k, a.t_trans, &term2, &nh, [&](int32_t prim, float t, float al,
                                                                                float Tb) {
     const int64_t p = prim;
     const float w = al * Tb;

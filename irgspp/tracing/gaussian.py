@@ -93,6 +93,11 @@ class GaussianTracer:
     and results as the other trees (a splat reached through several pieces is blended once); built
     on the CPU threads, refit() rebuilds it (benchmarks/gstrace_split_bounds.py measures the boxes).
 
+    width: 2 traces the binary tree; 4 traces it collapsed to four-wide nodes (csrc/include/
+    irgspp/gsbvh4.h: a node holds up to four children, so a ray walks about half the levels and
+    tests four boxes per 128-byte load), collapsed on the host after every build or refit; the
+    same boxes, so the same hits and results bit for bit.
+
     The tracer keeps references to the parameter tensors. After they change (optimizer step,
     in place or not), call ``refit()`` (same N) or ``rebuild()`` (any N); ``trace`` raises when an
     in-place change was not followed by one of them.
@@ -109,13 +114,17 @@ class GaussianTracer:
         sh_degree: int | None = None,
         build: str = "lbvh",
         split: int = 3,
+        width: int = 2,
     ) -> None:
+        if isinstance(width, bool) or not isinstance(width, int) or width not in (2, 4):
+            raise ValueError(f"width: expected 2 or 4, got {width!r}")
         if build not in GS_BUILDS:
             raise ValueError(f"build must be one of {GS_BUILDS}, got {build!r}")
         if isinstance(split, bool) or not isinstance(split, int) or not 1 <= split <= 8:
             raise ValueError(f"split: expected an int in [1, 8], got {split!r}")
         self.build = build
         self.split = split
+        self.width = width
         self._set(means, quats, scales, opacity, sh, features, sh_degree)
         self.rebuild()
 
@@ -195,11 +204,20 @@ class GaussianTracer:
         """Build the tree from scratch (use after the number of splats changed)."""
         if self.build == "sah_split":
             op = native_op("gstrace_build_sah_split", self.device)
-            self._tree = _Tree(*op(*self._geom(), self.split))
+            self._set_tree(_Tree(*op(*self._geom(), self.split)))
         else:
             op = native_op("gstrace_build_sah" if self.build == "sah" else "gstrace_build", self.device)
-            self._tree = _Tree(*op(*self._geom()))
+            self._set_tree(_Tree(*op(*self._geom())))
         self._version = self._stamp()
+
+    def _set_tree(self, tree: _Tree) -> None:
+        """The binary tree (kept for refit) and the one traced (it, or its four-wide collapse)."""
+        self._tree = tree
+        if self.width == 4:
+            nodes4 = native_op("gstrace_collapse4", self.device)(tree.nodes)
+            self._traced = _Tree(nodes4, tree.parents, tree.leaf_prim, tree.splats)
+        else:
+            self._traced = tree
 
     def refit(self) -> None:
         """Recompute the bounds of an unchanged topology after splats moved (same N); a
@@ -222,7 +240,7 @@ class GaussianTracer:
             return
         op = native_op("gstrace_refit", self.device)
         nodes, splats = op(self._tree.nodes, self._tree.parents, self._tree.leaf_prim, *self._geom())
-        self._tree = _Tree(nodes, self._tree.parents, self._tree.leaf_prim, splats)
+        self._set_tree(_Tree(nodes, self._tree.parents, self._tree.leaf_prim, splats))
         self._version = self._stamp()
 
     def update(self, means, quats, scales, opacity, sh=None, features=None, sh_degree=None) -> None:
@@ -305,7 +323,7 @@ class GaussianTracer:
         sh = self.sh.contiguous() if self.sh is not None else None
         feats = self.features.contiguous() if self.features is not None else None
         outs = _TraceFn.apply(
-            self._tree,
+            self._traced,
             int(k),
             KBUFFERS.index(kbuffer)
             | (_KBUF_DEDUP if dedup else 0)

@@ -212,6 +212,11 @@ class Stage2Config:
     # threads: ~2 s for 200k splats on 2 cores.
     trace_build: Literal["lbvh", "sah", "sah_split"] = "sah_split"
     trace_split: int = 3
+    # Node width of the traced tree: 2 (binary) or 4 (collapsed to four-wide nodes: about half
+    # the levels per ray, four boxes per 128-byte load; the same hits and results bit for bit,
+    # tests/test_gstrace.py). Not yet timed on a GPU (benchmarks/stage2_trace_cost.py rows
+    # "width 4", step combos ...:4); the default stays binary until it is.
+    trace_width: int = 2
     # CUDA launch of stage 2's traces (GaussianTracer.trace schedule): "grid" (one thread per ray)
     # or "persistent" (resident threads taking rays from a counter; the same results). On an H200
     # bench_gstrace's incoherent rays trace 6-11 % faster persistent, but stage 2 of the trained 800²
@@ -318,6 +323,8 @@ class Stage2Config:
             )
         if not 1 <= self.trace_split <= 8:
             raise ValueError(f"stage2.trace_split must be in [1, 8], got {self.trace_split}")
+        if self.trace_width not in (2, 4):
+            raise ValueError(f"stage2.trace_width must be 2 or 4, got {self.trace_width}")
         if not 0.0 <= self.trace_t_min < 1.0:
             raise ValueError(f"stage2.trace_t_min must be in [0, 1), got {self.trace_t_min}")
         if self.mis_backend not in ("native", "reference"):

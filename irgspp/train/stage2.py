@@ -182,6 +182,7 @@ class Stage2Trainer:
             sh=g.sh.detach(),
             build=self.cfg.trace_build,
             split=self.cfg.trace_split,
+            width=self.cfg.trace_width,
         )
 
     def _make_optimizer(self) -> None:
