@@ -694,3 +694,50 @@ def test_from_gaussians2d_matches_constructor():
     a = GaussianTracer.from_gaussians(gs).trace(o, d)
     b = GaussianTracer(gs.means, gs.quats, gs.scales, gs.opacities, gs.sh).trace(o, d)
     assert torch.equal(a["rgb"], b["rgb"]) and torch.equal(a["alpha"], b["alpha"])
+
+
+def _deep_collapse_tree(levels: int) -> torch.Tensor:
+    """A binary node array (gsbvh.h layout) whose four-wide collapse needs 3 traversal stack
+    entries per spine level: each spine node's big side subtree expands into three internal
+    nodes while the spine itself is not expanded (boxes chosen only for their areas)."""
+    nodes, prim = [], [0]
+
+    def new():
+        nodes.append([0.0] * 16)
+        return len(nodes) - 1
+
+    def box(a):
+        return [0.0, 0.0, 0.0, a, a, a]
+
+    def leaf():
+        prim[0] += 1
+        return ~(prim[0] - 1)
+
+    def put(i, left, right, al, ar):
+        nodes[i][0:6], nodes[i][6:12] = box(al), box(ar)
+        nodes[i][12:14] = torch.tensor([left, right], dtype=torch.int32).view(torch.float32).tolist()
+
+    def pair():
+        i = new()
+        put(i, leaf(), leaf(), 0.1, 0.1)
+        return i
+
+    spine = new()
+    for _ in range(levels):
+        x, x1 = new(), new()
+        put(x1, pair(), pair(), 1.0, 1.0)
+        put(x, x1, pair(), 5.0, 2.0)
+        nxt = new()
+        put(spine, x, nxt, 10.0, 1.0)
+        spine = nxt
+    put(spine, leaf(), leaf(), 0.1, 0.1)
+    return torch.tensor(nodes, dtype=torch.float32)
+
+
+def test_four_wide_collapse_refuses_a_tree_too_deep_for_its_stack():
+    # 31 spine levels need 93 entries (<= 96, the kernels' stack): collapsed; 33 need 99: refused.
+    op = torch.ops.irgspp.gstrace_collapse4
+    wide = op(_deep_collapse_tree(31))
+    assert wide.shape[1] == 32 and wide.shape[0] > 31
+    with pytest.raises(RuntimeError, match="stack entries"):
+        op(_deep_collapse_tree(33))
