@@ -72,6 +72,11 @@ struct GsTraceBwdArgs {
 // KCAP the smallest of 8, 16, 32, GSTRACE_MAX_K holding k; the registers layout (kbuf bit 0) only for
 // k <= GSTRACE_MAX_K_REGS; kDedup (kbuf bit 1, GSTRACE_KBUF_DEDUP) drops repeated keys, which only
 // split-reference trees produce.
+// k-buffer capacity of the four-wide tree's kernels: 16 or GSTRACE_MAX_K (a capacity only bounds
+// the arrays; the k-buffer runs with the call's k), so that it adds 2 capacities, not 4, to the
+// kernels compiled.
+constexpr int gstrace_wide_kcap(int kcap) { return kcap <= 16 ? 16 : GSTRACE_MAX_K; }
+
 template <bool kDedup, class F>
 void gstrace_dispatch_kcap(int k, bool regs, F&& f) {
   if (k <= 8) {

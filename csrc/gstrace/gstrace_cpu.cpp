@@ -43,7 +43,7 @@ void gstrace_forward_cpu(const GsTraceFwdArgs& a) {
   gstrace_dispatch_k(a.k, a.kbuf, [&]<int KCAP, bool kRegs, bool kDedup>() {
     if (a.scene.width == 4) {  // four-wide tree: the local k-buffer layout (the same results)
 #pragma omp parallel for schedule(dynamic, 64)
-      for (int64_t i = 0; i < a.r; ++i) gstrace_forward_ray<KCAP, false, kDedup, true>(a.scene, a, i);
+      for (int64_t i = 0; i < a.r; ++i) gstrace_forward_ray<gstrace_wide_kcap(KCAP), false, kDedup, true>(a.scene, a, i);
     } else {
 #pragma omp parallel for schedule(dynamic, 64)
       for (int64_t i = 0; i < a.r; ++i) gstrace_forward_ray<KCAP, kRegs, kDedup, false>(a.scene, a, i);
@@ -55,7 +55,7 @@ void gstrace_backward_cpu(const GsTraceBwdArgs& a) {
   gstrace_dispatch_k(a.k, a.kbuf, [&]<int KCAP, bool kRegs, bool kDedup>() {
     if (a.scene.width == 4) {
 #pragma omp parallel for schedule(dynamic, 64)
-      for (int64_t i = 0; i < a.r; ++i) gstrace_backward_ray<KCAP, false, kDedup, true>(a.scene, a, i);
+      for (int64_t i = 0; i < a.r; ++i) gstrace_backward_ray<gstrace_wide_kcap(KCAP), false, kDedup, true>(a.scene, a, i);
     } else {
 #pragma omp parallel for schedule(dynamic, 64)
       for (int64_t i = 0; i < a.r; ++i) gstrace_backward_ray<KCAP, kRegs, kDedup, false>(a.scene, a, i);

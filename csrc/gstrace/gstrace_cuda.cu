@@ -112,7 +112,7 @@ struct WidthSplit {
   template <int KCAP, bool kRegs, bool kDedup>
   void operator()() const {
     if (width == 4)
-      l.template launch<KCAP, false, kDedup, true>();
+      l.template launch<gstrace_wide_kcap(KCAP), false, kDedup, true>();
     else
       l.template launch<KCAP, kRegs, kDedup, false>();
   }
