@@ -93,13 +93,13 @@ inline std::vector<float> gsbvh4_collapse(const float* nodes, int64_t num_nodes,
       ent[best] = hl ? l : r;
       if (hl && hr) ent[n++] = r;
     }
-    float* w = out.data() + static_cast<int64_t>(wide) * GSBVH4_NODE_STRIDE;
     // Internal children get their wide indices now; pushed in reverse so the first is next.
     int32_t kid_wide[4] = {0, 0, 0, 0};
+    int internal = 0;
     for (int j = 0; j < n; ++j)
-      if (ent[j].ref >= 0) kid_wide[j] = next_wide++;
+      if (ent[j].ref >= 0) kid_wide[j] = next_wide++, ++internal;
     out.resize(static_cast<size_t>(next_wide) * GSBVH4_NODE_STRIDE, 0.0f);
-    w = out.data() + static_cast<int64_t>(wide) * GSBVH4_NODE_STRIDE;
+    float* w = out.data() + static_cast<int64_t>(wide) * GSBVH4_NODE_STRIDE;
     for (int c = 0; c < 4; ++c) {
       const bool has = c < n;
       for (int a = 0; a < 3; ++a) {
@@ -109,8 +109,6 @@ inline std::vector<float> gsbvh4_collapse(const float* nodes, int64_t num_nodes,
       const int32_t ref = !has ? GSBVH_EMPTY : (ent[c].ref >= 0 ? kid_wide[c] : ent[c].ref);
       w[24 + c] = bvh_i2f(ref);
     }
-    int internal = 0;
-    for (int j = 0; j < n; ++j) internal += ent[j].ref >= 0;
     const int below = cur.below + (internal > 0 ? internal - 1 : 0);
     if (below > *stack_need) *stack_need = below;
     for (int j = n - 1; j >= 0; --j)
