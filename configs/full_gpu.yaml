@@ -16,6 +16,11 @@ stage2:
   # stage 2 of the trained 800² model (98.7k splats) 31.2 instead of 34.0 ms per iteration
   # (profile_train.py, 10 iterations; benchmarks/results/logs/h100_2026-12-24_s23_profile_s2trained*).
   sync_free_binning: true
+  # The splat tree collapsed to four-wide nodes (GaussianTracer(width=4)): the same outputs bit for bit
+  # (its CUDA test, H100), a whole stage-2 iteration of the trained 800² model (157k splats) 24.9 instead
+  # of 27.3 ms on an H100 (benchmarks/stage2_trace_cost.py; benchmarks/results/logs/h100_2026-12-25_s24_stage2_trace_cost.json).
+  # The 577.6 s goal-size run (2026-12-25) traced the binary tree.
+  trace_width: 4
 relight:
   counts: [16, 8, 8]
   chunk: 65536

@@ -5,5 +5,6 @@ stage2:
   num_pixels: 16384
   # As configs/full_gpu.yaml (measured there).
   sync_free_binning: true
+  trace_width: 4
 relight:
   chunk: 65536

@@ -17,6 +17,8 @@
 #                                            first; or scene folders), GPU memory sampled by nvidia-smi
 #   bash scripts/gpu_pipeline.sh wait [S]    follow that process for at most S s (default 560), then
 #                                            pack log, config, metrics and relit PNGs into $OUT/full.tar
+#                                            (CKPT=1: each finished queue entry's newest checkpoints too,
+#                                            model-only, in $OUT/q<i>_<name>_ckpt.tar)
 #   bash scripts/gpu_pipeline.sh scene800    the goal's scene size: a 100-view 800x800 copy of the demo
 #                                            scene (+ 8 test views with their relit images) rendered by
 #                                            make_scene_fast.py into $SCENE800 (default /tmp/demo800;
@@ -106,6 +108,14 @@ case "${1:-short}" in
       (cd "$RUNDIR" && tar cf "$OUTDIR/$t.tar" --exclude='*.pt' --exclude='*.exr' --exclude='*.ply' \
         --exclude='*_albedo.png' --exclude='*_normal.png' --exclude='*_roughness.png' --exclude='*_metallic.png' "$t") \
         && ls -la "$OUTDIR/$t.tar"
+      # CKPT=1: the newest stage-1 and stage-2 checkpoints as well, model-only (no optimizer state:
+      # scripts/strip_checkpoint.py; ~7 MB per 60k splats), for evaluate.py / relight_budget.py here.
+      # A tar over the 16 MiB a returned file may hold stays behind (files_left_out says so).
+      if [ "${CKPT:-0}" = 1 ] && [ -f "$RUNDIR/$t.rc" -o -f "$RUNDIR/full.rc" ] && ls "$d"full/stage*_*.pt >/dev/null 2>&1; then
+        rm -rf "$d/ckpt"
+        $PY scripts/strip_checkpoint.py "$d/full" "$d/ckpt" && (cd "$RUNDIR" && tar cf "$OUTDIR/${t}_ckpt.tar" "$t/ckpt") \
+          && ls -la "$OUTDIR/${t}_ckpt.tar"
+      fi
     done ;;
   queue)
     # Several full-schedule runs one after another in one detached shell (QUEUE: scene folders, or

@@ -547,9 +547,18 @@ def test_four_wide_tree_traces_identically_cuda(build):
     o, d = (t.cuda() for t in random_rays(20000, 96))
     for kw in ({}, {"schedule": "persistent"}, {"pop_cull": True}):
         a, tw = _wide_vs_binary(scene, o, d, "cuda", build, 8, **kw)
-    assert torch.equal(
-        tw._traced.nodes.cpu(), GaussianTracer(*scene.to("cpu").tensors(), build=build, width=4)._traced.nodes
-    )
+    # A CUDA build computes the splat boxes on the device (its rounding may differ from the CPU's),
+    # so the collapse is checked bit for bit on this tree's own binary nodes (as int32: child slots
+    # hold integer bit patterns, some of them NaN as floats), and the traced outputs against the
+    # CPU's four-wide tree to the kernels' rounding.
+    collapse = torch.ops.irgspp.gstrace_collapse4
+    wide = tw._traced.nodes.cpu().view(torch.int32)
+    assert torch.equal(wide, collapse(tw._tree.nodes.cpu()).view(torch.int32))
+    cpu_tracer = GaussianTracer(*scene.to("cpu").tensors(), build=build, width=4)
+    ref = cpu_tracer.trace(o.cpu(), d.cpu(), t_min=1e-3, k=8)
+    for key in (k for k in KEYS if k in a):
+        torch.testing.assert_close(a[key].detach().cpu(), ref[key].detach(), rtol=1e-4, atol=2e-5)
+    assert torch.equal(a["num_hits"].cpu(), ref["num_hits"])
     assert a["num_hits"].float().mean() > 1
 
 

@@ -112,6 +112,37 @@ def test_resume_continues(run_dir, tmp_path):
 
 
 @needs_native
+def test_model_only_checkpoint_evaluates_but_does_not_resume(run_dir, tmp_path, capsys):
+    """scripts/strip_checkpoint.py drops the optimizer state: the copy is smaller, evaluates to the
+    same numbers, and a resume from it is refused with a clear error instead of a KeyError."""
+    import shutil
+
+    strip = importlib.import_module("scripts.strip_checkpoint")
+    out = str(tmp_path / "stripped")
+    assert strip.main([run_dir, out]) == 0
+    for stage in ("stage1", "stage2"):
+        src, dst = latest_checkpoint(run_dir, stage), latest_checkpoint(out, stage)
+        assert os.path.basename(src) == os.path.basename(dst)
+        assert os.path.getsize(dst) < 0.8 * os.path.getsize(src)
+        a, b = load_checkpoint(src), load_checkpoint(dst)
+        assert "optimizer" not in b and b["model_only"] and b["iteration"] == a["iteration"]
+        tensors = [k for k, v in a["state"].items() if torch.is_tensor(v)]
+        assert all(torch.equal(a["state"][k], b["state"][k]) for k in tensors)
+    m1, m2 = str(tmp_path / "a.json"), str(tmp_path / "b.json")
+    for ck, mj in ((latest_checkpoint(run_dir, "stage2"), m1), (latest_checkpoint(out, "stage2"), m2)):
+        args = ["--run", ck, "--views", "1", "--out", mj, "--no-figures", "relight.denoise=false"]
+        assert evaluate_script.main(args) == 0
+    assert json.load(open(m1))["nvs"] == json.load(open(m2))["nvs"]
+    res = str(tmp_path / "resume")
+    shutil.copytree(run_dir, res)
+    shutil.copy(latest_checkpoint(out, "stage2"), latest_checkpoint(res, "stage2"))
+    capsys.readouterr()
+    args = ["--config", CFG, "--out", res, "--quiet", "--resume", *FAST, "stage2.iterations=3"]
+    assert train_script.main(args) == 2
+    assert "model-only checkpoint" in capsys.readouterr().err
+
+
+@needs_native
 def test_evaluate_and_relight(run_dir, tmp_path):
     mj = str(tmp_path / "m.json")
     assert evaluate_script.main(["--run", run_dir, "--views", "1", "--out", mj, "relight.denoise=false"]) == 0

@@ -214,8 +214,12 @@ class Stage2Config:
     trace_split: int = 3
     # Node width of the traced tree: 2 (binary) or 4 (collapsed to four-wide nodes: about half
     # the levels per ray, four boxes per 128-byte load; the same hits and results bit for bit,
-    # tests/test_gstrace.py). Not yet timed on a GPU (benchmarks/stage2_trace_cost.py rows
-    # "width 4", step combos ...:4); the default stays binary until it is.
+    # tests/test_gstrace.py, also on an H100). On an H100, the trained 800² model (157k splats):
+    # the trace alone 21.8 vs 29.5 ms, a whole stage-2 iteration 24.9 vs 27.3 ms
+    # (stage2_trace_cost.py; benchmarks/results/logs/h100_2026-12-25_s24_stage2_trace_cost.json);
+    # on CPU no faster. configs/full_gpu*.yaml set 4; the built-in default stays 2 because a tree
+    # needing more than the four-wide kernels' 96 stack entries is refused at set-up
+    # (GaussianTracer(width=4) raises; no trained tree has needed that so far).
     trace_width: int = 2
     # CUDA launch of stage 2's traces (GaussianTracer.trace schedule): "grid" (one thread per ray)
     # or "persistent" (resident threads taking rays from a counter; the same results). On an H200

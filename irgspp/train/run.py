@@ -108,6 +108,15 @@ def _peak_mb(device: torch.device, reset: bool = False) -> float | None:
         return None
 
 
+def _check_resumable(ckpt: dict, path: str) -> None:
+    if "optimizer" not in ckpt:
+        raise CheckpointError(
+            f"{path}: a model-only checkpoint (no optimizer state, e.g. from scripts/strip_checkpoint.py): "
+            "evaluate.py and relight.py read it, but training cannot resume from it; use the run's "
+            "original checkpoint or start a fresh output folder"
+        )
+
+
 def _check_compat(ckpt: dict, cfg: TrainConfig, stage: str, path: str) -> None:
     old = (ckpt.get("config") or {}).get(stage, {})
     new = to_dict(cfg)[stage]
@@ -250,6 +259,7 @@ def _train(cfg: TrainConfig, out: str, device: torch.device, stages: str, resume
         if prev:
             ck = load_checkpoint(prev, stage="stage1")
             _check_scene(ck, scene, cfg, prev)
+            _check_resumable(ck, prev)
             _check_compat(ck, cfg, "stage1", prev)
             _check_lowpass(ck, cfg, prev)
         t_init = time.time()
@@ -335,6 +345,7 @@ def _train(cfg: TrainConfig, out: str, device: torch.device, stages: str, resume
         if prev:
             ck = load_checkpoint(prev, stage="stage2")
             _check_scene(ck, scene, cfg, prev)
+            _check_resumable(ck, prev)
             _check_compat(ck, cfg, "stage2", prev)
         tr2 = Stage2Trainer(c2, data, g, env1, ck1["extent"], seed=cfg.seed)
         if ck is not None:
