@@ -61,6 +61,44 @@ def test_loss_head_terms_follow_the_flags_cpu(pbr):
     assert torch.allclose(part, full[keep], rtol=1e-6, atol=0)
 
 
+def test_env_scale_term_and_its_anchor_through_a_checkpoint_cpu():
+    """stage1.lambda_env_scale > 0: the step's terms gain "env_scale" after "light" (zero at the
+    first PBR iteration: the env is still the constant start, the anchor), and the anchor is kept
+    in the checkpoint state, so a resumed run pins the same level."""
+    data = load_train_data(DataConfig(path=TINY, resolution=4), torch.device("cpu"))
+    cfg = _cfg(lambda_env_scale=1.0)
+    tr = Stage1Trainer(cfg, data, seed=0)
+    out = tr.step()
+    names = [k for k in out if k not in ("loss", "splats")]
+    assert names == ["rgb", "pbr", "mask", "normal", "light", "env_scale", "smooth_albedo", "dist"]
+    assert float(out["env_scale"]) < 1e-10
+    for _ in range(3):
+        out = tr.step()
+    assert float(out["env_scale"]) > 0  # the env moved off its start
+    anchor = tr.env_anchor.clone()
+    ck = {"iteration": tr.iteration, **tr.state_dict()}
+    assert torch.equal(ck["state"]["env.anchor"], anchor)
+    again = Stage1Trainer(cfg, data, seed=0, checkpoint=ck)
+    assert torch.equal(again.env_anchor, anchor)
+    del ck["state"]["env.anchor"]  # an older checkpoint: the loaded env's own level
+    older = Stage1Trainer(cfg, data, seed=0, checkpoint=ck)
+    flags = LossFlags(
+        pbr=True, mask=False, normal=False, light=False, smooth_albedo=False, dist=False, env_scale=True
+    )
+    inputs = loss_head_inputs(
+        flags,
+        render_gbuffer(older.g, data.train_cams[0], data.background),
+        None,
+        older.env.raw,
+        data,
+        0,
+        older.env_anchor,
+    )
+    assert loss_head(cfg, data.background, flags, *inputs)[-1].item() < 1e-10
+    with pytest.raises(ValueError, match="lambda_env_scale"):
+        _cfg(lambda_env_scale=-1.0)
+
+
 @pytest.mark.cuda
 def test_graphed_loss_head_matches_eager_cuda():
     """stage1.graph_loss: the captured head gives the eager head's terms and input gradients for

@@ -19,6 +19,7 @@ from irgspp.train.losses import (
     _ssim_window,
     edge_aware_smoothness,
     edge_aware_smoothness_terms,
+    env_scale_loss,
     masked_l1,
     reconstruction_loss,
     ssim,
@@ -121,6 +122,37 @@ def test_light_prior_zero_for_grey():
     assert white_balance_light_loss(grey).item() < 1e-7  # float32 rounding of the channel mean
     tinted = grey * torch.tensor([1.0, 0.5, 0.5])
     assert white_balance_light_loss(tinted).item() > 0
+
+
+def test_env_scale_loss_pins_the_level_not_the_shape():
+    """stage1.lambda_env_scale's term: zero for a constant map at the anchor and for any map whose
+    solid-angle-weighted mean radiance is exp(anchor) (shape and directional colour free); scaling
+    the light by s costs log(s)² per channel; a change of shape at fixed level has no gradient
+    along it; very bright texels stay finite; bad shapes raise."""
+    H, W = 16, 32
+    anchor = torch.tensor([0.2, -0.1, 0.4], dtype=torch.float64)
+    flat = anchor.expand(H, W, 3).clone()
+    assert env_scale_loss(flat, anchor).item() == pytest.approx(0.0, abs=1e-20)
+    g = torch.Generator().manual_seed(3)
+    w = torch.sin((torch.arange(H, dtype=torch.float64) + 0.5) * torch.pi / H)[:, None, None]
+    lin = torch.rand(H, W, 3, generator=g, dtype=torch.float64) * 5 + 0.01
+    lin *= torch.exp(anchor) / ((lin * w).sum(dim=(0, 1)) / (w.sum() * W))  # mean radiance exp(anchor)
+    shaped = torch.log(lin)
+    assert env_scale_loss(shaped, anchor).item() == pytest.approx(0.0, abs=1e-20)
+    s = torch.tensor([2.0, 0.5, 1.0], dtype=torch.float64)
+    expect = float((torch.log(s) ** 2).sum())
+    assert env_scale_loss(shaped + torch.log(s), anchor).item() == pytest.approx(expect, rel=1e-10)
+    raw = (shaped + torch.log(s)).requires_grad_(True)
+    (grad,) = torch.autograd.grad(env_scale_loss(raw, anchor), raw)
+    # Moving radiance between texels at a fixed mean (d lin ⟂ w) changes nothing to first order.
+    d_lin = torch.randn(H, W, 3, generator=g, dtype=torch.float64)
+    d_lin -= w * (d_lin * w).sum(dim=(0, 1)) / (w**2).sum(dim=(0, 1)) / W
+    d_raw = d_lin / torch.exp(raw.detach())
+    assert abs(float((grad * d_raw).sum())) < 1e-10 * float(grad.abs().sum()) * float(d_raw.abs().max())
+    assert torch.isfinite(env_scale_loss(flat + 200.0, anchor))
+    for bad_raw, bad_anchor in ((torch.zeros(H, W), anchor), (flat, torch.zeros(2))):
+        with pytest.raises(ValueError):
+            env_scale_loss(bad_raw, bad_anchor)
 
 
 def test_edge_aware_smoothness_weights_edges_down():

@@ -93,6 +93,14 @@ class Stage1Config:
     # Stage 1 is where the albedo takes the light's wrongly coloured shading (docs/pipeline.md,
     # "The lowgloss scene").
     lambda_smooth_albedo: float = 0.0
+    # Anchor of the albedo-light scale (losses.env_scale_loss: the learned env's mean radiance per
+    # channel held at the initial env's) while the PBR term is on; 0 (default): none. The
+    # albedo smoothness above scales with the albedo, so over a long schedule it trades albedo for
+    # light along the scale the photos leave free: lowgloss256 at the full schedule ended stage 1
+    # with the albedo 5.1-5.7x too dark (docs/pipeline.md, "The albedo-light scale drifts"). On a
+    # scaled CPU schedule 1.0 holds the scale (0.86-1.15 vs 1.14-1.48 at 3000 iterations) but
+    # relit 0.7 dB worse there (one seed); opt-in until a full-schedule pair has run.
+    lambda_env_scale: float = 0.0
     # Learned environment (mip-mapped split-sum chain built from it each iteration).
     env_height: int = 32
     env_width: int = 64
@@ -159,6 +167,8 @@ class Stage1Config:
             raise ValueError(f"stage1.lambda_light must be >= 0, got {self.lambda_light}")
         if not self.lambda_smooth_albedo >= 0:
             raise ValueError(f"stage1.lambda_smooth_albedo must be >= 0, got {self.lambda_smooth_albedo}")
+        if not self.lambda_env_scale >= 0:
+            raise ValueError(f"stage1.lambda_env_scale must be >= 0, got {self.lambda_env_scale}")
         if self.lr_metallic is not None and not self.lr_metallic >= 0:
             raise ValueError(f"stage1.lr_metallic must be >= 0 or null, got {self.lr_metallic}")
         if self.lr_roughness is not None and not self.lr_roughness >= 0:

@@ -292,6 +292,30 @@ def white_balance_light_loss(env_data: Tensor, mode: str = "texel") -> Tensor:
     return (m - m.mean()).abs().mean()
 
 
+def env_scale_loss(env_raw: Tensor, anchor: Tensor) -> Tensor:
+    """Gauge fix of the albedo-light scale: the squared distance of the log of the learned env's
+    solid-angle-weighted mean radiance per channel from ``anchor`` [3] (a log radiance), summed over
+    the channels.
+
+    env_raw [H, W, 3] log radiance (lat-long). Scaling the light by s and the albedo by 1/s leaves
+    the diffuse render unchanged, so the photos hardly constrain that direction (only the fixed
+    dielectric F0 of the specular term does), and any loss that grows with the albedo's magnitude
+    (the edge-aware albedo smoothness) drifts along it. The level that trades with the albedo is the
+    linear one (the irradiance is linear in the radiance), so the term pins each channel's mean
+    radiance, not its mean log radiance (which a map can keep while it grows brighter through
+    contrast), and leaves the light's shape and directional colour free.
+    """
+    if env_raw.dim() != 3 or env_raw.shape[-1] != 3:
+        raise ValueError(f"env_raw: expected a lat-long map [H, W, 3], got {tuple(env_raw.shape)}")
+    if anchor.shape != (3,):
+        raise ValueError(f"anchor: expected [3], got {tuple(anchor.shape)}")
+    w = EnvMap(env_raw.detach()).texel_solid_angle()  # [H], positive
+    # log of Σ w·exp(raw) / (W Σ w), as a logsumexp (no overflow for bright texels).
+    lw = torch.log(w)[:, None, None].expand_as(env_raw).reshape(-1, 3)
+    level = torch.logsumexp(env_raw.reshape(-1, 3) + lw, dim=0) - torch.log(w.sum() * env_raw.shape[1])
+    return ((level - anchor) ** 2).sum()
+
+
 def edge_aware_smoothness(
     value: Tensor, image: Tensor, mask: Tensor | None = None, gamma: float = 1.0
 ) -> Tensor:

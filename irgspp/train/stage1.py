@@ -55,7 +55,13 @@ from .common import (
     visual_hull_points,
 )
 from .config import Stage1Config
-from .losses import edge_aware_smoothness, mask_loss, reconstruction_loss, white_balance_light_loss
+from .losses import (
+    edge_aware_smoothness,
+    env_scale_loss,
+    mask_loss,
+    reconstruction_loss,
+    white_balance_light_loss,
+)
 
 __all__ = ["Stage1Trainer"]
 
@@ -136,18 +142,25 @@ class LossFlags:
     light: bool
     smooth_albedo: bool
     dist: bool
+    env_scale: bool = False
 
     def terms(self) -> list[str]:
         """Names of the terms, in loss_head's order."""
         names = ["rgb", "pbr"] if self.pbr else ["rgb"]
-        for name in ("mask", "normal", "light", "smooth_albedo", "dist"):
+        for name in ("mask", "normal", "light", "env_scale", "smooth_albedo", "dist"):
             if getattr(self, name):
                 names.append(name)
         return names
 
 
 def loss_head_inputs(
-    flags: LossFlags, gb, dn: Tensor | None, env_raw: Tensor, data: TrainData, i: int
+    flags: LossFlags,
+    gb,
+    dn: Tensor | None,
+    env_raw: Tensor,
+    data: TrainData,
+    i: int,
+    env_anchor: Tensor | None = None,
 ) -> tuple:
     """loss_head's tensor arguments for view i (None where a term is off)."""
     pbr = flags.pbr
@@ -159,7 +172,7 @@ def loss_head_inputs(
         gb.albedo if pbr or flags.smooth_albedo else None,
         gb.roughness if pbr else None,
         gb.metallic if pbr else None,
-        env_raw if pbr or flags.light else None,
+        env_raw if pbr or flags.light or flags.env_scale else None,
         data.train_srgb(i),
         data.train_mask_float(i) if flags.normal or flags.smooth_albedo else None,
         data.train_alpha[i] if flags.mask else None,
@@ -167,6 +180,7 @@ def loss_head_inputs(
         dn,
         gb.out.alpha if flags.normal else None,
         gb.out.distortion if flags.dist else None,
+        env_anchor if flags.env_scale else None,
     )
 
 
@@ -189,6 +203,7 @@ def loss_head(
     dn: Tensor | None,
     out_alpha: Tensor | None,
     distortion: Tensor | None,
+    env_anchor: Tensor | None = None,
 ) -> Tensor:
     """The weighted loss terms of one stage-1 view ([T] in LossFlags.terms order) from its G-buffer
     maps: the split-sum PBR render under exp(env_raw), L_c of the SH and PBR renders against the
@@ -214,6 +229,8 @@ def loss_head(
         terms.append(cfg.lambda_normal * (nc * mask_f).sum() / mask_f.sum().clamp(min=1.0))
     if flags.light:
         terms.append(cfg.lambda_light * white_balance_light_loss(env.data))
+    if flags.env_scale:
+        terms.append(cfg.lambda_env_scale * env_scale_loss(env_raw, env_anchor))
     if flags.smooth_albedo:
         terms.append(cfg.lambda_smooth_albedo * edge_aware_smoothness(albedo, gt_s, mask_f))
     if flags.dist:
@@ -289,6 +306,8 @@ class Stage1Trainer:
             g.metallic_logits = torch.full_like(g.metallic_logits, METALLIC_OFF_LOGIT)
         self.g = g
         self.env = LearnedEnv.constant(env0, cfg.env_height, cfg.env_width, self.dev)
+        # The initial env's mean log radiance per channel (stage1.lambda_env_scale's anchor).
+        self.env_anchor = torch.full((3,), math.log(env0), device=self.dev)
         self._make_optimizer()
         self._reset_stats()
         lap("rest")
@@ -410,12 +429,13 @@ class Stage1Trainer:
             light=cfg.lambda_light > 0 and it >= cfg.pbr_from,
             smooth_albedo=cfg.lambda_smooth_albedo > 0 and it >= cfg.pbr_from,
             dist=cfg.lambda_dist > 0 and it >= cfg.dist_from,
+            env_scale=cfg.lambda_env_scale > 0 and it >= cfg.pbr_from,
         )
         gb = render_gbuffer(
             self.g, cam, self.data.background, sh_degree=self.active_sh_degree(), binning=self.binner
         )
         dn = depth_to_normal(gb.out.depth, cam) if flags.normal else None
-        inputs = loss_head_inputs(flags, gb, dn, self.env.raw, self.data, i)
+        inputs = loss_head_inputs(flags, gb, dn, self.env.raw, self.data, i, self.env_anchor)
         head = self._graphed_head(flags, inputs) if self._use_graphs() else None
         # A graph's output is its static buffer, rewritten by the next replay: the step keeps a copy.
         vals = (
@@ -559,6 +579,7 @@ class Stage1Trainer:
     def state_dict(self) -> dict:
         state = {f"g.{k}": v.detach() for k, v in self.g.parameters().items()}
         state["env.raw"] = self.env.raw.detach()
+        state["env.anchor"] = self.env_anchor
         state["grad_accum"] = self.grad_accum
         state["grad_count"] = self.grad_count
         return {
@@ -572,6 +593,12 @@ class Stage1Trainer:
         st = ckpt["state"]
         self.g = Gaussians2D(**{k[2:]: v.to(self.dev) for k, v in st.items() if k.startswith("g.")})
         self.env = LearnedEnv(st["env.raw"].to(self.dev))
+        if "env.anchor" in st:
+            self.env_anchor = st["env.anchor"].to(self.dev)
+        else:  # written before the anchor was kept: the loaded env's own level
+            env = self.env.envmap()
+            power = env.total_power().detach() / (env.texel_solid_angle().sum() * env.W)
+            self.env_anchor = torch.log(power)
         self.extent = float(ckpt["extent"])
         self._make_optimizer()
         self.opt.load_state_dict(ckpt["optimizer"])
