@@ -32,7 +32,7 @@ def _head_inputs(tr: Stage1Trainer, flags: LossFlags, i: int = 1):
     cam = tr.data.train_cams[i]
     gb = render_gbuffer(tr.g, cam, tr.data.background, sh_degree=1)
     dn = depth_to_normal(gb.out.depth, cam) if flags.normal else None
-    return loss_head_inputs(flags, gb, dn, tr.env.raw, tr.data, i)
+    return loss_head_inputs(flags, gb, dn, tr.env.raw, tr.data, i, tr.env_anchor)
 
 
 @pytest.mark.parametrize("pbr", [False, True])
@@ -102,14 +102,19 @@ def test_env_scale_term_and_its_anchor_through_a_checkpoint_cpu():
 @pytest.mark.cuda
 def test_graphed_loss_head_matches_eager_cuda():
     """stage1.graph_loss: the captured head gives the eager head's terms and input gradients for
-    several views (new inputs copied into the graph each call), and a short training run with it
-    ends where the eager run does up to float-level drift."""
+    several views (new inputs copied into the graph each call), every term on (the env-scale
+    anchor among the inputs), and a short training run with it ends where the eager run does up to
+    float-level drift."""
     if not torch.cuda.is_available():
         pytest.skip("needs a CUDA GPU")
     data = load_train_data(DataConfig(path=TINY, resolution=2), torch.device("cuda"))
-    cfg = _cfg(graph_loss=True)
+    cfg = _cfg(graph_loss=True, lambda_env_scale=1.0)
     tr = Stage1Trainer(cfg, data, seed=0)
-    flags = LossFlags(pbr=True, mask=True, normal=True, light=True, smooth_albedo=True, dist=True)
+    with torch.no_grad():  # off the anchor, so that the env-scale term and its gradient are not 0
+        tr.env.raw.add_(0.1 * torch.randn_like(tr.env.raw))
+    flags = LossFlags(
+        pbr=True, mask=True, normal=True, light=True, smooth_albedo=True, dist=True, env_scale=True
+    )
     for i in (0, 3, 5):
         ins = _head_inputs(tr, flags, i)
         head = tr._graphed_head(flags, ins)
@@ -129,7 +134,7 @@ def test_graphed_loss_head_matches_eager_cuda():
     assert len(tr._graphs) == 1  # one capture serves every view
     losses = {}
     for graph in (True, False):
-        t = Stage1Trainer(_cfg(graph_loss=graph, iterations=30), data, seed=0)
+        t = Stage1Trainer(_cfg(graph_loss=graph, iterations=30, lambda_env_scale=1.0), data, seed=0)
         losses[graph] = [float(t.step()["loss"]) for _ in range(30)]
     a, b = torch.tensor(losses[True]), torch.tensor(losses[False])
     assert torch.allclose(a[:5], b[:5], rtol=1e-4) and torch.allclose(a, b, rtol=5e-2)
@@ -151,7 +156,8 @@ def test_graph_plumbing_with_a_stand_in_capture_cpu(monkeypatch):
     runs = {}
     for graph in (False, True):
         torch.manual_seed(0)
-        tr = Stage1Trainer(_cfg(graph_loss=graph, pbr_from=3, densify_from=2, densify_every=2), data, seed=0)
+        cfg = _cfg(graph_loss=graph, pbr_from=3, densify_from=2, densify_every=2, lambda_env_scale=1.0)
+        tr = Stage1Trainer(cfg, data, seed=0)
         if graph:
             monkeypatch.setattr(tr, "_use_graphs", lambda: True)
         runs[graph] = [tr.step() for _ in range(6)]
@@ -160,6 +166,7 @@ def test_graph_plumbing_with_a_stand_in_capture_cpu(monkeypatch):
             assert tr.g.num != 300  # densified meanwhile, no new capture
     assert captured[0][0] == (tuple(data.train_rgb[0].shape), True)  # rgb first, needing grad
     assert len(captured[1]) > len(captured[0])  # the PBR inputs join
+    assert captured[1][-1] == ((3,), False)  # the env-scale anchor last, a constant
     for a, b in zip(runs[False], runs[True], strict=True):
         assert list(a) == list(b)
         for k in a:
