@@ -15,7 +15,12 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from irgspp.train.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint  # noqa: E402
+from irgspp.train.checkpoint import (  # noqa: E402
+    CheckpointError,
+    latest_checkpoint,
+    load_checkpoint,
+    save_checkpoint,
+)
 
 
 def strip(src: str, dst: str) -> str:
@@ -45,7 +50,11 @@ def main(argv: list[str] | None = None) -> int:
     else:
         pairs = [(a.src, a.dst)]
     for src, dst in pairs:
-        strip(src, dst)
+        try:
+            strip(src, dst)
+        except (FileNotFoundError, CheckpointError) as e:
+            print(f"strip_checkpoint.py: error: {e}", file=sys.stderr)
+            return 2
         mib = [os.path.getsize(f) / 2**20 for f in (src, dst)]
         print(f"{src} ({mib[0]:.1f} MiB) -> {dst} ({mib[1]:.1f} MiB)")
     return 0

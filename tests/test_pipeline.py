@@ -120,6 +120,10 @@ def test_model_only_checkpoint_evaluates_but_does_not_resume(run_dir, tmp_path, 
     strip = importlib.import_module("scripts.strip_checkpoint")
     out = str(tmp_path / "stripped")
     assert strip.main([run_dir, out]) == 0
+    assert strip.main([str(tmp_path / "missing.pt"), str(tmp_path / "x.pt")]) == 2
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    assert strip.main([str(tmp_path / "junk.pt"), str(tmp_path / "x.pt")]) == 2
+    assert strip.main([str(tmp_path), str(tmp_path / "y")]) == 2  # a folder without checkpoints
     for stage in ("stage1", "stage2"):
         src, dst = latest_checkpoint(run_dir, stage), latest_checkpoint(out, stage)
         assert os.path.basename(src) == os.path.basename(dst)

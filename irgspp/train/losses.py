@@ -309,11 +309,16 @@ def env_scale_loss(env_raw: Tensor, anchor: Tensor) -> Tensor:
         raise ValueError(f"env_raw: expected a lat-long map [H, W, 3], got {tuple(env_raw.shape)}")
     if anchor.shape != (3,):
         raise ValueError(f"anchor: expected [3], got {tuple(anchor.shape)}")
+    return ((env_log_level(env_raw) - anchor) ** 2).sum()
+
+
+def env_log_level(env_raw: Tensor) -> Tensor:
+    """log of a lat-long log-radiance map's solid-angle-weighted mean radiance per channel, [3]
+    (env_scale_loss's level; differentiable in env_raw)."""
     w = EnvMap(env_raw.detach()).texel_solid_angle()  # [H], positive
     # log of Σ w·exp(raw) / (W Σ w), as a logsumexp (no overflow for bright texels).
     lw = torch.log(w)[:, None, None].expand_as(env_raw).reshape(-1, 3)
-    level = torch.logsumexp(env_raw.reshape(-1, 3) + lw, dim=0) - torch.log(w.sum() * env_raw.shape[1])
-    return ((level - anchor) ** 2).sum()
+    return torch.logsumexp(env_raw.reshape(-1, 3) + lw, dim=0) - torch.log(w.sum() * env_raw.shape[1])
 
 
 def edge_aware_smoothness(

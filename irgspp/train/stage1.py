@@ -57,6 +57,7 @@ from .common import (
 from .config import Stage1Config
 from .losses import (
     edge_aware_smoothness,
+    env_log_level,
     env_scale_loss,
     mask_loss,
     reconstruction_loss,
@@ -596,9 +597,7 @@ class Stage1Trainer:
         if "env.anchor" in st:
             self.env_anchor = st["env.anchor"].to(self.dev)
         else:  # written before the anchor was kept: the loaded env's own level
-            env = self.env.envmap()
-            power = env.total_power().detach() / (env.texel_solid_angle().sum() * env.W)
-            self.env_anchor = torch.log(power)
+            self.env_anchor = env_log_level(self.env.raw.detach())
         self.extent = float(ckpt["extent"])
         self._make_optimizer()
         self.opt.load_state_dict(ckpt["optimizer"])
