@@ -18,7 +18,8 @@
 #   bash scripts/gpu_pipeline.sh wait [S]    follow that process for at most S s (default 560), then
 #                                            pack log, config, metrics and relit PNGs into $OUT/full.tar
 #                                            (CKPT=1: each finished queue entry's newest checkpoints too,
-#                                            model-only, in $OUT/q<i>_<name>_ckpt.tar)
+#                                            model-only, in $OUT/q<i>_<name>_ckpt.tar, cut into 15 MiB
+#                                            parts .tar.part-aa, -ab, ... when larger: cat them back)
 #   bash scripts/gpu_pipeline.sh scene800    the goal's scene size: a 100-view 800x800 copy of the demo
 #                                            scene (+ 8 test views with their relit images) rendered by
 #                                            make_scene_fast.py into $SCENE800 (default /tmp/demo800;
@@ -110,11 +111,18 @@ case "${1:-short}" in
         && ls -la "$OUTDIR/$t.tar"
       # CKPT=1: the newest stage-1 and stage-2 checkpoints as well, model-only (no optimizer state:
       # scripts/strip_checkpoint.py; ~7 MB per 60k splats), for evaluate.py / relight_budget.py here.
-      # A tar over the 16 MiB a returned file may hold stays behind (files_left_out says so).
+      # A returned file holds at most 16 MiB, so a larger tar is cut into 15 MiB parts
+      # ${t}_ckpt.tar.part-aa, -ab, ... (CKPT_PART_KB sets the size in KiB; join them with cat; a reply
+      # returns at most 8 files).
       if [ "${CKPT:-0}" = 1 ] && [ -f "$RUNDIR/$t.rc" -o -f "$RUNDIR/full.rc" ] && ls "$d"full/stage*_*.pt >/dev/null 2>&1; then
-        rm -rf "$d/ckpt"
-        $PY scripts/strip_checkpoint.py "$d/full" "$d/ckpt" && (cd "$RUNDIR" && tar cf "$OUTDIR/${t}_ckpt.tar" "$t/ckpt") \
-          && ls -la "$OUTDIR/${t}_ckpt.tar"
+        rm -rf "$d/ckpt" "$OUTDIR/${t}_ckpt.tar"*
+        if $PY scripts/strip_checkpoint.py "$d/full" "$d/ckpt" && (cd "$RUNDIR" && tar cf "$OUTDIR/${t}_ckpt.tar" "$t/ckpt"); then
+          part=${CKPT_PART_KB:-15360}
+          if [ "$(stat -c %s "$OUTDIR/${t}_ckpt.tar")" -gt $((part * 1024)) ]; then
+            split -b "${part}K" "$OUTDIR/${t}_ckpt.tar" "$OUTDIR/${t}_ckpt.tar.part-" && rm "$OUTDIR/${t}_ckpt.tar"
+          fi
+          ls -la "$OUTDIR/${t}_ckpt.tar"*
+        fi
       fi
     done ;;
   queue)

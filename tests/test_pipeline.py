@@ -146,6 +146,51 @@ def test_model_only_checkpoint_evaluates_but_does_not_resume(run_dir, tmp_path, 
     assert "model-only checkpoint" in capsys.readouterr().err
 
 
+def test_queue_wait_packs_model_only_checkpoints_in_parts(run_dir, tmp_path):
+    """scripts/gpu_pipeline.sh wait with CKPT=1 on a finished queue entry: logs in one tar, the
+    newest checkpoints model-only in another, cut into parts when over the size a device reply
+    returns per file (here a 64 KiB part size); the parts join back into loadable checkpoints."""
+    import shutil
+    import subprocess
+    import tarfile
+
+    rundir, out = tmp_path / "q", tmp_path / "out"
+    (rundir / "q1_tiny").mkdir(parents=True)
+    shutil.copytree(run_dir, rundir / "q1_tiny" / "full")
+    (rundir / "q1_tiny.rc").write_text("0\n")
+    (rundir / "full.rc").write_text("0\n")
+    (rundir / "full.log").write_text("start assets/scenes/tiny\n")
+    env = dict(os.environ, PY=sys.executable, WHL=str(tmp_path / "no_wheels"), CKPT="1", CKPT_PART_KB="64")
+    env.update(RUNDIR=str(rundir), OUT=str(out), PYTHONPATH=ROOT)
+    r = subprocess.run(
+        ["bash", os.path.join(ROOT, "scripts", "gpu_pipeline.sh"), "wait", "5"],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "finished: exit 0" in r.stdout
+    with tarfile.open(out / "q1_tiny.tar") as t:
+        names = t.getnames()
+    assert "q1_tiny/full/log.jsonl" in names and not any(n.endswith(".pt") for n in names)
+    parts = sorted(p for p in os.listdir(out) if p.startswith("q1_tiny_ckpt.tar.part-"))
+    assert len(parts) >= 2 and not (out / "q1_tiny_ckpt.tar").exists()
+    assert all(os.path.getsize(out / p) <= 64 * 1024 for p in parts)
+    joined = tmp_path / "joined.tar"
+    with open(joined, "wb") as f:
+        for p in parts:
+            f.write((out / p).read_bytes())
+    with tarfile.open(joined) as t:
+        t.extractall(tmp_path / "x", filter="data")
+    for stage in ("stage1", "stage2"):
+        ck = load_checkpoint(latest_checkpoint(str(tmp_path / "x" / "q1_tiny" / "ckpt"), stage))
+        assert (
+            ck["model_only"]
+            and ck["iteration"] == load_checkpoint(latest_checkpoint(run_dir, stage))["iteration"]
+        )
+
+
 @needs_native
 def test_evaluate_and_relight(run_dir, tmp_path):
     mj = str(tmp_path / "m.json")
