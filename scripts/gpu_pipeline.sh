@@ -19,7 +19,8 @@
 #                                            pack log, config, metrics and relit PNGs into $OUT/full.tar
 #                                            (CKPT=1: each finished queue entry's newest checkpoints too,
 #                                            model-only, in $OUT/q<i>_<name>_ckpt.tar, cut into 15 MiB
-#                                            parts .tar.part-aa, -ab, ... when larger: cat them back)
+#                                            parts .tar.part-aa, -ab, ... when larger: cat them back;
+#                                            CKPT="q1 q3": those entries only)
 #   bash scripts/gpu_pipeline.sh scene800    the goal's scene size: a 100-view 800x800 copy of the demo
 #                                            scene (+ 8 test views with their relit images) rendered by
 #                                            make_scene_fast.py into $SCENE800 (default /tmp/demo800;
@@ -114,7 +115,10 @@ case "${1:-short}" in
       # A returned file holds at most 16 MiB, so a larger tar is cut into 15 MiB parts
       # ${t}_ckpt.tar.part-aa, -ab, ... (CKPT_PART_KB sets the size in KiB; join them with cat; a reply
       # returns at most 8 files).
-      if [ "${CKPT:-0}" = 1 ] && [ -f "$RUNDIR/$t.rc" -o -f "$RUNDIR/full.rc" ] && ls "$d"full/stage*_*.pt >/dev/null 2>&1; then
+      # CKPT="q1 q3" packs only those entries (a reply returns at most 8 files in all).
+      want=0
+      case " ${CKPT:-0} " in " 1 ") want=1 ;; *" ${t%%_*} "*) want=1 ;; esac
+      if [ "$want" = 1 ] && [ -f "$RUNDIR/$t.rc" -o -f "$RUNDIR/full.rc" ] && ls "$d"full/stage*_*.pt >/dev/null 2>&1; then
         rm -rf "$d/ckpt" "$OUTDIR/${t}_ckpt.tar"*
         if $PY scripts/strip_checkpoint.py "$d/full" "$d/ckpt" && (cd "$RUNDIR" && tar cf "$OUTDIR/${t}_ckpt.tar" "$t/ckpt"); then
           part=${CKPT_PART_KB:-15360}

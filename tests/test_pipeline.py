@@ -147,20 +147,22 @@ def test_model_only_checkpoint_evaluates_but_does_not_resume(run_dir, tmp_path, 
 
 
 def test_queue_wait_packs_model_only_checkpoints_in_parts(run_dir, tmp_path):
-    """scripts/gpu_pipeline.sh wait with CKPT=1 on a finished queue entry: logs in one tar, the
-    newest checkpoints model-only in another, cut into parts when over the size a device reply
-    returns per file (here a 64 KiB part size); the parts join back into loadable checkpoints."""
+    """scripts/gpu_pipeline.sh wait with CKPT=q1 on two finished queue entries: each entry's logs in
+    a tar, the first one's newest checkpoints model-only in another, cut into parts when over the
+    size a device reply returns per file (here a 64 KiB part size); the parts join back into
+    loadable checkpoints, and the second entry's checkpoints stay behind."""
     import shutil
     import subprocess
     import tarfile
 
     rundir, out = tmp_path / "q", tmp_path / "out"
-    (rundir / "q1_tiny").mkdir(parents=True)
-    shutil.copytree(run_dir, rundir / "q1_tiny" / "full")
-    (rundir / "q1_tiny.rc").write_text("0\n")
+    for tag in ("q1_tiny", "q2_tiny"):
+        (rundir / tag).mkdir(parents=True)
+        shutil.copytree(run_dir, rundir / tag / "full")
+        (rundir / f"{tag}.rc").write_text("0\n")
     (rundir / "full.rc").write_text("0\n")
     (rundir / "full.log").write_text("start assets/scenes/tiny\n")
-    env = dict(os.environ, PY=sys.executable, WHL=str(tmp_path / "no_wheels"), CKPT="1", CKPT_PART_KB="64")
+    env = dict(os.environ, PY=sys.executable, WHL=str(tmp_path / "no_wheels"), CKPT="q1", CKPT_PART_KB="64")
     env.update(RUNDIR=str(rundir), OUT=str(out), PYTHONPATH=ROOT)
     r = subprocess.run(
         ["bash", os.path.join(ROOT, "scripts", "gpu_pipeline.sh"), "wait", "5"],
@@ -176,6 +178,8 @@ def test_queue_wait_packs_model_only_checkpoints_in_parts(run_dir, tmp_path):
     assert "q1_tiny/full/log.jsonl" in names and not any(n.endswith(".pt") for n in names)
     parts = sorted(p for p in os.listdir(out) if p.startswith("q1_tiny_ckpt.tar.part-"))
     assert len(parts) >= 2 and not (out / "q1_tiny_ckpt.tar").exists()
+    # CKPT="q1": the second entry's tar of logs, but not its checkpoints.
+    assert (out / "q2_tiny.tar").exists() and not any(p.startswith("q2_tiny_ckpt") for p in os.listdir(out))
     assert all(os.path.getsize(out / p) <= 64 * 1024 for p in parts)
     joined = tmp_path / "joined.tar"
     with open(joined, "wb") as f:
