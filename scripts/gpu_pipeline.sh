@@ -113,9 +113,8 @@ case "${1:-short}" in
       # CKPT=1: the newest stage-1 and stage-2 checkpoints as well, model-only (no optimizer state:
       # scripts/strip_checkpoint.py; ~7 MB per 60k splats), for evaluate.py / relight_budget.py here.
       # A returned file holds at most 16 MiB, so a larger tar is cut into 15 MiB parts
-      # ${t}_ckpt.tar.part-aa, -ab, ... (CKPT_PART_KB sets the size in KiB; join them with cat; a reply
-      # returns at most 8 files).
-      # CKPT="q1 q3" packs only those entries (a reply returns at most 8 files in all).
+      # ${t}_ckpt.tar.part-aa, -ab, ... (CKPT_PART_KB sets the size in KiB; join them with cat).
+      # A reply returns at most 8 files in all: CKPT="q1 q3" packs only those entries.
       want=0
       case " ${CKPT:-0} " in " 1 ") want=1 ;; *" ${t%%_*} "*) want=1 ;; esac
       if [ "$want" = 1 ] && [ -f "$RUNDIR/$t.rc" -o -f "$RUNDIR/full.rc" ] && ls "$d"full/stage*_*.pt >/dev/null 2>&1; then

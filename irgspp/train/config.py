@@ -99,7 +99,9 @@ class Stage1Config:
     # light along the scale the photos leave free: lowgloss256 at the full schedule ended stage 1
     # with the albedo 5.1-5.7x too dark (docs/pipeline.md, "The albedo-light scale drifts"). On a
     # scaled CPU schedule 1.0 holds the scale (0.86-1.15 vs 1.14-1.48 at 3000 iterations) but
-    # relit 0.7 dB worse there (one seed); opt-in until a full-schedule pair has run.
+    # relit 0.7 dB worse there (one seed); at the full schedule on lowgloss256 it held the scale and
+    # relit at 35.02 instead of 28.73 dB (H200 / H100, one run each), so configs/full_gpu_lowgloss.yaml
+    # sets 1. The default stays 0: not measured on scenes without the albedo smoothness.
     lambda_env_scale: float = 0.0
     # Learned environment (mip-mapped split-sum chain built from it each iteration).
     env_height: int = 32
