@@ -13,5 +13,12 @@ stage1:
   # 35.02 dB, 4.58° (benchmarks/results/logs/h200_2026-12-25_s25_lowgloss256_envscale_*; the
   # run without it was on an H100, h100_2026-12-25_s24_lowgloss256_*; one run each).
   lambda_env_scale: 1.0
+  # Normal consistency at 4x the default: on a scaled CPU schedule (benchmarks/results/
+  # lowgloss256_normal_weight_cpu.json) 0.2 cut the normal MAE by 1.3° at 6000 iterations for
+  # -2 dB of NVS. Full schedule on out/scenes/lowgloss256 (H100, 2026-12-25, sharing the GPU with a
+  # glossy run; benchmarks/results/logs/h100_2026-12-25_s26_lowgloss256_lambda_normal02_*): normal
+  # MAE 3.66° (0.05: 4.58°), relighting 35.39 dB (35.02), albedo 28.42 dB (28.63), NVS 43.24
+  # (44.04), 795 s in all, peak 0.91 GB. One run each.
+  lambda_normal: 0.2
 stage2:
   use_metallic: false

@@ -158,8 +158,9 @@ def test_every_shipped_config_loads():
     low = cfgs["full_gpu_lowgloss"]
     assert not low.stage1.use_metallic and not low.stage2.use_metallic
     assert low.stage1.lambda_smooth_albedo == 0.25 and low.stage1.lambda_env_scale == 1.0
+    assert low.stage1.lambda_normal == 0.2
     assert tuple(low.stage2.counts) == (16, 8, 8)
     glossy = cfgs["full_gpu_glossy"]
     assert tuple(glossy.stage2.counts) == (8, 4, 4) and tuple(glossy.relight.counts) == (8, 4, 4)
     assert (glossy.stage2.env_height, glossy.stage2.env_width) == (128, 256)
-    assert glossy.stage1.prune_opacity == 0.02 and glossy.stage1.max_splats == 300000
+    assert glossy.stage1.prune_opacity == 0.02 and glossy.stage1.max_splats == 150000

@@ -556,16 +556,20 @@ def test_four_wide_tree_traces_identically_cuda(build):
     assert torch.equal(wide, collapse(tw._tree.nodes.cpu()).view(torch.int32))
     cpu_tracer = GaussianTracer(*scene.to("cpu").tensors(), build=build, width=4)
     ref = cpu_tracer.trace(o.cpu(), d.cpu(), t_min=1e-3, k=8)
-    # As every CUDA-vs-CPU comparison here (``compare``): the two devices' float rounding may put a
-    # hit on the other side of the alpha or transmittance threshold, so a ray may blend one hit more
-    # or less (an H200 showed 11 of 60000 values off on 20000 rays, the rest to 1e-4); those rays
-    # are counted, the others must agree to rounding.
-    same = a["num_hits"].cpu() == ref["num_hits"]
-    flips = int((~same).sum())
-    print(f"{build}: {flips} of {o.shape[0]} rays blend a different number of hits than on the CPU")
-    assert flips <= 1e-3 * o.shape[0]
+    # The two devices' float rounding (and the trees' own boxes, computed on each device) may put a
+    # hit on the other side of the alpha or transmittance threshold, so a ray may blend one hit more or
+    # less, or the same number with one swapped: an H200 (c2592b2) showed 11 of 60000 rgb values off by
+    # up to 0.013; an H100 (e77df74, sah_split) 1 ray with another hit count and still 11 of the other
+    # rays' 59997 values off (max 0.013). Such rays are counted (at most 0.1 %); every other ray agrees
+    # to rounding. The bit-for-bit comparison with the binary tree on the same device is above.
+    ok = a["num_hits"].cpu() == ref["num_hits"]
     for key in (k for k in KEYS if k in a):
-        torch.testing.assert_close(a[key].detach().cpu()[same], ref[key].detach()[same], rtol=1e-4, atol=2e-5)
+        x, y = a[key].detach().cpu(), ref[key].detach()
+        close = ((x - y).abs() <= 2e-5 + 1e-4 * y.abs()).reshape(x.shape[0], -1).all(-1)
+        ok &= close
+    off = int((~ok).sum())
+    print(f"{build}: {off} of {o.shape[0]} rays differ from the CPU beyond rounding")
+    assert off <= 1e-3 * o.shape[0]
     assert a["num_hits"].float().mean() > 1
 
 

@@ -1,0 +1,110 @@
+data:
+  path: out/scenes/glossy256
+  format: auto
+  resolution: 1
+  background: 1.0
+  envmap_dir: null
+stage1:
+  iterations: 30000
+  init_points: 100000
+  init_opacity: 0.1
+  init_shell: 0.0
+  init_orient: hull
+  sh_degree: 3
+  sh_increase_every: 1000
+  pbr_from: 1000
+  lambda_pbr: 1.0
+  lambda_rgb: 1.0
+  dssim: 0.2
+  lambda_normal: 0.1
+  normal_from: 7000
+  lambda_dist: 0.0
+  dist_from: 3000
+  lambda_mask: 0.1
+  lambda_light: 0.0
+  lambda_smooth_albedo: 0.0
+  lambda_env_scale: 0.0
+  env_height: 64
+  env_width: 128
+  env_init: null
+  env_levels: 6
+  init_roughness: 0.25
+  splitsum_backend: native
+  graph_loss: true
+  sync_free_binning: false
+  lr_means: 0.00016
+  lr_means_final: 1.6e-06
+  lr_quats: 0.001
+  lr_scales: 0.005
+  lr_opacity: 0.05
+  lr_sh: 0.0025
+  lr_materials: 0.005
+  lr_metallic: null
+  lr_roughness: null
+  lr_env: 0.01
+  densify_from: 500
+  densify_until: 15000
+  densify_every: 100
+  densify_grad: 0.0002
+  percent_dense: 0.01
+  prune_opacity: 0.02
+  opacity_reset_every: 3000
+  max_splats: 150000
+  use_metallic: true
+stage2:
+  iterations: 10000
+  num_pixels: 16384
+  counts:
+  - 8
+  - 4
+  - 4
+  light_sampling: true
+  use_metallic: true
+  indirect: true
+  trace_k: 16
+  trace_t_min: 0.01
+  trace_build: sah_split
+  trace_split: 3
+  trace_width: 4
+  trace_schedule: grid
+  trace_order: pixels
+  skip_below_horizon: true
+  mis_backend: native
+  sync_free_binning: true
+  ray_offset: 0.03
+  env_height: 128
+  env_width: 256
+  env_init: stage1
+  albedo_init: stage1
+  lambda_pbr: 1.0
+  lambda_rgb: 1.0
+  lambda_light: 0.01
+  light_prior: mean
+  lambda_smooth_albedo: 0.002
+  lambda_smooth_roughness: 0.002
+  lambda_smooth_metallic: 0.002
+  pbr_loss_srgb: true
+  pbr_loss: l2_unbiased
+  train_sh: true
+  lr_albedo: 0.005
+  lr_roughness: 0.005
+  lr_metallic: 0.005
+  lr_sh: 0.001
+  lr_env: 0.01
+  lr_final_factor: 1.0
+relight:
+  counts:
+  - 8
+  - 4
+  - 4
+  denoise: true
+  visibility: mesh
+  ray_offset: null
+  mesh_voxels: 256
+  chunk: 65536
+seed: 0
+eval_every: 1000
+eval_views: 4
+checkpoint_every: 2000
+log_every: 10
+lowpass: area
