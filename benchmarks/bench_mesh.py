@@ -4,7 +4,8 @@ Meshes are closed bumpy tori (tests/_mesh_factories.torus_grid) of 100k, 1M and 
 Each size also runs the binned-SAH build (``build="sah"``: topology on the CPU, boxes on the
 device) on the same rays; its last row carries both trees' SAH costs. Rows ``*-w4`` trace the
 four-wide collapse of either tree (``width=4``), rows ``*-w8q`` the compressed eight-wide one
-(``width=8``, irgspp/bvh8q.h).
+(``width=8``, irgspp/bvh8q.h); rows ``*-persist`` run the SAH tree's queries with the persistent
+schedule (irgspp/bvh_lanes.h) at widths 2 and 4.
 Rays: coherent primary rays of a pinhole camera (1024² on the GPU) and incoherent secondary rays
 (4M, cosine-distributed over the hemisphere at primary hit points, shuffled). Embree (16 threads
 or all cores) traces a subset of the same rays (512² primary, 500k secondary) in the same run.
@@ -69,7 +70,7 @@ def secondary_rays(o, d, hits, n: int, seed: int):
     return (p + 1e-4 * nrm).contiguous(), torch.nn.functional.normalize(dirs, dim=-1).contiguous()
 
 
-def trace_rows(label, tracer, o, d, dev, native: bool, repeat: int):
+def trace_rows(label, tracer, o, d, dev, native: bool, repeat: int, schedule: int = 0):
     rows = []
     inf = torch.full((1,), math.inf, device=dev)
     zero = torch.zeros(1, device=dev)
@@ -77,8 +78,8 @@ def trace_rows(label, tracer, o, d, dev, native: bool, repeat: int):
         nodes, tris = tracer.query_arrays()
         isect, occl = native_op("meshbvh_intersect", dev), native_op("meshbvh_occluded", dev)
         fns = {
-            "closest": lambda: isect(nodes, tris, o, d, zero, inf),
-            "any": lambda: occl(nodes, tris, o, d, zero, inf),
+            "closest": lambda: isect(nodes, tris, o, d, zero, inf, schedule),
+            "any": lambda: occl(nodes, tris, o, d, zero, inf, schedule),
         }
     else:
         # The raw Embree queries (no MeshHits post-processing), like the raw native ops above.
@@ -162,6 +163,13 @@ def main() -> None:
         rows += trace_rows(dict(sb, rays="secondary"), ts, so, sd, dev, True, repeat)
         rows[-1]["sah_cost"] = ts.sah_cost()
         rows[-1]["lbvh_sah_cost"] = tr.sah_cost()
+        # The persistent schedule (irgspp/bvh_lanes.h) on the same tree and rays, widths 2 and 4.
+        for w in (2, 4):
+            tp = ts if w == 2 else MeshTracer(vd, fd, backend=native, build="sah", width=4)
+            lab = dict(tris=F, backend=f"{native}-sah-" + ("persist" if w == 2 else "w4-persist"))
+            rows += trace_rows(dict(lab, rays="primary"), tp, o, d, dev, True, repeat, schedule=1)
+            rows += trace_rows(dict(lab, rays="secondary"), tp, so, sd, dev, True, repeat, schedule=1)
+            del tp
         del ts
         # Four-wide (width=4, irgspp/bvh4.h) and compressed eight-wide (width=8, irgspp/bvh8q.h)
         # traversal of both trees, same rays.

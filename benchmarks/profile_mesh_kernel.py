@@ -2,8 +2,9 @@
 
 Builds the same mesh and secondary rays as bench_mesh.py (1M triangles, 4M rays), then launches
 the closest-hit query once per tree / width named by --variants, so that
-``ncu -k regex:trace_kernel python benchmarks/profile_mesh_kernel.py`` profiles exactly those
-launches (one each). Also prints each variant's median time outside the profiler.
+``ncu -k regex:trace_ python benchmarks/profile_mesh_kernel.py`` profiles exactly those
+launches (one each, after one of the base tracer for the rays; the persistent schedule's kernel is
+trace_lanes_kernel). Also prints each variant's median time outside the profiler.
 
   python benchmarks/profile_mesh_kernel.py --variants sah-2,sah-4 --repeat 10
 """
@@ -32,7 +33,11 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--tris", type=int, default=1_000_000)
     p.add_argument("--rays", type=int, default=4_000_000)
-    p.add_argument("--variants", default="sah-2,sah-4", help="build-width pairs, comma-separated")
+    p.add_argument(
+        "--variants",
+        default="sah-2,sah-4",
+        help="build-width pairs, comma-separated; a -p suffix runs the persistent schedule (sah-4-p)",
+    )
     p.add_argument("--device", default="cuda", help="cuda, or cpu to check the script on small sizes")
     p.add_argument("--repeat", type=int, default=0, help="also time each variant (median of N) outside ncu")
     args = p.parse_args()
@@ -49,10 +54,11 @@ def main() -> None:
     inf = torch.full((1,), math.inf, device=dev)
     zero = torch.zeros(1, device=dev)
     for var in args.variants.split(","):
-        build, width = var.split("-")
+        build, width, *rest = var.split("-")
+        sched = 1 if rest == ["p"] else 0
         tr = MeshTracer(vd, fd, backend=dev.type, build=build, width=int(width))
         nodes, tris = tr.query_arrays()
-        fn = lambda n=nodes, t=tris: isect(n, t, so, sd, zero, inf)  # noqa: E731
+        fn = lambda n=nodes, t=tris, s=sched: isect(n, t, so, sd, zero, inf, s)  # noqa: E731
         out = fn()
         if dev.type == "cuda":
             torch.cuda.synchronize()

@@ -16,14 +16,15 @@
 # profile_train with 300k splats on its GT surface, both binnings; hostbound: the same at 200², and
 # profile800_graph: stage 1 with its loss head as CUDA graphs, both needing profile800's scene), relight (bench_relight: default
 # SAH tree + lbvh / bvh4 / bvh8q and minblocks8 rows), mesh (bench_mesh at 1M triangles: width
-# 2 / 4 / 8q rows), gstrace (bench_gstrace: local vs registers k-buffer rows), profile_noskip (stage
+# 2 / 4 / 8q rows and the persistent schedule's *-persist rows), gstrace (bench_gstrace: local vs registers k-buffer rows), profile_noskip (stage
 # 2 tracing every direction); gsplat (benchmarks/gsplat_semantics.py --cuda, the rasterizer's
 # outputs against gsplat), stage2cost (a quarter stage 1 on the demo scene, then
 # benchmarks/stage2_trace_cost.py on it: stage 2's tracing on trained vs GT-surface splats, k and
 # stopping-threshold variants), profile_s2trained (profile_train's stage 2 on that checkpoint, SAH and
 # split-reference trees, then grid vs persistent tracing launches), profile_s1trained (stage 1 on it,
 # eager vs its loss head as CUDA graphs, then graphs with sync-free tile lists: trained splats are
-# larger than GT-surface ones, so the rasterizer's share, and whether the host still shows, differ) and pipeline (the full-schedule training run, started and followed
+# larger than GT-surface ones, so the rasterizer's share, and whether the host still shows, differ), ncu_mesh /
+# mesh_times (Nsight Compute and timings of the mesh trace kernels, grid vs persistent) and pipeline (the full-schedule training run, started and followed
 # for what is left of the budget) only when STEPS names them.
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -141,6 +142,12 @@ step profile_s1trained 150 bash -c "$PY scripts/profile_train.py --device cuda -
   --out $OUTDIR/results/profile_s1trained_capbin stage1.graph_loss=true stage1.sync_free_binning=true"
 step relight 150 $PY benchmarks/bench_relight.py --out "$OUTDIR/results/bench_relight.json"
 step mesh 150 $PY benchmarks/bench_mesh.py --sizes 1000000 --out "$OUTDIR/results/bench_mesh_1m.json"
+# Nsight Compute on the mesh trace kernels alone (grid and persistent, widths 2 and 4; 1M triangles,
+# 4M incoherent rays), and their median times outside the profiler; only when STEPS names ncu_mesh.
+NCU=${NCU:-$(command -v ncu || echo /usr/local/cuda/bin/ncu)}
+step ncu_mesh 240 "$NCU" -k regex:trace_ --section SpeedOfLight --section WarpStateStats --section SchedulerStats \
+  --section Occupancy --section InstructionStats $PY benchmarks/profile_mesh_kernel.py --variants sah-2,sah-2-p,sah-4,sah-4-p
+step mesh_times 90 $PY benchmarks/profile_mesh_kernel.py --variants sah-2,sah-2-p,sah-4,sah-4-p --repeat 20
 step gstrace 120 $PY benchmarks/bench_gstrace.py --out "$OUTDIR/results/bench_gstrace.json"
 # Stage 2 again with every MIS direction traced (the default skips those below the horizon).
 step profile_noskip 90 $PY scripts/profile_train.py --device cuda --config configs/full_gpu.yaml --scene assets/scenes/demo \

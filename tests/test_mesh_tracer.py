@@ -304,6 +304,65 @@ def test_wide_traversal_matches_binary(width, build, max_leaf):
     assert torch.equal(one.intersect(o, d).face, ref_f)
 
 
+def _schedule_rays(n: int, seed: int):
+    """random_rays with degenerate ones mixed in (NaN origin, zero and infinite directions, an
+    empty t interval): the persistent lanes' "nothing to trace" path."""
+    o, d = random_rays(n, seed)
+    g = torch.Generator().manual_seed(seed + 1)
+    t0 = torch.rand(n, generator=g) * 0.5
+    t1 = t0 + torch.rand(n, generator=g) * 3
+    if n > 10:
+        o[3] = math.nan
+        d[5] = 0.0
+        d[8, 0] = math.inf
+        t1[10] = t0[10] - 1.0
+    return o, d, t0, t1
+
+
+def _same_for_both_schedules(v, f, device, n, seed, **kw):
+    grid = MeshTracer(v, f, backend=device, **kw)
+    pers = MeshTracer(v, f, backend=device, schedule="persistent", **kw)
+    o, d, t0, t1 = (x.to(v.device) for x in _schedule_rays(n, seed))
+    for args in ((o, d), (o, d, t0, t1), (o, d, 0.3, 2.0)):
+        a, b = grid.intersect(*args), pers.intersect(*args)
+        assert torch.equal(a.t, b.t) and torch.equal(a.face, b.face) and torch.equal(a.bary, b.bary)
+        assert torch.equal(grid.occluded(*args), pers.occluded(*args))
+    return grid.intersect(o, d)
+
+
+@needs_native
+@pytest.mark.parametrize("width", [2, 4])
+@pytest.mark.parametrize("build", ["lbvh", "sah"])
+@pytest.mark.parametrize("n", [1, 37, 5000])
+def test_persistent_schedule_matches_grid(width, build, n):
+    """schedule="persistent" (irgspp/bvh_lanes.h: lanes taking every lanes-th ray, one node visit
+    per loop iteration) gives the grid launch's hits bit for bit, closest and any hit, with per-ray
+    and scalar t ranges and degenerate rays; fewer rays than lanes (1, 37) and several per lane
+    (5000 rays over the CPU's 1024 lanes)."""
+    v, f = random_soup(2000, 21)
+    h = _same_for_both_schedules(v, f, "cpu", n, 22, build=build, width=width, max_leaf=4)
+    if n > 100:
+        assert 0.05 < float((h.face >= 0).float().mean()) < 0.95
+
+
+@needs_native
+def test_persistent_schedule_errors():
+    v, f = random_soup(50, 3)
+    with pytest.raises(ValueError, match="schedule"):
+        MeshTracer(v, f, backend="cpu", schedule="lanes")
+    with pytest.raises(ValueError, match="width 2 and 4"):
+        MeshTracer(v, f, backend="cpu", schedule="persistent", width=8)
+    tr = MeshTracer(v, f, backend="cpu")
+    nodes, tris = tr.query_arrays()
+    o, d = random_rays(4, 1)
+    one = torch.ones(1)
+    with pytest.raises(RuntimeError, match="schedule must be 0"):
+        native_op("meshbvh_intersect", torch.device("cpu"))(nodes, tris, o, d, one * 0, one, 2)
+    w8 = MeshTracer(v, f, backend="cpu", width=8).query_arrays()[0]
+    with pytest.raises(RuntimeError, match="eight-wide"):
+        native_op("meshbvh_occluded", torch.device("cpu"))(w8, tris, o, d, one * 0, one, 1)
+
+
 @needs_native
 @pytest.mark.parametrize("width", [4, 8])
 def test_wide_watertight(width):
@@ -442,6 +501,21 @@ def test_cuda_sah_build_matches_cpu(width):
     hc, hg = cpu.intersect(o, d), gpu.intersect(o.cuda(), d.cuda())
     assert torch.equal(hc.face, hg.face.cpu()) and torch.equal(hc.t, hg.t.cpu())
     assert torch.equal(cpu.occluded(o, d), gpu.occluded(o.cuda(), d.cuda()).cpu())
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("width", [2, 4])
+def test_cuda_persistent_schedule_matches_grid(width):
+    """The persistent launch on the GPU (as many lanes as stay resident, ~150k on an H100): the
+    grid launch's hits bit for bit and the CPU's, with more rays than lanes (400k: 2-3 per lane)
+    and fewer (37)."""
+    v, f = random_soup(20_000, 31)
+    vc, fc = v.cuda(), f.cuda()
+    for n in (37, 400_000):
+        h = _same_for_both_schedules(vc, fc, "cuda", n, 32, build="sah", width=width)
+        o, d, _, _ = _schedule_rays(n, 32)
+        hc = MeshTracer(v, f, backend="cpu", build="sah", width=width, schedule="persistent").intersect(o, d)
+        assert torch.equal(h.face.cpu(), hc.face) and torch.equal(h.t.cpu(), hc.t)
 
 
 @pytest.mark.cuda

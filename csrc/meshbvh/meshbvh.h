@@ -10,7 +10,8 @@
 //   nodes [m,16] (4 float4 each), tris [n,12] (3 float4 each), boxes scratch [m,6] f32,
 //   flags scratch [m] i32 (zero, except 1 when n == 1)
 //   tmin / tmax: [R] with stride 1, or one value with stride 0
-//   width: 2 (nodes in the binary layout of bvh.h) or 4 (the four-wide layout of bvh4.h)
+//   width: 2 (nodes in the binary layout of bvh.h), 4 (the four-wide layout of bvh4.h) or 8 (bvh8q.h)
+//   schedule: 0 one thread per ray, 1 persistent lanes (irgspp/bvh_lanes.h; widths 2 and 4)
 #pragma once
 
 #include <cstdint>
@@ -25,10 +26,10 @@ void meshbvh_refit_cpu(const float* verts, const int32_t* faces, const int32_t* 
 void meshbvh_intersect_cpu(const float* nodes, const float* tris, int32_t num_nodes, int32_t num_prims,
                            const float* origins, const float* dirs, const float* tmin, int64_t tmin_stride,
                            const float* tmax, int64_t tmax_stride, int64_t R, float* t_out, int64_t* face_out,
-                           float* bary_out, int width);
+                           float* bary_out, int width, int schedule);
 void meshbvh_occluded_cpu(const float* nodes, const float* tris, int32_t num_nodes, int32_t num_prims,
                           const float* origins, const float* dirs, const float* tmin, int64_t tmin_stride,
-                          const float* tmax, int64_t tmax_stride, int64_t R, bool* out, int width);
+                          const float* tmax, int64_t tmax_stride, int64_t R, bool* out, int width, int schedule);
 
 #ifdef IRGSPP_WITH_CUDA
 void meshbvh_morton_cuda(const float* verts, const int32_t* faces, const float* bounds, int64_t n, int64_t* keys,
@@ -41,10 +42,11 @@ void meshbvh_refit_cuda(const float* verts, const int32_t* faces, const int32_t*
 void meshbvh_intersect_cuda(const float* nodes, const float* tris, int32_t num_nodes, int32_t num_prims,
                             const float* origins, const float* dirs, const float* tmin, int64_t tmin_stride,
                             const float* tmax, int64_t tmax_stride, int64_t R, float* t_out, int64_t* face_out,
-                            float* bary_out, void* stream, int width);
+                            float* bary_out, void* stream, int width, int schedule);
 void meshbvh_occluded_cuda(const float* nodes, const float* tris, int32_t num_nodes, int32_t num_prims,
                            const float* origins, const float* dirs, const float* tmin, int64_t tmin_stride,
-                           const float* tmax, int64_t tmax_stride, int64_t R, bool* out, void* stream, int width);
+                           const float* tmax, int64_t tmax_stride, int64_t R, bool* out, void* stream, int width,
+                           int schedule);
 #endif
 
 }  // namespace irgspp

@@ -3,6 +3,7 @@
 #include "irgspp/bvh.h"
 #include "irgspp/bvh4.h"
 #include "irgspp/bvh8q.h"
+#include "irgspp/bvh_lanes.h"
 #include "meshbvh.h"
 
 namespace irgspp {
@@ -66,10 +67,39 @@ void for_each_ray(const float* nodes, const float* tris, int32_t num_nodes, int3
 }
 }  // namespace
 
+namespace {
+// Lanes of the CPU's persistent schedule: enough work items for every core, each a strided share of
+// the rays as a GPU lane would take them (the same loop, irgspp/bvh_lanes.h).
+constexpr int64_t kCpuLanes = 1024;
+
+template <bool kAnyHit>
+void lanes_cpu(const float* nodes, const float* tris, int32_t num_nodes, int32_t num_prims, const MeshRayIO& io,
+               int width) {
+  const auto* n4 = reinterpret_cast<const BvhF4*>(nodes);
+  const auto* t4 = reinterpret_cast<const BvhF4*>(tris);
+  const int64_t lanes = io.R < kCpuLanes ? io.R : kCpuLanes;
+  const MeshBvh4View v4{n4, t4, num_nodes, num_prims};
+  const MeshBvhView v2{n4, t4, num_nodes, num_prims};
+#pragma omp parallel for schedule(dynamic, 4)
+  for (int64_t lane = 0; lane < lanes; ++lane) {
+    if (width == 4) {
+      meshbvh_lane_loop<kAnyHit>(v4, io, lane, lanes);
+    } else {
+      meshbvh_lane_loop<kAnyHit>(v2, io, lane, lanes);
+    }
+  }
+}
+}  // namespace
+
 void meshbvh_intersect_cpu(const float* nodes, const float* tris, int32_t num_nodes, int32_t num_prims,
                            const float* origins, const float* dirs, const float* tmin, int64_t tmin_stride,
                            const float* tmax, int64_t tmax_stride, int64_t R, float* t_out, int64_t* face_out,
-                           float* bary_out, int width) {
+                           float* bary_out, int width, int schedule) {
+  if (schedule == 1) {
+    const MeshRayIO io{origins, dirs, tmin, tmin_stride, tmax, tmax_stride, R, t_out, face_out, bary_out, nullptr};
+    lanes_cpu<false>(nodes, tris, num_nodes, num_prims, io, width);
+    return;
+  }
   for_each_ray(nodes, tris, num_nodes, num_prims, origins, dirs, tmin, tmin_stride, tmax, tmax_stride, R, width,
                [&](const auto& bvh, int64_t r, Vec3 o, Vec3 d, float t0, float t1) {
                  MeshHit h;
@@ -83,7 +113,12 @@ void meshbvh_intersect_cpu(const float* nodes, const float* tris, int32_t num_no
 
 void meshbvh_occluded_cpu(const float* nodes, const float* tris, int32_t num_nodes, int32_t num_prims,
                           const float* origins, const float* dirs, const float* tmin, int64_t tmin_stride,
-                          const float* tmax, int64_t tmax_stride, int64_t R, bool* out, int width) {
+                          const float* tmax, int64_t tmax_stride, int64_t R, bool* out, int width, int schedule) {
+  if (schedule == 1) {
+    const MeshRayIO io{origins, dirs, tmin, tmin_stride, tmax, tmax_stride, R, nullptr, nullptr, nullptr, out};
+    lanes_cpu<true>(nodes, tris, num_nodes, num_prims, io, width);
+    return;
+  }
   for_each_ray(nodes, tris, num_nodes, num_prims, origins, dirs, tmin, tmin_stride, tmax, tmax_stride, R, width,
                [&](const auto& bvh, int64_t r, Vec3 o, Vec3 d, float t0, float t1) {
                  out[r] = any_hit(bvh, o, d, t0, t1);

@@ -5,6 +5,7 @@
 #include "irgspp/bvh.h"
 #include "irgspp/bvh4.h"
 #include "irgspp/bvh8q.h"
+#include "irgspp/bvh_lanes.h"
 #include "meshbvh.h"
 
 namespace irgspp {
@@ -56,17 +57,12 @@ __global__ void bottom_up_kernel(const int32_t* __restrict__ children, const int
 }
 
 template <bool kAnyHit, class View>
-__global__ void __launch_bounds__(kTraceBlock)
-    trace_kernel(View bvh, const float* __restrict__ origins, const float* __restrict__ dirs,
-                 const float* __restrict__ tmin, int64_t tmin_stride, const float* __restrict__ tmax,
-                 int64_t tmax_stride, int64_t R, float* __restrict__ t_out, int64_t* __restrict__ face_out,
-                 float* __restrict__ bary_out, bool* __restrict__ occluded_out) {
+__global__ void __launch_bounds__(kTraceBlock) trace_kernel(View bvh, MeshRayIO io) {
   const int64_t r = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;
-  if (r >= R) return;
-  const Vec3 o = make_vec3(__ldg(origins + 3 * r), __ldg(origins + 3 * r + 1), __ldg(origins + 3 * r + 2));
-  const Vec3 d = make_vec3(__ldg(dirs + 3 * r), __ldg(dirs + 3 * r + 1), __ldg(dirs + 3 * r + 2));
-  const float t0 = __ldg(tmin + r * tmin_stride);
-  const float t1 = __ldg(tmax + r * tmax_stride);
+  if (r >= io.R) return;
+  Vec3 o, d;
+  float t0, t1;
+  io.load(r, &o, &d, &t0, &t1);
   MeshHit h;
   bool found;
   if constexpr (kAnyHit) {
@@ -74,14 +70,33 @@ __global__ void __launch_bounds__(kTraceBlock)
   } else {
     found = closest_hit(bvh, o, d, t0, t1, &h);
   }
-  if (kAnyHit) {
-    occluded_out[r] = found;
-  } else {
-    t_out[r] = h.t;
-    face_out[r] = h.face;
-    bary_out[2 * r] = h.b1;
-    bary_out[2 * r + 1] = h.b2;
-  }
+  io.emit<kAnyHit>(r, found, h);
+}
+
+// The persistent schedule (irgspp/bvh_lanes.h): one lane per thread, as many threads as stay resident.
+template <bool kAnyHit, class View>
+__global__ void __launch_bounds__(kTraceBlock) trace_lanes_kernel(View bvh, MeshRayIO io, int64_t lanes) {
+  const int64_t lane = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;
+  if (lane >= lanes) return;
+  meshbvh_lane_loop<kAnyHit>(bvh, io, lane, lanes);
+}
+
+// Threads of a persistent launch of `kernel`: its resident blocks on every SM, at most one per ray.
+template <class Kernel>
+int64_t resident_lanes(Kernel kernel, int64_t R) {
+  int dev = 0, sms = 1, per_sm = 1;
+  cudaGetDevice(&dev);
+  cudaDeviceGetAttribute(&sms, cudaDevAttrMultiProcessorCount, dev);
+  cudaOccupancyMaxActiveBlocksPerMultiprocessor(&per_sm, kernel, kTraceBlock, 0);
+  const int64_t lanes = static_cast<int64_t>(sms) * (per_sm > 0 ? per_sm : 1) * kTraceBlock;
+  return lanes < R ? lanes : R;
+}
+
+template <bool kAnyHit, class View>
+void launch_lanes(const View& bvh, const MeshRayIO& io, cudaStream_t s) {
+  auto kern = trace_lanes_kernel<kAnyHit, View>;
+  const int64_t lanes = resident_lanes(kern, io.R);
+  kern<<<grid_for(lanes, kTraceBlock), kTraceBlock, 0, s>>>(bvh, io, lanes);
 }
 
 }  // namespace
@@ -117,24 +132,25 @@ template <bool kAnyHit>
 void launch_trace(const float* nodes, const float* tris, int32_t num_nodes, int32_t num_prims,
                   const float* origins, const float* dirs, const float* tmin, int64_t tmin_stride,
                   const float* tmax, int64_t tmax_stride, int64_t R, float* t_out, int64_t* face_out,
-                  float* bary_out, bool* occluded_out, void* stream, int width) {
+                  float* bary_out, bool* occluded_out, void* stream, int width, int schedule) {
   if (R <= 0) return;
   const auto* n4 = reinterpret_cast<const BvhF4*>(nodes);
   const auto* t4 = reinterpret_cast<const BvhF4*>(tris);
   const dim3 grid(grid_for(R, kTraceBlock));
   const auto s = static_cast<cudaStream_t>(stream);
-  if (width == 4) {
-    trace_kernel<kAnyHit><<<grid, kTraceBlock, 0, s>>>(MeshBvh4View{n4, t4, num_nodes, num_prims}, origins, dirs,
-                                                       tmin, tmin_stride, tmax, tmax_stride, R, t_out, face_out,
-                                                       bary_out, occluded_out);
+  const MeshRayIO io{origins, dirs, tmin, tmin_stride, tmax, tmax_stride, R, t_out, face_out, bary_out, occluded_out};
+  if (schedule == 1) {  // widths 2 and 4 (the op checks)
+    if (width == 4) {
+      launch_lanes<kAnyHit>(MeshBvh4View{n4, t4, num_nodes, num_prims}, io, s);
+    } else {
+      launch_lanes<kAnyHit>(MeshBvhView{n4, t4, num_nodes, num_prims}, io, s);
+    }
+  } else if (width == 4) {
+    trace_kernel<kAnyHit><<<grid, kTraceBlock, 0, s>>>(MeshBvh4View{n4, t4, num_nodes, num_prims}, io);
   } else if (width == 8) {
-    trace_kernel<kAnyHit><<<grid, kTraceBlock, 0, s>>>(MeshBvh8qView{n4, t4, num_nodes, num_prims}, origins, dirs,
-                                                       tmin, tmin_stride, tmax, tmax_stride, R, t_out, face_out,
-                                                       bary_out, occluded_out);
+    trace_kernel<kAnyHit><<<grid, kTraceBlock, 0, s>>>(MeshBvh8qView{n4, t4, num_nodes, num_prims}, io);
   } else {
-    trace_kernel<kAnyHit><<<grid, kTraceBlock, 0, s>>>(MeshBvhView{n4, t4, num_nodes, num_prims}, origins, dirs,
-                                                       tmin, tmin_stride, tmax, tmax_stride, R, t_out, face_out,
-                                                       bary_out, occluded_out);
+    trace_kernel<kAnyHit><<<grid, kTraceBlock, 0, s>>>(MeshBvhView{n4, t4, num_nodes, num_prims}, io);
   }
 }
 }  // namespace
@@ -142,17 +158,17 @@ void launch_trace(const float* nodes, const float* tris, int32_t num_nodes, int3
 void meshbvh_intersect_cuda(const float* nodes, const float* tris, int32_t num_nodes, int32_t num_prims,
                             const float* origins, const float* dirs, const float* tmin, int64_t tmin_stride,
                             const float* tmax, int64_t tmax_stride, int64_t R, float* t_out, int64_t* face_out,
-                            float* bary_out, void* stream, int width) {
+                            float* bary_out, void* stream, int width, int schedule) {
   launch_trace<false>(nodes, tris, num_nodes, num_prims, origins, dirs, tmin, tmin_stride, tmax, tmax_stride, R,
-                      t_out, face_out, bary_out, nullptr, stream, width);
+                      t_out, face_out, bary_out, nullptr, stream, width, schedule);
 }
 
 void meshbvh_occluded_cuda(const float* nodes, const float* tris, int32_t num_nodes, int32_t num_prims,
                            const float* origins, const float* dirs, const float* tmin, int64_t tmin_stride,
                            const float* tmax, int64_t tmax_stride, int64_t R, bool* out, void* stream,
-                           int width) {
+                           int width, int schedule) {
   launch_trace<true>(nodes, tris, num_nodes, num_prims, origins, dirs, tmin, tmin_stride, tmax, tmax_stride, R,
-                     nullptr, nullptr, nullptr, out, stream, width);
+                     nullptr, nullptr, nullptr, out, stream, width, schedule);
 }
 
 }  // namespace irgspp

@@ -422,9 +422,18 @@ std::tuple<Tensor, Tensor> refit_impl(const Tensor& verts_in, const Tensor& face
   return {s.nodes, s.tris};
 }
 
+// schedule: 0 one thread per ray (grid launch), 1 persistent lanes (irgspp/bvh_lanes.h; widths 2 and 4).
+int check_schedule(int64_t schedule, int width, const char* op) {
+  TORCH_CHECK(schedule == 0 || schedule == 1, op, ": schedule must be 0 (grid) or 1 (persistent), got ", schedule);
+  TORCH_CHECK(schedule == 0 || width != 8, op,
+              ": the persistent schedule supports the binary and four-wide trees, not the eight-wide one");
+  return static_cast<int>(schedule);
+}
+
 template <bool kCuda>
 std::tuple<Tensor, Tensor, Tensor> intersect_impl(const Tensor& nodes, const Tensor& tris, const Tensor& o_in,
-                                                  const Tensor& d_in, const Tensor& tmin_in, const Tensor& tmax_in) {
+                                                  const Tensor& d_in, const Tensor& tmin_in, const Tensor& tmax_in,
+                                                  int64_t schedule) {
   check_rays(nodes, tris, o_in, d_in, tmin_in, tmax_in, "meshbvh_intersect");
   const Tensor o = o_in.contiguous(), d = d_in.contiguous(), tmin = tmin_in.contiguous(), tmax = tmax_in.contiguous();
   const int64_t R = o.size(0);
@@ -436,23 +445,24 @@ std::tuple<Tensor, Tensor, Tensor> intersect_impl(const Tensor& nodes, const Ten
   const auto* tp = reinterpret_cast<const float*>(tris.data_ptr<int32_t>());
   const auto nn = static_cast<int32_t>(nodes.size(0)), nt = static_cast<int32_t>(tris.size(0));
   const int width = nodes.size(1) == 32 ? 4 : nodes.size(1) == MESHBVH8Q_NODE_WORDS ? 8 : 2;
+  const int sched = check_schedule(schedule, width, "meshbvh_intersect");
   if (kCuda) {
 #ifdef IRGSPP_WITH_CUDA
     meshbvh_intersect_cuda(np, tp, nn, nt, o.data_ptr<float>(), d.data_ptr<float>(), tmin.data_ptr<float>(), s0,
                            tmax.data_ptr<float>(), s1, R, t.data_ptr<float>(), face.data_ptr<int64_t>(),
-                           bary.data_ptr<float>(), c10::cuda::getCurrentCUDAStream().stream(), width);
+                           bary.data_ptr<float>(), c10::cuda::getCurrentCUDAStream().stream(), width, sched);
 #endif
   } else {
     meshbvh_intersect_cpu(np, tp, nn, nt, o.data_ptr<float>(), d.data_ptr<float>(), tmin.data_ptr<float>(), s0,
                           tmax.data_ptr<float>(), s1, R, t.data_ptr<float>(), face.data_ptr<int64_t>(),
-                          bary.data_ptr<float>(), width);
+                          bary.data_ptr<float>(), width, sched);
   }
   return {t, face, bary};
 }
 
 template <bool kCuda>
 Tensor occluded_impl(const Tensor& nodes, const Tensor& tris, const Tensor& o_in, const Tensor& d_in,
-                     const Tensor& tmin_in, const Tensor& tmax_in) {
+                     const Tensor& tmin_in, const Tensor& tmax_in, int64_t schedule) {
   check_rays(nodes, tris, o_in, d_in, tmin_in, tmax_in, "meshbvh_occluded");
   const Tensor o = o_in.contiguous(), d = d_in.contiguous(), tmin = tmin_in.contiguous(), tmax = tmax_in.contiguous();
   const int64_t R = o.size(0);
@@ -462,15 +472,16 @@ Tensor occluded_impl(const Tensor& nodes, const Tensor& tris, const Tensor& o_in
   const auto* tp = reinterpret_cast<const float*>(tris.data_ptr<int32_t>());
   const auto nn = static_cast<int32_t>(nodes.size(0)), nt = static_cast<int32_t>(tris.size(0));
   const int width = nodes.size(1) == 32 ? 4 : nodes.size(1) == MESHBVH8Q_NODE_WORDS ? 8 : 2;
+  const int sched = check_schedule(schedule, width, "meshbvh_occluded");
   if (kCuda) {
 #ifdef IRGSPP_WITH_CUDA
     meshbvh_occluded_cuda(np, tp, nn, nt, o.data_ptr<float>(), d.data_ptr<float>(), tmin.data_ptr<float>(), s0,
                           tmax.data_ptr<float>(), s1, R, out.data_ptr<bool>(),
-                          c10::cuda::getCurrentCUDAStream().stream(), width);
+                          c10::cuda::getCurrentCUDAStream().stream(), width, sched);
 #endif
   } else {
     meshbvh_occluded_cpu(np, tp, nn, nt, o.data_ptr<float>(), d.data_ptr<float>(), tmin.data_ptr<float>(), s0,
-                         tmax.data_ptr<float>(), s1, R, out.data_ptr<bool>(), width);
+                         tmax.data_ptr<float>(), s1, R, out.data_ptr<bool>(), width, sched);
   }
   return out;
 }
@@ -486,14 +497,14 @@ std::tuple<Tensor, Tensor> refit_cuda(const Tensor& v, const Tensor& f, const Te
   return refit_impl<true>(v, f, o, p, c, leaf);
 }
 std::tuple<Tensor, Tensor, Tensor> intersect_cuda(const Tensor& n, const Tensor& t, const Tensor& o, const Tensor& d,
-                                                  const Tensor& t0, const Tensor& t1) {
+                                                  const Tensor& t0, const Tensor& t1, int64_t schedule) {
   const c10::cuda::CUDAGuard guard(n.device());
-  return intersect_impl<true>(n, t, o, d, t0, t1);
+  return intersect_impl<true>(n, t, o, d, t0, t1, schedule);
 }
 Tensor occluded_cuda(const Tensor& n, const Tensor& t, const Tensor& o, const Tensor& d, const Tensor& t0,
-                     const Tensor& t1) {
+                     const Tensor& t1, int64_t schedule) {
   const c10::cuda::CUDAGuard guard(n.device());
-  return occluded_impl<true>(n, t, o, d, t0, t1);
+  return occluded_impl<true>(n, t, o, d, t0, t1, schedule);
 }
 #endif
 
@@ -508,9 +519,11 @@ TORCH_LIBRARY_FRAGMENT(irgspp, m) {
       "meshbvh_refit(Tensor vertices, Tensor faces, Tensor order, Tensor parents, Tensor children, int max_leaf) -> "
       "(Tensor, Tensor)");
   m.def(
-      "meshbvh_intersect(Tensor nodes, Tensor tris, Tensor origins, Tensor dirs, Tensor tmin, Tensor tmax) -> "
-      "(Tensor, Tensor, Tensor)");
-  m.def("meshbvh_occluded(Tensor nodes, Tensor tris, Tensor origins, Tensor dirs, Tensor tmin, Tensor tmax) -> Tensor");
+      "meshbvh_intersect(Tensor nodes, Tensor tris, Tensor origins, Tensor dirs, Tensor tmin, Tensor tmax, "
+      "int schedule=0) -> (Tensor, Tensor, Tensor)");
+  m.def(
+      "meshbvh_occluded(Tensor nodes, Tensor tris, Tensor origins, Tensor dirs, Tensor tmin, Tensor tmax, "
+      "int schedule=0) -> Tensor");
 }
 TORCH_LIBRARY_IMPL(irgspp, CPU, m) {
   m.impl("meshbvh_build", &build_impl<false>);

@@ -49,6 +49,8 @@ BUILDS = ("lbvh", "sah")
 # octant and pushes one stack entry per visit (irgspp/bvh_wide.h): not yet measured on a GPU
 # (2 CPU cores: the same speed as before, 437 vs 441 ms for 200k rays on 200k triangles).
 WIDTHS = (2, 4, 8)
+# Query schedules of the native backends (MeshTracer docstring) and their codes in the ops.
+SCHEDULES = {"grid": 0, "persistent": 1}
 # Relative costs of one node visit (two slab tests) and one ray-triangle test in sah_cost().
 SAH_COST_NODE = 1.0
 SAH_COST_TRIANGLE = 1.0
@@ -242,6 +244,13 @@ class MeshTracer:
         four children per node (irgspp/bvh4.h), or to eight per node with 8-bit quantised child
         boxes (irgspp/bvh8q.h); both collapses are built on the CPU from the binary nodes; same hits.
         ``bvh_arrays()`` (the fused kernels' input) is the binary tree either way.
+    schedule: "grid" | "persistent", how the native backends run the queries of ``intersect`` /
+        ``occluded``: one thread per ray, or persistent lanes that each take a strided share of the
+        rays and start the next one as soon as one ends (irgspp/bvh_lanes.h: on the GPU a warp's
+        finished lanes then work on instead of waiting for its slowest ray). Same results bit for
+        bit; widths 2 and 4 only. Not yet timed on a GPU, so "grid" stays the default (CPU cores,
+        which have no lanes to keep busy, gain nothing from it: it is there so the CPU tests run the
+        GPU's loop).
     """
 
     def __init__(
@@ -254,6 +263,7 @@ class MeshTracer:
         num_threads: int | None = None,
         build: str = "lbvh",
         width: int = 2,
+        schedule: str = "grid",
     ) -> None:
         vertices, faces = _check_mesh(vertices, faces)
         if backend not in BACKENDS:
@@ -264,6 +274,10 @@ class MeshTracer:
             raise ValueError(f"build must be one of {BUILDS}, got {build!r}")
         if width not in WIDTHS or isinstance(width, bool):
             raise ValueError(f"width must be one of {WIDTHS}, got {width!r}")
+        if schedule not in SCHEDULES:
+            raise ValueError(f"schedule must be one of {tuple(SCHEDULES)}, got {schedule!r}")
+        if schedule == "persistent" and width == 8:
+            raise ValueError("schedule 'persistent' supports width 2 and 4, not 8")
         self.device = vertices.device
         on_cpu = self.device.type == "cpu"
         if backend == "auto":
@@ -286,6 +300,7 @@ class MeshTracer:
         self.backend = backend
         self.build = build
         self.width = width
+        self.schedule = schedule
         self.max_leaf = max_leaf
         self.num_threads = num_threads or os.cpu_count() or 1
         self.faces = faces.to(torch.int64)
@@ -436,7 +451,9 @@ class MeshTracer:
             bary = torch.empty(0, 2, dtype=torch.float32, device=self.device)
         elif self.backend in ("cuda", "cpu"):
             op = native_op("meshbvh_intersect", self.device)
-            t, face, bary = op(self._query_nodes, self._tris, _f32(origins), _f32(dirs), tmin, tmax)
+            t, face, bary = op(
+                self._query_nodes, self._tris, _f32(origins), _f32(dirs), tmin, tmax, SCHEDULES[self.schedule]
+            )
         elif self.backend == "embree":
             t, face, bary = self._embree_intersect(origins, dirs, tmin, tmax)
         else:
@@ -451,7 +468,9 @@ class MeshTracer:
             return torch.empty(0, dtype=torch.bool, device=self.device)
         if self.backend in ("cuda", "cpu"):
             op = native_op("meshbvh_occluded", self.device)
-            return op(self._query_nodes, self._tris, _f32(origins), _f32(dirs), tmin, tmax)
+            return op(
+                self._query_nodes, self._tris, _f32(origins), _f32(dirs), tmin, tmax, SCHEDULES[self.schedule]
+            )
         if self.backend == "embree":
             return self._embree_run(origins, dirs, tmin, tmax, occluded=True)
         return occluded_reference(self.vertices, self.faces, origins, dirs, tmin, tmax)

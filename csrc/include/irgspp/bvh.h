@@ -334,6 +334,101 @@ IRGS_HD bool meshbvh_traverse(const MeshBvhView& bvh, Vec3 o, Vec3 d, float tmin
   return found;
 }
 
+// One ray's traversal as a resumable state (a "walk") for the persistent schedule
+// (irgspp/bvh_lanes.h): mesh_walk_begin sets it up, meshbvh_walk_step makes one iteration of
+// meshbvh_traverse's loop above (one node visit, its leaf children tested) and says when the ray
+// is done, so that a lane can start its next ray in the same loop. The steps are meshbvh_traverse's
+// loop body: a ray visits the same nodes in the same order and gets the same result bit for bit
+// (tests/test_mesh_tracer.py compares the schedules). meshbvh_traverse itself stays a plain loop:
+// written over the walk, the relighting kernel that inlines it went from 80 registers with 556
+// bytes of spill stores to 128 registers (ptxas -v, sm_90), a change its timings have not seen. The traversal
+// stack is the caller's array (MESHBVH_STACK_SIZE entries), not a member: a struct holding only
+// scalars stays in registers on the GPU, where an array member would take the whole struct to
+// local memory.
+struct MeshBvhWalk {
+  WatertightRay wr;
+  Vec3 o, inv;
+  float tmin, tbest;
+  int32_t node;
+  int sp;
+  bool found;
+  MeshHit hit;  // the nearest hit so far (any-hit: the first one found)
+};
+
+// False when the ray can hit nothing (w->hit then holds the miss and there is nothing to step).
+// Shared by the binary and the wide walks (bvh_wide.h).
+IRGS_HD bool mesh_walk_begin(int32_t num_prims, MeshBvhWalk* w, Vec3 o, Vec3 d, float tmin, float tmax) {
+  w->found = false;
+  if (!bvh_begin_ray(num_prims, o, d, tmin, tmax, &w->hit, &w->wr, &w->inv)) return false;
+  w->o = o;
+  w->tmin = tmin;
+  w->tbest = tmax;
+  w->node = 0;
+  w->sp = 0;
+  return true;
+}
+
+// Visits node w->node; true when the traversal has ended (w->found, w->hit: the result).
+template <bool kAnyHit>
+IRGS_HD bool meshbvh_walk_step(const MeshBvhView& bvh, MeshBvhWalk* w, int32_t* stack) {
+  const BvhF4* np = bvh.nodes + 4 * static_cast<int64_t>(w->node);
+  const BvhF4 n0 = bvh_ldg(np), n1 = bvh_ldg(np + 1), n2 = bvh_ldg(np + 2), n3 = bvh_ldg(np + 3);
+  bool hitL, hitR;
+  const float nearL = bvh_slab(n0.x, n0.y, n0.z, n0.w, n2.x, n2.y, w->o, w->inv, w->tmin, w->tbest, &hitL);
+  const float nearR = bvh_slab(n1.x, n1.y, n1.z, n1.w, n2.z, n2.w, w->o, w->inv, w->tmin, w->tbest, &hitR);
+  const int32_t refs[2] = {bvh_f2i(n3.x), bvh_f2i(n3.y)};
+  const int32_t counts[2] = {bvh_f2i(n3.z), bvh_f2i(n3.w)};
+  bool trav[2] = {false, false};
+  const bool hits[2] = {hitL, hitR};
+#if defined(__CUDA_ARCH__)
+#pragma unroll
+#endif
+  for (int c = 0; c < 2; ++c) {
+    if (!hits[c]) continue;
+    if (counts[c] == 0) {
+      trav[c] = true;
+      continue;
+    }
+    if (bvh_leaf<kAnyHit>(bvh.tris, w->wr, refs[c], counts[c], w->tmin, &w->tbest, &w->hit)) {
+      w->found = true;
+      if (kAnyHit) return true;
+    }
+  }
+  // A leaf hit may have moved tbest closer than an internal child's box.
+  const bool goL = trav[0] && nearL <= w->tbest;
+  const bool goR = trav[1] && nearR <= w->tbest;
+  if (goL && goR) {
+    const bool left_first = nearL <= nearR;
+    if (w->sp < MESHBVH_STACK_SIZE) stack[w->sp++] = left_first ? refs[1] : refs[0];
+    w->node = left_first ? refs[0] : refs[1];
+  } else if (goL) {
+    w->node = refs[0];
+  } else if (goR) {
+    w->node = refs[1];
+  } else {
+    if (w->sp == 0) return true;
+    w->node = stack[--w->sp];
+  }
+  return false;
+}
+
+// The walk of a view's traversal (bvh4.h adds the four-wide one).
+template <bool kAnyHit>
+IRGS_HD bool walk_begin(const MeshBvhView& bvh, MeshBvhWalk* w, Vec3 o, Vec3 d, float tmin, float tmax) {
+  return mesh_walk_begin(bvh.num_prims, w, o, d, tmin, tmax);
+}
+template <bool kAnyHit>
+IRGS_HD bool walk_step(const MeshBvhView& bvh, MeshBvhWalk* w, int32_t* stack) {
+  return meshbvh_walk_step<kAnyHit>(bvh, w, stack);
+}
+template <class View, bool kAnyHit>
+struct MeshWalkOf;
+template <bool kAnyHit>
+struct MeshWalkOf<MeshBvhView, kAnyHit> {
+  using type = MeshBvhWalk;
+  static constexpr int kStack = MESHBVH_STACK_SIZE;
+};
+
 IRGS_HD bool closest_hit(const MeshBvhView& bvh, Vec3 o, Vec3 d, float tmin, float tmax, MeshHit* hit) {
   return meshbvh_traverse<false>(bvh, o, d, tmin, tmax, hit);
 }

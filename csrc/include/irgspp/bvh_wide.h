@@ -117,6 +117,44 @@ IRGS_HD bool bvh_wide_traverse(const BvhF4* tris, int32_t num_prims, const Loade
   return found;
 }
 
+// One ray's walk of a wide tree for the persistent schedule: bvh.h's MeshBvhWalk (which says why a
+// resumable state, why the stack is the caller's array, and why bvh_wide_traverse above stays a
+// plain loop), begun by mesh_walk_begin, then one iteration of bvh_wide_traverse's loop per step
+// until the ray is done.
+// Visits w->node: load(node, o, inv, tmin, tbest, &children) tests its child boxes against
+// [tmin, tbest] and marks missed or empty slots with count -1. True when the walk has ended.
+// kStack bounds the stack (the formats' headers say why it suffices; the guard never fires).
+template <bool kAnyHit, int W, int kStack, class Loader>
+IRGS_HD bool bvh_wide_walk_step(const BvhF4* tris, const Loader& load, MeshBvhWalk* w, int32_t* stack) {
+  WideChildren<W> ch;
+  load(w->node, w->o, w->inv, w->tmin, w->tbest, &ch);
+  // Leaves first: a hit there lowers tbest, which can cull the internal children below.
+  if (bvh_wide_leaves<kAnyHit, W>(tris, w->wr, ch, w->tmin, &w->tbest, &w->hit, &w->found)) return true;
+  // Internal children still in reach, nearest first: a sorting network on (distance, ref)
+  // keys, every index fixed at compile time.
+  static_assert(W == 4, "bvh_wide_walk_step: four-wide nodes (eight-wide: bvh_wide8_octant_traverse)");
+  uint64_t k[W];
+#if defined(__CUDA_ARCH__)
+#pragma unroll
+#endif
+  for (int c = 0; c < W; ++c)
+    k[c] = (ch.count[c] == 0 && ch.tn[c] <= w->tbest) ? bvh_wide_key(ch.tn[c], ch.ref[c]) : ~uint64_t(0);
+  bvh_sort4(k);
+  if (k[0] == ~uint64_t(0)) {
+    if (w->sp == 0) return true;
+    w->node = stack[--w->sp];
+    return false;
+  }
+  // The rest farthest first, so the nearest is on top (the guard never fires: kStack above).
+#if defined(__CUDA_ARCH__)
+#pragma unroll
+#endif
+  for (int j = W - 1; j >= 1; --j)
+    if (k[j] != ~uint64_t(0) && w->sp < kStack) stack[w->sp++] = static_cast<int32_t>(static_cast<uint32_t>(k[j]));
+  w->node = static_cast<int32_t>(static_cast<uint32_t>(k[0]));
+  return false;
+}
+
 // Ray octant: bit 2 set for a negative x direction, bit 1 for y, bit 0 for z.
 IRGS_HD int bvh_ray_octant(Vec3 d) { return (d.x < 0.0f ? 4 : 0) | (d.y < 0.0f ? 2 : 0) | (d.z < 0.0f ? 1 : 0); }
 
