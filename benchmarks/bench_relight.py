@@ -216,6 +216,24 @@ def main() -> None:
         finally:
             del os.environ["IRGSPP_RELIGHT_MINBLOCKS"]
 
+    def sample_loop_rows(ms, tag: str) -> None:
+        """IRGSPP_RELIGHT_SAMPLE_LOOP=1 (relight.h's relight_mis_loop: the pixel's samples in one loop
+        of node visits, shading batched per warp), same image; the per-sample loop again right after,
+        so the pair is timed side by side."""
+        for spp in (16, 32):
+            c = SPP_CONFIGS[spp]
+            fn = lambda c=c, ms=ms: shade_gbuffer(gb, ms, env, c, seed=0)  # noqa: E731
+            os.environ["IRGSPP_RELIGHT_SAMPLE_LOOP"] = "1"
+            try:
+                rows.append(shade_row(spp, tag + " sample-loop", time_fn(fn, device, 1, rep)["median_ms"]))
+            finally:
+                del os.environ["IRGSPP_RELIGHT_SAMPLE_LOOP"]
+            print(rows[-1], flush=True)
+            rows.append(shade_row(spp, tag + " per-sample", time_fn(fn, device, 1, rep)["median_ms"]))
+            print(rows[-1], flush=True)
+
+    sample_loop_rows(mesh, "")
+
     # The same frame on the other trees: the LBVH (RelightMesh(bvh_build="lbvh")), and the SAH tree
     # traversed four-wide and as the compressed eight-wide tree: shading time at 16 and 32 spp. The
     # main rows use RelightMesh's default (binned SAH, binary), so the four compare.
@@ -233,6 +251,8 @@ def main() -> None:
                 dict(shade_row(spp, tag, time_fn(fn, device, 1, rep)["median_ms"]), bvh_build_ms=t_tree_build)
             )
             print(rows[-1], flush=True)
+        if width == 4:
+            sample_loop_rows(ms, tag)
         del ms
 
     if device.type == "cpu":

@@ -15,7 +15,7 @@
 # goal's image size: an 8-view 800x800 copy of the demo scene rendered by make_scene_fast.py, then
 # profile_train with 300k splats on its GT surface, both binnings; hostbound: the same at 200², and
 # profile800_graph: stage 1 with its loss head as CUDA graphs, both needing profile800's scene), relight (bench_relight: default
-# SAH tree + lbvh / bvh4 / bvh8q and minblocks8 rows), mesh (bench_mesh at 1M triangles: width
+# SAH tree + lbvh / bvh4 / bvh8q, minblocks8 and sample-loop / per-sample rows), mesh (bench_mesh at 1M triangles: width
 # 2 / 4 / 8q rows and the persistent schedule's *-persist rows), gstrace (bench_gstrace: local vs registers k-buffer rows), profile_noskip (stage
 # 2 tracing every direction); gsplat (benchmarks/gsplat_semantics.py --cuda, the rasterizer's
 # outputs against gsplat), stage2cost (a quarter stage 1 on the demo scene, then
