@@ -5,7 +5,7 @@ Each size also runs the binned-SAH build (``build="sah"``: topology on the CPU, 
 device) on the same rays; its last row carries both trees' SAH costs. Rows ``*-w4`` trace the
 four-wide collapse of either tree (``width=4``), rows ``*-w8q`` the compressed eight-wide one
 (``width=8``, irgspp/bvh8q.h); rows ``*-persist`` run the SAH tree's queries with the persistent
-schedule (irgspp/bvh_lanes.h) at widths 2 and 4.
+schedule (irgspp/bvh_lanes.h) at widths 2 and 4, ``*-persist-batch`` the same with batched ray starts.
 Rays: coherent primary rays of a pinhole camera (1024² on the GPU) and incoherent secondary rays
 (4M, cosine-distributed over the hemisphere at primary hit points, shuffled). Embree (16 threads
 or all cores) traces a subset of the same rays (512² primary, 500k secondary) in the same run.
@@ -166,9 +166,10 @@ def main() -> None:
         # The persistent schedule (irgspp/bvh_lanes.h) on the same tree and rays, widths 2 and 4.
         for w in (2, 4):
             tp = ts if w == 2 else MeshTracer(vd, fd, backend=native, build="sah", width=4)
-            lab = dict(tris=F, backend=f"{native}-sah-" + ("persist" if w == 2 else "w4-persist"))
-            rows += trace_rows(dict(lab, rays="primary"), tp, o, d, dev, True, repeat, schedule=1)
-            rows += trace_rows(dict(lab, rays="secondary"), tp, so, sd, dev, True, repeat, schedule=1)
+            for sched, tag in ((1, "persist"), (2, "persist-batch")):
+                lab = dict(tris=F, backend=f"{native}-sah-" + ("" if w == 2 else "w4-") + tag)
+                rows += trace_rows(dict(lab, rays="primary"), tp, o, d, dev, True, repeat, schedule=sched)
+                rows += trace_rows(dict(lab, rays="secondary"), tp, so, sd, dev, True, repeat, schedule=sched)
             del tp
         del ts
         # Four-wide (width=4, irgspp/bvh4.h) and compressed eight-wide (width=8, irgspp/bvh8q.h)

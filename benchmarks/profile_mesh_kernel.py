@@ -36,7 +36,7 @@ def main() -> None:
     p.add_argument(
         "--variants",
         default="sah-2,sah-4",
-        help="build-width pairs, comma-separated; a -p suffix runs the persistent schedule (sah-4-p)",
+        help="build-width pairs, comma-separated; suffix -p: persistent schedule, -pb: with batched starts",
     )
     p.add_argument("--device", default="cuda", help="cuda, or cpu to check the script on small sizes")
     p.add_argument("--repeat", type=int, default=0, help="also time each variant (median of N) outside ncu")
@@ -55,7 +55,7 @@ def main() -> None:
     zero = torch.zeros(1, device=dev)
     for var in args.variants.split(","):
         build, width, *rest = var.split("-")
-        sched = 1 if rest == ["p"] else 0
+        sched = {"p": 1, "pb": 2}.get(rest[0], 0) if rest else 0
         tr = MeshTracer(vd, fd, backend=dev.type, build=build, width=int(width))
         nodes, tris = tr.query_arrays()
         fn = lambda n=nodes, t=tris, s=sched: isect(n, t, so, sd, zero, inf, s)  # noqa: E731

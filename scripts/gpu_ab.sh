@@ -146,8 +146,8 @@ step mesh 150 $PY benchmarks/bench_mesh.py --sizes 1000000 --out "$OUTDIR/result
 # 4M incoherent rays), and their median times outside the profiler; only when STEPS names ncu_mesh.
 NCU=${NCU:-$(command -v ncu || echo /usr/local/cuda/bin/ncu)}
 step ncu_mesh 240 "$NCU" -k regex:trace_ --section SpeedOfLight --section WarpStateStats --section SchedulerStats \
-  --section Occupancy --section InstructionStats $PY benchmarks/profile_mesh_kernel.py --variants sah-2,sah-2-p,sah-4,sah-4-p
-step mesh_times 90 $PY benchmarks/profile_mesh_kernel.py --variants sah-2,sah-2-p,sah-4,sah-4-p --repeat 20
+  --section Occupancy --section InstructionStats $PY benchmarks/profile_mesh_kernel.py --variants sah-2,sah-2-p,sah-2-pb,sah-4,sah-4-p,sah-4-pb
+step mesh_times 90 $PY benchmarks/profile_mesh_kernel.py --variants sah-2,sah-2-p,sah-2-pb,sah-4,sah-4-p,sah-4-pb --repeat 20
 step gstrace 120 $PY benchmarks/bench_gstrace.py --out "$OUTDIR/results/bench_gstrace.json"
 # Stage 2 again with every MIS direction traced (the default skips those below the horizon).
 step profile_noskip 90 $PY scripts/profile_train.py --device cuda --config configs/full_gpu.yaml --scene assets/scenes/demo \

@@ -319,9 +319,9 @@ def _schedule_rays(n: int, seed: int):
     return o, d, t0, t1
 
 
-def _same_for_both_schedules(v, f, device, n, seed, **kw):
+def _same_for_both_schedules(v, f, device, n, seed, schedule="persistent", **kw):
     grid = MeshTracer(v, f, backend=device, **kw)
-    pers = MeshTracer(v, f, backend=device, schedule="persistent", **kw)
+    pers = MeshTracer(v, f, backend=device, schedule=schedule, **kw)
     o, d, t0, t1 = (x.to(v.device) for x in _schedule_rays(n, seed))
     for args in ((o, d), (o, d, t0, t1), (o, d, 0.3, 2.0)):
         a, b = grid.intersect(*args), pers.intersect(*args)
@@ -334,13 +334,15 @@ def _same_for_both_schedules(v, f, device, n, seed, **kw):
 @pytest.mark.parametrize("width", [2, 4])
 @pytest.mark.parametrize("build", ["lbvh", "sah"])
 @pytest.mark.parametrize("n", [1, 37, 5000])
-def test_persistent_schedule_matches_grid(width, build, n):
+@pytest.mark.parametrize("schedule", ["persistent", "persistent-batch"])
+def test_persistent_schedule_matches_grid(width, build, n, schedule):
     """schedule="persistent" (irgspp/bvh_lanes.h: lanes taking every lanes-th ray, one node visit
-    per loop iteration) gives the grid launch's hits bit for bit, closest and any hit, with per-ray
+    per loop iteration) and "persistent-batch" (the same loop with batched ray starts, immediate on
+    the CPU) give the grid launch's hits bit for bit, closest and any hit, with per-ray
     and scalar t ranges and degenerate rays; fewer rays than lanes (1, 37) and several per lane
     (5000 rays over the CPU's 1024 lanes)."""
     v, f = random_soup(2000, 21)
-    h = _same_for_both_schedules(v, f, "cpu", n, 22, build=build, width=width, max_leaf=4)
+    h = _same_for_both_schedules(v, f, "cpu", n, 22, schedule, build=build, width=width, max_leaf=4)
     if n > 100:
         assert 0.05 < float((h.face >= 0).float().mean()) < 0.95
 
@@ -357,7 +359,7 @@ def test_persistent_schedule_errors():
     o, d = random_rays(4, 1)
     one = torch.ones(1)
     with pytest.raises(RuntimeError, match="schedule must be 0"):
-        native_op("meshbvh_intersect", torch.device("cpu"))(nodes, tris, o, d, one * 0, one, 2)
+        native_op("meshbvh_intersect", torch.device("cpu"))(nodes, tris, o, d, one * 0, one, 3)
     w8 = MeshTracer(v, f, backend="cpu", width=8).query_arrays()[0]
     with pytest.raises(RuntimeError, match="eight-wide"):
         native_op("meshbvh_occluded", torch.device("cpu"))(w8, tris, o, d, one * 0, one, 1)
@@ -505,14 +507,15 @@ def test_cuda_sah_build_matches_cpu(width):
 
 @pytest.mark.cuda
 @pytest.mark.parametrize("width", [2, 4])
-def test_cuda_persistent_schedule_matches_grid(width):
-    """The persistent launch on the GPU (as many lanes as stay resident, ~150k on an H100): the
-    grid launch's hits bit for bit and the CPU's, with more rays than lanes (400k: 2-3 per lane)
-    and fewer (37)."""
+@pytest.mark.parametrize("schedule", ["persistent", "persistent-batch"])
+def test_cuda_persistent_schedule_matches_grid(width, schedule):
+    """The persistent launch on the GPU (as many lanes as stay resident, ~150k on an H100), with and
+    without batched ray starts (a ballot per iteration): the grid launch's hits bit for bit and the
+    CPU's, with more rays than lanes (400k: 2-3 per lane) and fewer (37)."""
     v, f = random_soup(20_000, 31)
     vc, fc = v.cuda(), f.cuda()
     for n in (37, 400_000):
-        h = _same_for_both_schedules(vc, fc, "cuda", n, 32, build="sah", width=width)
+        h = _same_for_both_schedules(vc, fc, "cuda", n, 32, schedule, build="sah", width=width)
         o, d, _, _ = _schedule_rays(n, 32)
         hc = MeshTracer(v, f, backend="cpu", build="sah", width=width, schedule="persistent").intersect(o, d)
         assert torch.equal(h.face.cpu(), hc.face) and torch.equal(h.t.cpu(), hc.t)

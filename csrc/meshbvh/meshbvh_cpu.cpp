@@ -72,7 +72,7 @@ namespace {
 // the rays as a GPU lane would take them (the same loop, irgspp/bvh_lanes.h).
 constexpr int64_t kCpuLanes = 1024;
 
-template <bool kAnyHit>
+template <bool kAnyHit, bool kBatch>
 void lanes_cpu(const float* nodes, const float* tris, int32_t num_nodes, int32_t num_prims, const MeshRayIO& io,
                int width) {
   const auto* n4 = reinterpret_cast<const BvhF4*>(nodes);
@@ -83,9 +83,9 @@ void lanes_cpu(const float* nodes, const float* tris, int32_t num_nodes, int32_t
 #pragma omp parallel for schedule(dynamic, 4)
   for (int64_t lane = 0; lane < lanes; ++lane) {
     if (width == 4) {
-      meshbvh_lane_loop<kAnyHit>(v4, io, lane, lanes);
+      meshbvh_lane_loop<kAnyHit, kBatch>(v4, io, lane, lanes);
     } else {
-      meshbvh_lane_loop<kAnyHit>(v2, io, lane, lanes);
+      meshbvh_lane_loop<kAnyHit, kBatch>(v2, io, lane, lanes);
     }
   }
 }
@@ -95,9 +95,13 @@ void meshbvh_intersect_cpu(const float* nodes, const float* tris, int32_t num_no
                            const float* origins, const float* dirs, const float* tmin, int64_t tmin_stride,
                            const float* tmax, int64_t tmax_stride, int64_t R, float* t_out, int64_t* face_out,
                            float* bary_out, int width, int schedule) {
-  if (schedule == 1) {
+  if (schedule != 0) {  // 2: batched starts, which on one CPU lane at a time are immediate (bvh_lanes.h)
     const MeshRayIO io{origins, dirs, tmin, tmin_stride, tmax, tmax_stride, R, t_out, face_out, bary_out, nullptr};
-    lanes_cpu<false>(nodes, tris, num_nodes, num_prims, io, width);
+    if (schedule == 2) {
+      lanes_cpu<false, true>(nodes, tris, num_nodes, num_prims, io, width);
+    } else {
+      lanes_cpu<false, false>(nodes, tris, num_nodes, num_prims, io, width);
+    }
     return;
   }
   for_each_ray(nodes, tris, num_nodes, num_prims, origins, dirs, tmin, tmin_stride, tmax, tmax_stride, R, width,
@@ -114,9 +118,13 @@ void meshbvh_intersect_cpu(const float* nodes, const float* tris, int32_t num_no
 void meshbvh_occluded_cpu(const float* nodes, const float* tris, int32_t num_nodes, int32_t num_prims,
                           const float* origins, const float* dirs, const float* tmin, int64_t tmin_stride,
                           const float* tmax, int64_t tmax_stride, int64_t R, bool* out, int width, int schedule) {
-  if (schedule == 1) {
+  if (schedule != 0) {
     const MeshRayIO io{origins, dirs, tmin, tmin_stride, tmax, tmax_stride, R, nullptr, nullptr, nullptr, out};
-    lanes_cpu<true>(nodes, tris, num_nodes, num_prims, io, width);
+    if (schedule == 2) {
+      lanes_cpu<true, true>(nodes, tris, num_nodes, num_prims, io, width);
+    } else {
+      lanes_cpu<true, false>(nodes, tris, num_nodes, num_prims, io, width);
+    }
     return;
   }
   for_each_ray(nodes, tris, num_nodes, num_prims, origins, dirs, tmin, tmin_stride, tmax, tmax_stride, R, width,

@@ -422,9 +422,11 @@ std::tuple<Tensor, Tensor> refit_impl(const Tensor& verts_in, const Tensor& face
   return {s.nodes, s.tris};
 }
 
-// schedule: 0 one thread per ray (grid launch), 1 persistent lanes (irgspp/bvh_lanes.h; widths 2 and 4).
+// schedule: 0 one thread per ray (grid launch), 1 persistent lanes, 2 persistent lanes starting rays in
+// batches (irgspp/bvh_lanes.h; widths 2 and 4).
 int check_schedule(int64_t schedule, int width, const char* op) {
-  TORCH_CHECK(schedule == 0 || schedule == 1, op, ": schedule must be 0 (grid) or 1 (persistent), got ", schedule);
+  TORCH_CHECK(schedule >= 0 && schedule <= 2, op,
+              ": schedule must be 0 (grid), 1 (persistent) or 2 (persistent, batched starts), got ", schedule);
   TORCH_CHECK(schedule == 0 || width != 8, op,
               ": the persistent schedule supports the binary and four-wide trees, not the eight-wide one");
   return static_cast<int>(schedule);

@@ -176,23 +176,10 @@ IRGS_HD RelightAcc relight_mis(const RelightArgs& a, const ShadingPoint& sp, Vec
   return acc;
 }
 
-// Whether the lanes whose sample is ready (its walk ended) shade now: on the GPU once at least half
-// of the warp's lanes still in the loop are ready, so that the long shading code runs for many
-// lanes at once instead of for the one or two that finish in a given iteration; on the CPU at once.
-// Either way every sample is shaded exactly once, in order: the answer only moves when.
-IRGS_HD bool relight_batch_ready(bool ready) {
-#if defined(__CUDA_ARCH__)
-  const unsigned live = __activemask();
-  const unsigned r = __ballot_sync(live, ready);
-  return 2 * __popc(r) >= __popc(live);
-#else
-  return ready;
-#endif
-}
-
 // relight_mis with the pixel's samples in ONE loop (IRGSPP_RELIGHT_SAMPLE_LOOP=1): every iteration
 // makes one node visit of the current sample's walk (bvh.h's walks), and a lane whose walk ended
-// shades it and starts its next sample when relight_batch_ready says so. The grid kernel's
+// shades it and starts its next sample when lanes_batch_ready (bvh_lanes.h) says so: once half
+// of the warp is ready, so that the long shading code runs for many lanes at once. The grid kernel's
 // relight_mis runs each sample's traversal as its own loop, whose end every lane of the warp waits
 // at (the mesh tracer's profile: 4.3 of 32 lanes active). Same samples, same order, same
 // arithmetic: the same pixel values bit for bit (tests/test_relight.py). Trees of width 2 and 4.
@@ -222,7 +209,7 @@ IRGS_HD RelightAcc relight_mis_loop(const RelightArgs& a, const ShadingPoint& sp
   bool live = next();
   while (live) {
     if (walking) walking = !walk_step<false>(bvh, &w, stack);
-    if (relight_batch_ready(!walking) && !walking) {
+    if (lanes_batch_ready(!walking) && !walking) {
       const Vec3 L = w.found ? relight_hit_radiance(a, smp.dir, w.hit) : env_lookup(a.env, smp.dir);
       relight_accumulate(sp, smp, L, w.found, &acc);
       live = next();

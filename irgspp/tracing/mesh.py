@@ -50,7 +50,7 @@ BUILDS = ("lbvh", "sah")
 # (2 CPU cores: the same speed as before, 437 vs 441 ms for 200k rays on 200k triangles).
 WIDTHS = (2, 4, 8)
 # Query schedules of the native backends (MeshTracer docstring) and their codes in the ops.
-SCHEDULES = {"grid": 0, "persistent": 1}
+SCHEDULES = {"grid": 0, "persistent": 1, "persistent-batch": 2}
 # Relative costs of one node visit (two slab tests) and one ray-triangle test in sah_cost().
 SAH_COST_NODE = 1.0
 SAH_COST_TRIANGLE = 1.0
@@ -244,13 +244,15 @@ class MeshTracer:
         four children per node (irgspp/bvh4.h), or to eight per node with 8-bit quantised child
         boxes (irgspp/bvh8q.h); both collapses are built on the CPU from the binary nodes; same hits.
         ``bvh_arrays()`` (the fused kernels' input) is the binary tree either way.
-    schedule: "grid" | "persistent", how the native backends run the queries of ``intersect`` /
-        ``occluded``: one thread per ray, or persistent lanes that each take a strided share of the
-        rays and start the next one as soon as one ends (irgspp/bvh_lanes.h: on the GPU a warp's
-        finished lanes then work on instead of waiting for its slowest ray). Same results bit for
-        bit; widths 2 and 4 only. Not yet timed on a GPU, so "grid" stays the default (CPU cores,
-        which have no lanes to keep busy, gain nothing from it: it is there so the CPU tests run the
-        GPU's loop).
+    schedule: "grid" | "persistent" | "persistent-batch", how the native backends run the queries
+        of ``intersect`` / ``occluded``: one thread per ray, or persistent lanes that each take a
+        strided share of the rays and start the next one as soon as one ends (irgspp/bvh_lanes.h:
+        on the GPU a warp's finished lanes then work on instead of waiting for its slowest ray).
+        Same results bit for bit; widths 2 and 4 only. Not yet timed on a GPU, so "grid" stays the
+        default (CPU cores, which have no lanes to keep busy, gain nothing from it: it is there so
+        the CPU tests run the GPU's loop). "persistent-batch": the idle lanes of a warp start their
+        next rays only together, once half of the warp is idle (the set-up then runs for many lanes
+        at once; on the CPU the same as "persistent").
     """
 
     def __init__(
@@ -276,8 +278,8 @@ class MeshTracer:
             raise ValueError(f"width must be one of {WIDTHS}, got {width!r}")
         if schedule not in SCHEDULES:
             raise ValueError(f"schedule must be one of {tuple(SCHEDULES)}, got {schedule!r}")
-        if schedule == "persistent" and width == 8:
-            raise ValueError("schedule 'persistent' supports width 2 and 4, not 8")
+        if schedule != "grid" and width == 8:
+            raise ValueError(f"schedule {schedule!r} supports width 2 and 4, not 8")
         self.device = vertices.device
         on_cpu = self.device.type == "cpu"
         if backend == "auto":

@@ -60,8 +60,25 @@ struct MeshRayIO {
   }
 };
 
+// Whether the lanes for which `ready` holds go ahead now: on the GPU once at least half of the warp's
+// lanes still in the loop are ready (a ballot over __activemask()), so that a long branch runs for
+// many lanes at once instead of for the one or two that reach it in a given iteration; on the CPU
+// at once. It only moves WHEN such a lane does its work, never what it computes.
+IRGS_HD bool lanes_batch_ready(bool ready) {
+#if defined(__CUDA_ARCH__)
+  const unsigned live = __activemask();
+  const unsigned r = __ballot_sync(live, ready);
+  return 2 * __popc(r) >= __popc(live);
+#else
+  return ready;
+#endif
+}
+
 // One lane of the persistent schedule (see the top of this file): rays lane, lane + lanes, ...
-template <bool kAnyHit, class View>
+// kBatch: idle lanes start their next rays only together (lanes_batch_ready), so that the ray set-up
+// (loads, the watertight shear, three divisions) runs for many lanes at once; the lanes that wait
+// idle meanwhile. Which costs less is a GPU measurement (schedule "persistent-batch").
+template <bool kAnyHit, bool kBatch = false, class View>
 IRGS_HD void meshbvh_lane_loop(const View& bvh, const MeshRayIO& io, int64_t lane, int64_t lanes) {
   using Walk = MeshWalkOf<View, kAnyHit>;
   typename Walk::type w;
@@ -70,7 +87,9 @@ IRGS_HD void meshbvh_lane_loop(const View& bvh, const MeshRayIO& io, int64_t lan
   int64_t r = lane;
   bool active = false;
   while (true) {
+    const bool start = kBatch ? lanes_batch_ready(!active) : !active;
     if (!active) {
+      if (!start) continue;
       if (r >= io.R) break;
       Vec3 o, d;
       float t0, t1;
