@@ -189,9 +189,8 @@ IRGS_HD RelightAcc relight_mis_loop(const RelightArgs& a, const ShadingPoint& sp
   RelightAcc acc = relight_zero();
   const int n = a.counts.total();
   const View& bvh = relight_bvh<View>(a);
-  using Walk = MeshWalkOf<View, false>;
-  typename Walk::type w;
-  int32_t stack[Walk::kStack];
+  MeshBvhWalk w;
+  int32_t stack[MeshWalkStack<View>::value];
   MisSample smp;
   int s = -1;
   bool walking = false;
@@ -201,7 +200,7 @@ IRGS_HD RelightAcc relight_mis_loop(const RelightArgs& a, const ShadingPoint& sp
       smp = mis_draw(sp, a.counts, ls, s);
       if (!(smp.weight > 0.0f)) continue;
       w.found = false;
-      walking = bvh.num_prims > 0 && walk_begin<false>(bvh, &w, origin, smp.dir, 0.0f, INFINITY);
+      walking = bvh.num_prims > 0 && mesh_walk_begin(bvh.num_prims, &w, origin, smp.dir, 0.0f, INFINITY);
       return true;
     }
     return false;

@@ -335,7 +335,7 @@ IRGS_HD bool meshbvh_traverse(const MeshBvhView& bvh, Vec3 o, Vec3 d, float tmin
 }
 
 // One ray's traversal as a resumable state (a "walk") for the persistent schedule
-// (irgspp/bvh_lanes.h): mesh_walk_begin sets it up, meshbvh_walk_step makes one iteration of
+// (irgspp/bvh_lanes.h): mesh_walk_begin sets it up, walk_step makes one iteration of
 // meshbvh_traverse's loop above (one node visit, its leaf children tested) and says when the ray
 // is done, so that a lane can start its next ray in the same loop. The steps are meshbvh_traverse's
 // loop body: a ray visits the same nodes in the same order and gets the same result bit for bit
@@ -370,7 +370,7 @@ IRGS_HD bool mesh_walk_begin(int32_t num_prims, MeshBvhWalk* w, Vec3 o, Vec3 d, 
 
 // Visits node w->node; true when the traversal has ended (w->found, w->hit: the result).
 template <bool kAnyHit>
-IRGS_HD bool meshbvh_walk_step(const MeshBvhView& bvh, MeshBvhWalk* w, int32_t* stack) {
+IRGS_HD bool walk_step(const MeshBvhView& bvh, MeshBvhWalk* w, int32_t* stack) {
   const BvhF4* np = bvh.nodes + 4 * static_cast<int64_t>(w->node);
   const BvhF4 n0 = bvh_ldg(np), n1 = bvh_ldg(np + 1), n2 = bvh_ldg(np + 2), n3 = bvh_ldg(np + 3);
   bool hitL, hitR;
@@ -412,21 +412,12 @@ IRGS_HD bool meshbvh_walk_step(const MeshBvhView& bvh, MeshBvhWalk* w, int32_t* 
   return false;
 }
 
-// The walk of a view's traversal (bvh4.h adds the four-wide one).
-template <bool kAnyHit>
-IRGS_HD bool walk_begin(const MeshBvhView& bvh, MeshBvhWalk* w, Vec3 o, Vec3 d, float tmin, float tmax) {
-  return mesh_walk_begin(bvh.num_prims, w, o, d, tmin, tmax);
-}
-template <bool kAnyHit>
-IRGS_HD bool walk_step(const MeshBvhView& bvh, MeshBvhWalk* w, int32_t* stack) {
-  return meshbvh_walk_step<kAnyHit>(bvh, w, stack);
-}
-template <class View, bool kAnyHit>
-struct MeshWalkOf;
-template <bool kAnyHit>
-struct MeshWalkOf<MeshBvhView, kAnyHit> {
-  using type = MeshBvhWalk;
-  static constexpr int kStack = MESHBVH_STACK_SIZE;
+// Traversal stack entries a walk of the view needs (bvh4.h adds the four-wide tree's).
+template <class View>
+struct MeshWalkStack;
+template <>
+struct MeshWalkStack<MeshBvhView> {
+  static constexpr int value = MESHBVH_STACK_SIZE;
 };
 
 IRGS_HD bool closest_hit(const MeshBvhView& bvh, Vec3 o, Vec3 d, float tmin, float tmax, MeshHit* hit) {

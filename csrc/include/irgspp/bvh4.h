@@ -70,19 +70,14 @@ IRGS_HD bool meshbvh4_traverse(const MeshBvh4View& bvh, Vec3 o, Vec3 d, float tm
                                                             d, tmin, tmax, hit);
 }
 
-// The four-wide walk (bvh.h's walk_begin / walk_step for meshbvh_lane_loop).
-template <bool kAnyHit>
-IRGS_HD bool walk_begin(const MeshBvh4View& bvh, MeshBvhWalk* w, Vec3 o, Vec3 d, float tmin, float tmax) {
-  return mesh_walk_begin(bvh.num_prims, w, o, d, tmin, tmax);
-}
+// The four-wide walk's step (bvh.h's walk_step, for meshbvh_lane_loop) and stack size.
 template <bool kAnyHit>
 IRGS_HD bool walk_step(const MeshBvh4View& bvh, MeshBvhWalk* w, int32_t* stack) {
   return bvh_wide_walk_step<kAnyHit, 4, MESHBVH4_STACK_SIZE>(bvh.tris, MeshBvh4Loader{bvh.nodes}, w, stack);
 }
-template <bool kAnyHit>
-struct MeshWalkOf<MeshBvh4View, kAnyHit> {
-  using type = MeshBvhWalk;
-  static constexpr int kStack = MESHBVH4_STACK_SIZE;
+template <>
+struct MeshWalkStack<MeshBvh4View> {
+  static constexpr int value = MESHBVH4_STACK_SIZE;
 };
 
 IRGS_HD bool closest_hit(const MeshBvh4View& bvh, Vec3 o, Vec3 d, float tmin, float tmax, MeshHit* hit) {

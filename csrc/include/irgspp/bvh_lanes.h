@@ -80,10 +80,9 @@ IRGS_HD bool lanes_batch_ready(bool ready) {
 // idle meanwhile. Which costs less is a GPU measurement (schedule "persistent-batch").
 template <bool kAnyHit, bool kBatch = false, class View>
 IRGS_HD void meshbvh_lane_loop(const View& bvh, const MeshRayIO& io, int64_t lane, int64_t lanes) {
-  using Walk = MeshWalkOf<View, kAnyHit>;
-  typename Walk::type w;
-  int32_t stack[Walk::kStack];
-  w.hit = MeshHit{INFINITY, -1, 0.0f, 0.0f};  // every walk_begin sets it again; for the compilers' sake
+  MeshBvhWalk w;
+  int32_t stack[MeshWalkStack<View>::value];
+  w.hit = MeshHit{INFINITY, -1, 0.0f, 0.0f};  // every mesh_walk_begin sets it again; for the compilers' sake
   int64_t r = lane;
   bool active = false;
   while (true) {
@@ -94,7 +93,7 @@ IRGS_HD void meshbvh_lane_loop(const View& bvh, const MeshRayIO& io, int64_t lan
       Vec3 o, d;
       float t0, t1;
       io.load(r, &o, &d, &t0, &t1);
-      if (!walk_begin<kAnyHit>(bvh, &w, o, d, t0, t1)) {
+      if (!mesh_walk_begin(bvh.num_prims, &w, o, d, t0, t1)) {
         io.emit<kAnyHit>(r, false, w.hit);
         r += lanes;
         continue;
