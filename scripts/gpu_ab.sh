@@ -149,6 +149,15 @@ step ncu_mesh 240 "$NCU" -k regex:trace_ --section SpeedOfLight --section WarpSt
   --section Occupancy --section InstructionStats $PY benchmarks/profile_mesh_kernel.py --variants sah-2,sah-2-p,sah-2-pb,sah-4,sah-4-p,sah-4-pb
 step mesh_times 90 $PY benchmarks/profile_mesh_kernel.py --variants sah-2,sah-2-p,sah-2-pb,sah-4,sah-4-p,sah-4-pb --repeat 20
 step gstrace 120 $PY benchmarks/bench_gstrace.py --out "$OUTDIR/results/bench_gstrace.json"
+# The 2DGRT forward pass's launch schedules (benchmarks/gstrace_schedules.py) on this build and, when
+# REF_TAR names a carried tarball of an older commit's sources (git archive C csrc irgspp setup.py >
+# .ref_src.tar), on that build too, in the same call: build_ref builds it in /tmp/ref (only when STEPS
+# names build_ref), gs_sched times both.
+step build_ref 240 bash -c "rm -rf /tmp/ref && mkdir -p /tmp/ref && tar xf '${REF_TAR:-.ref_src.tar}' -C /tmp/ref \
+  && cd /tmp/ref && $PY setup.py build_ext --inplace -j $MAX_JOBS > '$OUTDIR/build_ref.log' 2>&1 && echo built ref"
+step gs_sched 240 bash -c "$PY benchmarks/gstrace_schedules.py --label new --out '$OUTDIR/results/gstrace_schedules_new.json' \
+  && if [ -f /tmp/ref/setup.py ]; then PYTHONPATH=/tmp/ref:\$PYTHONPATH $PY benchmarks/gstrace_schedules.py --label ref \
+  --out '$OUTDIR/results/gstrace_schedules_ref.json'; fi"
 # Stage 2 again with every MIS direction traced (the default skips those below the horizon).
 step profile_noskip 90 $PY scripts/profile_train.py --device cuda --config configs/full_gpu.yaml --scene assets/scenes/demo \
   --splats-from-gt 150000 --stage1-iters 0 --stages 2 --iters 10 --out "$OUTDIR/results/profile_150k_noskip" \

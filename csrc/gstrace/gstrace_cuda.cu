@@ -1,7 +1,10 @@
 // CUDA 2DGRT: LBVH build (per-item header functions in parallel; the sort happens in the glue via
 // torch) and the forward and backward passes of gstrace_ray.h, one thread per ray or persistent
-// threads that take rays from a counter (GSTRACE_KBUF_PERSISTENT).
+// threads that take rays from a counter (GSTRACE_KBUF_PERSISTENT), or (forward) persistent lanes
+// that interleave their rays' node visits (GSTRACE_KBUF_LANES / _BATCH).
 #include <cuda_runtime.h>
+
+#include <algorithm>
 
 #include "gstrace.h"
 #include "gstrace_ray.h"
@@ -80,6 +83,14 @@ __global__ void __launch_bounds__(kTraceBlock) forward_persistent_kernel(const G
   }
 }
 
+// Persistent lanes of the forward pass (GSTRACE_KBUF_LANES / _BATCH): thread `lane` of `lanes`.
+template <int KCAP, bool kRegs, bool kDedup, bool kWide, bool kBatch>
+__global__ void __launch_bounds__(kTraceBlock) forward_lanes_kernel(const GsTraceFwdArgs a, int64_t lanes) {
+  const int64_t lane = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;
+  if (lane >= lanes) return;
+  gstrace_forward_lanes<KCAP, kRegs, kDedup, kWide, kBatch>(a.scene, a, lane, lanes);
+}
+
 template <int KCAP, bool kRegs, bool kDedup, bool kWide>
 __global__ void __launch_bounds__(kTraceBlock) backward_persistent_kernel(const GsTraceBwdArgs a) {
   while (true) {
@@ -120,9 +131,20 @@ struct WidthSplit {
 struct ForwardLaunch {
   const GsTraceFwdArgs& a;
   cudaStream_t s;
+  template <int KCAP, bool kRegs, bool kDedup, bool kWide, bool kBatch>
+  void launch_lanes() const {
+    auto kern = forward_lanes_kernel<KCAP, kRegs, kDedup, kWide, kBatch>;
+    const unsigned blocks = persistent_grid(kern, a.r);
+    const int64_t lanes = std::min<int64_t>(static_cast<int64_t>(blocks) * kTraceBlock, a.r);
+    kern<<<blocks, kTraceBlock, 0, s>>>(a, lanes);
+  }
   template <int KCAP, bool kRegs, bool kDedup, bool kWide>
   void launch() const {
-    if (a.next_ray != nullptr) {
+    if (a.kbuf & GSTRACE_KBUF_LANES_BATCH) {
+      launch_lanes<KCAP, kRegs, kDedup, kWide, true>();
+    } else if (a.kbuf & GSTRACE_KBUF_LANES) {
+      launch_lanes<KCAP, kRegs, kDedup, kWide, false>();
+    } else if (a.next_ray != nullptr) {
       auto kern = forward_persistent_kernel<KCAP, kRegs, kDedup, kWide>;
       kern<<<persistent_grid(kern, a.r), kTraceBlock, 0, s>>>(a);
     } else {

@@ -12,6 +12,7 @@
 #include "irgspp/constants.h"
 #include "irgspp/gsbvh.h"
 #include "irgspp/gsbvh4.h"
+#include "irgspp/lanes.h"
 #include "irgspp/raysplat.h"
 #include "irgspp/sh.h"
 #include "irgspp/vec.h"
@@ -155,38 +156,38 @@ struct GsKBufRegs {
 // KBuf; once full, its worst t culls farther boxes), blends them in order and stops when
 // T < t_trans (right after the hit that crossed it); a round that found fewer than k hits is the
 // last. on_hit(prim, t, alpha, T_before) is called for every blended hit.
-// kWide: the scene's tree is four-wide (GsScene::width 4, gsbvh4.h), else binary; a template
-// parameter so that each kernel holds one traversal (both inlined in one kernel cost the binary
-// path 16-24 registers and a spill on sm_90).
-template <class KBuf, bool kWide, class OnHit>
-IRGS_HD float gstrace_march(const GsScene& sc, const GsRay& ray, int k, float t_trans, bool* terminated,
-                            int32_t* nhits, OnHit&& on_hit) {
-  float T = 1.0f;
-  int32_t total = 0;
-  float t_last = ray.t_min;
-  int32_t i_last = 0x7fffffff;  // first round: only t > t_min, which the hit test enforces
+// GsMarch holds a march's state between rounds (gstrace_march runs it in one loop; the persistent
+// lanes below interleave its rounds' node visits with other rays').
+template <class KBuf>
+struct GsMarch {
   KBuf buf;
-  *terminated = false;
-  if (!(ray.dlen > 0.0f)) {
-    *nhits = 0;
-    return T;
+  float T, t_last, t_hi;
+  int32_t total, i_last;
+  bool terminated;
+  IRGS_HD void start(const GsRay& ray) {
+    T = 1.0f;
+    total = 0;
+    t_last = ray.t_min;
+    i_last = 0x7fffffff;  // first round: only t > t_min, which the hit test enforces
+    terminated = false;
   }
-  while (true) {
+  IRGS_HD void begin_round(const GsRay& ray) {
     buf.clear();
-    float t_hi = ray.t_max;
-    auto leaf = [&](int32_t prim) {
-      SplatHit h;
-      if (!raysplat_hit(sc.splats + static_cast<int64_t>(prim) * RAYSPLAT_STRIDE, ray.o, ray.d, ray.dlen, ray.t_min,
-                        ray.t_max, &h))
-        return;
-      if (!gs_key_less(t_last, i_last, h.t, prim)) return;  // already processed
-      buf.offer(h.t, h.alpha, prim, k, &t_hi);
-    };
-    // Either tree offers the same primitives (gsbvh4.h): the k-buffer keeps the same k keys.
-    if constexpr (kWide)
-      gsbvh4_traverse(sc.nodes, sc.num_nodes, ray.o, ray.d, t_last, t_hi, leaf, sc.pop_cull);
-    else
-      gsbvh_traverse(sc.nodes, sc.num_nodes, ray.o, ray.d, t_last, t_hi, leaf, sc.pop_cull);
+    t_hi = ray.t_max;
+  }
+  // A leaf of the round's traversal: offers the splat's hit if it is beyond the last processed key.
+  IRGS_HD void leaf(const GsScene& sc, const GsRay& ray, int k, int32_t prim) {
+    SplatHit h;
+    if (!raysplat_hit(sc.splats + static_cast<int64_t>(prim) * RAYSPLAT_STRIDE, ray.o, ray.d, ray.dlen, ray.t_min,
+                      ray.t_max, &h))
+      return;
+    if (!gs_key_less(t_last, i_last, h.t, prim)) return;  // already processed
+    buf.offer(h.t, h.alpha, prim, k, &t_hi);
+  }
+  // Blends the round's hits in order; true when the march is over (terminated, or the round found
+  // fewer than k hits).
+  template <class OnHit>
+  IRGS_HD bool end_round(int k, float t_trans, OnHit&& on_hit) {
     const int cnt = buf.count();
     float t = 0.0f, al = 0.0f;
     int32_t prim = 0;
@@ -196,17 +197,40 @@ IRGS_HD float gstrace_march(const GsScene& sc, const GsRay& ray, int k, float t_
       T *= 1.0f - al;
       ++total;
       if (T < t_trans) {
-        *terminated = true;
-        *nhits = total;
-        return T;
+        terminated = true;
+        return true;
       }
     }
-    if (cnt < k) break;
+    if (cnt < k) return true;
     t_last = t;  // the k-th key, blended last
     i_last = prim;
+    return false;
   }
-  *nhits = total;
-  return T;
+};
+
+// kWide: the scene's tree is four-wide (GsScene::width 4, gsbvh4.h), else binary; a template
+// parameter so that each kernel holds one traversal (both inlined in one kernel cost the binary
+// path 16-24 registers and a spill on sm_90).
+template <class KBuf, bool kWide, class OnHit>
+IRGS_HD float gstrace_march(const GsScene& sc, const GsRay& ray, int k, float t_trans, bool* terminated,
+                            int32_t* nhits, OnHit&& on_hit) {
+  GsMarch<KBuf> m;
+  m.start(ray);
+  if (ray.dlen > 0.0f) {
+    while (true) {
+      m.begin_round(ray);
+      auto leaf = [&](int32_t prim) { m.leaf(sc, ray, k, prim); };
+      // Either tree offers the same primitives (gsbvh4.h): the k-buffer keeps the same k keys.
+      if constexpr (kWide)
+        gsbvh4_traverse(sc.nodes, sc.num_nodes, ray.o, ray.d, m.t_last, m.t_hi, leaf, sc.pop_cull);
+      else
+        gsbvh_traverse(sc.nodes, sc.num_nodes, ray.o, ray.d, m.t_last, m.t_hi, leaf, sc.pop_cull);
+      if (m.end_round(k, t_trans, on_hit)) break;
+    }
+  }
+  *terminated = m.terminated;
+  *nhits = m.total;
+  return m.T;
 }
 
 // KBuf for KCAP slots: registers layout when kRegs; duplicate keys dropped when kDedup.
@@ -220,19 +244,20 @@ IRGS_HD int gstrace_basis(const GsScene& sc, Vec3 dh, float* basis) {
   return (sc.sh_degree + 1) * (sc.sh_degree + 1);
 }
 
-template <int KCAP, bool kRegs, bool kDedup, bool kWide>
-IRGS_HD void gstrace_forward_ray(const GsScene& sc, const GsTraceFwdArgs& a, int64_t i) {
-  const GsRay ray = gstrace_load_ray(a.origins, a.dirs, a.tmin, a.tmax, i);
-  const Vec3 dh = ray.dlen > 0.0f ? ray.d / ray.dlen : make_vec3(0.0f, 0.0f, 1.0f);
+// The forward pass's per-ray accumulators: the blended channels of the hits a march meets.
+struct GsFwdAcc {
   float basis[16];
-  const int nb = gstrace_basis(sc, dh, basis);
-  float rgb[3] = {0.0f, 0.0f, 0.0f}, nrm[3] = {0.0f, 0.0f, 0.0f}, depth = 0.0f;
+  int nb;
+  float rgb[3], nrm[3], depth;
   float feat[GSTRACE_MAX_FEATURES];
-  for (int f = 0; f < sc.nfeat; ++f) feat[f] = 0.0f;
-  bool term;
-  int32_t nh;
-  const float T = gstrace_march<GsKBuf<KCAP, kRegs, kDedup>, kWide>(sc, ray, a.k, a.t_trans, &term, &nh, [&](int32_t prim, float t,
-                                                                                             float al, float Tb) {
+  IRGS_HD void start(const GsScene& sc, const GsRay& ray) {
+    const Vec3 dh = ray.dlen > 0.0f ? ray.d / ray.dlen : make_vec3(0.0f, 0.0f, 1.0f);
+    nb = gstrace_basis(sc, dh, basis);
+    for (int c = 0; c < 3; ++c) rgb[c] = 0.0f, nrm[c] = 0.0f;
+    depth = 0.0f;
+    for (int f = 0; f < sc.nfeat; ++f) feat[f] = 0.0f;
+  }
+  IRGS_HD void hit(const GsScene& sc, const GsRay& ray, int32_t prim, float t, float al, float Tb) {
     const float w = al * Tb;
     const float* sp = sc.splats + static_cast<int64_t>(prim) * RAYSPLAT_STRIDE;
     const Vec3 n = make_vec3(sp[12], sp[13], sp[14]);
@@ -249,17 +274,95 @@ IRGS_HD void gstrace_forward_ray(const GsScene& sc, const GsTraceFwdArgs& a, int
     }
     const float* fp = sc.feat + static_cast<int64_t>(prim) * sc.nfeat;
     for (int f = 0; f < sc.nfeat; ++f) feat[f] += w * fp[f];
-  });
+  }
   // A terminated ray is opaque: its channels are renormalised by the accumulated weight 1 - T.
-  const float s = term ? 1.0f / (1.0f - T) : 1.0f;
-  if (a.rgb != nullptr)
-    for (int ch = 0; ch < 3; ++ch) a.rgb[3 * i + ch] = rgb[ch] * s;
-  for (int f = 0; f < sc.nfeat; ++f) a.feat_out[i * sc.nfeat + f] = feat[f] * s;
-  for (int c = 0; c < 3; ++c) a.normal[3 * i + c] = nrm[c] * s;
-  a.depth[i] = depth * s;
-  a.alpha[i] = term ? 1.0f : 1.0f - T;
-  a.trans[i] = T;
-  a.nhits[i] = nh;
+  IRGS_HD void store(const GsScene& sc, const GsTraceFwdArgs& a, int64_t i, float T, bool term, int32_t nh) const {
+    const float s = term ? 1.0f / (1.0f - T) : 1.0f;
+    if (a.rgb != nullptr)
+      for (int ch = 0; ch < 3; ++ch) a.rgb[3 * i + ch] = rgb[ch] * s;
+    for (int f = 0; f < sc.nfeat; ++f) a.feat_out[i * sc.nfeat + f] = feat[f] * s;
+    for (int c = 0; c < 3; ++c) a.normal[3 * i + c] = nrm[c] * s;
+    a.depth[i] = depth * s;
+    a.alpha[i] = term ? 1.0f : 1.0f - T;
+    a.trans[i] = T;
+    a.nhits[i] = nh;
+  }
+};
+
+template <int KCAP, bool kRegs, bool kDedup, bool kWide>
+IRGS_HD void gstrace_forward_ray(const GsScene& sc, const GsTraceFwdArgs& a, int64_t i) {
+  const GsRay ray = gstrace_load_ray(a.origins, a.dirs, a.tmin, a.tmax, i);
+  GsFwdAcc acc;
+  acc.start(sc, ray);
+  bool term;
+  int32_t nh;
+  const float T = gstrace_march<GsKBuf<KCAP, kRegs, kDedup>, kWide>(
+      sc, ray, a.k, a.t_trans, &term, &nh,
+      [&](int32_t prim, float t, float al, float Tb) { acc.hit(sc, ray, prim, t, al, Tb); });
+  acc.store(sc, a, i, T, term, nh);
+}
+
+// Persistent lanes of the forward pass (GSTRACE_KBUF_LANES): lane `lane` of `lanes` (a resident
+// thread on the GPU, an OpenMP work item on the CPU) traces rays lane, lane + lanes, ... through ONE
+// loop whose every iteration is one BVH node visit of its current ray, preceded where due by the
+// end of a round (blend its hits, then the next round or the ray's outputs) and the start of the
+// lane's next ray. With one thread per ray a warp runs until its slowest ray (most rounds, most
+// visits) ends while the lanes of finished rays idle; here they start their next rays. kBatch: the
+// lanes at a round's end wait until half of the warp's live lanes are (lanes_batch_ready), so that the
+// blending and ray set-up code runs for many lanes at once. A ray's own march is the one
+// gstrace_forward_ray runs (same rounds, visits and sums), so the outputs are identical.
+template <int KCAP, bool kRegs, bool kDedup, bool kWide, bool kBatch>
+IRGS_HD void gstrace_forward_lanes(const GsScene& sc, const GsTraceFwdArgs& a, int64_t lane, int64_t lanes) {
+  constexpr int kStack = kWide ? GSBVH4_STACK : GSBVH_STACK;
+  int32_t stack[kStack];
+  float stack_t[kStack];
+  GsMarch<GsKBuf<KCAP, kRegs, kDedup>> m;
+  GsFwdAcc acc;
+  GsRay ray;
+  Vec3 inv_d = make_vec3(0.0f, 0.0f, 0.0f);
+  int32_t node = 0;
+  int sp = 0;
+  int64_t r = lane;
+  // 0: no ray (start the next one), 1: in a round's traversal, 2: a round's traversal is over.
+  int phase = 0;
+  while (true) {
+    if (phase == 0 && r >= a.r) break;
+    if (kBatch && !lanes_batch_ready(phase != 1) && phase != 1) continue;
+    if (phase == 2) {
+      if (m.end_round(a.k, a.t_trans,
+                      [&](int32_t prim, float t, float al, float Tb) { acc.hit(sc, ray, prim, t, al, Tb); })) {
+        acc.store(sc, a, r, m.T, m.terminated, m.total);
+        r += lanes;
+        phase = 0;
+        if (r >= a.r) break;
+      } else {
+        m.begin_round(ray);
+        node = 0, sp = 0;
+        phase = 1;
+      }
+    }
+    if (phase == 0) {
+      ray = gstrace_load_ray(a.origins, a.dirs, a.tmin, a.tmax, r);
+      acc.start(sc, ray);
+      m.start(ray);
+      if (!(ray.dlen > 0.0f) || sc.num_nodes <= 0) {  // no traversal: no hits (as gstrace_march)
+        acc.store(sc, a, r, m.T, m.terminated, m.total);
+        r += lanes;
+        continue;
+      }
+      inv_d = make_vec3(1.0f / ray.d.x, 1.0f / ray.d.y, 1.0f / ray.d.z);
+      m.begin_round(ray);
+      node = 0, sp = 0;
+      phase = 1;
+    }
+    auto leaf = [&](int32_t prim) { m.leaf(sc, ray, a.k, prim); };
+    bool done;
+    if constexpr (kWide)
+      done = gsbvh4_visit(sc.nodes, ray.o, inv_d, m.t_last, m.t_hi, node, sp, stack, stack_t, leaf, sc.pop_cull);
+    else
+      done = gsbvh_visit(sc.nodes, ray.o, inv_d, m.t_last, m.t_hi, node, sp, stack, stack_t, leaf, sc.pop_cull);
+    if (done) phase = 2;
+  }
 }
 
 // Backward of one ray: re-traverse; for each blended hit i with weight w_i = α_i T_i,

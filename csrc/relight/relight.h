@@ -178,7 +178,7 @@ IRGS_HD RelightAcc relight_mis(const RelightArgs& a, const ShadingPoint& sp, Vec
 
 // relight_mis with the pixel's samples in ONE loop (IRGSPP_RELIGHT_SAMPLE_LOOP=1): every iteration
 // makes one node visit of the current sample's walk (bvh.h's walks), and a lane whose walk ended
-// shades it and starts its next sample when lanes_batch_ready (bvh_lanes.h) says so: once half
+// shades it and starts its next sample when lanes_batch_ready (irgspp/lanes.h) says so: once half
 // of the warp is ready, so that the long shading code runs for many lanes at once. The grid kernel's
 // relight_mis runs each sample's traversal as its own loop, whose end every lane of the warp waits
 // at (the mesh tracer's profile: 4.3 of 32 lanes active). Same samples, same order, same

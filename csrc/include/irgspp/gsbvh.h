@@ -131,6 +131,59 @@ IRGS_HD bool gsbvh_slab(const float* b, Vec3 o, Vec3 inv_d, float t_lo, float t_
   return tn <= tf;
 }
 
+// One node visit of a binary tree's stack traversal (the body of gsbvh_traverse's loop, which
+// calls it until it returns true): tests the children of `node`, calls leaf(prim) for the
+// primitives hit (which may lower t_hi, a reference the caller's leaf also writes), then moves
+// `node` to the nearer internal child hit (the other deferred on the stack) or pops a deferred one.
+// Returns true when the traversal is over. Written once so that the persistent lanes of
+// gstrace_ray.h can interleave visits with the other work of a ray.
+template <class Leaf>
+IRGS_HD bool gsbvh_visit(const float* nodes, Vec3 o, Vec3 inv_d, float t_lo, float& t_hi, int32_t& node, int& sp,
+                         int32_t* stack, float* stack_t, Leaf&& leaf, bool pop_cull) {
+  const float* nd = nodes + static_cast<int64_t>(node) * GSBVH_NODE_STRIDE;
+  const GsF4 a = gsbvh_load4(nd), b = gsbvh_load4(nd + 4), c = gsbvh_load4(nd + 8), e = gsbvh_load4(nd + 12);
+  const float bl[6] = {a.x, a.y, a.z, a.w, b.x, b.y};
+  const float br[6] = {b.z, b.w, c.x, c.y, c.z, c.w};
+  const int32_t cl = bvh_f2i(e.x), cr = bvh_f2i(e.y);
+  float tl = 0.0f, trt = 0.0f;
+  const bool hl = gsbvh_slab(bl, o, inv_d, t_lo, t_hi, &tl);
+  const bool hr = cr != GSBVH_EMPTY && gsbvh_slab(br, o, inv_d, t_lo, t_hi, &trt);
+  int32_t next = -1, other = -1;
+  float t_other = 0.0f;
+  if (hl) {
+    if (cl < 0)
+      leaf(~cl);
+    else
+      next = cl;
+  }
+  if (hr) {
+    if (cr < 0) {
+      leaf(~cr);
+    } else if (next < 0) {
+      next = cr;
+    } else if (trt < tl) {  // nearer child first: a full k-buffer then culls more
+      other = next, t_other = tl;
+      next = cr;
+    } else {
+      other = cr, t_other = trt;
+    }
+  }
+  if (other >= 0 && sp < GSBVH_STACK) {
+    stack[sp] = other;
+    if (pop_cull) stack_t[sp] = t_other;
+    ++sp;
+  }
+  if (next >= 0) {
+    node = next;
+    return false;
+  }
+  if (pop_cull)
+    while (sp > 0 && stack_t[sp - 1] > t_hi) --sp;
+  if (sp == 0) return true;
+  node = stack[--sp];
+  return false;
+}
+
 // Visit every primitive whose box the ray crosses within [t_lo, t_hi]; leaf(prim) may lower
 // t_hi (passed by reference) to cull farther boxes. num_nodes == 0: empty tree, nothing visited.
 // pop_cull: a deferred child whose box the ray enters beyond the current t_hi is skipped when
@@ -145,48 +198,7 @@ IRGS_HD void gsbvh_traverse(const float* nodes, int64_t num_nodes, Vec3 o, Vec3 
   float stack_t[GSBVH_STACK];
   int sp = 0;
   int32_t node = 0;
-  while (true) {
-    const float* nd = nodes + static_cast<int64_t>(node) * GSBVH_NODE_STRIDE;
-    const GsF4 a = gsbvh_load4(nd), b = gsbvh_load4(nd + 4), c = gsbvh_load4(nd + 8), e = gsbvh_load4(nd + 12);
-    const float bl[6] = {a.x, a.y, a.z, a.w, b.x, b.y};
-    const float br[6] = {b.z, b.w, c.x, c.y, c.z, c.w};
-    const int32_t cl = bvh_f2i(e.x), cr = bvh_f2i(e.y);
-    float tl = 0.0f, trt = 0.0f;
-    const bool hl = gsbvh_slab(bl, o, inv_d, t_lo, t_hi, &tl);
-    const bool hr = cr != GSBVH_EMPTY && gsbvh_slab(br, o, inv_d, t_lo, t_hi, &trt);
-    int32_t next = -1, other = -1;
-    float t_other = 0.0f;
-    if (hl) {
-      if (cl < 0)
-        leaf(~cl);
-      else
-        next = cl;
-    }
-    if (hr) {
-      if (cr < 0) {
-        leaf(~cr);
-      } else if (next < 0) {
-        next = cr;
-      } else if (trt < tl) {  // nearer child first: a full k-buffer then culls more
-        other = next, t_other = tl;
-        next = cr;
-      } else {
-        other = cr, t_other = trt;
-      }
-    }
-    if (other >= 0 && sp < GSBVH_STACK) {
-      stack[sp] = other;
-      if (pop_cull) stack_t[sp] = t_other;
-      ++sp;
-    }
-    if (next >= 0) {
-      node = next;
-    } else {
-      if (pop_cull)
-        while (sp > 0 && stack_t[sp - 1] > t_hi) --sp;
-      if (sp == 0) break;
-      node = stack[--sp];
-    }
+  while (!gsbvh_visit(nodes, o, inv_d, t_lo, t_hi, node, sp, stack, stack_t, leaf, pop_cull)) {
   }
 }
 

@@ -126,6 +126,65 @@ IRGS_HD float gsbvh4_key_t(uint64_t key) {
   return bvh_i2f(static_cast<int32_t>(u));
 }
 
+// One node visit of gsbvh4_traverse (its loop's body; see gsbvh_visit): returns true when the
+// traversal is over.
+template <class Leaf>
+IRGS_HD bool gsbvh4_visit(const float* nodes, Vec3 o, Vec3 inv_d, float t_lo, float& t_hi, int32_t& node, int& sp,
+                          int32_t* stack, float* stack_t, Leaf&& leaf, bool pop_cull) {
+  const float* nd = nodes + static_cast<int64_t>(node) * GSBVH4_NODE_STRIDE;
+  const GsF4 lx = gsbvh_load4(nd), hx = gsbvh_load4(nd + 4), ly = gsbvh_load4(nd + 8);
+  const GsF4 hy = gsbvh_load4(nd + 12), lz = gsbvh_load4(nd + 16), hz = gsbvh_load4(nd + 20);
+  const GsF4 rf = gsbvh_load4(nd + 24);
+  const float lxs[4] = {lx.x, lx.y, lx.z, lx.w}, hxs[4] = {hx.x, hx.y, hx.z, hx.w};
+  const float lys[4] = {ly.x, ly.y, ly.z, ly.w}, hys[4] = {hy.x, hy.y, hy.z, hy.w};
+  const float lzs[4] = {lz.x, lz.y, lz.z, lz.w}, hzs[4] = {hz.x, hz.y, hz.z, hz.w};
+  const int32_t refs[4] = {bvh_f2i(rf.x), bvh_f2i(rf.y), bvh_f2i(rf.z), bvh_f2i(rf.w)};
+  // Internal children hit, as (entry t, node) keys (bvh_wide_key) sorted nearest first by a
+  // sorting network, every index fixed at compile time (registers on the GPU).
+  uint64_t key[4];
+  float tns[4];
+#if defined(__CUDA_ARCH__)
+#pragma unroll
+#endif
+  for (int c = 0; c < 4; ++c) {
+    key[c] = ~uint64_t(0);
+    tns[c] = 0.0f;
+    if (refs[c] == GSBVH_EMPTY) continue;
+    const float box[6] = {lxs[c], lys[c], lzs[c], hxs[c], hys[c], hzs[c]};
+    if (!gsbvh_slab(box, o, inv_d, t_lo, t_hi, &tns[c])) continue;
+    if (refs[c] < 0)
+      leaf(~refs[c]);
+    else
+      key[c] = bvh_wide_key(tns[c], refs[c]);
+  }
+  // Children entered beyond a t_hi lowered by this node's leaves are not taken.
+#if defined(__CUDA_ARCH__)
+#pragma unroll
+#endif
+  for (int c = 0; c < 4; ++c)
+    if (key[c] != ~uint64_t(0) && tns[c] > t_hi) key[c] = ~uint64_t(0);
+  bvh_sort4(key);
+  if (key[0] != ~uint64_t(0)) {
+    // The rest farthest first, so the nearest is on top (the guard never fires: GSBVH4_STACK).
+#if defined(__CUDA_ARCH__)
+#pragma unroll
+#endif
+    for (int j = 3; j >= 1; --j) {
+      if (key[j] == ~uint64_t(0) || sp >= GSBVH4_STACK) continue;
+      stack[sp] = static_cast<int32_t>(static_cast<uint32_t>(key[j]));
+      if (pop_cull) stack_t[sp] = gsbvh4_key_t(key[j]);
+      ++sp;
+    }
+    node = static_cast<int32_t>(static_cast<uint32_t>(key[0]));
+    return false;
+  }
+  if (pop_cull)
+    while (sp > 0 && stack_t[sp - 1] > t_hi) --sp;
+  if (sp == 0) return true;
+  node = stack[--sp];
+  return false;
+}
+
 // As gsbvh_traverse (same contract: every primitive whose box the ray crosses within
 // [t_lo, t_hi], leaf(prim) may lower t_hi; pop_cull skips popped children entered beyond t_hi),
 // over four-wide nodes: a visit tests its four boxes in slot order, calling leaf() for each
@@ -140,58 +199,7 @@ IRGS_HD void gsbvh4_traverse(const float* nodes, int64_t num_nodes, Vec3 o, Vec3
   float stack_t[GSBVH4_STACK];
   int sp = 0;
   int32_t node = 0;
-  while (true) {
-    const float* nd = nodes + static_cast<int64_t>(node) * GSBVH4_NODE_STRIDE;
-    const GsF4 lx = gsbvh_load4(nd), hx = gsbvh_load4(nd + 4), ly = gsbvh_load4(nd + 8);
-    const GsF4 hy = gsbvh_load4(nd + 12), lz = gsbvh_load4(nd + 16), hz = gsbvh_load4(nd + 20);
-    const GsF4 rf = gsbvh_load4(nd + 24);
-    const float lxs[4] = {lx.x, lx.y, lx.z, lx.w}, hxs[4] = {hx.x, hx.y, hx.z, hx.w};
-    const float lys[4] = {ly.x, ly.y, ly.z, ly.w}, hys[4] = {hy.x, hy.y, hy.z, hy.w};
-    const float lzs[4] = {lz.x, lz.y, lz.z, lz.w}, hzs[4] = {hz.x, hz.y, hz.z, hz.w};
-    const int32_t refs[4] = {bvh_f2i(rf.x), bvh_f2i(rf.y), bvh_f2i(rf.z), bvh_f2i(rf.w)};
-    // Internal children hit, as (entry t, node) keys (bvh_wide_key) sorted nearest first by a
-    // sorting network, every index fixed at compile time (registers on the GPU).
-    uint64_t key[4];
-    float tns[4];
-#if defined(__CUDA_ARCH__)
-#pragma unroll
-#endif
-    for (int c = 0; c < 4; ++c) {
-      key[c] = ~uint64_t(0);
-      tns[c] = 0.0f;
-      if (refs[c] == GSBVH_EMPTY) continue;
-      const float box[6] = {lxs[c], lys[c], lzs[c], hxs[c], hys[c], hzs[c]};
-      if (!gsbvh_slab(box, o, inv_d, t_lo, t_hi, &tns[c])) continue;
-      if (refs[c] < 0)
-        leaf(~refs[c]);
-      else
-        key[c] = bvh_wide_key(tns[c], refs[c]);
-    }
-    // Children entered beyond a t_hi lowered by this node's leaves are not taken.
-#if defined(__CUDA_ARCH__)
-#pragma unroll
-#endif
-    for (int c = 0; c < 4; ++c)
-      if (key[c] != ~uint64_t(0) && tns[c] > t_hi) key[c] = ~uint64_t(0);
-    bvh_sort4(key);
-    if (key[0] != ~uint64_t(0)) {
-      // The rest farthest first, so the nearest is on top (the guard never fires: GSBVH4_STACK).
-#if defined(__CUDA_ARCH__)
-#pragma unroll
-#endif
-      for (int j = 3; j >= 1; --j) {
-        if (key[j] == ~uint64_t(0) || sp >= GSBVH4_STACK) continue;
-        stack[sp] = static_cast<int32_t>(static_cast<uint32_t>(key[j]));
-        if (pop_cull) stack_t[sp] = gsbvh4_key_t(key[j]);
-        ++sp;
-      }
-      node = static_cast<int32_t>(static_cast<uint32_t>(key[0]));
-      continue;
-    }
-    if (pop_cull)
-      while (sp > 0 && stack_t[sp - 1] > t_hi) --sp;
-    if (sp == 0) break;
-    node = stack[--sp];
+  while (!gsbvh4_visit(nodes, o, inv_d, t_lo, t_hi, node, sp, stack, stack_t, leaf, pop_cull)) {
   }
 }
 

@@ -1,0 +1,104 @@
+"""2DGRT forward pass under each launch schedule, on the same splats and rays (an A/B in one process).
+
+GaussianTracer.trace(schedule=...): "grid" (one thread per ray), "persistent" (resident threads
+taking rays from a counter), "lanes" / "lanes-batch" (resident lanes interleaving their rays' node
+visits, csrc/gstrace/gstrace_ray.h gstrace_forward_lanes). Scenes and rays as bench_gstrace.py
+(bumpy sphere, SH degree 1; 1M incoherent secondary rays, the 1024x256 training layout, an 800²
+pinhole view), k = 16, local k-buffer, on the LBVH and SAH trees (binary and four-wide). Every
+schedule's outputs are compared with the grid launch's (``same``: alpha, depth and hit counts
+equal bit for bit). Schedules the imported irgspp does not know are skipped, so the same script
+times an older build (``--label``) in the same device call.
+
+  python benchmarks/gstrace_schedules.py --sizes 300000 --out results/gstrace_schedules.json
+  python benchmarks/gstrace_schedules.py --device cpu --quick
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
+
+from bench_gstrace import secondary_rays  # noqa: E402
+from common import parser, time_fn, write_results  # noqa: E402
+from gstrace_scenes import bumpy_sphere_scene  # noqa: E402
+
+from irgspp.camera import Camera  # noqa: E402
+from irgspp.tracing import gaussian as gmod  # noqa: E402
+from irgspp.tracing.gaussian import GaussianTracer  # noqa: E402
+
+ALL_SCHEDULES = ("grid", "persistent", "lanes", "lanes-batch")
+
+
+def main() -> None:
+    p = parser(__doc__.splitlines()[0])
+    p.add_argument("--sizes", type=int, nargs="+", default=None)
+    p.add_argument("--repeat", type=int, default=7)
+    p.add_argument("--label", default="", help="a name for the build being timed (e.g. its commit)")
+    p.add_argument("--trees", default="lbvh-2,sah-2,sah-4", help="build-width pairs, comma-separated")
+    args = p.parse_args()
+    dev = torch.device(args.device)
+    quick = args.quick
+    sizes = args.sizes or ([3_000] if quick else [300_000])
+    schedules = [s for s in ALL_SCHEDULES if s in gmod.SCHEDULES]
+    res = 64 if quick else 800
+    layout = (64, 16) if quick else (1024, 256)
+    big = 8_192 if quick else 1_000_000
+    cam = Camera.look_at((0.0, -3.0, 0.8), (0.0, 0.0, 0.0), fov_x=math.radians(45), width=res, height=res)
+    po, pd = (t.reshape(-1, 3).contiguous().to(dev) for t in cam.generate_rays())
+    rows = []
+    for n in sizes:
+        scene = bumpy_sphere_scene(n, seed=n)
+        sc = scene.to(dev)
+        batches = {
+            "sec_incoherent": (*secondary_rays(scene, big, 1, seed=2, device=dev), 1e-3),
+            f"sec_{layout[0]}x{layout[1]}": (*secondary_rays(scene, *layout, seed=1, device=dev), 1e-3),
+            "primary": (po, pd, 0.0),
+        }
+        for tree in args.trees.split(","):
+            build, width = tree.split("-")
+            tr = GaussianTracer(
+                sc.means, sc.quats, sc.scales, sc.opacity, sc.sh, build=build, width=int(width)
+            )
+            for name, (o, d, tmin) in batches.items():
+                base = None
+                for sched in schedules:
+
+                    def run(o=o, d=d, tmin=tmin, sched=sched, tr=tr):
+                        return tr.trace(o, d, t_min=tmin, k=16, schedule=sched)
+
+                    out = run()
+                    if base is None:
+                        base = out
+                    same = all(torch.equal(out[k], base[k]) for k in ("alpha", "depth", "num_hits"))
+                    t = time_fn(run, dev, warmup=2, repeat=args.repeat)["median_ms"]
+                    r = o.shape[0]
+                    rows.append(
+                        dict(
+                            label=args.label,
+                            n=n,
+                            tree=tree,
+                            rays=name,
+                            schedule=sched,
+                            r=r,
+                            ms=t,
+                            mrays_s=r / t * 1e-3,
+                            hits=float(out["num_hits"].float().mean()),
+                            same=same,
+                        )
+                    )
+                    print(
+                        f"{tree} {name} {sched}: {t:.3f} ms, {r / t * 1e-3:.1f} M rays/s, same={same}",
+                        flush=True,
+                    )
+            del tr
+    write_results(args.out, "gstrace_schedules", dev, rows, label=args.label)
+
+
+if __name__ == "__main__":
+    main()
