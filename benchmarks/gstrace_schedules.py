@@ -97,6 +97,42 @@ def main() -> None:
                         flush=True,
                     )
             del tr
+        # Forward + backward (re-traversal) as stage 2 runs them: the 1024x256 layout, SH degree 1 and
+        # 5 feature channels, every gradient wanted, on the first tree.
+        build, width = args.trees.split(",")[0].split("-")
+        scene5 = bumpy_sphere_scene(n, seed=n, nfeat=5)
+        params = [t.to(dev).clone().requires_grad_(True) for t in scene5.tensors()]
+        tr = GaussianTracer(*params, build=build, width=int(width))
+        o, d = secondary_rays(scene5, *layout, seed=3, device=dev)
+        base = None
+        for sched in schedules:
+
+            def fwd_bwd(sched=sched, tr=tr, o=o, d=d, params=params):
+                for q in params:
+                    q.grad = None
+                out = tr.trace(o, d, t_min=1e-3, k=16, schedule=sched)
+                loss = out["rgb"].sum() + out["features"].sum() + out["alpha"].sum() + out["depth"].sum()
+                loss.backward()
+                return [q.grad for q in params]
+
+            g = fwd_bwd()
+            if base is None:
+                base = g
+            rel = max(
+                float((x - y).abs().max()) / max(float(y.abs().max()), 1e-30)
+                for x, y in zip(g, base, strict=True)
+            )
+            t = time_fn(fwd_bwd, dev, warmup=2, repeat=args.repeat)["median_ms"]
+            r = o.shape[0]
+            row = dict(
+                label=args.label, n=n, tree=args.trees.split(",")[0], rays="fwd+bwd_F5", schedule=sched, r=r
+            )
+            rows.append(dict(row, ms=t, mrays_s=r / t * 1e-3, hits=0.0, same=rel < 1e-4, grad_rel_diff=rel))
+            print(
+                f"fwd+bwd_F5 {sched}: {t:.3f} ms, {r / t * 1e-3:.1f} M rays/s, grad rel diff {rel:.2e}",
+                flush=True,
+            )
+        del tr
     write_results(args.out, "gstrace_schedules", dev, rows, label=args.label)
 
 

@@ -96,18 +96,39 @@ def test_lanes_empty_scene_and_no_sh_cpu():
         _assert_same(tr.trace(o, d, k=4), tr.trace(o, d, k=4, schedule="lanes-batch"), ("sh", sh is None))
 
 
-def test_lanes_backward_is_the_grid_backward_cpu():
-    """The backward pass of a lanes trace runs the grid launch: the same gradients."""
-    scene, o, d = _scene_and_rays(800, 3)
-    grads = []
-    for schedule in ("grid", "lanes"):
-        params = [t.clone().requires_grad_(True) for t in scene.tensors()]
-        oo, dd = o.clone().requires_grad_(True), d.clone().requires_grad_(True)
-        out = GaussianTracer(*params).trace(oo, dd, t_min=1e-3, k=4, schedule=schedule)
-        (out["rgb"].sum() + out["depth"].sum() + out["features"].sum() + out["alpha"].sum()).backward()
-        grads.append([p.grad for p in params] + [oo.grad, dd.grad])
-    for x, y in zip(*grads, strict=True):
-        assert torch.allclose(x, y, rtol=1e-5, atol=1e-6 * float(y.abs().max())), "gradient"
+def _grads_match(device: str, n_rays: int, seed: int) -> None:
+    """Backward under the lanes: the grid launch's gradients, to the order of the atomic sums."""
+    scene, o, d = _scene_and_rays(n_rays, seed)
+    sc = scene.to(device)
+    o, d = o.to(device), d.to(device)
+    for build, width, kbuf in (
+        ("sah", 2, "local"),
+        ("sah", 4, "local"),
+        ("sah_split", 2, "local"),
+        ("lbvh", 2, "registers"),
+    ):
+        grads = []
+        for schedule in ("grid", "lanes", "lanes-batch", "grid"):
+            params = [t.clone().requires_grad_(True) for t in sc.tensors()]
+            oo, dd = o.clone().requires_grad_(True), d.clone().requires_grad_(True)
+            tr = GaussianTracer(*params, build=build, width=width)
+            out = tr.trace(oo, dd, t_min=1e-3, k=4, kbuffer=kbuf, schedule=schedule)
+            (out["rgb"].sum() + out["depth"].sum() + out["features"].sum() + out["alpha"].sum()).backward()
+            grads.append([p.grad for p in params] + [oo.grad, dd.grad])
+        names = ("means", "quats", "scales", "opacity", "sh", "features", "origins", "dirs")
+        for other, label in zip(grads[1:], ("lanes", "lanes-batch", "grid again"), strict=True):
+            for name, x, y in zip(names, grads[0], other, strict=True):
+                if name in ("origins", "dirs"):  # per ray, no atomics: bit for bit
+                    assert torch.equal(x, y), (build, width, label, name)
+                    continue
+                scale = float(x.abs().max())
+                torch.testing.assert_close(
+                    y, x, rtol=1e-4, atol=5e-5 * scale, msg=f"{build} {width} {label} {name}"
+                )
+
+
+def test_lanes_backward_matches_grid_cpu():
+    _grads_match("cpu", 800, 3)
 
 
 def test_lanes_schedule_validation():
@@ -128,7 +149,9 @@ def test_lanes_schedule_validation():
 @pytest.mark.cuda
 @pytest.mark.parametrize("n_rays", [37, 4000, 200_000])
 def test_lanes_match_grid_cuda(n_rays):
-    """On the GPU (resident lanes, ballots in "lanes-batch"): the grid launch bit for bit; and the CPU
-    trace to float rounding, for the few-ray case."""
+    """On the GPU (resident lanes, ballots in "lanes-batch"): the grid launch's outputs bit for bit,
+    and (4000 rays) its gradients to the order of the atomic sums."""
     grid = _check_lanes("cuda", n_rays, 50 + n_rays % 7)
     assert grid["num_hits"].float().mean() > 1
+    if n_rays == 4000:
+        _grads_match("cuda", n_rays, 60)

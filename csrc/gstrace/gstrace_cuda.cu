@@ -83,12 +83,12 @@ __global__ void __launch_bounds__(kTraceBlock) forward_persistent_kernel(const G
   }
 }
 
-// Persistent lanes of the forward pass (GSTRACE_KBUF_LANES / _BATCH): thread `lane` of `lanes`.
-template <int KCAP, bool kRegs, bool kDedup, bool kWide, bool kBatch>
-__global__ void __launch_bounds__(kTraceBlock) forward_lanes_kernel(const GsTraceFwdArgs a, int64_t lanes) {
+// Persistent lanes (GSTRACE_KBUF_LANES / _BATCH) of either pass: thread `lane` of `lanes`.
+template <class Acc, int KCAP, bool kRegs, bool kDedup, bool kWide, bool kBatch, class Args>
+__global__ void __launch_bounds__(kTraceBlock) lanes_kernel(const Args a, int64_t lanes) {
   const int64_t lane = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;
   if (lane >= lanes) return;
-  gstrace_forward_lanes<KCAP, kRegs, kDedup, kWide, kBatch>(a.scene, a, lane, lanes);
+  gstrace_lanes<Acc, KCAP, kRegs, kDedup, kWide, kBatch>(a.scene, a, lane, lanes);
 }
 
 template <int KCAP, bool kRegs, bool kDedup, bool kWide>
@@ -128,23 +128,25 @@ struct WidthSplit {
       l.template launch<KCAP, kRegs, kDedup, false>();
   }
 };
+// The lanes launch of either pass: as many lanes as stay resident (at most one per ray).
+template <class Acc, int KCAP, bool kRegs, bool kDedup, bool kWide, class Args>
+bool maybe_launch_lanes(const Args& a, cudaStream_t s) {
+  const bool batch = (a.kbuf & GSTRACE_KBUF_LANES_BATCH) != 0;
+  if (!batch && !(a.kbuf & GSTRACE_KBUF_LANES)) return false;
+  auto kern = batch ? lanes_kernel<Acc, KCAP, kRegs, kDedup, kWide, true, Args>
+                    : lanes_kernel<Acc, KCAP, kRegs, kDedup, kWide, false, Args>;
+  const unsigned blocks = persistent_grid(kern, a.r);
+  const int64_t lanes = std::min<int64_t>(static_cast<int64_t>(blocks) * kTraceBlock, a.r);
+  kern<<<blocks, kTraceBlock, 0, s>>>(a, lanes);
+  return true;
+}
 struct ForwardLaunch {
   const GsTraceFwdArgs& a;
   cudaStream_t s;
-  template <int KCAP, bool kRegs, bool kDedup, bool kWide, bool kBatch>
-  void launch_lanes() const {
-    auto kern = forward_lanes_kernel<KCAP, kRegs, kDedup, kWide, kBatch>;
-    const unsigned blocks = persistent_grid(kern, a.r);
-    const int64_t lanes = std::min<int64_t>(static_cast<int64_t>(blocks) * kTraceBlock, a.r);
-    kern<<<blocks, kTraceBlock, 0, s>>>(a, lanes);
-  }
   template <int KCAP, bool kRegs, bool kDedup, bool kWide>
   void launch() const {
-    if (a.kbuf & GSTRACE_KBUF_LANES_BATCH) {
-      launch_lanes<KCAP, kRegs, kDedup, kWide, true>();
-    } else if (a.kbuf & GSTRACE_KBUF_LANES) {
-      launch_lanes<KCAP, kRegs, kDedup, kWide, false>();
-    } else if (a.next_ray != nullptr) {
+    if (maybe_launch_lanes<GsFwdAcc, KCAP, kRegs, kDedup, kWide>(a, s)) return;
+    if (a.next_ray != nullptr) {
       auto kern = forward_persistent_kernel<KCAP, kRegs, kDedup, kWide>;
       kern<<<persistent_grid(kern, a.r), kTraceBlock, 0, s>>>(a);
     } else {
@@ -157,6 +159,7 @@ struct BackwardLaunch {
   cudaStream_t s;
   template <int KCAP, bool kRegs, bool kDedup, bool kWide>
   void launch() const {
+    if (maybe_launch_lanes<GsBwdAcc, KCAP, kRegs, kDedup, kWide>(a, s)) return;
     if (a.next_ray != nullptr) {
       auto kern = backward_persistent_kernel<KCAP, kRegs, kDedup, kWide>;
       kern<<<persistent_grid(kern, a.r), kTraceBlock, 0, s>>>(a);

@@ -332,8 +332,7 @@ void check_rays(const Tensor& origins, const Tensor& dirs, const Tensor& tmin, c
 void check_kbuf(int64_t kbuf) {
   TORCH_CHECK(kbuf >= 0 && kbuf <= 63,
               "gstrace: kbuf must be in [0, 63] (bit 0: registers layout, bit 1: drop repeated keys, bit 2: persistent "
-              "CUDA threads, bit 3: cull popped nodes, bit 4: persistent lanes (forward), bit 5: batched lanes "
-              "(forward)), got ",
+              "CUDA threads, bit 3: cull popped nodes, bit 4: persistent lanes, bit 5: batched lanes), got ",
               kbuf);
   const int schedules = ((kbuf & GSTRACE_KBUF_PERSISTENT) != 0) + ((kbuf & GSTRACE_KBUF_LANES) != 0) +
                         ((kbuf & GSTRACE_KBUF_LANES_BATCH) != 0);

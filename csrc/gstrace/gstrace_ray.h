@@ -250,14 +250,20 @@ struct GsFwdAcc {
   int nb;
   float rgb[3], nrm[3], depth;
   float feat[GSTRACE_MAX_FEATURES];
-  IRGS_HD void start(const GsScene& sc, const GsRay& ray) {
+  // A ray with a zero-length direction: no hits (T = 1).
+  IRGS_HD void skip(const GsScene& sc, const GsTraceFwdArgs& a, const GsRay& ray, int64_t i) {
+    start(sc, a, ray, i);
+    store(sc, a, ray, i, 1.0f, false, 0);
+  }
+  IRGS_HD void start(const GsScene& sc, const GsTraceFwdArgs&, const GsRay& ray, int64_t) {
     const Vec3 dh = ray.dlen > 0.0f ? ray.d / ray.dlen : make_vec3(0.0f, 0.0f, 1.0f);
     nb = gstrace_basis(sc, dh, basis);
     for (int c = 0; c < 3; ++c) rgb[c] = 0.0f, nrm[c] = 0.0f;
     depth = 0.0f;
     for (int f = 0; f < sc.nfeat; ++f) feat[f] = 0.0f;
   }
-  IRGS_HD void hit(const GsScene& sc, const GsRay& ray, int32_t prim, float t, float al, float Tb) {
+  IRGS_HD void hit(const GsScene& sc, const GsTraceFwdArgs&, const GsRay& ray, int32_t prim, float t, float al,
+                   float Tb) {
     const float w = al * Tb;
     const float* sp = sc.splats + static_cast<int64_t>(prim) * RAYSPLAT_STRIDE;
     const Vec3 n = make_vec3(sp[12], sp[13], sp[14]);
@@ -276,7 +282,8 @@ struct GsFwdAcc {
     for (int f = 0; f < sc.nfeat; ++f) feat[f] += w * fp[f];
   }
   // A terminated ray is opaque: its channels are renormalised by the accumulated weight 1 - T.
-  IRGS_HD void store(const GsScene& sc, const GsTraceFwdArgs& a, int64_t i, float T, bool term, int32_t nh) const {
+  IRGS_HD void store(const GsScene& sc, const GsTraceFwdArgs& a, const GsRay&, int64_t i, float T, bool term,
+                     int32_t nh) const {
     const float s = term ? 1.0f / (1.0f - T) : 1.0f;
     if (a.rgb != nullptr)
       for (int ch = 0; ch < 3; ++ch) a.rgb[3 * i + ch] = rgb[ch] * s;
@@ -293,127 +300,67 @@ template <int KCAP, bool kRegs, bool kDedup, bool kWide>
 IRGS_HD void gstrace_forward_ray(const GsScene& sc, const GsTraceFwdArgs& a, int64_t i) {
   const GsRay ray = gstrace_load_ray(a.origins, a.dirs, a.tmin, a.tmax, i);
   GsFwdAcc acc;
-  acc.start(sc, ray);
+  acc.start(sc, a, ray, i);
   bool term;
   int32_t nh;
   const float T = gstrace_march<GsKBuf<KCAP, kRegs, kDedup>, kWide>(
       sc, ray, a.k, a.t_trans, &term, &nh,
-      [&](int32_t prim, float t, float al, float Tb) { acc.hit(sc, ray, prim, t, al, Tb); });
-  acc.store(sc, a, i, T, term, nh);
-}
-
-// Persistent lanes of the forward pass (GSTRACE_KBUF_LANES): lane `lane` of `lanes` (a resident
-// thread on the GPU, an OpenMP work item on the CPU) traces rays lane, lane + lanes, ... through ONE
-// loop whose every iteration is one BVH node visit of its current ray, preceded where due by the
-// end of a round (blend its hits, then the next round or the ray's outputs) and the start of the
-// lane's next ray. With one thread per ray a warp runs until its slowest ray (most rounds, most
-// visits) ends while the lanes of finished rays idle; here they start their next rays. kBatch: the
-// lanes at a round's end wait until half of the warp's live lanes are (lanes_batch_ready), so that the
-// blending and ray set-up code runs for many lanes at once. A ray's own march is the one
-// gstrace_forward_ray runs (same rounds, visits and sums), so the outputs are identical.
-template <int KCAP, bool kRegs, bool kDedup, bool kWide, bool kBatch>
-IRGS_HD void gstrace_forward_lanes(const GsScene& sc, const GsTraceFwdArgs& a, int64_t lane, int64_t lanes) {
-  constexpr int kStack = kWide ? GSBVH4_STACK : GSBVH_STACK;
-  int32_t stack[kStack];
-  float stack_t[kStack];
-  GsMarch<GsKBuf<KCAP, kRegs, kDedup>> m;
-  GsFwdAcc acc;
-  GsRay ray;
-  Vec3 inv_d = make_vec3(0.0f, 0.0f, 0.0f);
-  int32_t node = 0;
-  int sp = 0;
-  int64_t r = lane;
-  // 0: no ray (start the next one), 1: in a round's traversal, 2: a round's traversal is over.
-  int phase = 0;
-  while (true) {
-    if (phase == 0 && r >= a.r) break;
-    if (kBatch && !lanes_batch_ready(phase != 1) && phase != 1) continue;
-    if (phase == 2) {
-      if (m.end_round(a.k, a.t_trans,
-                      [&](int32_t prim, float t, float al, float Tb) { acc.hit(sc, ray, prim, t, al, Tb); })) {
-        acc.store(sc, a, r, m.T, m.terminated, m.total);
-        r += lanes;
-        phase = 0;
-        if (r >= a.r) break;
-      } else {
-        m.begin_round(ray);
-        node = 0, sp = 0;
-        phase = 1;
-      }
-    }
-    if (phase == 0) {
-      ray = gstrace_load_ray(a.origins, a.dirs, a.tmin, a.tmax, r);
-      acc.start(sc, ray);
-      m.start(ray);
-      if (!(ray.dlen > 0.0f) || sc.num_nodes <= 0) {  // no traversal: no hits (as gstrace_march)
-        acc.store(sc, a, r, m.T, m.terminated, m.total);
-        r += lanes;
-        continue;
-      }
-      inv_d = make_vec3(1.0f / ray.d.x, 1.0f / ray.d.y, 1.0f / ray.d.z);
-      m.begin_round(ray);
-      node = 0, sp = 0;
-      phase = 1;
-    }
-    auto leaf = [&](int32_t prim) { m.leaf(sc, ray, a.k, prim); };
-    bool done;
-    if constexpr (kWide)
-      done = gsbvh4_visit(sc.nodes, ray.o, inv_d, m.t_last, m.t_hi, node, sp, stack, stack_t, leaf, sc.pop_cull);
-    else
-      done = gsbvh_visit(sc.nodes, ray.o, inv_d, m.t_last, m.t_hi, node, sp, stack, stack_t, leaf, sc.pop_cull);
-    if (done) phase = 2;
-  }
+      [&](int32_t prim, float t, float al, float Tb) { acc.hit(sc, a, ray, prim, t, al, Tb); });
+  acc.store(sc, a, ray, i, T, term, nh);
 }
 
 // Backward of one ray: re-traverse; for each blended hit i with weight w_i = α_i T_i,
 // dC/dα_i = c_i T_i − (Σ_{j>i} w_j c_j)/(1 − α_i) (the tail sum is C − C_upto_i, C from the
 // forward pass), then through α = o·exp(−(u²+v²)/2), the plane hit t and the rotation.
-template <int KCAP, bool kRegs, bool kDedup, bool kWide>
-IRGS_HD void gstrace_backward_ray(const GsScene& sc, const GsTraceBwdArgs& a, int64_t i) {
-  const GsRay ray = gstrace_load_ray(a.origins, a.dirs, a.tmin, a.tmax, i);
-  if (!(ray.dlen > 0.0f)) return;
-  const Vec3 dh = ray.d / ray.dlen;
-  float basis[16];
-  const int nb = gstrace_basis(sc, dh, basis);
-  const int F = sc.nfeat;
-  const float Tf = a.trans[i];
-  const bool term = Tf < a.t_trans;
-  const float s = term ? 1.0f / (1.0f - Tf) : 1.0f;
+// GsBwdAcc holds a ray's backward state: start (its channels and upstream gradients), hit (one
+// blended hit's gradients, added to the splat's atomically), store (the ray's own gradients).
+struct GsBwdAcc {
   // Channels: 0..2 rgb, 3..5 normal, 6 depth, 7.. features.
-  constexpr int NC0 = 7;
+  static constexpr int NC0 = 7;
+  float basis[16], gbasis[16];
+  int nb, F, nc;
+  float Tf, g_alpha;
   float C[NC0 + GSTRACE_MAX_FEATURES], G[NC0 + GSTRACE_MAX_FEATURES], Cup[NC0 + GSTRACE_MAX_FEATURES];
-  const int nc = NC0 + F;
-  float gdot = 0.0f;  // Σ g·out over all channels
-  for (int c = 0; c < nc; ++c) {
-    float out, g;
-    if (c < 3) {
-      out = nb > 0 ? a.rgb[3 * i + c] : 0.0f;
-      g = nb > 0 ? a.g_rgb[3 * i + c] : 0.0f;
-    } else if (c < 6) {
-      out = a.normal[3 * i + c - 3];
-      g = a.g_normal[3 * i + c - 3];
-    } else if (c == 6) {
-      out = a.depth[i];
-      g = a.g_depth[i];
-    } else {
-      out = a.feat_out[i * F + c - NC0];
-      g = a.g_feat[i * F + c - NC0];
+  Vec3 g_o, g_d;
+  // A ray with a zero-length direction has no gradients (its outputs are constant).
+  IRGS_HD void skip(const GsScene&, const GsTraceBwdArgs&, const GsRay&, int64_t) {}
+  IRGS_HD void start(const GsScene& sc, const GsTraceBwdArgs& a, const GsRay& ray, int64_t i) {
+    const Vec3 dh = ray.d / ray.dlen;
+    nb = gstrace_basis(sc, dh, basis);
+    F = sc.nfeat;
+    Tf = a.trans[i];
+    const bool term = Tf < a.t_trans;
+    const float s = term ? 1.0f / (1.0f - Tf) : 1.0f;
+    nc = NC0 + F;
+    float gdot = 0.0f;  // Σ g·out over all channels
+    for (int c = 0; c < nc; ++c) {
+      float out, g;
+      if (c < 3) {
+        out = nb > 0 ? a.rgb[3 * i + c] : 0.0f;
+        g = nb > 0 ? a.g_rgb[3 * i + c] : 0.0f;
+      } else if (c < 6) {
+        out = a.normal[3 * i + c - 3];
+        g = a.g_normal[3 * i + c - 3];
+      } else if (c == 6) {
+        out = a.depth[i];
+        g = a.g_depth[i];
+      } else {
+        out = a.feat_out[i * F + c - NC0];
+        g = a.g_feat[i * F + c - NC0];
+      }
+      C[c] = out / s;
+      G[c] = g * s;
+      Cup[c] = 0.0f;
+      gdot += g * out;
     }
-    C[c] = out / s;
-    G[c] = g * s;
-    Cup[c] = 0.0f;
-    gdot += g * out;
+    // alpha_out = 1 − T (not terminated) or 1 with channels C/(1 − T) (terminated): both give
+    // dL/dα_i ∋ g_alpha' · T/(1 − α_i).
+    g_alpha = term ? -s * gdot : a.g_alpha[i];
+    for (int kk = 0; kk < 16; ++kk) gbasis[kk] = 0.0f;
+    g_o = make_vec3(0.0f, 0.0f, 0.0f), g_d = make_vec3(0.0f, 0.0f, 0.0f);
   }
-  // alpha_out = 1 − T (not terminated) or 1 with channels C/(1 − T) (terminated): both give
-  // dL/dα_i ∋ g_alpha' · T/(1 − α_i).
-  const float g_alpha = term ? -s * gdot : a.g_alpha[i];
-  float gbasis[16];
-  for (int kk = 0; kk < 16; ++kk) gbasis[kk] = 0.0f;
-  Vec3 g_o = make_vec3(0.0f, 0.0f, 0.0f), g_d = make_vec3(0.0f, 0.0f, 0.0f);
-  bool term2;
-  int32_t nh;
-  gstrace_march<GsKBuf<KCAP, kRegs, kDedup>, kWide>(sc, ray, a.k, a.t_trans, &term2, &nh, [&](int32_t prim, float t, float al,
-                                                                               float Tb) {
+  IRGS_HD void hit(const GsScene& sc, const GsTraceBwdArgs& a, const GsRay& ray, int32_t prim, float t, float al,
+                   float Tb) {
     const int64_t p = prim;
     const float w = al * Tb;
     const Mat3 R = quat_to_rotmat(a.quats[4 * p], a.quats[4 * p + 1], a.quats[4 * p + 2], a.quats[4 * p + 3]);
@@ -477,18 +424,107 @@ IRGS_HD void gstrace_backward_ray(const GsScene& sc, const GsTraceBwdArgs& a, in
     }
     if (a.g_feat_in != nullptr)
       for (int f = 0; f < F; ++f) gs_atomic_add(a.g_feat_in + p * F + f, G[NC0 + f] * w);
-  });
-  if (a.g_origins != nullptr) {
-    if (nb > 0) {
-      // SH is evaluated at d/|d|: chain through the basis and the normalisation.
-      float bx[16], by[16], bz[16];
-      sh_basis_grad(sc.sh_degree, dh, bx, by, bz);
-      Vec3 gdh = make_vec3(0.0f, 0.0f, 0.0f);
-      for (int kk = 0; kk < nb; ++kk) gdh += make_vec3(bx[kk], by[kk], bz[kk]) * gbasis[kk];
-      g_d += (gdh - dh * dot(dh, gdh)) / ray.dlen;
+  }
+  IRGS_HD void store(const GsScene& sc, const GsTraceBwdArgs& a, const GsRay& ray, int64_t i, float, bool,
+                     int32_t) {
+    const Vec3 dh = ray.d / ray.dlen;
+    if (a.g_origins != nullptr) {
+      if (nb > 0) {
+        // SH is evaluated at d/|d|: chain through the basis and the normalisation.
+        float bx[16], by[16], bz[16];
+        sh_basis_grad(sc.sh_degree, dh, bx, by, bz);
+        Vec3 gdh = make_vec3(0.0f, 0.0f, 0.0f);
+        for (int kk = 0; kk < nb; ++kk) gdh += make_vec3(bx[kk], by[kk], bz[kk]) * gbasis[kk];
+        g_d += (gdh - dh * dot(dh, gdh)) / ray.dlen;
+      }
+      a.g_origins[3 * i] = g_o.x, a.g_origins[3 * i + 1] = g_o.y, a.g_origins[3 * i + 2] = g_o.z;
+      a.g_dirs[3 * i] = g_d.x, a.g_dirs[3 * i + 1] = g_d.y, a.g_dirs[3 * i + 2] = g_d.z;
     }
-    a.g_origins[3 * i] = g_o.x, a.g_origins[3 * i + 1] = g_o.y, a.g_origins[3 * i + 2] = g_o.z;
-    a.g_dirs[3 * i] = g_d.x, a.g_dirs[3 * i + 1] = g_d.y, a.g_dirs[3 * i + 2] = g_d.z;
+  }
+};
+
+template <int KCAP, bool kRegs, bool kDedup, bool kWide>
+IRGS_HD void gstrace_backward_ray(const GsScene& sc, const GsTraceBwdArgs& a, int64_t i) {
+  const GsRay ray = gstrace_load_ray(a.origins, a.dirs, a.tmin, a.tmax, i);
+  if (!(ray.dlen > 0.0f)) return;
+  GsBwdAcc acc;
+  acc.start(sc, a, ray, i);
+  bool term2;
+  int32_t nh;
+  const float T = gstrace_march<GsKBuf<KCAP, kRegs, kDedup>, kWide>(
+      sc, ray, a.k, a.t_trans, &term2, &nh,
+      [&](int32_t prim, float t, float al, float Tb) { acc.hit(sc, a, ray, prim, t, al, Tb); });
+  acc.store(sc, a, ray, i, T, term2, nh);
+}
+
+// Persistent lanes (GSTRACE_KBUF_LANES): lane `lane` of `lanes` (a resident thread on the GPU, an
+// OpenMP work item on the CPU) traces rays lane, lane + lanes, ... through ONE
+// loop whose every iteration is one BVH node visit of its current ray, preceded where due by the
+// end of a round (blend its hits, then the next round or the ray's outputs) and the start of the
+// lane's next ray. With one thread per ray a warp runs until its slowest ray (most rounds, most
+// visits) ends while the lanes of finished rays idle; here they start their next rays. kBatch: the
+// lanes at a round's end wait until half of the warp's live lanes are (lanes_batch_ready), so that the
+// blending and ray set-up code runs for many lanes at once. A ray's own march is the one
+// gstrace_forward_ray / gstrace_backward_ray run (same rounds, visits and sums, the same order of
+// the backward pass's atomic adds within a ray), so the outputs are identical.
+// Acc: GsFwdAcc (the forward pass, Args = GsTraceFwdArgs) or GsBwdAcc (backward, GsTraceBwdArgs):
+// start / hit / store as in those functions, skip for a ray with a zero-length direction.
+template <class Acc, int KCAP, bool kRegs, bool kDedup, bool kWide, bool kBatch, class Args>
+IRGS_HD void gstrace_lanes(const GsScene& sc, const Args& a, int64_t lane, int64_t lanes) {
+  constexpr int kStack = kWide ? GSBVH4_STACK : GSBVH_STACK;
+  int32_t stack[kStack];
+  float stack_t[kStack];
+  GsMarch<GsKBuf<KCAP, kRegs, kDedup>> m;
+  Acc acc;
+  GsRay ray;
+  Vec3 inv_d = make_vec3(0.0f, 0.0f, 0.0f);
+  int32_t node = 0;
+  int sp = 0;
+  int64_t r = lane;
+  // 0: no ray (start the next one), 1: in a round's traversal, 2: a round's traversal is over.
+  int phase = 0;
+  while (true) {
+    if (phase == 0 && r >= a.r) break;
+    if (kBatch && !lanes_batch_ready(phase != 1) && phase != 1) continue;
+    if (phase == 2) {
+      if (m.end_round(a.k, a.t_trans,
+                      [&](int32_t prim, float t, float al, float Tb) { acc.hit(sc, a, ray, prim, t, al, Tb); })) {
+        acc.store(sc, a, ray, r, m.T, m.terminated, m.total);
+        r += lanes;
+        phase = 0;
+        if (r >= a.r) break;
+      } else {
+        m.begin_round(ray);
+        node = 0, sp = 0;
+        phase = 1;
+      }
+    }
+    if (phase == 0) {
+      ray = gstrace_load_ray(a.origins, a.dirs, a.tmin, a.tmax, r);
+      if (!(ray.dlen > 0.0f)) {
+        acc.skip(sc, a, ray, r);
+        r += lanes;
+        continue;
+      }
+      acc.start(sc, a, ray, r);
+      m.start(ray);
+      if (sc.num_nodes <= 0) {  // no traversal: no hits (as gstrace_march)
+        acc.store(sc, a, ray, r, m.T, m.terminated, m.total);
+        r += lanes;
+        continue;
+      }
+      inv_d = make_vec3(1.0f / ray.d.x, 1.0f / ray.d.y, 1.0f / ray.d.z);
+      m.begin_round(ray);
+      node = 0, sp = 0;
+      phase = 1;
+    }
+    auto leaf = [&](int32_t prim) { m.leaf(sc, ray, a.k, prim); };
+    bool done;
+    if constexpr (kWide)
+      done = gsbvh4_visit(sc.nodes, ray.o, inv_d, m.t_last, m.t_hi, node, sp, stack, stack_t, leaf, sc.pop_cull);
+    else
+      done = gsbvh_visit(sc.nodes, ray.o, inv_d, m.t_last, m.t_hi, node, sp, stack, stack_t, leaf, sc.pop_cull);
+    if (done) phase = 2;
   }
 }
 

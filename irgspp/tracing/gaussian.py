@@ -286,14 +286,14 @@ class GaussianTracer:
         (SCHEDULES, the same results under each: "grid", one thread per ray; "persistent",
         resident threads that take the next ray from a counter when theirs is done (CUDA; the CPU
         ignores it, its threads take rays dynamically anyway; applies to the backward pass too);
-        "lanes", the forward pass only: resident lanes that each run every lanes-th ray through
-        one loop of BVH node visits, so a lane starts its next ray in the middle of a warp whose
-        other rays are still traversing instead of idling until the slowest one ends; the CPU
-        runs the same loop over 1024 lanes; the backward pass of such a trace runs "grid";
-        "lanes-batch", the same but a warp's lanes blend a finished round and start new rays
-        only once half of its live lanes are ready, so that that code runs for many at once
-        (on the CPU the same as "lanes")); pop_cull whether
-        the traversal skips a deferred BVH node the ray enters beyond the full k-buffer's bound
+        "lanes": resident lanes that each run every lanes-th ray through one loop of BVH node
+        visits, so a lane starts its next ray in the middle of a warp whose other rays are still
+        traversing instead of idling until the slowest one ends; the CPU runs the same loop over
+        1024 lanes; applies to the backward pass too; "lanes-batch", the same but a warp's lanes
+        blend a finished round and start new rays only once half of its live lanes are ready,
+        so that that code runs for many at once (on the CPU the same as "lanes"); gradients
+        under each schedule are the same sums, their atomic adds in another order); pop_cull
+        whether the traversal skips a deferred BVH node the ray enters beyond the full k-buffer's bound
         without loading it (the same hits; on the CPU an interleaved A/B on a trained model's
         stage-2 rays shows no change beyond noise, -0.1 to +4.7 %; off until timed on a GPU).
         Returns a dict (float32): ``rgb`` [R,3] (SH radiance max(SH(d)+0.5, 0) blended; only with
