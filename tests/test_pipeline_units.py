@@ -165,6 +165,37 @@ def test_stage2_gradients_and_switches(data):
     assert float(off.g.metallic.max()) < 1e-6
 
 
+def test_stage2_traces_binary_when_the_tree_is_too_deep_for_four_wide(data, monkeypatch):
+    """A tree the four-wide collapse refuses (deeper than its stack) is traced binary, with a
+    warning, instead of stopping stage 2's set-up; other errors still raise."""
+    from irgspp.train import stage2 as s2mod
+    from irgspp.train.stage1 import Stage1Trainer
+
+    s1 = Stage1Trainer(_s1(), data)
+    s1.step()
+    cfg = Stage2Config(num_pixels=32, counts=(2, 2, 2), env_height=8, env_width=16, trace_width=4)
+    assert s2mod.Stage2Trainer(cfg, data, s1.g, s1.env, s1.extent).trace_width_used == 4
+    real = s2mod.GaussianTracer
+
+    def refusing(*args, width=2, **kw):
+        if width == 4:
+            raise RuntimeError("gstrace_collapse4: the tree needs 99 stack entries, more than 96")
+        return real(*args, width=width, **kw)
+
+    monkeypatch.setattr(s2mod, "GaussianTracer", refusing)
+    with pytest.warns(RuntimeWarning, match="binary"):
+        tr = s2mod.Stage2Trainer(cfg, data, s1.g, s1.env, s1.extent)
+    assert tr.trace_width_used == 2 and tr.tracer.width == 2
+    tr.step()
+
+    def broken(*args, **kw):
+        raise RuntimeError("something else")
+
+    monkeypatch.setattr(s2mod, "GaussianTracer", broken)
+    with pytest.raises(RuntimeError, match="something else"):
+        s2mod.Stage2Trainer(cfg, data, s1.g, s1.env, s1.extent)
+
+
 def test_stage2_light_and_albedo_init(data):
     from irgspp.train.stage1 import Stage1Trainer
     from irgspp.train.stage2 import Stage2Trainer

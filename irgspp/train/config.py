@@ -230,8 +230,9 @@ class Stage2Config:
     # the trace alone 21.8 vs 29.5 ms, a whole stage-2 iteration 24.9 vs 27.3 ms
     # (stage2_trace_cost.py; benchmarks/results/logs/h100_2026-12-25_s24_stage2_trace_cost.json);
     # on CPU no faster. configs/full_gpu*.yaml set 4; the built-in default stays 2 because a tree
-    # needing more than the four-wide kernels' 96 stack entries is refused at set-up
-    # (GaussianTracer(width=4) raises; no trained tree has needed that so far).
+    # needing more than the four-wide kernels' 96 stack entries cannot be collapsed
+    # (GaussianTracer(width=4) raises; stage 2 then traces binary with a warning; no trained tree
+    # has needed that so far).
     trace_width: int = 2
     # CUDA launch of stage 2's traces (GaussianTracer.trace schedule): "grid" (one thread per ray)
     # or "persistent" (resident threads taking rays from a counter; the same results). On an H200

@@ -31,6 +31,8 @@ a non-finite loss instead), and ``step`` returns tensors. The MIS stream (rng.un
 
 from __future__ import annotations
 
+import warnings
+
 import torch
 from torch import Tensor
 
@@ -173,17 +175,37 @@ class Stage2Trainer:
         # as the LBVH tree, bit for bit; 2DGRT incoherent rays at 300k splats 70.1 -> 75.8 M/s on
         # an H100, benchmarks/results/logs/h100_2026-12-14_sah_gstrace_relight.log; the split-
         # reference tree of stage2.trace_build's default is faster again on trained splats).
+        # A tree too deep for the four-wide kernels' traversal stack (GaussianTracer(width=4) refuses
+        # it; no trained model has needed that so far) is traced binary instead, with a warning, so
+        # that a long stage 1 is not lost to a set-up error; `trace_width_used` records it.
         g = self.g
-        self.tracer = GaussianTracer(
-            g.means.detach(),
-            g.quats.detach(),
-            g.scales.detach(),
-            g.opacities.detach(),
-            sh=g.sh.detach(),
-            build=self.cfg.trace_build,
-            split=self.cfg.trace_split,
-            width=self.cfg.trace_width,
-        )
+
+        def make(width: int) -> GaussianTracer:
+            return GaussianTracer(
+                g.means.detach(),
+                g.quats.detach(),
+                g.scales.detach(),
+                g.opacities.detach(),
+                sh=g.sh.detach(),
+                build=self.cfg.trace_build,
+                split=self.cfg.trace_split,
+                width=width,
+            )
+
+        try:
+            self.tracer = make(self.cfg.trace_width)
+            self.trace_width_used = self.cfg.trace_width
+        except RuntimeError as e:
+            if self.cfg.trace_width != 4 or "stack entries" not in str(e):
+                raise
+            warnings.warn(
+                f"stage 2: the splats' tree is too deep for four-wide tracing ({e}); tracing with "
+                "binary nodes instead (stage2.trace_width=2: the same hits, somewhat slower)",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+            self.tracer = make(2)
+            self.trace_width_used = 2
 
     def _make_optimizer(self) -> None:
         cfg = self.cfg
