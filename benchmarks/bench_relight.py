@@ -133,6 +133,12 @@ def sync(device):
 def main() -> None:
     p = parser(__doc__.splitlines()[0])
     p.add_argument("--res", type=int, default=None, help="image size (default 800; --quick: 128)")
+    p.add_argument(
+        "--ab",
+        action="store_true",
+        help="only the kernel variants' A/B rows (16-spp frame, sample-loop / per-sample on the default and "
+        "four-wide trees), no spp table, other trees or error-vs-time (a short device step)",
+    )
     args = p.parse_args()
     device = torch.device(args.device)
     quick = args.quick
@@ -159,6 +165,8 @@ def main() -> None:
     gb = gbuffer_from_gaussians(gs, cam)
     fg = int(gb.mask.sum())
     configs = {16: SPP_CONFIGS[16], 32: SPP_CONFIGS[32]} if quick else SPP_CONFIGS
+    if args.ab:
+        configs = {16: SPP_CONFIGS[16]}
     t_raster = time_fn(lambda: gbuffer_from_gaussians(gs, cam), device, warmup=1, repeat=rep)["median_ms"]
     # Where the G-buffer's time goes (self time per operator / kernel). On an H100 at 52d4eb6:
     # 2.07 ms in all, the render kernel 1.13 ms (this scene has 1.9x the tile-splat pairs of
@@ -205,7 +213,7 @@ def main() -> None:
     # The relighting kernel compiled for at least 8 resident blocks per SM (128 registers, no
     # spills) instead of ptxas's own choice (80 registers and spills for the binary tree):
     # IRGSPP_RELIGHT_MINBLOCKS=8, default tree, same image.
-    if device.type == "cuda":
+    if device.type == "cuda" and not args.ab:
         os.environ["IRGSPP_RELIGHT_MINBLOCKS"] = "8"
         try:
             for spp in (16, 32):
@@ -237,7 +245,8 @@ def main() -> None:
     # The same frame on the other trees: the LBVH (RelightMesh(bvh_build="lbvh")), and the SAH tree
     # traversed four-wide and as the compressed eight-wide tree: shading time at 16 and 32 spp. The
     # main rows use RelightMesh's default (binned SAH, binary), so the four compare.
-    for build, width, tag in (("lbvh", 2, " lbvh"), ("sah", 4, " sah-bvh4"), ("sah", 8, " sah-bvh8q")):
+    trees = (("lbvh", 2, " lbvh"), ("sah", 4, " sah-bvh4"), ("sah", 8, " sah-bvh8q"))
+    for build, width, tag in trees if not args.ab else trees[1:2]:
         ms = RelightMesh(mesh.vertices, mesh.faces, mesh.attrs[:, 0:3], mesh.attrs[:, 3], mesh.attrs[:, 4],
                          mesh.attrs[:, 5:8], bvh_build=build, bvh_width=width)  # fmt: skip
         t0 = time.perf_counter()
@@ -265,6 +274,10 @@ def main() -> None:
                      "shade_ms": ms, "denoise_ms": 0.0, "finish_ms": 0.0, "total_ms": t_raster + ms,
                      "fps": 1e3 / (t_raster + ms), "Mrays_per_s": fg * 16 / (ms * 1e3)})  # fmt: skip
         print(rows[-1], flush=True)
+
+    if args.ab:
+        write_results(args.out, "relight", device, rows, ab_only=True)
+        return
 
     # ---- error vs time (shading + denoise on a fixed G-buffer) ----
     eres = 64 if quick else res

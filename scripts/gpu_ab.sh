@@ -7,6 +7,7 @@
 # back from the machine: everything is in ab.log and results.tar.
 #   bash scripts/gpu_ab.sh                 all steps
 #   STEPS="tests mesh gstrace" bash scripts/gpu_ab.sh      (BUDGET=570 s by default for all steps)
+# RELIGHT_ARGS="--ab": the relight step times only the kernel variants' A/B rows.
 # Steps, in the order they run (the most needed first, so a short budget still gets them): build,
 # tests (mesh tracer / relight / 2DGRT / env lookup / fused finish / tile binning / SSIM CUDA tests),
 # ssim (bench_ssim: SSIM's window as one 2-D convolution vs the separable pair),
@@ -140,7 +141,7 @@ step profile_s1trained 150 bash -c "$PY scripts/profile_train.py --device cuda -
   stage1.graph_loss=true stage1.sync_free_binning=false && $PY scripts/profile_train.py --device cuda \
   --config configs/full_gpu.yaml --checkpoint $S2RUN --stage1-iters 0 --stages 1 --iters 10 \
   --out $OUTDIR/results/profile_s1trained_capbin stage1.graph_loss=true stage1.sync_free_binning=true"
-step relight 150 $PY benchmarks/bench_relight.py --out "$OUTDIR/results/bench_relight.json"
+step relight 150 $PY benchmarks/bench_relight.py ${RELIGHT_ARGS:-} --out "$OUTDIR/results/bench_relight.json"
 step mesh 150 $PY benchmarks/bench_mesh.py --sizes 1000000 --out "$OUTDIR/results/bench_mesh_1m.json"
 # Nsight Compute on the mesh trace kernels alone (grid and persistent, widths 2 and 4; 1M triangles,
 # 4M incoherent rays), and their median times outside the profiler; only when STEPS names ncu_mesh.
