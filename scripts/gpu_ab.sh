@@ -69,6 +69,11 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | 
 git log -1 --format='commit %h %s (the .git copy; the sources may be newer)' 2>/dev/null | tee -a "$LOG"
 echo "sources $(source_hash)" | tee -a "$LOG"
 step build 240 env OUT="$OUTDIR/build" TESTS=none bash scripts/gpu_check.sh tests
+if echo " $STEPS " | grep -q " build_ref "; then
+  rm -f /tmp/ref_rc
+  ( rm -rf /tmp/ref && mkdir -p /tmp/ref && tar xf "${REF_TAR:-.ref_src.tar}" -C /tmp/ref && cd /tmp/ref \
+    && $PY setup.py build_ext --inplace -j "$MAX_JOBS" > "$OUTDIR/build_ref.log" 2>&1; echo $? > /tmp/ref_rc ) &
+fi
 # CUDA_TESTS narrows the tests step to some of its files (e.g. CUDA_TESTS=tests/test_ssim_fused.py).
 CUDA_TESTS=${CUDA_TESTS:-tests/test_mesh_tracer.py tests/test_relight_cuda.py tests/test_gstrace.py tests/test_stage1_loss_head.py \
   tests/test_envlookup_native.py tests/test_relight_finish.py tests/test_raster_bin.py tests/test_raster_bin_capacity.py \
@@ -150,12 +155,12 @@ step ncu_mesh 240 "$NCU" -k regex:trace_ --section SpeedOfLight --section WarpSt
   --section Occupancy --section InstructionStats $PY benchmarks/profile_mesh_kernel.py --variants sah-2,sah-2-p,sah-2-pb,sah-4,sah-4-p,sah-4-pb
 step mesh_times 90 $PY benchmarks/profile_mesh_kernel.py --variants sah-2,sah-2-p,sah-2-pb,sah-4,sah-4-p,sah-4-pb --repeat 20
 step gstrace 120 $PY benchmarks/bench_gstrace.py --out "$OUTDIR/results/bench_gstrace.json"
-# The 2DGRT forward pass's launch schedules (benchmarks/gstrace_schedules.py) on this build and, when
-# REF_TAR names a carried tarball of an older commit's sources (git archive C csrc irgspp setup.py >
-# .ref_src.tar), on that build too, in the same call: build_ref builds it in /tmp/ref (only when STEPS
-# names build_ref), gs_sched times both.
-step build_ref 240 bash -c "rm -rf /tmp/ref && mkdir -p /tmp/ref && tar xf '${REF_TAR:-.ref_src.tar}' -C /tmp/ref \
-  && cd /tmp/ref && $PY setup.py build_ext --inplace -j $MAX_JOBS > '$OUTDIR/build_ref.log' 2>&1 && echo built ref"
+# The 2DGRT launch schedules (benchmarks/gstrace_schedules.py) on this build and, when REF_TAR names
+# a carried tarball of an older commit's sources (git archive C csrc irgspp setup.py > .ref_src.tar),
+# on that build too, in the same call: build_ref (only when STEPS names it) builds it in /tmp/ref,
+# started in the background right after the build step so that it overlaps the tests; gs_sched
+# times both.
+step build_ref 300 bash -c "while [ ! -f /tmp/ref_rc ]; do sleep 2; done; tail -n 3 '$OUTDIR/build_ref.log'; exit \$(cat /tmp/ref_rc)"
 step gs_sched 240 bash -c "$PY benchmarks/gstrace_schedules.py --label new --out '$OUTDIR/results/gstrace_schedules_new.json' \
   && if [ -f /tmp/ref/setup.py ]; then PYTHONPATH=/tmp/ref:\$PYTHONPATH $PY benchmarks/gstrace_schedules.py --label ref \
   --out '$OUTDIR/results/gstrace_schedules_ref.json'; fi"
