@@ -136,8 +136,8 @@ def main() -> None:
     p.add_argument(
         "--ab",
         action="store_true",
-        help="only the kernel variants' A/B rows (16-spp frame, sample-loop / per-sample on the default and "
-        "four-wide trees), no spp table, other trees or error-vs-time (a short device step)",
+        help="a short device step: the 16-spp frame on the default tree and the four-wide tree's "
+        "shading rows; no other spp, trees or error-vs-time",
     )
     args = p.parse_args()
     device = torch.device(args.device)
@@ -224,24 +224,6 @@ def main() -> None:
         finally:
             del os.environ["IRGSPP_RELIGHT_MINBLOCKS"]
 
-    def sample_loop_rows(ms, tag: str) -> None:
-        """IRGSPP_RELIGHT_SAMPLE_LOOP=1 (relight.h's relight_mis_loop: the pixel's samples in one loop
-        of node visits, shading batched per warp), same image; the per-sample loop again right after,
-        so the pair is timed side by side."""
-        for spp in (16, 32):
-            c = SPP_CONFIGS[spp]
-            fn = lambda c=c, ms=ms: shade_gbuffer(gb, ms, env, c, seed=0)  # noqa: E731
-            os.environ["IRGSPP_RELIGHT_SAMPLE_LOOP"] = "1"
-            try:
-                rows.append(shade_row(spp, tag + " sample-loop", time_fn(fn, device, 1, rep)["median_ms"]))
-            finally:
-                del os.environ["IRGSPP_RELIGHT_SAMPLE_LOOP"]
-            print(rows[-1], flush=True)
-            rows.append(shade_row(spp, tag + " per-sample", time_fn(fn, device, 1, rep)["median_ms"]))
-            print(rows[-1], flush=True)
-
-    sample_loop_rows(mesh, "")
-
     # The same frame on the other trees: the LBVH (RelightMesh(bvh_build="lbvh")), and the SAH tree
     # traversed four-wide and as the compressed eight-wide tree: shading time at 16 and 32 spp. The
     # main rows use RelightMesh's default (binned SAH, binary), so the four compare.
@@ -260,8 +242,6 @@ def main() -> None:
                 dict(shade_row(spp, tag, time_fn(fn, device, 1, rep)["median_ms"]), bvh_build_ms=t_tree_build)
             )
             print(rows[-1], flush=True)
-        if width == 4:
-            sample_loop_rows(ms, tag)
         del ms
 
     if device.type == "cpu":

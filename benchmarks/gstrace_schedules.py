@@ -1,13 +1,13 @@
-"""2DGRT forward pass under each launch schedule, on the same splats and rays (an A/B in one process).
+"""2DGRT under each launch schedule, on the same splats and rays (an A/B in one process).
 
 GaussianTracer.trace(schedule=...): "grid" (one thread per ray), "persistent" (resident threads
-taking rays from a counter), "lanes" / "lanes-batch" (resident lanes interleaving their rays' node
-visits, csrc/gstrace/gstrace_ray.h gstrace_forward_lanes). Scenes and rays as bench_gstrace.py
-(bumpy sphere, SH degree 1; 1M incoherent secondary rays, the 1024x256 training layout, an 800²
-pinhole view), k = 16, local k-buffer, on the LBVH and SAH trees (binary and four-wide). Every
-schedule's outputs are compared with the grid launch's (``same``: alpha, depth and hit counts
-equal bit for bit). Schedules the imported irgspp does not know are skipped, so the same script
-times an older build (``--label``) in the same device call.
+taking rays from a counter). Scenes and rays as bench_gstrace.py (bumpy sphere, SH degree 1; 1M
+incoherent secondary rays, the 1024x256 training layout, an 800² pinhole view), k = 16, local
+k-buffer, on the LBVH and SAH trees (binary and four-wide), and forward + backward with 5 feature
+channels. Every schedule's outputs are compared with the grid launch's (``same``: alpha, depth and
+hit counts equal bit for bit). The irgspp imported is the one first on PYTHONPATH (its path is
+printed and recorded), so the same script times an older build (``--label``) in the same device
+call; schedules that build does not know are skipped.
 
   python benchmarks/gstrace_schedules.py --sizes 300000 --out results/gstrace_schedules.json
   python benchmarks/gstrace_schedules.py --device cpu --quick
@@ -21,6 +21,12 @@ import sys
 
 import torch
 
+# irgspp from PYTHONPATH (or this checkout) before bench_gstrace puts this checkout first on sys.path.
+try:
+    import irgspp
+except ImportError:
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+    import irgspp
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
 
@@ -32,7 +38,7 @@ from irgspp.camera import Camera  # noqa: E402
 from irgspp.tracing import gaussian as gmod  # noqa: E402
 from irgspp.tracing.gaussian import GaussianTracer  # noqa: E402
 
-ALL_SCHEDULES = ("grid", "persistent", "lanes", "lanes-batch")
+ALL_SCHEDULES = ("grid", "persistent")
 
 
 def main() -> None:
@@ -46,6 +52,7 @@ def main() -> None:
     quick = args.quick
     sizes = args.sizes or ([3_000] if quick else [300_000])
     schedules = [s for s in ALL_SCHEDULES if s in gmod.SCHEDULES]
+    print(f"irgspp from {os.path.dirname(irgspp.__file__)} ({args.label or 'no label'})", flush=True)
     res = 64 if quick else 800
     layout = (64, 16) if quick else (1024, 256)
     big = 8_192 if quick else 1_000_000
@@ -133,7 +140,9 @@ def main() -> None:
                 flush=True,
             )
         del tr
-    write_results(args.out, "gstrace_schedules", dev, rows, label=args.label)
+    write_results(
+        args.out, "gstrace_schedules", dev, rows, label=args.label, irgspp=os.path.dirname(irgspp.__file__)
+    )
 
 
 if __name__ == "__main__":

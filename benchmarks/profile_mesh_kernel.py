@@ -40,6 +40,7 @@ def main() -> None:
     )
     p.add_argument("--device", default="cuda", help="cuda, or cpu to check the script on small sizes")
     p.add_argument("--repeat", type=int, default=0, help="also time each variant (median of N) outside ncu")
+    p.add_argument("--any", action="store_true", help="with --repeat: also time the any-hit query")
     args = p.parse_args()
     dev = torch.device(args.device)
     v, f = torus_with(args.tris)
@@ -51,6 +52,7 @@ def main() -> None:
     so, sd = secondary_rays(o, d, base.intersect(o, d), args.rays, seed=f.shape[0])
     del base
     isect = native_op("meshbvh_intersect", dev)
+    occl = native_op("meshbvh_occluded", dev)
     inf = torch.full((1,), math.inf, device=dev)
     zero = torch.zeros(1, device=dev)
     for var in args.variants.split(","):
@@ -67,6 +69,11 @@ def main() -> None:
         if args.repeat:
             tm = time_fn(fn, dev, warmup=2, repeat=args.repeat)
             line += f", {tm['median_ms']:.3f} ms = {so.shape[0] / tm['median_ms'] / 1e3:.0f} M rays/s"
+            if args.any:
+                fa = lambda n=nodes, t=tris, s=sched: occl(n, t, so, sd, zero, inf, s)  # noqa: E731
+                ta = time_fn(fa, dev, warmup=2, repeat=args.repeat)
+                ms_any = ta["median_ms"]
+                line += f"; any hit {ms_any:.3f} ms = {so.shape[0] / ms_any / 1e3:.0f} M rays/s"
         print(line, flush=True)
         del tr
 

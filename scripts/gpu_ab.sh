@@ -16,7 +16,7 @@
 # goal's image size: an 8-view 800x800 copy of the demo scene rendered by make_scene_fast.py, then
 # profile_train with 300k splats on its GT surface, both binnings; hostbound: the same at 200², and
 # profile800_graph: stage 1 with its loss head as CUDA graphs, both needing profile800's scene), relight (bench_relight: default
-# SAH tree + lbvh / bvh4 / bvh8q, minblocks8 and sample-loop / per-sample rows), mesh (bench_mesh at 1M triangles: width
+# SAH tree + lbvh / bvh4 / bvh8q and minblocks8 rows), mesh (bench_mesh at 1M triangles: width
 # 2 / 4 / 8q rows and the persistent schedule's *-persist rows), gstrace (bench_gstrace: local vs registers k-buffer rows), profile_noskip (stage
 # 2 tracing every direction); gsplat (benchmarks/gsplat_semantics.py --cuda, the rasterizer's
 # outputs against gsplat), stage2cost (a quarter stage 1 on the demo scene, then
@@ -153,7 +153,7 @@ step mesh 150 $PY benchmarks/bench_mesh.py --sizes 1000000 --out "$OUTDIR/result
 NCU=${NCU:-$(command -v ncu || echo /usr/local/cuda/bin/ncu)}
 step ncu_mesh 240 "$NCU" -k regex:trace_ --section SpeedOfLight --section WarpStateStats --section SchedulerStats \
   --section Occupancy --section InstructionStats $PY benchmarks/profile_mesh_kernel.py --variants sah-2,sah-2-p,sah-2-pb,sah-4,sah-4-p,sah-4-pb
-step mesh_times 90 $PY benchmarks/profile_mesh_kernel.py --variants sah-2,sah-2-p,sah-2-pb,sah-4,sah-4-p,sah-4-pb --repeat 20
+step mesh_times 90 $PY benchmarks/profile_mesh_kernel.py --variants sah-2,sah-2-p,sah-2-pb,sah-4,sah-4-p,sah-4-pb,lbvh-2,lbvh-2-pb --repeat 20 --any
 step gstrace 120 $PY benchmarks/bench_gstrace.py --out "$OUTDIR/results/bench_gstrace.json"
 # The 2DGRT launch schedules (benchmarks/gstrace_schedules.py) on this build and, when REF_TAR names
 # a carried tarball of an older commit's sources (git archive C csrc irgspp setup.py > .ref_src.tar),

@@ -320,7 +320,7 @@ def _schedule_rays(n: int, seed: int):
 
 
 def _same_for_both_schedules(v, f, device, n, seed, schedule="persistent", **kw):
-    grid = MeshTracer(v, f, backend=device, **kw)
+    grid = MeshTracer(v, f, backend=device, schedule="grid", **kw)
     pers = MeshTracer(v, f, backend=device, schedule=schedule, **kw)
     o, d, t0, t1 = (x.to(v.device) for x in _schedule_rays(n, seed))
     for args in ((o, d), (o, d, t0, t1), (o, d, 0.3, 2.0)):
@@ -355,6 +355,8 @@ def test_persistent_schedule_errors():
     with pytest.raises(ValueError, match="width 2 and 4"):
         MeshTracer(v, f, backend="cpu", schedule="persistent", width=8)
     tr = MeshTracer(v, f, backend="cpu")
+    assert tr.schedule == "grid"  # "auto" on the CPU backend
+    assert MeshTracer(v, f, backend="cpu", schedule="persistent").schedule == "persistent"
     nodes, tris = tr.query_arrays()
     o, d = random_rays(4, 1)
     one = torch.ones(1)
@@ -519,6 +521,9 @@ def test_cuda_persistent_schedule_matches_grid(width, schedule):
         o, d, _, _ = _schedule_rays(n, 32)
         hc = MeshTracer(v, f, backend="cpu", build="sah", width=width, schedule="persistent").intersect(o, d)
         assert torch.equal(h.face.cpu(), hc.face) and torch.equal(h.t.cpu(), hc.t)
+    # "auto" (the default) is the batched persistent schedule on the GPU at widths 2 and 4, the grid at 8.
+    assert MeshTracer(vc, fc, backend="cuda", width=width).schedule == "persistent-batch"
+    assert MeshTracer(vc, fc, backend="cuda", width=8).schedule == "grid"
 
 
 @pytest.mark.cuda

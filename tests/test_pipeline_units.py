@@ -225,7 +225,7 @@ def test_stage2_light_and_albedo_init(data):
         Stage2Config(env_init="black")
     with pytest.raises(ValueError, match="albedo_init"):
         Stage2Config(albedo_init="white")
-    for sched in ("grid", "persistent", "lanes", "lanes-batch"):
+    for sched in ("grid", "persistent"):
         assert Stage2Config(trace_schedule=sched).trace_schedule == sched
     with pytest.raises(ValueError, match="trace_schedule"):
         Stage2Config(trace_schedule="warps")

@@ -326,27 +326,3 @@ def test_relight_from_gaussians_end_to_end():
     assert torch.equal(res.image[~res.mask], torch.full_like(res.image[~res.mask], 0.5))
     for k in ("albedo", "normal", "direct", "indirect"):
         assert getattr(res, k).shape == (30, 40, 3)
-
-
-@native
-@pytest.mark.parametrize("width", [2, 4, 8])
-@pytest.mark.parametrize("counts", [(8, 4, 4), (4, 2, 0)])
-def test_sample_loop_variant_is_the_same_estimate(width, counts, monkeypatch):
-    """IRGSPP_RELIGHT_SAMPLE_LOOP=1 (relight_mis_loop: the pixel's samples in one loop of single
-    node visits, shading batched on the GPU) gives the per-sample loop's outputs bit for bit: same
-    samples, same order, same arithmetic; with and without light sampling and a bright sun, and
-    without a mesh. Width 8 keeps the per-sample loop (the eight-wide tree has no walk)."""
-    v, f, s = sphere_on_plane(2, 2)
-    alb, r, m = vertex_materials(v, s)
-    mesh = RelightMesh(v, f, alb, r, m, bvh_width=width)
-    gb = gbuffer_from_mesh(mesh, look_camera(40, 30), smooth_normals=True)
-    for sun in (0.0, 1e5):
-        env = RelightEnv(sky_sun_env(16, sun=sun))
-        for msh in (mesh, None):
-            monkeypatch.delenv("IRGSPP_RELIGHT_SAMPLE_LOOP", raising=False)
-            a = shade_gbuffer(gb, msh, env, counts, seed=7, backend="native")
-            monkeypatch.setenv("IRGSPP_RELIGHT_SAMPLE_LOOP", "1")
-            b = shade_gbuffer(gb, msh, env, counts, seed=7, backend="native")
-            assert float(a["indirect"].abs().sum()) > 0 or msh is None
-            for k in a:
-                assert torch.equal(a[k], b[k]), (k, sun, msh is None)

@@ -81,23 +81,6 @@ def test_cuda_register_variant_is_the_same_kernel(width, monkeypatch):
 @pytest.mark.skipif(
     not torch.cuda.is_available() or not has_native("relight", "cuda"), reason="needs CUDA build"
 )
-@pytest.mark.parametrize("width", [2, 4])
-def test_cuda_sample_loop_variant_is_the_same_kernel(width, monkeypatch):
-    """IRGSPP_RELIGHT_SAMPLE_LOOP=1 on the GPU (one loop of node visits over the pixel's samples,
-    shading batched per warp by a ballot) gives the default kernel's outputs bit for bit."""
-    _, (mg, gg, eg), _ = _scene("cuda", sun=1e5, width=width)
-    for counts in ((8, 4, 4), (4, 2, 0)):
-        monkeypatch.delenv("IRGSPP_RELIGHT_SAMPLE_LOOP", raising=False)
-        a = shade_gbuffer(gg, mg, eg, counts, seed=3, backend="native")
-        monkeypatch.setenv("IRGSPP_RELIGHT_SAMPLE_LOOP", "1")
-        b = shade_gbuffer(gg, mg, eg, counts, seed=3, backend="native")
-        for k in a:
-            assert torch.equal(a[k], b[k]), (k, counts)
-
-
-@pytest.mark.skipif(
-    not torch.cuda.is_available() or not has_native("relight", "cuda"), reason="needs CUDA build"
-)
 def test_cuda_matches_cpu_stratified_and_no_mesh():
     (mc, gc, ec), (mg, gg, eg), _ = _scene("cuda")
     a = shade_gbuffer(gg, mg, eg, stratified=16, seed=4, backend="native")

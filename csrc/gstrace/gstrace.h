@@ -25,15 +25,6 @@ constexpr int GSTRACE_KBUF_PERSISTENT = 4;
 // Bit 3: skip a popped BVH node the ray enters beyond the k-buffer's current bound (gsbvh_traverse
 // pop_cull; the same hits, fewer node loads once the buffer is full).
 constexpr int GSTRACE_KBUF_POP_CULL = 8;
-// Bits 4 and 5: persistent lanes (gstrace_lanes in gstrace_ray.h), both passes: each resident
-// thread (CUDA) or work item (CPU) runs rays lane, lane + lanes, ... through one loop of node
-// visits, starting its next ray as soon as one ends; bit 5 also batches the lanes' round ends
-// within a warp. Same outputs (gradients: the same sums, their atomic adds in another order).
-constexpr int GSTRACE_KBUF_LANES = 16;
-constexpr int GSTRACE_KBUF_LANES_BATCH = 32;
-// Work items of the CPU's lanes loop (as many as a GPU warp group would give rays to; results do not
-// depend on the count).
-constexpr int64_t GSTRACE_CPU_LANES = 1024;
 
 struct GsScene {
   const float* nodes;

@@ -39,30 +39,8 @@ void gstrace_refit_cpu(float* nodes, const int32_t* parents, const int32_t* leaf
   for (int64_t j = 0; j < n; ++j) gsbvh_refit_leaf(nodes, parents, leaf_prim, boxes, counters, n, j);
 }
 
-// The persistent lanes (GSTRACE_KBUF_LANES / _BATCH), on the CPU: each work item runs the rays one
-// GPU lane would, through the same loop (batching is immediate on one lane).
-template <class Acc, int KCAP, bool kRegs, bool kDedup, bool kWide, class Args>
-void lanes_cpu(const Args& a) {
-  const int64_t lanes = a.r < GSTRACE_CPU_LANES ? a.r : GSTRACE_CPU_LANES;
-#pragma omp parallel for schedule(dynamic, 4)
-  for (int64_t lane = 0; lane < lanes; ++lane)
-    gstrace_lanes<Acc, KCAP, kRegs, kDedup, kWide, false>(a.scene, a, lane, lanes);
-}
-
-// Either pass on the lanes when the kbuf bits ask for them: true if it ran.
-template <class Acc, int KCAP, bool kRegs, bool kDedup, class Args>
-bool maybe_lanes_cpu(const Args& a) {
-  if (!(a.kbuf & (GSTRACE_KBUF_LANES | GSTRACE_KBUF_LANES_BATCH))) return false;
-  if (a.scene.width == 4)
-    lanes_cpu<Acc, gstrace_wide_kcap(KCAP), false, kDedup, true>(a);
-  else
-    lanes_cpu<Acc, KCAP, kRegs, kDedup, false>(a);
-  return true;
-}
-
 void gstrace_forward_cpu(const GsTraceFwdArgs& a) {
   gstrace_dispatch_k(a.k, a.kbuf, [&]<int KCAP, bool kRegs, bool kDedup>() {
-    if (maybe_lanes_cpu<GsFwdAcc, KCAP, kRegs, kDedup>(a)) return;
     if (a.scene.width == 4) {  // four-wide tree: the local k-buffer layout (the same results)
 #pragma omp parallel for schedule(dynamic, 64)
       for (int64_t i = 0; i < a.r; ++i) gstrace_forward_ray<gstrace_wide_kcap(KCAP), false, kDedup, true>(a.scene, a, i);
@@ -75,7 +53,6 @@ void gstrace_forward_cpu(const GsTraceFwdArgs& a) {
 
 void gstrace_backward_cpu(const GsTraceBwdArgs& a) {
   gstrace_dispatch_k(a.k, a.kbuf, [&]<int KCAP, bool kRegs, bool kDedup>() {
-    if (maybe_lanes_cpu<GsBwdAcc, KCAP, kRegs, kDedup>(a)) return;
     if (a.scene.width == 4) {
 #pragma omp parallel for schedule(dynamic, 64)
       for (int64_t i = 0; i < a.r; ++i) gstrace_backward_ray<gstrace_wide_kcap(KCAP), false, kDedup, true>(a.scene, a, i);

@@ -1,10 +1,7 @@
 // CUDA 2DGRT: LBVH build (per-item header functions in parallel; the sort happens in the glue via
 // torch) and the forward and backward passes of gstrace_ray.h, one thread per ray or persistent
-// threads that take rays from a counter (GSTRACE_KBUF_PERSISTENT), or (forward) persistent lanes
-// that interleave their rays' node visits (GSTRACE_KBUF_LANES / _BATCH).
+// threads that take rays from a counter (GSTRACE_KBUF_PERSISTENT).
 #include <cuda_runtime.h>
-
-#include <algorithm>
 
 #include "gstrace.h"
 #include "gstrace_ray.h"
@@ -83,14 +80,6 @@ __global__ void __launch_bounds__(kTraceBlock) forward_persistent_kernel(const G
   }
 }
 
-// Persistent lanes (GSTRACE_KBUF_LANES / _BATCH) of either pass: thread `lane` of `lanes`.
-template <class Acc, int KCAP, bool kRegs, bool kDedup, bool kWide, bool kBatch, class Args>
-__global__ void __launch_bounds__(kTraceBlock) lanes_kernel(const Args a, int64_t lanes) {
-  const int64_t lane = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;
-  if (lane >= lanes) return;
-  gstrace_lanes<Acc, KCAP, kRegs, kDedup, kWide, kBatch>(a.scene, a, lane, lanes);
-}
-
 template <int KCAP, bool kRegs, bool kDedup, bool kWide>
 __global__ void __launch_bounds__(kTraceBlock) backward_persistent_kernel(const GsTraceBwdArgs a) {
   while (true) {
@@ -128,24 +117,11 @@ struct WidthSplit {
       l.template launch<KCAP, kRegs, kDedup, false>();
   }
 };
-// The lanes launch of either pass: as many lanes as stay resident (at most one per ray).
-template <class Acc, int KCAP, bool kRegs, bool kDedup, bool kWide, class Args>
-bool maybe_launch_lanes(const Args& a, cudaStream_t s) {
-  const bool batch = (a.kbuf & GSTRACE_KBUF_LANES_BATCH) != 0;
-  if (!batch && !(a.kbuf & GSTRACE_KBUF_LANES)) return false;
-  auto kern = batch ? lanes_kernel<Acc, KCAP, kRegs, kDedup, kWide, true, Args>
-                    : lanes_kernel<Acc, KCAP, kRegs, kDedup, kWide, false, Args>;
-  const unsigned blocks = persistent_grid(kern, a.r);
-  const int64_t lanes = std::min<int64_t>(static_cast<int64_t>(blocks) * kTraceBlock, a.r);
-  kern<<<blocks, kTraceBlock, 0, s>>>(a, lanes);
-  return true;
-}
 struct ForwardLaunch {
   const GsTraceFwdArgs& a;
   cudaStream_t s;
   template <int KCAP, bool kRegs, bool kDedup, bool kWide>
   void launch() const {
-    if (maybe_launch_lanes<GsFwdAcc, KCAP, kRegs, kDedup, kWide>(a, s)) return;
     if (a.next_ray != nullptr) {
       auto kern = forward_persistent_kernel<KCAP, kRegs, kDedup, kWide>;
       kern<<<persistent_grid(kern, a.r), kTraceBlock, 0, s>>>(a);
@@ -159,7 +135,6 @@ struct BackwardLaunch {
   cudaStream_t s;
   template <int KCAP, bool kRegs, bool kDedup, bool kWide>
   void launch() const {
-    if (maybe_launch_lanes<GsBwdAcc, KCAP, kRegs, kDedup, kWide>(a, s)) return;
     if (a.next_ray != nullptr) {
       auto kern = backward_persistent_kernel<KCAP, kRegs, kDedup, kWide>;
       kern<<<persistent_grid(kern, a.r), kTraceBlock, 0, s>>>(a);

@@ -330,13 +330,10 @@ void check_rays(const Tensor& origins, const Tensor& dirs, const Tensor& tmin, c
 }
 
 void check_kbuf(int64_t kbuf) {
-  TORCH_CHECK(kbuf >= 0 && kbuf <= 63,
-              "gstrace: kbuf must be in [0, 63] (bit 0: registers layout, bit 1: drop repeated keys, bit 2: persistent "
-              "CUDA threads, bit 3: cull popped nodes, bit 4: persistent lanes, bit 5: batched lanes), got ",
+  TORCH_CHECK(kbuf >= 0 && kbuf <= 15,
+              "gstrace: kbuf must be in [0, 15] (bit 0: registers layout, bit 1: drop repeated keys, bit 2: persistent "
+              "CUDA threads, bit 3: cull popped nodes), got ",
               kbuf);
-  const int schedules = ((kbuf & GSTRACE_KBUF_PERSISTENT) != 0) + ((kbuf & GSTRACE_KBUF_LANES) != 0) +
-                        ((kbuf & GSTRACE_KBUF_LANES_BATCH) != 0);
-  TORCH_CHECK(schedules <= 1, "gstrace: kbuf names more than one schedule (bits 2, 4, 5), got ", kbuf);
 }
 
 Tensor ray_counter(int64_t kbuf, const Tensor& like) {

@@ -12,7 +12,6 @@
 #include "irgspp/constants.h"
 #include "irgspp/gsbvh.h"
 #include "irgspp/gsbvh4.h"
-#include "irgspp/lanes.h"
 #include "irgspp/raysplat.h"
 #include "irgspp/sh.h"
 #include "irgspp/vec.h"
@@ -156,8 +155,7 @@ struct GsKBufRegs {
 // KBuf; once full, its worst t culls farther boxes), blends them in order and stops when
 // T < t_trans (right after the hit that crossed it); a round that found fewer than k hits is the
 // last. on_hit(prim, t, alpha, T_before) is called for every blended hit.
-// GsMarch holds a march's state between rounds (gstrace_march runs it in one loop; the persistent
-// lanes below interleave its rounds' node visits with other rays').
+// GsMarch holds a march's state between rounds.
 template <class KBuf>
 struct GsMarch {
   KBuf buf;
@@ -455,77 +453,6 @@ IRGS_HD void gstrace_backward_ray(const GsScene& sc, const GsTraceBwdArgs& a, in
       sc, ray, a.k, a.t_trans, &term2, &nh,
       [&](int32_t prim, float t, float al, float Tb) { acc.hit(sc, a, ray, prim, t, al, Tb); });
   acc.store(sc, a, ray, i, T, term2, nh);
-}
-
-// Persistent lanes (GSTRACE_KBUF_LANES): lane `lane` of `lanes` (a resident thread on the GPU, an
-// OpenMP work item on the CPU) traces rays lane, lane + lanes, ... through ONE
-// loop whose every iteration is one BVH node visit of its current ray, preceded where due by the
-// end of a round (blend its hits, then the next round or the ray's outputs) and the start of the
-// lane's next ray. With one thread per ray a warp runs until its slowest ray (most rounds, most
-// visits) ends while the lanes of finished rays idle; here they start their next rays. kBatch: the
-// lanes at a round's end wait until half of the warp's live lanes are (lanes_batch_ready), so that the
-// blending and ray set-up code runs for many lanes at once. A ray's own march is the one
-// gstrace_forward_ray / gstrace_backward_ray run (same rounds, visits and sums, the same order of
-// the backward pass's atomic adds within a ray), so the outputs are identical.
-// Acc: GsFwdAcc (the forward pass, Args = GsTraceFwdArgs) or GsBwdAcc (backward, GsTraceBwdArgs):
-// start / hit / store as in those functions, skip for a ray with a zero-length direction.
-template <class Acc, int KCAP, bool kRegs, bool kDedup, bool kWide, bool kBatch, class Args>
-IRGS_HD void gstrace_lanes(const GsScene& sc, const Args& a, int64_t lane, int64_t lanes) {
-  constexpr int kStack = kWide ? GSBVH4_STACK : GSBVH_STACK;
-  int32_t stack[kStack];
-  float stack_t[kStack];
-  GsMarch<GsKBuf<KCAP, kRegs, kDedup>> m;
-  Acc acc;
-  GsRay ray;
-  Vec3 inv_d = make_vec3(0.0f, 0.0f, 0.0f);
-  int32_t node = 0;
-  int sp = 0;
-  int64_t r = lane;
-  // 0: no ray (start the next one), 1: in a round's traversal, 2: a round's traversal is over.
-  int phase = 0;
-  while (true) {
-    if (phase == 0 && r >= a.r) break;
-    if (kBatch && !lanes_batch_ready(phase != 1) && phase != 1) continue;
-    if (phase == 2) {
-      if (m.end_round(a.k, a.t_trans,
-                      [&](int32_t prim, float t, float al, float Tb) { acc.hit(sc, a, ray, prim, t, al, Tb); })) {
-        acc.store(sc, a, ray, r, m.T, m.terminated, m.total);
-        r += lanes;
-        phase = 0;
-        if (r >= a.r) break;
-      } else {
-        m.begin_round(ray);
-        node = 0, sp = 0;
-        phase = 1;
-      }
-    }
-    if (phase == 0) {
-      ray = gstrace_load_ray(a.origins, a.dirs, a.tmin, a.tmax, r);
-      if (!(ray.dlen > 0.0f)) {
-        acc.skip(sc, a, ray, r);
-        r += lanes;
-        continue;
-      }
-      acc.start(sc, a, ray, r);
-      m.start(ray);
-      if (sc.num_nodes <= 0) {  // no traversal: no hits (as gstrace_march)
-        acc.store(sc, a, ray, r, m.T, m.terminated, m.total);
-        r += lanes;
-        continue;
-      }
-      inv_d = make_vec3(1.0f / ray.d.x, 1.0f / ray.d.y, 1.0f / ray.d.z);
-      m.begin_round(ray);
-      node = 0, sp = 0;
-      phase = 1;
-    }
-    auto leaf = [&](int32_t prim) { m.leaf(sc, ray, a.k, prim); };
-    bool done;
-    if constexpr (kWide)
-      done = gsbvh4_visit(sc.nodes, ray.o, inv_d, m.t_last, m.t_hi, node, sp, stack, stack_t, leaf, sc.pop_cull);
-    else
-      done = gsbvh_visit(sc.nodes, ray.o, inv_d, m.t_last, m.t_hi, node, sp, stack, stack_t, leaf, sc.pop_cull);
-    if (done) phase = 2;
-  }
 }
 
 }  // namespace irgspp

@@ -16,13 +16,11 @@
 #pragma once
 
 #include <cstdint>
-#include <cstdlib>
 
 #include "irgspp/bsdf.h"
 #include "irgspp/bvh.h"
 #include "irgspp/bvh4.h"
 #include "irgspp/bvh8q.h"
-#include "irgspp/bvh_lanes.h"
 #include "irgspp/env_sampling.h"
 #include "irgspp/mis.h"
 #include "irgspp/splitsum.h"
@@ -74,13 +72,6 @@ struct RelightOut {
   float* specular_prefiltered;  // [P,3] Lpref(reflect(wo, n), r) at the G-buffer point
 };
 
-// IRGSPP_RELIGHT_SAMPLE_LOOP=1: both launchers shade the MIS samples through relight_mis_loop
-// (trees of width 2 and 4; the eight-wide tree and the stratified baseline keep relight_mis).
-inline bool relight_sample_loop_selected() {
-  const char* env = std::getenv("IRGSPP_RELIGHT_SAMPLE_LOOP");
-  return env != nullptr && env[0] == '1' && env[1] == '\0';
-}
-
 void relight_cpu(const RelightArgs& a, const RelightOut& o);
 #ifdef IRGSPP_WITH_CUDA
 void relight_cuda(const RelightArgs& a, const RelightOut& o, void* stream);
@@ -104,9 +95,16 @@ IRGS_HD const MeshBvh8qView& relight_bvh<MeshBvh8qView>(const RelightArgs& a) {
   return a.bvh8q;
 }
 
-// Radiance leaving the mesh hit h of a ray along d toward the ray's origin: the vertex attributes
-// interpolated with the barycentrics, split-sum shading under the map.
-IRGS_HD Vec3 relight_hit_radiance(const RelightArgs& a, Vec3 d, const MeshHit& h) {
+// Incident radiance along (o, d): env on a miss, split-sum of the hit otherwise; *hit_out tells which.
+template <class View>
+IRGS_HD Vec3 relight_incident(const RelightArgs& a, Vec3 o, Vec3 d, bool* hit_out) {
+  MeshHit h;
+  const View& bvh = relight_bvh<View>(a);
+  if (bvh.num_prims <= 0 || !closest_hit(bvh, o, d, 0.0f, INFINITY, &h)) {
+    *hit_out = false;
+    return env_lookup(a.env, d);
+  }
+  *hit_out = true;
   const int64_t f = h.face;
   const int64_t i0 = a.faces[3 * f], i1 = a.faces[3 * f + 1], i2 = a.faces[3 * f + 2];
   const float w0 = 1.0f - h.b1 - h.b2;
@@ -119,19 +117,6 @@ IRGS_HD Vec3 relight_hit_radiance(const RelightArgs& a, Vec3 d, const MeshHit& h
   Vec3 n = safe_normalize(make_vec3(v[5], v[6], v[7]));
   if (dot(n, wo_h) < 0.0f) n = -n;  // two-sided: baked normals of open / TSDF meshes may face away
   return splitsum_shade(a.splitsum, n, wo_h, make_vec3(v[0], v[1], v[2]), v[3], v[4]);
-}
-
-// Incident radiance along (o, d): env on a miss, split-sum of the hit otherwise; *hit_out tells which.
-template <class View>
-IRGS_HD Vec3 relight_incident(const RelightArgs& a, Vec3 o, Vec3 d, bool* hit_out) {
-  MeshHit h;
-  const View& bvh = relight_bvh<View>(a);
-  if (bvh.num_prims <= 0 || !closest_hit(bvh, o, d, 0.0f, INFINITY, &h)) {
-    *hit_out = false;
-    return env_lookup(a.env, d);
-  }
-  *hit_out = true;
-  return relight_hit_radiance(a, d, h);
 }
 
 struct RelightAcc {
@@ -149,19 +134,6 @@ IRGS_HD void relight_store(float* out, int64_t p, Vec3 v) {
   out[3 * p + 2] = v.z;
 }
 
-// One MIS sample's contributions: L the incident radiance along smp.dir, hit whether the mesh gave it.
-IRGS_HD void relight_accumulate(const ShadingPoint& sp, const MisSample& smp, Vec3 L, bool hit, RelightAcc* acc) {
-  const Vec3 c = mis_contribution_from(sp, smp, L, 1.0f);
-  const Vec3 cd = eval_diffuse(sp.mat, sp.wo, smp.local) * (L * smp.weight);
-  if (hit) {
-    acc->indirect += c;
-  } else {
-    acc->direct += c;
-    acc->direct_diffuse += cd;
-  }
-  acc->diffuse += cd;
-}
-
 template <class View, class LightSampler>
 IRGS_HD RelightAcc relight_mis(const RelightArgs& a, const ShadingPoint& sp, Vec3 origin, const LightSampler& ls) {
   RelightAcc acc = relight_zero();
@@ -171,48 +143,15 @@ IRGS_HD RelightAcc relight_mis(const RelightArgs& a, const ShadingPoint& sp, Vec
     if (!(smp.weight > 0.0f)) continue;
     bool hit;
     const Vec3 L = relight_incident<View>(a, origin, smp.dir, &hit);
-    relight_accumulate(sp, smp, L, hit, &acc);
-  }
-  return acc;
-}
-
-// relight_mis with the pixel's samples in ONE loop (IRGSPP_RELIGHT_SAMPLE_LOOP=1): every iteration
-// makes one node visit of the current sample's walk (bvh.h's walks), and a lane whose walk ended
-// shades it and starts its next sample when lanes_batch_ready (irgspp/lanes.h) says so: once half
-// of the warp is ready, so that the long shading code runs for many lanes at once. The grid kernel's
-// relight_mis runs each sample's traversal as its own loop, whose end every lane of the warp waits
-// at (the mesh tracer's profile: 4.3 of 32 lanes active). Same samples, same order, same
-// arithmetic: the same pixel values bit for bit (tests/test_relight.py). Trees of width 2 and 4.
-template <class View, class LightSampler>
-IRGS_HD RelightAcc relight_mis_loop(const RelightArgs& a, const ShadingPoint& sp, Vec3 origin,
-                                    const LightSampler& ls) {
-  RelightAcc acc = relight_zero();
-  const int n = a.counts.total();
-  const View& bvh = relight_bvh<View>(a);
-  MeshBvhWalk w;
-  int32_t stack[MeshWalkStack<View>::value];
-  MisSample smp;
-  int s = -1;
-  bool walking = false;
-  // The next sample with a positive weight after s, its walk begun; false when none is left.
-  auto next = [&]() {
-    while (++s < n) {
-      smp = mis_draw(sp, a.counts, ls, s);
-      if (!(smp.weight > 0.0f)) continue;
-      w.found = false;
-      walking = bvh.num_prims > 0 && mesh_walk_begin(bvh.num_prims, &w, origin, smp.dir, 0.0f, INFINITY);
-      return true;
+    const Vec3 c = mis_contribution_from(sp, smp, L, 1.0f);
+    const Vec3 cd = eval_diffuse(sp.mat, sp.wo, smp.local) * (L * smp.weight);
+    if (hit) {
+      acc.indirect += c;
+    } else {
+      acc.direct += c;
+      acc.direct_diffuse += cd;
     }
-    return false;
-  };
-  bool live = next();
-  while (live) {
-    if (walking) walking = !walk_step<false>(bvh, &w, stack);
-    if (lanes_batch_ready(!walking) && !walking) {
-      const Vec3 L = w.found ? relight_hit_radiance(a, smp.dir, w.hit) : env_lookup(a.env, smp.dir);
-      relight_accumulate(sp, smp, L, w.found, &acc);
-      live = next();
-    }
+    acc.diffuse += cd;
   }
   return acc;
 }
@@ -240,8 +179,7 @@ IRGS_HD void relight_specular_factors(const RelightArgs& a, Vec3 n, Vec3 wo, con
   *prefiltered_out = splitsum_specular(a.splitsum, refl, roughness);
 }
 
-// kSampleLoop: the MIS samples through relight_mis_loop instead of relight_mis (widths 2 and 4).
-template <class View, bool kSampleLoop = false>
+template <class View>
 IRGS_HD void relight_pixel(const RelightArgs& a, const RelightOut& o, int64_t p) {
   RelightAcc acc = relight_zero();
   Vec3 spec_albedo = make_vec3(0.0f, 0.0f, 0.0f), spec_pref = spec_albedo;
@@ -265,17 +203,9 @@ IRGS_HD void relight_pixel(const RelightArgs& a, const RelightOut& o, int64_t p)
         }
         // The stratified baseline is only used for error-vs-time curves: no diffuse split.
       } else if (a.counts.n_light > 0) {
-        if constexpr (kSampleLoop) {
-          acc = relight_mis_loop<View>(a, sp, origin, EnvLightSampler{a.sampler});
-        } else {
-          acc = relight_mis<View>(a, sp, origin, EnvLightSampler{a.sampler});
-        }
+        acc = relight_mis<View>(a, sp, origin, EnvLightSampler{a.sampler});
       } else {
-        if constexpr (kSampleLoop) {
-          acc = relight_mis_loop<View>(a, sp, origin, NoLightSampler{});
-        } else {
-          acc = relight_mis<View>(a, sp, origin, NoLightSampler{});
-        }
+        acc = relight_mis<View>(a, sp, origin, NoLightSampler{});
       }
     }
   }

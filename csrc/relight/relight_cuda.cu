@@ -1,7 +1,6 @@
 #include <cuda_runtime.h>
 
 #include <cstdlib>
-#include <type_traits>
 
 #include "relight.h"
 
@@ -13,12 +12,12 @@ namespace {
 constexpr int kTile = 8;
 
 // This thread's pixel of an 8x8 tile.
-template <class View, bool kSampleLoop = false>
+template <class View>
 __device__ __forceinline__ void relight_thread(const RelightArgs& a, const RelightOut& o) {
   const int64_t x = blockIdx.x * static_cast<int64_t>(kTile) + threadIdx.x;
   const int64_t y = blockIdx.y * static_cast<int64_t>(kTile) + threadIdx.y;
   if (x >= a.W || y >= a.H) return;
-  relight_pixel<View, kSampleLoop>(a, o, y * a.W + x);
+  relight_pixel<View>(a, o, y * a.W + x);
 }
 
 // Args are passed by value (a few hundred bytes of kernel parameters).
@@ -37,22 +36,8 @@ __global__ void __launch_bounds__(kTile* kTile, 8) relight_kernel_mb8(const Reli
   relight_thread<View>(a, o);
 }
 
-// The pixel's MIS samples in one loop of single node visits (relight.h, relight_mis_loop), selected by
-// IRGSPP_RELIGHT_SAMPLE_LOOP=1 for the binary and four-wide trees; a GPU measurement decides.
 template <class View>
-__global__ void __launch_bounds__(kTile* kTile) relight_kernel_loop(const RelightArgs a, const RelightOut o) {
-  relight_thread<View, true>(a, o);
-}
-
-template <class View>
-void launch(const RelightArgs& a, const RelightOut& o, dim3 grid, dim3 block, cudaStream_t s, bool mb8,
-            bool loop) {
-  if constexpr (!std::is_same<View, MeshBvh8qView>::value) {
-    if (loop) {
-      relight_kernel_loop<View><<<grid, block, 0, s>>>(a, o);
-      return;
-    }
-  }
+void launch(const RelightArgs& a, const RelightOut& o, dim3 grid, dim3 block, cudaStream_t s, bool mb8) {
   if (mb8) {
     relight_kernel_mb8<View><<<grid, block, 0, s>>>(a, o);
   } else {
@@ -67,14 +52,13 @@ void relight_cuda(const RelightArgs& a, const RelightOut& o, void* stream) {
   const dim3 grid(static_cast<unsigned>((a.W + kTile - 1) / kTile), static_cast<unsigned>((a.H + kTile - 1) / kTile));
   const char* env = std::getenv("IRGSPP_RELIGHT_MINBLOCKS");
   const bool mb8 = env != nullptr && env[0] == '8' && env[1] == '\0';
-  const bool loop = relight_sample_loop_selected();
   const cudaStream_t s = static_cast<cudaStream_t>(stream);
   if (a.bvh_width == 4) {
-    launch<MeshBvh4View>(a, o, grid, block, s, mb8, loop);
+    launch<MeshBvh4View>(a, o, grid, block, s, mb8);
   } else if (a.bvh_width == 8) {
-    launch<MeshBvh8qView>(a, o, grid, block, s, mb8, loop);
+    launch<MeshBvh8qView>(a, o, grid, block, s, mb8);
   } else {
-    launch<MeshBvhView>(a, o, grid, block, s, mb8, loop);
+    launch<MeshBvhView>(a, o, grid, block, s, mb8);
   }
 }
 

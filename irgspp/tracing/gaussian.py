@@ -50,16 +50,9 @@ KBUFFERS = ("local", "registers")
 _KBUF_DEDUP = 2
 _KBUF_PERSISTENT = 4
 _KBUF_POP_CULL = 8
-_KBUF_LANES = 16
-_KBUF_LANES_BATCH = 32
-# Launch schedules of trace(schedule=...) (its docstring) and their kbuf bits.
-SCHEDULES = ("grid", "persistent", "lanes", "lanes-batch")
-_SCHEDULE_BITS = {
-    "grid": 0,
-    "persistent": _KBUF_PERSISTENT,
-    "lanes": _KBUF_LANES,
-    "lanes-batch": _KBUF_LANES_BATCH,
-}
+# CUDA launch schedules of trace(schedule=...): one thread per ray, or persistent threads that take
+# the next ray from a counter when theirs is done.
+SCHEDULES = ("grid", "persistent")
 
 
 @dataclass
@@ -282,18 +275,12 @@ class GaussianTracer:
         36.6 vs 75.6 M incoherent rays/s at 300k splats, so "local" is the default; k > 16 uses "local");
         dedup whether the k-buffer drops a hit whose key it already holds (None: only for the
         "sah_split" tree, which reaches a splat through several pieces; the other trees offer each
-        key once, so True changes nothing there but the time); schedule the kernels' launch
-        (SCHEDULES, the same results under each: "grid", one thread per ray; "persistent",
-        resident threads that take the next ray from a counter when theirs is done (CUDA; the CPU
-        ignores it, its threads take rays dynamically anyway; applies to the backward pass too);
-        "lanes": resident lanes that each run every lanes-th ray through one loop of BVH node
-        visits, so a lane starts its next ray in the middle of a warp whose other rays are still
-        traversing instead of idling until the slowest one ends; the CPU runs the same loop over
-        1024 lanes; applies to the backward pass too; "lanes-batch", the same but a warp's lanes
-        blend a finished round and start new rays only once half of its live lanes are ready,
-        so that that code runs for many at once (on the CPU the same as "lanes"); gradients
-        under each schedule are the same sums, their atomic adds in another order); pop_cull
-        whether the traversal skips a deferred BVH node the ray enters beyond the full k-buffer's bound
+        key once, so True changes nothing there but the time); schedule the CUDA kernels' launch
+        (SCHEDULES: "grid", one thread per ray, or "persistent", resident threads that take the
+        next ray from a counter when theirs is done, so the lanes of a warp whose rays end early
+        do not idle while one ray is still blending; the same results; the CPU ignores it, its
+        threads take rays dynamically anyway; applies to the backward pass too); pop_cull whether
+        the traversal skips a deferred BVH node the ray enters beyond the full k-buffer's bound
         without loading it (the same hits; on the CPU an interleaved A/B on a trained model's
         stage-2 rays shows no change beyond noise, -0.1 to +4.7 %; off until timed on a GPU).
         Returns a dict (float32): ``rgb`` [R,3] (SH radiance max(SH(d)+0.5, 0) blended; only with
@@ -340,7 +327,7 @@ class GaussianTracer:
             int(k),
             KBUFFERS.index(kbuffer)
             | (_KBUF_DEDUP if dedup else 0)
-            | _SCHEDULE_BITS[schedule]
+            | (_KBUF_PERSISTENT if schedule == "persistent" else 0)
             | (_KBUF_POP_CULL if pop_cull else 0),
             float(t_transmittance),
             self.sh_degree,

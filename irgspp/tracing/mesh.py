@@ -244,15 +244,19 @@ class MeshTracer:
         four children per node (irgspp/bvh4.h), or to eight per node with 8-bit quantised child
         boxes (irgspp/bvh8q.h); both collapses are built on the CPU from the binary nodes; same hits.
         ``bvh_arrays()`` (the fused kernels' input) is the binary tree either way.
-    schedule: "grid" | "persistent" | "persistent-batch", how the native backends run the queries
-        of ``intersect`` / ``occluded``: one thread per ray, or persistent lanes that each take a
-        strided share of the rays and start the next one as soon as one ends (irgspp/bvh_lanes.h:
-        on the GPU a warp's finished lanes then work on instead of waiting for its slowest ray).
-        Same results bit for bit; widths 2 and 4 only. Not yet timed on a GPU, so "grid" stays the
-        default (CPU cores, which have no lanes to keep busy, gain nothing from it: it is there so
-        the CPU tests run the GPU's loop). "persistent-batch": the idle lanes of a warp start their
-        next rays only together, once half of the warp is idle (the set-up then runs for many lanes
-        at once; on the CPU the same as "persistent").
+    schedule: "auto" | "grid" | "persistent" | "persistent-batch", how the native backends run
+        the queries of ``intersect`` / ``occluded``: one thread per ray, or persistent lanes that
+        each take a strided share of the rays and start the next one as soon as one ends
+        (irgspp/bvh_lanes.h: on the GPU a warp's finished lanes then work on instead of waiting
+        for its slowest ray). Same results bit for bit; widths 2 and 4 only. "persistent-batch":
+        the idle lanes of a warp start their next rays only together, once half of the warp is
+        idle (the set-up then runs for many lanes at once; on the CPU the same as "persistent").
+        "auto" (default): "persistent-batch" on the CUDA backend at widths 2 and 4, else "grid".
+        On an H100 (1M-triangle torus, 4M incoherent closest-hit rays, SAH tree;
+        benchmarks/results/logs/h100_2026-12-25_s27_gpu_ab.log): binary grid 953 M rays/s,
+        persistent 1015 M, persistent-batch 1199 M; four-wide 1077 / 1019 / 1164 M. CPU cores,
+        which have no lanes to keep busy, gain nothing from the lanes (they are there so that the
+        CPU tests run the GPU's loop), so the CPU backend keeps "grid".
     """
 
     def __init__(
@@ -265,7 +269,7 @@ class MeshTracer:
         num_threads: int | None = None,
         build: str = "lbvh",
         width: int = 2,
-        schedule: str = "grid",
+        schedule: str = "auto",
     ) -> None:
         vertices, faces = _check_mesh(vertices, faces)
         if backend not in BACKENDS:
@@ -276,9 +280,9 @@ class MeshTracer:
             raise ValueError(f"build must be one of {BUILDS}, got {build!r}")
         if width not in WIDTHS or isinstance(width, bool):
             raise ValueError(f"width must be one of {WIDTHS}, got {width!r}")
-        if schedule not in SCHEDULES:
-            raise ValueError(f"schedule must be one of {tuple(SCHEDULES)}, got {schedule!r}")
-        if schedule != "grid" and width == 8:
+        if schedule != "auto" and schedule not in SCHEDULES:
+            raise ValueError(f"schedule must be 'auto' or one of {tuple(SCHEDULES)}, got {schedule!r}")
+        if schedule not in ("auto", "grid") and width == 8:
             raise ValueError(f"schedule {schedule!r} supports width 2 and 4, not 8")
         self.device = vertices.device
         on_cpu = self.device.type == "cpu"
@@ -302,6 +306,8 @@ class MeshTracer:
         self.backend = backend
         self.build = build
         self.width = width
+        if schedule == "auto":
+            schedule = "persistent-batch" if backend == "cuda" and width in (2, 4) else "grid"
         self.schedule = schedule
         self.max_leaf = max_leaf
         self.num_threads = num_threads or os.cpu_count() or 1

@@ -239,9 +239,7 @@ class Stage2Config:
     # bench_gstrace's incoherent rays trace 6-11 % faster persistent, but stage 2 of the trained 800²
     # model only 2 % (49.3 vs 50.1 ms per iteration, one profile), so the default stays "grid"
     # (benchmarks/stage2_trace_cost.py compares them).
-    # "lanes" / "lanes-batch" (GaussianTracer.trace docstring: resident lanes interleaving their
-    # rays' node visits, both passes; the same results) are opt-in until timed on stage 2.
-    trace_schedule: Literal["grid", "persistent", "lanes", "lanes-batch"] = "grid"
+    trace_schedule: Literal["grid", "persistent"] = "grid"
     # Order of stage 2's traced rays: "pixels" (default: each pixel's samples side by side, as
     # drawn, so a warp's rays share an origin and the tree nodes around it) or "coherent" (sorted
     # by direction octant, then the origin's Morton code, untraced directions last, results
@@ -336,10 +334,9 @@ class Stage2Config:
             raise ValueError(f"stage2.trace_k must be in [1, 64], got {self.trace_k}")
         if self.trace_order not in ("pixels", "coherent"):
             raise ValueError(f"stage2.trace_order must be 'pixels' or 'coherent', got {self.trace_order!r}")
-        if self.trace_schedule not in ("grid", "persistent", "lanes", "lanes-batch"):
+        if self.trace_schedule not in ("grid", "persistent"):
             raise ValueError(
-                "stage2.trace_schedule must be 'grid', 'persistent', 'lanes' or 'lanes-batch', "
-                f"got {self.trace_schedule!r}"
+                f"stage2.trace_schedule must be 'grid' or 'persistent', got {self.trace_schedule!r}"
             )
         if not 1 <= self.trace_split <= 8:
             raise ValueError(f"stage2.trace_split must be in [1, 8], got {self.trace_split}")

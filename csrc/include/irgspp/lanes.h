@@ -1,5 +1,5 @@
-// Warp-level helper of the persistent-lanes loops (bvh_lanes.h for the mesh queries, the 2DGRT
-// forward pass in csrc/gstrace/gstrace_ray.h), written once for host and device.
+// Warp-level helper of the persistent-lanes loops (bvh_lanes.h, the mesh queries), written once
+// for host and device.
 #pragma once
 
 #include "irgspp/common.h"
