@@ -355,8 +355,9 @@ def test_persistent_schedule_errors():
     with pytest.raises(ValueError, match="width 2 and 4"):
         MeshTracer(v, f, backend="cpu", schedule="persistent", width=8)
     tr = MeshTracer(v, f, backend="cpu")
-    assert tr.schedule == "grid"  # "auto" on the CPU backend
-    assert MeshTracer(v, f, backend="cpu", schedule="persistent").schedule == "persistent"
+    assert (tr.schedule, tr.intersect_schedule, tr.occluded_schedule) == ("auto", "grid", "grid")
+    tp = MeshTracer(v, f, backend="cpu", schedule="persistent")
+    assert (tp.intersect_schedule, tp.occluded_schedule) == ("persistent", "persistent")
     nodes, tris = tr.query_arrays()
     o, d = random_rays(4, 1)
     one = torch.ones(1)
@@ -521,9 +522,15 @@ def test_cuda_persistent_schedule_matches_grid(width, schedule):
         o, d, _, _ = _schedule_rays(n, 32)
         hc = MeshTracer(v, f, backend="cpu", build="sah", width=width, schedule="persistent").intersect(o, d)
         assert torch.equal(h.face.cpu(), hc.face) and torch.equal(h.t.cpu(), hc.t)
-    # "auto" (the default) is the batched persistent schedule on the GPU at widths 2 and 4, the grid at 8.
-    assert MeshTracer(vc, fc, backend="cuda", width=width).schedule == "persistent-batch"
-    assert MeshTracer(vc, fc, backend="cuda", width=8).schedule == "grid"
+    # "auto" (the default): closest hits on the batched lanes at widths 2 and 4 (grid at 8), any hits
+    # on the grid; the same hits as the grid launch.
+    auto = MeshTracer(vc, fc, backend="cuda", build="sah", width=width)
+    assert (auto.intersect_schedule, auto.occluded_schedule) == ("persistent-batch", "grid")
+    assert MeshTracer(vc, fc, backend="cuda", width=8).intersect_schedule == "grid"
+    grid = MeshTracer(vc, fc, backend="cuda", build="sah", width=width, schedule="grid")
+    o, d, _, _ = (x.cuda() for x in _schedule_rays(5000, 33))
+    a, b = auto.intersect(o, d), grid.intersect(o, d)
+    assert torch.equal(a.t, b.t) and torch.equal(a.face, b.face)
 
 
 @pytest.mark.cuda

@@ -251,12 +251,16 @@ class MeshTracer:
         for its slowest ray). Same results bit for bit; widths 2 and 4 only. "persistent-batch":
         the idle lanes of a warp start their next rays only together, once half of the warp is
         idle (the set-up then runs for many lanes at once; on the CPU the same as "persistent").
-        "auto" (default): "persistent-batch" on the CUDA backend at widths 2 and 4, else "grid".
-        On an H100 (1M-triangle torus, 4M incoherent closest-hit rays, SAH tree;
-        benchmarks/results/logs/h100_2026-12-25_s27_gpu_ab.log): binary grid 953 M rays/s,
-        persistent 1015 M, persistent-batch 1199 M; four-wide 1077 / 1019 / 1164 M. CPU cores,
-        which have no lanes to keep busy, gain nothing from the lanes (they are there so that the
-        CPU tests run the GPU's loop), so the CPU backend keeps "grid".
+        "auto" (default): ``intersect`` runs "persistent-batch" on the CUDA backend at widths 2 and
+        4, ``occluded`` and everything else "grid" (``intersect_schedule`` / ``occluded_schedule``
+        say which). On an H100 (1M-triangle torus, 4M incoherent rays, one call each;
+        benchmarks/results/logs/h100_2026-12-25_s27_gpu_ab.log, ..._s27_gpu_ab_mesh_any.log),
+        closest hit: SAH binary grid 953-954 M rays/s, persistent 1015-1020 M, persistent-batch
+        1199-1215 M; four-wide 1074-1077 / 1015-1019 / 1161-1164 M; LBVH binary 753 / - / 922 M;
+        any hit, where a ray ends at its first hit and the warps diverge less: binary 1527 / 1103 /
+        1317 M, four-wide 1415 / 873 / 980 M, LBVH 1167 / - / 1000 M: the lanes lose there. CPU
+        cores, which have no lanes to keep busy, gain nothing from the lanes (they are there so
+        that the CPU tests run the GPU's loop), so the CPU backend keeps "grid".
     """
 
     def __init__(
@@ -306,9 +310,14 @@ class MeshTracer:
         self.backend = backend
         self.build = build
         self.width = width
-        if schedule == "auto":
-            schedule = "persistent-batch" if backend == "cuda" and width in (2, 4) else "grid"
+        # The schedule each query runs: "auto" takes the batched lanes for closest-hit queries on the
+        # GPU and the grid for any-hit ones (the docstring's measurements).
         self.schedule = schedule
+        lanes_pay = backend == "cuda" and width in (2, 4)
+        self.intersect_schedule = (
+            ("persistent-batch" if lanes_pay else "grid") if schedule == "auto" else schedule
+        )
+        self.occluded_schedule = "grid" if schedule == "auto" else schedule
         self.max_leaf = max_leaf
         self.num_threads = num_threads or os.cpu_count() or 1
         self.faces = faces.to(torch.int64)
@@ -460,7 +469,13 @@ class MeshTracer:
         elif self.backend in ("cuda", "cpu"):
             op = native_op("meshbvh_intersect", self.device)
             t, face, bary = op(
-                self._query_nodes, self._tris, _f32(origins), _f32(dirs), tmin, tmax, SCHEDULES[self.schedule]
+                self._query_nodes,
+                self._tris,
+                _f32(origins),
+                _f32(dirs),
+                tmin,
+                tmax,
+                SCHEDULES[self.intersect_schedule],
             )
         elif self.backend == "embree":
             t, face, bary = self._embree_intersect(origins, dirs, tmin, tmax)
@@ -477,7 +492,13 @@ class MeshTracer:
         if self.backend in ("cuda", "cpu"):
             op = native_op("meshbvh_occluded", self.device)
             return op(
-                self._query_nodes, self._tris, _f32(origins), _f32(dirs), tmin, tmax, SCHEDULES[self.schedule]
+                self._query_nodes,
+                self._tris,
+                _f32(origins),
+                _f32(dirs),
+                tmin,
+                tmax,
+                SCHEDULES[self.occluded_schedule],
             )
         if self.backend == "embree":
             return self._embree_run(origins, dirs, tmin, tmax, occluded=True)
