@@ -153,7 +153,7 @@ step mesh 150 $PY benchmarks/bench_mesh.py --sizes 1000000 --out "$OUTDIR/result
 NCU=${NCU:-$(command -v ncu || echo /usr/local/cuda/bin/ncu)}
 step ncu_mesh 240 "$NCU" -k regex:trace_ --section SpeedOfLight --section WarpStateStats --section SchedulerStats \
   --section Occupancy --section InstructionStats $PY benchmarks/profile_mesh_kernel.py --variants sah-2,sah-2-p,sah-2-pb,sah-4,sah-4-p,sah-4-pb
-step mesh_times 90 $PY benchmarks/profile_mesh_kernel.py --variants sah-2,sah-2-p,sah-2-pb,sah-4,sah-4-p,sah-4-pb,lbvh-2,lbvh-2-pb --repeat 20 --any
+step mesh_times 90 $PY benchmarks/profile_mesh_kernel.py --variants sah-2,sah-2-pb,sah-2-pd,sah-4,sah-4-pb,lbvh-2,lbvh-2-pb,lbvh-2-pd --repeat 20 --any
 step gstrace 120 $PY benchmarks/bench_gstrace.py --out "$OUTDIR/results/bench_gstrace.json"
 # The 2DGRT launch schedules (benchmarks/gstrace_schedules.py) on this build and, when REF_TAR names
 # a carried tarball of an older commit's sources (git archive C csrc irgspp setup.py > .ref_src.tar),

@@ -347,6 +347,44 @@ def test_persistent_schedule_matches_grid(width, build, n, schedule):
         assert 0.05 < float((h.face >= 0).float().mean()) < 0.95
 
 
+def _same_closest_hits_deferred(v, f, device, n, seed):
+    """schedule="persistent-defer" against the grid launch: the same closest t bit for bit, the same
+    face and barycentrics except where two triangles are hit at exactly that t (either may be
+    reported); any-hit queries run the grid."""
+    grid = MeshTracer(v, f, backend=device, schedule="grid")
+    dfr = MeshTracer(v, f, backend=device, schedule="persistent-defer")
+    assert (dfr.intersect_schedule, dfr.occluded_schedule) == ("persistent-defer", "grid")
+    o, d, t0, t1 = (x.to(v.device) for x in _schedule_rays(n, seed))
+    for args in ((o, d), (o, d, t0, t1), (o, d, 0.3, 2.0)):
+        a, b = grid.intersect(*args), dfr.intersect(*args)
+        assert torch.equal(a.t, b.t)
+        other = a.face != b.face
+        assert int(other.sum()) <= max(1, n // 1000), int(other.sum())
+        assert torch.equal(a.bary[~other], b.bary[~other])
+        assert bool((a.face[other] >= 0).all() and (b.face[other] >= 0).all())
+        assert torch.equal(grid.occluded(*args), dfr.occluded(*args))
+    return grid.intersect(o, d)
+
+
+@needs_native
+@pytest.mark.parametrize("n", [1, 37, 5000])
+@pytest.mark.parametrize("build", ["lbvh", "sah"])
+def test_deferred_leaves_match_grid(n, build):
+    v, f = random_soup(2000, 23)
+    h = _same_closest_hits_deferred(v, f, "cpu", n, 24)
+    if n > 100:
+        assert 0.05 < float((h.face >= 0).float().mean()) < 0.95
+    # A closed mesh: rays through its vertices and edges (ties between the faces that share them)
+    # still hit, at the grid's t.
+    vs, fs = _icosphere(3)
+    edges = torch.cat([fs[:, [0, 1]], fs[:, [1, 2]], fs[:, [2, 0]]])
+    targets = torch.cat([vs, 0.5 * (vs[edges[:, 0]] + vs[edges[:, 1]])])
+    o = torch.zeros_like(targets)
+    a = MeshTracer(vs, fs, backend="cpu", schedule="grid", build=build).intersect(o, targets)
+    b = MeshTracer(vs, fs, backend="cpu", schedule="persistent-defer", build=build).intersect(o, targets)
+    assert torch.equal(a.t, b.t) and bool((b.face >= 0).all())
+
+
 @needs_native
 def test_persistent_schedule_errors():
     v, f = random_soup(50, 3)
@@ -354,6 +392,8 @@ def test_persistent_schedule_errors():
         MeshTracer(v, f, backend="cpu", schedule="lanes")
     with pytest.raises(ValueError, match="width 2 and 4"):
         MeshTracer(v, f, backend="cpu", schedule="persistent", width=8)
+    with pytest.raises(ValueError, match="width 2 only"):
+        MeshTracer(v, f, backend="cpu", schedule="persistent-defer", width=4)
     tr = MeshTracer(v, f, backend="cpu")
     assert (tr.schedule, tr.intersect_schedule, tr.occluded_schedule) == ("auto", "grid", "grid")
     tp = MeshTracer(v, f, backend="cpu", schedule="persistent")
@@ -362,7 +402,12 @@ def test_persistent_schedule_errors():
     o, d = random_rays(4, 1)
     one = torch.ones(1)
     with pytest.raises(RuntimeError, match="schedule must be 0"):
-        native_op("meshbvh_intersect", torch.device("cpu"))(nodes, tris, o, d, one * 0, one, 3)
+        native_op("meshbvh_intersect", torch.device("cpu"))(nodes, tris, o, d, one * 0, one, 4)
+    with pytest.raises(RuntimeError, match="closest-hit query on the binary tree"):
+        native_op("meshbvh_occluded", torch.device("cpu"))(nodes, tris, o, d, one * 0, one, 3)
+    w4 = MeshTracer(v, f, backend="cpu", width=4).query_arrays()[0]
+    with pytest.raises(RuntimeError, match="closest-hit query on the binary tree"):
+        native_op("meshbvh_intersect", torch.device("cpu"))(w4, tris, o, d, one * 0, one, 3)
     w8 = MeshTracer(v, f, backend="cpu", width=8).query_arrays()[0]
     with pytest.raises(RuntimeError, match="eight-wide"):
         native_op("meshbvh_occluded", torch.device("cpu"))(w8, tris, o, d, one * 0, one, 1)
@@ -531,6 +576,20 @@ def test_cuda_persistent_schedule_matches_grid(width, schedule):
     o, d, _, _ = (x.cuda() for x in _schedule_rays(5000, 33))
     a, b = auto.intersect(o, d), grid.intersect(o, d)
     assert torch.equal(a.t, b.t) and torch.equal(a.face, b.face)
+
+
+@pytest.mark.cuda
+def test_cuda_deferred_leaves_match_grid():
+    """schedule="persistent-defer" on the GPU (leaf tests batched per warp by a ballot): the grid's
+    closest t bit for bit, faces up to exact ties, fewer rays than lanes and several per lane; and
+    the CPU's deferred walk's t."""
+    v, f = random_soup(20_000, 34)
+    vc, fc = v.cuda(), f.cuda()
+    for n in (37, 400_000):
+        h = _same_closest_hits_deferred(vc, fc, "cuda", n, 35)
+        o, d, _, _ = _schedule_rays(n, 35)
+        hc = MeshTracer(v, f, backend="cpu", schedule="persistent-defer").intersect(o, d)
+        assert torch.equal(h.t.cpu(), hc.t)
 
 
 @pytest.mark.cuda

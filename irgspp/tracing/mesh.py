@@ -50,7 +50,7 @@ BUILDS = ("lbvh", "sah")
 # (2 CPU cores: the same speed as before, 437 vs 441 ms for 200k rays on 200k triangles).
 WIDTHS = (2, 4, 8)
 # Query schedules of the native backends (MeshTracer docstring) and their codes in the ops.
-SCHEDULES = {"grid": 0, "persistent": 1, "persistent-batch": 2}
+SCHEDULES = {"grid": 0, "persistent": 1, "persistent-batch": 2, "persistent-defer": 3}
 # Relative costs of one node visit (two slab tests) and one ray-triangle test in sah_cost().
 SAH_COST_NODE = 1.0
 SAH_COST_TRIANGLE = 1.0
@@ -258,7 +258,12 @@ class MeshTracer:
         closest hit: SAH binary grid 953-954 M rays/s, persistent 1015-1020 M, persistent-batch
         1199-1215 M; four-wide 1074-1077 / 1015-1019 / 1161-1164 M; LBVH binary 753 / - / 922 M;
         any hit, where a ray ends at its first hit and the warps diverge less: binary 1527 / 1103 /
-        1317 M, four-wide 1415 / 873 / 980 M, LBVH 1167 / - / 1000 M: the lanes lose there. CPU
+        1317 M, four-wide 1415 / 873 / 980 M, LBVH 1167 / - / 1000 M: the lanes lose there.
+        Coherent (primary) rays have not been timed under the lanes yet. "persistent-defer" (binary
+        tree only; ``intersect`` only, ``occluded`` then runs "grid"): the batched lanes, and a walk
+        that queues its leaves so that a warp tests triangles with many lanes at once (bvh_lanes.h
+        walk_step_deferred); the same closest t, but of several triangles hit at exactly the same t
+        another may be reported; not yet timed on a GPU. CPU
         cores, which have no lanes to keep busy, gain nothing from the lanes (they are there so
         that the CPU tests run the GPU's loop), so the CPU backend keeps "grid".
     """
@@ -288,6 +293,8 @@ class MeshTracer:
             raise ValueError(f"schedule must be 'auto' or one of {tuple(SCHEDULES)}, got {schedule!r}")
         if schedule not in ("auto", "grid") and width == 8:
             raise ValueError(f"schedule {schedule!r} supports width 2 and 4, not 8")
+        if schedule == "persistent-defer" and width != 2:
+            raise ValueError(f"schedule 'persistent-defer' supports width 2 only, got {width}")
         self.device = vertices.device
         on_cpu = self.device.type == "cpu"
         if backend == "auto":
@@ -317,7 +324,7 @@ class MeshTracer:
         self.intersect_schedule = (
             ("persistent-batch" if lanes_pay else "grid") if schedule == "auto" else schedule
         )
-        self.occluded_schedule = "grid" if schedule == "auto" else schedule
+        self.occluded_schedule = "grid" if schedule in ("auto", "persistent-defer") else schedule
         self.max_leaf = max_leaf
         self.num_threads = num_threads or os.cpu_count() or 1
         self.faces = faces.to(torch.int64)
