@@ -42,6 +42,11 @@ def main() -> None:
     p.add_argument("--device", default="cuda", help="cuda, or cpu to check the script on small sizes")
     p.add_argument("--repeat", type=int, default=0, help="also time each variant (median of N) outside ncu")
     p.add_argument("--any", action="store_true", help="with --repeat: also time the any-hit query")
+    p.add_argument(
+        "--primary",
+        action="store_true",
+        help="the camera's coherent rays (1024², 1M) instead of the secondary ones",
+    )
     args = p.parse_args()
     dev = torch.device(args.device)
     v, f = torus_with(args.tris)
@@ -51,6 +56,8 @@ def main() -> None:
     o, d = (x.reshape(-1, 3).to(dev).contiguous() for x in cam.generate_rays())
     base = MeshTracer(vd, fd, backend=dev.type)
     so, sd = secondary_rays(o, d, base.intersect(o, d), args.rays, seed=f.shape[0])
+    if args.primary:
+        so, sd = o, d
     del base
     isect = native_op("meshbvh_intersect", dev)
     occl = native_op("meshbvh_occluded", dev)

@@ -25,7 +25,7 @@
 # split-reference trees, then grid vs persistent tracing launches), profile_s1trained (stage 1 on it,
 # eager vs its loss head as CUDA graphs, then graphs with sync-free tile lists: trained splats are
 # larger than GT-surface ones, so the rasterizer's share, and whether the host still shows, differ), ncu_mesh /
-# mesh_times (Nsight Compute and timings of the mesh trace kernels, grid vs persistent) and pipeline (the full-schedule training run, started and followed
+# mesh_times / mesh_times_primary (Nsight Compute and timings of the mesh trace kernels per schedule, incoherent / camera rays) and pipeline (the full-schedule training run, started and followed
 # for what is left of the budget) only when STEPS names them.
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -152,8 +152,9 @@ step mesh 150 $PY benchmarks/bench_mesh.py --sizes 1000000 --out "$OUTDIR/result
 # 4M incoherent rays), and their median times outside the profiler; only when STEPS names ncu_mesh.
 NCU=${NCU:-$(command -v ncu || echo /usr/local/cuda/bin/ncu)}
 step ncu_mesh 240 "$NCU" -k regex:trace_ --section SpeedOfLight --section WarpStateStats --section SchedulerStats \
-  --section Occupancy --section InstructionStats $PY benchmarks/profile_mesh_kernel.py --variants sah-2,sah-2-p,sah-2-pb,sah-4,sah-4-p,sah-4-pb
+  --section Occupancy --section InstructionStats $PY benchmarks/profile_mesh_kernel.py --variants sah-2,sah-2-pb,sah-2-pd,sah-4,sah-4-pb
 step mesh_times 90 $PY benchmarks/profile_mesh_kernel.py --variants sah-2,sah-2-pb,sah-2-pd,sah-4,sah-4-pb,lbvh-2,lbvh-2-pb,lbvh-2-pd --repeat 20 --any
+step mesh_times_primary 60 $PY benchmarks/profile_mesh_kernel.py --variants sah-2,sah-2-pb,sah-2-pd,sah-4,sah-4-pb --repeat 20 --any --primary
 step gstrace 120 $PY benchmarks/bench_gstrace.py --out "$OUTDIR/results/bench_gstrace.json"
 # The 2DGRT launch schedules (benchmarks/gstrace_schedules.py) on this build and, when REF_TAR names
 # a carried tarball of an older commit's sources (git archive C csrc irgspp setup.py > .ref_src.tar),
