@@ -248,20 +248,14 @@ struct GsFwdAcc {
   int nb;
   float rgb[3], nrm[3], depth;
   float feat[GSTRACE_MAX_FEATURES];
-  // A ray with a zero-length direction: no hits (T = 1).
-  IRGS_HD void skip(const GsScene& sc, const GsTraceFwdArgs& a, const GsRay& ray, int64_t i) {
-    start(sc, a, ray, i);
-    store(sc, a, ray, i, 1.0f, false, 0);
-  }
-  IRGS_HD void start(const GsScene& sc, const GsTraceFwdArgs&, const GsRay& ray, int64_t) {
+  IRGS_HD void start(const GsScene& sc, const GsRay& ray) {
     const Vec3 dh = ray.dlen > 0.0f ? ray.d / ray.dlen : make_vec3(0.0f, 0.0f, 1.0f);
     nb = gstrace_basis(sc, dh, basis);
     for (int c = 0; c < 3; ++c) rgb[c] = 0.0f, nrm[c] = 0.0f;
     depth = 0.0f;
     for (int f = 0; f < sc.nfeat; ++f) feat[f] = 0.0f;
   }
-  IRGS_HD void hit(const GsScene& sc, const GsTraceFwdArgs&, const GsRay& ray, int32_t prim, float t, float al,
-                   float Tb) {
+  IRGS_HD void hit(const GsScene& sc, const GsRay& ray, int32_t prim, float t, float al, float Tb) {
     const float w = al * Tb;
     const float* sp = sc.splats + static_cast<int64_t>(prim) * RAYSPLAT_STRIDE;
     const Vec3 n = make_vec3(sp[12], sp[13], sp[14]);
@@ -280,8 +274,7 @@ struct GsFwdAcc {
     for (int f = 0; f < sc.nfeat; ++f) feat[f] += w * fp[f];
   }
   // A terminated ray is opaque: its channels are renormalised by the accumulated weight 1 - T.
-  IRGS_HD void store(const GsScene& sc, const GsTraceFwdArgs& a, const GsRay&, int64_t i, float T, bool term,
-                     int32_t nh) const {
+  IRGS_HD void store(const GsScene& sc, const GsTraceFwdArgs& a, int64_t i, float T, bool term, int32_t nh) const {
     const float s = term ? 1.0f / (1.0f - T) : 1.0f;
     if (a.rgb != nullptr)
       for (int ch = 0; ch < 3; ++ch) a.rgb[3 * i + ch] = rgb[ch] * s;
@@ -298,13 +291,13 @@ template <int KCAP, bool kRegs, bool kDedup, bool kWide>
 IRGS_HD void gstrace_forward_ray(const GsScene& sc, const GsTraceFwdArgs& a, int64_t i) {
   const GsRay ray = gstrace_load_ray(a.origins, a.dirs, a.tmin, a.tmax, i);
   GsFwdAcc acc;
-  acc.start(sc, a, ray, i);
+  acc.start(sc, ray);
   bool term;
   int32_t nh;
   const float T = gstrace_march<GsKBuf<KCAP, kRegs, kDedup>, kWide>(
       sc, ray, a.k, a.t_trans, &term, &nh,
-      [&](int32_t prim, float t, float al, float Tb) { acc.hit(sc, a, ray, prim, t, al, Tb); });
-  acc.store(sc, a, ray, i, T, term, nh);
+      [&](int32_t prim, float t, float al, float Tb) { acc.hit(sc, ray, prim, t, al, Tb); });
+  acc.store(sc, a, i, T, term, nh);
 }
 
 // Backward of one ray: re-traverse; for each blended hit i with weight w_i = α_i T_i,
@@ -320,8 +313,6 @@ struct GsBwdAcc {
   float Tf, g_alpha;
   float C[NC0 + GSTRACE_MAX_FEATURES], G[NC0 + GSTRACE_MAX_FEATURES], Cup[NC0 + GSTRACE_MAX_FEATURES];
   Vec3 g_o, g_d;
-  // A ray with a zero-length direction has no gradients (its outputs are constant).
-  IRGS_HD void skip(const GsScene&, const GsTraceBwdArgs&, const GsRay&, int64_t) {}
   IRGS_HD void start(const GsScene& sc, const GsTraceBwdArgs& a, const GsRay& ray, int64_t i) {
     const Vec3 dh = ray.d / ray.dlen;
     nb = gstrace_basis(sc, dh, basis);
@@ -423,8 +414,7 @@ struct GsBwdAcc {
     if (a.g_feat_in != nullptr)
       for (int f = 0; f < F; ++f) gs_atomic_add(a.g_feat_in + p * F + f, G[NC0 + f] * w);
   }
-  IRGS_HD void store(const GsScene& sc, const GsTraceBwdArgs& a, const GsRay& ray, int64_t i, float, bool,
-                     int32_t) {
+  IRGS_HD void store(const GsScene& sc, const GsTraceBwdArgs& a, const GsRay& ray, int64_t i) {
     const Vec3 dh = ray.d / ray.dlen;
     if (a.g_origins != nullptr) {
       if (nb > 0) {
@@ -449,10 +439,10 @@ IRGS_HD void gstrace_backward_ray(const GsScene& sc, const GsTraceBwdArgs& a, in
   acc.start(sc, a, ray, i);
   bool term2;
   int32_t nh;
-  const float T = gstrace_march<GsKBuf<KCAP, kRegs, kDedup>, kWide>(
+  gstrace_march<GsKBuf<KCAP, kRegs, kDedup>, kWide>(
       sc, ray, a.k, a.t_trans, &term2, &nh,
       [&](int32_t prim, float t, float al, float Tb) { acc.hit(sc, a, ray, prim, t, al, Tb); });
-  acc.store(sc, a, ray, i, T, term2, nh);
+  acc.store(sc, a, ray, i);
 }
 
 }  // namespace irgspp

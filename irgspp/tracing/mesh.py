@@ -244,11 +244,11 @@ class MeshTracer:
         four children per node (irgspp/bvh4.h), or to eight per node with 8-bit quantised child
         boxes (irgspp/bvh8q.h); both collapses are built on the CPU from the binary nodes; same hits.
         ``bvh_arrays()`` (the fused kernels' input) is the binary tree either way.
-    schedule: "auto" | "grid" | "persistent" | "persistent-batch", how the native backends run
-        the queries of ``intersect`` / ``occluded``: one thread per ray, or persistent lanes that
-        each take a strided share of the rays and start the next one as soon as one ends
-        (irgspp/bvh_lanes.h: on the GPU a warp's finished lanes then work on instead of waiting
-        for its slowest ray). Same results bit for bit; widths 2 and 4 only. "persistent-batch":
+    schedule: "auto" | "grid" | "persistent" | "persistent-batch" | "persistent-defer", how the
+        native backends run the queries of ``intersect`` / ``occluded``: one thread per ray, or
+        persistent lanes that each take a strided share of the rays and start the next one as soon
+        as one ends (irgspp/bvh_lanes.h: on the GPU a warp's finished lanes then work on instead of
+        waiting for its slowest ray). Same results bit for bit; widths 2 and 4 only. "persistent-batch":
         the idle lanes of a warp start their next rays only together, once half of the warp is
         idle (the set-up then runs for many lanes at once; on the CPU the same as "persistent").
         "auto" (default): ``intersect`` runs "persistent-batch" on the CUDA backend at widths 2 and

@@ -128,8 +128,10 @@ IRGS_HD void meshbvh_lane_loop(const View& bvh, const MeshRayIO& io, int64_t lan
         continue;
       }
       active = true;
-      walking = true;
-      pend.n = 0;
+      if constexpr (kDefer) {
+        walking = true;
+        pend.n = 0;
+      }
     }
     if constexpr (kDefer) {
 #if defined(__CUDA_ARCH__)

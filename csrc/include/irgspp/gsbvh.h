@@ -135,8 +135,7 @@ IRGS_HD bool gsbvh_slab(const float* b, Vec3 o, Vec3 inv_d, float t_lo, float t_
 // calls it until it returns true): tests the children of `node`, calls leaf(prim) for the
 // primitives hit (which may lower t_hi, a reference the caller's leaf also writes), then moves
 // `node` to the nearer internal child hit (the other deferred on the stack) or pops a deferred one.
-// Returns true when the traversal is over. Written once so that the persistent lanes of
-// gstrace_ray.h can interleave visits with the other work of a ray.
+// Returns true when the traversal is over.
 template <class Leaf>
 IRGS_HD bool gsbvh_visit(const float* nodes, Vec3 o, Vec3 inv_d, float t_lo, float& t_hi, int32_t& node, int& sp,
                          int32_t* stack, float* stack_t, Leaf&& leaf, bool pop_cull) {
