@@ -1,13 +1,15 @@
-"""2DGRT under each launch schedule, on the same splats and rays (an A/B in one process).
+"""2DGRT under each launch schedule and cull, on the same splats and rays (an A/B in one process).
 
 GaussianTracer.trace(schedule=...): "grid" (one thread per ray), "persistent" (resident threads
-taking rays from a counter). Scenes and rays as bench_gstrace.py (bumpy sphere, SH degree 1; 1M
-incoherent secondary rays, the 1024x256 training layout, an 800² pinhole view), k = 16, local
-k-buffer, on the LBVH and SAH trees (binary and four-wide), and forward + backward with 5 feature
-channels. Every schedule's outputs are compared with the grid launch's (``same``: alpha, depth and
-hit counts equal bit for bit). The irgspp imported is the one first on PYTHONPATH (its path is
-printed and recorded), so the same script times an older build (``--label``) in the same device
-call; schedules that build does not know are skipped.
+taking rays from a counter); the popped-node cull; stage 2's stopping threshold 0.01 beside the
+default 1e-4; the transmittance cull off (variants(); "-notcull"). Scenes and rays as
+bench_gstrace.py (bumpy sphere, SH degree 1; 1M incoherent secondary rays, the 1024x256 training
+layout, an 800² pinhole view), k = 16, local k-buffer, on the LBVH and SAH trees (binary and
+four-wide), and forward + backward with 5 feature channels. Every variant's outputs are compared
+with the grid launch's at the same threshold (``same``: alpha, depth and hit counts equal bit for
+bit). The irgspp imported is the one first on PYTHONPATH (its path is printed and recorded), so
+the same script times an older build (``--label``) in the same device call; variants that build
+does not know are skipped.
 
   python benchmarks/gstrace_schedules.py --sizes 300000 --out results/gstrace_schedules.json
   python benchmarks/gstrace_schedules.py --device cpu --quick
@@ -41,6 +43,21 @@ from irgspp.tracing.gaussian import GaussianTracer  # noqa: E402
 ALL_SCHEDULES = ("grid", "persistent")
 
 
+def variants() -> list[tuple[str, dict]]:
+    """(name, trace kwargs) timed per tree and ray set: the launch schedules this build knows, the
+    popped-node cull, stage 2's stopping threshold (0.01) and, where this build has it, the
+    transmittance cull switched off (it is on by default)."""
+    import inspect
+
+    out = [(s, {"schedule": s}) for s in ALL_SCHEDULES if s in gmod.SCHEDULES]
+    out.append(("grid-popcull", {"pop_cull": True}))
+    out.append(("grid-T0.01", {"t_transmittance": 0.01}))
+    if "transmittance_cull" in inspect.signature(GaussianTracer.trace).parameters:
+        out.append(("grid-notcull", {"transmittance_cull": False}))
+        out.append(("grid-T0.01-notcull", {"t_transmittance": 0.01, "transmittance_cull": False}))
+    return out
+
+
 def main() -> None:
     p = parser(__doc__.splitlines()[0])
     p.add_argument("--sizes", type=int, nargs="+", default=None)
@@ -51,7 +68,7 @@ def main() -> None:
     dev = torch.device(args.device)
     quick = args.quick
     sizes = args.sizes or ([3_000] if quick else [300_000])
-    schedules = [s for s in ALL_SCHEDULES if s in gmod.SCHEDULES]
+    kinds = variants()
     print(f"irgspp from {os.path.dirname(irgspp.__file__)} ({args.label or 'no label'})", flush=True)
     res = 64 if quick else 800
     layout = (64, 16) if quick else (1024, 256)
@@ -73,16 +90,16 @@ def main() -> None:
                 sc.means, sc.quats, sc.scales, sc.opacity, sc.sh, build=build, width=int(width)
             )
             for name, (o, d, tmin) in batches.items():
-                base = None
-                for sched in schedules:
+                base = {}
+                for sched, kw in kinds:
 
-                    def run(o=o, d=d, tmin=tmin, sched=sched, tr=tr):
-                        return tr.trace(o, d, t_min=tmin, k=16, schedule=sched)
+                    def run(o=o, d=d, tmin=tmin, kw=kw, tr=tr):
+                        return tr.trace(o, d, t_min=tmin, k=16, **kw)
 
                     out = run()
-                    if base is None:
-                        base = out
-                    same = all(torch.equal(out[k], base[k]) for k in ("alpha", "depth", "num_hits"))
+                    tt = kw.get("t_transmittance")  # variants at one threshold are compared
+                    base.setdefault(tt, out)
+                    same = all(torch.equal(out[k], base[tt][k]) for k in ("alpha", "depth", "num_hits"))
                     t = time_fn(run, dev, warmup=2, repeat=args.repeat)["median_ms"]
                     r = o.shape[0]
                     rows.append(
@@ -111,23 +128,25 @@ def main() -> None:
         params = [t.to(dev).clone().requires_grad_(True) for t in scene5.tensors()]
         tr = GaussianTracer(*params, build=build, width=int(width))
         o, d = secondary_rays(scene5, *layout, seed=3, device=dev)
-        base = None
-        for sched in schedules:
+        base = {}
+        for sched, kw in kinds:
+            if sched == "grid-popcull":
+                continue
 
-            def fwd_bwd(sched=sched, tr=tr, o=o, d=d, params=params):
+            def fwd_bwd(kw=kw, tr=tr, o=o, d=d, params=params):
                 for q in params:
                     q.grad = None
-                out = tr.trace(o, d, t_min=1e-3, k=16, schedule=sched)
+                out = tr.trace(o, d, t_min=1e-3, k=16, **kw)
                 loss = out["rgb"].sum() + out["features"].sum() + out["alpha"].sum() + out["depth"].sum()
                 loss.backward()
                 return [q.grad for q in params]
 
             g = fwd_bwd()
-            if base is None:
-                base = g
+            tt = kw.get("t_transmittance")
+            base.setdefault(tt, g)
             rel = max(
                 float((x - y).abs().max()) / max(float(y.abs().max()), 1e-30)
-                for x, y in zip(g, base, strict=True)
+                for x, y in zip(g, base[tt], strict=True)
             )
             t = time_fn(fwd_bwd, dev, warmup=2, repeat=args.repeat)["median_ms"]
             r = o.shape[0]

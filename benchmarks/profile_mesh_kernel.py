@@ -36,8 +36,7 @@ def main() -> None:
     p.add_argument(
         "--variants",
         default="sah-2,sah-4",
-        help="build-width pairs, comma-separated; suffix -p: persistent schedule, -pb: with batched starts, "
-        "-pd: batched, with deferred leaf tests (binary, closest hit)",
+        help="build-width pairs, comma-separated; suffix -p: persistent schedule, -pb: with batched starts",
     )
     p.add_argument("--device", default="cuda", help="cuda, or cpu to check the script on small sizes")
     p.add_argument("--repeat", type=int, default=0, help="also time each variant (median of N) outside ncu")
@@ -65,7 +64,7 @@ def main() -> None:
     zero = torch.zeros(1, device=dev)
     for var in args.variants.split(","):
         build, width, *rest = var.split("-")
-        sched = {"p": 1, "pb": 2, "pd": 3}.get(rest[0], 0) if rest else 0
+        sched = {"p": 1, "pb": 2}.get(rest[0], 0) if rest else 0
         tr = MeshTracer(vd, fd, backend=dev.type, build=build, width=int(width))
         nodes, tris = tr.query_arrays()
         fn = lambda n=nodes, t=tris, s=sched: isect(n, t, so, sd, zero, inf, s)  # noqa: E731
@@ -77,7 +76,7 @@ def main() -> None:
         if args.repeat:
             tm = time_fn(fn, dev, warmup=2, repeat=args.repeat)
             line += f", {tm['median_ms']:.3f} ms = {so.shape[0] / tm['median_ms'] / 1e3:.0f} M rays/s"
-            if args.any and sched != 3:  # deferred leaves: closest hit only
+            if args.any:
                 fa = lambda n=nodes, t=tris, s=sched: occl(n, t, so, sd, zero, inf, s)  # noqa: E731
                 ta = time_fn(fa, dev, warmup=2, repeat=args.repeat)
                 ms_any = ta["median_ms"]

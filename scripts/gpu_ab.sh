@@ -114,15 +114,17 @@ step profile800_capbin 120 $PY scripts/profile_train.py --device cuda --config c
 # benchmarks/stage2_trace_cost.py on its checkpoint (hits, traversal rounds, warp maxima, trace ms
 # for k / T_min / opacity-floor variants, whole stage-2 steps for k 16/32/64 x T_min 1e-4/1e-2).
 # S2COST_RUN=<run folder> measures that run's stage-1 checkpoint instead of training the quarter one.
+# S2COST_ARGS replaces the measurement's options (default: every variant, GT splats, node walks, steps).
+S2COST_ARGS=${S2COST_ARGS:---iters 5 --repeat 10 --gt-splats --walk-rays 200 --step-iters 20}
 if [ -n "${S2COST_RUN:-}" ]; then
-  step stage2cost 420 $PY benchmarks/stage2_trace_cost.py --run "$S2COST_RUN" --device cuda --iters 5 --repeat 10 \
-    --gt-splats --walk-rays 200 --step-iters 20 --out "$OUTDIR/results/stage2_trace_cost_cuda.json"
+  step stage2cost 420 $PY benchmarks/stage2_trace_cost.py --run "$S2COST_RUN" --device cuda $S2COST_ARGS \
+    --out "$OUTDIR/results/stage2_trace_cost_cuda.json"
 else
   step stage2cost 420 bash -c "$PY train.py --config configs/full_gpu.yaml --out /tmp/s2cost --device cuda --quiet --stage 1 \
     data.path=assets/scenes/demo stage1.iterations=7500 stage1.pbr_from=750 stage1.normal_from=1750 \
     stage1.densify_until=3750 stage1.opacity_reset_every=750 stage1.sh_increase_every=250 eval_every=2500 && \
-    $PY benchmarks/stage2_trace_cost.py --run /tmp/s2cost --device cuda --iters 5 --repeat 10 --gt-splats --walk-rays 200 \
-    --step-iters 20 --out $OUTDIR/results/stage2_trace_cost_cuda.json"
+    $PY benchmarks/stage2_trace_cost.py --run /tmp/s2cost --device cuda $S2COST_ARGS \
+    --out $OUTDIR/results/stage2_trace_cost_cuda.json"
 fi
 # Stage 2's operator profile on the splats just measured (trained, not a GT shell): the SAH tree,
 # the split-reference one (the default) and the default with the persistent tracing launch.
@@ -152,9 +154,9 @@ step mesh 150 $PY benchmarks/bench_mesh.py --sizes 1000000 --out "$OUTDIR/result
 # 4M incoherent rays), and their median times outside the profiler; only when STEPS names ncu_mesh.
 NCU=${NCU:-$(command -v ncu || echo /usr/local/cuda/bin/ncu)}
 step ncu_mesh 240 "$NCU" -k regex:trace_ --section SpeedOfLight --section WarpStateStats --section SchedulerStats \
-  --section Occupancy --section InstructionStats $PY benchmarks/profile_mesh_kernel.py --variants sah-2,sah-2-pb,sah-2-pd,sah-4,sah-4-pb
-step mesh_times 90 $PY benchmarks/profile_mesh_kernel.py --variants sah-2,sah-2-pb,sah-2-pd,sah-4,sah-4-pb,lbvh-2,lbvh-2-pb,lbvh-2-pd --repeat 20 --any
-step mesh_times_primary 60 $PY benchmarks/profile_mesh_kernel.py --variants sah-2,sah-2-pb,sah-2-pd,sah-4,sah-4-pb --repeat 20 --any --primary
+  --section Occupancy --section InstructionStats $PY benchmarks/profile_mesh_kernel.py --variants sah-2,sah-2-pb,sah-4,sah-4-pb
+step mesh_times 90 $PY benchmarks/profile_mesh_kernel.py --variants sah-2,sah-2-pb,sah-4,sah-4-pb,lbvh-2,lbvh-2-pb --repeat 20 --any
+step mesh_times_primary 60 $PY benchmarks/profile_mesh_kernel.py --variants sah-2,sah-2-pb,sah-4,sah-4-pb --repeat 20 --any --primary
 step gstrace 120 $PY benchmarks/bench_gstrace.py --out "$OUTDIR/results/bench_gstrace.json"
 # The 2DGRT launch schedules (benchmarks/gstrace_schedules.py) on this build and, when REF_TAR names
 # a carried tarball of an older commit's sources (git archive C csrc irgspp setup.py > .ref_src.tar),

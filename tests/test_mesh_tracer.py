@@ -347,42 +347,31 @@ def test_persistent_schedule_matches_grid(width, build, n, schedule):
         assert 0.05 < float((h.face >= 0).float().mean()) < 0.95
 
 
-def _same_closest_hits_deferred(v, f, device, n, seed):
-    """schedule="persistent-defer" against the grid launch: the same closest t bit for bit, the same
-    face and barycentrics except where two triangles are hit at exactly that t (either may be
-    reported); any-hit queries run the grid."""
-    grid = MeshTracer(v, f, backend=device, schedule="grid")
-    dfr = MeshTracer(v, f, backend=device, schedule="persistent-defer")
-    assert (dfr.intersect_schedule, dfr.occluded_schedule) == ("persistent-defer", "grid")
-    o, d, t0, t1 = (x.to(v.device) for x in _schedule_rays(n, seed))
-    for args in ((o, d), (o, d, t0, t1), (o, d, 0.3, 2.0)):
-        a, b = grid.intersect(*args), dfr.intersect(*args)
-        assert torch.equal(a.t, b.t)
-        other = a.face != b.face
-        assert int(other.sum()) <= max(1, n // 1000), int(other.sum())
-        assert torch.equal(a.bary[~other], b.bary[~other])
-        assert bool((a.face[other] >= 0).all() and (b.face[other] >= 0).all())
-        assert torch.equal(grid.occluded(*args), dfr.occluded(*args))
-    return grid.intersect(o, d)
-
-
 @needs_native
-@pytest.mark.parametrize("n", [1, 37, 5000])
-@pytest.mark.parametrize("build", ["lbvh", "sah"])
-def test_deferred_leaves_match_grid(n, build):
-    v, f = random_soup(2000, 23)
-    h = _same_closest_hits_deferred(v, f, "cpu", n, 24)
-    if n > 100:
-        assert 0.05 < float((h.face >= 0).float().mean()) < 0.95
-    # A closed mesh: rays through its vertices and edges (ties between the faces that share them)
-    # still hit, at the grid's t.
-    vs, fs = _icosphere(3)
-    edges = torch.cat([fs[:, [0, 1]], fs[:, [1, 2]], fs[:, [2, 0]]])
-    targets = torch.cat([vs, 0.5 * (vs[edges[:, 0]] + vs[edges[:, 1]])])
-    o = torch.zeros_like(targets)
-    a = MeshTracer(vs, fs, backend="cpu", schedule="grid", build=build).intersect(o, targets)
-    b = MeshTracer(vs, fs, backend="cpu", schedule="persistent-defer", build=build).intersect(o, targets)
-    assert torch.equal(a.t, b.t) and bool((b.face >= 0).all())
+def test_coherent_hint_selects_the_grid(monkeypatch):
+    """intersect(coherent=True) passes the coherent schedule's code to the op (grid under "auto",
+    whatever the incoherent queries run), with the same hits; an explicit schedule applies to both."""
+    import irgspp.tracing.mesh as mesh_mod
+
+    v, f = random_soup(500, 5)
+    o, d = random_rays(300, 6)
+    tr = MeshTracer(v, f, backend="cpu")
+    tr.intersect_schedule = "persistent-batch"  # as "auto" picks on CUDA
+    seen = []
+    real = mesh_mod.native_op
+
+    def spy(name, device):
+        op = real(name, device)
+        return lambda *a: (seen.append(a[-1]), op(*a))[1]
+
+    monkeypatch.setattr(mesh_mod, "native_op", spy)
+    a, b = tr.intersect(o, d), tr.intersect(o, d, coherent=True)
+    assert seen == [mesh_mod.SCHEDULES["persistent-batch"], mesh_mod.SCHEDULES["grid"]]
+    assert torch.equal(a.t, b.t) and torch.equal(a.face, b.face) and bool((a.face >= 0).any())
+    tp = MeshTracer(v, f, backend="cpu", schedule="persistent")
+    seen.clear()
+    tp.intersect(o, d, coherent=True)
+    assert seen == [mesh_mod.SCHEDULES["persistent"]]
 
 
 @needs_native
@@ -392,22 +381,18 @@ def test_persistent_schedule_errors():
         MeshTracer(v, f, backend="cpu", schedule="lanes")
     with pytest.raises(ValueError, match="width 2 and 4"):
         MeshTracer(v, f, backend="cpu", schedule="persistent", width=8)
-    with pytest.raises(ValueError, match="width 2 only"):
-        MeshTracer(v, f, backend="cpu", schedule="persistent-defer", width=4)
     tr = MeshTracer(v, f, backend="cpu")
     assert (tr.schedule, tr.intersect_schedule, tr.occluded_schedule) == ("auto", "grid", "grid")
+    assert tr.coherent_schedule == "grid"
     tp = MeshTracer(v, f, backend="cpu", schedule="persistent")
-    assert (tp.intersect_schedule, tp.occluded_schedule) == ("persistent", "persistent")
+    assert (tp.intersect_schedule, tp.coherent_schedule, tp.occluded_schedule) == ("persistent",) * 3
+    with pytest.raises(TypeError, match="coherent"):
+        tr.intersect(*random_rays(4, 1), coherent=1)
     nodes, tris = tr.query_arrays()
     o, d = random_rays(4, 1)
     one = torch.ones(1)
     with pytest.raises(RuntimeError, match="schedule must be 0"):
-        native_op("meshbvh_intersect", torch.device("cpu"))(nodes, tris, o, d, one * 0, one, 4)
-    with pytest.raises(RuntimeError, match="closest-hit query on the binary tree"):
-        native_op("meshbvh_occluded", torch.device("cpu"))(nodes, tris, o, d, one * 0, one, 3)
-    w4 = MeshTracer(v, f, backend="cpu", width=4).query_arrays()[0]
-    with pytest.raises(RuntimeError, match="closest-hit query on the binary tree"):
-        native_op("meshbvh_intersect", torch.device("cpu"))(w4, tris, o, d, one * 0, one, 3)
+        native_op("meshbvh_intersect", torch.device("cpu"))(nodes, tris, o, d, one * 0, one, 3)
     w8 = MeshTracer(v, f, backend="cpu", width=8).query_arrays()[0]
     with pytest.raises(RuntimeError, match="eight-wide"):
         native_op("meshbvh_occluded", torch.device("cpu"))(w8, tris, o, d, one * 0, one, 1)
@@ -570,26 +555,17 @@ def test_cuda_persistent_schedule_matches_grid(width, schedule):
     # "auto" (the default): closest hits on the batched lanes at widths 2 and 4 (grid at 8), any hits
     # on the grid; the same hits as the grid launch.
     auto = MeshTracer(vc, fc, backend="cuda", build="sah", width=width)
-    assert (auto.intersect_schedule, auto.occluded_schedule) == ("persistent-batch", "grid")
+    assert (auto.intersect_schedule, auto.coherent_schedule, auto.occluded_schedule) == (
+        "persistent-batch",
+        "grid",
+        "grid",
+    )
     assert MeshTracer(vc, fc, backend="cuda", width=8).intersect_schedule == "grid"
     grid = MeshTracer(vc, fc, backend="cuda", build="sah", width=width, schedule="grid")
     o, d, _, _ = (x.cuda() for x in _schedule_rays(5000, 33))
-    a, b = auto.intersect(o, d), grid.intersect(o, d)
+    a, b, c = auto.intersect(o, d), grid.intersect(o, d), auto.intersect(o, d, coherent=True)
     assert torch.equal(a.t, b.t) and torch.equal(a.face, b.face)
-
-
-@pytest.mark.cuda
-def test_cuda_deferred_leaves_match_grid():
-    """schedule="persistent-defer" on the GPU (leaf tests batched per warp by a ballot): the grid's
-    closest t bit for bit, faces up to exact ties, fewer rays than lanes and several per lane; and
-    the CPU's deferred walk's t."""
-    v, f = random_soup(20_000, 34)
-    vc, fc = v.cuda(), f.cuda()
-    for n in (37, 400_000):
-        h = _same_closest_hits_deferred(vc, fc, "cuda", n, 35)
-        o, d, _, _ = _schedule_rays(n, 35)
-        hc = MeshTracer(v, f, backend="cpu", schedule="persistent-defer").intersect(o, d)
-        assert torch.equal(h.t.cpu(), hc.t)
+    assert torch.equal(c.t, b.t) and torch.equal(c.face, b.face)
 
 
 @pytest.mark.cuda

@@ -12,7 +12,7 @@
 //   tmin / tmax: [R] with stride 1, or one value with stride 0
 //   width: 2 (nodes in the binary layout of bvh.h), 4 (the four-wide layout of bvh4.h) or 8 (bvh8q.h)
 //   schedule: 0 one thread per ray, 1 persistent lanes, 2 the same with batched ray starts
-//   (irgspp/bvh_lanes.h; widths 2 and 4), 3 batched with deferred leaf tests (closest hit, width 2)
+//   (irgspp/bvh_lanes.h; widths 2 and 4)
 #pragma once
 
 #include <cstdint>

@@ -72,7 +72,7 @@ namespace {
 // the rays as a GPU lane would take them (the same loop, irgspp/bvh_lanes.h).
 constexpr int64_t kCpuLanes = 1024;
 
-template <bool kAnyHit, bool kBatch, bool kDefer = false>
+template <bool kAnyHit, bool kBatch>
 void lanes_cpu(const float* nodes, const float* tris, int32_t num_nodes, int32_t num_prims, const MeshRayIO& io,
                int width) {
   const auto* n4 = reinterpret_cast<const BvhF4*>(nodes);
@@ -82,9 +82,7 @@ void lanes_cpu(const float* nodes, const float* tris, int32_t num_nodes, int32_t
   const MeshBvhView v2{n4, t4, num_nodes, num_prims};
 #pragma omp parallel for schedule(dynamic, 4)
   for (int64_t lane = 0; lane < lanes; ++lane) {
-    if constexpr (kDefer) {
-      meshbvh_lane_loop<false, true, true>(v2, io, lane, lanes);
-    } else if (width == 4) {
+    if (width == 4) {
       meshbvh_lane_loop<kAnyHit, kBatch>(v4, io, lane, lanes);
     } else {
       meshbvh_lane_loop<kAnyHit, kBatch>(v2, io, lane, lanes);
@@ -99,9 +97,7 @@ void meshbvh_intersect_cpu(const float* nodes, const float* tris, int32_t num_no
                            float* bary_out, int width, int schedule) {
   if (schedule != 0) {  // 2: batched starts, which on one CPU lane at a time are immediate (bvh_lanes.h)
     const MeshRayIO io{origins, dirs, tmin, tmin_stride, tmax, tmax_stride, R, t_out, face_out, bary_out, nullptr};
-    if (schedule == 3) {  // deferred leaves: binary, closest hit (the op checks)
-      lanes_cpu<false, true, true>(nodes, tris, num_nodes, num_prims, io, width);
-    } else if (schedule == 2) {
+    if (schedule == 2) {
       lanes_cpu<false, true>(nodes, tris, num_nodes, num_prims, io, width);
     } else {
       lanes_cpu<false, false>(nodes, tris, num_nodes, num_prims, io, width);

@@ -74,11 +74,11 @@ __global__ void __launch_bounds__(kTraceBlock) trace_kernel(View bvh, MeshRayIO 
 }
 
 // The persistent schedule (irgspp/bvh_lanes.h): one lane per thread, as many threads as stay resident.
-template <bool kAnyHit, bool kBatch, class View, bool kDefer = false>
+template <bool kAnyHit, bool kBatch, class View>
 __global__ void __launch_bounds__(kTraceBlock) trace_lanes_kernel(View bvh, MeshRayIO io, int64_t lanes) {
   const int64_t lane = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;
   if (lane >= lanes) return;
-  meshbvh_lane_loop<kAnyHit, kBatch, kDefer>(bvh, io, lane, lanes);
+  meshbvh_lane_loop<kAnyHit, kBatch>(bvh, io, lane, lanes);
 }
 
 // Threads of a persistent launch of `kernel`: its resident blocks on every SM, at most one per ray.
@@ -92,9 +92,9 @@ int64_t resident_lanes(Kernel kernel, int64_t R) {
   return lanes < R ? lanes : R;
 }
 
-template <bool kAnyHit, bool kBatch, class View, bool kDefer = false>
+template <bool kAnyHit, bool kBatch, class View>
 void launch_lanes(const View& bvh, const MeshRayIO& io, cudaStream_t s) {
-  auto kern = trace_lanes_kernel<kAnyHit, kBatch, View, kDefer>;
+  auto kern = trace_lanes_kernel<kAnyHit, kBatch, View>;
   const int64_t lanes = resident_lanes(kern, io.R);
   kern<<<grid_for(lanes, kTraceBlock), kTraceBlock, 0, s>>>(bvh, io, lanes);
 }
@@ -139,15 +139,9 @@ void launch_trace(const float* nodes, const float* tris, int32_t num_nodes, int3
   const dim3 grid(grid_for(R, kTraceBlock));
   const auto s = static_cast<cudaStream_t>(stream);
   const MeshRayIO io{origins, dirs, tmin, tmin_stride, tmax, tmax_stride, R, t_out, face_out, bary_out, occluded_out};
-  if (schedule != 0) {  // widths 2 and 4 (the op checks); 2: batched starts; 3: and deferred leaves
+  if (schedule != 0) {  // widths 2 and 4 (the op checks); 2: batched starts
     const MeshBvh4View v4{n4, t4, num_nodes, num_prims};
     const MeshBvhView v2{n4, t4, num_nodes, num_prims};
-    if constexpr (!kAnyHit) {
-      if (schedule == 3) {  // binary closest hit only (the op checks)
-        launch_lanes<false, true, MeshBvhView, true>(v2, io, s);
-        return;
-      }
-    }
     if (width == 4) {
       schedule == 2 ? launch_lanes<kAnyHit, true>(v4, io, s) : launch_lanes<kAnyHit, false>(v4, io, s);
     } else {

@@ -423,17 +423,12 @@ std::tuple<Tensor, Tensor> refit_impl(const Tensor& verts_in, const Tensor& face
 }
 
 // schedule: 0 one thread per ray (grid launch), 1 persistent lanes, 2 persistent lanes starting rays in
-// batches (irgspp/bvh_lanes.h; widths 2 and 4), 3 the same with deferred leaf tests (closest hit on the
-// binary tree only).
-int check_schedule(int64_t schedule, int width, const char* op, bool closest) {
-  TORCH_CHECK(schedule >= 0 && schedule <= 3, op,
-              ": schedule must be 0 (grid), 1 (persistent), 2 (persistent, batched starts) or 3 (batched, "
-              "deferred leaves), got ",
-              schedule);
+// batches (irgspp/bvh_lanes.h; widths 2 and 4).
+int check_schedule(int64_t schedule, int width, const char* op) {
+  TORCH_CHECK(schedule >= 0 && schedule <= 2, op,
+              ": schedule must be 0 (grid), 1 (persistent) or 2 (persistent, batched starts), got ", schedule);
   TORCH_CHECK(schedule == 0 || width != 8, op,
               ": the persistent schedule supports the binary and four-wide trees, not the eight-wide one");
-  TORCH_CHECK(schedule != 3 || (closest && width == 2), op,
-              ": schedule 3 (deferred leaves) is a closest-hit query on the binary tree");
   return static_cast<int>(schedule);
 }
 
@@ -452,7 +447,7 @@ std::tuple<Tensor, Tensor, Tensor> intersect_impl(const Tensor& nodes, const Ten
   const auto* tp = reinterpret_cast<const float*>(tris.data_ptr<int32_t>());
   const auto nn = static_cast<int32_t>(nodes.size(0)), nt = static_cast<int32_t>(tris.size(0));
   const int width = nodes.size(1) == 32 ? 4 : nodes.size(1) == MESHBVH8Q_NODE_WORDS ? 8 : 2;
-  const int sched = check_schedule(schedule, width, "meshbvh_intersect", true);
+  const int sched = check_schedule(schedule, width, "meshbvh_intersect");
   if (kCuda) {
 #ifdef IRGSPP_WITH_CUDA
     meshbvh_intersect_cuda(np, tp, nn, nt, o.data_ptr<float>(), d.data_ptr<float>(), tmin.data_ptr<float>(), s0,
@@ -479,7 +474,7 @@ Tensor occluded_impl(const Tensor& nodes, const Tensor& tris, const Tensor& o_in
   const auto* tp = reinterpret_cast<const float*>(tris.data_ptr<int32_t>());
   const auto nn = static_cast<int32_t>(nodes.size(0)), nt = static_cast<int32_t>(tris.size(0));
   const int width = nodes.size(1) == 32 ? 4 : nodes.size(1) == MESHBVH8Q_NODE_WORDS ? 8 : 2;
-  const int sched = check_schedule(schedule, width, "meshbvh_occluded", false);
+  const int sched = check_schedule(schedule, width, "meshbvh_occluded");
   if (kCuda) {
 #ifdef IRGSPP_WITH_CUDA
     meshbvh_occluded_cuda(np, tp, nn, nt, o.data_ptr<float>(), d.data_ptr<float>(), tmin.data_ptr<float>(), s0,

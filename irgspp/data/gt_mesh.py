@@ -274,7 +274,7 @@ class GTMesh:
         cam = (camera if supersample == 1 else camera.scaled(supersample)).to(self.device)
         o, d, scale = cam.generate_rays(return_depth_scale=True)
         h, w = cam.height, cam.width
-        hits = self.tracer().intersect(o.reshape(-1, 3), d.reshape(-1, 3))
+        hits = self.tracer().intersect(o.reshape(-1, 3), d.reshape(-1, 3), coherent=True)
         face = hits.face
         hit = face >= 0
         obj = torch.where(hit, self.face_object[face.clamp(min=0)], torch.full_like(face, -1))

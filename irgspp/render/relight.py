@@ -425,7 +425,7 @@ def gbuffer_from_mesh(mesh, camera: Camera, smooth_normals: bool = False) -> GBu
     o, d, scale = camera.generate_rays(return_depth_scale=True)
     h, w = camera.height, camera.width
     tr = mesh.tracer("query")
-    hits = tr.intersect(o.reshape(-1, 3), d.reshape(-1, 3))
+    hits = tr.intersect(o.reshape(-1, 3), d.reshape(-1, 3), coherent=True)
     hit = (hits.face >= 0).reshape(h, w)
     t = torch.where(hits.face >= 0, hits.t, torch.zeros_like(hits.t)).reshape(h, w)
     a = hits.attrs.reshape(h, w, VERTEX_ATTRS).float()

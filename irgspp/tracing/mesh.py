@@ -50,7 +50,7 @@ BUILDS = ("lbvh", "sah")
 # (2 CPU cores: the same speed as before, 437 vs 441 ms for 200k rays on 200k triangles).
 WIDTHS = (2, 4, 8)
 # Query schedules of the native backends (MeshTracer docstring) and their codes in the ops.
-SCHEDULES = {"grid": 0, "persistent": 1, "persistent-batch": 2, "persistent-defer": 3}
+SCHEDULES = {"grid": 0, "persistent": 1, "persistent-batch": 2}
 # Relative costs of one node visit (two slab tests) and one ray-triangle test in sah_cost().
 SAH_COST_NODE = 1.0
 SAH_COST_TRIANGLE = 1.0
@@ -244,28 +244,27 @@ class MeshTracer:
         four children per node (irgspp/bvh4.h), or to eight per node with 8-bit quantised child
         boxes (irgspp/bvh8q.h); both collapses are built on the CPU from the binary nodes; same hits.
         ``bvh_arrays()`` (the fused kernels' input) is the binary tree either way.
-    schedule: "auto" | "grid" | "persistent" | "persistent-batch" | "persistent-defer", how the
-        native backends run the queries of ``intersect`` / ``occluded``: one thread per ray, or
-        persistent lanes that each take a strided share of the rays and start the next one as soon
-        as one ends (irgspp/bvh_lanes.h: on the GPU a warp's finished lanes then work on instead of
-        waiting for its slowest ray). Same results bit for bit; widths 2 and 4 only. "persistent-batch":
+    schedule: "auto" | "grid" | "persistent" | "persistent-batch", how the native backends run
+        the queries of ``intersect`` / ``occluded``: one thread per ray, or persistent lanes that
+        each take a strided share of the rays and start the next one as soon as one ends
+        (irgspp/bvh_lanes.h: on the GPU a warp's finished lanes then work on instead of waiting
+        for its slowest ray). Same results bit for bit; widths 2 and 4 only. "persistent-batch":
         the idle lanes of a warp start their next rays only together, once half of the warp is
         idle (the set-up then runs for many lanes at once; on the CPU the same as "persistent").
-        "auto" (default): ``intersect`` runs "persistent-batch" on the CUDA backend at widths 2 and
-        4, ``occluded`` and everything else "grid" (``intersect_schedule`` / ``occluded_schedule``
-        say which). On an H100 (1M-triangle torus, 4M incoherent rays, one call each;
-        benchmarks/results/logs/h100_2026-12-25_s27_gpu_ab.log, ..._s27_gpu_ab_mesh_any.log),
-        closest hit: SAH binary grid 953-954 M rays/s, persistent 1015-1020 M, persistent-batch
-        1199-1215 M; four-wide 1074-1077 / 1015-1019 / 1161-1164 M; LBVH binary 753 / - / 922 M;
-        any hit, where a ray ends at its first hit and the warps diverge less: binary 1527 / 1103 /
-        1317 M, four-wide 1415 / 873 / 980 M, LBVH 1167 / - / 1000 M: the lanes lose there.
-        Coherent (primary) rays have not been timed under the lanes yet. "persistent-defer" (binary
-        tree only; ``intersect`` only, ``occluded`` then runs "grid"): the batched lanes, and a walk
-        that queues its leaves so that a warp tests triangles with many lanes at once (bvh_lanes.h
-        walk_step_deferred); the same closest t, but of several triangles hit at exactly the same t
-        another may be reported; not yet timed on a GPU. CPU
-        cores, which have no lanes to keep busy, gain nothing from the lanes (they are there so
-        that the CPU tests run the GPU's loop), so the CPU backend keeps "grid".
+        "auto" (default): ``intersect`` of incoherent rays runs "persistent-batch" on the CUDA
+        backend at widths 2 and 4; ``intersect(..., coherent=True)`` (camera rays), ``occluded``
+        and everything on the CPU run "grid" (``intersect_schedule``, ``coherent_schedule``,
+        ``occluded_schedule`` say which). On one GPU in one call (1M-triangle torus, 4M incoherent
+        rays; H100, benchmarks/results/logs/h100_2026-12-25_s27_gpu_ab.log, ..._mesh_any.log, and
+        H200, ..._h200_2026-12-25_s28_ab1.log), closest hit: SAH binary grid 950-954 M rays/s,
+        persistent 1015-1020 M, persistent-batch 1199-1215 M; four-wide 1074-1077 / 1015-1019 /
+        1161-1190 M; LBVH binary 753-758 / - / 922-936 M; any hit, where a ray ends at its first
+        hit and the warps diverge less: binary 1527 / 1103 / 1316 M, four-wide 1409-1415 / 873 /
+        980 M, LBVH 1167-1185 / - / 999 M: the lanes lose there, and on 1M coherent camera rays
+        (800-pixel-wide pinhole view, H200 s28) too: binary 1903 (grid) vs 1656 M (batched),
+        four-wide 2174 vs 1676 M, where a warp's rays take nearly the same path. CPU cores, which
+        have no lanes to keep busy, gain nothing from the lanes (they are there so that the CPU
+        tests run the GPU's loop), so the CPU backend keeps "grid".
     """
 
     def __init__(
@@ -293,8 +292,6 @@ class MeshTracer:
             raise ValueError(f"schedule must be 'auto' or one of {tuple(SCHEDULES)}, got {schedule!r}")
         if schedule not in ("auto", "grid") and width == 8:
             raise ValueError(f"schedule {schedule!r} supports width 2 and 4, not 8")
-        if schedule == "persistent-defer" and width != 2:
-            raise ValueError(f"schedule 'persistent-defer' supports width 2 only, got {width}")
         self.device = vertices.device
         on_cpu = self.device.type == "cpu"
         if backend == "auto":
@@ -324,7 +321,8 @@ class MeshTracer:
         self.intersect_schedule = (
             ("persistent-batch" if lanes_pay else "grid") if schedule == "auto" else schedule
         )
-        self.occluded_schedule = "grid" if schedule in ("auto", "persistent-defer") else schedule
+        self.coherent_schedule = "grid" if schedule == "auto" else schedule
+        self.occluded_schedule = "grid" if schedule == "auto" else schedule
         self.max_leaf = max_leaf
         self.num_threads = num_threads or os.cpu_count() or 1
         self.faces = faces.to(torch.int64)
@@ -462,12 +460,19 @@ class MeshTracer:
 
     # ---- queries --------------------------------------------------------------------------
 
-    def intersect(self, origins: Tensor, dirs: Tensor, t_min=0.0, t_max=math.inf) -> MeshHits:
+    def intersect(
+        self, origins: Tensor, dirs: Tensor, t_min=0.0, t_max=math.inf, coherent: bool = False
+    ) -> MeshHits:
         """Closest hit of each ray with t in [t_min, t_max].
 
-        origins, dirs: [R,3] float on the tracer's device; t_min, t_max: numbers or [R] tensors.
+        origins, dirs: [R,3] float on the tracer's device; t_min, t_max: numbers or [R] tensors;
+        coherent: a hint that neighbouring rays take nearly the same path (a camera's rays in
+        pixel order), under which schedule "auto" runs the grid launch (``coherent_schedule``);
+        the hits are the same either way.
         Returns MeshHits (t [R], face [R] int64, bary [R,2], attrs [R,A] | None, normal [R,3]).
         """
+        if not isinstance(coherent, bool):
+            raise TypeError(f"coherent: expected a bool, got {coherent!r}")
         origins, dirs, tmin, tmax = _check_rays(origins, dirs, t_min, t_max, self.device)
         if origins.shape[0] == 0:
             t = torch.empty(0, dtype=torch.float32, device=self.device)
@@ -482,7 +487,7 @@ class MeshTracer:
                 _f32(dirs),
                 tmin,
                 tmax,
-                SCHEDULES[self.intersect_schedule],
+                SCHEDULES[self.coherent_schedule if coherent else self.intersect_schedule],
             )
         elif self.backend == "embree":
             t, face, bary = self._embree_intersect(origins, dirs, tmin, tmax)

@@ -368,20 +368,9 @@ IRGS_HD bool mesh_walk_begin(int32_t num_prims, MeshBvhWalk* w, Vec3 o, Vec3 d, 
   return true;
 }
 
-// Tests the `count` triangles of a leaf from `first` against the walk's ray (within its current
-// [tmin, tbest]); true if one was hit (w->found, w->hit, w->tbest updated).
-template <bool kAnyHit>
-IRGS_HD bool walk_leaf(const BvhF4* tris, MeshBvhWalk* w, int32_t first, int32_t count) {
-  if (!bvh_leaf<kAnyHit>(tris, w->wr, first, count, w->tmin, &w->tbest, &w->hit)) return false;
-  w->found = true;
-  return true;
-}
-
 // Visits node w->node; true when the traversal has ended (w->found, w->hit: the result).
-// on_leaf(first, count) handles each leaf child whose box the ray crosses: walk_leaf (the default
-// overload below), or the deferring walk of bvh_lanes.h; true from it ends an any-hit walk.
-template <bool kAnyHit, class OnLeaf>
-IRGS_HD bool walk_step(const MeshBvhView& bvh, MeshBvhWalk* w, int32_t* stack, OnLeaf&& on_leaf) {
+template <bool kAnyHit>
+IRGS_HD bool walk_step(const MeshBvhView& bvh, MeshBvhWalk* w, int32_t* stack) {
   const BvhF4* np = bvh.nodes + 4 * static_cast<int64_t>(w->node);
   const BvhF4 n0 = bvh_ldg(np), n1 = bvh_ldg(np + 1), n2 = bvh_ldg(np + 2), n3 = bvh_ldg(np + 3);
   bool hitL, hitR;
@@ -400,7 +389,10 @@ IRGS_HD bool walk_step(const MeshBvhView& bvh, MeshBvhWalk* w, int32_t* stack, O
       trav[c] = true;
       continue;
     }
-    if (on_leaf(refs[c], counts[c]) && kAnyHit) return true;
+    if (bvh_leaf<kAnyHit>(bvh.tris, w->wr, refs[c], counts[c], w->tmin, &w->tbest, &w->hit)) {
+      w->found = true;
+      if (kAnyHit) return true;
+    }
   }
   // A leaf hit may have moved tbest closer than an internal child's box.
   const bool goL = trav[0] && nearL <= w->tbest;
@@ -418,12 +410,6 @@ IRGS_HD bool walk_step(const MeshBvhView& bvh, MeshBvhWalk* w, int32_t* stack, O
     w->node = stack[--w->sp];
   }
   return false;
-}
-
-template <bool kAnyHit>
-IRGS_HD bool walk_step(const MeshBvhView& bvh, MeshBvhWalk* w, int32_t* stack) {
-  return walk_step<kAnyHit>(bvh, w, stack,
-                            [&](int32_t first, int32_t count) { return walk_leaf<kAnyHit>(bvh.tris, w, first, count); });
 }
 
 // Traversal stack entries a walk of the view needs (bvh4.h adds the four-wide tree's).

@@ -14,7 +14,6 @@
 #pragma once
 
 #include <cstdint>
-#include <type_traits>
 
 #include "irgspp/bvh.h"
 #include "irgspp/bvh4.h"
@@ -62,56 +61,15 @@ struct MeshRayIO {
   }
 };
 
-// Leaf children a deferring walk (kDefer below) has met but not tested yet.
-struct MeshPendingLeaves {
-  int32_t first[2], count[2];
-  int n;
-};
-
-// The binary walk's step with its leaves deferred: a leaf child whose box the ray crosses is queued
-// (tested at once only when two are already queued), so that the triangle tests, the long divergent
-// part of a visit, can run for many lanes of a warp together (meshbvh_lane_loop's kDefer). The
-// boxes meanwhile are culled against the closest hit found so far, which a queued leaf may still
-// lower: a conservative bound, so the walk may visit more nodes but finds the same closest t. Which
-// of several triangles hit at exactly the same t is reported may differ from the grid launch's
-// (it is the first one tested). Closest hit only.
-IRGS_HD bool walk_step_deferred(const MeshBvhView& bvh, MeshBvhWalk* w, int32_t* stack, MeshPendingLeaves* pend) {
-  return walk_step<false>(bvh, w, stack, [&](int32_t first, int32_t count) {
-    if (pend->n < 2) {
-      pend->first[pend->n] = first;
-      pend->count[pend->n] = count;
-      ++pend->n;
-    } else {
-      walk_leaf<false>(bvh.tris, w, first, count);
-    }
-    return false;
-  });
-}
-
-// Tests the queued leaves in the order they were met.
-IRGS_HD void walk_flush_leaves(const MeshBvhView& bvh, MeshBvhWalk* w, MeshPendingLeaves* pend) {
-  for (int j = 0; j < pend->n; ++j) walk_leaf<false>(bvh.tris, w, pend->first[j], pend->count[j]);
-  pend->n = 0;
-}
-
 // One lane of the persistent schedule (see the top of this file): rays lane, lane + lanes, ...
 // kBatch: idle lanes start their next rays only together (lanes_batch_ready), so that the ray set-up
 // (loads, the watertight shear, three divisions) runs for many lanes at once; the lanes that wait
 // idle meanwhile. Which costs less is a GPU measurement (schedule "persistent-batch").
-// kDefer (binary tree, closest hit; schedule "persistent-defer"): the walk queues its leaves
-// (walk_step_deferred) and a lane tests them when half of the warp's live lanes have some queued
-// (lanes_batch_ready), or when it has nothing else to visit; the ray's result is final once both
-// its nodes and its queue are done.
-template <bool kAnyHit, bool kBatch = false, bool kDefer = false, class View>
+template <bool kAnyHit, bool kBatch = false, class View>
 IRGS_HD void meshbvh_lane_loop(const View& bvh, const MeshRayIO& io, int64_t lane, int64_t lanes) {
-  static_assert(!kDefer || (!kAnyHit && std::is_same<View, MeshBvhView>::value),
-                "deferred leaves: closest hit on the binary tree only");
   MeshBvhWalk w;
   int32_t stack[MeshWalkStack<View>::value];
   w.hit = MeshHit{INFINITY, -1, 0.0f, 0.0f};  // every mesh_walk_begin sets it again; for the compilers' sake
-  MeshPendingLeaves pend;
-  pend.n = 0;
-  bool walking = false;  // kDefer: nodes left to visit
   int64_t r = lane;
   bool active = false;
   while (true) {
@@ -128,28 +86,8 @@ IRGS_HD void meshbvh_lane_loop(const View& bvh, const MeshRayIO& io, int64_t lan
         continue;
       }
       active = true;
-      if constexpr (kDefer) {
-        walking = true;
-        pend.n = 0;
-      }
     }
-    if constexpr (kDefer) {
-#if defined(__CUDA_ARCH__)
-      const bool flush = lanes_batch_ready(pend.n > 0);
-#else
-      // The CPU has no warp to wait for; it flushes mid-walk only sometimes (a full queue at an odd
-      // stack depth), so that its tests cover what a GPU lane may do: leaves tested several visits
-      // late, at the walk's end, and inline past a full queue.
-      const bool flush = pend.n == 2 && (w.sp & 1) != 0;
-#endif
-      if (pend.n > 0 && (flush || !walking)) walk_flush_leaves(bvh, &w, &pend);
-      if (walking && walk_step_deferred(bvh, &w, stack, &pend)) walking = false;
-      if (!walking && pend.n == 0) {
-        io.emit<kAnyHit>(r, w.found, w.hit);
-        active = false;
-        r += lanes;
-      }
-    } else if (walk_step<kAnyHit>(bvh, &w, stack)) {
+    if (walk_step<kAnyHit>(bvh, &w, stack)) {
       io.emit<kAnyHit>(r, w.found, w.hit);
       active = false;
       r += lanes;
