@@ -1,8 +1,8 @@
-"""2DGRT under each launch schedule and cull, on the same splats and rays (an A/B in one process).
+"""2DGRT under each launch schedule and option, on the same splats and rays (an A/B in one process).
 
 GaussianTracer.trace(schedule=...): "grid" (one thread per ray), "persistent" (resident threads
 taking rays from a counter); the popped-node cull; stage 2's stopping threshold 0.01 beside the
-default 1e-4; the transmittance cull off (variants(); "-notcull"). Scenes and rays as
+default 1e-4 (variants()). Scenes and rays as
 bench_gstrace.py (bumpy sphere, SH degree 1; 1M incoherent secondary rays, the 1024x256 training
 layout, an 800² pinhole view), k = 16, local k-buffer, on the LBVH and SAH trees (binary and
 four-wide), and forward + backward with 5 feature channels. Every variant's outputs are compared
@@ -45,16 +45,10 @@ ALL_SCHEDULES = ("grid", "persistent")
 
 def variants() -> list[tuple[str, dict]]:
     """(name, trace kwargs) timed per tree and ray set: the launch schedules this build knows, the
-    popped-node cull, stage 2's stopping threshold (0.01) and, where this build has it, the
-    transmittance cull switched off (it is on by default)."""
-    import inspect
-
+    popped-node cull and stage 2's stopping threshold (0.01)."""
     out = [(s, {"schedule": s}) for s in ALL_SCHEDULES if s in gmod.SCHEDULES]
     out.append(("grid-popcull", {"pop_cull": True}))
     out.append(("grid-T0.01", {"t_transmittance": 0.01}))
-    if "transmittance_cull" in inspect.signature(GaussianTracer.trace).parameters:
-        out.append(("grid-notcull", {"transmittance_cull": False}))
-        out.append(("grid-T0.01-notcull", {"t_transmittance": 0.01, "transmittance_cull": False}))
     return out
 
 

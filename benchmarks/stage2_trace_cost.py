@@ -263,11 +263,6 @@ def variants_for(
     tt = trainer.cfg.trace_t_min
     if tt != SPLAT_T_MIN:
         out += [(f"T_min {tt:g} {v}", base, k0, tt, o) for v, o in launch.items()]
-    # The transmittance cull (on by default) switched off: what it saves at each threshold.
-    out += [
-        (f"T_min {x:g} no tcull", base, k0, x, {"transmittance_cull": False})
-        for x in sorted({SPLAT_T_MIN, tt})
-    ]
     for floor in min_opacity:
         sub = _tracer(g, g.opacities.detach() >= floor, build=base.build, split=base.split)
         out.append((f"opacity >= {floor:g}", sub, k0, SPLAT_T_MIN))

@@ -417,85 +417,6 @@ def test_dedup_changes_nothing_on_unique_key_trees_cpu():
         tr.trace(o, d, schedule="warp")
 
 
-def _trace_cull_pair(scene, o, d, device, grads=True, **kw):
-    """The same trace with transmittance_cull off and on: outputs and (grads) parameter gradients."""
-    res = []
-    for cull in (False, True):
-        params = [t.clone().requires_grad_(grads) if t is not None else None for t in scene.tensors()]
-        tk = {k: kw.pop(k) for k in ("build", "width", "split") if k in kw}
-        out = GaussianTracer(*params, **tk).trace(o, d, transmittance_cull=cull, **kw)
-        kw.update(tk)
-        if grads:
-            _loss(out, 12).backward()
-        res.append((out, [p.grad if p is not None else None for p in params]))
-    return res
-
-
-def _assert_cull_same(res, label, rtol=1e-5, atol_rel=1e-6):
-    """Outputs bit for bit; gradients (atomic sums, equal up to the summation order) to rtol and
-    atol_rel times the largest gradient."""
-    (a, ga), (b, gb) = res
-    for key in (*KEYS, "num_hits", "transmittance"):
-        if key in a:
-            assert torch.equal(a[key], b[key]), (label, key)
-    for x, y in zip(ga, gb, strict=True):
-        if x is None or y is None:
-            assert x is None and y is None, label
-            continue
-        torch.testing.assert_close(x, y, rtol=rtol, atol=atol_rel * float(y.abs().max()), msg=str(label))
-
-
-@pytest.mark.parametrize("t_trans", [1e-4, 0.05, 0.6])
-def test_transmittance_cull_same_outputs_cpu(t_trans):
-    """transmittance_cull (boxes beyond the hit at which the round's blend stops are not visited)
-    blends the same hits in the same order: outputs bit for bit, gradients to summation order, with
-    cull on and off, for k below and above the hits a ray blends (several rounds per ray), tied
-    depths (stacked splats), every tree and k-buffer layout, the split tree's de-duplication and
-    the four-wide tree; thresholds where rays stop after one hit (0.6), a few (0.05) or many."""
-    st = stacked_scene(64, opacity=0.3)
-    g = torch.Generator().manual_seed(8)
-    o = torch.cat([torch.rand(60, 2, generator=g) * 0.4 - 0.2, torch.full((60, 1), -1.0)], -1)
-    d = torch.nn.functional.normalize(
-        torch.cat([torch.randn(60, 2, generator=g) * 0.05, torch.ones(60, 1)], -1), dim=-1
-    )
-    rs = random_scene(400, 13, nfeat=3)
-    ro, rd = random_rays(300, 14)
-    so, sd = surface_rays(rs, 300, 15)
-    stopped = 0
-    for k in (1, 3, 8, 64):
-        for build, kbuf, width in (
-            ("sah", "local", 2),
-            ("lbvh", "registers", 2),
-            ("sah_split", "local", 2),
-            ("sah", "local", 4),
-        ):
-            if kbuf == "registers" and k > 16:
-                continue
-            for name, scene, oo, dd in (
-                ("stacked", st, o, d),
-                ("random", rs, ro, rd),
-                ("surface", rs, so, sd),
-            ):
-                res = _trace_cull_pair(
-                    scene,
-                    oo,
-                    dd,
-                    "cpu",
-                    build=build,
-                    width=width,
-                    t_min=1e-4,
-                    k=k,
-                    kbuffer=kbuf,
-                    t_transmittance=t_trans,
-                )
-                _assert_cull_same(res, (k, build, kbuf, width, name))
-                stopped += int((res[1][0]["transmittance"] < t_trans).sum())
-    assert stopped > 1000  # the cull had rays to act on
-    # Its argument is checked.
-    with pytest.raises(TypeError, match="transmittance_cull"):
-        GaussianTracer(*rs.tensors()).trace(ro, rd, transmittance_cull=1)
-
-
 def test_split_reference_build_of_tiny_scenes_cpu():
     """No splat that can be hit: an empty tree; one: a one-leaf tree; both trace like the SAH tree."""
     o, d = random_rays(50, 70)
@@ -615,36 +536,6 @@ def test_persistent_schedule_matches_grid_cuda(nrays):
                 ratio = float((x - y).abs().max()) / scale
                 print(f"{kbuf} {build} {nrays} {label}: max |grad diff| / max |grad| = {ratio:.2e}")
                 torch.testing.assert_close(x, y, rtol=1e-4, atol=5e-5 * scale)
-
-
-@pytest.mark.cuda
-@pytest.mark.parametrize("t_trans", [1e-4, 0.05, 0.6])
-def test_transmittance_cull_same_outputs_cuda(t_trans):
-    """transmittance_cull on the GPU: the same outputs bit for bit with the cull on and off (grid and
-    persistent launches, both k-buffer layouts, the split and four-wide trees), gradients to the
-    atomic sums' order; and the CPU's outputs to the kernels' rounding on the same rays."""
-    scene = random_scene(3000, 97).to("cuda")
-    o, d = (t.cuda() for t in random_rays(20000, 98))
-    for kw in (
-        {"build": "sah"},
-        {"build": "sah", "schedule": "persistent"},
-        {"build": "lbvh", "kbuffer": "registers"},
-        {"build": "sah_split"},
-        {"build": "sah", "width": 4},
-        {"build": "sah", "pop_cull": True},
-    ):
-        for k in (2, 16):
-            res = _trace_cull_pair(scene, o, d, "cuda", t_min=1e-3, k=k, t_transmittance=t_trans, **dict(kw))
-            # GPU atomics over 20k rays reorder more: the persistent-schedule test's bound.
-            _assert_cull_same(res, (kw, k), rtol=1e-4, atol_rel=5e-5)
-    assert int((res[1][0]["transmittance"] < t_trans).sum()) > 100
-    ref = GaussianTracer(*scene.to("cpu").tensors(), build="sah").trace(
-        o.cpu(), d.cpu(), t_min=1e-3, k=16, t_transmittance=t_trans
-    )
-    gpu = GaussianTracer(*scene.tensors(), build="sah").trace(o, d, t_min=1e-3, k=16, t_transmittance=t_trans)
-    same = (gpu["num_hits"].cpu() == ref["num_hits"]).float().mean()
-    assert same > 0.999, float(same)
-    torch.testing.assert_close(gpu["alpha"].cpu(), ref["alpha"], rtol=1e-4, atol=2e-3)
 
 
 @pytest.mark.cuda

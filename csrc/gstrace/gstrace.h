@@ -25,9 +25,6 @@ constexpr int GSTRACE_KBUF_PERSISTENT = 4;
 // Bit 3: skip a popped BVH node the ray enters beyond the k-buffer's current bound (gsbvh_traverse
 // pop_cull; the same hits, fewer node loads once the buffer is full).
 constexpr int GSTRACE_KBUF_POP_CULL = 8;
-// Bit 4: the transmittance cull (gstrace_ray.h, GsMarch): boxes entered beyond the held key at
-// which the round's blend will stop are not visited. The same hits, blended in the same order.
-constexpr int GSTRACE_KBUF_TRANS_CULL = 16;
 
 struct GsScene {
   const float* nodes;
@@ -38,8 +35,7 @@ struct GsScene {
   int sh_k, sh_degree;
   const float* feat;  // [N,nfeat] (may be nullptr when nfeat == 0)
   int nfeat;
-  bool pop_cull;    // gsbvh_traverse's pop_cull (GSTRACE_KBUF_POP_CULL)
-  bool trans_cull;  // GSTRACE_KBUF_TRANS_CULL
+  bool pop_cull;  // gsbvh_traverse's pop_cull (GSTRACE_KBUF_POP_CULL)
 };
 
 struct GsTraceFwdArgs {

@@ -291,7 +291,6 @@ GsScene make_scene(const Tensor& nodes, const Tensor& splats, const std::optiona
   sc.num_nodes = n == 0 ? 0 : nodes.size(0);
   sc.splats = splats.data_ptr<float>();
   sc.pop_cull = false;  // set from kbuf by the callers
-  sc.trans_cull = false;
   sc.sh = nullptr;
   sc.sh_k = 0;
   sc.sh_degree = 0;
@@ -331,9 +330,9 @@ void check_rays(const Tensor& origins, const Tensor& dirs, const Tensor& tmin, c
 }
 
 void check_kbuf(int64_t kbuf) {
-  TORCH_CHECK(kbuf >= 0 && kbuf <= 31,
-              "gstrace: kbuf must be in [0, 31] (bit 0: registers layout, bit 1: drop repeated keys, bit 2: persistent "
-              "CUDA threads, bit 3: cull popped nodes, bit 4: transmittance cull), got ",
+  TORCH_CHECK(kbuf >= 0 && kbuf <= 15,
+              "gstrace: kbuf must be in [0, 15] (bit 0: registers layout, bit 1: drop repeated keys, bit 2: persistent "
+              "CUDA threads, bit 3: cull popped nodes), got ",
               kbuf);
 }
 
@@ -367,7 +366,6 @@ std::vector<Tensor> gstrace_forward(const Tensor& nodes, const Tensor& splats, c
   check_kbuf(kbuf);
   a.kbuf = static_cast<int>(kbuf);
   a.scene.pop_cull = (kbuf & GSTRACE_KBUF_POP_CULL) != 0;
-  a.scene.trans_cull = (kbuf & GSTRACE_KBUF_TRANS_CULL) != 0;
   // The persistent schedule's ray counter (CUDA only; the CPU loops schedule rays themselves).
   const Tensor next_ray = ray_counter(kbuf, splats);
   a.next_ray = next_ray.defined() ? reinterpret_cast<unsigned long long*>(next_ray.data_ptr<int64_t>()) : nullptr;
@@ -444,7 +442,6 @@ std::vector<Tensor> gstrace_backward(const Tensor& nodes, const Tensor& splats, 
   check_kbuf(kbuf);
   a.kbuf = static_cast<int>(kbuf);
   a.scene.pop_cull = (kbuf & GSTRACE_KBUF_POP_CULL) != 0;
-  a.scene.trans_cull = (kbuf & GSTRACE_KBUF_TRANS_CULL) != 0;
   // The persistent schedule's ray counter (CUDA only; the CPU loops schedule rays themselves).
   const Tensor next_ray = ray_counter(kbuf, splats);
   a.next_ray = next_ray.defined() ? reinterpret_cast<unsigned long long*>(next_ray.data_ptr<int64_t>()) : nullptr;

@@ -63,9 +63,8 @@ struct GsKBufLocal {
   // each time): a key already held is not offered twice. The check costs O(1): keys are unique and
   // sorted, so a held copy sits right below the insertion point; the shift is then undone (and a
   // full buffer's dropped k-th key restored). Other trees offer each key once and skip it.
-  // Returns whether the key was inserted.
-  IRGS_HD bool offer(float t, float al, int32_t prim, int k, float* t_hi) {
-    if (cnt == k && !gs_key_less(t, prim, kt[k - 1], ki[k - 1])) return false;
+  IRGS_HD void offer(float t, float al, int32_t prim, int k, float* t_hi) {
+    if (cnt == k && !gs_key_less(t, prim, kt[k - 1], ki[k - 1])) return;
     const bool full = cnt == k;
     const int end = full ? k - 1 : cnt;  // the shift moves slots [pos, end) up by one
     float dt = 0.0f, da = 0.0f;
@@ -82,7 +81,7 @@ struct GsKBufLocal {
       if (pos > 0 && kt[pos - 1] == t && ki[pos - 1] == prim) {
         for (int q = pos; q < end; ++q) kt[q] = kt[q + 1], ka[q] = ka[q + 1], ki[q] = ki[q + 1];
         kt[end] = dt, ka[end] = da, ki[end] = di;
-        return false;
+        return;
       }
     }
     kt[pos] = t;
@@ -90,17 +89,6 @@ struct GsKBufLocal {
     ki[pos] = prim;
     if (cnt < k) ++cnt;
     if (cnt == k) *t_hi = kt[k - 1];
-    return true;
-  }
-  // The t of the first held key after which T0 * prod(1 - alpha) over the keys so far is below
-  // t_stop (INFINITY if none): see GsMarch::leaf.
-  IRGS_HD float crossing(float T0, float t_stop) const {
-    float P = T0;
-    for (int j = 0; j < cnt; ++j) {
-      P *= 1.0f - ka[j];
-      if (P < t_stop) return kt[j];
-    }
-    return INFINITY;
   }
   // The smallest key not popped yet (call at most count() times per round).
   IRGS_HD void pop(float* t, float* al, int32_t* prim) {
@@ -124,15 +112,15 @@ struct GsKBufRegs {
     for (int j = 0; j < KCAP; ++j) kt[j] = INFINITY, ka[j] = 0.0f, ki[j] = 0x7fffffff;
   }
   IRGS_HD int count() const { return cnt; }
-  IRGS_HD bool offer(float t, float al, int32_t prim, int k, float* t_hi) {
-    if (cnt == k && !gs_key_less(t, prim, tk, ik)) return false;
+  IRGS_HD void offer(float t, float al, int32_t prim, int k, float* t_hi) {
+    if (cnt == k && !gs_key_less(t, prim, tk, ik)) return;
     if constexpr (kDedup) {  // a key already held is not offered twice (see GsKBufLocal::offer)
       bool held = false;
 #if defined(__CUDA_ARCH__)
 #pragma unroll
 #endif
       for (int j = 0; j < KCAP; ++j) held = held || (j < cnt && kt[j] == t && ki[j] == prim);
-      if (held) return false;
+      if (held) return;
     }
     float ct = t, ca = al;
     int32_t ci = prim;
@@ -151,20 +139,6 @@ struct GsKBufRegs {
     }
     if (cnt < k) ++cnt;
     if (cnt == k) *t_hi = tk;
-    return true;
-  }
-  IRGS_HD float crossing(float T0, float t_stop) const {  // as GsKBufLocal::crossing
-    float P = T0, tc = INFINITY;
-    bool found = false;
-#if defined(__CUDA_ARCH__)
-#pragma unroll
-#endif
-    for (int j = 0; j < KCAP; ++j) {
-      if (found || j >= cnt) continue;
-      P *= 1.0f - ka[j];
-      if (P < t_stop) found = true, tc = kt[j];
-    }
-    return tc;
   }
   IRGS_HD void pop(float* t, float* al, int32_t* prim) {
     *t = kt[0], *al = ka[0], *prim = ki[0];
@@ -181,26 +155,11 @@ struct GsKBufRegs {
 // KBuf; once full, its worst t culls farther boxes), blends them in order and stops when
 // T < t_trans (right after the hit that crossed it); a round that found fewer than k hits is the
 // last. on_hit(prim, t, alpha, T_before) is called for every blended hit.
-// Transmittance cull (trans_cull): the round's blend stops right after the first held key at which
-// T (the march's, times 1 - alpha over the keys up to it, in the blend's order) falls below
-// t_trans, so boxes entered beyond that key's t cannot hold a key the round blends, nor one a
-// later round needs (the march ends in this round unless the buffer fills up and drops that key,
-// and then t_hi is already the k-th key's t, below it). A key inserted later only lowers the
-// products after it (fl(x*a) <= x for 0 <= a <= 1, and fl is monotone), so the bound only falls,
-// as the k-th key's does: the round blends the same keys in the same order, culled or not. The
-// product is recomputed from the held keys (crossing()) only once a running product over the
-// keys offered so far (a lower bound of it up to rounding) is near t_trans, and the key is taken
-// at t_trans * (1 - GS_TCULL_MARGIN), so that rounding that differed from the blend's could only
-// cull less. Rays that never get near t_trans (most secondary rays that escape) pay one multiply
-// per offered key.
 // GsMarch holds a march's state between rounds.
-constexpr float GS_TCULL_MARGIN = 1e-5f;
-
 template <class KBuf>
 struct GsMarch {
   KBuf buf;
   float T, t_last, t_hi;
-  float P;  // trans_cull: T times 1 - alpha of every key inserted this round (a gate for crossing())
   int32_t total, i_last;
   bool terminated;
   IRGS_HD void start(const GsRay& ray) {
@@ -213,20 +172,15 @@ struct GsMarch {
   IRGS_HD void begin_round(const GsRay& ray) {
     buf.clear();
     t_hi = ray.t_max;
-    P = T;
   }
-  // A leaf of the round's traversal: offers the splat's hit if it is beyond the last processed key
-  // and not beyond the round's bound t_hi (a key there is not blended this round: see above).
-  IRGS_HD void leaf(const GsScene& sc, const GsRay& ray, int k, float t_trans, int32_t prim) {
+  // A leaf of the round's traversal: offers the splat's hit if it is beyond the last processed key.
+  IRGS_HD void leaf(const GsScene& sc, const GsRay& ray, int k, int32_t prim) {
     SplatHit h;
     if (!raysplat_hit(sc.splats + static_cast<int64_t>(prim) * RAYSPLAT_STRIDE, ray.o, ray.d, ray.dlen, ray.t_min,
                       ray.t_max, &h))
       return;
-    if (h.t > t_hi) return;
     if (!gs_key_less(t_last, i_last, h.t, prim)) return;  // already processed
-    if (!buf.offer(h.t, h.alpha, prim, k, &t_hi) || !sc.trans_cull) return;
-    P *= 1.0f - h.alpha;
-    if (P < t_trans * 1.001f) t_hi = fminf(t_hi, buf.crossing(T, t_trans * (1.0f - GS_TCULL_MARGIN)));
+    buf.offer(h.t, h.alpha, prim, k, &t_hi);
   }
   // Blends the round's hits in order; true when the march is over (terminated, or the round found
   // fewer than k hits).
@@ -263,7 +217,7 @@ IRGS_HD float gstrace_march(const GsScene& sc, const GsRay& ray, int k, float t_
   if (ray.dlen > 0.0f) {
     while (true) {
       m.begin_round(ray);
-      auto leaf = [&](int32_t prim) { m.leaf(sc, ray, k, t_trans, prim); };
+      auto leaf = [&](int32_t prim) { m.leaf(sc, ray, k, prim); };
       // Either tree offers the same primitives (gsbvh4.h): the k-buffer keeps the same k keys.
       if constexpr (kWide)
         gsbvh4_traverse(sc.nodes, sc.num_nodes, ray.o, ray.d, m.t_last, m.t_hi, leaf, sc.pop_cull);

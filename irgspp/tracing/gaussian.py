@@ -50,7 +50,6 @@ KBUFFERS = ("local", "registers")
 _KBUF_DEDUP = 2
 _KBUF_PERSISTENT = 4
 _KBUF_POP_CULL = 8
-_KBUF_TRANS_CULL = 16
 # CUDA launch schedules of trace(schedule=...): one thread per ray, or persistent threads that take
 # the next ray from a counter when theirs is done.
 SCHEDULES = ("grid", "persistent")
@@ -264,7 +263,6 @@ class GaussianTracer:
         dedup: bool | None = None,
         schedule: str = "grid",
         pop_cull: bool = False,
-        transmittance_cull: bool = True,
     ) -> dict[str, Tensor]:
         """Trace R rays o + t·d, t in (t_min, t_max), through the splats.
 
@@ -284,12 +282,7 @@ class GaussianTracer:
         threads take rays dynamically anyway; applies to the backward pass too); pop_cull whether
         the traversal skips a deferred BVH node the ray enters beyond the full k-buffer's bound
         without loading it (the same hits; on the CPU an interleaved A/B on a trained model's
-        stage-2 rays shows no change beyond noise, -0.1 to +4.7 %; off until timed on a GPU);
-        transmittance_cull whether a round's traversal skips the boxes the ray enters beyond the
-        hit at which its blend will stop (T < t_transmittance), once the k-buffer's hits already
-        bring T below it: the same hits blended in the same order, bit for bit, with less
-        traversal for rays that turn opaque (csrc/gstrace/gstrace_ray.h, GsMarch; off only for
-        A/B timings).
+        stage-2 rays shows no change beyond noise, -0.1 to +4.7 %; off until timed on a GPU).
         Returns a dict (float32): ``rgb`` [R,3] (SH radiance max(SH(d)+0.5, 0) blended; only with
         sh), ``features`` [R,F] (only with features), ``normal`` [R,3] (splat normals turned to
         face the ray origin, blended, not renormalised), ``depth`` [R] (blended t), ``alpha`` [R]
@@ -321,8 +314,6 @@ class GaussianTracer:
             raise TypeError(f"dedup: expected None or a bool, got {dedup!r}")
         if not isinstance(pop_cull, bool):
             raise TypeError(f"pop_cull: expected a bool, got {pop_cull!r}")
-        if not isinstance(transmittance_cull, bool):
-            raise TypeError(f"transmittance_cull: expected a bool, got {transmittance_cull!r}")
         if schedule not in SCHEDULES:
             raise ValueError(f"schedule: expected one of {SCHEDULES}, got {schedule!r}")
         if not dedup and self.build == "sah_split" and self.split > 1:
@@ -337,8 +328,7 @@ class GaussianTracer:
             KBUFFERS.index(kbuffer)
             | (_KBUF_DEDUP if dedup else 0)
             | (_KBUF_PERSISTENT if schedule == "persistent" else 0)
-            | (_KBUF_POP_CULL if pop_cull else 0)
-            | (_KBUF_TRANS_CULL if transmittance_cull else 0),
+            | (_KBUF_POP_CULL if pop_cull else 0),
             float(t_transmittance),
             self.sh_degree,
             sh is not None,
