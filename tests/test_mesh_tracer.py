@@ -552,8 +552,8 @@ def test_cuda_persistent_schedule_matches_grid(width, schedule):
         o, d, _, _ = _schedule_rays(n, 32)
         hc = MeshTracer(v, f, backend="cpu", build="sah", width=width, schedule="persistent").intersect(o, d)
         assert torch.equal(h.face.cpu(), hc.face) and torch.equal(h.t.cpu(), hc.t)
-    # "auto" (the default): closest hits on the batched lanes at widths 2 and 4 (grid at 8), any hits
-    # on the grid; the same hits as the grid launch.
+    # "auto" (the default): incoherent closest hits on the batched lanes at widths 2 and 4 (grid at 8),
+    # coherent ones and any hits on the grid; the same hits as the grid launch.
     auto = MeshTracer(vc, fc, backend="cuda", build="sah", width=width)
     assert (auto.intersect_schedule, auto.coherent_schedule, auto.occluded_schedule) == (
         "persistent-batch",

@@ -314,15 +314,15 @@ class MeshTracer:
         self.backend = backend
         self.build = build
         self.width = width
-        # The schedule each query runs: "auto" takes the batched lanes for closest-hit queries on the
-        # GPU and the grid for any-hit ones (the docstring's measurements).
+        # The schedule each query runs: "auto" takes the batched lanes for incoherent closest-hit
+        # queries on the GPU and the grid for coherent (camera) rays and any-hit queries (the
+        # docstring's measurements).
         self.schedule = schedule
         lanes_pay = backend == "cuda" and width in (2, 4)
         self.intersect_schedule = (
             ("persistent-batch" if lanes_pay else "grid") if schedule == "auto" else schedule
         )
-        self.coherent_schedule = "grid" if schedule == "auto" else schedule
-        self.occluded_schedule = "grid" if schedule == "auto" else schedule
+        self.coherent_schedule = self.occluded_schedule = "grid" if schedule == "auto" else schedule
         self.max_leaf = max_leaf
         self.num_threads = num_threads or os.cpu_count() or 1
         self.faces = faces.to(torch.int64)
