@@ -43,9 +43,11 @@ def torus_with(n_tris: int):
     return torus_grid(nu, nv)
 
 
-def secondary_rays(o, d, hits, n: int, seed: int):
-    """n incoherent rays leaving primary hit points over the cosine-weighted hemisphere."""
+def secondary_rays(o, d, hits, n: int, seed: int, return_pixel: bool = False):
+    """n incoherent rays leaving primary hit points over the cosine-weighted hemisphere (with
+    return_pixel, also the index of each ray's primary ray)."""
     ok = hits.face >= 0
+    src = ok.nonzero().squeeze(-1)
     p = (o + hits.t[:, None] * d)[ok]
     nrm = hits.normal[ok]
     nrm = torch.where(((nrm * d[ok]).sum(-1, keepdim=True) > 0), -nrm, nrm)  # face the camera
@@ -67,7 +69,8 @@ def secondary_rays(o, d, hits, n: int, seed: int):
         + (r * torch.sin(phi))[:, None] * t2
         + torch.sqrt(1 - u1)[:, None] * nrm
     )
-    return (p + 1e-4 * nrm).contiguous(), torch.nn.functional.normalize(dirs, dim=-1).contiguous()
+    out = (p + 1e-4 * nrm).contiguous(), torch.nn.functional.normalize(dirs, dim=-1).contiguous()
+    return (*out, src[idx]) if return_pixel else out
 
 
 def trace_rows(label, tracer, o, d, dev, native: bool, repeat: int, schedule: int = 0):

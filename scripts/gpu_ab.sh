@@ -157,6 +157,15 @@ step ncu_mesh 240 "$NCU" -k regex:trace_ --section SpeedOfLight --section WarpSt
   --section Occupancy --section InstructionStats $PY benchmarks/profile_mesh_kernel.py --variants sah-2,sah-2-pb,sah-4,sah-4-pb
 step mesh_times 90 $PY benchmarks/profile_mesh_kernel.py --variants sah-2,sah-2-pb,sah-4,sah-4-pb,lbvh-2,lbvh-2-pb --repeat 20 --any
 step mesh_times_primary 60 $PY benchmarks/profile_mesh_kernel.py --variants sah-2,sah-2-pb,sah-4,sah-4-pb --repeat 20 --any --primary
+# Where a 16-spp relighting frame's time goes (G-buffer low-pass modes with kernel profiles, shading
+# with and without the mesh, the kernel's own sample rays traced alone per schedule and order),
+# whether sorting bench_mesh's shuffled incoherent rays pays (benchmarks/mesh_ray_order.py), and
+# Nsight Compute on the relighting kernel (only when STEPS names them).
+step relight_breakdown 150 $PY benchmarks/relight_breakdown.py --out "$OUTDIR/results/relight_breakdown.json"
+step ray_order 150 $PY benchmarks/mesh_ray_order.py --out "$OUTDIR/results/mesh_ray_order.json"
+step ncu_relight 180 "$NCU" -k regex:relight_kernel --launch-skip 1 --launch-count 1 --section SpeedOfLight \
+  --section WarpStateStats --section SchedulerStats --section Occupancy --section InstructionStats \
+  --section LaunchStats --section MemoryWorkloadAnalysis $PY benchmarks/relight_breakdown.py --shade-only
 step gstrace 120 $PY benchmarks/bench_gstrace.py --out "$OUTDIR/results/bench_gstrace.json"
 # The 2DGRT launch schedules (benchmarks/gstrace_schedules.py) on this build and, when REF_TAR names
 # a carried tarball of an older commit's sources (git archive C csrc irgspp setup.py > .ref_src.tar),
