@@ -110,11 +110,12 @@ def trace_orders(tracer: MeshTracer, o, d, pixel, dev, repeat: int, schedules, l
             res = isect(nodes, tris, po, pd, zero, inf, code)
             if perm is not None:
                 back = [torch.empty_like(x) for x in res]
-                for b, x in zip(back, res):
+                for b, x in zip(back, res, strict=True):
                     b[perm] = x
                 res = back
-            same = all(torch.equal(a, b) for a, b in zip(res, ref))
-            t_trace = time_fn(lambda po=po, pd=pd, c=code: isect(nodes, tris, po, pd, zero, inf, c), dev, 3, repeat)
+            same = all(torch.equal(a, b) for a, b in zip(res, ref, strict=True))
+            trace = lambda po=po, pd=pd, c=code: isect(nodes, tris, po, pd, zero, inf, c)  # noqa: E731
+            t_trace = time_fn(trace, dev, 3, repeat)
 
             def query(make=make, c=code):
                 if make is None:
