@@ -90,6 +90,13 @@ def main() -> None:
         action="store_true",
         help="only two 16-spp shading calls (for a profiler: ncu -k regex:relight_kernel --launch-skip 1)",
     )
+    p.add_argument(
+        "--shade-ab",
+        action="store_true",
+        help="only the shading rows (16 / 32 spp, with and without light samples, with and without the "
+        "mesh), for an A/B of two builds in one call",
+    )
+    p.add_argument("--label", default="", help="a tag for the rows (e.g. the build)")
     args = p.parse_args()
     dev = torch.device(args.device)
     quick = args.quick
@@ -110,8 +117,18 @@ def main() -> None:
     rows: list[dict] = []
 
     def row(stage: str, variant: str, ms: float, **kw):
-        rows.append(dict(stage=stage, variant=variant, ms=ms, **kw))
+        rows.append(dict(stage=stage, variant=variant, ms=ms, label=args.label, **kw))
         print(rows[-1], flush=True)
+
+    if args.shade_ab:
+        gb = gbuffer_from_gaussians(gs, cam)
+        for counts in ((8, 4, 4), (12, 4, 0), (16, 8, 8)):
+            for m, tag in ((mesh, "mesh"), (None, "no mesh")):
+                fn = lambda c=counts, m=m: shade_gbuffer(gb, m, env, c, seed=0)  # noqa: E731
+                t = time_fn(fn, dev, 2, rep)["median_ms"]
+                row("shade", f"{'/'.join(map(str, counts))} {tag}", t)
+        write_results(args.out, "relight_breakdown", dev, rows, resolution=res, shade_ab=True)
+        return
 
     before = raster.get_lowpass()
     try:

@@ -508,7 +508,7 @@ class EnvSampler:
             gt, gb = g[:-1], g[1:]
             self._cells = torch.stack(
                 (gt, torch.roll(gt, -1, dims=1), gb, torch.roll(gb, -1, dims=1), p_cell), dim=-1
-            ).reshape(-1, 5)
+            ).reshape(-1, 5).contiguous()
             self._cond_keys = ((k["rows"] << 32) | _float_bits(c)).reshape(-1)
 
     # ----- shared float32 building blocks (mirrored in env_sampling.h)
@@ -552,6 +552,14 @@ class EnvSampler:
     def integral(self) -> Tensor:
         """[] float32: Σ_r row_integral_r."""
         return (self._row_sum.sum() * (0.25 / (self.H * self.W))).to(torch.float32)
+
+    @property
+    def cell_table(self) -> Tensor:
+        """[(H+1)·W, 5] float32: per cell (row r, column c, at r·W + c) its four corner weights
+        g00, g01, g10, g11 (``node_weight`` at rows r, r+1 and columns c, c+1 mod W) and its
+        probability (marginal × conditional mass): what ``pdf`` and ``sample`` gather, and what the
+        native kernels read (irgspp/env_sampling.h)."""
+        return self._cells
 
     @property
     def uniform_flag(self) -> Tensor:

@@ -163,6 +163,10 @@ step mesh_times_primary 60 $PY benchmarks/profile_mesh_kernel.py --variants sah-
 # Nsight Compute on the relighting kernel (only when STEPS names them).
 step relight_breakdown 150 $PY benchmarks/relight_breakdown.py --out "$OUTDIR/results/relight_breakdown.json"
 step ray_order 150 $PY benchmarks/mesh_ray_order.py --out "$OUTDIR/results/mesh_ray_order.json"
+# The shading rows alone on this build and, with build_ref, on the reference build (same call).
+step relight_ab 150 bash -c "$PY benchmarks/relight_breakdown.py --shade-ab --label new \
+  --out '$OUTDIR/results/relight_ab_new.json' && if [ -f /tmp/ref/setup.py ]; then while [ ! -f /tmp/ref_rc ]; do sleep 2; done; PYTHONPATH=/tmp/ref:\$PYTHONPATH \
+  $PY benchmarks/relight_breakdown.py --shade-ab --label ref --out '$OUTDIR/results/relight_ab_ref.json'; fi"
 step ncu_relight 180 "$NCU" -k regex:relight_kernel --launch-skip 1 --launch-count 1 --section SpeedOfLight \
   --section WarpStateStats --section SchedulerStats --section Occupancy --section InstructionStats \
   --section LaunchStats --section MemoryWorkloadAnalysis $PY benchmarks/relight_breakdown.py --shade-only

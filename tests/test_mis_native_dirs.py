@@ -67,7 +67,7 @@ def test_kernel_direction_factors_equal_fixed_dirs(sun_env):
     s = sun_env.sampler()
     d, loc, pdf, w, wo_l, fac = torch.ops.irgspp.mis_directions(
         gb["normal"], gb["wo"], gb["roughness"], sun_env.data, s.marginal_cdf, s.conditional_cdf,
-        s.uniform_flag, 8, 4, 4, 11, pix,
+        s.cell_table, s.uniform_flag, 8, 4, 4, 11, pix,
     )  # fmt: skip
     ref = fixed_dirs(wo_l[:, None], loc, ggx_alpha(gb["roughness"])[:, None], with_grad=True)
     for k, name in enumerate(("zd", "scal", "w", "dscal")):

@@ -34,13 +34,14 @@ struct Prepared {
   const at::Tensor &position, const at::Tensor &normal, const at::Tensor &wo, const at::Tensor &albedo,        \
       const at::Tensor &roughness, const at::Tensor &metallic, const at::Tensor &mask, const at::Tensor &nodes, \
       const at::Tensor &tris, const at::Tensor &faces, const at::Tensor &vattr, const at::Tensor &env,          \
-      const at::Tensor &marginal, const at::Tensor &conditional, bool env_uniform, const at::Tensor &fg,        \
+      const at::Tensor &marginal, const at::Tensor &conditional, const at::Tensor &cells, bool env_uniform,     \
+      const at::Tensor &fg,                                                                                     \
       const at::Tensor &levels, at::IntArrayRef level_shapes, const at::Tensor &irradiance, int64_t n_cos,      \
       int64_t n_ggx, int64_t n_light, int64_t strat_n, int64_t strat_theta, int64_t strat_phi, double strat_w,  \
       int64_t seed, int64_t pixel_offset, double ray_offset
 #define RELIGHT_PASS                                                                                          \
   position, normal, wo, albedo, roughness, metallic, mask, nodes, tris, faces, vattr, env, marginal,          \
-      conditional, env_uniform, fg, levels, level_shapes, irradiance, n_cos, n_ggx, n_light, strat_n,         \
+      conditional, cells, env_uniform, fg, levels, level_shapes, irradiance, n_cos, n_ggx, n_light, strat_n,         \
       strat_theta, strat_phi, strat_w, seed, pixel_offset, ray_offset
 
 // Every tensor must already be contiguous (the Python wrapper makes them so): the args keep raw
@@ -79,6 +80,7 @@ Prepared prepare(RELIGHT_ARGS) {
   check_t(env, "env", f32, {eh, ew, 3}, dev);
   check_t(marginal, "marginal_cdf", f32, {eh + 2}, dev);
   check_t(conditional, "conditional_cdf", f32, {eh + 1, ew + 1}, dev);
+  check_t(cells, "cell_table", f32, {(eh + 1) * ew, 5}, dev);
   TORCH_CHECK(eh * ew < (int64_t(1) << 31), "relight: env map too large");
   TORCH_CHECK(fg.dim() == 3 && fg.size(2) == 2 && fg.size(0) >= 2 && fg.size(1) >= 2,
               "relight: fg_table must be [n_mu,n_r,2] with n >= 2, got ", fg.sizes());
@@ -120,9 +122,8 @@ Prepared prepare(RELIGHT_ARGS) {
   a.faces = faces.data_ptr<int32_t>();
   a.vattr = vattr.data_ptr<float>();
   a.env = EnvMapView{env.data_ptr<float>(), static_cast<int>(eh), static_cast<int>(ew)};
-  a.sampler = EnvSamplerView{marginal.data_ptr<float>(), conditional.data_ptr<float>(), env.data_ptr<float>(),
-                             static_cast<int>(eh),
-                             static_cast<int>(ew), env_uniform};
+  a.sampler = EnvSamplerView{marginal.data_ptr<float>(), conditional.data_ptr<float>(), cells.data_ptr<float>(),
+                             static_cast<int>(eh), static_cast<int>(ew), env_uniform};
   SplitSumView& s = a.splitsum;
   s.fg = fg.data_ptr<float>();
   s.n_mu = static_cast<int>(fg.size(0));
@@ -178,7 +179,7 @@ TORCH_LIBRARY_FRAGMENT(irgspp, m) {
   m.def(
       "relight(Tensor position, Tensor normal, Tensor wo, Tensor albedo, Tensor roughness, Tensor metallic, "
       "Tensor mask, Tensor nodes, Tensor tris, Tensor faces, Tensor vertex_attrs, Tensor env, Tensor marginal_cdf, "
-      "Tensor conditional_cdf, bool env_uniform, Tensor fg_table, Tensor levels, int[] level_shapes, "
+      "Tensor conditional_cdf, Tensor cell_table, bool env_uniform, Tensor fg_table, Tensor levels, int[] level_shapes, "
       "Tensor irradiance, int n_cos, int n_ggx, int n_light, int strat_n, int strat_theta, int strat_phi, "
       "float strat_w, int seed, int pixel_offset, float ray_offset) -> (Tensor, Tensor, Tensor, Tensor, Tensor, Tensor)");
 }

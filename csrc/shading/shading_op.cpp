@@ -23,13 +23,14 @@ void check_f32(const at::Tensor& t, const char* name, at::IntArrayRef shape, con
 }
 
 struct Prepared {
-  at::Tensor normal, wo, albedo, roughness, metallic, env, marginal, conditional;
+  at::Tensor normal, wo, albedo, roughness, metallic, env, marginal, conditional, cells;
   ShadeEnvArgs args;
 };
 
 Prepared prepare(const at::Tensor& normal, const at::Tensor& wo, const at::Tensor& albedo,
                  const at::Tensor& roughness, const at::Tensor& metallic, const at::Tensor& env,
-                 const at::Tensor& marginal, const at::Tensor& conditional, bool env_uniform, int64_t n_cos,
+                 const at::Tensor& marginal, const at::Tensor& conditional, const at::Tensor& cells,
+                 bool env_uniform, int64_t n_cos,
                  int64_t n_ggx, int64_t n_light, int64_t seed, int64_t pixel_offset) {
   TORCH_CHECK(normal.dim() == 2 && normal.size(1) == 3, "normal must be [P,3], got ", normal.sizes());
   const int64_t P = normal.size(0);
@@ -45,6 +46,7 @@ Prepared prepare(const at::Tensor& normal, const at::Tensor& wo, const at::Tenso
   check_f32(env, "env", {H, W, 3}, dev);
   check_f32(marginal, "marginal_cdf", {H + 2}, dev);
   check_f32(conditional, "conditional_cdf", {H + 1, W + 1}, dev);
+  check_f32(cells, "cell_table", {(H + 1) * W, 5}, dev);
   TORCH_CHECK(n_cos >= 0 && n_ggx >= 0 && n_light >= 0 && n_cos + n_ggx + n_light > 0 &&
                   n_cos + n_ggx + n_light <= std::numeric_limits<int>::max() / 4,
               "counts must be >= 0 with a positive sum, got ", n_cos, ", ", n_ggx, ", ", n_light);
@@ -60,6 +62,7 @@ Prepared prepare(const at::Tensor& normal, const at::Tensor& wo, const at::Tenso
   r.env = env.contiguous();
   r.marginal = marginal.contiguous();
   r.conditional = conditional.contiguous();
+  r.cells = cells.contiguous();
   ShadeEnvArgs& a = r.args;
   a.normal = r.normal.data_ptr<float>();
   a.wo = r.wo.data_ptr<float>();
@@ -68,9 +71,8 @@ Prepared prepare(const at::Tensor& normal, const at::Tensor& wo, const at::Tenso
   a.metallic = r.metallic.data_ptr<float>();
   a.P = P;
   a.env = EnvMapView{r.env.data_ptr<float>(), static_cast<int>(H), static_cast<int>(W)};
-  a.sampler = EnvSamplerView{r.marginal.data_ptr<float>(), r.conditional.data_ptr<float>(), r.env.data_ptr<float>(),
-                             static_cast<int>(H),
-                             static_cast<int>(W), env_uniform};
+  a.sampler = EnvSamplerView{r.marginal.data_ptr<float>(), r.conditional.data_ptr<float>(), r.cells.data_ptr<float>(),
+                             static_cast<int>(H), static_cast<int>(W), env_uniform};
   a.counts = MisCounts{static_cast<int>(n_cos), static_cast<int>(n_ggx), static_cast<int>(n_light)};
   a.seed = static_cast<uint32_t>(seed);
   a.pixel_offset = pixel_offset;
@@ -103,10 +105,11 @@ Debug alloc_debug(const Prepared& pr, MisDebugOut* o) {
 #define SHADE_ARGS                                                                                         \
   const at::Tensor &normal, const at::Tensor &wo, const at::Tensor &albedo, const at::Tensor &roughness,   \
       const at::Tensor &metallic, const at::Tensor &env, const at::Tensor &marginal,                       \
-      const at::Tensor &conditional, bool env_uniform, int64_t n_cos, int64_t n_ggx, int64_t n_light,      \
-      int64_t seed, int64_t pixel_offset
-#define SHADE_PASS \
-  normal, wo, albedo, roughness, metallic, env, marginal, conditional, env_uniform, n_cos, n_ggx, n_light, seed, pixel_offset
+      const at::Tensor &conditional, const at::Tensor &cells, bool env_uniform, int64_t n_cos, int64_t n_ggx, \
+      int64_t n_light, int64_t seed, int64_t pixel_offset
+#define SHADE_PASS                                                                                               \
+  normal, wo, albedo, roughness, metallic, env, marginal, conditional, cells, env_uniform, n_cos, n_ggx, n_light, \
+      seed, pixel_offset
 
 at::Tensor shade_env_mis_cpu_impl(SHADE_ARGS) {
   const Prepared pr = prepare(SHADE_PASS);
@@ -122,8 +125,9 @@ at::Tensor shade_env_stratified_cpu_impl(const at::Tensor& normal, const at::Ten
   // Dummy sampler tables (shapes only: no light samples are drawn).
   const at::Tensor marg = at::zeros({env.size(0) + 2}, env.options());
   const at::Tensor cond = at::zeros({env.size(0) + 1, env.size(1) + 1}, env.options());
-  const Prepared pr = prepare(normal, wo, albedo, roughness, metallic, env, marg, cond, true, n_samples, 0, 0, seed,
-                              pixel_offset);
+  const at::Tensor cells = at::zeros({(env.size(0) + 1) * env.size(1), 5}, env.options());
+  const Prepared pr = prepare(normal, wo, albedo, roughness, metallic, env, marg, cond, cells, true, n_samples, 0, 0,
+                              seed, pixel_offset);
   at::Tensor out = at::empty({pr.args.P, 3}, pr.normal.options());
   shade_env_stratified_cpu(pr.args, strat_params(n_samples), out.data_ptr<float>());
   return out;
@@ -144,10 +148,10 @@ using Dirs = std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tens
 template <bool kCuda>
 Dirs mis_directions_impl(const at::Tensor& normal, const at::Tensor& wo, const at::Tensor& roughness,
                          const at::Tensor& env, const at::Tensor& marginal, const at::Tensor& conditional,
-                         const at::Tensor& env_uniform, int64_t n_cos, int64_t n_ggx, int64_t n_light, int64_t seed,
+                         const at::Tensor& cells, const at::Tensor& env_uniform, int64_t n_cos, int64_t n_ggx, int64_t n_light, int64_t seed,
                          const at::Tensor& pixel) {
-  Prepared pr = prepare(normal, wo, normal, roughness, roughness, env, marginal, conditional, false, n_cos, n_ggx,
-                        n_light, seed, 0);
+  Prepared pr = prepare(normal, wo, normal, roughness, roughness, env, marginal, conditional, cells, false, n_cos,
+                        n_ggx, n_light, seed, 0);
   // The sampler's "uniform" flag as a device tensor: no host read (a sync) of it.
   TORCH_CHECK(env_uniform.scalar_type() == at::kBool && env_uniform.numel() == 1 &&
                   env_uniform.device() == normal.device(),
@@ -194,8 +198,9 @@ at::Tensor shade_env_stratified_cuda_impl(const at::Tensor& normal, const at::Te
   // Dummy sampler tables (shapes only: no light samples are drawn).
   const at::Tensor marg = at::zeros({env.size(0) + 2}, env.options());
   const at::Tensor cond = at::zeros({env.size(0) + 1, env.size(1) + 1}, env.options());
-  const Prepared pr = prepare(normal, wo, albedo, roughness, metallic, env, marg, cond, true, n_samples, 0, 0, seed,
-                              pixel_offset);
+  const at::Tensor cells = at::zeros({(env.size(0) + 1) * env.size(1), 5}, env.options());
+  const Prepared pr = prepare(normal, wo, albedo, roughness, metallic, env, marg, cond, cells, true, n_samples, 0, 0,
+                              seed, pixel_offset);
   at::Tensor out = at::empty({pr.args.P, 3}, pr.normal.options());
   shade_env_stratified_cuda(pr.args, strat_params(n_samples), out.data_ptr<float>(),
                             c10::cuda::getCurrentCUDAStream().stream());
@@ -217,18 +222,18 @@ Debug mis_sample_debug_cuda_impl(SHADE_ARGS) {
 TORCH_LIBRARY_FRAGMENT(irgspp, m) {
   m.def(
       "shade_env_mis(Tensor normal, Tensor wo, Tensor albedo, Tensor roughness, Tensor metallic, Tensor env, "
-      "Tensor marginal_cdf, Tensor conditional_cdf, bool env_uniform, int n_cos, int n_ggx, int n_light, int seed, "
-      "int pixel_offset) -> Tensor");
+      "Tensor marginal_cdf, Tensor conditional_cdf, Tensor cell_table, bool env_uniform, int n_cos, int n_ggx, "
+      "int n_light, int seed, int pixel_offset) -> Tensor");
   m.def(
       "shade_env_stratified(Tensor normal, Tensor wo, Tensor albedo, Tensor roughness, Tensor metallic, Tensor env, "
       "int n_samples, int seed, int pixel_offset) -> Tensor");
   m.def(
       "mis_sample_debug(Tensor normal, Tensor wo, Tensor albedo, Tensor roughness, Tensor metallic, Tensor env, "
-      "Tensor marginal_cdf, Tensor conditional_cdf, bool env_uniform, int n_cos, int n_ggx, int n_light, int seed, "
-      "int pixel_offset) -> (Tensor, Tensor, Tensor, Tensor, Tensor, Tensor)");
+      "Tensor marginal_cdf, Tensor conditional_cdf, Tensor cell_table, bool env_uniform, int n_cos, int n_ggx, "
+      "int n_light, int seed, int pixel_offset) -> (Tensor, Tensor, Tensor, Tensor, Tensor, Tensor)");
   m.def(
       "mis_directions(Tensor normal, Tensor wo, Tensor roughness, Tensor env, Tensor marginal_cdf, "
-      "Tensor conditional_cdf, Tensor env_uniform, int n_cos, int n_ggx, int n_light, int seed, Tensor pixel) "
+      "Tensor conditional_cdf, Tensor cell_table, Tensor env_uniform, int n_cos, int n_ggx, int n_light, int seed, Tensor pixel) "
       "-> (Tensor, Tensor, Tensor, Tensor, Tensor, Tensor)");
 }
 TORCH_LIBRARY_IMPL(irgspp, CPU, m) {

@@ -540,7 +540,8 @@ def _shade_native(gb, mesh, env, counts, n_strat, seed, off, pixel_offset):
         c(gb.position), c(gb.normal), c(gb.wo), c(gb.albedo), c(gb.roughness), c(gb.metallic),
         gb.mask.contiguous(), nodes, tris, faces, attrs, env.map.data.contiguous(),
         env.sampler.marginal_cdf.contiguous(), env.sampler.conditional_cdf.contiguous(),
-        bool(env.sampler.is_uniform), env.fg, env.levels_packed, env.level_shapes, env.irradiance,
+        env.sampler.cell_table, bool(env.sampler.is_uniform), env.fg, env.levels_packed, env.level_shapes,
+        env.irradiance,
         counts[0], counts[1], counts[2], n_strat, nt, npf, w, seed, pixel_offset, off,
     )  # fmt: skip
     return {

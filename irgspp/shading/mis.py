@@ -202,10 +202,12 @@ def _native_directions(normal, wo, roughness, light_sampler, counts, seed, pix, 
             )
         env = light_sampler.envmap.data.detach().float()
         marg, cond = light_sampler.marginal_cdf, light_sampler.conditional_cdf
+        cells = light_sampler.cell_table
         uniform = light_sampler.uniform_flag  # on the device: the kernel reads it, no host sync
     else:  # tables of the right shapes, never read
         env = torch.zeros(1, 1, 3, device=normal.device)
         marg, cond = torch.zeros(3, device=normal.device), torch.zeros(2, 2, device=normal.device)
+        cells = torch.zeros(2, 5, device=normal.device)
         uniform = torch.ones((), dtype=torch.bool, device=normal.device)
     S = nc + ng + nl
     d, loc, pdf, w, _, fac = native_op("mis_directions", normal.device)(
@@ -215,6 +217,7 @@ def _native_directions(normal, wo, roughness, light_sampler, counts, seed, pix, 
         env,
         marg,
         cond,
+        cells,
         uniform,
         nc,
         ng,

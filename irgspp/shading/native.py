@@ -59,6 +59,7 @@ def _args(normal, wo, albedo, roughness, metallic, envmap, counts, seed, sampler
         env,
         sampler.marginal_cdf,
         sampler.conditional_cdf,
+        sampler.cell_table,
         bool(sampler.is_uniform),
         nc,
         ng,

@@ -1,8 +1,10 @@
 // Lat-long environment map lookup and importance sampling from EnvSampler's tables: twin of
 // irgspp/envmap.py (dir_to_uv, uv_to_dir, EnvMap.lookup, EnvSampler.sample/pdf; the inversion
 // formula is documented in EnvSampler's docstring). Tables are float32, row-major:
-//   data [H][W][3], marginal_cdf [H+2] (cell rows), conditional_cdf [H+1][W+1] (cell columns);
-// the sampler also reads data (the corner weights of a cell: luminance x sin theta).
+//   data [H][W][3], marginal_cdf [H+2] (cell rows), conditional_cdf [H+1][W+1] (cell columns),
+//   cells [(H+1)*W][5] (EnvSampler.cell_table: per cell its four corner weights, luminance x
+//   sin theta of the node, and its probability), so that a pdf or a sample reads one cell's 20
+//   bytes instead of twelve texel values and four sines.
 #pragma once
 
 #include <cmath>
@@ -29,7 +31,7 @@ struct EnvMapView {
 struct EnvSamplerView {
   const float* marginal;     // [H+2] over cell rows
   const float* conditional;  // [H+1][W+1] over cell columns
-  const float* data;         // [H][W][3] the env radiance (corner weights are computed from it)
+  const float* cells;        // [(H+1)*W][5]: g00, g01, g10, g11, p_cell of cell (r, c) at r*W + c
   int H, W;
   bool is_uniform;
 };
@@ -102,25 +104,16 @@ IRGS_HD float env_cell_offset(float xi, float lo, float hi) {
   return clampf(t, 0.0f, ENV_ONE_MINUS_EPS);
 }
 
-// Corner weight g = max(0, luminance) * sin(theta of the node row) of node row k in [0, H+1]
-// (0 and H+1: the poles, weight 0) and texel column j (EnvSampler._node_weight_at).
-IRGS_HD float env_node_weight(const EnvSamplerView& s, int k, int64_t j) {
-  if (k <= 0 || k >= s.H + 1) return 0.0f;
-  const int i = k - 1;
-  const float* p = s.data + 3 * (static_cast<int64_t>(i) * s.W + j);
-  const float lum = fmaxf(p[0] * 0.2126f + p[1] * 0.7152f + p[2] * 0.0722f, 0.0f);
-  const float dth = PI / static_cast<float>(s.H);
-  return lum * sinf((static_cast<float>(i) + 0.5f) * dth);
-}
-
 struct EnvCell {
-  float g00, g01, g10, g11;  // rows r, r+1 x columns c, c+1 mod W
+  float g00, g01, g10, g11;  // node rows r, r+1 x columns c, c+1 mod W
+  float p;                   // the cell's probability (marginal x conditional mass)
 };
 
-IRGS_HD EnvCell env_cell_corners(const EnvSamplerView& s, int r, int64_t c) {
-  const int64_t c1 = c + 1 < s.W ? c + 1 : 0;
-  return EnvCell{env_node_weight(s, r, c), env_node_weight(s, r, c1), env_node_weight(s, r + 1, c),
-                 env_node_weight(s, r + 1, c1)};
+// Cell (r, c), r in [0, H], c in [0, W): EnvSampler's table (the corner weights are its
+// node_weight, luminance x sin theta of the node row, 0 on the pole rows).
+IRGS_HD EnvCell env_cell(const EnvSamplerView& s, int r, int64_t c) {
+  const float* q = s.cells + 5 * (static_cast<int64_t>(r) * s.W + c);
+  return EnvCell{q[0], q[1], q[2], q[3], q[4]};
 }
 
 // v extent of cell row r in texel units: 1/2 for the two pole half-rows, else 1.
@@ -163,13 +156,11 @@ IRGS_HD float env_pdf(const EnvSamplerView& s, Vec3 d) {
     t = r == h ? (ys - static_cast<float>(h - 1)) * 2.0f : ys - yf;
   }
   t = clampf(t, 0.0f, 1.0f);
-  const EnvCell g = env_cell_corners(s, r, c);
+  const EnvCell g = env_cell(s, r, c);
   const float val = (g.g00 * (1.0f - fw) + g.g01 * fw) * (1.0f - t) + (g.g10 * (1.0f - fw) + g.g11 * fw) * t;
   const float mean = ((g.g00 + g.g01) + (g.g10 + g.g11)) * 0.25f;
   const float q = mean > 0.0f ? val / mean : 1.0f;
-  const int64_t base = static_cast<int64_t>(r) * (w + 1) + c;
-  const float pdf_uv = (s.marginal[r + 1] - s.marginal[r]) * (s.conditional[base + 1] - s.conditional[base]) * q *
-                       static_cast<float>(static_cast<int64_t>(h) * w) / env_cell_span(r, h);
+  const float pdf_uv = g.p * q * static_cast<float>(static_cast<int64_t>(h) * w) / env_cell_span(r, h);
   const float sin_t = sqrtf(xy2) / (norm > 0.0f ? norm : 1.0f);
   if (!(sin_t > ENV_MIN_SIN_THETA)) return 0.0f;
   const float pdf = pdf_uv / (ENV_TWO_PI_SQ * sin_t);
@@ -192,7 +183,7 @@ IRGS_HD Vec3 env_sample(const EnvSamplerView& s, float u0, float u1, float* pdf)
     const float* row = s.conditional + static_cast<int64_t>(r) * (w + 1);
     const int c = env_find_interval(row, w, xi2);
     const float e2 = env_cell_offset(xi2, row[c], row[c + 1]);
-    const EnvCell g = env_cell_corners(s, r, c);
+    const EnvCell g = env_cell(s, r, c);
     const float t = env_sample_linear(e1, g.g00 + g.g01, g.g10 + g.g11);
     const float fw = env_sample_linear(e2, g.g00 * (1.0f - t) + g.g10 * t, g.g01 * (1.0f - t) + g.g11 * t);
     const float lo = r == 0 ? 0.0f : (r == h ? static_cast<float>(h) - 0.5f : static_cast<float>(r) - 0.5f);
