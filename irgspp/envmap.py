@@ -506,9 +506,11 @@ class EnvSampler:
             # Per cell: the four corner weights and the cell's probability, one gather per lookup.
             p_cell = (m[1:] - m[:-1])[:, None] * (c[:, 1:] - c[:, :-1])
             gt, gb = g[:-1], g[1:]
-            self._cells = torch.stack(
-                (gt, torch.roll(gt, -1, dims=1), gb, torch.roll(gb, -1, dims=1), p_cell), dim=-1
-            ).reshape(-1, 5).contiguous()
+            self._cells = (
+                torch.stack((gt, torch.roll(gt, -1, dims=1), gb, torch.roll(gb, -1, dims=1), p_cell), dim=-1)
+                .reshape(-1, 5)
+                .contiguous()
+            )
             self._cond_keys = ((k["rows"] << 32) | _float_bits(c)).reshape(-1)
 
     # ----- shared float32 building blocks (mirrored in env_sampling.h)
