@@ -20,6 +20,7 @@ device call's numbers.
 
 from __future__ import annotations
 
+import inspect
 import math
 import os
 import sys
@@ -97,6 +98,11 @@ def main() -> None:
         "mesh), for an A/B of two builds in one call",
     )
     p.add_argument("--label", default="", help="a tag for the rows (e.g. the build)")
+    p.add_argument(
+        "--no-variants",
+        action="store_true",
+        help="--shade-ab without the kernel-variant rows (for a reference build that lacks them)",
+    )
     args = p.parse_args()
     dev = torch.device(args.device)
     quick = args.quick
@@ -127,6 +133,30 @@ def main() -> None:
                 fn = lambda c=counts, m=m: shade_gbuffer(gb, m, env, c, seed=0)  # noqa: E731
                 t = time_fn(fn, dev, 2, rep)["median_ms"]
                 row("shade", f"{'/'.join(map(str, counts))} {tag}", t)
+        # The kernel variants, where this build has them: the two-pass schedule, and the fused
+        # kernel compiled for at least 16 (<= 64 registers) or 8 resident blocks per SM.
+        variants = []
+        if args.no_variants:
+            counts_v = ((256, 128, 128),)
+        else:
+            counts_v = ((8, 4, 4), (16, 8, 8), (256, 128, 128))
+        if "schedule" in inspect.signature(shade_gbuffer).parameters and not args.no_variants:
+            variants.append(("two-pass", {"schedule": "two-pass"}, None))
+        if not args.no_variants:
+            variants += [("minblocks16", {}, "16"), ("minblocks8", {}, "8")]
+        for counts in counts_v:
+            for tag, kw, blocks in variants:
+                if blocks is not None:
+                    os.environ["IRGSPP_RELIGHT_MINBLOCKS"] = blocks
+                try:
+                    fn = lambda c=counts, kw=kw: shade_gbuffer(gb, mesh, env, c, seed=0, **kw)  # noqa: E731
+                    t = time_fn(fn, dev, 1, rep if sum(counts) < 512 else 2)["median_ms"]
+                finally:
+                    os.environ.pop("IRGSPP_RELIGHT_MINBLOCKS", None)
+                row("shade", f"{'/'.join(map(str, counts))} mesh {tag}", t)
+            if sum(counts) == 512:
+                fn = lambda c=counts: shade_gbuffer(gb, mesh, env, c, seed=0)  # noqa: E731
+                row("shade", "256/128/128 mesh", time_fn(fn, dev, 1, 2)["median_ms"])
         write_results(args.out, "relight_breakdown", dev, rows, resolution=res, shade_ab=True)
         return
 

@@ -166,7 +166,7 @@ step ray_order 150 $PY benchmarks/mesh_ray_order.py --out "$OUTDIR/results/mesh_
 # The shading rows alone on this build and, with build_ref, on the reference build (same call).
 step relight_ab 150 bash -c "$PY benchmarks/relight_breakdown.py --shade-ab --label new \
   --out '$OUTDIR/results/relight_ab_new.json' && if [ -f /tmp/ref/setup.py ]; then while [ ! -f /tmp/ref_rc ]; do sleep 2; done; PYTHONPATH=/tmp/ref:\$PYTHONPATH \
-  $PY benchmarks/relight_breakdown.py --shade-ab --label ref --out '$OUTDIR/results/relight_ab_ref.json'; fi"
+  $PY benchmarks/relight_breakdown.py --shade-ab --no-variants --label ref --out '$OUTDIR/results/relight_ab_ref.json'; fi"
 step ncu_relight 180 "$NCU" -k regex:relight_kernel --launch-skip 1 --launch-count 1 --section SpeedOfLight \
   --section WarpStateStats --section SchedulerStats --section Occupancy --section InstructionStats \
   --section LaunchStats --section MemoryWorkloadAnalysis $PY benchmarks/relight_breakdown.py --shade-only

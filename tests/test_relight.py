@@ -91,6 +91,33 @@ def test_wide_tree_gives_the_same_image(width, row):
 
 
 @native
+@pytest.mark.parametrize("width", [2, 4, 8])
+@pytest.mark.parametrize("counts", [(8, 4, 4), (6, 2, 0)])
+@pytest.mark.parametrize("slots", [None, 2000])
+def test_two_pass_schedule_is_the_fused_kernel(width, counts, slots, monkeypatch):
+    # Tracing every sample first (hits stored) and shading from the store gives the fused kernel's
+    # outputs bit for bit; slots=2000 cuts the 40x24 image into bands of 8 rows (the last 8 of 24
+    # is a full band; 40 columns x 8 rows x S samples > 2000 forces the minimum band).
+    mesh2, gb, env = _scene(w=40, h=24, sun=30.0)
+    v, f, s = sphere_on_plane(2, 2)
+    alb, r, m = vertex_materials(v, s)
+    mesh = mesh2 if width == 2 else RelightMesh(v, f, alb, r, m, bvh_width=width)
+    if slots is not None:
+        monkeypatch.setenv("IRGSPP_RELIGHT_TWO_PASS_SLOTS", str(slots))
+    a = shade_gbuffer(gb, mesh, env, counts, seed=7, backend="native")
+    b = shade_gbuffer(gb, mesh, env, counts, seed=7, backend="native", schedule="two-pass")
+    assert float(a["indirect"].abs().sum()) > 0 and float(a["direct"].abs().sum()) > 0
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    c = shade_gbuffer(gb, None, env, counts, seed=7, backend="native", schedule="two-pass")
+    assert torch.equal(c["direct"], shade_gbuffer(gb, None, env, counts, seed=7, backend="native")["direct"])
+    with pytest.raises(ValueError, match="schedule"):
+        shade_gbuffer(gb, mesh, env, counts, seed=7, backend="native", schedule="wavefront")
+    with pytest.raises(ValueError, match="two-pass"):
+        shade_gbuffer(gb, mesh, env, stratified=4, seed=7, backend="native", schedule="two-pass")
+
+
+@native
 def test_native_matches_torch_with_embree():
     pytest.importorskip("embreex")
     mesh, gb, env = _scene()

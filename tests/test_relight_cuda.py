@@ -67,15 +67,35 @@ def test_cuda_matches_cpu_mis(sun, width):
     not torch.cuda.is_available() or not has_native("relight", "cuda"), reason="needs CUDA build"
 )
 @pytest.mark.parametrize("width", [2, 4, 8])
-def test_cuda_register_variant_is_the_same_kernel(width, monkeypatch):
-    """IRGSPP_RELIGHT_MINBLOCKS=8 (the kernel compiled for at least 8 resident blocks) gives the
-    same outputs bit for bit: only the register allocation differs."""
+@pytest.mark.parametrize("blocks", ["8", "16"])
+def test_cuda_register_variant_is_the_same_kernel(width, blocks, monkeypatch):
+    """IRGSPP_RELIGHT_MINBLOCKS=8 / 16 (the kernel compiled for at least 8 / 16 resident blocks)
+    gives the same outputs bit for bit: only the register allocation differs."""
     _, (mg, gg, eg), _ = _scene("cuda", sun=1e5, width=width)
     a = shade_gbuffer(gg, mg, eg, (8, 4, 4), seed=3, backend="native")
-    monkeypatch.setenv("IRGSPP_RELIGHT_MINBLOCKS", "8")
+    monkeypatch.setenv("IRGSPP_RELIGHT_MINBLOCKS", blocks)
     b = shade_gbuffer(gg, mg, eg, (8, 4, 4), seed=3, backend="native")
     for k in a:
         assert torch.equal(a[k], b[k]), k
+
+
+@pytest.mark.skipif(
+    not torch.cuda.is_available() or not has_native("relight", "cuda"), reason="needs CUDA build"
+)
+@pytest.mark.parametrize("width", [2, 4, 8])
+@pytest.mark.parametrize("slots", [None, "3000"])
+def test_cuda_two_pass_is_the_fused_kernel(width, slots, monkeypatch):
+    """The two-pass schedule (trace pass storing hits, shading pass reading them) gives the fused
+    kernel's outputs bit for bit on the GPU, in one band or in bands of 8 rows."""
+    if slots is not None:
+        monkeypatch.setenv("IRGSPP_RELIGHT_TWO_PASS_SLOTS", slots)
+    _, (mg, gg, eg), _ = _scene("cuda", sun=1e5, width=width)
+    for counts in ((8, 4, 4), (6, 2, 0)):
+        a = shade_gbuffer(gg, mg, eg, counts, seed=9, backend="native")
+        b = shade_gbuffer(gg, mg, eg, counts, seed=9, backend="native", schedule="two-pass")
+        assert float(a["indirect"].abs().sum()) > 0
+        for k in a:
+            assert torch.equal(a[k], b[k]), (counts, k)
 
 
 @pytest.mark.skipif(

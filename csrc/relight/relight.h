@@ -30,6 +30,16 @@ namespace irgspp {
 // Vertex attribute layout of the mesh: albedo rgb, roughness, metallic, normal xyz.
 constexpr int RELIGHT_VERTEX_ATTRS = 8;
 
+constexpr int RELIGHT_SCHEDULE_FUSED = 0;
+constexpr int RELIGHT_SCHEDULE_TWO_PASS = 1;
+
+// A stored closest hit: face (-1: miss) and barycentrics (MeshHit's fields).
+struct RelightHit {
+  int32_t face;
+  float b1, b2;
+};
+static_assert(sizeof(RelightHit) == 12, "RelightHit is stored as three int32 words per sample");
+
 struct RelightArgs {
   // G-buffer, P = H * W pixels, row-major.
   const float* position;   // [P,3] world
@@ -61,7 +71,16 @@ struct RelightArgs {
   uint32_t seed;
   int64_t pixel_offset;  // RNG pixel id of pixel p is pixel_offset + p
   float ray_offset;      // world units along n
+  // Two-pass schedule (RELIGHT_SCHEDULE_TWO_PASS; MIS only): the image is shaded in bands of
+  // band_rows pixel rows (a multiple of 8 but the last); pass 1 draws each sample and traces it,
+  // writing its closest hit to `hits` ([S][band_rows * W] RelightHit, band-relative pixels), pass 2
+  // draws the same samples again and shades them from the stored hits. Same results bit for bit
+  // as the fused kernel: the same samples, hits and operations, only split at the query.
+  int schedule;
+  int64_t band_rows;
+  RelightHit* hits;
 };
+
 
 struct RelightOut {
   float* direct;    // [P,3]
@@ -95,16 +114,17 @@ IRGS_HD const MeshBvh8qView& relight_bvh<MeshBvh8qView>(const RelightArgs& a) {
   return a.bvh8q;
 }
 
-// Incident radiance along (o, d): env on a miss, split-sum of the hit otherwise; *hit_out tells which.
+// The closest hit along (o, d) (false: a miss, or no mesh).
 template <class View>
-IRGS_HD Vec3 relight_incident(const RelightArgs& a, Vec3 o, Vec3 d, bool* hit_out) {
-  MeshHit h;
+IRGS_HD bool relight_query(const RelightArgs& a, Vec3 o, Vec3 d, MeshHit* h) {
   const View& bvh = relight_bvh<View>(a);
-  if (bvh.num_prims <= 0 || !closest_hit(bvh, o, d, 0.0f, INFINITY, &h)) {
-    *hit_out = false;
-    return env_lookup(a.env, d);
-  }
-  *hit_out = true;
+  return bvh.num_prims > 0 && closest_hit(bvh, o, d, 0.0f, INFINITY, h);
+}
+
+// Incident radiance in direction d given the query's result: env on a miss, split-sum of the hit
+// otherwise.
+IRGS_HD Vec3 relight_radiance(const RelightArgs& a, Vec3 d, bool found, const MeshHit& h) {
+  if (!found) return env_lookup(a.env, d);
   const int64_t f = h.face;
   const int64_t i0 = a.faces[3 * f], i1 = a.faces[3 * f + 1], i2 = a.faces[3 * f + 2];
   const float w0 = 1.0f - h.b1 - h.b2;
@@ -118,6 +138,38 @@ IRGS_HD Vec3 relight_incident(const RelightArgs& a, Vec3 o, Vec3 d, bool* hit_ou
   if (dot(n, wo_h) < 0.0f) n = -n;  // two-sided: baked normals of open / TSDF meshes may face away
   return splitsum_shade(a.splitsum, n, wo_h, make_vec3(v[0], v[1], v[2]), v[3], v[4]);
 }
+
+// Incident radiance along (o, d): env on a miss, split-sum of the hit otherwise; *hit_out tells which.
+template <class View>
+IRGS_HD Vec3 relight_incident(const RelightArgs& a, Vec3 o, Vec3 d, bool* hit_out) {
+  MeshHit h;
+  *hit_out = relight_query<View>(a, o, d, &h);
+  return relight_radiance(a, d, *hit_out, h);
+}
+
+// The RelightHit index of sample s of pixel p in the current band.
+IRGS_HD int64_t relight_slot(const RelightArgs& a, int64_t p, int s) {
+  const int64_t band_pixels = a.band_rows * a.W;
+  return static_cast<int64_t>(s) * band_pixels + p % band_pixels;
+}
+
+// Where a sample's closest hit comes from: the query itself (the fused kernel) or pass 1's store
+// (the two-pass schedule's pass 2), for sample s of pixel p.
+template <class View>
+struct RelightTraced {
+  IRGS_HD bool operator()(const RelightArgs& a, Vec3 o, Vec3 d, int64_t, int, MeshHit* h) const {
+    return relight_query<View>(a, o, d, h);
+  }
+};
+struct RelightStored {
+  IRGS_HD bool operator()(const RelightArgs& a, Vec3, Vec3, int64_t p, int s, MeshHit* h) const {
+    const RelightHit r = a.hits[relight_slot(a, p, s)];
+    h->face = r.face;
+    h->b1 = r.b1;
+    h->b2 = r.b2;
+    return r.face >= 0;
+  }
+};
 
 struct RelightAcc {
   Vec3 direct, indirect, diffuse, direct_diffuse;
@@ -134,15 +186,17 @@ IRGS_HD void relight_store(float* out, int64_t p, Vec3 v) {
   out[3 * p + 2] = v.z;
 }
 
-template <class View, class LightSampler>
-IRGS_HD RelightAcc relight_mis(const RelightArgs& a, const ShadingPoint& sp, Vec3 origin, const LightSampler& ls) {
+template <class HitSource, class LightSampler>
+IRGS_HD RelightAcc relight_mis(const RelightArgs& a, const ShadingPoint& sp, Vec3 origin, const LightSampler& ls,
+                               int64_t p) {
   RelightAcc acc = relight_zero();
   const int n = a.counts.total();
   for (int s = 0; s < n; ++s) {
     const MisSample smp = mis_draw(sp, a.counts, ls, s);
     if (!(smp.weight > 0.0f)) continue;
-    bool hit;
-    const Vec3 L = relight_incident<View>(a, origin, smp.dir, &hit);
+    MeshHit h;
+    const bool hit = HitSource{}(a, origin, smp.dir, p, s, &h);
+    const Vec3 L = relight_radiance(a, smp.dir, hit, h);
     const Vec3 c = mis_contribution_from(sp, smp, L, 1.0f);
     const Vec3 cd = eval_diffuse(sp.mat, sp.wo, smp.local) * (L * smp.weight);
     if (hit) {
@@ -179,7 +233,39 @@ IRGS_HD void relight_specular_factors(const RelightArgs& a, Vec3 n, Vec3 wo, con
   *prefiltered_out = splitsum_specular(a.splitsum, refl, roughness);
 }
 
+// Pass 1 of the two-pass schedule: pixel p's samples drawn and traced, each closest hit stored
+// (samples the fused kernel skips store nothing: pass 2 skips them too).
+template <class View, class LightSampler>
+IRGS_HD void relight_trace_samples(const RelightArgs& a, const ShadingPoint& sp, Vec3 origin, const LightSampler& ls,
+                                   int64_t p) {
+  const int n = a.counts.total();
+  for (int s = 0; s < n; ++s) {
+    const MisSample smp = mis_draw(sp, a.counts, ls, s);
+    if (!(smp.weight > 0.0f)) continue;
+    MeshHit h{INFINITY, -1, 0.0f, 0.0f};
+    const bool hit = relight_query<View>(a, origin, smp.dir, &h);
+    a.hits[relight_slot(a, p, s)] = RelightHit{hit ? h.face : -1, h.b1, h.b2};
+  }
+}
+
 template <class View>
+IRGS_HD void relight_trace_pixel(const RelightArgs& a, int64_t p) {
+  if (!a.mask[p]) return;
+  const ShadingPoint sp =
+      make_shading_point(relight_load3(a.normal, p), relight_load3(a.wo, p), relight_load3(a.albedo, p),
+                         a.roughness[p], a.metallic[p], a.seed, static_cast<uint64_t>(a.pixel_offset + p));
+  if (!(sp.wo.z >= MIN_COS)) return;
+  const Vec3 origin = relight_load3(a.position, p) + sp.frame.n * a.ray_offset;
+  if (a.counts.n_light > 0) {
+    relight_trace_samples<View>(a, sp, origin, EnvLightSampler{a.sampler}, p);
+  } else {
+    relight_trace_samples<View>(a, sp, origin, NoLightSampler{}, p);
+  }
+}
+
+// Pixel p shaded; HitSource RelightTraced<View> (the fused kernel, and the stratified baseline)
+// or RelightStored (pass 2 of the two-pass schedule, MIS only).
+template <class View, class HitSource = RelightTraced<View>>
 IRGS_HD void relight_pixel(const RelightArgs& a, const RelightOut& o, int64_t p) {
   RelightAcc acc = relight_zero();
   Vec3 spec_albedo = make_vec3(0.0f, 0.0f, 0.0f), spec_pref = spec_albedo;
@@ -203,9 +289,9 @@ IRGS_HD void relight_pixel(const RelightArgs& a, const RelightOut& o, int64_t p)
         }
         // The stratified baseline is only used for error-vs-time curves: no diffuse split.
       } else if (a.counts.n_light > 0) {
-        acc = relight_mis<View>(a, sp, origin, EnvLightSampler{a.sampler});
+        acc = relight_mis<HitSource>(a, sp, origin, EnvLightSampler{a.sampler}, p);
       } else {
-        acc = relight_mis<View>(a, sp, origin, NoLightSampler{});
+        acc = relight_mis<HitSource>(a, sp, origin, NoLightSampler{}, p);
       }
     }
   }

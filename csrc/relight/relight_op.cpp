@@ -7,6 +7,7 @@
 #endif
 
 #include <cmath>
+#include <cstdlib>
 #include <limits>
 #include <tuple>
 #include <vector>
@@ -28,7 +29,11 @@ using Out6 = std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tens
 
 struct Prepared {
   RelightArgs args;
+  at::Tensor hits;  // the two-pass schedule's per-sample hit store (one band)
 };
+
+// Samples a two-pass band may hold (12 bytes each: 192 MiB); a band is at least 8 rows.
+constexpr int64_t kTwoPassMaxSlots = int64_t(1) << 24;
 
 #define RELIGHT_ARGS                                                                                           \
   const at::Tensor &position, const at::Tensor &normal, const at::Tensor &wo, const at::Tensor &albedo,        \
@@ -38,11 +43,11 @@ struct Prepared {
       const at::Tensor &fg,                                                                                     \
       const at::Tensor &levels, at::IntArrayRef level_shapes, const at::Tensor &irradiance, int64_t n_cos,      \
       int64_t n_ggx, int64_t n_light, int64_t strat_n, int64_t strat_theta, int64_t strat_phi, double strat_w,  \
-      int64_t seed, int64_t pixel_offset, double ray_offset
+      int64_t seed, int64_t pixel_offset, double ray_offset, int64_t schedule
 #define RELIGHT_PASS                                                                                          \
   position, normal, wo, albedo, roughness, metallic, mask, nodes, tris, faces, vattr, env, marginal,          \
       conditional, cells, env_uniform, fg, levels, level_shapes, irradiance, n_cos, n_ggx, n_light, strat_n,         \
-      strat_theta, strat_phi, strat_w, seed, pixel_offset, ray_offset
+      strat_theta, strat_phi, strat_w, seed, pixel_offset, ray_offset, schedule
 
 // Every tensor must already be contiguous (the Python wrapper makes them so): the args keep raw
 // pointers into them.
@@ -96,6 +101,10 @@ Prepared prepare(RELIGHT_ARGS) {
   TORCH_CHECK(seed >= 0 && seed <= 0xffffffffLL, "relight: seed must be in [0, 2^32), got ", seed);
   TORCH_CHECK(pixel_offset >= 0, "relight: pixel_offset must be >= 0, got ", pixel_offset);
   TORCH_CHECK(std::isfinite(ray_offset) && ray_offset >= 0.0, "relight: ray_offset must be finite and >= 0");
+  TORCH_CHECK(schedule == RELIGHT_SCHEDULE_FUSED || schedule == RELIGHT_SCHEDULE_TWO_PASS,
+              "relight: schedule must be 0 (fused) or 1 (two-pass), got ", schedule);
+  TORCH_CHECK(schedule == RELIGHT_SCHEDULE_FUSED || strat_n <= 0,
+              "relight: the two-pass schedule shades MIS samples only (the stratified baseline runs fused)");
 
   Prepared r;
   RelightArgs& a = r.args;
@@ -143,6 +152,23 @@ Prepared prepare(RELIGHT_ARGS) {
   a.seed = static_cast<uint32_t>(seed);
   a.pixel_offset = pixel_offset;
   a.ray_offset = static_cast<float>(ray_offset);
+  a.schedule = static_cast<int>(schedule);
+  a.band_rows = H;
+  a.hits = nullptr;
+  const int64_t S = n_cos + n_ggx + n_light;
+  if (schedule == RELIGHT_SCHEDULE_TWO_PASS && H > 0 && W > 0) {
+    // IRGSPP_RELIGHT_TWO_PASS_SLOTS lowers the band size (tests cut small images into several bands).
+    int64_t slots = kTwoPassMaxSlots;
+    if (const char* env = std::getenv("IRGSPP_RELIGHT_TWO_PASS_SLOTS")) {
+      const long long v = std::atoll(env);
+      if (v > 0 && v < slots) slots = v;
+    }
+    int64_t rows = slots / (S * W) / 8 * 8;
+    rows = rows < 8 ? 8 : rows;
+    a.band_rows = rows < H ? rows : H;
+    r.hits = at::empty({S * a.band_rows * W, 3}, position.options().dtype(at::kInt));
+    a.hits = reinterpret_cast<RelightHit*>(r.hits.data_ptr<int32_t>());
+  }
   return r;
 }
 
@@ -181,7 +207,8 @@ TORCH_LIBRARY_FRAGMENT(irgspp, m) {
       "Tensor mask, Tensor nodes, Tensor tris, Tensor faces, Tensor vertex_attrs, Tensor env, Tensor marginal_cdf, "
       "Tensor conditional_cdf, Tensor cell_table, bool env_uniform, Tensor fg_table, Tensor levels, int[] level_shapes, "
       "Tensor irradiance, int n_cos, int n_ggx, int n_light, int strat_n, int strat_theta, int strat_phi, "
-      "float strat_w, int seed, int pixel_offset, float ray_offset) -> (Tensor, Tensor, Tensor, Tensor, Tensor, Tensor)");
+      "float strat_w, int seed, int pixel_offset, float ray_offset, int schedule) "
+      "-> (Tensor, Tensor, Tensor, Tensor, Tensor, Tensor)");
 }
 TORCH_LIBRARY_IMPL(irgspp, CPU, m) { m.impl("relight", &relight_cpu_impl); }
 #ifdef IRGSPP_WITH_CUDA

@@ -91,6 +91,9 @@ VERTEX_ATTRS = 8
 # cache; 8x larger chunks ran 6x slower on CPU (measured at 128², 16 spp).
 _TORCH_RAYS_PER_CHUNK = 1 << 14
 _BACKENDS = ("auto", "native", "torch")
+# Native shading schedules (csrc/relight/relight.h): one fused kernel, or a trace pass storing each
+# sample's closest hit and a shading pass reading it (same results bit for bit).
+SCHEDULES = {"fused": 0, "two-pass": 1}
 # Outputs of shade_gbuffer.
 _SHADED = ("direct", "indirect", "diffuse", "direct_diffuse")
 # Sample-free split-sum factors of the G-buffer point (for the denoiser).
@@ -491,6 +494,7 @@ def shade_gbuffer(
     stratified: int | None = None,
     backend: str = "auto",
     pixel_offset: int = 0,
+    schedule: str = "fused",
 ) -> dict[str, Tensor]:
     """Monte Carlo shading of a G-buffer (no exposure, no denoising, no compositing).
 
@@ -500,7 +504,10 @@ def shade_gbuffer(
     of their sum), ``direct_diffuse`` (diffuse-lobe part of direct), ``specular_albedo`` (F0·A + B)
     and ``specular_prefiltered`` (Lpref(reflect(ωo, n), r)), each [H,W,3] float32, 0 outside the
     mask and where n·ωo < MIN_COS (the stratified baseline fills direct and indirect, and the
-    two factors).
+    two factors). schedule (native backend, MIS): "fused" (one kernel: sampling, tracing, shading)
+    or "two-pass" (a tracing pass that stores every sample's closest hit, then a shading pass that
+    draws the same samples again; bands of rows keep the store under 2^24 samples); both give the
+    same outputs bit for bit. The torch backend ignores it.
     """
     gbuffer.validate()
     mesh = _as_mesh(mesh)
@@ -513,15 +520,20 @@ def shade_gbuffer(
         )
     if not (isinstance(seed, int) and 0 <= seed < 2**32):
         raise ValueError(f"seed must be an int in [0, 2^32), got {seed!r}")
+    if schedule not in SCHEDULES:
+        raise ValueError(f"schedule must be one of {tuple(SCHEDULES)}, got {schedule!r}")
     counts, n_strat = _spp(spp, stratified)
+    if n_strat and schedule != "fused":
+        raise ValueError("the two-pass schedule shades MIS samples only; the stratified baseline runs fused")
     off = _ray_offset(mesh, ray_offset)
     backend = _resolve_backend(backend, dev)
     if backend == "native":
-        return _shade_native(gbuffer, mesh, env, counts, n_strat, seed, off, pixel_offset)
+        code = SCHEDULES[schedule]
+        return _shade_native(gbuffer, mesh, env, counts, n_strat, seed, off, pixel_offset, code)
     return _shade_torch(gbuffer, mesh, env, counts, n_strat, seed, off, pixel_offset)
 
 
-def _shade_native(gb, mesh, env, counts, n_strat, seed, off, pixel_offset):
+def _shade_native(gb, mesh, env, counts, n_strat, seed, off, pixel_offset, schedule=0):
     dev = gb.device
     if mesh is None:
         nodes = torch.zeros(0, 16, dtype=torch.int32, device=dev)
@@ -542,7 +554,7 @@ def _shade_native(gb, mesh, env, counts, n_strat, seed, off, pixel_offset):
         env.sampler.marginal_cdf.contiguous(), env.sampler.conditional_cdf.contiguous(),
         env.sampler.cell_table, bool(env.sampler.is_uniform), env.fg, env.levels_packed, env.level_shapes,
         env.irradiance,
-        counts[0], counts[1], counts[2], n_strat, nt, npf, w, seed, pixel_offset, off,
+        counts[0], counts[1], counts[2], n_strat, nt, npf, w, seed, pixel_offset, off, schedule,
     )  # fmt: skip
     return {
         "direct": d,
