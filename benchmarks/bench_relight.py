@@ -210,9 +210,10 @@ def main() -> None:
                 "total_ms": t_raster + t_s, "fps": 1e3 / (t_raster + t_s),
                 "Mrays_per_s": fg * spp / (t_s * 1e3)}  # fmt: skip
 
-    # The relighting kernel compiled for at least 8 resident blocks per SM (128 registers, no
-    # spills) instead of ptxas's own choice (80 registers and spills for the binary tree):
-    # IRGSPP_RELIGHT_MINBLOCKS=8, default tree, same image.
+    # The relighting kernel compiled for at least 8 resident blocks per SM (128 registers, 48 bytes
+    # of spills) instead of the default (the binary tree's kernel is built for 16 blocks: at most
+    # 64 registers; csrc/relight/relight_cuda.cu): IRGSPP_RELIGHT_MINBLOCKS=8, default tree, same
+    # image. relight_breakdown.py --shade-ab times 0 (ptxas's choice) / 8 / 16.
     if device.type == "cuda" and not args.ab:
         os.environ["IRGSPP_RELIGHT_MINBLOCKS"] = "8"
         try:

@@ -134,7 +134,8 @@ def main() -> None:
                 t = time_fn(fn, dev, 2, rep)["median_ms"]
                 row("shade", f"{'/'.join(map(str, counts))} {tag}", t)
         # The kernel variants, where this build has them: the two-pass schedule, and the fused
-        # kernel compiled for at least 16 (<= 64 registers) or 8 resident blocks per SM.
+        # kernel with its registers left to ptxas (0) or compiled for at least 16 (<= 64
+        # registers) or 8 resident blocks per SM.
         variants = []
         if args.no_variants:
             counts_v = ((256, 128, 128),)
@@ -143,7 +144,7 @@ def main() -> None:
         if "schedule" in inspect.signature(shade_gbuffer).parameters and not args.no_variants:
             variants.append(("two-pass", {"schedule": "two-pass"}, None))
         if not args.no_variants:
-            variants += [("minblocks16", {}, "16"), ("minblocks8", {}, "8")]
+            variants += [("minblocks0", {}, "0"), ("minblocks16", {}, "16"), ("minblocks8", {}, "8")]
         for counts in counts_v:
             for tag, kw, blocks in variants:
                 if blocks is not None:

@@ -67,10 +67,11 @@ def test_cuda_matches_cpu_mis(sun, width):
     not torch.cuda.is_available() or not has_native("relight", "cuda"), reason="needs CUDA build"
 )
 @pytest.mark.parametrize("width", [2, 4, 8])
-@pytest.mark.parametrize("blocks", ["8", "16"])
+@pytest.mark.parametrize("blocks", ["0", "8", "16"])
 def test_cuda_register_variant_is_the_same_kernel(width, blocks, monkeypatch):
-    """IRGSPP_RELIGHT_MINBLOCKS=8 / 16 (the kernel compiled for at least 8 / 16 resident blocks)
-    gives the same outputs bit for bit: only the register allocation differs."""
+    """IRGSPP_RELIGHT_MINBLOCKS=0 / 8 / 16 (registers left to ptxas, or the kernel compiled for at
+    least 8 / 16 resident blocks; the binary tree's default is 16) gives the same outputs bit for
+    bit: only the register allocation differs."""
     _, (mg, gg, eg), _ = _scene("cuda", sun=1e5, width=width)
     a = shade_gbuffer(gg, mg, eg, (8, 4, 4), seed=3, backend="native")
     monkeypatch.setenv("IRGSPP_RELIGHT_MINBLOCKS", blocks)

@@ -21,22 +21,31 @@ __device__ __forceinline__ void relight_thread(const RelightArgs& a, const Relig
   relight_pixel<View, HitSource>(a, o, y * a.W + x);
 }
 
-// Args are passed by value (a few hundred bytes of kernel parameters).
+// Args are passed by value (a few hundred bytes of kernel parameters). Register allocation left to
+// ptxas (binary tree, sm_90: 80 registers and 644 bytes of spill stores, 12 resident blocks per SM).
 template <class View, class HitSource>
 __global__ void __launch_bounds__(kTile* kTile) relight_kernel(const RelightArgs a, const RelightOut o, int64_t row0) {
   relight_thread<View, HitSource>(a, o, row0);
 }
 
-// The same kernel compiled for at least MB resident blocks per SM. Left to itself, ptxas gives the
-// binary-tree kernel 80 registers and spills (sm_90: 556 bytes of spill stores) for 12 resident
-// blocks; for at least 8 blocks it takes 128 registers and spills 24 bytes, for 16 at most 64
-// registers (more spills, two thirds more resident warps). Which is faster is a GPU measurement:
-// IRGSPP_RELIGHT_MINBLOCKS=8 or 16 selects one (bench_relight's "minblocks8" rows,
-// relight_breakdown's shading rows); any other value, or none, the default.
+// The same kernel compiled for at least MB resident blocks per SM: for 8, 128 registers and 48
+// bytes of spill stores; for 16, at most 64 registers and 840 bytes of spills but 32 resident warps
+// instead of 24. Measured on an H200 (s29, one call, 800², 1.32M triangles): 8/4/4 spp 5.49 ms at
+// 16 blocks vs 6.09 left to ptxas and 7.07 at 8; 16/8/8 10.65 / 11.70 / 13.66; 256/128/128 162 /
+// 175 / 204. The binary tree's kernel therefore runs the 16-block build by default; the wide
+// trees' (159 / 168 registers left to ptxas, not timed at 16 blocks) keep ptxas's choice.
+// IRGSPP_RELIGHT_MINBLOCKS selects another for an A/B: 0 (ptxas's choice), 8 or 16; any other
+// value, or none, the default.
 template <class View, int MB>
 __global__ void __launch_bounds__(kTile* kTile, MB) relight_kernel_mb(const RelightArgs a, const RelightOut o) {
   relight_thread<View, RelightTraced<View>>(a, o, 0);
 }
+
+// Blocks per SM the view's kernel is built for by default (0: ptxas's choice).
+template <class View>
+constexpr int kDefaultMinBlocks = 0;
+template <>
+constexpr int kDefaultMinBlocks<MeshBvhView> = 16;
 
 // Pass 1 of the two-pass schedule over one band: every sample drawn and traced, hits stored.
 template <class View>
@@ -47,12 +56,14 @@ __global__ void __launch_bounds__(kTile* kTile) relight_trace_kernel(const Relig
   relight_trace_pixel<View>(a, y * a.W + x);
 }
 
-int min_blocks_env() {
+// IRGSPP_RELIGHT_MINBLOCKS as 0 / 8 / 16, or `fallback` when unset or another value.
+int min_blocks_env(int fallback) {
   const char* env = std::getenv("IRGSPP_RELIGHT_MINBLOCKS");
-  if (env == nullptr) return 0;
+  if (env == nullptr) return fallback;
+  if (std::strcmp(env, "0") == 0) return 0;
   if (std::strcmp(env, "8") == 0) return 8;
   if (std::strcmp(env, "16") == 0) return 16;
-  return 0;
+  return fallback;
 }
 
 template <class View>
@@ -69,7 +80,7 @@ void launch(const RelightArgs& a, const RelightOut& o, cudaStream_t s) {
     return;
   }
   const dim3 grid(tiles_x, static_cast<unsigned>((a.H + kTile - 1) / kTile));
-  const int mb = min_blocks_env();
+  const int mb = min_blocks_env(kDefaultMinBlocks<View>);
   if (mb == 8) {
     relight_kernel_mb<View, 8><<<grid, block, 0, s>>>(a, o);
   } else if (mb == 16) {
