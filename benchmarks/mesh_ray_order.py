@@ -14,7 +14,10 @@ the trace time alone (the rays already permuted) and the whole query with the re
 - ``origin-dir``: a 30-bit Morton code of the 6-D point (origin, direction), 5 bits per axis
   (after Meister et al. 2020, "On Ray Reordering Techniques for Faster GPU Ray Tracing");
 - ``two-point``: a 6-D code of the origin and of a point a fixed distance along the ray
-  (a quarter of the mesh's bounding-box diagonal), 5 bits per axis (ibid.).
+  (a quarter of the mesh's bounding-box diagonal), 5 bits per axis (ibid.);
+- ``native``: ``MeshTracer.intersect(..., sort_rays=True)``: the op ``meshbvh_ray_order`` (octant
+  and a 27-bit origin Morton code as one int32 key per ray in one kernel, then a stable radix
+  sort) and the trace reading each ray through the permutation (no gather, no scatter).
 
 Every order's hits, scattered back, must equal the given order's bit for bit (checked). The keys
 and the sort here are torch ops (argsort of int64 keys), so ``query_ms`` is an upper bound on what
@@ -38,7 +41,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from bench_mesh import secondary_rays, torus_with  # noqa: E402
 from common import parser, time_fn, write_results  # noqa: E402
 
-from irgspp._native import native_op  # noqa: E402
+from irgspp._native import has_native, native_op  # noqa: E402
 from irgspp.camera import Camera  # noqa: E402
 from irgspp.tracing import MeshTracer  # noqa: E402
 from irgspp.tracing.mesh import SCHEDULES  # noqa: E402
@@ -88,7 +91,7 @@ def order_fn(kind: str, o, d, pixel, diag: float):
     raise ValueError(kind)
 
 
-ORDERS = ("given", "pixel", "octant-morton", "morton", "origin-dir", "two-point")
+ORDERS = ("given", "pixel", "octant-morton", "morton", "origin-dir", "two-point", "native")
 
 
 def trace_orders(tracer: MeshTracer, o, d, pixel, dev, repeat: int, schedules, label: dict) -> list[dict]:
@@ -100,7 +103,9 @@ def trace_orders(tracer: MeshTracer, o, d, pixel, dev, repeat: int, schedules, l
     diag = float((tracer.vertices.amax(0) - tracer.vertices.amin(0)).norm())
     ref = isect(nodes, tris, o, d, zero, inf, 0)
     rows = []
-    for kind in ORDERS:
+    if has_native("meshbvh_ray_order", dev):
+        rows += _native_rows(tracer, o, d, dev, repeat, schedules, label, ref)
+    for kind in ORDERS[:-1]:
         make = order_fn(kind, o, d, pixel, diag)
         perm = None if make is None else make()
         po, pd = (o, d) if perm is None else (o[perm].contiguous(), d[perm].contiguous())
@@ -145,6 +150,34 @@ def trace_orders(tracer: MeshTracer, o, d, pixel, dev, repeat: int, schedules, l
             print(rows[-1], flush=True)
             if not same:
                 raise SystemExit(f"order {kind}, schedule {sched}: hits differ from the given order's")
+    return rows
+
+
+def _native_rows(tracer: MeshTracer, o, d, dev, repeat: int, schedules, label: dict, ref) -> list[dict]:
+    """Rows of the native sorted query: meshbvh_ray_order + the trace through its permutation."""
+    nodes, tris = tracer.query_arrays()
+    isect = native_op("meshbvh_intersect", dev)
+    inf = torch.full((1,), math.inf, device=dev)
+    zero = torch.zeros(1, device=dev)
+    make = lambda: tracer.ray_order(o, d)  # noqa: E731
+    perm = make()
+    t_order = time_fn(make, dev, warmup=2, repeat=repeat)["median_ms"]
+    rows = []
+    for sched in schedules:
+        code = SCHEDULES[sched]
+        res = isect(nodes, tris, o, d, zero, inf, code, perm)
+        same = all(torch.equal(a, b) for a, b in zip(res, ref, strict=True))
+        trace = lambda c=code: isect(nodes, tris, o, d, zero, inf, c, perm)  # noqa: E731
+        query = lambda c=code: isect(nodes, tris, o, d, zero, inf, c, make())  # noqa: E731
+        t_trace = time_fn(trace, dev, 3, repeat)["median_ms"]
+        t_query = time_fn(query, dev, 3, repeat)["median_ms"]
+        r = o.shape[0]
+        rows.append(dict(label, order="native", schedule=sched, rays_n=r, order_ms=t_order, trace_ms=t_trace,
+                         query_ms=t_query, trace_Mrays_s=r / t_trace / 1e3, query_Mrays_s=r / t_query / 1e3,
+                         same_hits=same))  # fmt: skip
+        print(rows[-1], flush=True)
+        if not same:
+            raise SystemExit(f"native order, schedule {sched}: hits differ from the given order's")
     return rows
 
 

@@ -362,7 +362,8 @@ def test_coherent_hint_selects_the_grid(monkeypatch):
 
     def spy(name, device):
         op = real(name, device)
-        return lambda *a: (seen.append(a[-1]), op(*a))[1]
+        # the queries' schedule argument (other ops, e.g. a build, record their last one)
+        return lambda *a: (seen.append(a[6] if len(a) > 6 else a[-1]), op(*a))[1]
 
     monkeypatch.setattr(mesh_mod, "native_op", spy)
     a, b = tr.intersect(o, d), tr.intersect(o, d, coherent=True)
@@ -372,6 +373,41 @@ def test_coherent_hint_selects_the_grid(monkeypatch):
     seen.clear()
     tp.intersect(o, d, coherent=True)
     assert seen == [mesh_mod.SCHEDULES["persistent"]]
+
+
+@needs_native
+@pytest.mark.parametrize("width", [2, 4, 8])
+def test_sorted_rays_give_the_same_hits(width):
+    """intersect / occluded(sort_rays=True): the kernels read the rays through ray_order's
+    permutation and write each result back in place, so every result equals the given order's,
+    for every schedule of the width; ray_order is a stable sort by octant, then origin cell, with
+    rays that trace nothing last."""
+    v, f = random_soup(800, 11)
+    o, d = random_rays(2000, 12)
+    tmax = torch.full((2000,), math.inf)
+    tmax[::7] = -1.0  # empty t ranges: nothing to trace
+    d[5] = float("nan")
+    scheds = ("grid",) if width == 8 else ("grid", "persistent", "persistent-batch")
+    for sched in scheds:
+        tr = MeshTracer(v, f, backend="cpu", width=width, schedule=sched)
+        a, b = tr.intersect(o, d, 0.0, tmax), tr.intersect(o, d, 0.0, tmax, sort_rays=True)
+        assert torch.equal(a.t, b.t) and torch.equal(a.face, b.face) and torch.equal(a.bary, b.bary), sched
+        assert bool((a.face >= 0).any()) and bool((a.face < 0).any())
+        oa, ob = tr.occluded(o, d, 0.0, tmax), tr.occluded(o, d, 0.0, tmax, sort_rays=True)
+        assert torch.equal(oa, ob) and bool(oa.any()), sched
+    perm = tr.ray_order(o, d, 0.0, tmax)
+    assert perm.dtype == torch.int64 and torch.equal(torch.sort(perm).values, torch.arange(2000))
+    idle = (tmax < 0) | ~torch.isfinite(d).all(-1)
+    n_idle = int(idle.sum())
+    assert bool(idle[perm[-n_idle:]].all()) and not bool(idle[perm[:-n_idle]].any())
+    # Active rays: octants non-decreasing along the order, and a stable sort within equal keys.
+    dp = d[perm[:-n_idle]]
+    octant = (dp[:, 0] < 0).long() * 4 + (dp[:, 1] < 0).long() * 2 + (dp[:, 2] < 0).long()
+    assert bool((octant[1:] >= octant[:-1]).all())
+    with pytest.raises(TypeError, match="sort_rays"):
+        tr.intersect(o, d, sort_rays=1)
+    with pytest.raises(ValueError, match="native"):
+        MeshTracer(v, f, backend="torch").ray_order(o, d)
 
 
 @needs_native
@@ -628,3 +664,24 @@ def test_eight_wide_child_slots_follow_the_octants():
     o = torch.zeros(8, 3)
     h = tr.intersect(o, corners + torch.tensor([0.01, 0.01, 0.0]))
     assert torch.equal(h.face, torch.arange(8))
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("width", [2, 4, 8])
+def test_cuda_sorted_rays_give_the_same_hits(width):
+    """sort_rays=True on the GPU: the same hits as the given order for every schedule, and
+    ray_order's permutation equals the CPU's (the same integer keys, a stable sort)."""
+    v, f = torus_grid(120, 60)
+    o, d = random_rays(50_000, 21)
+    tmax = torch.full((50_000,), math.inf)
+    tmax[::9] = -1.0
+    vc, fc, oc, dc, tc = v.cuda(), f.cuda(), o.cuda(), d.cuda(), tmax.cuda()
+    scheds = ("grid",) if width == 8 else ("grid", "persistent", "persistent-batch")
+    for sched in scheds:
+        tr = MeshTracer(vc, fc, backend="cuda", build="sah", width=width, schedule=sched)
+        a, b = tr.intersect(oc, dc, 0.0, tc), tr.intersect(oc, dc, 0.0, tc, sort_rays=True)
+        assert torch.equal(a.t, b.t) and torch.equal(a.face, b.face) and torch.equal(a.bary, b.bary), sched
+        assert bool((a.face >= 0).any())
+        assert torch.equal(tr.occluded(oc, dc, 0.0, tc), tr.occluded(oc, dc, 0.0, tc, sort_rays=True)), sched
+    cpu = MeshTracer(v, f, backend="cpu", build="sah", width=width)
+    assert torch.equal(tr.ray_order(oc, dc, 0.0, tc).cpu(), cpu.ray_order(o, d, 0.0, tmax))

@@ -13,6 +13,8 @@
 //   width: 2 (nodes in the binary layout of bvh.h), 4 (the four-wide layout of bvh4.h) or 8 (bvh8q.h)
 //   schedule: 0 one thread per ray, 1 persistent lanes, 2 the same with batched ray starts
 //   (irgspp/bvh_lanes.h; widths 2 and 4)
+//   order: nullptr, or a permutation [R] i64: launch index i traces ray order[i] (meshbvh_ray_order)
+//   ray_keys: [R] i32 sort keys of rays (meshbvh_ray_key in bvh.h), bounds [6] as above
 #pragma once
 
 #include <cstdint>
@@ -27,10 +29,13 @@ void meshbvh_refit_cpu(const float* verts, const int32_t* faces, const int32_t* 
 void meshbvh_intersect_cpu(const float* nodes, const float* tris, int32_t num_nodes, int32_t num_prims,
                            const float* origins, const float* dirs, const float* tmin, int64_t tmin_stride,
                            const float* tmax, int64_t tmax_stride, int64_t R, float* t_out, int64_t* face_out,
-                           float* bary_out, int width, int schedule);
+                           float* bary_out, int width, int schedule, const int64_t* order);
 void meshbvh_occluded_cpu(const float* nodes, const float* tris, int32_t num_nodes, int32_t num_prims,
                           const float* origins, const float* dirs, const float* tmin, int64_t tmin_stride,
-                          const float* tmax, int64_t tmax_stride, int64_t R, bool* out, int width, int schedule);
+                          const float* tmax, int64_t tmax_stride, int64_t R, bool* out, int width, int schedule,
+                          const int64_t* order);
+void meshbvh_ray_keys_cpu(const float* origins, const float* dirs, const float* tmin, int64_t tmin_stride,
+                          const float* tmax, int64_t tmax_stride, int64_t R, const float* bounds, int32_t* keys);
 
 #ifdef IRGSPP_WITH_CUDA
 void meshbvh_morton_cuda(const float* verts, const int32_t* faces, const float* bounds, int64_t n, int64_t* keys,
@@ -43,11 +48,14 @@ void meshbvh_refit_cuda(const float* verts, const int32_t* faces, const int32_t*
 void meshbvh_intersect_cuda(const float* nodes, const float* tris, int32_t num_nodes, int32_t num_prims,
                             const float* origins, const float* dirs, const float* tmin, int64_t tmin_stride,
                             const float* tmax, int64_t tmax_stride, int64_t R, float* t_out, int64_t* face_out,
-                            float* bary_out, void* stream, int width, int schedule);
+                            float* bary_out, void* stream, int width, int schedule, const int64_t* order);
 void meshbvh_occluded_cuda(const float* nodes, const float* tris, int32_t num_nodes, int32_t num_prims,
                            const float* origins, const float* dirs, const float* tmin, int64_t tmin_stride,
                            const float* tmax, int64_t tmax_stride, int64_t R, bool* out, void* stream, int width,
-                           int schedule);
+                           int schedule, const int64_t* order);
+void meshbvh_ray_keys_cuda(const float* origins, const float* dirs, const float* tmin, int64_t tmin_stride,
+                           const float* tmax, int64_t tmax_stride, int64_t R, const float* bounds, int32_t* keys,
+                           void* stream);
 #endif
 
 }  // namespace irgspp

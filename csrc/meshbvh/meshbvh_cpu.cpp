@@ -39,11 +39,13 @@ void meshbvh_refit_cpu(const float* verts, const int32_t* faces, const int32_t* 
 }
 
 namespace {
+// Launch index i traces ray order[i] (order nullptr: ray i), as MeshRayIO does on the GPU.
 template <typename View, typename Fn>
 void rays_loop(const View& bvh, const float* origins, const float* dirs, const float* tmin, int64_t tmin_stride,
-               const float* tmax, int64_t tmax_stride, int64_t R, Fn fn) {
+               const float* tmax, int64_t tmax_stride, int64_t R, const int64_t* order, Fn fn) {
 #pragma omp parallel for schedule(dynamic, 256)
-  for (int64_t r = 0; r < R; ++r) {
+  for (int64_t i = 0; i < R; ++i) {
+    const int64_t r = order ? order[i] : i;
     fn(bvh, r, load3(origins + 3 * r), load3(dirs + 3 * r), tmin[r * tmin_stride], tmax[r * tmax_stride]);
   }
 }
@@ -53,16 +55,16 @@ void rays_loop(const View& bvh, const float* origins, const float* dirs, const f
 template <typename Fn>
 void for_each_ray(const float* nodes, const float* tris, int32_t num_nodes, int32_t num_prims, const float* origins,
                   const float* dirs, const float* tmin, int64_t tmin_stride, const float* tmax, int64_t tmax_stride,
-                  int64_t R, int width, Fn fn) {
+                  int64_t R, int width, const int64_t* order, Fn fn) {
   const auto* n4 = reinterpret_cast<const BvhF4*>(nodes);
   const auto* t4 = reinterpret_cast<const BvhF4*>(tris);
   if (width == 4) {
-    rays_loop(MeshBvh4View{n4, t4, num_nodes, num_prims}, origins, dirs, tmin, tmin_stride, tmax, tmax_stride, R, fn);
+    rays_loop(MeshBvh4View{n4, t4, num_nodes, num_prims}, origins, dirs, tmin, tmin_stride, tmax, tmax_stride, R, order, fn);
   } else if (width == 8) {
     rays_loop(MeshBvh8qView{n4, t4, num_nodes, num_prims}, origins, dirs, tmin, tmin_stride, tmax, tmax_stride, R,
-              fn);
+              order, fn);
   } else {
-    rays_loop(MeshBvhView{n4, t4, num_nodes, num_prims}, origins, dirs, tmin, tmin_stride, tmax, tmax_stride, R, fn);
+    rays_loop(MeshBvhView{n4, t4, num_nodes, num_prims}, origins, dirs, tmin, tmin_stride, tmax, tmax_stride, R, order, fn);
   }
 }
 }  // namespace
@@ -94,9 +96,9 @@ void lanes_cpu(const float* nodes, const float* tris, int32_t num_nodes, int32_t
 void meshbvh_intersect_cpu(const float* nodes, const float* tris, int32_t num_nodes, int32_t num_prims,
                            const float* origins, const float* dirs, const float* tmin, int64_t tmin_stride,
                            const float* tmax, int64_t tmax_stride, int64_t R, float* t_out, int64_t* face_out,
-                           float* bary_out, int width, int schedule) {
+                           float* bary_out, int width, int schedule, const int64_t* order) {
   if (schedule != 0) {  // 2: batched starts, which on one CPU lane at a time are immediate (bvh_lanes.h)
-    const MeshRayIO io{origins, dirs, tmin, tmin_stride, tmax, tmax_stride, R, t_out, face_out, bary_out, nullptr};
+    const MeshRayIO io{origins, dirs, tmin, tmin_stride, tmax, tmax_stride, R, t_out, face_out, bary_out, nullptr, order};
     if (schedule == 2) {
       lanes_cpu<false, true>(nodes, tris, num_nodes, num_prims, io, width);
     } else {
@@ -104,7 +106,7 @@ void meshbvh_intersect_cpu(const float* nodes, const float* tris, int32_t num_no
     }
     return;
   }
-  for_each_ray(nodes, tris, num_nodes, num_prims, origins, dirs, tmin, tmin_stride, tmax, tmax_stride, R, width,
+  for_each_ray(nodes, tris, num_nodes, num_prims, origins, dirs, tmin, tmin_stride, tmax, tmax_stride, R, width, order,
                [&](const auto& bvh, int64_t r, Vec3 o, Vec3 d, float t0, float t1) {
                  MeshHit h;
                  closest_hit(bvh, o, d, t0, t1, &h);
@@ -117,9 +119,10 @@ void meshbvh_intersect_cpu(const float* nodes, const float* tris, int32_t num_no
 
 void meshbvh_occluded_cpu(const float* nodes, const float* tris, int32_t num_nodes, int32_t num_prims,
                           const float* origins, const float* dirs, const float* tmin, int64_t tmin_stride,
-                          const float* tmax, int64_t tmax_stride, int64_t R, bool* out, int width, int schedule) {
+                          const float* tmax, int64_t tmax_stride, int64_t R, bool* out, int width, int schedule,
+                          const int64_t* order) {
   if (schedule != 0) {
-    const MeshRayIO io{origins, dirs, tmin, tmin_stride, tmax, tmax_stride, R, nullptr, nullptr, nullptr, out};
+    const MeshRayIO io{origins, dirs, tmin, tmin_stride, tmax, tmax_stride, R, nullptr, nullptr, nullptr, out, order};
     if (schedule == 2) {
       lanes_cpu<true, true>(nodes, tris, num_nodes, num_prims, io, width);
     } else {
@@ -127,10 +130,22 @@ void meshbvh_occluded_cpu(const float* nodes, const float* tris, int32_t num_nod
     }
     return;
   }
-  for_each_ray(nodes, tris, num_nodes, num_prims, origins, dirs, tmin, tmin_stride, tmax, tmax_stride, R, width,
+  for_each_ray(nodes, tris, num_nodes, num_prims, origins, dirs, tmin, tmin_stride, tmax, tmax_stride, R, width, order,
                [&](const auto& bvh, int64_t r, Vec3 o, Vec3 d, float t0, float t1) {
                  out[r] = any_hit(bvh, o, d, t0, t1);
                });
+}
+
+void meshbvh_ray_keys_cpu(const float* origins, const float* dirs, const float* tmin, int64_t tmin_stride,
+                          const float* tmax, int64_t tmax_stride, int64_t R, const float* bounds, int32_t* keys) {
+  const Vec3 lo = load3(bounds);
+  const Vec3 inv =
+      make_vec3(inv_extent(bounds[0], bounds[3]), inv_extent(bounds[1], bounds[4]), inv_extent(bounds[2], bounds[5]));
+#pragma omp parallel for schedule(static)
+  for (int64_t r = 0; r < R; ++r) {
+    keys[r] = meshbvh_ray_key(load3(origins + 3 * r), load3(dirs + 3 * r), tmin[r * tmin_stride],
+                              tmax[r * tmax_stride], lo, inv);
+  }
 }
 
 }  // namespace irgspp

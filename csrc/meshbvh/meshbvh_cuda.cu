@@ -56,6 +56,19 @@ __global__ void bottom_up_kernel(const int32_t* __restrict__ children, const int
   meshbvh_bottom_up(children, parents, n, max_leaf, tris, boxes, flags, nodes, k);
 }
 
+__global__ void ray_keys_kernel(const float* __restrict__ origins, const float* __restrict__ dirs,
+                                const float* __restrict__ tmin, int64_t tmin_stride, const float* __restrict__ tmax,
+                                int64_t tmax_stride, int64_t R, const float* __restrict__ bounds,
+                                int32_t* __restrict__ keys) {
+  const int64_t r = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;
+  if (r >= R) return;
+  const Vec3 lo = load3(bounds);
+  const Vec3 inv =
+      make_vec3(inv_extent(bounds[0], bounds[3]), inv_extent(bounds[1], bounds[4]), inv_extent(bounds[2], bounds[5]));
+  keys[r] = meshbvh_ray_key(load3(origins + 3 * r), load3(dirs + 3 * r), tmin[r * tmin_stride], tmax[r * tmax_stride],
+                            lo, inv);
+}
+
 template <bool kAnyHit, class View>
 __global__ void __launch_bounds__(kTraceBlock) trace_kernel(View bvh, MeshRayIO io) {
   const int64_t r = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;
@@ -115,6 +128,14 @@ void meshbvh_topology_cuda(const int64_t* sorted_keys, int64_t n, int32_t* child
       sorted_keys, n, children, parents);
 }
 
+void meshbvh_ray_keys_cuda(const float* origins, const float* dirs, const float* tmin, int64_t tmin_stride,
+                           const float* tmax, int64_t tmax_stride, int64_t R, const float* bounds, int32_t* keys,
+                           void* stream) {
+  if (R <= 0) return;
+  ray_keys_kernel<<<grid_for(R, kBuildBlock), kBuildBlock, 0, static_cast<cudaStream_t>(stream)>>>(
+      origins, dirs, tmin, tmin_stride, tmax, tmax_stride, R, bounds, keys);
+}
+
 void meshbvh_refit_cuda(const float* verts, const int32_t* faces, const int32_t* order, const int32_t* children,
                         const int32_t* parents, int64_t n, int32_t max_leaf, float* nodes, float* tris,
                         float* boxes, int32_t* flags, void* stream) {
@@ -132,13 +153,15 @@ template <bool kAnyHit>
 void launch_trace(const float* nodes, const float* tris, int32_t num_nodes, int32_t num_prims,
                   const float* origins, const float* dirs, const float* tmin, int64_t tmin_stride,
                   const float* tmax, int64_t tmax_stride, int64_t R, float* t_out, int64_t* face_out,
-                  float* bary_out, bool* occluded_out, void* stream, int width, int schedule) {
+                  float* bary_out, bool* occluded_out, void* stream, int width, int schedule,
+                  const int64_t* order) {
   if (R <= 0) return;
   const auto* n4 = reinterpret_cast<const BvhF4*>(nodes);
   const auto* t4 = reinterpret_cast<const BvhF4*>(tris);
   const dim3 grid(grid_for(R, kTraceBlock));
   const auto s = static_cast<cudaStream_t>(stream);
-  const MeshRayIO io{origins, dirs, tmin, tmin_stride, tmax, tmax_stride, R, t_out, face_out, bary_out, occluded_out};
+  const MeshRayIO io{origins, dirs, tmin, tmin_stride, tmax, tmax_stride, R, t_out, face_out, bary_out, occluded_out,
+                     order};
   if (schedule != 0) {  // widths 2 and 4 (the op checks); 2: batched starts
     const MeshBvh4View v4{n4, t4, num_nodes, num_prims};
     const MeshBvhView v2{n4, t4, num_nodes, num_prims};
@@ -160,17 +183,17 @@ void launch_trace(const float* nodes, const float* tris, int32_t num_nodes, int3
 void meshbvh_intersect_cuda(const float* nodes, const float* tris, int32_t num_nodes, int32_t num_prims,
                             const float* origins, const float* dirs, const float* tmin, int64_t tmin_stride,
                             const float* tmax, int64_t tmax_stride, int64_t R, float* t_out, int64_t* face_out,
-                            float* bary_out, void* stream, int width, int schedule) {
+                            float* bary_out, void* stream, int width, int schedule, const int64_t* order) {
   launch_trace<false>(nodes, tris, num_nodes, num_prims, origins, dirs, tmin, tmin_stride, tmax, tmax_stride, R,
-                      t_out, face_out, bary_out, nullptr, stream, width, schedule);
+                      t_out, face_out, bary_out, nullptr, stream, width, schedule, order);
 }
 
 void meshbvh_occluded_cuda(const float* nodes, const float* tris, int32_t num_nodes, int32_t num_prims,
                            const float* origins, const float* dirs, const float* tmin, int64_t tmin_stride,
                            const float* tmax, int64_t tmax_stride, int64_t R, bool* out, void* stream,
-                           int width, int schedule) {
+                           int width, int schedule, const int64_t* order) {
   launch_trace<true>(nodes, tris, num_nodes, num_prims, origins, dirs, tmin, tmin_stride, tmax, tmax_stride, R,
-                     nullptr, nullptr, nullptr, out, stream, width, schedule);
+                     nullptr, nullptr, nullptr, out, stream, width, schedule, order);
 }
 
 }  // namespace irgspp

@@ -15,6 +15,9 @@
 // meshbvh_intersect(nodes, tris, origins [R,3], dirs [R,3], tmin [R]|[1], tmax [R]|[1])
 //     -> (t [R] f32, face [R] i64, bary [R,2] f32)
 // meshbvh_occluded(nodes, tris, origins, dirs, tmin, tmax) -> bool [R]
+//     both take schedule (0 grid, 1 persistent, 2 batched) and an optional order [R] i64: launch
+//     index i traces ray order[i] and writes its result there (the results do not change)
+// meshbvh_ray_order(origins, dirs, tmin, tmax, bounds [6]) -> i64 [R]: that order (meshbvh_ray_key)
 // nodes / tris hold float and int fields bit-cast in int32 tensors (layout in irgspp/bvh.h), so no
 // float operation can touch the int fields. The sort between Morton codes and topology is at::sort
 // (a radix sort on CUDA); everything else is a kernel of meshbvh_{cpu,cuda}.
@@ -432,11 +435,25 @@ int check_schedule(int64_t schedule, int width, const char* op) {
   return static_cast<int>(schedule);
 }
 
+// The optional ray order of a query: int64 [R] on the rays' device (a permutation of [0, R) from
+// meshbvh_ray_order; its values are not checked, which would need the device's data).
+Tensor check_order(const c10::optional<Tensor>& order, const Tensor& o, const char* op) {
+  if (!order.has_value()) return Tensor();
+  const Tensor& p = *order;
+  TORCH_CHECK(p.scalar_type() == at::kLong && p.dim() == 1 && p.size(0) == o.size(0) && p.device() == o.device(),
+              op, ": order must be int64 [", o.size(0), "] on ", o.device(), " (meshbvh_ray_order), got ",
+              p.scalar_type(), " ", p.sizes(), " on ", p.device());
+  return p.contiguous();
+}
+
+const int64_t* order_ptr(const Tensor& p) { return p.defined() ? p.data_ptr<int64_t>() : nullptr; }
+
 template <bool kCuda>
 std::tuple<Tensor, Tensor, Tensor> intersect_impl(const Tensor& nodes, const Tensor& tris, const Tensor& o_in,
                                                   const Tensor& d_in, const Tensor& tmin_in, const Tensor& tmax_in,
-                                                  int64_t schedule) {
+                                                  int64_t schedule, const c10::optional<Tensor>& order_in) {
   check_rays(nodes, tris, o_in, d_in, tmin_in, tmax_in, "meshbvh_intersect");
+  const Tensor order = check_order(order_in, o_in, "meshbvh_intersect");
   const Tensor o = o_in.contiguous(), d = d_in.contiguous(), tmin = tmin_in.contiguous(), tmax = tmax_in.contiguous();
   const int64_t R = o.size(0);
   Tensor t = at::empty({R}, o.options());
@@ -452,20 +469,23 @@ std::tuple<Tensor, Tensor, Tensor> intersect_impl(const Tensor& nodes, const Ten
 #ifdef IRGSPP_WITH_CUDA
     meshbvh_intersect_cuda(np, tp, nn, nt, o.data_ptr<float>(), d.data_ptr<float>(), tmin.data_ptr<float>(), s0,
                            tmax.data_ptr<float>(), s1, R, t.data_ptr<float>(), face.data_ptr<int64_t>(),
-                           bary.data_ptr<float>(), c10::cuda::getCurrentCUDAStream().stream(), width, sched);
+                           bary.data_ptr<float>(), c10::cuda::getCurrentCUDAStream().stream(), width, sched,
+                           order_ptr(order));
 #endif
   } else {
     meshbvh_intersect_cpu(np, tp, nn, nt, o.data_ptr<float>(), d.data_ptr<float>(), tmin.data_ptr<float>(), s0,
                           tmax.data_ptr<float>(), s1, R, t.data_ptr<float>(), face.data_ptr<int64_t>(),
-                          bary.data_ptr<float>(), width, sched);
+                          bary.data_ptr<float>(), width, sched, order_ptr(order));
   }
   return {t, face, bary};
 }
 
 template <bool kCuda>
 Tensor occluded_impl(const Tensor& nodes, const Tensor& tris, const Tensor& o_in, const Tensor& d_in,
-                     const Tensor& tmin_in, const Tensor& tmax_in, int64_t schedule) {
+                     const Tensor& tmin_in, const Tensor& tmax_in, int64_t schedule,
+                     const c10::optional<Tensor>& order_in) {
   check_rays(nodes, tris, o_in, d_in, tmin_in, tmax_in, "meshbvh_occluded");
+  const Tensor order = check_order(order_in, o_in, "meshbvh_occluded");
   const Tensor o = o_in.contiguous(), d = d_in.contiguous(), tmin = tmin_in.contiguous(), tmax = tmax_in.contiguous();
   const int64_t R = o.size(0);
   Tensor out = at::empty({R}, o.options().dtype(at::kBool));
@@ -479,13 +499,49 @@ Tensor occluded_impl(const Tensor& nodes, const Tensor& tris, const Tensor& o_in
 #ifdef IRGSPP_WITH_CUDA
     meshbvh_occluded_cuda(np, tp, nn, nt, o.data_ptr<float>(), d.data_ptr<float>(), tmin.data_ptr<float>(), s0,
                           tmax.data_ptr<float>(), s1, R, out.data_ptr<bool>(),
-                          c10::cuda::getCurrentCUDAStream().stream(), width, sched);
+                          c10::cuda::getCurrentCUDAStream().stream(), width, sched, order_ptr(order));
 #endif
   } else {
     meshbvh_occluded_cpu(np, tp, nn, nt, o.data_ptr<float>(), d.data_ptr<float>(), tmin.data_ptr<float>(), s0,
-                         tmax.data_ptr<float>(), s1, R, out.data_ptr<bool>(), width, sched);
+                         tmax.data_ptr<float>(), s1, R, out.data_ptr<bool>(), width, sched, order_ptr(order));
   }
   return out;
+}
+
+// A permutation of the rays (int64 [R]) grouping similar ones (meshbvh_ray_key: direction octant,
+// then the origin's Morton code in `bounds` [6] = lo.xyz, hi.xyz, rays that trace nothing last),
+// stable for equal keys: the keys in one kernel, then at::sort (a radix sort on CUDA).
+template <bool kCuda>
+Tensor ray_order_impl(const Tensor& o_in, const Tensor& d_in, const Tensor& tmin_in, const Tensor& tmax_in,
+                      const Tensor& bounds_in) {
+  TORCH_CHECK(o_in.dim() == 2 && o_in.size(1) == 3 && o_in.scalar_type() == at::kFloat,
+              "meshbvh_ray_order: origins must be float32 [R,3], got ", o_in.sizes());
+  const int64_t R = o_in.size(0);
+  TORCH_CHECK(d_in.sizes() == o_in.sizes() && d_in.scalar_type() == at::kFloat && d_in.device() == o_in.device(),
+              "meshbvh_ray_order: dirs must be float32 [R,3] like origins, got ", d_in.sizes());
+  for (const Tensor* t : {&tmin_in, &tmax_in}) {
+    TORCH_CHECK(t->dim() == 1 && (t->size(0) == R || t->size(0) == 1) && t->scalar_type() == at::kFloat &&
+                    t->device() == o_in.device(),
+                "meshbvh_ray_order: tmin / tmax must be float32 [R] or [1] on the rays' device, got ", t->sizes());
+  }
+  TORCH_CHECK(bounds_in.numel() == 6 && bounds_in.scalar_type() == at::kFloat && bounds_in.device() == o_in.device(),
+              "meshbvh_ray_order: bounds must be float32 [6] (lo.xyz, hi.xyz) on the rays' device");
+  const Tensor o = o_in.contiguous(), d = d_in.contiguous(), tmin = tmin_in.contiguous(), tmax = tmax_in.contiguous();
+  const Tensor bounds = bounds_in.reshape({6}).contiguous();
+  const int64_t s0 = tmin.size(0) == 1 ? 0 : 1, s1 = tmax.size(0) == 1 ? 0 : 1;
+  Tensor keys = at::empty({R}, o.options().dtype(at::kInt));
+  if (kCuda) {
+#ifdef IRGSPP_WITH_CUDA
+    const c10::cuda::CUDAGuard guard(o.device());
+    meshbvh_ray_keys_cuda(o.data_ptr<float>(), d.data_ptr<float>(), tmin.data_ptr<float>(), s0,
+                          tmax.data_ptr<float>(), s1, R, bounds.data_ptr<float>(), keys.data_ptr<int32_t>(),
+                          c10::cuda::getCurrentCUDAStream().stream());
+#endif
+  } else {
+    meshbvh_ray_keys_cpu(o.data_ptr<float>(), d.data_ptr<float>(), tmin.data_ptr<float>(), s0,
+                         tmax.data_ptr<float>(), s1, R, bounds.data_ptr<float>(), keys.data_ptr<int32_t>());
+  }
+  return std::get<1>(at::sort(keys, /*stable=*/true, /*dim=*/0, /*descending=*/false));
 }
 
 #ifdef IRGSPP_WITH_CUDA
@@ -499,14 +555,15 @@ std::tuple<Tensor, Tensor> refit_cuda(const Tensor& v, const Tensor& f, const Te
   return refit_impl<true>(v, f, o, p, c, leaf);
 }
 std::tuple<Tensor, Tensor, Tensor> intersect_cuda(const Tensor& n, const Tensor& t, const Tensor& o, const Tensor& d,
-                                                  const Tensor& t0, const Tensor& t1, int64_t schedule) {
+                                                  const Tensor& t0, const Tensor& t1, int64_t schedule,
+                                                  const c10::optional<Tensor>& order) {
   const c10::cuda::CUDAGuard guard(n.device());
-  return intersect_impl<true>(n, t, o, d, t0, t1, schedule);
+  return intersect_impl<true>(n, t, o, d, t0, t1, schedule, order);
 }
 Tensor occluded_cuda(const Tensor& n, const Tensor& t, const Tensor& o, const Tensor& d, const Tensor& t0,
-                     const Tensor& t1, int64_t schedule) {
+                     const Tensor& t1, int64_t schedule, const c10::optional<Tensor>& order) {
   const c10::cuda::CUDAGuard guard(n.device());
-  return occluded_impl<true>(n, t, o, d, t0, t1, schedule);
+  return occluded_impl<true>(n, t, o, d, t0, t1, schedule, order);
 }
 #endif
 
@@ -522,10 +579,11 @@ TORCH_LIBRARY_FRAGMENT(irgspp, m) {
       "(Tensor, Tensor)");
   m.def(
       "meshbvh_intersect(Tensor nodes, Tensor tris, Tensor origins, Tensor dirs, Tensor tmin, Tensor tmax, "
-      "int schedule=0) -> (Tensor, Tensor, Tensor)");
+      "int schedule=0, Tensor? order=None) -> (Tensor, Tensor, Tensor)");
   m.def(
       "meshbvh_occluded(Tensor nodes, Tensor tris, Tensor origins, Tensor dirs, Tensor tmin, Tensor tmax, "
-      "int schedule=0) -> Tensor");
+      "int schedule=0, Tensor? order=None) -> Tensor");
+  m.def("meshbvh_ray_order(Tensor origins, Tensor dirs, Tensor tmin, Tensor tmax, Tensor bounds) -> Tensor");
 }
 TORCH_LIBRARY_IMPL(irgspp, CPU, m) {
   m.impl("meshbvh_build", &build_impl<false>);
@@ -535,6 +593,7 @@ TORCH_LIBRARY_IMPL(irgspp, CPU, m) {
   m.impl("meshbvh_refit", &refit_impl<false>);
   m.impl("meshbvh_intersect", &intersect_impl<false>);
   m.impl("meshbvh_occluded", &occluded_impl<false>);
+  m.impl("meshbvh_ray_order", &ray_order_impl<false>);
 }
 #ifdef IRGSPP_WITH_CUDA
 TORCH_LIBRARY_IMPL(irgspp, CUDA, m) {
@@ -542,6 +601,7 @@ TORCH_LIBRARY_IMPL(irgspp, CUDA, m) {
   m.impl("meshbvh_refit", &refit_cuda);
   m.impl("meshbvh_intersect", &intersect_cuda);
   m.impl("meshbvh_occluded", &occluded_cuda);
+  m.impl("meshbvh_ray_order", &ray_order_impl<true>);
 }
 #endif
 

@@ -336,6 +336,7 @@ class MeshTracer:
 
     def _build(self, vertices: Tensor) -> None:
         self.vertices = vertices
+        self._ray_bounds = None  # the vertices' box for ray_order's keys (made on first use)
         self._topology = None
         if self.backend in ("cuda", "cpu"):
             v32 = vertices.to(torch.float32).contiguous()
@@ -397,6 +398,7 @@ class MeshTracer:
             self._nodes, self._tris = op(v32, self._faces32, order, parents, children, self.max_leaf)
             self._collapse()
             self.vertices = vertices
+            self._ray_bounds = None
         else:
             self._build(vertices)
 
@@ -460,19 +462,47 @@ class MeshTracer:
 
     # ---- queries --------------------------------------------------------------------------
 
+    def ray_order(self, origins: Tensor, dirs: Tensor, t_min=0.0, t_max=math.inf) -> Tensor:
+        """A permutation (int64 [R]) that groups similar rays: by direction octant, then by the
+        origin's 27-bit Morton code in the mesh's bounding box; rays with an empty t range (or
+        non-finite values) last (native op ``meshbvh_ray_order``: one key kernel and a stable
+        radix sort). What ``intersect`` / ``occluded`` trace in with ``sort_rays=True``."""
+        origins, dirs, tmin, tmax = _check_rays(origins, dirs, t_min, t_max, self.device)
+        if self.backend not in ("cuda", "cpu"):
+            raise ValueError(f"ray_order needs a native backend ('cuda' or 'cpu'), not {self.backend!r}")
+        return self._ray_order(origins, dirs, tmin, tmax)
+
+    def _ray_order(self, origins: Tensor, dirs: Tensor, tmin: Tensor, tmax: Tensor) -> Tensor:
+        if self._ray_bounds is None:
+            v = self.vertices.detach().to(torch.float32)
+            self._ray_bounds = torch.cat([v.amin(0), v.amax(0)]).contiguous()
+        op = native_op("meshbvh_ray_order", self.device)
+        return op(_f32(origins), _f32(dirs), tmin, tmax, self._ray_bounds)
+
     def intersect(
-        self, origins: Tensor, dirs: Tensor, t_min=0.0, t_max=math.inf, coherent: bool = False
+        self,
+        origins: Tensor,
+        dirs: Tensor,
+        t_min=0.0,
+        t_max=math.inf,
+        coherent: bool = False,
+        sort_rays: bool = False,
     ) -> MeshHits:
         """Closest hit of each ray with t in [t_min, t_max].
 
         origins, dirs: [R,3] float on the tracer's device; t_min, t_max: numbers or [R] tensors;
         coherent: a hint that neighbouring rays take nearly the same path (a camera's rays in
         pixel order), under which schedule "auto" runs the grid launch (``coherent_schedule``);
-        the hits are the same either way.
+        sort_rays (native backends): trace the rays in ``ray_order`` (the kernels read each ray
+        through the permutation and write its result back in place), for batches whose
+        neighbouring rays are unrelated (shuffled); the hits are the same either way. Embree and
+        the torch reference trace in the given order.
         Returns MeshHits (t [R], face [R] int64, bary [R,2], attrs [R,A] | None, normal [R,3]).
         """
         if not isinstance(coherent, bool):
             raise TypeError(f"coherent: expected a bool, got {coherent!r}")
+        if not isinstance(sort_rays, bool):
+            raise TypeError(f"sort_rays: expected a bool, got {sort_rays!r}")
         origins, dirs, tmin, tmax = _check_rays(origins, dirs, t_min, t_max, self.device)
         if origins.shape[0] == 0:
             t = torch.empty(0, dtype=torch.float32, device=self.device)
@@ -488,6 +518,7 @@ class MeshTracer:
                 tmin,
                 tmax,
                 SCHEDULES[self.coherent_schedule if coherent else self.intersect_schedule],
+                self._ray_order(origins, dirs, tmin, tmax) if sort_rays else None,
             )
         elif self.backend == "embree":
             t, face, bary = self._embree_intersect(origins, dirs, tmin, tmax)
@@ -495,9 +526,13 @@ class MeshTracer:
             t, face, bary = intersect_reference(self.vertices, self.faces, origins, dirs, tmin, tmax)
         return self._finish(t, face, bary)
 
-    def occluded(self, origins: Tensor, dirs: Tensor, t_min=0.0, t_max=math.inf) -> Tensor:
+    def occluded(
+        self, origins: Tensor, dirs: Tensor, t_min=0.0, t_max=math.inf, sort_rays: bool = False
+    ) -> Tensor:
         """Whether each ray hits anything with t in [t_min, t_max] (any-hit): bool [R].
         Arguments as ``intersect``; a shadow ray towards a point at distance L uses t_max < L."""
+        if not isinstance(sort_rays, bool):
+            raise TypeError(f"sort_rays: expected a bool, got {sort_rays!r}")
         origins, dirs, tmin, tmax = _check_rays(origins, dirs, t_min, t_max, self.device)
         if origins.shape[0] == 0:
             return torch.empty(0, dtype=torch.bool, device=self.device)
@@ -511,6 +546,7 @@ class MeshTracer:
                 tmin,
                 tmax,
                 SCHEDULES[self.occluded_schedule],
+                self._ray_order(origins, dirs, tmin, tmax) if sort_rays else None,
             )
         if self.backend == "embree":
             return self._embree_run(origins, dirs, tmin, tmax, occluded=True)

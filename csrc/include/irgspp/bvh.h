@@ -112,6 +112,26 @@ IRGS_HD int64_t meshbvh_morton_key(Vec3 c, Vec3 lo, Vec3 inv_extent, uint32_t in
   return static_cast<int64_t>(lbvh_morton_key(x, y, z, index));
 }
 
+// Sort key of a ray (meshbvh_ray_order): its direction octant (3 bits: the signs of d), then the
+// 27-bit Morton code of its origin quantised to 2^9 cells per axis of the box [lo, lo + 1/inv);
+// rays that trace nothing (an empty or NaN t range, non-finite origin or direction) get
+// MESHBVH_RAY_KEY_IDLE and so sort last, where whole warps of them end at once. Rays with equal
+// keys start in the same cell and point into the same octant: their walks share most nodes.
+constexpr int32_t MESHBVH_RAY_KEY_IDLE = int32_t(1) << 30;
+
+IRGS_HD int32_t meshbvh_ray_key(Vec3 o, Vec3 d, float tmin, float tmax, Vec3 lo, Vec3 inv) {
+  const bool finite = rt_finite(o.x) && rt_finite(o.y) && rt_finite(o.z) && rt_finite(d.x) && rt_finite(d.y) &&
+                      rt_finite(d.z);
+  if (!(tmin <= tmax) || !finite) return MESHBVH_RAY_KEY_IDLE;
+  // morton_quantize10 maps [0, 1) to 0..1023 (NaN and negatives to 0); >> 1 keeps 9 bits.
+  const uint32_t x = morton_quantize10(rt_mul(rt_sub(o.x, lo.x), inv.x)) >> 1;
+  const uint32_t y = morton_quantize10(rt_mul(rt_sub(o.y, lo.y), inv.y)) >> 1;
+  const uint32_t z = morton_quantize10(rt_mul(rt_sub(o.z, lo.z), inv.z)) >> 1;
+  const uint32_t code = (lbvh_expand_bits10(x) << 2) | (lbvh_expand_bits10(y) << 1) | lbvh_expand_bits10(z);
+  const uint32_t octant = (d.x < 0.0f ? 4u : 0u) | (d.y < 0.0f ? 2u : 0u) | (d.z < 0.0f ? 1u : 0u);
+  return static_cast<int32_t>((octant << 27) | code);
+}
+
 // Internal node i (0 <= i < n-1) of the radix tree over the n sorted keys: children[4i..4i+3] =
 // (left, right, first, last) with child references >= 0 internal node, < 0 leaf ~k (sorted
 // position k) and [first, last] the sorted triangles below it; parents[k] is set for a leaf child

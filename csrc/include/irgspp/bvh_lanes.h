@@ -34,7 +34,11 @@ struct MeshRayIO {
   int64_t* face_out;   // [R]
   float* bary_out;     // [R,2]
   bool* occluded_out;  // any hit: [R]
+  // Launch index i traces ray order[i] and writes its result there (a permutation of [0, R) from
+  // meshbvh_ray_order, so that similar rays share a warp); nullptr: ray i itself.
+  const int64_t* order;
 
+  IRGS_HD int64_t ray(int64_t i) const { return order ? order[i] : i; }
   IRGS_HD float ld(const float* p) const {
 #if defined(__CUDA_ARCH__)
     return __ldg(p);
@@ -42,14 +46,17 @@ struct MeshRayIO {
     return *p;
 #endif
   }
-  IRGS_HD void load(int64_t r, Vec3* o, Vec3* d, float* t0, float* t1) const {
+  // Ray of launch index i (its result goes to emit(i, ...)).
+  IRGS_HD void load(int64_t i, Vec3* o, Vec3* d, float* t0, float* t1) const {
+    const int64_t r = ray(i);
     *o = make_vec3(ld(origins + 3 * r), ld(origins + 3 * r + 1), ld(origins + 3 * r + 2));
     *d = make_vec3(ld(dirs + 3 * r), ld(dirs + 3 * r + 1), ld(dirs + 3 * r + 2));
     *t0 = ld(tmin + r * tmin_stride);
     *t1 = ld(tmax + r * tmax_stride);
   }
   template <bool kAnyHit>
-  IRGS_HD void emit(int64_t r, bool found, const MeshHit& h) const {
+  IRGS_HD void emit(int64_t i, bool found, const MeshHit& h) const {
+    const int64_t r = ray(i);
     if constexpr (kAnyHit) {
       occluded_out[r] = found;
     } else {
