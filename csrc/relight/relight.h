@@ -1,7 +1,9 @@
 // Fused relighting kernel: per pixel, MIS (or stratified) samples at the G-buffer point, ONE
 // closest-hit query against the mesh BVH per sample, split-sum shading of the hit (no recursion),
 // direct and indirect accumulated separately. Launchers take raw pointers (no torch); the CPU
-// (OpenMP) and CUDA (one thread per pixel) loops call the same relight_pixel below.
+// (OpenMP) and CUDA (one thread per pixel) loops call the same relight_pixel below (the two-pass
+// schedule splits it at the query: relight_trace_pixel stores each sample's hit, then
+// relight_pixel<View, RelightStored> shades from the store).
 //
 // Per sample s (recipe of irgspp/mis.h): smp = mis_draw(sp, counts, env sampler, s); a ray from
 // x + ray_offset * n along smp.dir (n the normalised G-buffer normal); a miss sees the env map
@@ -80,7 +82,6 @@ struct RelightArgs {
   int64_t band_rows;
   RelightHit* hits;
 };
-
 
 struct RelightOut {
   float* direct;    // [P,3]
