@@ -38,7 +38,12 @@ from relight_helpers import look_camera, sky_sun_env  # noqa: E402
 from irgspp import raster  # noqa: E402
 from irgspp._native import native_op  # noqa: E402
 from irgspp.constants import MIN_COS  # noqa: E402
-from irgspp.render.relight import RelightEnv, gbuffer_from_gaussians, shade_gbuffer  # noqa: E402
+from irgspp.render.relight import (  # noqa: E402
+    RAY_OFFSET_REL,
+    RelightEnv,
+    gbuffer_from_gaussians,
+    shade_gbuffer,
+)
 from irgspp.shading.mis import mis_samples  # noqa: E402
 from irgspp.tracing.mesh import SCHEDULES  # noqa: E402
 from irgspp.tracing.rayorder import coherent_order  # noqa: E402
@@ -54,19 +59,16 @@ def kernel_rays(gb, mesh, env, counts, seed: int):
     s_n = sum(counts)
     nrm = torch.nn.functional.normalize(gb.normal.reshape(-1, 3).float(), dim=-1)
     wo = gb.wo.reshape(-1, 3).float()
-    rec: dict = {}
 
-    def light(dirs):
-        rec["dirs"] = dirs
-        z = torch.zeros(dirs.shape[:-1], device=dirs.device)
-        return torch.zeros_like(dirs), torch.ones_like(z)
+    def light(dirs):  # the directions are all that is wanted: black light, visibility 1
+        return torch.zeros_like(dirs), torch.ones(dirs.shape[:-1], device=dirs.device)
 
     args = (gb.normal.reshape(-1, 3).float(), wo, gb.albedo.reshape(-1, 3).float(),
             gb.roughness.reshape(-1).float(), gb.metallic.reshape(-1).float())  # fmt: skip
     smp = mis_samples(*args, light, counts, seed, light_sampler=env.sampler)
     dirs = smp["dir"].float()  # [P,S,3]
     active = gb.mask.reshape(-1, 1) & ((nrm * wo).sum(-1, keepdim=True) >= MIN_COS) & (smp["weight"] > 0)
-    off = 2e-3 * mesh.diagonal()
+    off = RAY_OFFSET_REL * mesh.diagonal()  # shade_gbuffer's default ray offset
     origin = (gb.position.reshape(-1, 3).float() + nrm * off)[:, None, :].expand(-1, s_n, -1)
     tmax = torch.where(active, math.inf, -1.0)
     # Launch order: tile (row-major), warp within the tile, sample, lane.

@@ -56,6 +56,21 @@ void check_mesh(const Tensor& verts, const Tensor& faces, int64_t max_leaf, cons
               MESHBVH_MAX_LEAF_LIMIT, "], got ", max_leaf);
 }
 
+// Rays of a query: origins / dirs float32 [R,3], tmin / tmax float32 [R] or [1], all on o's device.
+void check_ray_arrays(const Tensor& o, const Tensor& d, const Tensor& tmin, const Tensor& tmax, const char* fn) {
+  TORCH_CHECK(o.dim() == 2 && o.size(1) == 3 && o.scalar_type() == at::kFloat, fn,
+              ": origins must be float32 [R,3], got ", o.sizes(), " ", o.scalar_type());
+  TORCH_CHECK(d.sizes() == o.sizes() && d.scalar_type() == at::kFloat, fn, ": dirs must be float32 ", o.sizes(),
+              ", got ", d.sizes(), " ", d.scalar_type());
+  for (const Tensor* t : {&tmin, &tmax}) {
+    TORCH_CHECK(t->dim() == 1 && (t->size(0) == o.size(0) || t->size(0) == 1) && t->scalar_type() == at::kFloat,
+                fn, ": tmin / tmax must be float32 [R] or [1], got ", t->sizes(), " ", t->scalar_type());
+  }
+  for (const Tensor* t : {&d, &tmin, &tmax}) {
+    TORCH_CHECK(t->device() == o.device(), fn, ": all tensors must be on one device");
+  }
+}
+
 void check_rays(const Tensor& nodes, const Tensor& tris, const Tensor& o, const Tensor& d, const Tensor& tmin,
                 const Tensor& tmax, const char* fn) {
   TORCH_CHECK(nodes.dim() == 2 &&
@@ -66,15 +81,8 @@ void check_rays(const Tensor& nodes, const Tensor& tris, const Tensor& o, const 
   TORCH_CHECK(tris.dim() == 2 && tris.size(1) == 12 && tris.scalar_type() == at::kInt, fn,
               ": tris must be int32 [F,12], got ", tris.sizes(), " ", tris.scalar_type());
   TORCH_CHECK(nodes.is_contiguous() && tris.is_contiguous(), fn, ": nodes and tris must be contiguous");
-  TORCH_CHECK(o.dim() == 2 && o.size(1) == 3 && o.scalar_type() == at::kFloat, fn,
-              ": origins must be float32 [R,3], got ", o.sizes(), " ", o.scalar_type());
-  TORCH_CHECK(d.sizes() == o.sizes() && d.scalar_type() == at::kFloat, fn, ": dirs must be float32 ", o.sizes(),
-              ", got ", d.sizes(), " ", d.scalar_type());
-  for (const Tensor* t : {&tmin, &tmax}) {
-    TORCH_CHECK(t->dim() == 1 && (t->size(0) == o.size(0) || t->size(0) == 1) && t->scalar_type() == at::kFloat,
-                fn, ": tmin / tmax must be float32 [R] or [1], got ", t->sizes(), " ", t->scalar_type());
-  }
-  for (const Tensor* t : {&tris, &o, &d, &tmin, &tmax}) {
+  check_ray_arrays(o, d, tmin, tmax, fn);
+  for (const Tensor* t : {&tris, &o}) {
     TORCH_CHECK(t->device() == nodes.device(), fn, ": all tensors must be on one device");
   }
 }
@@ -514,16 +522,8 @@ Tensor occluded_impl(const Tensor& nodes, const Tensor& tris, const Tensor& o_in
 template <bool kCuda>
 Tensor ray_order_impl(const Tensor& o_in, const Tensor& d_in, const Tensor& tmin_in, const Tensor& tmax_in,
                       const Tensor& bounds_in) {
-  TORCH_CHECK(o_in.dim() == 2 && o_in.size(1) == 3 && o_in.scalar_type() == at::kFloat,
-              "meshbvh_ray_order: origins must be float32 [R,3], got ", o_in.sizes());
+  check_ray_arrays(o_in, d_in, tmin_in, tmax_in, "meshbvh_ray_order");
   const int64_t R = o_in.size(0);
-  TORCH_CHECK(d_in.sizes() == o_in.sizes() && d_in.scalar_type() == at::kFloat && d_in.device() == o_in.device(),
-              "meshbvh_ray_order: dirs must be float32 [R,3] like origins, got ", d_in.sizes());
-  for (const Tensor* t : {&tmin_in, &tmax_in}) {
-    TORCH_CHECK(t->dim() == 1 && (t->size(0) == R || t->size(0) == 1) && t->scalar_type() == at::kFloat &&
-                    t->device() == o_in.device(),
-                "meshbvh_ray_order: tmin / tmax must be float32 [R] or [1] on the rays' device, got ", t->sizes());
-  }
   TORCH_CHECK(bounds_in.numel() == 6 && bounds_in.scalar_type() == at::kFloat && bounds_in.device() == o_in.device(),
               "meshbvh_ray_order: bounds must be float32 [6] (lo.xyz, hi.xyz) on the rays' device");
   const Tensor o = o_in.contiguous(), d = d_in.contiguous(), tmin = tmin_in.contiguous(), tmax = tmax_in.contiguous();
